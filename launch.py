@@ -1,0 +1,48 @@
+#!/usr/bin/env python3
+"""reflector-dmpc command line (DESIGN.md section 10).
+
+    python launch.py                 # the main job on the paper scenario
+    python launch.py model-info      # the FE model's summary
+    python launch.py export-model --out DIR
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="launch.py",
+        description="Physics-guided distributed MPC of a smart antenna reflector.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("model-info", help="build the FE model and print its summary")
+    p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")
+    p.set_defaults(handler="launcher.model_cmds:model_info")
+
+    p = sub.add_parser("export-model", help="write the FE model as Matrix Market + model.json")
+    p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(handler="launcher.model_cmds:export_model")
+    return parser
+
+
+def _resolve(handler: str):
+    import importlib
+
+    module, func = handler.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # the main job
+        args = parser.parse_args(["model-info"])
+    return int(_resolve(args.handler)(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

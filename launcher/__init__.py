@@ -1,0 +1,1 @@
+"""Orchestration behind launch.py: runs, drills, experiments, benchmarks."""
