@@ -1,0 +1,214 @@
+"""The plant simulator: the full FE reflector integrated with Newmark-β under a
+zero-order-hold, saturated amplifier command, measured by a noisy DIC
+(DESIGN.md section 3). A plain class with no bus code; the plant process
+wraps it.
+
+Model: M ẍ + C ẋ + K x = D u (plant/model.py `ReflectorModel`).
+State: x, ẋ, ẍ (n,) over the free DOFs [m, rad and their rates].
+Input: amplifier command u (m,) [V], clipped to [u_min, u_max] and held
+constant over each sampling period Ts [s] (integrated with `substeps` fixed
+Newmark sub-steps of Ts/substeps).
+Output (DIC): y = Cobs x + N(0, σ² I) (r,) [m], seeded.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.model import ReflectorModel
+from plant.newmark import NewmarkIntegrator, setting_by_name
+
+#: Default Newmark sub-steps per sampling period (Ts = 0.02 s → Δt = 2 ms).
+#: Measured on the paper model (benchmarks/bench_plant.py, "substeps" table):
+#: against a converged reference (paper rule, 400 sub-steps) the observation-
+#: point displacement over a 0→100 V step response has a relative error of
+#: ≈ 1.3 % at 5 sub-steps, ≈ 0.35 % at 10 and ≈ 0.09 % at 20 with the
+#: dissipative rule (δ = 0.6 is first order: its numerical damping of mode
+#: ω is ≈ (δ − ½) ω Δt / 2, 0.6 % of critical for the ~5 Hz first mode at
+#: Δt = 2 ms, below the 1–2 % Rayleigh damping). The cost is linear in the
+#: sub-steps; 10 keeps a 200-step closed loop's plant share well under a
+#: second at ~2 500 DOFs while the model error stays far below the
+#: DIC noise and the controllers' own model mismatch.
+DEFAULT_SUBSTEPS = 10
+
+
+class PlantError(ValueError):
+    """Invalid plant configuration (model, sampling period, sub-steps, noise)."""
+
+
+@dataclass(frozen=True, eq=False)
+class PlantMeasurement:
+    """What the plant reports at sampling step k (DESIGN.md sections 3 and 9).
+
+    k: step number; t = k·Ts [s]; y (r,) DIC measurement [m] (true
+    displacement plus noise); u (m,) the voltages applied over the interval
+    that ended at t [V] (zeros at k = 0); y_true (r,) noise-free observation
+    displacement [m]; x, v, a (n,) the full plant state [m, m/s, m/s² and rad
+    equivalents]. Arrays are read-only copies.
+    """
+
+    k: int
+    t: float
+    y: np.ndarray
+    u: np.ndarray
+    y_true: np.ndarray
+    x: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+
+
+class Plant:
+    """The simulated reflector (DESIGN.md section 3).
+
+    Parameters: ``model`` a ReflectorModel; ``ts`` sampling period [s];
+    ``substeps`` Newmark sub-steps per period (int ≥ 1; Δt = ts/substeps);
+    ``integrator`` ``"dissipative"`` (default: δ = 0.6, α = 0.3025, damps the
+    stiffest modes that the paper's rule leaves ringing after each command
+    change) or ``"paper"`` (α = ¼, δ = ½); ``noise_sigma`` DIC noise standard
+    deviation [m] (≥ 0); ``seed`` for the noise generator.
+
+    Starts at rest (x = ẋ = ẍ = 0) with u = 0 at k = 0. ``step(command)``
+    applies one command over one period; invalid commands (None, wrong
+    length, non-numeric, NaN/inf) hold the last valid one and are counted in
+    ``rejected_commands``; valid ones are clipped to [u_min, u_max] (counted
+    in ``clipped_commands`` when clipping changed them). Same seed and the
+    same commands give the same numbers.
+    """
+
+    def __init__(
+        self,
+        model: ReflectorModel,
+        ts: float = 0.02,
+        substeps: int = DEFAULT_SUBSTEPS,
+        integrator: str = "dissipative",
+        noise_sigma: float = 1e-5,
+        seed: int = 0,
+    ):
+        if not isinstance(model, ReflectorModel):
+            raise PlantError(f"model must be a ReflectorModel, got {type(model).__name__}")
+        ts = float(ts)
+        if not (math.isfinite(ts) and ts > 0.0):
+            raise PlantError(f"sampling period ts must be finite and > 0 s, got {ts!r}")
+        if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or substeps < 1:
+            raise PlantError(f"substeps must be an integer >= 1, got {substeps!r}")
+        noise_sigma = float(noise_sigma)
+        if not (math.isfinite(noise_sigma) and noise_sigma >= 0.0):
+            raise PlantError(f"noise_sigma must be finite and >= 0 m, got {noise_sigma!r}")
+        if not (model.u_min <= model.u_max):
+            raise PlantError(f"model voltage bounds are inverted: [{model.u_min}, {model.u_max}]")
+        try:
+            self.setting = setting_by_name(integrator)
+        except ValueError as exc:
+            raise PlantError(str(exc)) from None
+
+        self.model = model
+        self.ts = ts
+        self.substeps = int(substeps)
+        self.dt = ts / self.substeps
+        self.integrator_name = integrator
+        self.noise_sigma = noise_sigma
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._integrator = NewmarkIntegrator(
+            model.M, model.C, model.K, self.dt, self.setting.alpha, self.setting.delta
+        )
+        self._D = np.asarray(model.D, dtype=float)
+        self._obs = np.asarray(model.obs_dofs, dtype=np.intp)
+        self._target = np.asarray(model.target, dtype=float)
+        n, m = model.n_dof, model.n_inputs
+        self.k = 0
+        self.x = np.zeros(n)
+        self.v = np.zeros(n)
+        self.a = np.zeros(n)
+        self.u = np.zeros(m)  # applied over the interval that ended at t_k
+        self._u_hold = np.zeros(m)  # last valid (clipped) command
+        self.rejected_commands = 0
+        self.clipped_commands = 0
+        self.last_command_status = "none"
+        self._measurement = self._make_measurement()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def t(self) -> float:
+        """Time of the current step, k·Ts [s]."""
+        return self.k * self.ts
+
+    @property
+    def n_inputs(self) -> int:
+        return self.model.n_inputs
+
+    def measure(self) -> PlantMeasurement:
+        """The measurement of the current step k (the same object on every call:
+        the noise of step k is drawn once, when the plant reaches k)."""
+        return self._measurement
+
+    def true_rms(self) -> float:
+        """RMS over the observation points of (y_true − target) at step k [m]."""
+        e = self.x[self._obs] - self._target
+        return float(np.sqrt(np.mean(e * e)))
+
+    def max_abs_residual(self) -> float:
+        """max |y_true − target| over the observation points at step k [m]."""
+        return float(np.max(np.abs(self.x[self._obs] - self._target)))
+
+    # ------------------------------------------------------------------ input
+    def step(self, command) -> PlantMeasurement:
+        """Apply ``command`` (m,) [V] over one sampling period and return the
+        measurement of step k + 1 (DESIGN.md section 3: saturation, ZOH,
+        Newmark sub-steps). An invalid command holds the last valid one."""
+        u = self._accept(command)
+        f = self._D @ u
+        x, v, a = self.x, self.v, self.a
+        integrator = self._integrator
+        for _ in range(self.substeps):
+            x, v, a = integrator.step(x, v, a, f)
+        self.x, self.v, self.a = x, v, a
+        self.u = u
+        self.k += 1
+        self._measurement = self._make_measurement()
+        return self._measurement
+
+    def _accept(self, command) -> np.ndarray:
+        """Validated, clipped command (m,); the held one if ``command`` is invalid."""
+        m = self.model.n_inputs
+        status = None
+        if command is None:
+            status = "rejected: missing command"
+        else:
+            try:
+                arr = np.asarray(command, dtype=float)
+            except (TypeError, ValueError):
+                status = "rejected: not numeric"
+            else:
+                if arr.shape != (m,):
+                    status = f"rejected: shape {arr.shape}, expected ({m},)"
+                elif not np.all(np.isfinite(arr)):
+                    status = "rejected: non-finite value"
+        if status is not None:
+            self.rejected_commands += 1
+            self.last_command_status = status
+            return self._u_hold.copy()
+        u = np.clip(arr, self.model.u_min, self.model.u_max)
+        if np.any(u != arr):
+            self.clipped_commands += 1
+            self.last_command_status = "clipped"
+        else:
+            self.last_command_status = "accepted"
+        self._u_hold = u
+        return u.copy()
+
+    # ------------------------------------------------------------ measurement
+    def _make_measurement(self) -> PlantMeasurement:
+        y_true = self.x[self._obs].copy()
+        if self.noise_sigma > 0.0:
+            y = y_true + self.noise_sigma * self._rng.standard_normal(y_true.size)
+        else:
+            y = y_true.copy()
+        arrays = [y, self.u.copy(), y_true, self.x.copy(), self.v.copy(), self.a.copy()]
+        for arr in arrays:
+            arr.setflags(write=False)
+        y, u, y_true, x, v, a = arrays
+        return PlantMeasurement(k=self.k, t=self.t, y=y, u=u, y_true=y_true, x=x, v=v, a=a)
