@@ -129,10 +129,13 @@ def laminate_stiffness(
         raise LaminateError("angles_deg must be a non-empty 1-D sequence of ply angles in degrees")
     if not np.all(np.isfinite(angles)):
         raise LaminateError("ply angles must be finite")
-    t = np.broadcast_to(np.asarray(ply_thickness, dtype=float), angles.shape)
-    if t.shape != angles.shape:
+    t = np.asarray(ply_thickness, dtype=float)
+    if t.ndim == 0:
+        t = np.full(angles.shape, float(t))
+    elif t.shape != angles.shape:
         raise LaminateError(
-            f"ply_thickness must be a scalar or have one entry per ply ({angles.size}), got shape {np.shape(ply_thickness)}"
+            f"ply_thickness must be a scalar or have one entry per ply ({angles.size}), "
+            f"got shape {t.shape}"
         )
     if not np.all(np.isfinite(t)) or np.any(t <= 0.0):
         raise LaminateError("ply thicknesses must be positive and finite (m)")
