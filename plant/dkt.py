@@ -102,9 +102,9 @@ def element_coordinates(nodes, triangles) -> np.ndarray:
     """Gather corner coordinates: nodes (n_nodes, 2) m, triangles (n_elem, 3)
     node ids -> xy (n_elem, 3, 2) m (DESIGN.md section 3)."""
     nodes = np.asarray(nodes, dtype=float)
-    tri = _check_triangles(triangles, nodes.shape[0] if nodes.ndim == 2 else 0)
     if nodes.ndim != 2 or nodes.shape[1] != 2:
         raise ElementGeometryError(f"nodes must have shape (n_nodes, 2), got {nodes.shape}")
+    tri = _check_triangles(triangles, nodes.shape[0])
     return nodes[tri]
 
 

@@ -366,3 +366,14 @@ def test_geometry_errors():
     with pytest.raises(ValueError, match="shape"):
         assemble(np.zeros((2, 9, 9)), np.array([[0, 1, 2]]), 3)
     assert issubclass(ElementGeometryError, ValueError)
+
+
+def test_orient_counterclockwise_fixes_clockwise_connectivity():
+    nodes, tris = square_mesh(3)
+    flipped = tris.copy()
+    flipped[::2] = flipped[::2][:, [0, 2, 1]]
+    with pytest.raises(ElementGeometryError, match="clockwise"):
+        element_areas(nodes[flipped])
+    fixed = orient_counterclockwise(nodes, flipped)
+    np.testing.assert_allclose(element_areas(nodes[fixed]), element_areas(nodes[tris]), rtol=1e-15)
+    np.testing.assert_array_equal(np.sort(fixed, axis=1), np.sort(tris, axis=1))
