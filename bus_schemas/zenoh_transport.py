@@ -1,0 +1,319 @@
+"""The Transport interface over Eclipse Zenoh (eclipse-zenoh 1.x), and the bus options
+every role shares (``--connect``, ``--listen``, ``--zenoh-config``, ``--namespace``,
+``--no-multicast``; DESIGN.md sections 9-10).
+
+Zenoh delivers samples on its own threads; the callbacks here only wrap the sample into a
+``Message`` / ``LivelinessEvent`` and put it on a ``queue.SimpleQueue``. All work happens
+in the node's thread, which takes items with ``receive(timeout)``. Publishers are declared
+once per key and reused; publications are sent ``express`` (no batching: lower latency for
+the small control messages of the loop).
+
+Configuration (``BusOptions.to_zenoh_config``): a Zenoh json5 config file, when given, is
+loaded first (so TLS, authentication and access control of Zenoh are available), then the
+explicit options are inserted: connect/listen endpoints when given, and mode and multicast
+scouting when there is no config file or they differ from the defaults ("peer", on).
+Without any option, peers on one machine find each other by multicast scouting.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import re
+import threading
+from dataclasses import dataclass
+
+import zenoh
+
+from .keys import DEFAULT_NAMESPACE, InvalidKey, validate_namespace
+from .transport import (
+    LivelinessEvent,
+    Message,
+    TransportClosed,
+    validate_key,
+    validate_key_expr,
+)
+
+MODES = ("peer", "client", "router")
+
+# proto/address[?metadata][#config]; e.g. tcp/127.0.0.1:7447, tcp/[::1]:7447, udp/host:7447,
+# tls/host:7447, quic/host:7447, ws/host:7447, unixsock-stream/path
+_ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z][a-z0-9-]*)/(?P<addr>[^\s?#]+)"
+                          r"(?:\?[^\s#]*)?(?:#\S*)?$")
+_HOST_PORT_PROTOS = frozenset({"tcp", "udp", "tls", "quic", "ws", "wss"})
+_HOST_PORT_RE = re.compile(r"^(?:\[(?P<v6>[0-9A-Fa-f:.%\w]+)\]|(?P<host>[^\s:\[\]/]+)):"
+                           r"(?P<port>\d{1,5})$")
+
+
+class BusConfigError(ValueError):
+    """Invalid bus options (endpoint, mode, namespace, config file)."""
+
+
+def validate_endpoint(endpoint: str, *, listen: bool = False) -> str:
+    """Return ``endpoint`` if it has the form proto/address (e.g. tcp/127.0.0.1:7447);
+    ip-based protocols need host:port with port 1..65535 (0 = any, for listen only)."""
+    if not isinstance(endpoint, str):
+        raise BusConfigError(f"endpoint must be a str, got {type(endpoint).__name__}")
+    m = _ENDPOINT_RE.match(endpoint)
+    if not m:
+        raise BusConfigError(f"endpoint {endpoint!r} must have the form proto/address, "
+                             "e.g. tcp/127.0.0.1:7447")
+    if m["proto"] in _HOST_PORT_PROTOS:
+        hp = _HOST_PORT_RE.match(m["addr"])
+        if not hp:
+            raise BusConfigError(f"endpoint {endpoint!r}: {m['proto']} needs host:port "
+                                 "(IPv6 as [addr]:port), e.g. tcp/127.0.0.1:7447")
+        port = int(hp["port"])
+        if not (0 if listen else 1) <= port <= 65535:
+            raise BusConfigError(f"endpoint {endpoint!r}: port {port} outside "
+                                 f"{0 if listen else 1}..65535")
+    return endpoint
+
+
+@dataclass(frozen=True)
+class BusOptions:
+    """Zenoh session options shared by every role.
+
+    namespace: key prefix of the run; connect / listen: Zenoh endpoints; config_file: a
+    Zenoh json5 configuration loaded first; mode: "peer" | "client" | "router";
+    multicast_scouting: discover peers by UDP multicast (turn off on shared networks and
+    in tests, then give endpoints).
+    """
+
+    namespace: str = DEFAULT_NAMESPACE
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    mode: str = "peer"
+    multicast_scouting: bool = True
+
+    def __post_init__(self) -> None:
+        try:
+            validate_namespace(self.namespace)
+        except InvalidKey as e:
+            raise BusConfigError(str(e)) from None
+        for name in ("connect", "listen"):
+            value = getattr(self, name)
+            if isinstance(value, str):
+                value = (value,)
+            value = tuple(value)
+            for ep in value:
+                validate_endpoint(ep, listen=(name == "listen"))
+            object.__setattr__(self, name, value)
+        if self.mode not in MODES:
+            raise BusConfigError(f"mode {self.mode!r} not in {MODES}")
+        if not isinstance(self.multicast_scouting, bool):
+            raise BusConfigError("multicast_scouting must be a bool")
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", os.fspath(self.config_file))
+
+    def to_zenoh_config(self) -> zenoh.Config:
+        """The zenoh.Config: the config file first (if any), then the explicit options."""
+        if self.config_file is not None:
+            if not os.path.isfile(self.config_file):
+                raise BusConfigError(f"Zenoh config file {self.config_file!r} does not exist")
+            try:
+                conf = zenoh.Config.from_file(self.config_file)
+            except zenoh.ZError as e:
+                raise BusConfigError(f"cannot load Zenoh config {self.config_file!r}: {e}") \
+                    from None
+        else:
+            conf = zenoh.Config()
+        from_file = self.config_file is not None
+        if not from_file or self.mode != "peer":
+            conf.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if not from_file or not self.multicast_scouting:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        return conf
+
+
+# ----------------------------------------------------------------------------- argparse
+
+def _endpoint_arg(listen: bool):
+    def parse(text: str) -> str:
+        try:
+            return validate_endpoint(text, listen=listen)
+        except BusConfigError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+    parse.__name__ = "endpoint"
+    return parse
+
+
+def _namespace_arg(text: str) -> str:
+    try:
+        return validate_namespace(text)
+    except InvalidKey as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+_namespace_arg.__name__ = "namespace"
+
+
+def _config_file_arg(text: str) -> str:
+    if not os.path.isfile(text):
+        raise argparse.ArgumentTypeError(f"Zenoh config file {text!r} does not exist")
+    return text
+
+
+_config_file_arg.__name__ = "config file"
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the shared bus options to ``parser`` (validated at parse time)."""
+    g = parser.add_argument_group("bus (Zenoh)")
+    g.add_argument("--connect", metavar="EP", action="append", default=[],
+                   type=_endpoint_arg(False),
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", metavar="EP", action="append", default=[],
+                   type=_endpoint_arg(True),
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None, type=_config_file_arg,
+                   help="Zenoh json5 configuration file, loaded before the options above "
+                        "(TLS, authentication, access control)")
+    g.add_argument("--namespace", metavar="NS", default=DEFAULT_NAMESPACE, type=_namespace_arg,
+                   help=f"key prefix of this run (default: {DEFAULT_NAMESPACE})")
+    g.add_argument("--no-multicast", action="store_true",
+                   help="disable Zenoh multicast scouting (then give --connect/--listen)")
+    return parser
+
+
+def bus_options_from_args(args: argparse.Namespace) -> BusOptions:
+    """BusOptions from arguments parsed with ``add_bus_arguments``."""
+    return BusOptions(namespace=args.namespace, connect=tuple(args.connect),
+                      listen=tuple(args.listen), config_file=args.zenoh_config,
+                      multicast_scouting=not args.no_multicast)
+
+
+# ---------------------------------------------------------------------------- transport
+
+class ZenohToken:
+    """A Zenoh liveliness token (``undeclare`` is idempotent)."""
+
+    def __init__(self, token: zenoh.LivelinessToken, key: str, owner: "ZenohTransport"):
+        self._token = token
+        self.key = key
+        self._owner = owner
+        self._declared = True
+
+    @property
+    def declared(self) -> bool:
+        return self._declared
+
+    def undeclare(self) -> None:
+        with self._owner._lock:
+            if not self._declared:
+                return
+            self._declared = False
+            self._owner._tokens.discard(self)
+            if not self._owner._closed:
+                self._token.undeclare()
+
+
+class ZenohTransport:
+    """``Transport`` over one Zenoh session (see the module docstring)."""
+
+    def __init__(self, options: BusOptions | None = None):
+        self.options = options or BusOptions()
+        self._inbox: queue.SimpleQueue[Message | LivelinessEvent] = queue.SimpleQueue()
+        self._lock = threading.RLock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: dict[str, zenoh.Subscriber] = {}
+        self._watchers: dict[str, zenoh.Subscriber] = {}
+        self._tokens: set[ZenohToken] = set()
+        self._closed = False
+        self.session = zenoh.open(self.options.to_zenoh_config())
+
+    @property
+    def namespace(self) -> str:
+        return self.options.namespace
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise TransportClosed("Zenoh transport is closed")
+
+    # Zenoh threads call these: enqueue only.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._inbox.put(Message(str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        self._inbox.put(LivelinessEvent(str(sample.key_expr),
+                                        sample.kind == zenoh.SampleKind.PUT))
+
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            with self._lock:
+                self._check_open()
+                pub = self._publishers.get(key)
+                if pub is None:
+                    pub = self.session.declare_publisher(validate_key(key), express=True)
+                    self._publishers[key] = pub
+        if self._closed:
+            raise TransportClosed("Zenoh transport is closed")
+        pub.put(bytes(payload))
+
+    def subscribe(self, key_expr: str) -> None:
+        with self._lock:
+            self._check_open()
+            if key_expr not in self._subscribers:
+                self._subscribers[key_expr] = self.session.declare_subscriber(
+                    validate_key_expr(key_expr), self._on_sample)
+
+    def receive(self, timeout: float | None = 0.0) -> Message | LivelinessEvent | None:
+        self._check_open()
+        try:
+            if timeout == 0.0:
+                return self._inbox.get_nowait()
+            return self._inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def declare_token(self, key: str) -> ZenohToken:
+        with self._lock:
+            self._check_open()
+            tok = ZenohToken(self.session.liveliness().declare_token(validate_key(key)),
+                             key, self)
+            self._tokens.add(tok)
+            return tok
+
+    def watch_liveliness(self, key_expr: str) -> None:
+        with self._lock:
+            self._check_open()
+            if key_expr not in self._watchers:
+                self._watchers[key_expr] = self.session.liveliness().declare_subscriber(
+                    validate_key_expr(key_expr), self._on_liveliness, history=True)
+
+    def close(self) -> None:
+        """Undeclare tokens, subscribers and publishers, then close the session."""
+        with self._lock:
+            if self._closed:
+                return
+            for tok in list(self._tokens):
+                tok.undeclare()
+            for ent in [*self._watchers.values(), *self._subscribers.values(),
+                        *self._publishers.values()]:
+                try:
+                    ent.undeclare()
+                except zenoh.ZError:
+                    pass
+            self._watchers.clear()
+            self._subscribers.clear()
+            self._publishers.clear()
+            self._closed = True
+            self.session.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "ZenohTransport":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
