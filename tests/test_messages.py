@@ -1,0 +1,450 @@
+"""Bus messages and their validating codec (bus_schemas/messages.py, DESIGN.md section 9):
+round trips, hostile payloads (each rejected with DecodeError of the right kind, never
+anything else), rejection counting and the stale/duplicate filter."""
+from __future__ import annotations
+
+import logging
+import math
+import tracemalloc
+
+import msgpack
+import numpy as np
+import pytest
+
+from bus_schemas.messages import (
+    DEFAULT_MAX_BYTES,
+    KINDS,
+    MAX_STEP,
+    Accepted,
+    Command,
+    DecodeError,
+    Limits,
+    LimitsError,
+    Measurement,
+    MessageError,
+    Proposal,
+    RejectCounter,
+    StaleFilter,
+    Telemetry,
+    decode,
+)
+
+# r = 12 observation points, S = 3 agents owning 2 + 3 + 1 = 6 inputs, Nu = 2, 7 states.
+LIMITS = Limits.for_partition(12, (2, 3, 1), 2, n_state=7)
+
+
+def sample_messages(seed: int = 0) -> list:
+    rng = np.random.default_rng(seed)
+    return [
+        Measurement(5, 0.1, rng.normal(0, 1e-4, 12), rng.uniform(0, 150, 6),
+                    rng.normal(size=7)),
+        Measurement(0, 0.0, rng.normal(0, 1e-4, 12), np.zeros(6), None),
+        Proposal(2, 5, 3, rng.uniform(0, 150, (3, 2)), -12.5, "solved", 17, 2.5e-4),
+        Accepted(5, 0, rng.uniform(0, 150, (6, 2)), np.array([True, False, True]), False),
+        Accepted(5, 15, rng.uniform(0, 150, (6, 2)), np.ones(3, bool), True),
+        Command(5, rng.uniform(0, 150, 6), 15, False),
+        Command(6, np.full(6, 70.0), 0, True),
+        Telemetry("iteration", 5, {"p": 3, "rho": [1e-3, 2e-9, 0.0], "cost": -1.25,
+                                   "converged": False, "note": "ok",
+                                   "agents": {"1": 2.5e-4, "live": [1, 0, 1], "who": "x"}}),
+        Telemetry("event", 9, {}),
+    ]
+
+
+def wire(msg) -> dict:
+    """The decoded msgpack map of a message (to be tampered with)."""
+    return msgpack.unpackb(msg.encode(), raw=False)
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def reject_kind(payload: bytes, limits: Limits = LIMITS, expected=None) -> str:
+    with pytest.raises(DecodeError) as info:
+        decode(payload, limits, expected)
+    assert info.value.kind in KINDS
+    return info.value.kind
+
+
+MEAS, PROP, ACC, CMD, TEL = (sample_messages()[i] for i in (0, 2, 3, 5, 7))
+
+
+# ----------------------------------------------------------------------------- round trip
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_round_trip_is_exact(msg):
+    out = decode(msg.encode(), LIMITS)
+    assert type(out) is type(msg)
+    assert out == msg
+    for name in ("y", "u", "x_true", "U", "live"):
+        a, b = getattr(msg, name, None), getattr(out, name, None)
+        if isinstance(a, np.ndarray):
+            assert b.dtype == a.dtype and b.shape == a.shape
+            assert b.tobytes() == a.tobytes()  # bit-exact
+            assert not b.flags.writeable
+    assert decode(msg.encode(), LIMITS, expected=type(msg)) == msg
+
+
+def test_round_trip_keeps_special_floats_bit_exact():
+    y = np.array([-0.0, 5e-324, 1.7976931348623157e308, -2.2250738585072014e-308,
+                  np.nextafter(1.0, 2.0), 1e-5, -1e-5, 0.1, 3.0, -7.5, 1e100, 0.0])
+    out = decode(Measurement(1, 0.02, y, np.zeros(6)).encode(), LIMITS)
+    assert out.y.tobytes() == y.tobytes()
+    assert math.copysign(1.0, out.y[0]) == -1.0
+
+
+def test_wire_format_is_the_documented_one():
+    m = wire(PROP)
+    assert m["schema"] == "proposal" and m["v"] == 1
+    assert m["U"]["dtype"] == "<f8" and m["U"]["shape"] == [3, 2]
+    assert m["U"]["data"] == np.ascontiguousarray(PROP.U, "<f8").tobytes()
+    live = wire(ACC)["live"]
+    assert live == {"dtype": "|b1", "shape": [3], "data": b"\x01\x00\x01"}
+    assert wire(MEAS)["x_true"]["shape"] == [7]
+    assert wire(sample_messages()[1])["x_true"] is None
+
+
+def test_messages_are_frozen_and_own_their_arrays():
+    y = np.zeros(12)
+    m = Measurement(1, 0.02, y, np.zeros(6))
+    y[0] = 1.0
+    assert m.y[0] == 0.0
+    with pytest.raises(ValueError):
+        m.y[0] = 2.0
+    with pytest.raises(AttributeError):
+        m.k = 3  # type: ignore[misc]
+
+
+def test_constructor_validates_with_value_errors():
+    with pytest.raises(MessageError) as e:
+        Measurement(-1, 0.0, np.zeros(12), np.zeros(6))
+    assert e.value.kind == "negative-step" and isinstance(e.value, ValueError)
+    with pytest.raises(MessageError, match="non-finite"):
+        Command(1, np.array([0.0, np.nan]), 1, True)
+    with pytest.raises(MessageError, match="step-range"):
+        Proposal(1, 1, 0, np.zeros((2, 2)), 0.0, "solved", 0, 0.0)
+    with pytest.raises(MessageError, match="type"):
+        Accepted(1, 1, np.zeros((6, 2)), np.array([1, 0, 1]), False)  # ints, not bools
+    with pytest.raises(MessageError, match="value"):
+        Telemetry("bogus", 1, {})
+    # numpy scalars / arrays / tuples in telemetry are normalised to msgpack types
+    t = Telemetry("step", np.int64(2), {"a": np.float64(1.5), "b": np.arange(3),
+                                        "c": (1, 2.5), "d": np.bool_(True)})
+    assert t.k == 2 and t.data == {"a": 1.5, "b": [0, 1, 2], "c": [1, 2.5], "d": True}
+    assert decode(t.encode(), LIMITS) == t
+
+
+def test_limits_are_validated():
+    assert LIMITS.n_inputs == 6 and LIMITS.n_agents == 3 and LIMITS.agent_inputs(2) == 3
+    with pytest.raises(LimitsError):
+        Limits(12, 7, 3, (2, 3, 1), 2)  # sum mismatch
+    with pytest.raises(LimitsError):
+        Limits(12, 6, 2, (2, 3, 1), 2)  # length mismatch
+    with pytest.raises(LimitsError):
+        Limits(0, 6, 3, (2, 3, 1), 2)
+    with pytest.raises(LimitsError):
+        Limits(12, 6, 3, (2, 3, 1), 2, max_bytes=10)
+
+
+# ------------------------------------------------------------------------ hostile inputs
+
+def test_random_bytes_raise_only_decode_errors():
+    rng = np.random.default_rng(1234)
+    kinds: dict[str, int] = {}
+    for i in range(4000):
+        n = int(rng.integers(0, 300))
+        payload = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        if i % 4 == 0 and n:  # start with a map header so the map checks are exercised
+            payload = bytes([0x80 | int(rng.integers(0, 16))]) + payload
+        try:
+            msg = decode(payload, LIMITS)
+        except DecodeError as e:
+            kinds[e.kind] = kinds.get(e.kind, 0) + 1
+            continue
+        pytest.fail(f"random bytes decoded into {msg!r}")
+    assert "internal" not in kinds
+    assert set(kinds) <= set(KINDS)
+    assert kinds.get("not-msgpack", 0) > 1000
+
+
+def test_mutated_valid_payloads_never_escape():
+    """Flip, insert and delete bytes of valid payloads: either a valid message comes out
+    (then it re-encodes to a decodable message) or DecodeError, never another exception."""
+    rng = np.random.default_rng(99)
+    base = [m.encode() for m in sample_messages()]
+    seen: dict[str, int] = {}
+    for _ in range(3000):
+        b = bytearray(base[int(rng.integers(len(base)))])
+        for _ in range(int(rng.integers(1, 4))):
+            pos = int(rng.integers(len(b)))
+            op = int(rng.integers(3))
+            if op == 0:
+                b[pos] = int(rng.integers(256))
+            elif op == 1:
+                b.insert(pos, int(rng.integers(256)))
+            elif len(b) > 1:
+                del b[pos]
+        try:
+            msg = decode(bytes(b), LIMITS)
+        except DecodeError as e:
+            seen[e.kind] = seen.get(e.kind, 0) + 1
+            continue
+        assert decode(msg.encode(), LIMITS) == msg
+    assert "internal" not in seen
+    assert len(seen) >= 6  # the mutations reach many different checks
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: type(m).__name__)
+def test_truncated_and_padded_payloads(msg):
+    b = msg.encode()
+    for n in range(len(b)):
+        assert reject_kind(b[:n]) == "not-msgpack"
+    assert reject_kind(b + b"\x00") == "not-msgpack"
+
+
+def test_envelope_errors():
+    assert reject_kind("not bytes") == "type"  # type: ignore[arg-type]
+    assert reject_kind(pack([1, 2, 3])) == "not-a-map"
+    assert reject_kind(pack(5)) == "not-a-map"
+    assert reject_kind(b"\x91" * 100_000) == "not-msgpack"  # nesting bomb
+    assert reject_kind(b"\x81\x01\x02") == "not-msgpack"  # int map key
+    assert reject_kind(b"\xa2\xff\xfe") == "not-msgpack"  # invalid UTF-8
+    assert reject_kind(b"\xdd\xff\xff\xff\xff") == "not-msgpack"  # array claiming 4e9 items
+
+
+@pytest.mark.parametrize("schema", ["foo", "", 3, None, b"proposal", "Proposal"])
+def test_wrong_schema(schema):
+    m = wire(PROP)
+    m["schema"] = schema
+    assert reject_kind(pack(m)) == "schema"
+
+
+def test_missing_schema_and_expected_type():
+    m = wire(PROP)
+    del m["schema"]
+    assert reject_kind(pack(m)) == "schema"
+    assert reject_kind(PROP.encode(), expected=Accepted) == "schema"
+    assert reject_kind(TEL.encode(), expected=Command) == "schema"
+
+
+@pytest.mark.parametrize("v", [2, 0, -1, "1", 1.0, True, None])
+def test_wrong_version(v):
+    m = wire(CMD)
+    m["v"] = v
+    assert reject_kind(pack(m)) == "version"
+    del m["v"]
+    assert reject_kind(pack(m)) == "version"
+
+
+@pytest.mark.parametrize("msg", [MEAS, PROP, ACC, CMD, TEL], ids=lambda m: type(m).__name__)
+def test_missing_and_unknown_fields(msg):
+    for name in wire(msg):
+        if name in ("schema", "v"):
+            continue
+        m = wire(msg)
+        del m[name]
+        assert reject_kind(pack(m)) == "missing-field", name
+    m = wire(msg)
+    m["extra"] = 1
+    assert reject_kind(pack(m)) == "unknown-field"
+
+
+def tamper(msg, **changes) -> bytes:
+    m = wire(msg)
+    for name, value in changes.items():
+        if "__" in name:  # array sub-field, e.g. U__shape
+            field, sub = name.split("__")
+            m[field][sub] = value
+        else:
+            m[name] = value
+    return pack(m)
+
+
+NAN = float("nan")
+INF = float("inf")
+F8 = lambda a: np.asarray(a, "<f8").tobytes()  # noqa: E731
+
+HOSTILE = [
+    # wrong types (str for k, float for ids, bool/int confusion)
+    ("k str", MEAS, {"k": "5"}, "type"),
+    ("k float", CMD, {"k": 5.0}, "type"),
+    ("k bool", ACC, {"k": True}, "type"),
+    ("k None", TEL, {"k": None}, "type"),
+    ("k ext", CMD, {"k": msgpack.ExtType(5, b"x")}, "type"),
+    ("id float", PROP, {"agent_id": 2.0}, "type"),
+    ("id bool", PROP, {"agent_id": True}, "type"),
+    ("p str", PROP, {"p": "3"}, "type"),
+    ("done int", ACC, {"done": 1}, "type"),
+    ("converged int", CMD, {"converged": 0}, "type"),
+    ("iterations float", CMD, {"iterations": 15.0}, "type"),
+    ("pivots float", PROP, {"pivots": 3.0}, "type"),
+    ("t str", MEAS, {"t": "0.1"}, "type"),
+    ("t bool", MEAS, {"t": False}, "type"),
+    ("cost bool", PROP, {"cost": True}, "type"),
+    ("cost list", PROP, {"cost": [1.0]}, "type"),
+    ("status int", PROP, {"status": 0}, "type"),
+    ("y list", MEAS, {"y": [0.0] * 12}, "type"),
+    ("y None", MEAS, {"y": None}, "type"),
+    ("data str", MEAS, {"y__data": "abc"}, "type"),
+    ("shape str", MEAS, {"y__shape": "12"}, "type"),
+    ("shape floats", MEAS, {"y__shape": [12.0]}, "type"),
+    ("shape bool", MEAS, {"u__shape": [True]}, "type"),
+    ("telemetry data list", TEL, {"data": [1, 2]}, "type"),
+    ("telemetry kind int", TEL, {"kind": 1}, "type"),
+    # dtypes
+    ("y float32", MEAS, {"y__dtype": "<f4"}, "dtype"),
+    ("y big endian", MEAS, {"y__dtype": ">f8"}, "dtype"),
+    ("live as float", ACC, {"live__dtype": "<f8"}, "dtype"),
+    ("U as bool", PROP, {"U__dtype": "|b1"}, "dtype"),
+    # shapes
+    ("y short", MEAS, {"y__shape": [11], "y__data": F8(np.zeros(11))}, "shape"),
+    ("u long", MEAS, {"u__shape": [7], "u__data": F8(np.zeros(7))}, "shape"),
+    ("x_true wrong", MEAS, {"x_true__shape": [8], "x_true__data": F8(np.zeros(8))}, "shape"),
+    ("y 2-D", MEAS, {"y__shape": [12, 1]}, "shape"),
+    ("U transposed", PROP, {"U__shape": [2, 3]}, "shape"),
+    ("U of agent 1 for agent 2", PROP,
+     {"U__shape": [2, 2], "U__data": F8(np.zeros((2, 2)))}, "shape"),
+    ("U 1-D", PROP, {"U__shape": [6], "U__data": F8(np.zeros(6))}, "shape"),
+    ("U more moves", ACC, {"U__shape": [6, 3], "U__data": F8(np.zeros((6, 3)))}, "shape"),
+    ("live short", ACC, {"live__shape": [2], "live__data": b"\x01\x01"}, "shape"),
+    ("bytes short", CMD, {"u__data": F8(np.zeros(5))}, "shape"),
+    ("bytes long", CMD, {"u__data": F8(np.zeros(6)) + b"\x00"}, "shape"),
+    ("huge shape, short data", ACC, {"U__shape": [2**40, 2**40]}, "shape"),
+    ("negative dim", CMD, {"u__shape": [-6]}, "shape"),
+    ("array extra key", CMD, {"u__order": "C"}, "unknown-field"),
+    # non-finite values, in arrays and scalars
+    ("y nan", MEAS, {"y__data": F8([0.0] * 11 + [NAN])}, "non-finite"),
+    ("u inf", MEAS, {"u__data": F8([INF] + [0.0] * 5)}, "non-finite"),
+    ("x_true -inf", MEAS, {"x_true__data": F8([0.0] * 6 + [-INF])}, "non-finite"),
+    ("U nan", PROP, {"U__data": F8(np.full((3, 2), NAN))}, "non-finite"),
+    ("accepted U inf", ACC, {"U__data": F8([INF] * 12)}, "non-finite"),
+    ("command u nan", CMD, {"u__data": F8([NAN] * 6)}, "non-finite"),
+    ("t nan", MEAS, {"t": NAN}, "non-finite"),
+    ("t inf", MEAS, {"t": INF}, "non-finite"),
+    ("cost nan", PROP, {"cost": NAN}, "non-finite"),
+    ("cost -inf", PROP, {"cost": -INF}, "non-finite"),
+    ("solve time inf", PROP, {"solve_time_s": INF}, "non-finite"),
+    ("telemetry nan", TEL, {"data": {"rho": NAN}}, "non-finite"),
+    ("telemetry list inf", TEL, {"data": {"rho": [1.0, INF]}}, "non-finite"),
+    ("telemetry nested nan", TEL, {"data": {"a": {"b": NAN}}}, "non-finite"),
+    # ids
+    ("id 0", PROP, {"agent_id": 0}, "id-range"),
+    ("id S+1", PROP, {"agent_id": 4}, "id-range"),
+    ("id -1", PROP, {"agent_id": -1}, "id-range"),
+    ("id huge", PROP, {"agent_id": 2**63}, "id-range"),
+    # step and iteration numbers
+    ("k -1", MEAS, {"k": -1}, "negative-step"),
+    ("k min int64", CMD, {"k": -(2**63)}, "negative-step"),
+    ("p -1", PROP, {"p": -1}, "negative-step"),
+    ("accepted p -1", ACC, {"p": -1}, "negative-step"),
+    ("iterations -1", CMD, {"iterations": -1}, "negative-step"),
+    ("telemetry k -5", TEL, {"k": -5}, "negative-step"),
+    ("k 2**40", MEAS, {"k": MAX_STEP}, "step-range"),
+    ("k uint64 max", ACC, {"k": 2**64 - 1}, "step-range"),
+    ("proposal p 0", PROP, {"p": 0}, "step-range"),
+    ("p 10001", PROP, {"p": 10_001}, "step-range"),
+    ("accepted p 10001", ACC, {"p": 10_001}, "step-range"),
+    ("iterations 10001", CMD, {"iterations": 10_001}, "step-range"),
+    # other values
+    ("t negative", MEAS, {"t": -0.02}, "value"),
+    ("solve time negative", PROP, {"solve_time_s": -1e-6}, "value"),
+    ("pivots negative", PROP, {"pivots": -1}, "value"),
+    ("status empty", PROP, {"status": ""}, "value"),
+    ("status spaces", PROP, {"status": "so lved"}, "value"),
+    ("status long", PROP, {"status": "x" * 33}, "value"),
+    ("live byte 2", ACC, {"live__data": b"\x01\x02\x00"}, "value"),
+    ("telemetry kind", TEL, {"kind": "iterations"}, "value"),
+    ("telemetry long key", TEL, {"data": {"k" * 65: 1}}, "value"),
+    ("telemetry empty key", TEL, {"data": {"": 1}}, "value"),
+    ("telemetry nested twice", TEL, {"data": {"a": {"b": {"c": 1}}}}, "type"),
+    ("telemetry list of bools", TEL, {"data": {"live": [True, False]}}, "type"),
+    ("telemetry list of str", TEL, {"data": {"s": ["a"]}}, "type"),
+    ("telemetry nested list", TEL, {"data": {"s": [[1.0]]}}, "type"),
+    ("telemetry None", TEL, {"data": {"s": None}}, "type"),
+    ("telemetry bin", TEL, {"data": {"s": b"\x00"}}, "type"),
+    ("telemetry long list", TEL, {"data": {"s": [0.0] * 4097}}, "too-large"),
+    ("telemetry many keys", TEL, {"data": {f"k{i}": i for i in range(257)}}, "too-large"),
+    ("telemetry many items", TEL,
+     {"data": {f"k{i}": [0] * 4000 for i in range(20)}}, "too-large"),
+    ("telemetry long str", TEL, {"data": {"s": "x" * 1025}}, "too-large"),
+]
+
+
+@pytest.mark.parametrize("msg,changes,kind", [h[1:] for h in HOSTILE], ids=[h[0] for h in HOSTILE])
+def test_hostile_fields(msg, changes, kind):
+    assert reject_kind(tamper(msg, **changes)) == kind
+
+
+def test_huge_declared_shape_allocates_nothing():
+    """A message declaring a 2**40-element array with 48 bytes of data is rejected from the
+    header alone, with known and with unknown sizes."""
+    payload = tamper(CMD, u__shape=[2**40])
+    tracemalloc.start()
+    for limits in (LIMITS, Limits.sizes_unknown()):
+        assert reject_kind(payload, limits) == "shape"
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 1_000_000
+
+
+def test_payload_over_max_bytes_is_rejected_unread():
+    small = Limits.for_partition(12, (2, 3, 1), 2, max_bytes=1024)
+    assert reject_kind(b"\xc1" * 1025, small) == "too-large"  # not unpacked at all
+    assert reject_kind(b"\xc1" * (DEFAULT_MAX_BYTES + 1)) == "too-large"
+    big = Measurement(1, 0.0, np.zeros(12), np.zeros(6), np.zeros(7))
+    ok = Limits.for_partition(12, (2, 3, 1), 2, max_bytes=len(big.encode()))
+    assert decode(big.encode(), ok) == big
+    tight = Limits.for_partition(12, (2, 3, 1), 2, max_bytes=len(big.encode()) - 1)
+    assert reject_kind(big.encode(), tight) == "too-large"
+
+
+def test_unknown_sizes_still_check_consistency():
+    unknown = Limits.sizes_unknown()
+    for msg in sample_messages():
+        assert decode(msg.encode(), unknown) == msg
+    assert reject_kind(tamper(CMD, u__data=F8(np.zeros(5))), unknown) == "shape"
+    assert reject_kind(tamper(CMD, u__shape=[0], u__data=b""), unknown) == "shape"
+    assert reject_kind(tamper(PROP, agent_id=5000), unknown) == "id-range"
+
+
+# --------------------------------------------------------------- rejection counter, stale
+
+def test_reject_counter_counts_and_logs_once_per_kind(caplog):
+    counter = RejectCounter("agent-2")
+    bad = [tamper(PROP, agent_id=9), b"\x00\x01", tamper(PROP, agent_id=0),
+           tamper(MEAS, k=-1), b"\xc1", tamper(PROP, agent_id=4)]
+    with caplog.at_level(logging.WARNING, logger="bus_schemas.messages"):
+        results = [counter.decode(b, LIMITS, key="dmpc/agent/2/proposal") for b in bad]
+        good = counter.decode(PROP.encode(), LIMITS, expected=Proposal)
+    assert results == [None] * 6
+    assert good == PROP
+    assert counter.counts == {"id-range": 3, "not-msgpack": 2, "negative-step": 1}
+    assert counter.total == 6 and counter["id-range"] == 3 and counter["schema"] == 0
+    records = [r for r in caplog.records if r.name == "bus_schemas.messages"]
+    assert len(records) == 3  # one per kind
+    assert all(r.levelno == logging.WARNING for r in records)
+    assert "agent-2" in records[0].getMessage() and "id-range" in records[0].getMessage()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="bus_schemas.messages"):
+        counter.decode(TEL.encode(), LIMITS, expected=Proposal)  # a new kind: logged
+        counter.decode(CMD.encode(), LIMITS, expected=Proposal)  # same kind: silent
+    assert len(caplog.records) == 1 and counter["schema"] == 2 and counter.total == 8
+
+
+def test_stale_filter():
+    f = StaleFilter()
+    assert f.latest(1) is None
+    assert f.accept(1, 5, 1)
+    assert not f.accept(1, 5, 1)  # duplicate
+    assert f.accept(1, 5, 2)
+    assert not f.accept(1, 5, 1)  # older iteration
+    assert not f.accept(1, 4, 9)  # older step
+    assert f.accept(2, 4, 9)  # other sources are separate
+    assert f.is_fresh(1, 6, 0) and f.latest(1) == (5, 2)  # is_fresh does not record
+    assert f.accept(1, 6, 0)
+    assert f.latest(1) == (6, 0)
+    f.forget(1)
+    assert f.accept(1, 0, 0)
+    # measurements: p defaults to 0
+    assert f.accept("plant", 3) and not f.accept("plant", 3) and f.accept("plant", 4)
