@@ -108,20 +108,36 @@ def clamped_nodes(mesh, hub_radius_m: float, min_rings: int) -> np.ndarray:
     return (r <= hub_radius_m * (1 + 1e-12)) | (ring <= min_rings)
 
 
-def actuator_end_points(scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Nominal actuator end points in global coordinates, (m, 2, 2) m, and the
-    subsystem (m,) 1..6 of each (DESIGN.md section 3; layout frames in
-    plant/scenario.py: "sector" layouts are repeated per sector, rotated)."""
-    from plant.mesh import N_SECTORS, sector_of_points, sector_rotation
+def _rotate_lattice(pq: np.ndarray, steps: int) -> np.ndarray:
+    """Rotate lattice coordinates (k, 2) by ``steps`` × 60° counter-clockwise:
+    e1 → e2, e2 → e2 − e1, i.e. (p, q) → (−q, p + q) (exact, integers)."""
+    pq = np.asarray(pq, dtype=np.int64)
+    for _ in range(steps % 6):
+        pq = np.stack([-pq[:, 1], pq[:, 0] + pq[:, 1]], axis=1)
+    return pq
+
+
+def actuator_layout(scenario, mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Actuator end nodes (m, 2) and subsystems (m,) 1..6 (DESIGN.md section 3).
+
+    Frame "sector": the layout's nominal end points (sector-1 = global
+    coordinates) are snapped to the nearest mesh nodes once, and the snapped
+    nodes are rotated by (k − 1)·60° on the integer lattice for sector k, so
+    the six sectors are exact rotated copies (ties in snapping cannot break the
+    symmetry); actuators numbered sector by sector. Frame "global": each end
+    snapped on its own, subsystem = sector of the nominal midpoint.
+    """
+    from plant.mesh import N_SECTORS, sector_of_points
 
     layout = np.array([[a.start, a.end] for a in scenario.actuators.layout], dtype=float)  # (k, 2, 2)
-    if scenario.actuators.frame == "sector":
-        ends = np.concatenate([layout @ sector_rotation(s).T for s in range(1, N_SECTORS + 1)])
-        sub = np.repeat(np.arange(1, N_SECTORS + 1), layout.shape[0])
-    else:
-        ends = layout
-        sub = sector_of_points(layout.mean(axis=1))
-    return ends, sub
+    snapped = mesh.nearest_nodes(layout.reshape(-1, 2))
+    if scenario.actuators.frame == "global":
+        return snapped.reshape(-1, 2), sector_of_points(layout.mean(axis=1))
+    lookup = {(int(p), int(q)): i for i, (p, q) in enumerate(mesh.lattice)}
+    base = mesh.lattice[snapped]
+    nodes = [np.array([lookup[(int(p), int(q))] for p, q in _rotate_lattice(base, k)]) for k in range(N_SECTORS)]
+    ends = np.concatenate(nodes).reshape(-1, 2)
+    return ends, np.repeat(np.arange(1, N_SECTORS + 1), layout.shape[0])
 
 
 def actuator_load_matrix(nodes: np.ndarray, actuator_nodes: np.ndarray, dof_index: np.ndarray,
@@ -212,8 +228,7 @@ def build_model(scenario) -> ReflectorModel:
     free = np.flatnonzero(free_full)
 
     # actuators: snap ends to nodes
-    ends, act_sub = actuator_end_points(sc)
-    act_nodes = mesh.nearest_nodes(ends.reshape(-1, 2)).reshape(-1, 2)
+    act_nodes, act_sub = actuator_layout(sc, mesh)
     for j, (a, b) in enumerate(act_nodes):
         if a == b:
             raise ScenarioError(f"{sc.source}: actuators: actuator {j + 1} has both ends on node {a} (mesh too coarse)")
@@ -289,3 +304,269 @@ def _sum_csr(mats) -> sp.csr_matrix:
     total = total.tocsr()
     total.sort_indices()
     return total
+
+
+# =========================================================================== export / import
+# DESIGN.md section 3 ("users can bring their own model"): Matrix Market + JSON.
+
+FORMAT_NAME = "reflector-dmpc-model"
+FORMAT_VERSION = 1
+UNITS = {
+    "length": "m", "rotation": "rad", "voltage": "V", "force": "N", "moment": "N*m", "mass": "kg",
+    "time": "s", "K": "N/m, N, N*m per unit DOF", "D": "N/V on w DOFs, N*m/V on rotation DOFs",
+    "target": "m",
+}
+_SYM_RTOL = 1e-10
+
+
+def save_model(model: ReflectorModel, directory) -> "Path":
+    """Write ``model`` to ``directory`` (created if needed): M.mtx, K.mtx, D.mtx
+    (n × m), Cobs.mtx (r × n), K_sub<i>.mtx / M_sub<i>.mtx (i = 1..S) in Matrix
+    Market coordinate format (exact decimal round trip), and model.json (node
+    coordinates, triangles, element subsystems, DOF map, actuators, observation
+    points, Rayleigh γ and β, target [m], voltage bounds, levels, units, format
+    version). Returns the directory."""
+    import json
+    from pathlib import Path
+
+    import scipy.io as sio
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    sio.mmwrite(out / "M.mtx", sp.coo_matrix(model.M))
+    sio.mmwrite(out / "K.mtx", sp.coo_matrix(model.K))
+    sio.mmwrite(out / "D.mtx", sp.coo_matrix(np.asarray(model.D)))
+    sio.mmwrite(out / "Cobs.mtx", sp.coo_matrix(model.Cobs))
+    for i, (Ks, Ms) in enumerate(zip(model.K_sub, model.M_sub), start=1):
+        sio.mmwrite(out / f"K_sub{i}.mtx", sp.coo_matrix(Ks))
+        sio.mmwrite(out / f"M_sub{i}.mtx", sp.coo_matrix(Ms))
+    doc = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "name": model.name,
+        "units": UNITS,
+        "n_dof": model.n_dof,
+        "n_inputs": model.n_inputs,
+        "n_obs": model.n_obs,
+        "n_subsystems": model.n_subsystems,
+        "nodes": np.asarray(model.nodes, dtype=float).tolist(),
+        "triangles": np.asarray(model.triangles, dtype=np.int64).tolist(),
+        "element_subsystem": np.asarray(model.element_subsystem, dtype=np.int64).tolist(),
+        "dofs": {"node": model.dof_nodes.tolist(), "kind": model.dof_kinds.tolist(),
+                 "kind_codes": {"w": W, "theta_x": THETA_X, "theta_y": THETA_Y}},
+        "actuators": [
+            {"id": j + 1, "nodes": [int(a), int(b)], "subsystem": int(s)}
+            for j, ((a, b), s) in enumerate(zip(model.actuator_nodes, model.actuator_subsystem))
+        ],
+        "observations": [
+            {"node": int(nd), "dof": int(d), "subsystem": int(s), "target_m": float(t)}
+            for nd, d, s, t in zip(model.obs_nodes, model.obs_dofs, model.obs_subsystem, model.target)
+        ],
+        "rayleigh": {"gamma": float(model.rayleigh_gamma), "beta": float(model.rayleigh_beta)},
+        "u_bounds_v": [float(model.u_min), float(model.u_max)],
+        "noise_sigma_m": float(model.noise_sigma_m),
+        "levels": [[list(g) for g in level] for level in model.levels],
+    }
+    (out / "model.json").write_text(json.dumps(doc, indent=1))
+    return out
+
+
+class _FormatCtx:
+    """Error factory for `load_model` (matches plant.scenario's ctx protocol)."""
+
+    def __init__(self, file):
+        self.file = str(file)
+
+    def error(self, key: str, problem: str) -> ModelFormatError:
+        return ModelFormatError(f"{self.file}: {key}: {problem}")
+
+
+def _read_mtx(path, shape: tuple, *, symmetric: bool = False) -> sp.csr_matrix:
+    import scipy.io as sio
+
+    if not path.is_file():
+        raise ModelFormatError(f"{path}: missing file")
+    try:
+        A = sio.mmread(path)
+    except Exception as exc:  # scipy raises ValueError/OSError/... on malformed files
+        raise ModelFormatError(f"{path}: not a readable Matrix Market file: {exc}") from None
+    A = sp.csr_matrix(A, dtype=float)
+    if A.shape != shape:
+        raise ModelFormatError(f"{path}: shape {A.shape}, expected {shape}")
+    if not np.all(np.isfinite(A.data)):
+        raise ModelFormatError(f"{path}: holds NaN or infinite values")
+    A.sum_duplicates()
+    A.sort_indices()
+    if symmetric:
+        scale = float(np.max(np.abs(A.data))) if A.nnz else 0.0
+        asym = abs(A - A.T)
+        if asym.nnz and float(asym.max()) > _SYM_RTOL * scale:
+            raise ModelFormatError(f"{path}: matrix is not symmetric (max |A − Aᵀ| = {float(asym.max()):.3g})")
+        if np.any(A.diagonal() <= 0):
+            raise ModelFormatError(f"{path}: diagonal entry <= 0 at DOF {int(np.flatnonzero(A.diagonal() <= 0)[0])} (matrix not positive definite)")
+    return A
+
+
+def _int_array(ctx, key, v, shape_tail=(), lo=None, hi=None) -> np.ndarray:
+    try:
+        a = np.asarray(v)
+    except Exception:
+        raise ctx.error(key, "not an array") from None
+    if a.size == 0:
+        a = np.zeros((0,) + shape_tail, dtype=np.int64)
+    if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail or (a.size and not np.issubdtype(a.dtype, np.integer)):
+        raise ctx.error(key, f"must be an integer array of shape (k{''.join(', ' + str(t) for t in shape_tail)}), got {a.dtype} {a.shape}")
+    a = a.astype(np.int64)
+    if a.size and lo is not None and a.min() < lo:
+        raise ctx.error(key, f"id {int(a.min())} out of range (min {lo})")
+    if a.size and hi is not None and a.max() > hi:
+        raise ctx.error(key, f"id {int(a.max())} out of range (max {hi})")
+    return a
+
+
+def _float_value(ctx, key, v) -> float:
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
+        raise ctx.error(key, f"must be a finite number, got {v!r}")
+    return float(v)
+
+
+def load_model(directory) -> ReflectorModel:
+    """Read a model directory written by `save_model` (or by hand / another FE
+    code in the same format) and validate it; raises `ModelFormatError` naming
+    the file and the problem (missing file, bad JSON, wrong shapes, NaN,
+    non-symmetric K or M, sub-matrices not summing to K / M, ids out of range,
+    inconsistent observation map)."""
+    import json
+    from pathlib import Path
+
+    from plant.scenario import ScenarioError, parse_levels
+
+    d = Path(directory)
+    if not d.is_dir():
+        raise ModelFormatError(f"{d}: not a directory")
+    jpath = d / "model.json"
+    ctx = _FormatCtx(jpath)
+    if not jpath.is_file():
+        raise ModelFormatError(f"{jpath}: missing file")
+    try:
+        doc = json.loads(jpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelFormatError(f"{jpath}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ctx.error("(top level)", "must be a JSON object")
+    required = ("format", "version", "name", "n_dof", "n_inputs", "n_obs", "n_subsystems", "nodes", "triangles",
+                "element_subsystem", "dofs", "actuators", "observations", "rayleigh", "u_bounds_v", "levels")
+    for key in required:
+        if key not in doc:
+            raise ctx.error(key, "missing key")
+    if doc["format"] != FORMAT_NAME:
+        raise ctx.error("format", f"expected {FORMAT_NAME!r}, got {doc['format']!r}")
+    if doc["version"] != FORMAT_VERSION:
+        raise ctx.error("version", f"unsupported version {doc['version']!r} (this code reads {FORMAT_VERSION})")
+    sizes = {}
+    for key in ("n_dof", "n_inputs", "n_obs", "n_subsystems"):
+        v = doc[key]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ctx.error(key, f"must be a positive integer, got {v!r}")
+        sizes[key] = v
+    n, m, r, S = sizes["n_dof"], sizes["n_inputs"], sizes["n_obs"], sizes["n_subsystems"]
+    if not isinstance(doc["name"], str):
+        raise ctx.error("name", "must be a string")
+
+    try:
+        nodes = np.asarray(doc["nodes"], dtype=float)
+    except (TypeError, ValueError):
+        raise ctx.error("nodes", "must be a list of [x, y] numbers") from None
+    if nodes.ndim != 2 or nodes.shape[1] != 2 or nodes.shape[0] < 1:
+        raise ctx.error("nodes", f"must have shape (n_nodes, 2), got {nodes.shape}")
+    if not np.all(np.isfinite(nodes)):
+        raise ctx.error("nodes", "holds NaN or infinite coordinates")
+    n_nodes = nodes.shape[0]
+    tri = _int_array(ctx, "triangles", doc["triangles"], (3,), 0, n_nodes - 1)
+    esub = _int_array(ctx, "element_subsystem", doc["element_subsystem"], (), -1, S)
+    if esub.shape[0] != tri.shape[0]:
+        raise ctx.error("element_subsystem", f"length {esub.shape[0]} != number of triangles {tri.shape[0]}")
+    if np.any(esub == 0):
+        raise ctx.error("element_subsystem", f"ids must be 1..{S} (or -1), got 0")
+
+    dofs = doc["dofs"]
+    if not isinstance(dofs, dict) or "node" not in dofs or "kind" not in dofs:
+        raise ctx.error("dofs", "must be an object with lists 'node' and 'kind'")
+    dof_nodes = _int_array(ctx, "dofs.node", dofs["node"], (), 0, n_nodes - 1)
+    dof_kinds = _int_array(ctx, "dofs.kind", dofs["kind"], (), 0, 2)
+    if dof_nodes.shape != (n,) or dof_kinds.shape != (n,):
+        raise ctx.error("dofs", f"node and kind must have length n_dof = {n}, got {dof_nodes.shape[0]}, {dof_kinds.shape[0]}")
+    if np.unique(dof_nodes * 3 + dof_kinds).size != n:
+        raise ctx.error("dofs", "a (node, kind) pair appears twice")
+
+    acts = doc["actuators"]
+    if not isinstance(acts, list) or len(acts) != m or not all(isinstance(a, dict) for a in acts):
+        raise ctx.error("actuators", f"must be a list of n_inputs = {m} objects")
+    try:
+        act_nodes_raw = [a["nodes"] for a in acts]
+        act_sub_raw = [a["subsystem"] for a in acts]
+    except KeyError as exc:
+        raise ctx.error("actuators", f"every actuator needs key {exc}") from None
+    act_nodes = _int_array(ctx, "actuators[].nodes", act_nodes_raw, (2,), 0, n_nodes - 1)
+    act_sub = _int_array(ctx, "actuators[].subsystem", act_sub_raw, (), 1, S)
+
+    obs = doc["observations"]
+    if not isinstance(obs, list) or len(obs) != r or not all(isinstance(o, dict) for o in obs):
+        raise ctx.error("observations", f"must be a list of n_obs = {r} objects")
+    try:
+        obs_nodes = _int_array(ctx, "observations[].node", [o["node"] for o in obs], (), 0, n_nodes - 1)
+        obs_dofs = _int_array(ctx, "observations[].dof", [o["dof"] for o in obs], (), 0, n - 1)
+        obs_sub = _int_array(ctx, "observations[].subsystem", [o["subsystem"] for o in obs], (), 1, S)
+        target = np.array([_float_value(ctx, "observations[].target_m", o["target_m"]) for o in obs])
+    except KeyError as exc:
+        raise ctx.error("observations", f"every observation needs key {exc}") from None
+    bad = (dof_nodes[obs_dofs] != obs_nodes) | (dof_kinds[obs_dofs] != W)
+    if np.any(bad):
+        k = int(np.flatnonzero(bad)[0])
+        raise ctx.error("observations", f"observation {k}: dof {int(obs_dofs[k])} is not the w DOF of node {int(obs_nodes[k])}")
+
+    ray = doc["rayleigh"]
+    if not isinstance(ray, dict) or "gamma" not in ray or "beta" not in ray:
+        raise ctx.error("rayleigh", "must be an object with gamma and beta")
+    gamma, beta = _float_value(ctx, "rayleigh.gamma", ray["gamma"]), _float_value(ctx, "rayleigh.beta", ray["beta"])
+    if gamma < 0 or beta < 0:
+        raise ctx.error("rayleigh", f"gamma and beta must be >= 0, got {gamma}, {beta}")
+    ub = doc["u_bounds_v"]
+    if not (isinstance(ub, list) and len(ub) == 2):
+        raise ctx.error("u_bounds_v", f"must be [u_min, u_max], got {ub!r}")
+    u_min, u_max = _float_value(ctx, "u_bounds_v", ub[0]), _float_value(ctx, "u_bounds_v", ub[1])
+    if not u_max > u_min:
+        raise ctx.error("u_bounds_v", f"u_max must exceed u_min, got {ub!r}")
+    noise = _float_value(ctx, "noise_sigma_m", doc.get("noise_sigma_m", 1e-5))
+    if noise < 0:
+        raise ctx.error("noise_sigma_m", f"must be >= 0, got {noise}")
+    try:
+        levels = parse_levels(ctx, doc["levels"], S)
+    except ScenarioError as exc:  # pragma: no cover - ctx raises ModelFormatError
+        raise ModelFormatError(str(exc)) from None
+
+    M = _read_mtx(d / "M.mtx", (n, n), symmetric=True)
+    K = _read_mtx(d / "K.mtx", (n, n), symmetric=True)
+    Dmat = _read_mtx(d / "D.mtx", (n, m)).toarray()
+    Cobs = _read_mtx(d / "Cobs.mtx", (r, n))
+    expect = sp.csr_matrix((np.ones(r), (np.arange(r), obs_dofs)), shape=(r, n))
+    if (abs(Cobs - expect)).nnz and float(abs(Cobs - expect).max()) > 0:
+        raise ModelFormatError(f"{d / 'Cobs.mtx'}: does not pick the w DOFs of the observation nodes listed in model.json")
+    K_sub, M_sub = [], []
+    for i in range(1, S + 1):
+        K_sub.append(_read_mtx(d / f"K_sub{i}.mtx", (n, n), symmetric=False))
+        M_sub.append(_read_mtx(d / f"M_sub{i}.mtx", (n, n), symmetric=False))
+    for name, total, subs in (("K", K, K_sub), ("M", M, M_sub)):
+        diff = abs(_sum_csr(subs) - total)
+        scale = float(np.max(np.abs(total.data)))
+        if diff.nnz and float(diff.max()) > _SYM_RTOL * scale:
+            raise ModelFormatError(
+                f"{d}: {name}_sub1..{name}_sub{S}.mtx do not sum to {name}.mtx (max deviation {float(diff.max()):.3g})"
+            )
+
+    return ReflectorModel(
+        name=doc["name"], nodes=nodes, triangles=tri, element_subsystem=esub, dof_nodes=dof_nodes, dof_kinds=dof_kinds,
+        M=M, K=K, K_sub=tuple(K_sub), M_sub=tuple(M_sub), rayleigh_gamma=gamma, rayleigh_beta=beta, D=Dmat,
+        actuator_nodes=act_nodes, actuator_subsystem=act_sub, obs_nodes=obs_nodes, obs_dofs=obs_dofs,
+        obs_subsystem=obs_sub, target=target, levels=levels, u_min=u_min, u_max=u_max, noise_sigma_m=noise,
+    )
