@@ -472,9 +472,8 @@ class _Node:
 
 def _mass_condense(M, b, i, X) -> np.ndarray:
     """M* = T_sᵀ M T_s with T_s = [I; −X] (DESIGN.md section 4), (nb, nb)."""
-    M_ib = _dense(_block(M, i, b))
-    MX = _block(M, i, i) @ X
-    Mstar = _dense(_block(M, b, b)) - M_ib.T @ X - X.T @ M_ib + X.T @ MX
+    W = np.asarray(_block(M, b, i) @ X)          # M_bs X, (nb, nb)
+    Mstar = _dense(_block(M, b, b)) - W - W.T + X.T @ np.asarray(_block(M, i, i) @ X)
     return 0.5 * (Mstar + Mstar.T)
 
 
