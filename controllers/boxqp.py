@@ -1,0 +1,434 @@
+"""Exact solvers of the agents' box-constrained QP (DESIGN.md section 5, eqs. 42-50).
+
+Every MPC agent solves, at each cooperative iteration,
+
+    min_U  ½ Uᵀ P U + qᵀ U    subject to  lo <= U <= hi,
+
+with P (n, n) SPD fixed offline (V⁻² cost units) and q (n,) changing every solve;
+U are the input-block voltages [V]. :class:`BoxQP` is built once (offline:
+Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
+
+- ``method="lemke"`` — the paper's method: the LCP of eqs. 42-50
+  (ν = (λ̄, λ̲), U = U_unc − P⁻¹(λ̄ − λ̲), w = M ν + q_lcp) solved by
+  :func:`controllers.lcp.lemke`;
+- ``method="active-set"`` (default) — a primal-dual active-set method on the
+  same KKT system, warm-started from a previous active set. For each active set
+  the exact solution is an affine map of q (from a Cholesky factor of the free
+  block of P); the maps are cached, so a warm solve whose active set did not
+  change costs one small matrix-vector product plus the KKT sign test. It falls
+  back to Lemke when it cycles or exceeds its iteration bound, so it is exact
+  and finite.
+
+Both return a :class:`QPResult` whose ``u`` is always inside [lo, hi]; the status
+says whether it is a verified solution.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from controllers.lcp import LCPStatus, lemke
+
+__all__ = ["QPStatus", "QPResult", "BoxQP", "BoxQPInputError", "NotPositiveDefiniteError"]
+
+# Backend tolerances (relative to the problem scales; see BoxQP.__init__).
+_ROUNDOFF_RTOL = 1e-10   # recovered U may leave the box by this x scale of the terms (then clipped)
+_DUAL_RTOL = 1e-11        # a multiplier of the wrong sign smaller than this x gradient scale is zero
+_KKT_RTOL = 1e-8         # final gradient check of the Lemke path
+_SYM_RTOL = 1e-10        # P must be symmetric to this relative accuracy
+
+
+class QPStatus(enum.Enum):
+    """Outcome of :meth:`BoxQP.solve`.
+
+    SOLVED: u satisfies the KKT conditions (checked). RAY_TERMINATION,
+    PIVOT_LIMIT: Lemke stopped that way (cannot happen for SPD P and lo <= hi
+    unless the data are numerically broken). MAX_ITER: reserved for the
+    iterative method's own limit (it falls back to Lemke instead, so it is only
+    reported if that is disabled). INACCURATE: the recovered u failed the
+    box/KKT check by more than round-off. For every status other than SOLVED,
+    u is the projection onto the box of the best available point.
+    """
+
+    SOLVED = "solved"
+    RAY_TERMINATION = "ray_termination"
+    PIVOT_LIMIT = "pivot_limit"
+    MAX_ITER = "max_iter"
+    INACCURATE = "inaccurate"
+
+
+_FROM_LCP = {
+    LCPStatus.SOLVED: QPStatus.SOLVED,
+    LCPStatus.RAY_TERMINATION: QPStatus.RAY_TERMINATION,
+    LCPStatus.PIVOT_LIMIT: QPStatus.PIVOT_LIMIT,
+    LCPStatus.INACCURATE: QPStatus.INACCURATE,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class QPResult:
+    """Result of :meth:`BoxQP.solve`.
+
+    u (n,) [V], always within [lo, hi]; status; iterations (Lemke pivots, or
+    active-set iterations plus the pivots of a Lemke fallback); active (n,) int8
+    (−1 at the lower bound, 0 free, +1 at the upper bound; read-only, may be
+    shared between results; variables with lo == hi are −1); method: the
+    algorithm that produced u ("active-set", "lemke", or "lemke-fallback").
+    """
+
+    u: np.ndarray
+    status: QPStatus
+    iterations: int
+    active: np.ndarray
+    method: str = "active-set"
+
+
+class BoxQPInputError(ValueError):
+    """P, lo, hi, q or a warm start has the wrong shape, values or type."""
+
+
+class NotPositiveDefiniteError(BoxQPInputError):
+    """P is not symmetric positive definite (its Cholesky factorization failed)."""
+
+
+def _as_bound(b, n: int, name: str) -> np.ndarray:
+    b = np.asarray(b, dtype=float)
+    if b.ndim == 0:
+        b = np.full(n, float(b))
+    if b.shape != (n,):
+        raise BoxQPInputError(f"{name} must be a scalar or have shape ({n},), got {b.shape}")
+    if not np.all(np.isfinite(b)):
+        raise BoxQPInputError(f"{name} must be finite")
+    return b
+
+
+class BoxQP:
+    """The box QP min ½UᵀPU + qᵀU, lo <= U <= hi, set up once (DESIGN.md section 5).
+
+    Parameters
+    ----------
+    P : (n, n) symmetric positive definite Hessian.
+    lo, hi : scalars or (n,) bounds [V], finite, lo <= hi (lo == hi fixes an input).
+    method : "active-set" (default, fast, exact) or "lemke" (the paper's LCP).
+    max_iter : iteration bound of the active-set method before it falls back to
+        Lemke (default 4n + 20).
+    cache_size : number of active sets whose solution maps are kept (FIFO);
+        0 disables the cache.
+    max_pivots : Lemke's pivot limit (default 50 · 2n).
+
+    Offline work: Cholesky factor L of P (P = L Lᵀ), P⁻¹ = L⁻ᵀ L⁻¹, the LCP
+    matrix M = [[P⁻¹, −P⁻¹], [−P⁻¹, P⁻¹]] (2n, 2n) of eq. 47. ``solve`` only
+    forms vectors (plus, on an active-set cache miss, one Cholesky factor of a
+    principal block of P).
+    """
+
+    METHODS = ("active-set", "lemke")
+
+    def __init__(self, P, lo, hi, method: str = "active-set", *, max_iter: int | None = None,
+                 cache_size: int = 1024, max_pivots: int | None = None):
+        P = np.asarray(P, dtype=float)
+        if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
+            raise BoxQPInputError(f"P must be a non-empty square matrix, got shape {P.shape}")
+        if not np.all(np.isfinite(P)):
+            raise BoxQPInputError("P must be finite")
+        n = P.shape[0]
+        pscale = float(np.abs(P).max())
+        if np.abs(P - P.T).max() > _SYM_RTOL * pscale:
+            raise NotPositiveDefiniteError("P must be symmetric")
+        P = 0.5 * (P + P.T)
+        lo = _as_bound(lo, n, "lo")
+        hi = _as_bound(hi, n, "hi")
+        if np.any(lo > hi):
+            i = int(np.flatnonzero(lo > hi)[0])
+            raise BoxQPInputError(f"lo must be <= hi; input {i}: lo={lo[i]} > hi={hi[i]}")
+        if method not in self.METHODS:
+            raise BoxQPInputError(f"method must be one of {self.METHODS}, got {method!r}")
+        try:
+            L = np.linalg.cholesky(P)
+        except np.linalg.LinAlgError as exc:
+            raise NotPositiveDefiniteError("P is not positive definite (Cholesky failed)") from exc
+        if np.any(np.diag(L) <= 0.0) or not np.all(np.isfinite(L)):
+            raise NotPositiveDefiniteError("P is not positive definite (Cholesky failed)")
+
+        self.n = n
+        self.method = method
+        self.P = P
+        self.lo = lo
+        self.hi = hi
+        self.L = L
+        Linv = sla.solve_triangular(L, np.eye(n), lower=True)
+        self.Pinv = Linv.T @ Linv
+        self.M_lcp = np.block([[self.Pinv, -self.Pinv], [-self.Pinv, self.Pinv]])
+        self.max_iter = 4 * n + 20 if max_iter is None else int(max_iter)
+        self.max_pivots = max_pivots
+        self.cache_size = int(cache_size)
+
+        self.fixed = lo == hi
+        self._any_fixed = bool(self.fixed.any())
+        self.uscale = max(1.0, float(np.abs(lo).max()), float(np.abs(hi).max()))
+        self.gscale = pscale * self.uscale          # scale of P U, the gradient
+        self._dual_tol = _DUAL_RTOL * self.gscale
+        # Counters (STYLE.md 5: failures are counted, not hidden).
+        self.n_solves = 0
+        self.n_fallbacks = 0
+        self.n_cache_misses = 0
+
+        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._y = np.ones(2 * n + 1)       # [U; q; 1]: U = G @ y[n:], tests t = T @ y
+        self._t = np.empty(2 * n)
+        self._small = n <= 16               # pure-Python min is faster for short vectors
+        cold = np.where(self.fixed, -1, 0).astype(np.int8)
+        cold.flags.writeable = False
+        self._cold = cold
+        self._cold_key = cold.tobytes()
+
+    # ----------------------------------------------------------------- helpers
+    def _check_q(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.n,):
+            raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
+        return q
+
+    def _warm_active(self, warm_start) -> np.ndarray:
+        a = warm_start.active if isinstance(warm_start, QPResult) else warm_start
+        a = np.asarray(a)
+        if a.shape != (self.n,):
+            raise BoxQPInputError(f"warm_start active set must have shape ({self.n},), got {a.shape}")
+        if a.dtype != np.int8 or self._any_fixed:
+            if not np.all((a == -1) | (a == 0) | (a == 1)):
+                raise BoxQPInputError("warm_start active set entries must be -1, 0 or +1")
+            a = np.where(self.fixed, -1, a).astype(np.int8)
+        return a
+
+    def _build(self, active: np.ndarray):
+        """Exact KKT solution for one active set, as two affine maps (DESIGN.md section 5).
+
+        With F the free and A the held inputs at b_A (hi or lo):
+        U_F = −P_FF⁻¹ (q_F + P_FA b_A), U_A = b_A (P_FF⁻¹ from its Cholesky
+        factor), multipliers μ = −(P U + q). Returns (G, T, active):
+        G (n, n+1) with U = G @ [q; 1]; T (2n, 2n+1) with t = T @ [U; q; 1] the
+        KKT test rows, all >= 0 exactly when the set is optimal: for free i,
+        t_i = U_i − lo_i and t_{n+i} = hi_i − U_i; for i held at hi (lo),
+        t_i = μ_i (−μ_i) + tolerance and t_{n+i} = 1; for a fixed input
+        (lo == hi) both are 1. μ is formed from U (not folded into one map) so
+        that its round-off stays at ε·(|P||U| + |q|) on ill-conditioned P.
+        active is returned as a read-only int8 copy.
+        """
+        n, P = self.n, self.P
+        free = np.flatnonzero(active == 0)
+        held = np.flatnonzero(active != 0)
+        b_held = np.where(active[held] > 0, self.hi[held], self.lo[held])
+        G = np.zeros((n, n + 1))
+        G[held, n] = b_held
+        if free.size:
+            Lf = np.linalg.cholesky(P[np.ix_(free, free)])
+            Lfi = sla.solve_triangular(Lf, np.eye(free.size), lower=True)
+            Xf = Lfi.T @ Lfi                          # P_FF⁻¹ via its Cholesky factor
+            G[np.ix_(free, free)] = -Xf
+            G[free, n] = -Xf @ (P[np.ix_(free, held)] @ b_held)
+        T = np.zeros((2 * n, 2 * n + 1))
+        c = 2 * n
+        T[free, free] = 1.0
+        T[free, c] = -self.lo[free]
+        T[n + free, free] = -1.0
+        T[n + free, c] = self.hi[free]
+        up = np.flatnonzero((active > 0) & ~self.fixed)
+        low = np.flatnonzero((active < 0) & ~self.fixed)
+        T[up, :n] = -P[up]
+        T[up, n + up] = -1.0
+        T[low, :n] = P[low]
+        T[low, n + low] = 1.0
+        T[up, c] = self._dual_tol
+        T[low, c] = self._dual_tol
+        T[n + held, c] = 1.0
+        fx = np.flatnonzero(self.fixed)
+        T[fx, c] = 1.0
+        act_ro = active.astype(np.int8, copy=True)
+        act_ro.flags.writeable = False
+        return G, T, act_ro
+
+    def _entry(self, key: bytes, active: np.ndarray):
+        entry = self._cache.get(key)
+        if entry is None:
+            self.n_cache_misses += 1
+            entry = self._build(active)
+            if self.cache_size > 0:
+                if len(self._cache) >= self.cache_size:
+                    del self._cache[next(iter(self._cache))]
+                self._cache[key] = entry
+        return entry
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, q, warm_start=None) -> QPResult:
+        """Solve min ½UᵀPU + qᵀU, lo <= U <= hi for q (n,) (DESIGN.md section 5).
+
+        warm_start: a previous :class:`QPResult` or an active-set array (n,) of
+        −1/0/+1 (used by the active-set method; Lemke ignores it). None starts
+        from the unconstrained minimizer.
+        Returns a :class:`QPResult`; u is always within [lo, hi].
+        """
+        q = np.asarray(q, dtype=float)
+        n = self.n
+        if q.shape != (n,):
+            raise BoxQPInputError(f"q must have shape ({n},), got {q.shape}")
+        self.n_solves += 1
+        if self.method == "lemke":
+            return self._solve_lemke(q)
+        if warm_start is None:
+            active, key = self._cold, self._cold_key
+        else:
+            active = self._warm_active(warm_start)
+            key = active.tobytes()
+        y, t = self._y, self._t
+        y[n:2 * n] = q
+        # Fast path: the warm-start active set is optimal (2 small mat-vecs).
+        entry = self._cache.get(key)
+        if entry is not None:
+            np.dot(entry[0], y[n:], out=y[:n])
+            np.dot(entry[1], y, out=t)
+            if (min(t.tolist()) if self._small else t.min()) >= 0.0:
+                return QPResult(y[:n].copy(), QPStatus.SOLVED, 1, entry[2])
+        return self._iterate(q, active, key)
+
+    def _evaluate(self, key: bytes, active: np.ndarray):
+        """U into self._y[:n] and the KKT test rows into self._t for one set."""
+        G, T, act_ro = self._entry(key, active)
+        n, y = self.n, self._y
+        np.dot(G, y[n:], out=y[:n])
+        np.dot(T, y, out=self._t)
+        return act_ro
+
+    def _iterate(self, q: np.ndarray, active: np.ndarray, key: bytes) -> QPResult:
+        """Active-set iterations on the KKT system of the box QP (DESIGN.md section 5).
+
+        Phase 1, primal-dual active-set steps (block principal pivoting,
+        Hintermüller, Ito & Kunisch 2003): from the KKT solution of the current
+        set, every free input that violates a bound moves to that bound and
+        every held input whose multiplier has the wrong sign is freed. Kept
+        while the number of violations falls (usually 1-4 steps to the optimum).
+        Phase 2, if that stalls: a primal active-set method (Nocedal & Wright,
+        Algorithm 16.3) from the projection of the last point; it decreases the
+        cost strictly at every non-degenerate step, adding one blocking bound or
+        releasing the held input with the most negative multiplier, so it is
+        finite. After max_iter sets in all, it falls back to Lemke.
+        """
+        if not np.all(np.isfinite(q)):
+            raise BoxQPInputError("q must be finite")
+        n, y, t = self.n, self._y, self._t
+        u, ta, tb = y[:n], t[:n], t[n:]
+        best = n + 1
+        it = 0
+        # ---- phase 1: primal-dual active-set (block) steps
+        while it < self.max_iter:
+            it += 1
+            act_ro = self._evaluate(key, active)
+            viol_a = ta < 0.0
+            viol_b = tb < 0.0
+            count = int(np.count_nonzero(viol_a)) + int(np.count_nonzero(viol_b))
+            if count == 0:
+                return QPResult(u.copy(), QPStatus.SOLVED, it, act_ro)
+            if count >= best:
+                break
+            best = count
+            new = act_ro.copy()
+            new[viol_a & (act_ro == 0)] = -1
+            new[viol_a & (act_ro != 0)] = 0
+            new[viol_b] = 1
+            active = new
+            key = new.tobytes()
+        # ---- phase 2: primal active-set method from the projected point
+        lo, hi = self.lo, self.hi
+        x = np.clip(u, lo, hi)
+        work = act_ro.copy()
+        free = work == 0
+        work[free & (x <= lo)] = -1
+        work[free & (x >= hi)] = 1
+        key = work.tobytes()
+        while it < self.max_iter:
+            it += 1
+            act_ro = self._evaluate(key, work)
+            free = act_ro == 0
+            work = act_ro.copy()
+            if bool(np.all(ta[free] >= 0.0)) and bool(np.all(tb[free] >= 0.0)):
+                held_t = np.where(free, np.inf, ta)
+                i = int(np.argmin(held_t))
+                if held_t[i] >= 0.0:
+                    return QPResult(u.copy(), QPStatus.SOLVED, it, act_ro)
+                x = u.copy()
+                work[i] = 0                   # release the most negative multiplier
+            else:
+                p = u - x
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    step_hi = np.where(free & (p > 0.0), (hi - x) / p, np.inf)
+                    step_lo = np.where(free & (p < 0.0), (lo - x) / p, np.inf)
+                j_hi = int(np.argmin(step_hi))
+                j_lo = int(np.argmin(step_lo))
+                if step_hi[j_hi] <= step_lo[j_lo]:
+                    alpha, j, side = step_hi[j_hi], j_hi, 1
+                else:
+                    alpha, j, side = step_lo[j_lo], j_lo, -1
+                alpha = min(max(float(alpha), 0.0), 1.0)
+                x = np.clip(x + alpha * p, lo, hi)
+                x[j] = hi[j] if side > 0 else lo[j]
+                work[j] = side                # hold the blocking bound
+            key = work.tobytes()
+        self.n_fallbacks += 1
+        res = self._solve_lemke(q)
+        return QPResult(res.u, res.status, it + res.iterations, res.active, "lemke-fallback")
+
+    def _solve_lemke(self, q: np.ndarray) -> QPResult:
+        """The paper's route (eqs. 42-50): LCP in ν = (λ̄, λ̲), recovery of U.
+
+        U_unc = −P⁻¹q, q_lcp = [hi − U_unc; U_unc − lo], ν from Lemke,
+        U = U_unc − P⁻¹(λ̄ − λ̲). Round-off outside the box (up to 1e-10 × the
+        scale of the terms) is clipped; a larger excursion or a failed KKT
+        gradient check makes the status INACCURATE.
+        """
+        n = self.n
+        u_unc = -sla.cho_solve((self.L, True), q)
+        q_lcp = np.concatenate([self.hi - u_unc, u_unc - self.lo])
+        res = lemke(self.M_lcp, q_lcp, self.max_pivots)
+        lam = res.z[:n] - res.z[n:]
+        corr = self.Pinv @ lam
+        u = u_unc - corr
+        status = _FROM_LCP[res.status]
+        scale = max(self.uscale, float(np.abs(u_unc).max()), float(np.abs(corr).max()))
+        tol_u = _ROUNDOFF_RTOL * scale
+        excursion = max(float((u - self.hi).max()), float((self.lo - u).max()))
+        np.clip(u, self.lo, self.hi, out=u)
+        lam_tol = _DUAL_RTOL * max(self.gscale, float(np.abs(q).max()))
+        active = np.zeros(n, dtype=np.int8)
+        active[res.z[:n] > lam_tol] = 1
+        active[res.z[n:] > lam_tol] = -1
+        active[self.fixed] = -1
+        active.flags.writeable = False
+        if status is QPStatus.SOLVED:
+            if excursion > tol_u or not self.kkt_ok(u, q, active):
+                status = QPStatus.INACCURATE
+        return QPResult(u, status, res.pivots, active, "lemke")
+
+    def kkt_ok(self, u: np.ndarray, q: np.ndarray, active: np.ndarray | None = None) -> bool:
+        """KKT test of a point u (n,) in the box for gradient g = P u + q.
+
+        Free inputs need |g_i| small, inputs at hi need g_i <= tol, inputs at lo
+        need g_i >= −tol, with tol = 1e-8 × (|P| |U| + |q|) scale. ``active``
+        (from a result) decides which inputs are held; by default inputs within
+        1e-9 × scale of a bound count as held.
+        """
+        g = self.P @ u + q
+        tol = _KKT_RTOL * (self.gscale + float(np.abs(q).max()))
+        if active is None:
+            btol = 1e-9 * self.uscale
+            at_hi = u >= self.hi - btol
+            at_lo = u <= self.lo + btol
+        else:
+            at_hi = active > 0
+            at_lo = active < 0
+        fixed = self.fixed
+        ok_free = np.abs(g[~(at_hi | at_lo)]) <= tol
+        ok_hi = g[at_hi & ~fixed] <= tol
+        ok_lo = g[at_lo & ~fixed] >= -tol
+        return bool(ok_free.all() and ok_hi.all() and ok_lo.all())
