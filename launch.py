@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """reflector-dmpc command line (DESIGN.md section 10).
 
-    python launch.py                 # the main job on the paper scenario
+    python launch.py                 # = run: DMPC on the paper scenario, 6 agents
+    python launch.py run [options]   # one closed-loop run (see --help)
     python launch.py model-info      # the FE model's summary
     python launch.py export-model --out DIR
 """
@@ -17,6 +18,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Physics-guided distributed MPC of a smart antenna reflector.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("run", help="one closed-loop run (default: DMPC, paper scenario, 6 agents)")
+    from launcher.config import add_run_arguments
+
+    add_run_arguments(p)
+    p.set_defaults(handler="launcher.run:run")
 
     p = sub.add_parser("model-info", help="build the FE model and print its summary")
     p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")
@@ -40,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:  # the main job
-        args = parser.parse_args(["model-info"])
+        args = parser.parse_args(["run"])
     return int(_resolve(args.handler)(args) or 0)
 
 

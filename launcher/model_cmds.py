@@ -149,13 +149,13 @@ def model_info(args) -> int:
     lines = [
         "Note: the paper's Table III cannot be matched at the same time as its 80 % reduction",
         "(DESIGN.md section 3). This model keeps the achievable reduction:",
-        f"  e = {s.eccentricity_m * 1e3:.2f} mm: bounded LS limit {_um(b.residual_rms_m)} µm "
+        f"  e = {s.eccentricity_m * 1e3:.2f} mm: limit {_um(b.residual_rms_m)} µm "
         f"({b.reduction * 100:.0f} % reduction), but 70 V gives {_um(s.uniform[70][0])} µm RMS "
         f"(paper {PAPER_TABLE3_UM[70]}).",
-        f"  e = {s.table3_eccentricity_m * 1e3:.2f} mm would match Table III at 70 V, but then the limit is "
+        f"  e = {s.table3_eccentricity_m * 1e3:.2f} mm: matches Table III at 70 V, but the limit is "
         f"{_um(s.table3_bvls_rms_m)} µm ({(1 - s.table3_bvls_rms_m / s.uncontrolled_rms_m) * 100:.0f} % reduction).",
     ]
-    console.print("\n".join(lines), markup=False)
+    console.print("\n".join(lines), markup=False, soft_wrap=True)
     return 0
 
 

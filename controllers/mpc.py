@@ -1,0 +1,217 @@
+"""Local MPC of one agent: offline set-up and the online solve (DESIGN.md section 5).
+
+Agent i predicts the observation outputs Y (N·2r,) of its reduced model from its state
+z = (x, ẋ) (2 nr,) and the input trajectories of the agents it predicts with (eq. 41):
+
+    Y = H z + W U,   U = stacked (m_pred, Nu) block values [V], C order
+
+and minimises over its own block values U_i (eqs. 33, 38, 43)
+
+    Φ_i = ½ ‖Y − Y_d‖²_Q̂ + ½ ‖U‖²_R̂ = ½ Uᵀ G U + fᵀ U + c(z)
+    G = Wᵀ Q̂ W + R̂,   f = Wᵀ Q̂ (H z − Y_d)
+
+subject to u_min ≤ U_i ≤ u_max, with the others' U_j fixed at their accepted values.
+Offline: G, Wᵀ Q̂ H, Wᵀ Q̂ Y_d, the box QP of P_i = G_ii (Cholesky, LCP matrix).
+Online: one (m_i Nu × 2nr) product per step and an (m_i Nu × m_pred Nu) product per iteration.
+
+Cost ``cooperative`` (the paper's Section IV.B, eq. 33): Φ_i sums w_j φ_j, w_j = 1/S, over every
+subsystem whose observation points the model holds; ``local`` (eq. 38): only agent i's own.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers.boxqp import BoxQP
+from controllers.prediction import input_schedule, prediction_matrices
+from controllers.reduced_model import ReducedModel
+
+COST_MODES = ("cooperative", "local")
+MOVE_MODES = ("blocks", "free")
+
+
+class SettingsError(ValueError):
+    """An MPC setting is out of range or inconsistent."""
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Horizon, weights and bounds of every local MPC (DESIGN.md section 5 defaults).
+
+    ``horizon`` T [s] with ``points`` N prediction points at η = T/N; ``blocks`` Nu input
+    blocks of whole sampling periods ``ts`` [s] (``moves="free"``: the paper's N + 1 free moves
+    at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V].
+    """
+
+    ts: float = 0.02
+    horizon: float = 0.16
+    points: int = 10
+    blocks: int = 1
+    moves: str = "blocks"
+    qu: float = 9e13
+    qv: float = 1e8
+    r: float = 0.01
+    cost: str = "cooperative"
+    u_min: float = 0.0
+    u_max: float = 150.0
+    solver: str = "active-set"
+    alpha: float = 0.25
+    delta: float = 0.5
+
+    def __post_init__(self):
+        if self.cost not in COST_MODES:
+            raise SettingsError(f"cost must be one of {COST_MODES}, not {self.cost!r}")
+        if self.moves not in MOVE_MODES:
+            raise SettingsError(f"moves must be one of {MOVE_MODES}, not {self.moves!r}")
+        for name in ("ts", "horizon", "qu", "r"):
+            if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name))):
+                raise SettingsError(f"{name} must be a positive finite number, not {getattr(self, name)!r}")
+        if not (self.qv >= 0 and np.isfinite(self.qv)):
+            raise SettingsError(f"qv must be a finite number ≥ 0, not {self.qv!r}")
+        if int(self.points) != self.points or self.points < 1:
+            raise SettingsError(f"points must be an integer ≥ 1, not {self.points!r}")
+        if int(self.blocks) != self.blocks or self.blocks < 1:
+            raise SettingsError(f"blocks must be an integer ≥ 1, not {self.blocks!r}")
+        if not self.u_min < self.u_max:
+            raise SettingsError(f"u_min {self.u_min} must be below u_max {self.u_max}")
+
+    @property
+    def eta(self) -> float:
+        """Prediction step η = T/N [s]."""
+        return self.horizon / self.points
+
+    @property
+    def n_moves(self) -> int:
+        """Decision moves per input: Nu blocks, or N + 1 free moves."""
+        return self.points + 1 if self.moves == "free" else self.blocks
+
+    def schedule(self) -> np.ndarray:
+        """(N+1, n_moves) 0/1 map from moves to the input at each prediction point."""
+        return input_schedule(self.points, self.eta, self.ts, self.blocks, self.moves)
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """One agent's answer to an iteration: its own block values and how they were found."""
+
+    U: np.ndarray          # (m_i, n_moves) V
+    cost: float            # Φ_i at (U_i*, U_others), up to nothing: includes c(z)
+    status: str            # the QP status name
+    iterations: int        # pivots (Lemke) or active-set iterations
+    solve_time_s: float
+
+
+def output_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int) -> np.ndarray:
+    """Diagonal of Q̂ (N·2r,): Qu, Qv per held observation point, weighted w_j (eqs. 33, 38)."""
+    if settings.cost == "cooperative":
+        w_point = np.full(rm.obs_rows.size, 1.0 / n_agents)
+    else:  # local: own observation points only, weight 1
+        w_point = (rm.obs_subsystem == rm.agent_id).astype(float)
+    per_q = np.concatenate([settings.qu * w_point, settings.qv * w_point])  # [x_obs; ẋ_obs]
+    return np.tile(per_q, settings.points)
+
+
+def input_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int,
+                  input_subsystem: np.ndarray) -> np.ndarray:
+    """Diagonal of R̂ (m_pred·n_moves,): R w_j for the inputs of subsystem j (eqs. 33, 38)."""
+    own = input_subsystem[rm.input_ids] == rm.agent_id
+    if settings.cost == "cooperative":
+        w = np.full(rm.input_ids.size, 1.0 / n_agents)
+    else:
+        w = own.astype(float)
+    # R on the inputs outside the cost is only a constant for agent i; keep G SPD on own inputs.
+    return np.repeat(settings.r * w, settings.n_moves)
+
+
+@dataclass(frozen=True, eq=False)
+class CostMatrices:
+    """Offline terms of Φ_i(U) = ½ Uᵀ G U + fᵀ U + c(z), f = F z − c (eq. 43).
+
+    G (mu, mu), F (mu, 2nr), c (mu,) with mu = m_pred·Nu; c(z) = ½ zᵀ HQH z − HQyᵀ z + ½ yQy.
+    """
+
+    G: np.ndarray
+    F: np.ndarray
+    c: np.ndarray
+    HQH: np.ndarray
+    HQy: np.ndarray
+    yQy: float
+
+
+def cost_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int,
+                 input_subsystem: np.ndarray) -> tuple:
+    """(diag Q̂ (N·2r,), diag R̂ (mu,), Y_d (N·2r,)) of agent ``rm.agent_id`` (eqs. 33, 38, 43)."""
+    y_d = np.tile(np.concatenate([rm.target, np.zeros_like(rm.target)]), settings.points)
+    return (output_weights(rm, settings, n_agents),
+            input_weights(rm, settings, n_agents, np.asarray(input_subsystem)), y_d)
+
+
+def cost_matrices(pred, q_diag: np.ndarray, r_diag: np.ndarray, y_d: np.ndarray) -> CostMatrices:
+    """Quadratic form of the MPC cost in the moves U from Y = H z + W U (eqs. 41, 43).
+
+    ``q_diag`` (N·2r,) the diagonal of Q̂, ``r_diag`` (mu,) that of R̂, ``y_d`` (N·2r,) Y_d.
+    """
+    QW = q_diag[:, None] * pred.W
+    QH = q_diag[:, None] * pred.H
+    return CostMatrices(G=pred.W.T @ QW + np.diag(r_diag), F=QW.T @ pred.H, c=QW.T @ y_d,
+                        HQH=pred.H.T @ QH, HQy=QH.T @ y_d, yQy=float(y_d @ (q_diag * y_d)))
+
+
+class LocalMPC:
+    """Agent i's MPC: offline matrices at construction, ``solve`` online (DESIGN.md section 5).
+
+    ``input_subsystem`` (m,) is the subsystem id of every actuator of the whole reflector.
+    """
+
+    def __init__(self, rm: ReducedModel, settings: MPCSettings, n_agents: int,
+                 input_subsystem: np.ndarray, prediction=None, cost=None):
+        self.model = rm
+        self.settings = settings
+        nm = settings.n_moves
+        pred = prediction if prediction is not None else prediction_matrices(
+            rm.M, rm.C, rm.K, rm.D, rm.obs_local, settings.eta, settings.points,
+            settings.schedule(), settings.alpha, settings.delta)
+        cm = cost if cost is not None else cost_matrices(
+            pred, *cost_weights(rm, settings, n_agents, input_subsystem))
+        self.cost_terms = cm
+        self.G, self.F, self.c = cm.G, cm.F, cm.c
+        own_pos = np.asarray(np.arange(rm.input_ids.size)[rm.own_inputs])
+        self.own_cols = (own_pos[:, None] * nm + np.arange(nm)).ravel()
+        self.other_cols = np.setdiff1d(np.arange(rm.input_ids.size * nm), self.own_cols)
+        self.own_ids = rm.input_ids[own_pos]                       # global actuator ids
+        self.G_own_other = self.G[np.ix_(self.own_cols, self.other_cols)]
+        self.qp = BoxQP(self.G[np.ix_(self.own_cols, self.own_cols)],
+                        settings.u_min, settings.u_max, method=settings.solver)
+        self._f = np.zeros(self.G.shape[0])
+        self._cz = 0.0
+        self._warm = None
+
+    def set_state(self, z: np.ndarray) -> None:
+        """Once per step: f = Wᵀ Q̂ (H z − Y_d) and the constant c(z) (eq. 43), z (2nr,)."""
+        self._f = self.F @ z - self.c
+        cm = self.cost_terms
+        self._cz = 0.5 * float(z @ (cm.HQH @ z)) - float(cm.HQy @ z) + 0.5 * cm.yQy
+
+    def predicted_vector(self, U_global: np.ndarray) -> np.ndarray:
+        """The predicted inputs' moves (m_pred·nm,) taken from a global (m, nm) trajectory."""
+        return U_global[self.model.input_ids].ravel()
+
+    def cost(self, U_pred: np.ndarray) -> float:
+        """Φ_i = ½ Uᵀ G U + fᵀ U + c(z) for the predicted moves (m_pred·nm,) (eq. 43)."""
+        return 0.5 * float(U_pred @ (self.G @ U_pred)) + float(self._f @ U_pred) + self._cz
+
+    def solve(self, U_global: np.ndarray) -> Proposal:
+        """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50."""
+        import time
+
+        t0 = time.perf_counter()
+        U_pred = self.predicted_vector(U_global)
+        q = self._f[self.own_cols] + self.G_own_other @ U_pred[self.other_cols]
+        res = self.qp.solve(q, warm_start=self._warm)
+        self._warm = res.active
+        elapsed = time.perf_counter() - t0
+        U_pred[self.own_cols] = res.u
+        return Proposal(U=res.u.reshape(-1, self.settings.n_moves), cost=self.cost(U_pred),
+                        status=res.status.name, iterations=int(res.iterations),
+                        solve_time_s=elapsed)

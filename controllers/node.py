@@ -1,0 +1,124 @@
+"""The agent role on the bus: estimate, then answer every iteration with a proposal
+(DESIGN.md sections 5–7, 9).
+
+`AgentNode` is transport-agnostic (see plant/node.py). Per step k: on measurement k it updates
+its state estimate (driven by the voltages the plant applied, measured by the DIC values of the
+observation points its model holds) and sets its MPC's state; on accepted trajectories
+(k, p, not done) with itself live it solves its LCP and publishes proposal p + 1. Accepted
+messages that arrive before their measurement wait for it (the two come from different
+publishers and may cross on the bus).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from bus_schemas import keys
+from bus_schemas.messages import Accepted, Limits, Measurement, Proposal, RejectCounter, StaleFilter
+from bus_schemas.transport import Message
+from controllers.mpc import LocalMPC
+
+
+class TruthEstimator:
+    """``--estimator truth``: the exact plant state (x, ẋ) restricted to the retained DOFs."""
+
+    def __init__(self, retained: np.ndarray, n_full: int):
+        self.retained = np.asarray(retained)
+        self.n_full = int(n_full)
+        self.state = np.zeros(2 * self.retained.size)
+
+    def observe(self, meas: Measurement) -> np.ndarray:
+        if meas.x_true is None or meas.x_true.size != 2 * self.n_full:
+            raise ValueError("truth estimation needs the plant's state in every measurement")
+        x, v = meas.x_true[:self.n_full], meas.x_true[self.n_full:]
+        self.state = np.concatenate([x[self.retained], v[self.retained]])
+        return self.state
+
+
+class KalmanObserver:
+    """Offset-free steady-state Kalman filter fed from measurements (DESIGN.md section 7)."""
+
+    def __init__(self, kalman, obs_rows: np.ndarray, input_ids: np.ndarray):
+        self.kalman = kalman
+        self.obs_rows = np.asarray(obs_rows)
+        self.input_ids = np.asarray(input_ids)
+
+    def observe(self, meas: Measurement) -> np.ndarray:
+        if meas.k > 0:
+            self.kalman.predict(meas.u[self.input_ids])
+        self.kalman.update(meas.y[self.obs_rows])
+        return self.kalman.state
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.kalman.state
+
+
+class AgentNode:
+    """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
+
+    def __init__(self, transport, agent_id: int, mpc: LocalMPC, observer, limits: Limits,
+                 *, namespace: str = keys.DEFAULT_NAMESPACE):
+        self.bus = transport
+        self.id = int(agent_id)
+        self.mpc = mpc
+        self.observer = observer
+        self.limits = limits
+        self.ns = namespace
+        self.rejects = RejectCounter(f"agent {agent_id}")
+        self.fresh = StaleFilter()
+        self.k = -1                  # step of the last measurement used
+        self._pending: Accepted | None = None
+        self.proposals_sent = 0
+        self.failed_solves = 0
+        self._token = None
+        self._key_meas = keys.measurement(namespace)
+        self._key_acc = keys.accepted(namespace)
+        self._key_prop = keys.proposal(namespace, self.id)
+
+    def start(self) -> None:
+        self.bus.subscribe(self._key_meas)
+        self.bus.subscribe(self._key_acc)
+        self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
+
+    def handle(self, item) -> None:
+        if not isinstance(item, Message):
+            return
+        if item.key == self._key_meas:
+            meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
+            if meas is not None and self.fresh.accept("plant", meas.k):
+                self._on_measurement(meas)
+        elif item.key == self._key_acc:
+            acc = self.rejects.decode(item.payload, self.limits, Accepted, key=item.key)
+            if acc is not None and self.fresh.accept("coordinator", acc.k, acc.p):
+                self._on_accepted(acc)
+
+    def tick(self, now: float) -> None:
+        """Agents are purely reactive."""
+
+    def _on_measurement(self, meas: Measurement) -> None:
+        z = self.observer.observe(meas)
+        self.mpc.set_state(z)
+        self.k = meas.k
+        if self._pending is not None and self._pending.k == self.k:
+            pending, self._pending = self._pending, None
+            self._on_accepted(pending)
+
+    def _on_accepted(self, acc: Accepted) -> None:
+        if acc.k > self.k:
+            self._pending = acc          # its measurement has not arrived yet
+            return
+        if acc.k < self.k or acc.done or not acc.live[self.id - 1]:
+            return
+        prop = self.mpc.solve(acc.U)
+        if prop.status != "SOLVED":
+            self.failed_solves += 1
+        msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
+                       status=prop.status, pivots=prop.iterations,
+                       solve_time_s=prop.solve_time_s)
+        self.bus.publish(self._key_prop, msg.encode())
+        self.proposals_sent += 1
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None

@@ -1,0 +1,206 @@
+"""The coordinator role on the bus: Algorithm 1 across the agents (DESIGN.md sections 6, 9).
+
+`CoordinatorNode` is transport-agnostic (see plant/node.py). Per step k:
+
+    measurement k  →  U^0 = warm start, broadcast accepted (k, 0)
+    proposals p    →  eq. 34, ρ_i, broadcast accepted (k, p) … until ε or p_max
+    done           →  broadcast accepted (k, p, done), command u(k) to the plant, telemetry
+
+Agents are live while their liveliness token exists. A token that disappears mid-step, or a
+proposal missing at the iteration deadline (``deadline_s``; None = wait, as in the
+deterministic in-process run), drops the agent for the rest of the step: its actuators follow the
+failure policy and the others go on. An agent whose token exists at the start of a step is live
+for that step (a restarted agent rejoins at the next step).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from bus_schemas import keys
+from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Proposal, RejectCounter,
+                                  StaleFilter, Telemetry)
+from bus_schemas.transport import LivelinessEvent, Message
+from coordinator.iteration import CooperativeIteration
+
+
+class CoordinatorNode:
+    """Coordinator process logic: ``start()`` once, then ``handle`` items and ``tick`` time."""
+
+    def __init__(self, transport, iteration: CooperativeIteration, limits: Limits, *,
+                 namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
+                 clock=time.perf_counter):
+        self.bus = transport
+        self.it = iteration
+        self.limits = limits
+        self.ns = namespace
+        self.deadline_s = deadline_s
+        self.clock = clock
+        self.rejects = RejectCounter("coordinator")
+        self.fresh = StaleFilter()
+        self.tokens: set = set()                 # agent ids with a live token
+        self.k = -1
+        self.in_step = False
+        self.expected: set = set()
+        self.received: dict = {}
+        self.costs: dict = {}
+        self.solve_times: dict = {}
+        self.t_meas = 0.0
+        self.t_iter = 0.0
+        self.records: list = []                  # telemetry dicts, step and iteration
+        self.events: list = []                   # agent deaths / late / rejoin, with timing
+        self.late_agents: set = set()
+        self._token = None
+        self._key_meas = keys.measurement(namespace)
+
+    # -- wiring ------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.bus.subscribe(self._key_meas)
+        self.bus.subscribe(keys.proposals(self.ns))
+        self.bus.watch_liveliness(keys.alive_all(self.ns))
+        self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_COORDINATOR, 0))
+
+    def handle(self, item) -> None:
+        if isinstance(item, LivelinessEvent):
+            self._on_liveliness(item)
+        elif isinstance(item, Message):
+            if item.key == self._key_meas:
+                meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
+                if meas is not None and self.fresh.accept("plant", meas.k):
+                    self._on_measurement(meas)
+            else:
+                prop = self.rejects.decode(item.payload, self.limits, Proposal, key=item.key)
+                if prop is not None:
+                    self._on_proposal(item.key, prop)
+
+    def tick(self, now: float) -> None:
+        """Iteration deadline: drop the agents whose proposal is missing."""
+        if self.in_step and self.deadline_s is not None and now - self.t_iter > self.deadline_s:
+            for i in sorted(self.expected - set(self.received)):
+                self._drop(i, "late")
+            self._maybe_combine()
+
+    def next_timeout(self, now: float) -> float | None:
+        """Seconds until the current deadline (for a blocking receive), or None."""
+        if not self.in_step or self.deadline_s is None:
+            return None
+        return max(0.0, self.deadline_s - (now - self.t_iter))
+
+    # -- logic -------------------------------------------------------------------------------
+    def _on_liveliness(self, ev: LivelinessEvent) -> None:
+        try:
+            role, i = keys.parse_alive(ev.key)
+        except ValueError:
+            return
+        if role != keys.ROLE_AGENT or i not in self.it.agent_inputs:
+            return
+        if ev.alive:
+            if i not in self.tokens:
+                self.tokens.add(i)
+                self._event("agent-alive", i)
+        else:
+            self.tokens.discard(i)
+            self._event("agent-dead", i)
+            if self.in_step and i in self.expected:
+                self._drop(i, "dead")
+                self._maybe_combine()
+
+    def _event(self, kind: str, i: int) -> None:
+        ev = {"event": kind, "agent": int(i), "k": int(self.k), "in_step": self.in_step,
+              "wall_s": time.time()}
+        self.events.append(ev)
+        self.bus.publish(keys.telemetry(self.ns),
+                         Telemetry(kind="event", k=max(self.k, 0), data=ev).encode())
+
+    def _drop(self, i: int, why: str) -> None:
+        self.expected.discard(i)
+        self.it.drop_agent(i)
+        if why == "late":
+            self.late_agents.add(i)
+            self._event("agent-late", i)
+
+    def _on_measurement(self, meas: Measurement) -> None:
+        self.k = meas.k
+        self.t_meas = self.clock()
+        live = {i: (i in self.tokens) for i in self.it.agents}
+        U0 = self.it.start_step(meas.k, live)
+        self.expected = {i for i, ok in live.items() if ok}
+        self.late_agents = set()
+        self.in_step = True
+        self.rho_history = []
+        self._broadcast(U0, done=False)
+        if not self.expected:                # nobody to ask: the failure policy decides
+            self._finish(converged=False)
+
+    def _on_proposal(self, key: str, prop: Proposal) -> None:
+        try:
+            sender = keys.parse_proposal(key)
+        except ValueError:
+            sender = None
+        if sender != prop.agent_id:
+            self.rejects.reject(_Mismatch(), key)
+            return
+        if (not self.in_step or prop.k != self.k or prop.p != self.it.p + 1
+                or prop.agent_id not in self.expected or prop.agent_id in self.received):
+            return                            # stale, duplicate, or from a dropped agent
+        self.received[prop.agent_id] = prop.U
+        self.costs[prop.agent_id] = prop.cost
+        self.solve_times[prop.agent_id] = prop.solve_time_s
+        self._maybe_combine()
+
+    def _maybe_combine(self) -> None:
+        if not self.in_step or not self.expected <= set(self.received):
+            return
+        U, rho, done = self.it.combine(self.received)
+        rho_max = max(rho.values(), default=0.0)
+        self.rho_history.append(rho_max)
+        now = self.clock()
+        self._record("iteration", {
+            "p": self.it.p, "rho_max": rho_max,
+            "cost": {str(i): float(c) for i, c in self.costs.items()},
+            "solve_ms": {str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
+            "iteration_ms": 1e3 * (now - self.t_iter)})
+        self.received, self.costs, self.solve_times = {}, {}, {}
+        if done or not self.expected:
+            self._finish(converged=bool(rho) and rho_max <= self.it.eps)
+        else:
+            self._broadcast(U, done=False)
+
+    def _broadcast(self, U: np.ndarray, done: bool) -> None:
+        live = np.array([self.it.live[i] for i in self.it.agents], dtype=bool)
+        self.t_iter = self.clock()
+        self.bus.publish(keys.accepted(self.ns),
+                         Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
+
+    def _finish(self, converged: bool) -> None:
+        u = self.it.command()
+        self.in_step = False
+        self._broadcast(self.it.U, done=True)
+        self.bus.publish(keys.command(self.ns),
+                         Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
+        step_ms = 1e3 * (self.clock() - self.t_meas)
+        self._record("step", {
+            "iterations": self.it.p, "converged": converged, "step_ms": step_ms,
+            "rho_max": self.rho_history[-1] if self.rho_history else 0.0,
+            "live": [int(self.it.live[i]) for i in self.it.agents],
+            "late": sorted(int(i) for i in self.late_agents),
+            "u_min": float(u.min()), "u_max": float(u.max())})
+
+    def _record(self, kind: str, data: dict) -> None:
+        rec = {"kind": kind, "k": int(self.k), **data}
+        self.records.append(rec)
+        self.bus.publish(keys.telemetry(self.ns),
+                         Telemetry(kind=kind, k=self.k, data={"role": "coordinator", **data}).encode())
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+
+class _Mismatch(Exception):
+    """A proposal whose agent_id differs from the agent of its key (a spoofed message)."""
+
+    kind = "id-mismatch"
+    detail = "proposal agent_id does not match its key"

@@ -1,0 +1,80 @@
+"""The closed loop in one process over the in-process bus (DESIGN.md sections 2, 6).
+
+Plant, coordinator and agents are the very node objects the Zenoh processes run; here they
+share an `InProcBus` and are driven round-robin until every inbox is empty, which makes the
+run deterministic. ``--kill I@K`` closes agent I's endpoint before step K (its liveliness
+token disappears, exactly what a killed process looks like on the bus); ``--restart I@K``
+creates it afresh (a new estimator, as a restarted process would have).
+"""
+from __future__ import annotations
+
+import time
+
+from bus_schemas.transport import InProcBus
+from controllers.node import AgentNode
+from coordinator.node import CoordinatorNode
+from launcher.system import System
+from plant.node import PlantNode
+
+
+class StallError(RuntimeError):
+    """The in-process loop ran out of messages before the last step (a logic error)."""
+
+
+def run_inproc_loop(system: System, progress=None) -> dict:
+    """Run ``system.cfg.steps`` steps; returns the nodes' records (see `launcher.results`)."""
+    cfg = system.cfg
+    bus = InProcBus()
+    limits = system.limits()
+    agents = {}
+
+    def spawn(i):
+        node = AgentNode(bus.endpoint(f"agent-{i}"), i, system.make_mpc(i),
+                         system.make_observer(i), limits)
+        node.start()
+        agents[i] = node
+
+    for i in system.agent_ids:
+        spawn(i)
+    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits)
+    coord.start()
+    plant = PlantNode(bus.endpoint("plant"), system.make_plant(), limits, steps=cfg.steps,
+                      agents=system.agent_ids, publish_state=cfg.estimator == "truth")
+
+    kills = sorted(cfg.kill, key=lambda e: e.step)
+    restarts = sorted(cfg.restart, key=lambda e: e.step)
+    kill_log = []
+    last_k = -1
+
+    def apply_events(k):
+        for ev in [e for e in kills if e.step == k]:
+            node = agents.pop(ev.agent, None)
+            if node is not None:
+                node.bus.close()
+                kill_log.append({"id": ev.agent, "step": k, "wall_s": time.time()})
+        for ev in [e for e in restarts if e.step == k]:
+            if ev.agent not in agents:
+                spawn(ev.agent)
+
+    apply_events(0)
+    plant.start()
+    last_k = plant.plant.k
+    while True:
+        progressed = False
+        for node in [plant, coord, *agents.values()]:
+            item = node.bus.receive(0)
+            while item is not None:
+                node.handle(item)
+                progressed = True
+                if plant.plant.k != last_k:       # a new measurement was published
+                    last_k = plant.plant.k
+                    if progress is not None:
+                        progress(last_k, cfg.steps, plant.history[-1]["rms_m"])
+                    if not plant.finished:
+                        apply_events(last_k)
+                item = node.bus.receive(0)
+        if plant.finished and not bus.pending():
+            break
+        if not progressed:
+            raise StallError(f"in-process loop stalled at step {plant.plant.k} of {cfg.steps}")
+    return {"plant": plant, "coordinator": coord, "agents": agents, "kills": kill_log}

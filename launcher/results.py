@@ -1,0 +1,81 @@
+"""Run directory outputs (DESIGN.md section 10): summary.json, telemetry.jsonl, trajectory.npz.
+
+RMS figures are the true plant displacement at the observation points, not the noisy DIC.
+The trajectory arrays have one row per published measurement k = 0..K (row 0 is the initial
+state, with u = 0 applied before it).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def default_run_dir() -> Path:
+    return Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {"median": None, "p99": None, "max": None}
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transport: str,
+              failed_agents=(), rejected: dict | None = None, deadline_misses: int = 0,
+              extra: dict | None = None) -> dict:
+    """The summary.json dictionary (DESIGN.md section 10 keys, plus a few more)."""
+    rms = trajectory["rms_m"]
+    u = trajectory["u"][1:] if len(trajectory["u"]) > 1 else trajectory["u"]
+    iters = [s["iterations"] for s in steps]
+    rms0, rms_final = float(rms[0]), float(rms[-1])
+    summary = {
+        "controller": cfg.controller,
+        "agents": cfg.n_agents if cfg.controller in ("dmpc", "cmpc") else 0,
+        "steps": int(len(rms) - 1),
+        "transport": transport,
+        "config": cfg.as_dict(),
+        "rms_initial_m": rms0,
+        "rms_final_m": rms_final,
+        "max_abs_final_m": float(trajectory["max_abs_m"][-1]),
+        "reduction_pct": 100.0 * (1.0 - rms_final / rms0) if rms0 > 0 else 0.0,
+        "bvls_limit_rms_m": float(bvls_rms_m),
+        "step_time_ms": _stats([s["step_ms"] for s in steps]),
+        "iterations": {"mean": float(np.mean(iters)) if iters else 0.0,
+                       "max": int(max(iters)) if iters else 0},
+        "converged_steps": int(sum(bool(s.get("converged")) for s in steps)),
+        "deadline_misses": int(deadline_misses),
+        "failed_agents": list(failed_agents),
+        "voltage_min_v": float(np.min(u)),
+        "voltage_max_v": float(np.max(u)),
+        "rejected_messages": dict(rejected or {}),
+    }
+    summary["rejected_messages_total"] = int(sum(summary["rejected_messages"].values()))
+    if extra:
+        summary.update(extra)
+    return summary
+
+
+def write_run(out_dir, summary: dict, records: list, trajectory: dict) -> Path:
+    """Write summary.json, telemetry.jsonl and trajectory.npz into ``out_dir`` (created)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    with open(out / "telemetry.jsonl", "w") as f:
+        for rec in records:
+            f.write(json.dumps(rec, default=_jsonable) + "\n")
+    np.savez(out / "trajectory.npz", t=trajectory["t"], rms_m=trajectory["rms_m"],
+             u=trajectory["u"], y=trajectory["y"], max_abs_m=trajectory["max_abs_m"])
+    return out
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,149 @@
+"""`launch.py run`: one closed-loop run, its run directory and its summary table.
+
+`execute(cfg)` runs and returns (summary, records, trajectory) without touching the disk, so
+experiments and tests can call it; `run(args)` is the CLI handler.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from controllers.baselines import least_squares_command, pso_command
+from launcher.config import ConfigError, RunConfig, config_from_args
+from launcher.results import default_run_dir, summarize, write_run
+from plant.statics import bounded_least_squares, static_influence_matrix
+
+PAPER_FIG7_REDUCTION_PCT = 80.8
+
+
+def _progress_printer(stream=sys.stderr, every=None):
+    start = time.perf_counter()
+
+    def show(k, total, rms):
+        step = every or max(1, total // 10)
+        if k % step == 0 or k == total:
+            stream.write(f"  step {k:4d}/{total}  RMS {rms * 1e6:8.2f} µm  "
+                         f"({time.perf_counter() - start:5.1f} s)\n")
+            stream.flush()
+    return show
+
+
+def execute(cfg: RunConfig, model=None, progress=None):
+    """Run ``cfg`` and return (summary, records, trajectory)."""
+    from launcher.system import load_run_model
+
+    model = load_run_model(cfg) if model is None else model
+    bvls = bounded_least_squares(model)
+    if cfg.controller in ("ls", "pso"):
+        return _execute_static(cfg, model, bvls, progress)
+    if cfg.transport != "inproc":
+        raise ConfigError("--transport zenoh is not available yet in this build; use --transport inproc")
+    from launcher.inproc import run_inproc_loop
+    from launcher.system import build_system
+
+    t0 = time.perf_counter()
+    system = build_system(cfg, model)
+    build_s = time.perf_counter() - t0
+    nodes = run_inproc_loop(system, progress)
+    plant, coord = nodes["plant"], nodes["coordinator"]
+    steps = [r for r in coord.records if r["kind"] == "step"]
+    failed = _failed_agents(nodes["kills"], coord.events)
+    rejected = {}
+    for node in [plant, coord, *nodes["agents"].values()]:
+        for kind, n in node.rejects.counts.items():
+            rejected[kind] = rejected.get(kind, 0) + n
+    traj = plant.trajectory()
+    summary = summarize(cfg, traj, steps, bvls.residual_rms_m, transport="inproc",
+                        failed_agents=failed, rejected=rejected,
+                        extra={"build_s": build_s,
+                               "plant_rejected_commands": plant.plant.rejected_commands})
+    return summary, coord.records + [dict(e, kind="event") for e in coord.events], traj
+
+
+def _failed_agents(kills, events) -> list:
+    """Each kill with the step it happened before and the coordinator's detection."""
+    out = []
+    for kill in kills:
+        det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
+                    and e["wall_s"] >= kill["wall_s"]), None)
+        out.append({"id": kill["id"], "killed_before_step": kill["step"],
+                    "detected_at_step": None if det is None else det["k"],
+                    "detection_latency_ms": None if det is None
+                    else 1e3 * (det["wall_s"] - kill["wall_s"])})
+    return out
+
+
+def _execute_static(cfg, model, bvls, progress):
+    """LS / PSO baselines: one static command computed once, applied as a step (section 8)."""
+    from launcher.system import System  # noqa: F401  (same plant construction as MPC runs)
+    from plant.simulator import Plant
+
+    G = static_influence_matrix(model)
+    t0 = time.perf_counter()
+    if cfg.controller == "ls":
+        res = least_squares_command(G, model.target, model.u_min, model.u_max)
+    else:
+        res = pso_command(G, model.target, model.u_min, model.u_max, seed=cfg.seed)
+    solve_ms = 1e3 * (time.perf_counter() - t0)
+    plant = Plant(model, ts=cfg.ts, substeps=cfg.plant_substeps, integrator=cfg.plant_integrator,
+                  noise_sigma=cfg.noise, seed=cfg.seed)
+    hist = [plant.measure()]
+    rms, mx = [plant.true_rms()], [plant.max_abs_residual()]
+    for k in range(cfg.steps):
+        hist.append(plant.step(res.u))
+        rms.append(plant.true_rms())
+        mx.append(plant.max_abs_residual())
+        if progress is not None:
+            progress(k + 1, cfg.steps, rms[-1])
+    traj = {"t": np.array([m.t for m in hist]), "rms_m": np.array(rms),
+            "max_abs_m": np.array(mx), "u": np.array([m.u for m in hist]),
+            "y": np.array([m.y for m in hist])}
+    steps = [{"kind": "step", "k": 0, "iterations": 0, "converged": True, "step_ms": solve_ms}]
+    summary = summarize(cfg, traj, steps, bvls.residual_rms_m, transport="none",
+                        extra={"static_residual_rms_m": res.residual_rms_m,
+                               "online_cpu_ms": solve_ms})
+    return summary, steps, traj
+
+
+def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    s = summary
+    table = Table(title=f"{s['controller'].upper()} run, {s['agents']} agents, {s['steps']} steps "
+                        f"({s['transport']})")
+    table.add_column("figure")
+    table.add_column("ours", justify="right")
+    table.add_column("paper", justify="right")
+    um = 1e6
+    table.add_row("initial RMS residual", f"{s['rms_initial_m'] * um:.2f} µm", "158.37 µm")
+    table.add_row("final RMS residual", f"{s['rms_final_m'] * um:.2f} µm", "30.32 µm (DMPC)")
+    table.add_row("reduction", f"{s['reduction_pct']:.1f} %", f"{PAPER_FIG7_REDUCTION_PCT} %")
+    table.add_row("bounded least-squares limit", f"{s['bvls_limit_rms_m'] * um:.2f} µm", "")
+    table.add_row("final max |residual|", f"{s['max_abs_final_m'] * um:.2f} µm", "")
+    st = s["step_time_ms"]
+    if st["median"] is not None:
+        table.add_row("step time median / p99", f"{st['median']:.2f} / {st['p99']:.2f} ms", "8.20 ms")
+    table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
+    table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V", "0 … 150 V")
+    table.add_row("failed agents", ", ".join(str(f["id"]) for f in s["failed_agents"]) or "none", "")
+    table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
+    console = Console(file=stream)
+    console.print(table)
+    console.print(f"run directory: {out_dir}")
+
+
+def run(args) -> int:
+    """CLI handler of `launch.py run`."""
+    try:
+        cfg = config_from_args(args)
+        progress = None if args.quiet else _progress_printer()
+        summary, records, traj = execute(cfg, progress=progress)
+    except ConfigError as e:
+        print(f"launch.py run: error: {e}", file=sys.stderr)
+        return 2
+    out = write_run(args.out or default_run_dir(), summary, records, traj)
+    print_summary(summary, out)
+    return 0

@@ -1,0 +1,140 @@
+"""Offline set-up of a closed-loop run: model, agents' prediction models, MPCs, estimators,
+the plant and the coordinator's iteration (DESIGN.md sections 3–7).
+
+Pure construction, no bus: `build_system(cfg)` returns a `System` that the in-process runner
+and the per-role processes wire to a transport. Work shared between agents whose models
+coincide (top-level condensed models with interaction ``all``) is done once.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from bus_schemas.messages import Limits
+
+from controllers.mpc import LocalMPC, MPCSettings, cost_matrices, cost_weights
+from controllers.node import KalmanObserver, TruthEstimator
+from controllers.prediction import prediction_matrices
+from controllers.reduced_model import (PredictionModelCache, build_centralized_model,
+                                       build_prediction_model)
+from controllers.substructuring import DecompositionTree
+from coordinator.iteration import CooperativeIteration, shift_moves_for
+from launcher.config import ConfigError, RunConfig
+from plant.model import ReflectorModel
+from plant.scenario import load_scenario
+from plant.simulator import Plant
+
+ESTIMATOR_SUBSTEPS = 1
+
+
+@dataclass
+class System:
+    """Everything a run needs, built offline."""
+
+    cfg: RunConfig
+    model: ReflectorModel
+    tree: DecompositionTree
+    settings: MPCSettings
+    agent_inputs: dict            # {agent id: (m_i,) global actuator indices}
+    reduced: dict                 # {agent id: ReducedModel}
+    _shared: dict
+
+    @property
+    def agent_ids(self) -> tuple:
+        return tuple(sorted(self.agent_inputs))
+
+    def limits(self) -> Limits:
+        """Decoding limits of this run's messages."""
+        ipa = [len(self.agent_inputs[i]) for i in self.agent_ids]
+        n_state = 2 * self.model.n_dof if self.cfg.estimator == "truth" else None
+        return Limits(n_obs=self.model.n_obs, n_inputs=self.model.n_inputs,
+                      n_agents=len(ipa), inputs_per_agent=tuple(ipa),
+                      n_moves=self.settings.n_moves, n_state=n_state)
+
+    def make_mpc(self, agent_id: int) -> LocalMPC:
+        rm = self.reduced[agent_id]
+        key = ("pred", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
+        if key not in self._shared:
+            s = self.settings
+            self._shared[key] = prediction_matrices(rm.M, rm.C, rm.K, rm.D, rm.obs_local, s.eta,
+                                                    s.points, s.schedule(), s.alpha, s.delta)
+        pred = self._shared[key]
+        weights = cost_weights(rm, self.settings, len(self.agent_inputs), self._input_subsystem())
+        ckey = key + tuple(hashlib.sha1(w.tobytes()).hexdigest() for w in weights)
+        if ckey not in self._shared:
+            self._shared[ckey] = cost_matrices(pred, *weights)
+        return LocalMPC(rm, self.settings, len(self.agent_inputs), self._input_subsystem(),
+                        prediction=pred, cost=self._shared[ckey])
+
+    def make_observer(self, agent_id: int):
+        """A fresh estimator of agent ``agent_id`` (its own state; gains shared)."""
+        rm = self.reduced[agent_id]
+        if self.cfg.estimator == "truth":
+            return TruthEstimator(rm.retained, self.model.n_dof)
+        key = ("kalman", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
+        if key not in self._shared:
+            from controllers.estimator import default_kalman
+
+            s = self.settings
+            self._shared[key] = default_kalman(rm.M, rm.C, rm.K, rm.D, rm.obs_local, s.ts,
+                                               ESTIMATOR_SUBSTEPS, max(self.cfg.noise, 1e-7),
+                                               s.alpha, s.delta)
+        return KalmanObserver(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
+
+    def make_iteration(self) -> CooperativeIteration:
+        c = self.cfg
+        return CooperativeIteration(self.agent_inputs, self.model.n_inputs, self.settings.n_moves,
+                                    omega=c.omega, eps=c.eps, pmax=c.pmax, policy=c.policy,
+                                    u_min=self.model.u_min, u_max=self.model.u_max,
+                                    shift_moves=shift_moves_for(self.settings))
+
+    def make_plant(self) -> Plant:
+        c = self.cfg
+        return Plant(self.model, ts=c.ts, substeps=c.plant_substeps,
+                     integrator=c.plant_integrator, noise_sigma=c.noise, seed=c.seed)
+
+    def _input_subsystem(self) -> np.ndarray:
+        sub = np.zeros(self.model.n_inputs, dtype=int)
+        for i, rows in self.agent_inputs.items():
+            sub[rows] = i
+        return sub
+
+
+def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
+    return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.points,
+                       blocks=cfg.blocks, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
+                       cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver)
+
+
+def load_run_model(cfg: RunConfig) -> ReflectorModel:
+    from plant.model import build_model
+
+    return build_model(load_scenario(cfg.scenario))
+
+
+def build_system(cfg: RunConfig, model: ReflectorModel | None = None) -> System:
+    """Build the run's offline objects for an MPC controller (dmpc or cmpc)."""
+    model = load_run_model(cfg) if model is None else model
+    tree = DecompositionTree.from_model(model)
+    settings = mpc_settings(cfg, model)
+    cache = PredictionModelCache(model, tree)
+    if cfg.controller == "cmpc":
+        agent_inputs = {1: np.arange(model.n_inputs)}
+        reduced = {1: build_centralized_model(model, tree, cache)}
+    elif cfg.controller == "dmpc":
+        S = model.n_subsystems
+        if cfg.agents != S:
+            raise ConfigError(f"--agents {cfg.agents}: scenario {cfg.scenario!r} defines "
+                              f"{S} subsystems (agents 1..{S})")
+        level = cfg.level if cfg.level == "top" else int(cfg.level)
+        if level != "top" and level > tree.n_levels:
+            raise ConfigError(f"--level {level}: the scenario's tree has levels 1..{tree.n_levels}")
+        agent_inputs = {i: np.flatnonzero(model.actuator_subsystem == i) for i in range(1, S + 1)}
+        reduced = {i: build_prediction_model(model, tree, i, level, cfg.exterior,
+                                             cfg.interaction, cache) for i in agent_inputs}
+    else:
+        raise ConfigError(f"controller {cfg.controller!r} has no agents")
+    return System(cfg, model, tree, settings, agent_inputs, reduced, {})
