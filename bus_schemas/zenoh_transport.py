@@ -6,7 +6,16 @@ Zenoh delivers samples on its own threads; the callbacks here only wrap the samp
 ``Message`` / ``LivelinessEvent`` and put it on a ``queue.SimpleQueue``. All work happens
 in the node's thread, which takes items with ``receive(timeout)``. Publishers are declared
 once per key and reused; publications are sent ``express`` (no batching: lower latency for
-the small control messages of the loop).
+the small control messages of the loop) with congestion control BLOCK, so that a burst is
+never dropped (measured: with Zenoh's default DROP, a burst of 300 1-KiB messages lost
+214 of them in 1 run out of 15). Telemetry keys (``.../telemetry``) use DROP instead: a
+slow monitor must never hold up the loop.
+
+Ordering: Zenoh keeps the order of the messages *of one subscription*; messages matching
+different subscriptions of one session may be interleaved differently from the order they
+were sent in (measured: a few inversions per 300 messages). Nodes must not rely on
+cross-key order (e.g. an Accepted of step k arriving before the Measurement of step k).
+The in-process bus is stricter (one global order) and so a special case of this.
 
 Configuration (``BusOptions.to_zenoh_config``): a Zenoh json5 config file, when given, is
 loaded first (so TLS, authentication and access control of Zenoh are available), then the
@@ -252,7 +261,11 @@ class ZenohTransport:
                 self._check_open()
                 pub = self._publishers.get(key)
                 if pub is None:
-                    pub = self.session.declare_publisher(validate_key(key), express=True)
+                    droppable = key.endswith("/telemetry")
+                    pub = self.session.declare_publisher(
+                        validate_key(key), express=True,
+                        congestion_control=(zenoh.CongestionControl.DROP if droppable
+                                            else zenoh.CongestionControl.BLOCK))
                     self._publishers[key] = pub
         if self._closed:
             raise TransportClosed("Zenoh transport is closed")

@@ -1,0 +1,287 @@
+"""The Zenoh transport (bus_schemas/zenoh_transport.py): bus options and argparse helpers,
+then real Zenoh sessions on loopback (free ports, multicast scouting off, unique
+namespaces): exact pub/sub counts, liveliness on undeclare/close, and a second OS process
+killed with SIGKILL whose liveliness token disappears."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from bus_schemas import keys
+from bus_schemas.transport import LivelinessEvent, Message, Transport, TransportClosed
+from bus_schemas.zenoh_transport import (
+    BusConfigError,
+    BusOptions,
+    ZenohTransport,
+    add_bus_arguments,
+    bus_options_from_args,
+    validate_endpoint,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+DEADLINE_S = 10.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def unique_ns() -> str:
+    return f"test/{uuid.uuid4().hex[:12]}"
+
+
+def wait_for(transport, predicate, timeout: float = DEADLINE_S) -> list:
+    """Receive items until ``predicate(items)`` holds; fail at the deadline."""
+    items: list = []
+    deadline = time.monotonic() + timeout
+    while not predicate(items):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            shown = [(getattr(x, "key", None), len(getattr(x, "payload", b""))) for x in items[-5:]]
+            pytest.fail(f"deadline passed after {len(items)} items; last: {shown}")
+        item = transport.receive(timeout=min(left, 0.1))
+        if item is not None:
+            items.append(item)
+    return items
+
+
+def assert_quiet(transport, seconds: float = 0.3) -> None:
+    """Nothing more arrives within ``seconds`` (checks for duplicates / extra messages)."""
+    item = transport.receive(timeout=seconds)
+    assert item is None, f"unexpected {item!r}"
+
+
+@pytest.fixture
+def pair():
+    """Two sessions: ``a`` listens on a free loopback port, ``b`` connects to it."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    ns = unique_ns()
+    a = ZenohTransport(BusOptions(namespace=ns, listen=(ep,), multicast_scouting=False))
+    b = ZenohTransport(BusOptions(namespace=ns, connect=(ep,), multicast_scouting=False))
+    try:
+        yield a, b, ns
+    finally:
+        b.close()
+        a.close()
+
+
+def handshake(watcher, announcer, ns: str, role: str = "test", ident: int = 1):
+    """Readiness handshake: ``announcer`` declares a token (after its subscriptions);
+    ``watcher`` waits until it sees it. Returns the token."""
+    watcher.watch_liveliness(f"{ns}/alive/{role}/*")
+    token = announcer.declare_token(keys.alive(ns, role, ident))
+    wait_for(watcher, lambda items: LivelinessEvent(keys.alive(ns, role, ident), True) in items)
+    return token
+
+
+# --------------------------------------------------------------------------- bus options
+
+def test_endpoint_validation():
+    for ep in ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/10.0.0.2:7447", "tls/host.example:7447",
+               "quic/h:1", "tcp/localhost:7447#iface=lo", "unixsock-stream/tmp/zenoh.sock"]:
+        assert validate_endpoint(ep) == ep
+    assert validate_endpoint("tcp/0.0.0.0:0", listen=True) == "tcp/0.0.0.0:0"
+    for ep, fragment in [("127.0.0.1:7447", "proto/address"), ("tcp/", "proto/address"),
+                         ("tcp/127.0.0.1", "host:port"), ("tcp/127.0.0.1:70000", "port"),
+                         ("tcp/127.0.0.1:0", "port"), ("tcp 127.0.0.1:1", "proto/address"),
+                         ("TCP/127.0.0.1:1", "proto/address")]:
+        with pytest.raises(BusConfigError, match=fragment):
+            validate_endpoint(ep)
+
+
+def test_bus_options_to_zenoh_config():
+    opts = BusOptions(connect=("tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"),
+                      listen=("tcp/127.0.0.1:0",), multicast_scouting=False)
+    conf = opts.to_zenoh_config()
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("connect/endpoints")) == list(opts.connect)
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert BusOptions(connect="tcp/127.0.0.1:1").connect == ("tcp/127.0.0.1:1",)
+    with pytest.raises(BusConfigError, match="mode"):
+        BusOptions(mode="server")
+    with pytest.raises(BusConfigError, match="namespace"):
+        BusOptions(namespace="a/*")
+    with pytest.raises(BusConfigError, match="host:port"):
+        BusOptions(connect=("tcp/localhost",))
+
+
+def test_config_file_first_then_explicit_options(tmp_path):
+    cfg = tmp_path / "zenoh.json5"
+    cfg.write_text(textwrap.dedent("""\
+        { // a user's file: client mode, its own router, scouting on
+          mode: "client",
+          connect: { endpoints: ["tcp/127.0.0.1:1"] },
+          scouting: { multicast: { enabled: true } },
+        }"""))
+    conf = BusOptions(config_file=str(cfg)).to_zenoh_config()  # nothing explicit: file wins
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is True
+    conf = BusOptions(config_file=str(cfg), connect=("tcp/127.0.0.1:2",),
+                      multicast_scouting=False, mode="router").to_zenoh_config()
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:2"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    with pytest.raises(BusConfigError, match="does not exist"):
+        BusOptions(config_file=str(tmp_path / "missing.json5")).to_zenoh_config()
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(BusConfigError, match="cannot load"):
+        BusOptions(config_file=str(bad)).to_zenoh_config()
+
+
+def test_argparse_helpers(tmp_path, capsys):
+    parser = add_bus_arguments(argparse.ArgumentParser(prog="role"))
+    args = parser.parse_args([])
+    assert bus_options_from_args(args) == BusOptions()
+    cfg = tmp_path / "z.json5"
+    cfg.write_text("{}")
+    args = parser.parse_args(["--connect", "tcp/127.0.0.1:7447", "--connect", "tcp/10.0.0.2:7447",
+                              "--listen", "tcp/0.0.0.0:0", "--namespace", "lab/run7",
+                              "--zenoh-config", str(cfg), "--no-multicast"])
+    assert bus_options_from_args(args) == BusOptions(
+        namespace="lab/run7", connect=("tcp/127.0.0.1:7447", "tcp/10.0.0.2:7447"),
+        listen=("tcp/0.0.0.0:0",), config_file=str(cfg), multicast_scouting=False)
+    for argv, fragment in [(["--connect", "127.0.0.1:7447"], "proto/address"),
+                           (["--listen", "tcp/1.2.3.4"], "host:port"),
+                           (["--namespace", "a//b"], "empty chunk"),
+                           (["--zenoh-config", str(tmp_path / "nope")], "does not exist")]:
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+        assert fragment in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------ zenoh sessions
+
+def test_publish_subscribe_exact_counts(pair):
+    a, b, ns = pair
+    assert isinstance(a, Transport) and isinstance(b, Transport)
+    b.subscribe(f"{ns}/agent/*/proposal")
+    b.subscribe(keys.measurement(ns))
+    a.subscribe(keys.command(ns))
+    handshake(a, b, ns)  # b's subscriptions are known to a once a sees b's token
+    sent = []
+    for i in range(150):
+        key = keys.proposal(ns, 1 + i % 3) if i % 5 else keys.measurement(ns)
+        payload = i.to_bytes(4, "little") * 256  # 1 KiB
+        a.publish(key, payload)
+        sent.append(Message(key, payload))
+    a.publish(keys.telemetry(ns), b"nobody subscribed")
+    got = wait_for(b, lambda items: len(items) >= len(sent))
+    assert_quiet(b)
+    assert len(got) == len(sent)  # exact count, nothing dropped or duplicated
+    # exact bytes; Zenoh keeps the order within each subscription (not across them)
+    assert [m for m in got if "proposal" in m.key] == [m for m in sent if "proposal" in m.key]
+    assert [m for m in got if "proposal" not in m.key] == [m for m in sent
+                                                           if "proposal" not in m.key]
+    b.publish(keys.command(ns), b"cmd")
+    assert wait_for(a, lambda items: len(items) >= 1) == [Message(keys.command(ns), b"cmd")]
+    a.subscribe(keys.telemetry(ns))  # a session receives its own publications
+    a.publish(keys.telemetry(ns), b"self")
+    assert wait_for(a, lambda items: len(items) >= 1) == [Message(keys.telemetry(ns), b"self")]
+    assert_quiet(a, 0.2)
+
+
+def test_one_subscription_keeps_publication_order(pair):
+    a, b, ns = pair
+    b.subscribe(f"{ns}/**")
+    handshake(a, b, ns)
+    sent = [Message(f"{ns}/k/{i % 7}", i.to_bytes(4, "little") * 256) for i in range(300)]
+    for m in sent:
+        a.publish(m.key, m.payload)
+    got = wait_for(b, lambda items: len([x for x in items if isinstance(x, Message)]) >= 300)
+    assert_quiet(b)
+    assert [x for x in got if isinstance(x, Message)] == sent
+
+
+def test_liveliness_appears_and_disappears(pair):
+    a, b, ns = pair
+    a.watch_liveliness(keys.alive_all(ns))
+    k1, k2 = keys.alive(ns, "agent", 1), keys.alive(ns, "agent", 2)
+    t1 = b.declare_token(k1)
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
+    t1.undeclare()
+    t1.undeclare()  # idempotent
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, False)]
+    b.declare_token(k2)
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k2, True)]
+    b.close()  # closing the session withdraws its tokens
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k2, False)]
+    assert_quiet(a, 0.2)
+    with pytest.raises(TransportClosed):
+        b.publish(keys.telemetry(ns), b"")
+
+
+def test_watch_after_declare_reports_existing_tokens(pair):
+    a, b, ns = pair
+    kp = keys.alive(ns, "plant", 0)
+    b.declare_token(kp)
+    handshake(b, a, ns)  # the link is up and a's declarations reached b
+    a.watch_liveliness(f"{ns}/alive/plant/*")
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(kp, True)]
+    assert_quiet(a, 0.2)
+
+
+ECHO_SCRIPT = textwrap.dedent("""\
+    import sys, time
+    from bus_schemas import keys
+    from bus_schemas.transport import Message
+    from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
+    ns, ep = sys.argv[1], sys.argv[2]
+    bus = ZenohTransport(BusOptions(namespace=ns, connect=(ep,), multicast_scouting=False))
+    bus.subscribe(ns + "/ping")
+    bus.declare_token(keys.alive(ns, "echo", 1))
+    deadline = time.monotonic() + 60.0  # never outlive a broken test run
+    while time.monotonic() < deadline:
+        item = bus.receive(timeout=0.5)
+        if isinstance(item, Message):
+            bus.publish(ns + "/pong", item.payload)
+    """)
+
+
+def test_killed_process_loses_its_token():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    ns = unique_ns()
+    parent = ZenohTransport(BusOptions(namespace=ns, listen=(ep,), multicast_scouting=False))
+    proc = None
+    try:
+        parent.subscribe(f"{ns}/pong")
+        parent.watch_liveliness(keys.alive_all(ns))
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        proc = subprocess.Popen([sys.executable, "-c", ECHO_SCRIPT, ns, ep], cwd=REPO, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        token = keys.alive(ns, "echo", 1)
+        wait_for(parent, lambda items: LivelinessEvent(token, True) in items, timeout=30.0)
+        for i in range(20):
+            parent.publish(f"{ns}/ping", bytes([i]) * 1000)
+        got = wait_for(parent, lambda items: len(items) >= 20)
+        assert got == [Message(f"{ns}/pong", bytes([i]) * 1000) for i in range(20)]
+        os.kill(proc.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        events = wait_for(parent, lambda items: LivelinessEvent(token, False) in items,
+                          timeout=5.0)
+        latency = time.monotonic() - t_kill
+        assert events == [LivelinessEvent(token, False)]
+        assert latency < 5.0
+        assert proc.wait(timeout=5.0) == -signal.SIGKILL
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5.0)
+        if proc is not None and proc.stderr is not None:
+            proc.stderr.close()
+        parent.close()
