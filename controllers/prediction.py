@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -128,7 +129,8 @@ def _newmark_constants(dt: float, alpha: float, delta: float) -> tuple[float, ..
 def _solve(A: np.ndarray, B: np.ndarray, what: str) -> np.ndarray:
     """A⁻¹ B through one LU factorisation (A (n, n) dense, B (n, k))."""
     try:
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", sla.LinAlgWarning)  # zero pivots are checked below
             lu = sla.lu_factor(A, check_finite=False)
         if np.any(np.diag(lu[0]) == 0.0):
             raise np.linalg.LinAlgError("exactly zero pivot")
