@@ -313,8 +313,8 @@ class InProcTransport:
     def close(self) -> None:
         if self._closed:
             return
+        self._closed = True  # first, so that a receive() waiting in another thread returns
         self._bus._close(self)
-        self._closed = True
 
     @property
     def closed(self) -> bool:

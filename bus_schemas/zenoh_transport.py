@@ -55,6 +55,9 @@ _HOST_PORT_RE = re.compile(r"^(?:\[(?P<v6>[0-9A-Fa-f:.%\w]+)\]|(?P<host>[^\s:\[\
                            r"(?P<port>\d{1,5})$")
 
 
+_CLOSED = object()  # inbox sentinel put by close()
+
+
 class BusConfigError(ValueError):
     """Invalid bus options (endpoint, mode, namespace, config file)."""
 
@@ -228,7 +231,7 @@ class ZenohTransport:
 
     def __init__(self, options: BusOptions | None = None):
         self.options = options or BusOptions()
-        self._inbox: queue.SimpleQueue[Message | LivelinessEvent] = queue.SimpleQueue()
+        self._inbox: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._lock = threading.RLock()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: dict[str, zenoh.Subscriber] = {}
@@ -281,11 +284,13 @@ class ZenohTransport:
     def receive(self, timeout: float | None = 0.0) -> Message | LivelinessEvent | None:
         self._check_open()
         try:
-            if timeout == 0.0:
-                return self._inbox.get_nowait()
-            return self._inbox.get(timeout=timeout)
+            item = self._inbox.get_nowait() if timeout == 0.0 else self._inbox.get(timeout=timeout)
         except queue.Empty:
             return None
+        if item is _CLOSED:  # close() from another thread wakes every waiting receive()
+            self._inbox.put(_CLOSED)
+            return None
+        return item
 
     def declare_token(self, key: str) -> ZenohToken:
         with self._lock:
@@ -320,6 +325,7 @@ class ZenohTransport:
             self._publishers.clear()
             self._closed = True
             self.session.close()
+            self._inbox.put(_CLOSED)
 
     @property
     def closed(self) -> bool:

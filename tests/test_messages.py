@@ -30,7 +30,7 @@ from bus_schemas.messages import (
 )
 
 # r = 12 observation points, S = 3 agents owning 2 + 3 + 1 = 6 inputs, Nu = 2, 7 states.
-LIMITS = Limits.for_partition(12, (2, 3, 1), 2, n_state=7)
+LIMITS = Limits.for_partition(12, (2, 3, 1), 2, n_true=7)
 
 
 def sample_messages(seed: int = 0) -> list:
@@ -128,6 +128,12 @@ def test_constructor_validates_with_value_errors():
         Accepted(1, 1, np.zeros((6, 2)), np.array([1, 0, 1]), False)  # ints, not bools
     with pytest.raises(MessageError, match="value"):
         Telemetry("bogus", 1, {})
+    with pytest.raises(MessageError, match="type"):
+        Command(1, np.ones(6, bool), 1, True)  # bools are not voltages
+    with pytest.raises(MessageError, match="type"):
+        Command(1, np.ones(6, complex), 1, True)
+    with pytest.raises(MessageError, match="shape"):
+        Proposal(1, 1, 1, np.zeros(2), 0.0, "solved", 0, 0.0)  # U must be (m_i, Nu)
     # numpy scalars / arrays / tuples in telemetry are normalised to msgpack types
     t = Telemetry("step", np.int64(2), {"a": np.float64(1.5), "b": np.arange(3),
                                         "c": (1, 2.5), "d": np.bool_(True)})

@@ -234,3 +234,14 @@ def test_receive_waits_for_another_thread():
         assert rx.receive(timeout=5.0) == Message("dmpc/x", b"late")
     finally:
         timer.join()
+
+
+def test_close_wakes_a_waiting_receive():
+    ep = InProcBus().endpoint("rx")
+    timer = threading.Timer(0.05, ep.close)
+    timer.start()
+    try:
+        assert ep.receive(timeout=5.0) is None
+    finally:
+        timer.join()
+    assert ep.closed

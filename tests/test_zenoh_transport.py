@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -285,3 +286,19 @@ def test_killed_process_loses_its_token():
         if proc is not None and proc.stderr is not None:
             proc.stderr.close()
         parent.close()
+
+
+def test_close_wakes_a_waiting_receive():
+    bus = ZenohTransport(BusOptions(namespace=unique_ns(), listen=(f"tcp/127.0.0.1:{free_port()}",),
+                                    multicast_scouting=False))
+    timer = threading.Timer(0.1, bus.close)
+    timer.start()
+    t0 = time.monotonic()
+    try:
+        assert bus.receive(timeout=20.0) is None
+        assert time.monotonic() - t0 < 10.0  # woken by close, not by the timeout
+    finally:
+        timer.join()
+        bus.close()
+    with pytest.raises(TransportClosed):
+        bus.receive()
