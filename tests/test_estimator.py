@@ -1,0 +1,322 @@
+"""Tests of controllers/estimator.py: the sampling-period model, the offset-free
+steady-state Kalman filter and the truth estimator (DESIGN.md section 7)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.estimator import (
+    DetectabilityError,
+    EstimatorError,
+    OffsetFreeKalman,
+    PeriodModel,
+    StateEstimate,
+    TruthEstimator,
+    default_kalman,
+    discrete_period_model,
+)
+
+PAPER = (0.25, 0.5)
+DISSIPATIVE = ((0.6 + 0.5) ** 2 / 4.0, 0.6)
+TS = 0.02
+
+
+def mechanical(rng, n, m, k_range=(1e3, 1e7), gamma=0.5, beta=1e-4):
+    """Random SPD M, K (ω from ≈ 30 to ≈ 3 000 rad/s), Rayleigh C = γM + βK, D (n, m):
+    the stiff modes are heavily damped (fast), the first ones lightly (slow)."""
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    M = Q @ np.diag(rng.uniform(0.5, 2.0, n)) @ Q.T
+    Qk, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    K = Qk @ np.diag(np.geomspace(*k_range, n)) @ Qk.T
+    return M, gamma * M + beta * K, K, rng.standard_normal((n, m)) * 1e-2
+
+
+class NewmarkPlant:
+    """Independent plant: acceleration-form Newmark, `substeps` per period, input
+    held over each period (load at every sub-step's end), state (x, ẋ, ẍ)."""
+
+    def __init__(self, M, C, K, D, substeps, alpha, delta, x0, v0, u_prev):
+        self.M, self.C, self.K, self.D = M, C, K, D
+        self.dt = TS / substeps
+        self.s, self.alpha, self.delta = substeps, alpha, delta
+        self.lhs = M + delta * self.dt * C + alpha * self.dt**2 * K
+        self.x, self.v = x0.copy(), v0.copy()
+        self.a = np.linalg.solve(M, D @ u_prev - C @ v0 - K @ x0)
+
+    def step(self, u):
+        dt, al, de = self.dt, self.alpha, self.delta
+        for _ in range(self.s):
+            xp = self.x + dt * self.v + (0.5 - al) * dt * dt * self.a
+            vp = self.v + (1.0 - de) * dt * self.a
+            a = np.linalg.solve(self.lhs, self.D @ u - self.C @ vp - self.K @ xp)
+            self.x, self.v, self.a = xp + al * dt * dt * a, vp + de * dt * a, a
+
+    @property
+    def z(self):
+        return np.concatenate([self.x, self.v])
+
+
+@pytest.fixture
+def small():
+    rng = np.random.default_rng(7)
+    n, m = 6, 2
+    M, C, K, D = mechanical(rng, n, m)
+    obs = np.array([0, 2, 5])
+    return M, C, K, D, obs
+
+
+def selection(obs, n):
+    Cy = np.zeros((obs.size, 2 * n))
+    Cy[np.arange(obs.size), obs] = 1.0
+    return Cy
+
+
+# --------------------------------------------------------------------------- period model
+
+
+@pytest.mark.parametrize("setting", [PAPER, DISSIPATIVE])
+@pytest.mark.parametrize("substeps", [1, 7])
+def test_period_model_equals_plant_integrator(small, setting, substeps):
+    M, C, K, D, _ = small
+    rng = np.random.default_rng(substeps)
+    n, m = D.shape
+    pm = discrete_period_model(M, C, K, D, TS, substeps, *setting)
+    assert isinstance(pm, PeriodModel)
+    assert pm.A.shape == (2 * n, 2 * n) and pm.B.shape == (n * 2, m) and pm.B_prev.shape == (2 * n, m)
+    x0, v0, u_prev = rng.standard_normal(n) * 1e-4, rng.standard_normal(n) * 1e-3, rng.uniform(0, 150, m)
+    plant = NewmarkPlant(M, C, K, D, substeps, *setting, x0, v0, u_prev)
+    z = plant.z
+    for _ in range(6):
+        u = rng.uniform(0.0, 150.0, m)
+        plant.step(u)
+        z = pm.A @ z + pm.B @ u + pm.B_prev @ u_prev
+        u_prev = u
+        np.testing.assert_allclose(z, plant.z, rtol=1e-10, atol=1e-10 * np.abs(plant.z).max())
+
+
+def test_period_model_static_gain(small):
+    """Held input forever: z → (K⁻¹ D u, 0), i.e. (I − A)⁻¹ (B + B_prev) u."""
+    M, C, K, D, _ = small
+    n = M.shape[0]
+    pm = discrete_period_model(M, C, K, D, TS, 4, *DISSIPATIVE)
+    u = np.array([30.0, 70.0])
+    z_inf = np.linalg.solve(np.eye(2 * n) - pm.A, (pm.B + pm.B_prev) @ u)
+    np.testing.assert_allclose(z_inf[:n], np.linalg.solve(K, D @ u), rtol=1e-9)
+    np.testing.assert_allclose(z_inf[n:], 0.0, atol=1e-9 * np.abs(z_inf[:n]).max())
+
+
+@pytest.mark.parametrize("kw, match", [({"substeps": 0}, "substeps"), ({"substeps": 2.5}, "substeps"),
+                                       ({"ts": -1.0}, "ts"), ({"delta": 0.3}, "delta")])
+def test_period_model_rejects_bad_values(small, kw, match):
+    M, C, K, D, _ = small
+    args = dict(ts=TS, substeps=4, alpha=0.25, delta=0.5) | kw
+    with pytest.raises(EstimatorError, match=match):
+        discrete_period_model(M, C, K, D, **args)
+
+
+# --------------------------------------------------------------------------- Kalman
+
+
+def run_filter(kf, plant, rng, steps, offset=None, noise=0.0, noise_rng=None):
+    """Closed estimation run: the agent's order per step k ≥ 1 is predict(u_{k−1}), update(y_k)."""
+    obs_y = lambda: kf.Cy @ plant.z  # noqa: E731  (true outputs)
+    y = obs_y() + (0.0 if offset is None else offset)
+    est = kf.update(y)
+    history = [(est, plant.z)]
+    for _ in range(steps):
+        u = rng.uniform(0.0, 150.0, kf.n_inputs)
+        plant.step(u)
+        kf.predict(u)
+        y = obs_y() + (0.0 if offset is None else offset)
+        if noise:
+            y = y + noise * noise_rng.standard_normal(y.size)
+        est = kf.update(y)
+        history.append((est, plant.z))
+    return history
+
+
+def make_filter(M, C, K, D, obs, setting, substeps, threshold, q_scale=1e-6, r_scale=1e-8):
+    n = M.shape[0]
+    pm = discrete_period_model(M, C, K, D, TS, substeps, *setting)
+    r = obs.size
+    Q = np.eye(2 * n + r) * q_scale
+    return OffsetFreeKalman(pm.A, pm.B, selection(obs, n), Q, np.eye(r) * r_scale,
+                            B_prev=pm.B_prev, modal_threshold=threshold)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.85])
+@pytest.mark.parametrize("setting", [PAPER, DISSIPATIVE])
+def test_kalman_converges_to_truth_without_noise(small, setting, threshold):
+    M, C, K, D, obs = small
+    n, m = D.shape
+    rng = np.random.default_rng(11)
+    kf = make_filter(M, C, K, D, obs, setting, 5, threshold)
+    if threshold:
+        assert kf.n_retained < 2 * n  # the stiff, damped modes run open loop
+    assert 0.0 < kf.spectral_radius < 1.0
+    plant = NewmarkPlant(M, C, K, D, 5, *setting, rng.standard_normal(n) * 1e-4,
+                         rng.standard_normal(n) * 1e-3, np.zeros(m))
+    history = run_filter(kf, plant, rng, 300)
+    est0, z0 = history[0]
+    assert np.linalg.norm(est0.z - z0) > 1e-2 * np.linalg.norm(z0)  # it did start wrong
+    est, z = history[-1]
+    np.testing.assert_allclose(est.z, z, rtol=1e-6, atol=1e-6 * np.abs(z).max())
+    np.testing.assert_allclose(est.d, 0.0, atol=1e-6 * np.abs(kf.Cy @ z).max())
+    np.testing.assert_array_equal(kf.state, est.z)
+    np.testing.assert_array_equal(kf.disturbance, est.d)
+
+
+def test_kalman_offset_free_with_constant_output_offset(small):
+    M, C, K, D, obs = small
+    n, m = D.shape
+    rng = np.random.default_rng(12)
+    kf = make_filter(M, C, K, D, obs, DISSIPATIVE, 5, 0.0)
+    plant = NewmarkPlant(M, C, K, D, 5, *DISSIPATIVE, np.zeros(n), np.zeros(n), np.zeros(m))
+    offset = np.array([3e-5, -2e-5, 5e-5])
+    history = run_filter(kf, plant, rng, 300, offset=offset)
+    est, z = history[-1]
+    np.testing.assert_allclose(est.d, offset, rtol=1e-6)
+    np.testing.assert_allclose(est.z, z, rtol=1e-6, atol=1e-6 * np.abs(z).max())
+    # the offset went into d, not into the output estimate of the plant
+    np.testing.assert_allclose(kf.Cy @ est.z, kf.Cy @ z, rtol=1e-6, atol=1e-6 * np.abs(offset).max())
+
+
+def test_kalman_gains_and_riccati(small):
+    M, C, K, D, obs = small
+    kf = make_filter(M, C, K, D, obs, PAPER, 3, 0.0)
+    n = M.shape[0]
+    assert kf.gain.shape == (2 * n + obs.size, obs.size)
+    assert np.all(np.isfinite(kf.gain)) and np.all(np.isfinite(kf.prior_cov))
+    assert kf.dare_residual < 1e-8
+    np.testing.assert_allclose(kf.prior_cov, kf.prior_cov.T, rtol=1e-10, atol=1e-14)
+    assert np.linalg.eigvalsh(kf.prior_cov)[0] > -1e-12 * np.abs(kf.prior_cov).max()
+
+
+def test_kalman_scalar_random_walk_by_hand():
+    """A = [[0]] state (no memory), one output: the disturbance is a random walk seen in
+    white noise; the steady-state gain is the scalar DARE's: P² − qP − qr = 0, L = P/(P + r)."""
+    q, r = 0.3, 2.0
+    kf = OffsetFreeKalman([[0.0]], [[1.0]], [[1.0]], np.diag([1.0, q]), [[r]])
+    # augmented: z has no memory and variance 1 each step, d is the random walk
+    # P = diag(1, p) with p = ((q + sqrt(q² + 4 q (1 + r)) / 2) the DARE of y = z + d
+    p = 0.5 * (q + np.sqrt(q * q + 4.0 * q * (1.0 + r)))
+    np.testing.assert_allclose(kf.prior_cov, np.diag([1.0, p]), rtol=1e-10, atol=1e-12)
+    s = 1.0 + p + r
+    np.testing.assert_allclose(kf.gain.ravel(), [1.0 / s, p / s], rtol=1e-10)
+
+
+def test_undetectable_rigid_body_mode_is_an_error():
+    """A free-free (unsupported) structure: the rigid-body mode is at λ = 1, which an
+    output disturbance cannot be told apart from."""
+    rng = np.random.default_rng(5)
+    n = 4
+    M = np.eye(n)
+    L = np.diag(np.full(n, 2.0)) - np.diag(np.ones(n - 1), 1) - np.diag(np.ones(n - 1), -1)
+    L[0, 0] = L[-1, -1] = 1.0  # spring chain, free at both ends: K 1 = 0
+    K = 1e3 * L
+    C = 1e-3 * K
+    D = rng.standard_normal((n, 1))
+    obs = np.array([0, 3])
+    pm = discrete_period_model(M, C, K, D, TS, 2, *DISSIPATIVE)
+    with pytest.raises(DetectabilityError, match="eigenvalue at 1"):
+        OffsetFreeKalman(pm.A, pm.B, selection(obs, n), np.eye(2 * n + 2) * 1e-6, np.eye(2) * 1e-8,
+                         B_prev=pm.B_prev)
+
+
+def test_unobserved_unstable_mode_is_an_error():
+    A = np.diag([1.2, 0.5])
+    with pytest.raises(DetectabilityError, match="do not see"):
+        OffsetFreeKalman(A, np.ones((2, 1)), [[0.0, 1.0]], np.eye(3), [[1.0]])
+    # observed, it is fine
+    kf = OffsetFreeKalman(A, np.ones((2, 1)), [[1.0, 1.0]], np.eye(3), [[1.0]])
+    assert kf.spectral_radius < 1.0
+
+
+def test_detectability_error_is_value_error():
+    assert issubclass(DetectabilityError, ValueError)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"A": np.ones((3, 2))}, "A must be"),
+        ({"B": np.ones((3, 1))}, "B must have"),
+        ({"Cy": np.ones((1, 3))}, "Cy must be"),
+        ({"process_cov": np.eye(2)}, "process_cov must have shape"),
+        ({"process_cov": np.diag([1.0, -1.0, 1.0])}, "semidefinite"),
+        ({"process_cov": np.triu(np.ones((3, 3)))}, "symmetric"),
+        ({"meas_cov": [[0.0]]}, "positive definite"),
+        ({"meas_cov": [[np.nan]]}, "non-finite"),
+        ({"B_prev": np.ones((2, 2))}, "B_prev must have shape"),
+        ({"modal_threshold": 1.0}, "modal_threshold"),
+    ],
+)
+def test_kalman_rejects_bad_shapes(kw, match):
+    args = dict(A=np.diag([0.9, 0.5]), B=np.ones((2, 1)), Cy=[[1.0, 1.0]], process_cov=np.eye(3),
+                meas_cov=[[1.0]]) | kw
+    with pytest.raises(EstimatorError, match=match):
+        OffsetFreeKalman(**args)
+
+
+def test_kalman_rejects_bad_measurement_and_input(small):
+    M, C, K, D, obs = small
+    kf = make_filter(M, C, K, D, obs, PAPER, 2, 0.0)
+    with pytest.raises(EstimatorError, match="y must have shape"):
+        kf.update(np.zeros(obs.size + 1))
+    with pytest.raises(EstimatorError, match="non-finite"):
+        kf.update(np.full(obs.size, np.nan))
+    with pytest.raises(EstimatorError, match="u must have shape"):
+        kf.predict(np.zeros(5))
+
+
+# --------------------------------------------------------------------------- defaults
+
+
+def test_default_kalman_filters_dic_noise(small):
+    """σ = 1e-5 m noise, exact model: the output estimate is much better than one
+    measurement, and the state estimate is close to the truth."""
+    M, C, K, D, obs = small
+    n, m = D.shape
+    sigma = 1e-5
+    kf = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE)
+    assert isinstance(kf, OffsetFreeKalman)
+    np.testing.assert_allclose(kf.gain.shape, (2 * n + obs.size, obs.size))
+    assert kf.spectral_radius < 1.0
+    rng, noise_rng = np.random.default_rng(21), np.random.default_rng(22)
+    plant = NewmarkPlant(M, C, K, D, 5, *DISSIPATIVE, np.zeros(n), np.zeros(n), np.zeros(m))
+    history = run_filter(kf, plant, rng, 400, noise=sigma, noise_rng=noise_rng)
+    err = np.array([kf.Cy @ z - (kf.Cy @ est.z + est.d) for est, z in history[100:]])
+    rms_err = float(np.sqrt(np.mean(err**2)))
+    assert rms_err < 0.5 * sigma
+
+
+def test_default_kalman_validates(small):
+    M, C, K, D, obs = small
+    with pytest.raises(EstimatorError, match="sigma"):
+        default_kalman(M, C, K, D, obs, TS, 5, 0.0, *PAPER)
+    with pytest.raises(EstimatorError, match="obs_local"):
+        default_kalman(M, C, K, D, np.array([0, 17]), TS, 5, 1e-5, *PAPER)
+
+
+# --------------------------------------------------------------------------- truth
+
+
+def test_truth_estimator_restricts_to_retained():
+    rng = np.random.default_rng(4)
+    n_full = 10
+    retained = np.array([7, 1, 4])
+    x, v, a = (rng.standard_normal(n_full) for _ in range(3))
+    est = TruthEstimator(retained, n_full, n_obs=2)
+    for state in (np.concatenate([x, v]), np.concatenate([x, v, a])):
+        out = est.update(np.zeros(2), true_state=state)
+        assert isinstance(out, StateEstimate)
+        np.testing.assert_array_equal(out.z, np.concatenate([x[retained], v[retained]]))
+        np.testing.assert_array_equal(out.d, np.zeros(2))
+    est.predict(np.zeros(3))
+    np.testing.assert_array_equal(est.state, np.concatenate([x[retained], v[retained]]))
+    with pytest.raises(EstimatorError, match="true state"):
+        est.update(np.zeros(2))
+    with pytest.raises(EstimatorError, match="true_state"):
+        est.update(np.zeros(2), true_state=np.zeros(5))
+    with pytest.raises(EstimatorError, match="retained"):
+        TruthEstimator(np.array([0, 10]), n_full, 2)
