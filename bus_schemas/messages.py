@@ -108,7 +108,7 @@ class Limits:
 
     n_obs: r, observation points in Measurement.y; n_inputs: m, actuators;
     n_agents: S; inputs_per_agent: (m_1, ..., m_S), sum m; n_moves: Nu blocks;
-    max_bytes: payloads longer than this are rejected unread; n_true: length (n_true,) of
+    max_bytes: payloads longer than this are rejected unread; n_state: the length n_true of
     Measurement.x_true. Any size may be None = not checked (a monitor that only reads
     telemetry does not know them); the array's own shape/byte consistency, the finite
     check and max_bytes still apply.
@@ -120,10 +120,10 @@ class Limits:
     inputs_per_agent: tuple[int, ...] | None
     n_moves: int | None
     max_bytes: int = DEFAULT_MAX_BYTES
-    n_true: int | None = None
+    n_state: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_true"):
+        for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_state"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise LimitsError(f"Limits.{name} must be a positive int or None, got {v!r}")
@@ -148,10 +148,10 @@ class Limits:
     @classmethod
     def for_partition(cls, n_obs: int, inputs_per_agent: tuple[int, ...] | list[int],
                       n_moves: int, *, max_bytes: int = DEFAULT_MAX_BYTES,
-                      n_true: int | None = None) -> "Limits":
+                      n_state: int | None = None) -> "Limits":
         """Limits of a run: r = n_obs, agent i owns inputs_per_agent[i-1] inputs, Nu = n_moves."""
         ipa = tuple(inputs_per_agent)
-        return cls(n_obs, sum(ipa), len(ipa), ipa, n_moves, max_bytes=max_bytes, n_true=n_true)
+        return cls(n_obs, sum(ipa), len(ipa), ipa, n_moves, max_bytes=max_bytes, n_state=n_state)
 
     @classmethod
     def sizes_unknown(cls, max_bytes: int = DEFAULT_MAX_BYTES) -> "Limits":
@@ -454,7 +454,7 @@ class Measurement(_MessageBase):
         y = _array_from_wire("y", m["y"], F8, (limits.n_obs,))
         u = _array_from_wire("u", m["u"], F8, (limits.n_inputs,))
         x = m["x_true"]
-        x_true = None if x is None else _array_from_wire("x_true", x, F8, (limits.n_true,))
+        x_true = None if x is None else _array_from_wire("x_true", x, F8, (limits.n_state,))
         return cls(k, t, y, u, x_true)
 
 

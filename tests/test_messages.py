@@ -30,7 +30,7 @@ from bus_schemas.messages import (
 )
 
 # r = 12 observation points, S = 3 agents owning 2 + 3 + 1 = 6 inputs, Nu = 2, 7 states.
-LIMITS = Limits.for_partition(12, (2, 3, 1), 2, n_true=7)
+LIMITS = Limits.for_partition(12, (2, 3, 1), 2, n_state=7)
 
 
 def sample_messages(seed: int = 0) -> list:
