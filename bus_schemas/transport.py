@@ -292,7 +292,7 @@ class InProcTransport:
         self._check_open()
         cond = self._bus._lock
         with cond:
-            if not self._inbox and timeout != 0.0:
+            if not self._inbox and (timeout is None or timeout > 0.0):
                 cond.wait_for(lambda: bool(self._inbox) or self._closed, timeout)
             if self._inbox:
                 return self._inbox.popleft()

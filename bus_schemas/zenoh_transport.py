@@ -284,7 +284,10 @@ class ZenohTransport:
     def receive(self, timeout: float | None = 0.0) -> Message | LivelinessEvent | None:
         self._check_open()
         try:
-            item = self._inbox.get_nowait() if timeout == 0.0 else self._inbox.get(timeout=timeout)
+            if timeout is not None and timeout <= 0.0:
+                item = self._inbox.get_nowait()
+            else:
+                item = self._inbox.get(timeout=timeout)
         except queue.Empty:
             return None
         if item is _CLOSED:  # close() from another thread wakes every waiting receive()

@@ -245,3 +245,8 @@ def test_close_wakes_a_waiting_receive():
     finally:
         timer.join()
     assert ep.closed
+
+
+def test_non_positive_timeouts_do_not_wait():
+    ep = InProcBus().endpoint("x")
+    assert ep.receive(0) is None and ep.receive(-1.0) is None and ep.receive(0.0) is None
