@@ -32,11 +32,12 @@ Choices (DESIGN.md section 4):
   actuators is an error). ``predicted_agents`` then lists only agents that
   keep at least one input.
 
-``PredictionModelCache`` shares work between agents of one model: level-1
-condensations onto the model-wide candidate set (all observation and
-actuator-node DOFs; exact, the surplus is condensed at the next level) and
-whole reductions with equal (region, retained set) — at the top level with
-interaction ``all`` every agent, and the centralized model, use one reduction.
+``PredictionModelCache`` shares work between agents of one model: per region
+one multilevel reduction onto all its candidate DOFs (observation and
+actuator-node DOFs), from which each agent's retained set is condensed once
+more (exact: Guyan reductions compose), and the final models by (region,
+retained set) — at the top level with interaction ``all`` every agent, and the
+centralized model, use the very same arrays.
 """
 from __future__ import annotations
 
@@ -45,7 +46,14 @@ from typing import Sequence
 
 import numpy as np
 
-from controllers.substructuring import DecompositionTree, MultilevelCondensation, SubstructuringError
+from controllers.substructuring import (
+    DecompositionTree,
+    MultilevelCondensation,
+    SubstructuringError,
+    condense_load,
+    condense_mass,
+    schur_complement,
+)
 
 __all__ = [
     "ReducedModelError",
@@ -166,9 +174,13 @@ def _validate_model(model, tree: DecompositionTree) -> None:
 class PredictionModelCache:
     """Work shared between the prediction models of one (model, tree) pair.
 
-    Holds the level-1 condensations onto the model-wide candidate set (every
-    observation DOF and every free DOF of every actuator end node) and every
-    reduction built so far, keyed by (substructures included, retained set).
+    For each region (tuple of included substructures) it holds one multilevel
+    reduction onto the region's *candidate* DOFs — every observation DOF and
+    every free DOF of every actuator end node lying in the region — and the
+    condensed load TᵀD of all actuators; an agent's retained set (a subset of
+    those) is then condensed out of it once more (eq. 22 on the top level's
+    dense matrices; exact, Guyan reductions compose). The final models are
+    cached by (region, retained set), so agents with equal models share one.
     Build it once per process and pass it to ``build_prediction_model``.
     """
 
@@ -184,42 +196,58 @@ class PredictionModelCache:
         def node_dofs(nodes) -> np.ndarray:
             lo = np.searchsorted(sorted_nodes, nodes, side="left")
             hi = np.searchsorted(sorted_nodes, nodes, side="right")
-            return np.unique(np.concatenate([order[a:b] for a, b in zip(lo, hi)]))
+            return np.unique(np.concatenate([order[a:b] for a, b in zip(lo, hi)])).astype(np.int64)
 
         D = np.asarray(model.D, dtype=float)
         self.actuator_dofs = tuple(node_dofs(np.asarray(e)) for e in model.actuator_nodes)
         self.load_support = tuple(np.flatnonzero(D[:, j]) for j in range(D.shape[1]))
-        parts = [np.asarray(model.obs_dofs, dtype=np.int64)] + [a for a in self.actuator_dofs]
-        self.candidates = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        parts = [np.asarray(model.obs_dofs, dtype=np.int64)] + list(self.actuator_dofs)
+        self.candidates = np.unique(np.concatenate(parts)).astype(np.int64)
         self._level1: dict = {}
-        self._reductions: dict = {}
-        self._loads: dict = {}
+        self._regions: dict = {}
+        self._models: dict = {}
         self._checked = False
 
-    def reduction(self, members: tuple, retained: np.ndarray) -> MultilevelCondensation:
-        """Multilevel Guyan reduction of substructures ``members`` onto ``retained`` (cached)."""
-        key = (members, retained.tobytes())
-        red = self._reductions.get(key)
-        if red is None:
-            m = self.model
-            red = MultilevelCondensation(m.K_sub, self.tree, keep=retained, members=members, M_subs=m.M_sub,
-                                         level1_extra=self.candidates, level1_cache=self._level1,
-                                         check_symmetry=not self._checked)
+    def region_reduction(self, members: tuple) -> tuple[MultilevelCondensation, np.ndarray]:
+        """Multilevel reduction of substructures ``members`` onto their candidate DOFs, and its TᵀD (nc, m)."""
+        hit = self._regions.get(members)
+        if hit is None:
+            m, tree = self.model, self.tree
+            mask = np.zeros(tree.n_dof, dtype=bool)
+            for s in members:
+                mask[tree.dofs(s)] = True
+            keep = self.candidates[mask[self.candidates]]
+            red = MultilevelCondensation(m.K_sub, tree, keep=keep, members=members, M_subs=m.M_sub,
+                                         level1_cache=self._level1, check_symmetry=not self._checked)
             self._checked = True
-            red.K.setflags(write=False)
-            red.M.setflags(write=False)
-            self._reductions[key] = red
-        return red
+            Dc = red.reduce_load(np.asarray(m.D, dtype=float))
+            hit = (red, Dc)
+            self._regions[members] = hit
+        return hit
 
-    def reduced_load(self, members: tuple, retained: np.ndarray) -> np.ndarray:
-        """(nr, m) TᵀD of every model actuator for that reduction (cached; rows outside ``members`` ignored)."""
+    def reduction(self, members: tuple, retained: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(K_r, M_r, D_r) of substructures ``members`` condensed onto ``retained`` (ascending candidate DOFs).
+
+        K_r, M_r (nr, nr), D_r = TᵀD (nr, m) for every model actuator (rows of
+        D outside ``members`` ignored); read-only, cached.
+        """
         key = (members, retained.tobytes())
-        Dr = self._loads.get(key)
-        if Dr is None:
-            Dr = self.reduction(members, retained).reduce_load(np.asarray(self.model.D, dtype=float))
-            Dr.setflags(write=False)
-            self._loads[key] = Dr
-        return Dr
+        hit = self._models.get(key)
+        if hit is None:
+            red, Dc = self.region_reduction(members)
+            p = np.searchsorted(red.keep, retained)
+            if np.any(p >= red.keep.size) or np.any(red.keep[np.minimum(p, red.keep.size - 1)] != retained):
+                raise ReducedModelError("retained DOFs must be observation or actuator-node DOFs of the region")
+            q = np.setdiff1d(np.arange(red.keep.size), p)
+            if q.size == 0:
+                K, M, Dr = red.K, red.M, Dc
+            else:
+                K, f = schur_complement(red.K, p, q)
+                M = condense_mass(red.M, f)
+                Dr = condense_load(red.K, Dc, p, q, f)
+            hit = tuple(_frozen(a) for a in (K, M, Dr))
+            self._models[key] = hit
+        return hit
 
 
 def _check_mode(value: str, allowed: Sequence[str], name: str) -> str:
@@ -237,11 +265,10 @@ def _assemble(cache: PredictionModelCache, members: tuple, obs_rows: np.ndarray,
     retained = np.unique(np.concatenate(parts)).astype(np.int64)
     retained.setflags(write=False)
     try:
-        red = cache.reduction(members, retained)
+        K, M, D_all = cache.reduction(members, retained)
     except SubstructuringError as exc:
         raise ReducedModelError(f"agent {agent_id}: cannot condense substructures {members}: {exc}") from exc
-    Dr = cache.reduced_load(members, retained)[:, input_ids]
-    K, M = red.K, red.M
+    Dr = D_all[:, input_ids]
     C = model.rayleigh_gamma * M + model.rayleigh_beta * K
     if predicted is None:
         predicted = tuple(sorted(set(int(a) for a in np.asarray(model.actuator_subsystem)[input_ids])))

@@ -50,6 +50,7 @@ __all__ = [
     "schur_complement",
     "condense_load",
     "recover_interior",
+    "condense_mass",
     "DecompositionTree",
     "MultilevelCondensation",
     "multilevel_solve",
@@ -222,6 +223,20 @@ def condense_load(K, F, boundary, interior, factor: InteriorFactor | None = None
     if s.size == 0:
         return F[b].copy()
     return F[b] - _block(K, b, s) @ solve(F[s])
+
+
+def condense_mass(M, factor: InteriorFactor) -> np.ndarray:
+    """Guyan-condensed mass of a subsystem (DESIGN.md section 4): M* = T_sᵀ M T_s.
+
+    T_s = [I; −X] with X = K_ss⁻¹K_sb from ``factor`` (``schur_complement`` of
+    the stiffness); M (n, n) symmetric, same partition [kg, kg·m, kg·m²].
+    Returns (nb, nb) dense, in ``factor.boundary`` order.
+    """
+    _check_square_symmetric(M, "M")
+    n = factor.boundary.size + factor.interior.size
+    if M.shape[0] != n:
+        raise SubstructuringError(f"M has shape {M.shape}, the factor's partition has {n} DOFs")
+    return _mass_condense(M, factor.boundary, factor.interior, factor.X)
 
 
 def recover_interior(K, F, x_b, boundary, interior, factor: InteriorFactor | None = None) -> np.ndarray:

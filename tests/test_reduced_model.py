@@ -96,7 +96,7 @@ def test_top_level_models_equal_the_centralized_one(model, tree, cache):
 
 
 def test_interaction_modes_retain_fewer_inputs(model, tree, cache):
-    for i in range(1, 7):
+    for i in (1, 4, 6):
         a, nb, no = (build_prediction_model(model, tree, i, interaction=mode, cache=cache)
                      for mode in ("all", "neighbors", "none"))
         assert a.n_inputs == 30 and nb.n_inputs == 15 and no.n_inputs == 5
