@@ -117,11 +117,12 @@ def _rotate_lattice(pq: np.ndarray, steps: int) -> np.ndarray:
     return pq
 
 
-def actuator_layout(scenario, mesh) -> tuple[np.ndarray, np.ndarray]:
+def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Actuator end nodes (m, 2) and subsystems (m,) 1..6 (DESIGN.md section 3).
 
     Frame "sector": the layout's nominal end points (sector-1 = global
-    coordinates) are snapped to the nearest mesh nodes once, and the snapped
+    coordinates) are snapped to the nearest unclamped mesh nodes (``clamped``
+    (n_nodes,) bool mask) once, and the snapped
     nodes are rotated by (k − 1)·60° on the integer lattice for sector k, so
     the six sectors are exact rotated copies (ties in snapping cannot break the
     symmetry); actuators numbered sector by sector. Frame "global": each end
@@ -129,8 +130,11 @@ def actuator_layout(scenario, mesh) -> tuple[np.ndarray, np.ndarray]:
     """
     from plant.mesh import N_SECTORS, sector_of_points
 
+    from scipy.spatial import cKDTree
+
     layout = np.array([[a.start, a.end] for a in scenario.actuators.layout], dtype=float)  # (k, 2, 2)
-    snapped = mesh.nearest_nodes(layout.reshape(-1, 2))
+    free_ids = np.flatnonzero(~clamped)
+    snapped = free_ids[cKDTree(mesh.nodes[free_ids]).query(layout.reshape(-1, 2))[1]]
     if scenario.actuators.frame == "global":
         return snapped.reshape(-1, 2), sector_of_points(layout.mean(axis=1))
     lookup = {(int(p), int(q)): i for i, (p, q) in enumerate(mesh.lattice)}
@@ -228,12 +232,10 @@ def build_model(scenario) -> ReflectorModel:
     free = np.flatnonzero(free_full)
 
     # actuators: snap ends to nodes
-    act_nodes, act_sub = actuator_layout(sc, mesh)
+    act_nodes, act_sub = actuator_layout(sc, mesh, clamped)
     for j, (a, b) in enumerate(act_nodes):
         if a == b:
             raise ScenarioError(f"{sc.source}: actuators: actuator {j + 1} has both ends on node {a} (mesh too coarse)")
-        if clamped[a] or clamped[b]:
-            raise ScenarioError(f"{sc.source}: actuators: actuator {j + 1} has an end on the clamped hub (node {a if clamped[a] else b})")
     pairs = {tuple(sorted(p)) for p in act_nodes.tolist()}
     if len(pairs) != act_nodes.shape[0]:
         raise ScenarioError(f"{sc.source}: actuators: two actuators snap to the same pair of nodes")
@@ -248,8 +250,8 @@ def build_model(scenario) -> ReflectorModel:
             madd = np.zeros(3 * n_nodes)
             np.add.at(madd, 3 * mine, 0.5 * pzt.mass_kg)
             Ms = (Ms + sp.diags(madd)).tocsr()
-        K_sub.append(Ks[free][:, free].tocsr())
-        M_sub.append(Ms[free][:, free].tocsr())
+        K_sub.append(_symmetric_part(Ks[free][:, free]))
+        M_sub.append(_symmetric_part(Ms[free][:, free]))
     K = _sum_csr(K_sub)
     M = _sum_csr(M_sub)
 
@@ -295,6 +297,14 @@ def build_model(scenario) -> ReflectorModel:
         u_max=pzt.voltage_max_v,
         noise_sigma_m=sc.sensors.noise_sigma_m,
     )
+
+
+def _symmetric_part(A) -> sp.csr_matrix:
+    """(A + Aᵀ)/2 as sorted CSR: removes assembly round-off asymmetry exactly,
+    so that K_sub, M_sub and their sums K, M are bitwise symmetric."""
+    S = (0.5 * (A + A.T)).tocsr()
+    S.sort_indices()
+    return S
 
 
 def _sum_csr(mats) -> sp.csr_matrix:
