@@ -117,11 +117,13 @@ def uniform_voltage_response(model: "ReflectorModel", volts: float, G: np.ndarra
 
 def lowest_eigenpairs(K: sp.spmatrix, M: sp.spmatrix, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k smallest eigenpairs of K φ = ω² M φ (K, M (n, n) SPD), by ARPACK
-    shift-invert about 0: (ω² (k,) rad²/s², Φ (n, k) M-normalised), ascending."""
+    shift-invert about 0: (ω² (k,) rad²/s², Φ (n, k) M-normalised), ascending.
+    The starting vector is fixed (seeded), so repeated builds agree bitwise."""
     n = K.shape[0]
     if not 1 <= k < n - 1:
         raise StaticsError(f"number of modes k must lie in 1..{n - 2}, got {k}")
-    vals, vecs = spla.eigsh(sp.csc_matrix(K), k=k, M=sp.csc_matrix(M), sigma=0.0, which="LM")
+    v0 = np.random.default_rng(12345).uniform(0.5, 1.5, n)
+    vals, vecs = spla.eigsh(sp.csc_matrix(K), k=k, M=sp.csc_matrix(M), sigma=0.0, which="LM", v0=v0)
     order = np.argsort(vals)
     return vals[order], vecs[:, order]
 
