@@ -396,15 +396,16 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
                       ("disturbance_noise_ratio", disturbance_noise_ratio)):
         if isinstance(val, bool) or not isinstance(val, numbers.Real) or not (math.isfinite(val) and val > 0):
             raise EstimatorError(f"{name} must be finite and > 0, got {val!r}")
-    r = obs.size
-    pm = discrete_period_model(M, C, K, D, ts, substeps, alpha, delta)
+    r, m = obs.size, D.shape[1]
     try:
         Lm = np.linalg.cholesky(0.5 * (M + M.T))
     except np.linalg.LinAlgError as exc:
         raise EstimatorError("M must be symmetric positive definite for the default covariances") from exc
-    # load f = Lm ε (cov M): its effect over one period, B_f Lm (2n, n)
-    load = discrete_period_model(M, C, K, Lm, ts, substeps, alpha, delta)
-    G = load.B
+    # one period model for the inputs D and the load f = Lm ε (cov M): B_f Lm = G (2n, n)
+    ext = discrete_period_model(M, C, K, np.hstack([D, Lm]), ts, substeps, alpha, delta)
+    pm = PeriodModel(A=ext.A, B=ext.B[:, :m], B_prev=ext.B_prev[:, :m], ts=ext.ts,
+                     substeps=ext.substeps, alpha=ext.alpha, delta=ext.delta)
+    G = ext.B[:, m:]
     Cy = np.zeros((r, 2 * n))
     Cy[np.arange(r), obs] = 1.0
     out_var = float(np.mean(np.sum((Cy @ G) ** 2, axis=1)))  # mean_i (Cy G Gᵀ Cyᵀ)_ii
