@@ -247,7 +247,9 @@ class OffsetFreeKalman:
 
     Attributes after construction: ``gain`` L, ``prior_cov`` P on the retained
     basis ((k + r), (k + r)), ``n_retained`` k, ``spectral_radius`` of the
-    error map (I − L C̄) Ā (< 1), ``dare_residual`` (relative).
+    error map (I − L C̄) Ā (< 1), ``dare_residual`` (relative Frobenius),
+    ``truncation_note`` (non-empty when the Schur reordering failed and the
+    full DARE was solved instead).
     """
 
     def __init__(self, A, B, Cy, process_cov, meas_cov, *, B_prev=None,
@@ -277,13 +279,18 @@ class OffsetFreeKalman:
         self.modal_threshold = float(modal_threshold)
 
         # retained (slow) basis Q1 with A Q1 = Q1 T11, and the fast block's radius
+        self.truncation_note = ""
+        k, Q1, T11, fast = nz, np.eye(nz), A, np.zeros(0)
         if self.modal_threshold > 0.0:
             thr = self.modal_threshold
-            T, Z, k = sla.schur(A, output="real", sort=lambda re, im: math.hypot(re, im) >= thr)
-            Q1, T11 = Z[:, :k], T[:k, :k]
-            fast = np.abs(np.linalg.eigvals(T[k:, k:])) if k < nz else np.zeros(0)
-        else:
-            k, Q1, T11, fast = nz, np.eye(nz), A, np.zeros(0)
+            try:
+                T, Z, k = sla.schur(A, output="real", sort=lambda re, im: math.hypot(re, im) >= thr)
+                Q1, T11 = Z[:, :k], T[:k, :k]
+                fast = np.abs(np.linalg.eigvals(T[k:, k:])) if k < nz else np.zeros(0)
+            except (np.linalg.LinAlgError, sla.LinAlgError) as exc:
+                # reordering failed (ill-conditioned eigenvalue clusters): solve the full DARE
+                k, Q1, T11, fast = nz, np.eye(nz), A, np.zeros(0)
+                self.truncation_note = f"modal truncation skipped, full DARE solved: {exc}"
         self.n_retained = int(k)
         _check_detectable(T11, Q1, Cy)
 

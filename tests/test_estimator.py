@@ -205,6 +205,17 @@ def test_kalman_scalar_random_walk_by_hand():
     np.testing.assert_allclose(kf.gain.ravel(), [1.0 / s, p / s], rtol=1e-10)
 
 
+def test_all_modes_truncated_leaves_the_disturbance_filter():
+    """modal_threshold above every |λ|: z runs open loop and only d is filtered; the
+    d-only DARE p² = q (p + r) with q = r = 1 gives p = golden ratio, gain p / (p + 1)."""
+    kf = OffsetFreeKalman(np.diag([0.5, 0.3]), np.ones((2, 1)), [[1.0, 0.0]], np.eye(3), [[1.0]],
+                          modal_threshold=0.9)
+    assert kf.n_retained == 0
+    phi = 0.5 * (1.0 + np.sqrt(5.0))
+    np.testing.assert_allclose(kf.gain.ravel(), [0.0, 0.0, phi / (phi + 1.0)], rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(kf.spectral_radius, 0.5, rtol=1e-12)
+
+
 def test_undetectable_rigid_body_mode_is_an_error():
     """A free-free (unsupported) structure: the rigid-body mode is at λ = 1, which an
     output disturbance cannot be told apart from."""
