@@ -50,6 +50,7 @@ from controllers.substructuring import (
     DecompositionTree,
     MultilevelCondensation,
     SubstructuringError,
+    check_symmetric,
     condense_load,
     condense_mass,
     schur_complement,
@@ -187,6 +188,12 @@ class PredictionModelCache:
     def __init__(self, model, tree: DecompositionTree | None = None):
         tree = DecompositionTree.from_model(model) if tree is None else tree
         _validate_model(model, tree)
+        try:
+            for s in range(1, tree.n_substructures + 1):
+                check_symmetric(model.K_sub[s - 1], f"K_sub[{s}]")
+                check_symmetric(model.M_sub[s - 1], f"M_sub[{s}]")
+        except SubstructuringError as exc:
+            raise ReducedModelError(str(exc)) from exc
         self.model = model
         self.tree = tree
         dof_nodes = np.asarray(model.dof_nodes)
@@ -206,7 +213,6 @@ class PredictionModelCache:
         self._level1: dict = {}
         self._regions: dict = {}
         self._models: dict = {}
-        self._checked = False
 
     def region_reduction(self, members: tuple) -> tuple[MultilevelCondensation, np.ndarray]:
         """Multilevel reduction of substructures ``members`` onto their candidate DOFs, and its TᵀD (nc, m)."""
@@ -218,8 +224,7 @@ class PredictionModelCache:
                 mask[tree.dofs(s)] = True
             keep = self.candidates[mask[self.candidates]]
             red = MultilevelCondensation(m.K_sub, tree, keep=keep, members=members, M_subs=m.M_sub,
-                                         level1_cache=self._level1, check_symmetry=not self._checked)
-            self._checked = True
+                                         level1_cache=self._level1, check_symmetry=False)
             Dc = red.reduce_load(np.asarray(m.D, dtype=float))
             hit = (red, Dc)
             self._regions[members] = hit

@@ -47,6 +47,7 @@ __all__ = [
     "SubstructuringError",
     "TreeError",
     "InteriorFactor",
+    "check_symmetric",
     "schur_complement",
     "condense_load",
     "recover_interior",
@@ -116,6 +117,11 @@ def _check_square_symmetric(K, name: str) -> None:
         raise SubstructuringError(f"{name} is not symmetric (max |K − Kᵀ| = {asym:.3g}, max |K| = {scale:.3g})")
 
 
+def check_symmetric(A, name: str = "K") -> None:
+    """Raise SubstructuringError unless A (sparse or dense) is square, finite and symmetric (rtol 1e-10)."""
+    _check_square_symmetric(A, name)
+
+
 def _factorize(K_ss, what: str) -> Callable[[np.ndarray], np.ndarray]:
     """Factorise an SPD interior block once; return rhs ↦ K_ss⁻¹ rhs.
 
@@ -139,7 +145,18 @@ def _factorize(K_ss, what: str) -> Callable[[np.ndarray], np.ndarray]:
             raise SubstructuringError(
                 f"interior stiffness of {what} is not positive definite; is the subsystem "
                 "attached to the support or to a boundary?")
-        return lambda rhs: lu.solve(np.asarray(rhs, dtype=float))
+
+        def solve(rhs):
+            # column by column: SuperLU's block solve calls threaded BLAS-3 kernels that were
+            # measured ~25× slower than this loop on oversubscribed cores (and ≤ 1.5× faster idle)
+            rhs = np.asarray(rhs, dtype=float)
+            if rhs.ndim == 1:
+                return lu.solve(rhs)
+            out = np.empty(rhs.shape)
+            for j in range(rhs.shape[1]):
+                out[:, j] = lu.solve(np.ascontiguousarray(rhs[:, j]))
+            return out
+        return solve
     try:
         cf = la.cho_factor(np.asarray(K_ss, dtype=float), lower=False, check_finite=False)
     except la.LinAlgError as exc:
@@ -549,7 +566,8 @@ class MultilevelCondensation:
     excluded substructures are free (condensed like interior ones);
     level1_extra: DOFs additionally kept at level 1 (condensed at level 2 if
     not in ``keep``; exact either way, it only lets level-1 work be shared
-    through ``level1_cache``, a dict this object reads and fills).
+    through ``level1_cache``, a dict this object reads and fills: share it only
+    between condensations of the same K_subs and M_subs).
 
     Attributes: ``K`` (nk, nk), ``M`` (nk, nk) or None, ``keep`` (nk,),
     ``dofs`` (nd,) the DOFs of the included substructures, ``levels`` tuple of

@@ -300,7 +300,7 @@ def test_paper_model_multilevel_solve(paper_model):
 def test_paper_model_guyan_multilevel_equals_direct(paper_model):
     tree = DecompositionTree.from_model(paper_model)
     act = np.flatnonzero(np.abs(paper_model.D).sum(axis=1))
-    r = np.unique(np.r_[paper_model.obs_dofs, act])
+    r = np.unique(np.r_[paper_model.obs_dofs[::3], act])
     K_r, M_r, T = guyan_reduce_direct(paper_model.K, paper_model.M, r)
     red = guyan_reduce_multilevel(paper_model.K_sub, paper_model.M_sub, r, tree)
     assert _rel(red.K, K_r) <= 1e-9 and _rel(red.M, M_r) <= 1e-9

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from plant.model import ReflectorModel
 
@@ -134,10 +135,14 @@ def test_synthetic_model_is_consistent():
     model = synthetic_model(8)
     K, M = model.K, model.M
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
-    np.testing.assert_allclose(sum(model.K_sub).toarray(), K.toarray(), rtol=0, atol=1e-12 * abs(K).max())
-    # SPD: smallest eigenvalues positive
-    assert np.linalg.eigvalsh(K.toarray())[0] > 0
-    assert np.linalg.eigvalsh(M.toarray())[0] > 0
+    assert abs(sum(model.K_sub) - K).max() <= 1e-12 * abs(K).max()
+    assert abs(sum(model.M_sub) - M).max() <= 1e-12 * abs(M).max()
+    # SPD: symmetric LU with diagonal pivots only (P A Pᵀ = L U) has a positive diagonal
+    for A in (K, M):
+        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+        np.testing.assert_array_equal(lu.perm_r, lu.perm_c)
+        assert np.all(lu.U.diagonal() > 0)
     assert model.n_inputs == 30 and model.D.shape == (model.n_dof, 30)
     assert np.all(np.abs(model.D).sum(axis=0) > 0)
     assert set(np.unique(model.obs_subsystem)) == set(range(1, 7))
