@@ -27,14 +27,22 @@ class StaticsError(ValueError):
     """Invalid request to a static or modal analysis."""
 
 
+def spd_factor(A) -> spla.SuperLU:
+    """Sparse LU of a symmetric positive definite A (n, n) without pivoting, on a
+    symmetric minimum-degree ordering (SuperLU's SymmetricMode): in effect
+    LDLᵀ; less fill and faster than the default COLAMD with partial pivoting
+    for the FE stiffness matrix, whose w and θ DOFs are scaled very differently."""
+    return spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                     options={"SymmetricMode": True})
+
+
 def static_influence_matrix(model: "ReflectorModel") -> np.ndarray:
     """G = Cobs K⁻¹ D (DESIGN.md section 8, influence coefficients): (r, m) m/V.
 
     Column j is the static z-displacement at the r observation points for 1 V
     on actuator j. One sparse LU of K (n, n), m solves.
     """
-    lu = spla.splu(sp.csc_matrix(model.K))
-    X = lu.solve(np.asarray(model.D, dtype=float))  # (n, m)
+    X = spd_factor(model.K).solve(np.asarray(model.D, dtype=float))  # (n, m)
     return np.asarray(X[model.obs_dofs, :])
 
 
@@ -44,7 +52,7 @@ def static_displacement(model: "ReflectorModel", u: np.ndarray) -> np.ndarray:
     u = np.asarray(u, dtype=float)
     if u.shape != (model.n_inputs,):
         raise StaticsError(f"u must have shape ({model.n_inputs},), got {u.shape}")
-    return spla.spsolve(sp.csc_matrix(model.K), model.D @ u)
+    return spd_factor(model.K).solve(np.asarray(model.D @ u, dtype=float))
 
 
 def rms(v: np.ndarray) -> float:
@@ -123,7 +131,9 @@ def lowest_eigenpairs(K: sp.spmatrix, M: sp.spmatrix, k: int) -> tuple[np.ndarra
     if not 1 <= k < n - 1:
         raise StaticsError(f"number of modes k must lie in 1..{n - 2}, got {k}")
     v0 = np.random.default_rng(12345).uniform(0.5, 1.5, n)
-    vals, vecs = spla.eigsh(sp.csc_matrix(K), k=k, M=sp.csc_matrix(M), sigma=0.0, which="LM", v0=v0)
+    lu = spd_factor(K)
+    opinv = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
+    vals, vecs = spla.eigsh(sp.csc_matrix(K), k=k, M=sp.csc_matrix(M), sigma=0.0, which="LM", v0=v0, OPinv=opinv)
     order = np.argsort(vals)
     return vals[order], vecs[:, order]
 

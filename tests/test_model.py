@@ -240,3 +240,10 @@ def test_model_info_command():
         assert text in out, text
     q = _run("model-info", "--scenario", "no_such_scenario")
     assert q.returncode == 2 and "no such scenario" in q.stderr
+
+
+def test_layout_figure(model, tmp_path):
+    from plant.figures import layout_figure
+
+    out = layout_figure(model, tmp_path / "layout.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
