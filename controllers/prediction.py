@@ -319,10 +319,22 @@ class Prediction:
     n_obs: int
     n_moves: int
 
-    def outputs(self, z: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def offset(self, d: np.ndarray) -> np.ndarray:
+        """Contribution (N·2r,) of a constant output disturbance d (r,) [m] (the estimator's
+        offset-free state, DESIGN.md section 7) to Y: d on every x_obs block, 0 on ẋ_obs.
+        The offset-free prediction is Y = H z + W U + offset(d)."""
+        d = np.asarray(d, dtype=float)
+        if d.shape != (self.n_obs,):
+            raise PredictionError(f"d must have shape ({self.n_obs},), got {d.shape}")
+        return np.tile(np.concatenate([d, np.zeros(self.n_obs)]), self.n_points)
+
+    def outputs(self, z: np.ndarray, U: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """Predicted outputs as an (N, 2, r) array: [q−1, 0] = x_obs, [q−1, 1] = ẋ_obs at
-        point q, for z (2n,) and U (m, n_moves) or (m·n_moves,)."""
+        point q, for z (2n,), U (m, n_moves) or (m·n_moves,) and an optional output
+        disturbance d (r,)."""
         Y = self.H @ np.asarray(z, dtype=float) + self.W @ np.asarray(U, dtype=float).ravel()
+        if d is not None:
+            Y = Y + self.offset(d)
         return Y.reshape(self.n_points, 2, self.n_obs)
 
 

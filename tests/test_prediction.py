@@ -275,6 +275,19 @@ def test_prediction_state_only_and_zero_input(system):
     assert_close(pred.H @ z, loop_independent(M, C, K, D, obs, 0.02, z, np.zeros((7, m)), *DISSIPATIVE))
 
 
+def test_prediction_offset_adds_disturbance_to_displacements(system):
+    M, C, K, D, obs = system
+    rng = np.random.default_rng(10)
+    n, m = D.shape
+    pred = prediction_matrices(M, C, K, D, obs, 0.016, 10, input_schedule(10, 0.016, 0.02, 2))
+    z, U, d = rng.standard_normal(2 * n), rng.standard_normal((m, 2)), rng.standard_normal(obs.size)
+    diff = pred.outputs(z, U, d) - pred.outputs(z, U)
+    np.testing.assert_allclose(diff[:, 0, :], np.tile(d, (10, 1)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(diff[:, 1, :], 0.0)
+    with pytest.raises(PredictionError, match="d must have shape"):
+        pred.offset(np.zeros(obs.size + 1))
+
+
 def test_free_moves_null_space_is_alternating_inputs(system):
     """DESIGN.md section 5: with α = ¼, δ = ½ the outputs depend only on u_{q−1} + u_q,
     so W (moves="free") has exactly the m-dimensional null space of alternating moves."""
