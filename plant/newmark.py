@@ -41,6 +41,9 @@ DISSIPATIVE = NewmarkSetting(alpha=(0.6 + 0.5) ** 2 / 4.0, delta=0.6)
 
 SETTINGS = {"paper": PAPER, "dissipative": DISSIPATIVE}
 
+#: SuperLU options for the symmetric positive definite K̄ (see NewmarkIntegrator).
+SUPERLU_OPTIONS = {"SymmetricMode": True, "DiagPivotThresh": 0.0}
+
 
 def setting_by_name(name: str) -> NewmarkSetting:
     """The named Newmark setting: ``"paper"`` (`PAPER`) or ``"dissipative"`` (`DISSIPATIVE`)."""
@@ -132,13 +135,20 @@ def consistent_acceleration(M, C, K, f, x, v) -> np.ndarray:
 class NewmarkIntegrator:
     """One-step Newmark map for M ẍ + C ẋ + K x = f (DESIGN.md section 3).
 
-    The constructor forms K̄ = K + c0 M + c1 C and factorises it once (SuperLU
-    with the minimum-degree ordering on Kᵀ+K and symmetric mode, which suits
-    the symmetric K̄: measured faster than the default COLAMD ordering for
-    both the factorisation and the solves, see benchmarks/bench_plant.py). The
-    right-hand side's M and C products are precombined into one sparse matrix
-    B = [c0 M + c1 C, c2 M + c4 C, c3 M + c5 C] (n, 3n), so a step costs one
-    sparse product, one pair of triangular solves and a few vector updates.
+    The constructor forms K̄ = K + c0 M + c1 C and factorises it once with
+    SuperLU: minimum-degree ordering on Kᵀ + K, symmetric mode and no
+    threshold pivoting (DiagPivotThresh = 0, safe for the symmetric positive
+    definite K̄; with pivoting allowed SuperLU picks off-diagonal pivots on
+    the plate's mixed w/θ scaling and the fill explodes). Measured on the
+    paper model's K̄ (benchmarks/bench_plant.py): 2 430 DOFs: fill 0.24 M,
+    factorisation ≈ 24 ms, solve ≈ 0.2 ms; 10 620 DOFs: fill 1.6 M, ≈ 0.1 s,
+    solve ≈ 1.3–2.6 ms — against the default COLAMD with pivoting 0.39 M /
+    0.34 ms and 2.9 M / 13 ms, and the same ordering with pivoting 3.3 M
+    fill / 3.3 ms and 65 M fill / 0.2–0.3 s per solve. The right-hand
+    side's M and C products are precombined into one sparse matrix
+    B = [c0 M + c1 C, c2 M + c4 C, c3 M + c5 C] (n, 3n), so a step costs
+    one sparse product, one pair of triangular solves and a few vector
+    updates.
 
     Parameters: M, C, K (n, n) sparse or dense [kg, N·s/m, N/m]; dt [s];
     alpha, delta the Newmark parameters (default: the paper's ¼, ½).
@@ -152,11 +162,7 @@ class NewmarkIntegrator:
         self.M, self.C, self.K = M, C, K
         kbar = effective_stiffness(M, C, K, c)
         try:
-            self._lu = spla.splu(
-                kbar,
-                permc_spec="MMD_AT_PLUS_A",
-                options={"SymmetricMode": True},
-            )
+            self._lu = spla.splu(kbar, permc_spec="MMD_AT_PLUS_A", options=SUPERLU_OPTIONS)
         except RuntimeError as exc:  # SuperLU reports a singular K̄ this way
             raise NewmarkError(f"effective stiffness K̄ is singular: {exc}") from exc
         self._rhs = sp.hstack(

@@ -21,18 +21,19 @@ import numpy as np
 from plant.model import ReflectorModel
 from plant.newmark import NewmarkIntegrator, setting_by_name
 
-#: Default Newmark sub-steps per sampling period (Ts = 0.02 s → Δt = 2 ms).
-#: Measured on the paper model (benchmarks/bench_plant.py, "substeps" table):
-#: against a converged reference (paper rule, 400 sub-steps) the observation-
-#: point displacement over a 0→100 V step response has a relative error of
-#: ≈ 1.3 % at 5 sub-steps, ≈ 0.35 % at 10 and ≈ 0.09 % at 20 with the
-#: dissipative rule (δ = 0.6 is first order: its numerical damping of mode
-#: ω is ≈ (δ − ½) ω Δt / 2, 0.6 % of critical for the ~5 Hz first mode at
-#: Δt = 2 ms, below the 1–2 % Rayleigh damping). The cost is linear in the
-#: sub-steps; 10 keeps a 200-step closed loop's plant share well under a
-#: second at ~2 500 DOFs while the model error stays far below the
-#: DIC noise and the controllers' own model mismatch.
-DEFAULT_SUBSTEPS = 10
+#: Default Newmark sub-steps per sampling period (Ts = 0.02 s → Δt = 1 ms).
+#: Measured on the paper model (2 430 DOFs; benchmarks/bench_plant.py, table 2):
+#: over 51 Ts (a 0 → 100 V step, then random commands) the observation-point
+#: displacement's max error against a converged reference (paper rule, 400
+#: sub-steps, consistent acceleration after each command jump), relative to
+#: its peak, is 9.8 % / 5.2 % / 2.6 % / 1.3 % at 5 / 10 / 20 / 40 sub-steps
+#: with the dissipative rule. It is first order in Δt for both rules: δ = 0.6
+#: is first order, and with δ = ½ the command jump at each Ts (ẍ carried over
+#: from before the jump) costs one order too. The static response is exact at
+#: any Δt. The cost is linear (≈ 0.3 ms per sub-step at 2 430 DOFs, ≈ 1.5–7 ms
+#: at 10 620), so 20 sub-steps keep the error near 2.5 % for ≈ 6 ms per Ts on
+#: an idle core: a 200-step closed loop spends about a second in the plant.
+DEFAULT_SUBSTEPS = 20
 
 
 class PlantError(ValueError):
@@ -64,7 +65,9 @@ class Plant:
     """The simulated reflector (DESIGN.md section 3).
 
     Parameters: ``model`` a ReflectorModel; ``ts`` sampling period [s];
-    ``substeps`` Newmark sub-steps per period (int ≥ 1; Δt = ts/substeps);
+    ``substeps`` Newmark sub-steps per period (int ≥ 1; Δt = ts/substeps;
+    default 20, Δt = 1 ms: ≈ 2.5 % transient error for ≈ 6 ms per Ts on the
+    paper model, see `DEFAULT_SUBSTEPS` for the measurement);
     ``integrator`` ``"dissipative"`` (default: δ = 0.6, α = 0.3025, damps the
     stiffest modes that the paper's rule leaves ringing after each command
     change) or ``"paper"`` (α = ¼, δ = ½); ``noise_sigma`` DIC noise standard

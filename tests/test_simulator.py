@@ -1,10 +1,13 @@
 """Plant simulator (plant/simulator.py, DESIGN.md section 3): saturation, bad
 commands, zero-order hold over Newmark sub-steps, DIC noise and seeding, the
 initial measurement, and the dissipative default's damping of stiff modes."""
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.linalg
 import scipy.sparse as sp
+import scipy.sparse.linalg
 
 from plant.model import THETA_X, W, ReflectorModel
 from plant.newmark import DISSIPATIVE, PAPER, NewmarkIntegrator
@@ -212,11 +215,12 @@ def test_noise_has_the_requested_standard_deviation(model):
 # ------------------------------------------- stiff-mode ringing (default)
 def stiff_mode_velocity_history(model, integrator, steps=6):
     """|modal velocity| of the stiffest mode at each sampling step after the
-    command steps from 0 to (100, 100) V at k = 1."""
+    command steps from 0 to (100, 100) V at k = 1; 10 sub-steps (Δt = 2 ms,
+    ω_stiff Δt ≈ 63) whatever the default, so that only the rule differs."""
     _, phi = scipy.linalg.eigh(model.K.toarray(), model.M.toarray())
     phi_h = phi[:, -1]
     kwargs = {} if integrator is None else {"integrator": integrator}
-    plant = Plant(model, noise_sigma=0.0, **kwargs)
+    plant = Plant(model, substeps=10, noise_sigma=0.0, **kwargs)
     plant.step([0.0, 0.0])
     return np.array([abs(phi_h @ (model.M @ plant.step([100.0, 100.0]).v)) for _ in range(steps)])
 
@@ -239,3 +243,77 @@ def test_default_plant_damps_stiff_mode_ringing_after_a_command_step(model):
     y_pap = np.array([p_pap.step([100.0, 100.0]).y_true for _ in range(25)])
     # δ = 0.6 is first order: ≈ (δ − ½) ω Δt / 2 extra damping of the 12 Hz mode
     assert np.max(np.abs(y_def - y_pap)) < 0.03 * np.max(np.abs(y_pap))
+
+
+# ------------------------------------------------------ the paper model
+@pytest.fixture(scope="module")
+def paper_model():
+    from plant.model import build_model
+    from plant.scenario import load_scenario
+
+    return build_model(load_scenario("paper"))
+
+
+def test_paper_model_step_response_matches_fine_reference(paper_model):
+    """Default plant (dissipative, 20 sub-steps) against the paper rule with
+    200 sub-steps per Ts and the acceleration consistent with the 100 V step
+    (second order; its own error ≈ 1e-4 of the peak): within the first-order
+    error measured by benchmarks/bench_plant.py (≈ 1.3 % over these 8 Ts)."""
+    m = paper_model
+    u = np.full(m.n_inputs, 100.0)
+    plant = Plant(m, noise_sigma=0.0)
+    y = np.array([plant.step(u).y_true for _ in range(8)])
+    integ = NewmarkIntegrator(m.M, m.C, m.K, 0.02 / 200, *PAPER)
+    f = m.D @ u
+    x, v = np.zeros(m.n_dof), np.zeros(m.n_dof)
+    a = scipy.sparse.linalg.spsolve(m.M.tocsc(), f)
+    ref = []
+    for _ in range(8):
+        x, v, a = integ.run(x, v, a, f, 200)
+        ref.append(x[m.obs_dofs])
+    ref = np.array(ref)
+    assert np.max(np.abs(ref)) > 1e-4  # a real deflection (100 V: ~0.1 mm)
+    assert np.max(np.abs(y - ref)) < 0.03 * np.max(np.abs(ref))
+
+
+def test_paper_model_step_response_settles_to_static_deflection(paper_model):
+    """With heavy mass-proportional damping (γ = 50 1/s: first mode overdamped)
+    the plant reaches K⁻¹ D u at the observation points within 50 Ts
+    (slow root ≈ 12 1/s: e^(−12 t) ≈ 6e-6 at t = 1 s)."""
+    m = dataclasses.replace(paper_model, rayleigh_gamma=50.0)
+    u = np.linspace(0.0, 150.0, m.n_inputs)
+    plant = Plant(m, noise_sigma=0.0)
+    for _ in range(50):
+        meas = plant.step(u)
+    x_static = scipy.sparse.linalg.spsolve(m.K.tocsc(), m.D @ u)
+    y_static = x_static[m.obs_dofs]
+    np.testing.assert_allclose(meas.y_true, y_static, rtol=0, atol=2e-5 * np.max(np.abs(y_static)))
+    e = y_static - m.target
+    assert plant.true_rms() == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-5)
+
+
+def test_paper_model_no_lasting_ringing_after_command_step(paper_model):
+    """The sub-step sawtooth of the rotational velocities (second difference
+    over Δt = 1 ms) that a 0 → 100 V step leaves falls by orders of magnitude
+    within a few Ts in the default plant. A plant with ts = Δt, 1 sub-step is
+    the same integration, seen at every sub-step."""
+    m = paper_model
+    u = np.full(m.n_inputs, 100.0)
+    fine = Plant(m, ts=0.001, substeps=1, noise_sigma=0.0)
+    v = np.array([fine.step(u).v for _ in range(200)])
+    default = Plant(m, noise_sigma=0.0)
+    np.testing.assert_allclose(default.step(u).x, _state_after(m, u, 20), rtol=1e-12, atol=1e-18)
+    rot = v[:, m.dof_kinds != W]
+    saw = np.abs(rot[2:] - 2 * rot[1:-1] + rot[:-2]).max(axis=1)  # index j: sub-step j + 1
+    per_ts = np.array([saw[max(0, 20 * j - 1): 20 * j + 19].max() for j in range(10)])
+    assert per_ts[0] > 0.1  # rad/s: the step excites the stiff rotational modes
+    assert per_ts[2] < 2e-2 * per_ts[0]
+    assert per_ts[9] < 3e-3 * per_ts[0]
+
+
+def _state_after(model, u, substeps):
+    """x after `substeps` single-sub-step plant steps (Δt = 1 ms) under u."""
+    p = Plant(model, ts=0.001, substeps=1, noise_sigma=0.0)
+    for _ in range(substeps):
+        meas = p.step(u)
+    return meas.x
