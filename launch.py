@@ -9,7 +9,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+# One BLAS thread per process: the roles run side by side on few cores, and their dense
+# matrices are small (multithreaded OpenBLAS measured ~8× slower per call under that load).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -137,6 +137,10 @@ class CostMatrices:
     HQH: np.ndarray
     HQy: np.ndarray
     yQy: float
+    Fd: np.ndarray      # (mu, r)   Wᵀ Q̂ S: f gains Fd d for an output disturbance d
+    HQS: np.ndarray     # (2nr, r)  Hᵀ Q̂ S
+    SQS: np.ndarray     # (r,)      diag Sᵀ Q̂ S
+    SQy: np.ndarray     # (r,)      Sᵀ Q̂ Y_d
 
 
 def cost_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int,
@@ -148,14 +152,22 @@ def cost_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int,
 
 
 def cost_matrices(pred, q_diag: np.ndarray, r_diag: np.ndarray, y_d: np.ndarray) -> CostMatrices:
-    """Quadratic form of the MPC cost in the moves U from Y = H z + W U (eqs. 41, 43).
+    """Quadratic form of the MPC cost in the moves U from Y = H z + W U + S d (eqs. 41, 43).
 
     ``q_diag`` (N·2r,) the diagonal of Q̂, ``r_diag`` (mu,) that of R̂, ``y_d`` (N·2r,) Y_d.
+    S (N·2r, r) adds the estimator's output disturbance d to every x_obs block (section 7).
     """
+    N, r = pred.n_points, pred.n_obs
+
+    def S_t(X):                      # Sᵀ X for X with N·2r rows
+        return X.reshape(N, 2, r, -1)[:, 0].sum(axis=0)
+
     QW = q_diag[:, None] * pred.W
     QH = q_diag[:, None] * pred.H
     return CostMatrices(G=pred.W.T @ QW + np.diag(r_diag), F=QW.T @ pred.H, c=QW.T @ y_d,
-                        HQH=pred.H.T @ QH, HQy=QH.T @ y_d, yQy=float(y_d @ (q_diag * y_d)))
+                        HQH=pred.H.T @ QH, HQy=QH.T @ y_d, yQy=float(y_d @ (q_diag * y_d)),
+                        Fd=S_t(QW).T, HQS=S_t(QH).T, SQS=S_t(q_diag[:, None])[:, 0],
+                        SQy=S_t((q_diag * y_d)[:, None])[:, 0])
 
 
 class LocalMPC:
@@ -187,11 +199,18 @@ class LocalMPC:
         self._cz = 0.0
         self._warm = None
 
-    def set_state(self, z: np.ndarray) -> None:
-        """Once per step: f = Wᵀ Q̂ (H z − Y_d) and the constant c(z) (eq. 43), z (2nr,)."""
-        self._f = self.F @ z - self.c
+    def set_state(self, z: np.ndarray, d: np.ndarray | None = None) -> None:
+        """Once per step: f = Wᵀ Q̂ (H z + S d − Y_d) and the constant c(z, d) (eq. 43).
+
+        z (2nr,) the state estimate; d (r_i,) the output-disturbance estimate [m] (offset-free
+        prediction, DESIGN.md section 7), None for none.
+        """
         cm = self.cost_terms
+        self._f = self.F @ z - self.c
         self._cz = 0.5 * float(z @ (cm.HQH @ z)) - float(cm.HQy @ z) + 0.5 * cm.yQy
+        if d is not None:
+            self._f += cm.Fd @ d
+            self._cz += float(z @ (cm.HQS @ d)) + 0.5 * float(d @ (cm.SQS * d)) - float(cm.SQy @ d)
 
     def predicted_vector(self, U_global: np.ndarray) -> np.ndarray:
         """The predicted inputs' moves (m_pred·nm,) taken from a global (m, nm) trajectory."""

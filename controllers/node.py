@@ -26,12 +26,13 @@ class TruthEstimator:
         self.n_full = int(n_full)
         self.state = np.zeros(2 * self.retained.size)
 
-    def observe(self, meas: Measurement) -> np.ndarray:
+    def observe(self, meas: Measurement) -> tuple:
+        """(z (2nr,), None): the exact state, no disturbance."""
         if meas.x_true is None or meas.x_true.size != 2 * self.n_full:
             raise ValueError("truth estimation needs the plant's state in every measurement")
         x, v = meas.x_true[:self.n_full], meas.x_true[self.n_full:]
         self.state = np.concatenate([x[self.retained], v[self.retained]])
-        return self.state
+        return self.state, None
 
 
 class KalmanObserver:
@@ -42,11 +43,12 @@ class KalmanObserver:
         self.obs_rows = np.asarray(obs_rows)
         self.input_ids = np.asarray(input_ids)
 
-    def observe(self, meas: Measurement) -> np.ndarray:
+    def observe(self, meas: Measurement) -> tuple:
+        """(z (2nr,), d (r_i,)): the filtered estimate at step k."""
         if meas.k > 0:
             self.kalman.predict(meas.u[self.input_ids])
-        self.kalman.update(meas.y[self.obs_rows])
-        return self.kalman.state
+        est = self.kalman.update(meas.y[self.obs_rows])
+        return est.z, est.d
 
     @property
     def state(self) -> np.ndarray:
@@ -96,8 +98,8 @@ class AgentNode:
         """Agents are purely reactive."""
 
     def _on_measurement(self, meas: Measurement) -> None:
-        z = self.observer.observe(meas)
-        self.mpc.set_state(z)
+        z, d = self.observer.observe(meas)
+        self.mpc.set_state(z, d)
         self.k = meas.k
         if self._pending is not None and self._pending.k == self.k:
             pending, self._pending = self._pending, None

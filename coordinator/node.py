@@ -30,13 +30,15 @@ class CoordinatorNode:
 
     def __init__(self, transport, iteration: CooperativeIteration, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
-                 clock=time.perf_counter):
+                 clock=time.perf_counter, steps: int | None = None):
         self.bus = transport
         self.it = iteration
         self.limits = limits
         self.ns = namespace
         self.deadline_s = deadline_s
         self.clock = clock
+        self.steps = steps                       # measurement `steps` ends the run: no step
+        self.finished = False
         self.rejects = RejectCounter("coordinator")
         self.fresh = StaleFilter()
         self.tokens: set = set()                 # agent ids with a live token
@@ -121,6 +123,9 @@ class CoordinatorNode:
             self._event("agent-late", i)
 
     def _on_measurement(self, meas: Measurement) -> None:
+        if self.steps is not None and meas.k >= self.steps:
+            self.finished = True
+            return
         self.k = meas.k
         self.t_meas = self.clock()
         live = {i: (i in self.tokens) for i in self.it.agents}

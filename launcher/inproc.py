@@ -36,7 +36,8 @@ def run_inproc_loop(system: System, progress=None) -> dict:
 
     for i in system.agent_ids:
         spawn(i)
-    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits)
+    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+                            steps=cfg.steps)
     coord.start()
     plant = PlantNode(bus.endpoint("plant"), system.make_plant(), limits, steps=cfg.steps,
                       agents=system.agent_ids, publish_state=cfg.estimator == "truth")
@@ -62,7 +63,7 @@ def run_inproc_loop(system: System, progress=None) -> dict:
     while True:
         progressed = False
         for node in [plant, coord, *agents.values()]:
-            item = node.bus.receive(0)
+            item = None if node.bus.closed else node.bus.receive(0)
             while item is not None:
                 node.handle(item)
                 progressed = True
@@ -72,7 +73,7 @@ def run_inproc_loop(system: System, progress=None) -> dict:
                         progress(last_k, cfg.steps, plant.history[-1]["rms_m"])
                     if not plant.finished:
                         apply_events(last_k)
-                item = node.bus.receive(0)
+                item = None if node.bus.closed else node.bus.receive(0)
         if plant.finished and not bus.pending():
             break
         if not progressed:

@@ -24,10 +24,10 @@ from controllers.substructuring import DecompositionTree
 from coordinator.iteration import CooperativeIteration, shift_moves_for
 from launcher.config import ConfigError, RunConfig
 from plant.model import ReflectorModel
+from plant.newmark import setting_by_name
 from plant.scenario import load_scenario
 from plant.simulator import Plant
 
-ESTIMATOR_SUBSTEPS = 1
 
 
 @dataclass
@@ -78,10 +78,14 @@ class System:
         if key not in self._shared:
             from controllers.estimator import default_kalman
 
-            s = self.settings
-            self._shared[key] = default_kalman(rm.M, rm.C, rm.K, rm.D, rm.obs_local, s.ts,
-                                               ESTIMATOR_SUBSTEPS, max(self.cfg.noise, 1e-7),
-                                               s.alpha, s.delta)
+            # the estimator models the plant's own integrator (plant/newmark.py): its period
+            # map is then exact for the reduced model, and the dissipative rule's decaying
+            # stiff modes leave the Riccati problem (controllers/estimator.py)
+            plant_rule = setting_by_name(self.cfg.plant_integrator)
+            self._shared[key] = default_kalman(rm.M, rm.C, rm.K, rm.D, rm.obs_local,
+                                               self.settings.ts, self.cfg.plant_substeps,
+                                               max(self.cfg.noise, 1e-7),
+                                               plant_rule.alpha, plant_rule.delta)
         return KalmanObserver(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
 
     def make_iteration(self) -> CooperativeIteration:

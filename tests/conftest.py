@@ -1,0 +1,5 @@
+"""Shared test set-up: one BLAS thread (as launch.py sets for every role process)."""
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")

@@ -1,0 +1,123 @@
+"""The closed loop in one process (issue 3): DMPC at the top level equals CMPC, the cost never
+rises over iterations, voltages stay in the box, kills and the run directory."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from launcher.config import AgentEvent, ConfigError, RunConfig
+from launcher.run import execute
+from launcher.system import build_system
+from plant.model import build_model
+from plant.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(load_scenario("paper"))
+
+
+def _state(meas, rm):
+    return np.concatenate([meas.x[rm.retained], meas.v[rm.retained]])
+
+
+def test_dmpc_top_level_equals_cmpc_every_step(model):
+    """Cooperative cost, top-level models, iterated to ρ ≤ ε: u_DMPC == u_CMPC (Stewart 2010)."""
+    cfg = RunConfig(estimator="truth", noise=0.0, eps=1e-10, pmax=20000)
+    dist = build_system(cfg, model)
+    cent = build_system(RunConfig(controller="cmpc", estimator="truth", noise=0.0), model)
+    mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
+    cmpc = cent.make_mpc(1)
+    it = dist.make_iteration()
+    plant = dist.make_plant()
+    for k in range(50):
+        meas = plant.measure()
+        for m in mpcs.values():
+            m.set_state(_state(meas, m.model))
+        cmpc.set_state(_state(meas, cmpc.model))
+        u_c = cmpc.solve(np.zeros((model.n_inputs, 1))).U.ravel()
+        U = it.start_step(k, {i: True for i in mpcs})
+        cost = [mpcs[1].cost(mpcs[1].predicted_vector(U))]
+        done = False
+        while not done:
+            U, rho, done = it.combine({i: m.solve(U).U for i, m in mpcs.items()})
+            assert U.min() >= 0.0 and U.max() <= 150.0
+            cost.append(mpcs[1].cost(mpcs[1].predicted_vector(U)))
+        assert max(rho.values()) <= 1e-10, f"step {k} did not converge in {it.p} iterations"
+        assert np.all(np.diff(cost) <= 1e-12 * abs(cost[0])), f"Φ rose at step {k}"
+        u = it.command()
+        np.testing.assert_allclose(u, u_c, rtol=1e-6, atol=1e-6 * 150.0, err_msg=f"step {k}")
+        plant.step(u)
+
+
+def test_inproc_run_directory_and_summary(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "launch.py", "run", "--transport", "inproc",
+                           "--steps", "6", "--estimator", "truth", "--out", str(out), "--quiet"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("controller", "agents", "steps", "config", "rms_initial_m", "rms_final_m",
+                "max_abs_final_m", "reduction_pct", "bvls_limit_rms_m", "step_time_ms",
+                "iterations", "deadline_misses", "failed_agents", "voltage_min_v",
+                "voltage_max_v", "rejected_messages", "transport"):
+        assert key in summary, key
+    assert summary["transport"] == "inproc" and summary["agents"] == 6 and summary["steps"] == 6
+    assert set(summary["step_time_ms"]) == {"median", "p99", "max"}
+    traj = np.load(out / "trajectory.npz")
+    assert traj["u"].shape == (7, 30) and traj["y"].shape[0] == 7
+    assert traj["rms_m"].shape == (7,) and traj["t"][-1] == pytest.approx(6 * 0.02)
+    lines = [json.loads(s) for s in (out / "telemetry.jsonl").read_text().splitlines()]
+    assert sum(r["kind"] == "step" for r in lines) == 6
+    assert any(r["kind"] == "iteration" for r in lines)
+    assert "final RMS residual" in proc.stdout
+
+
+def test_killed_agent_is_detected_and_loop_continues(model):
+    cfg = RunConfig(steps=12, estimator="truth", noise=0.0, kill=(AgentEvent(1, 4), AgentEvent(3, 8)))
+    summary, records, traj = execute(cfg, model)
+    assert summary["steps"] == 12
+    killed = {f["id"]: f for f in summary["failed_agents"]}
+    assert set(killed) == {1, 3}
+    assert killed[1]["detected_at_step"] == 4 and killed[3]["detected_at_step"] == 8
+    steps = [r for r in records if r["kind"] == "step"]
+    assert steps[5]["live"] == [0, 1, 1, 1, 1, 1] and steps[10]["live"] == [0, 1, 0, 1, 1, 1]
+    # the failed agents' actuators sit at 0 V (policy zero) once they are dead
+    rows = np.flatnonzero(model.actuator_subsystem == 1)
+    assert np.all(traj["u"][6:, rows] == 0.0)
+    assert 0.0 <= summary["voltage_min_v"] and summary["voltage_max_v"] <= 150.0
+
+
+def test_restarted_agent_rejoins(model):
+    cfg = RunConfig(steps=10, estimator="truth", noise=0.0, kill=(AgentEvent(2, 3),),
+                    restart=(AgentEvent(2, 6),))
+    summary, records, traj = execute(cfg, model)
+    steps = [r for r in records if r["kind"] == "step"]
+    assert steps[4]["live"][1] == 0 and steps[7]["live"][1] == 1
+
+
+@pytest.mark.parametrize("controller", ["ls", "pso"])
+def test_static_baselines(model, controller):
+    summary, _, traj = execute(RunConfig(controller=controller, steps=40, noise=0.0), model)
+    assert 0.0 <= summary["voltage_min_v"] and summary["voltage_max_v"] <= 150.0
+    assert summary["rms_final_m"] < summary["rms_initial_m"]
+    if controller == "ls":   # the static optimum, reached once the plate has settled
+        assert summary["static_residual_rms_m"] == pytest.approx(summary["bvls_limit_rms_m"], rel=1e-6)
+
+
+def test_bad_options_get_clear_errors():
+    with pytest.raises(ConfigError, match="--kill"):
+        RunConfig(kill=(AgentEvent(9, 3),))
+    with pytest.raises(ConfigError, match="--steps"):
+        RunConfig(steps=0)
+    with pytest.raises(ConfigError, match="expected I@K"):
+        AgentEvent.parse("one@two", "--kill")
+    proc = subprocess.run([sys.executable, "launch.py", "run", "--agents", "4", "--steps", "2",
+                           "--transport", "inproc", "--quiet", "--estimator", "truth"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--agents 4" in proc.stderr
