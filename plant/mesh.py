@@ -90,7 +90,8 @@ def lattice_basis(apothem: float, divisions: int) -> np.ndarray:
 
 
 def sector_of_points(xy: np.ndarray) -> np.ndarray:
-    """Sector id 1..6 of points ``xy`` (k, 2) m → (k,) int.
+    """Sector id 1..6 (= level-1 subsystem, DESIGN.md section 3) of points
+    ``xy`` (k, 2) m → (k,) int.
 
     Sector k spans polar angles [φ_k − 30°, φ_k + 30°), φ_k = (k − 1)·60°; a point
     on the line between sectors k and k + 1 belongs to k + 1 (angles are nudged
@@ -114,7 +115,8 @@ def sector_rotation(sector: int) -> np.ndarray:
 
 def hexagon_mesh(apothem: float, divisions: int) -> HexMesh:
     """Structured mesh of the hexagon of inscribed-circle radius ``apothem`` [m],
-    each of the 6 sectors divided into ``divisions``² triangles (module docstring).
+    each of the 6 sectors divided into ``divisions``² triangles (DESIGN.md
+    section 3; numbering in the module docstring). Returns a `HexMesh`.
 
     Vectorised: no Python loop over nodes or elements (only over the 6 sectors).
     """
@@ -162,7 +164,8 @@ def hexagon_mesh(apothem: float, divisions: int) -> HexMesh:
 
 
 def sublattice_nodes(mesh: HexMesh, stride: int, max_radius: float) -> np.ndarray:
-    """Nodes of the regular sub-lattice of every ``stride``-th node along both
+    """DIC observation grid (DESIGN.md section 3): nodes of the regular
+    sub-lattice of every ``stride``-th node along both
     lattice directions (p ≡ q ≡ 0 mod stride: a triangular grid of side
     stride·h through the centre) with r ≤ ``max_radius`` [m]: ids (k,),
     ordered by radius, then polar angle in [0, 2π)."""

@@ -6,6 +6,12 @@ outputs: z-displacements of the r observation points [m].
 
     M ẍ + C ẋ + K x = D u,   C = γ M + β K   (DESIGN.md section 3)
     y = Cobs x
+
+Besides the `ReflectorModel` contract this module holds `build_model`
+(scenario → assembled model: mesh, DKT stiffness, lumped mass, hub clamp,
+actuator loads, observation points, Rayleigh fit) and the exchange format
+`save_model` / `load_model` (Matrix Market + model.json, validated, errors as
+`ModelFormatError`). docs/model.md describes the model and the format.
 """
 from __future__ import annotations
 
