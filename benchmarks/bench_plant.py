@@ -5,8 +5,9 @@ Table 1, for the default paper mesh and a fine mesh (≥ 10 000 DOFs, from
 ``--repeat`` repetitions (wall clock):
   factor ms    SuperLU factorisation of K̄ = K + c0 M + c1 C as the plant does
                it (`NewmarkIntegrator`: MMD on Kᵀ+K, symmetric mode, no pivoting)
-  colamd ms    the same K̄ with scipy's default splu (COLAMD, partial pivoting),
-               for comparison
+  solve ms     one K̄ x = F̄ solve with that factorisation
+  COLAMD …     fill, factorisation and solve of the same K̄ with scipy's default
+               splu (COLAMD, partial pivoting), for comparison
   setup ms     whole `Plant(...)` construction (K̄, factorisation, RHS matrix)
   substep ms   one Newmark sub-step (one sparse product + one solve)
   Ts step ms   one `Plant.step` = one sampling period Ts incl. all sub-steps,
@@ -73,6 +74,10 @@ def timing_row(label: str, model, repeat: int, steps: int, ts: float, substeps: 
     factor = median_ms(lambda: spla.splu(kbar, permc_spec="MMD_AT_PLUS_A", options=SUPERLU_OPTIONS), repeat)
     lu = spla.splu(kbar, permc_spec="MMD_AT_PLUS_A", options=SUPERLU_OPTIONS)
     colamd = median_ms(lambda: spla.splu(kbar), max(1, min(repeat, 3)))
+    lu_colamd = spla.splu(kbar)
+    b = np.random.default_rng(1).standard_normal(kbar.shape[0])
+    solve = median_ms(lambda: lu.solve(b), 200)
+    solve_colamd = median_ms(lambda: lu_colamd.solve(b), 200)
     setup = median_ms(lambda: Plant(model, ts=ts, substeps=substeps), repeat)
 
     integ = NewmarkIntegrator(model.M, model.C, model.K, ts / substeps, setting.alpha, setting.delta)
@@ -96,6 +101,9 @@ def timing_row(label: str, model, repeat: int, steps: int, ts: float, substeps: 
         "fill": lu.L.nnz + lu.U.nnz,
         "factor": factor,
         "colamd": colamd,
+        "solve": solve,
+        "solve_colamd": solve_colamd,
+        "fill_colamd": lu_colamd.L.nnz + lu_colamd.U.nnz,
         "setup": setup,
         "substep": substep,
         "ts_med": float(np.median(times)),
@@ -157,12 +165,15 @@ def main() -> None:
 
     print(f"Plant timing: dissipative rule, Ts = {args.ts * 1e3:g} ms, {args.substeps} sub-steps "
           f"(Δt = {args.ts / args.substeps * 1e3:g} ms); medians over {args.repeat} (factor) / {args.steps} (Ts step)")
-    head = f"{'mesh':26s} {'DOFs':>6s} {'LU fill':>9s} {'factor ms':>10s} {'colamd ms':>10s} {'setup ms':>9s} {'substep ms':>11s} {'Ts step ms':>11s} {'p90 ms':>8s}"
+    head = (f"{'mesh':26s} {'DOFs':>6s} {'LU fill':>9s} {'factor ms':>10s} {'solve ms':>9s} "
+            f"{'COLAMD fill':>11s} {'factor ms':>10s} {'solve ms':>9s} "
+            f"{'setup ms':>9s} {'substep ms':>11s} {'Ts step ms':>11s} {'p90 ms':>8s}")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['mesh']:26s} {r['dofs']:6d} {r['fill']:9d} {r['factor']:10.1f} {r['colamd']:10.1f} {r['setup']:9.1f} "
-              f"{r['substep']:11.3f} {r['ts_med']:11.2f} {r['ts_p90']:8.2f}")
+        print(f"{r['mesh']:26s} {r['dofs']:6d} {r['fill']:9d} {r['factor']:10.1f} {r['solve']:9.3f} "
+              f"{r['fill_colamd']:11d} {r['colamd']:10.1f} {r['solve_colamd']:9.3f} "
+              f"{r['setup']:9.1f} {r['substep']:11.3f} {r['ts_med']:11.2f} {r['ts_p90']:8.2f}")
 
     if not args.no_accuracy:
         acc = accuracy_rows(default_model, args.ts, (5, 10, 20, 40))

@@ -140,11 +140,12 @@ class NewmarkIntegrator:
     threshold pivoting (DiagPivotThresh = 0, safe for the symmetric positive
     definite K̄; with pivoting allowed SuperLU picks off-diagonal pivots on
     the plate's mixed w/θ scaling and the fill explodes). Measured on the
-    paper model's K̄ (benchmarks/bench_plant.py): 2 430 DOFs: fill 0.24 M,
-    factorisation ≈ 24 ms, solve ≈ 0.2 ms; 10 620 DOFs: fill 1.6 M, ≈ 0.1 s,
-    solve ≈ 1.3–2.6 ms — against the default COLAMD with pivoting 0.39 M /
-    0.34 ms and 2.9 M / 13 ms, and the same ordering with pivoting 3.3 M
-    fill / 3.3 ms and 65 M fill / 0.2–0.3 s per solve. The right-hand
+    paper model's K̄ (benchmarks/bench_plant.py; ranges: idle vs loaded
+    machine): 2 430 DOFs: LU fill 0.24 M, factorisation 16–24 ms, solve
+    0.2 ms; 10 620 DOFs: fill 1.6 M, 55–180 ms, solve 1.4–2.6 ms. scipy's
+    default (COLAMD, partial pivoting): 0.38 M / 18–50 ms / 0.31 ms and
+    2.9 M / 140–340 ms / 4.8–13 ms; the same MMD ordering with pivoting: 3.3 M
+    fill / 3.3 ms per solve and 65 M fill / 0.2–0.3 s per solve. The right-hand
     side's M and C products are precombined into one sparse matrix
     B = [c0 M + c1 C, c2 M + c4 C, c3 M + c5 C] (n, 3n), so a step costs
     one sparse product, one pair of triangular solves and a few vector

@@ -30,9 +30,10 @@ from plant.newmark import NewmarkIntegrator, setting_by_name
 #: with the dissipative rule. It is first order in Δt for both rules: δ = 0.6
 #: is first order, and with δ = ½ the command jump at each Ts (ẍ carried over
 #: from before the jump) costs one order too. The static response is exact at
-#: any Δt. The cost is linear (≈ 0.3 ms per sub-step at 2 430 DOFs, ≈ 1.5–7 ms
-#: at 10 620), so 20 sub-steps keep the error near 2.5 % for ≈ 6 ms per Ts on
-#: an idle core: a 200-step closed loop spends about a second in the plant.
+#: any Δt. The cost is linear (≈ 0.3 ms per sub-step at 2 430 DOFs, ≈ 2 ms at
+#: 10 620 on an idle core), so 20 sub-steps keep the error near 2.5 % for
+#: ≈ 7 ms per Ts (≈ 45 ms on the fine mesh): a 200-step closed loop spends
+#: about 1.5 s in the plant.
 DEFAULT_SUBSTEPS = 20
 
 
@@ -66,7 +67,7 @@ class Plant:
 
     Parameters: ``model`` a ReflectorModel; ``ts`` sampling period [s];
     ``substeps`` Newmark sub-steps per period (int ≥ 1; Δt = ts/substeps;
-    default 20, Δt = 1 ms: ≈ 2.5 % transient error for ≈ 6 ms per Ts on the
+    default 20, Δt = 1 ms: ≈ 2.5 % transient error for ≈ 7 ms per Ts on the
     paper model, see `DEFAULT_SUBSTEPS` for the measurement);
     ``integrator`` ``"dissipative"`` (default: δ = 0.6, α = 0.3025, damps the
     stiffest modes that the paper's rule leaves ringing after each command

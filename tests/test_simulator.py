@@ -287,7 +287,7 @@ def test_paper_model_step_response_settles_to_static_deflection(paper_model):
         meas = plant.step(u)
     x_static = scipy.sparse.linalg.spsolve(m.K.tocsc(), m.D @ u)
     y_static = x_static[m.obs_dofs]
-    np.testing.assert_allclose(meas.y_true, y_static, rtol=0, atol=2e-5 * np.max(np.abs(y_static)))
+    np.testing.assert_allclose(meas.y_true, y_static, rtol=0, atol=1e-6 * np.max(np.abs(y_static)))
     e = y_static - m.target
     assert plant.true_rms() == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-5)
 
