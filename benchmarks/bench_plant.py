@@ -4,7 +4,7 @@ Table 1, for the default paper mesh and a fine mesh (≥ 10 000 DOFs, from
 ``load_scenario("paper")`` with ``mesh.divisions`` replaced), median over
 ``--repeat`` repetitions (wall clock):
   factor ms    SuperLU factorisation of K̄ = K + c0 M + c1 C as the plant does
-               it (`NewmarkIntegrator`: MMD on Kᵀ+K, symmetric mode, no pivoting)
+               it (`NewmarkIntegrator`: MMD on Kᵀ+K, symmetric mode, diagonal pivots)
   solve ms     one K̄ x = F̄ solve with that factorisation
   COLAMD …     fill, factorisation and solve of the same K̄ with scipy's default
                splu (COLAMD, partial pivoting), for comparison

@@ -132,11 +132,40 @@ def consistent_acceleration(M, C, K, f, x, v) -> np.ndarray:
     return np.asarray(spla.spsolve(M.tocsc(), rhs), dtype=float).reshape(n)
 
 
+def factorize_effective_stiffness(kbar, rtol: float = 1e-8):
+    """Sparse LU of K̄ (n, n) for repeated solves (DESIGN.md section 3).
+
+    First SuperLU with the minimum-degree ordering on Kᵀ + K, symmetric mode
+    and diagonal pivots (`SUPERLU_OPTIONS`, DiagPivotThresh = 0: any nonzero
+    diagonal entry is taken; the fast choice for a symmetric positive
+    definite K̄); it is accepted if a solve with a seeded random
+    right-hand side leaves a relative residual below ``rtol``. Otherwise (an
+    indefinite or badly scaled user model) it falls back to scipy's default
+    COLAMD ordering with partial pivoting. Returns (SuperLU object, name of
+    the method used: ``"mmd-diagonal"`` or ``"colamd-pivot"``); raises
+    NewmarkError if K̄ is singular.
+    """
+    kbar = sp.csc_matrix(kbar)
+    b = np.random.default_rng(0).standard_normal(kbar.shape[0])
+    try:
+        lu = spla.splu(kbar, permc_spec="MMD_AT_PLUS_A", options=SUPERLU_OPTIONS)
+        x = lu.solve(b)
+        if np.all(np.isfinite(x)) and np.linalg.norm(kbar @ x - b) <= rtol * np.linalg.norm(b):
+            return lu, "mmd-diagonal"
+    except RuntimeError:  # singular on this path: let partial pivoting decide
+        pass
+    try:
+        return spla.splu(kbar), "colamd-pivot"
+    except RuntimeError as exc:  # SuperLU reports a singular K̄ this way
+        raise NewmarkError(f"effective stiffness K̄ is singular: {exc}") from exc
+
+
 class NewmarkIntegrator:
     """One-step Newmark map for M ẍ + C ẋ + K x = f (DESIGN.md section 3).
 
-    The constructor forms K̄ = K + c0 M + c1 C and factorises it once with
-    SuperLU: minimum-degree ordering on Kᵀ + K, symmetric mode and no
+    The constructor forms K̄ = K + c0 M + c1 C and factorises it once
+    (`factorize_effective_stiffness`; ``factorization`` names the method
+    used) with SuperLU: minimum-degree ordering on Kᵀ + K, symmetric mode and no
     threshold pivoting (DiagPivotThresh = 0, safe for the symmetric positive
     definite K̄; with pivoting allowed SuperLU picks off-diagonal pivots on
     the plate's mixed w/θ scaling and the fill explodes). Measured on the
@@ -162,10 +191,7 @@ class NewmarkIntegrator:
         c = self.consts
         self.M, self.C, self.K = M, C, K
         kbar = effective_stiffness(M, C, K, c)
-        try:
-            self._lu = spla.splu(kbar, permc_spec="MMD_AT_PLUS_A", options=SUPERLU_OPTIONS)
-        except RuntimeError as exc:  # SuperLU reports a singular K̄ this way
-            raise NewmarkError(f"effective stiffness K̄ is singular: {exc}") from exc
+        self._lu, self.factorization = factorize_effective_stiffness(kbar)
         self._rhs = sp.hstack(
             [c.c0 * M + c.c1 * C, c.c2 * M + c.c4 * C, c.c3 * M + c.c5 * C], format="csr"
         )

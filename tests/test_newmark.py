@@ -15,6 +15,7 @@ from plant.newmark import (
     NewmarkIntegrator,
     consistent_acceleration,
     effective_stiffness,
+    factorize_effective_stiffness,
     setting_by_name,
 )
 
@@ -280,3 +281,24 @@ def test_stiff_mode_ringing_decays_only_with_dissipative_rule():
     assert early_p > 1e-7 and early_d > 1e-7  # the step does excite the stiff mode
     assert velocities["paper"][30:].max() > 0.5 * early_p
     assert velocities["dissipative"][30:].max() < 1e-2 * early_d
+
+
+def test_factorization_uses_fast_path_for_spd_and_falls_back_otherwise():
+    rng = np.random.default_rng(5)
+    n = 8
+    M, K = random_spd(n, rng, 1.0), random_spd(n, rng, 10.0)
+    integ = NewmarkIntegrator(M, 0.01 * M, K, 0.01)
+    assert integ.factorization == "mmd-diagonal"
+    # symmetric, well conditioned, tiny diagonal: diagonal pivots (1e-14) blow
+    # the factors up, the residual check catches it and partial pivoting solves it
+    A = np.array([[1e-14, 1.0, 0.0], [1.0, 1e-14, 0.0], [0.0, 0.0, 2.0]])
+    lu, method = factorize_effective_stiffness(sp.csc_matrix(A))
+    assert method == "colamd-pivot"
+    b = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(A @ lu.solve(b), b, rtol=1e-12, atol=1e-12)
+    # SuperLU still leaves an exactly zero diagonal pivot, so a zero diagonal is no trouble
+    A0 = np.array([[0.0, 1.0], [1.0, 0.0]])
+    lu, _ = factorize_effective_stiffness(sp.csc_matrix(A0))
+    np.testing.assert_allclose(A0 @ lu.solve(b[:2]), b[:2], rtol=1e-12, atol=1e-12)
+    with pytest.raises(NewmarkError, match="singular"):
+        factorize_effective_stiffness(sp.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]])))
