@@ -93,12 +93,12 @@ class Plant:
     ):
         if not isinstance(model, ReflectorModel):
             raise PlantError(f"model must be a ReflectorModel, got {type(model).__name__}")
-        ts = float(ts)
+        ts = _as_float("ts", ts)
         if not (math.isfinite(ts) and ts > 0.0):
             raise PlantError(f"sampling period ts must be finite and > 0 s, got {ts!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or substeps < 1:
             raise PlantError(f"substeps must be an integer >= 1, got {substeps!r}")
-        noise_sigma = float(noise_sigma)
+        noise_sigma = _as_float("noise_sigma", noise_sigma)
         if not (math.isfinite(noise_sigma) and noise_sigma >= 0.0):
             raise PlantError(f"noise_sigma must be finite and >= 0 m, got {noise_sigma!r}")
         if not (model.u_min <= model.u_max):
@@ -216,3 +216,13 @@ class Plant:
             arr.setflags(write=False)
         y, u, y_true, x, v, a = arrays
         return PlantMeasurement(k=self.k, t=self.t, y=y, u=u, y_true=y_true, x=x, v=v, a=a)
+
+
+def _as_float(name: str, value) -> float:
+    """value as a float; PlantError naming the parameter otherwise."""
+    if isinstance(value, bool):
+        raise PlantError(f"{name} must be a number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise PlantError(f"{name} must be a number, got {value!r}") from None

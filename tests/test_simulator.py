@@ -88,6 +88,8 @@ def test_measure_is_stable_within_a_step_and_read_only(model):
     (dict(substeps=True), "substeps"),
     (dict(noise_sigma=-1e-5), "noise_sigma"),
     (dict(noise_sigma=float("nan")), "noise_sigma"),
+    (dict(noise_sigma=None), "noise_sigma"),
+    (dict(ts="fast"), "ts must be a number"),
     (dict(integrator="euler"), "unknown Newmark setting"),
 ])
 def test_bad_configuration_is_rejected(model, kwargs, match):
