@@ -11,13 +11,15 @@ Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
 - ``method="lemke"`` — the paper's method: the LCP of eqs. 42-50
   (ν = (λ̄, λ̲), U = U_unc − P⁻¹(λ̄ − λ̲), w = M ν + q_lcp) solved by
   :func:`controllers.lcp.lemke`;
-- ``method="active-set"`` (default) — a primal-dual active-set method on the
-  same KKT system, warm-started from a previous active set. For each active set
-  the exact solution is an affine map of q (from a Cholesky factor of the free
-  block of P); the maps are cached, so a warm solve whose active set did not
-  change costs one small matrix-vector product plus the KKT sign test. It falls
-  back to Lemke when it cycles or exceeds its iteration bound, so it is exact
-  and finite.
+- ``method="active-set"`` (default) — an exact active-set method on the same
+  KKT system, warm-started from a previous active set: primal-dual active-set
+  (block) steps, then, if they stall, the primal active-set method; each step
+  solves the equality-constrained problem of one set by a Cholesky factor of
+  the free block of P. For a set that has been optimal twice, the exact
+  solution and the KKT test rows are cached as affine maps of q, so a warm
+  solve whose active set did not change costs two small matrix-vector products.
+  It falls back to Lemke after a bounded number of steps, so it is exact and
+  finite.
 
 Both return a :class:`QPResult` whose ``u`` is always inside [lo, hi]; the status
 says whether it is a verified solution.
@@ -131,14 +133,16 @@ class BoxQP:
     method : "active-set" (default, fast, exact) or "lemke" (the paper's LCP).
     max_iter : iteration bound of the active-set method before it falls back to
         Lemke (default 4n + 20).
-    cache_size : number of active sets whose solution maps are kept (FIFO);
-        0 disables the cache.
+    cache_size : number of active sets remembered (FIFO); a set's solution map
+        is built the second time it is optimal. 0 disables the cache.
     max_pivots : Lemke's pivot limit (default 50 · 2n).
 
     Offline work: Cholesky factor L of P (P = L Lᵀ), P⁻¹ = L⁻ᵀ L⁻¹, the LCP
-    matrix M = [[P⁻¹, −P⁻¹], [−P⁻¹, P⁻¹]] (2n, 2n) of eq. 47. ``solve`` only
-    forms vectors (plus, on an active-set cache miss, one Cholesky factor of a
-    principal block of P).
+    matrix M = [[P⁻¹, −P⁻¹], [−P⁻¹, P⁻¹]] (2n, 2n) of eq. 47. ``solve`` forms
+    vectors; the active-set method also factors principal blocks of P when the
+    warm-start set is not optimal (or its map is not cached yet).
+
+    Counters: n_solves, n_fallbacks (active-set → Lemke), n_cache_builds.
     """
 
     METHODS = ("active-set", "lemke")
@@ -202,12 +206,6 @@ class BoxQP:
         self._cold_key = cold.tobytes()
 
     # ----------------------------------------------------------------- helpers
-    def _check_q(self, q) -> np.ndarray:
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.n,):
-            raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
-        return q
-
     def _warm_active(self, warm_start) -> np.ndarray:
         a = warm_start.active if isinstance(warm_start, QPResult) else warm_start
         a = np.asarray(a)
@@ -444,8 +442,9 @@ class BoxQP:
 
         U_unc = −P⁻¹q, q_lcp = [hi − U_unc; U_unc − lo], ν from Lemke,
         U = U_unc − P⁻¹(λ̄ − λ̲). Round-off outside the box (up to 1e-10 × the
-        scale of the terms) is clipped; a larger excursion or a failed KKT
-        gradient check makes the status INACCURATE.
+        scale of the terms |U_unc|, |P⁻¹λ|, 150 V) is clipped; a larger excursion
+        or a failed KKT gradient check makes the status INACCURATE. When solved,
+        U is polished on the identified active set (see the code comment).
         """
         n = self.n
         u_unc = -sla.cho_solve((self.L, True), q)
@@ -466,6 +465,15 @@ class BoxQP:
         active[self.fixed] = -1
         active.flags.writeable = False
         if status is QPStatus.SOLVED:
+            # Polish: re-solve the equality-constrained problem of the set Lemke
+            # identified (complementarity: λ̄_i > 0 ⇒ U_i = hi_i, λ̲_i > 0 ⇒ U_i = lo_i)
+            # with a Cholesky factor of P_FF; avoids the cancellation in
+            # U_unc − P⁻¹λ when |U_unc| >> 150 V. Kept only if it passes the checks.
+            u_pol, _ = self._eqp(q, active)
+            free = active == 0
+            if (np.all(u_pol[free] >= self.lo[free]) and np.all(u_pol[free] <= self.hi[free])
+                    and self.kkt_ok(u_pol, q, active)):
+                return QPResult(u_pol, status, res.pivots, active, "lemke")
             if excursion > tol_u or not self.kkt_ok(u, q, active):
                 status = QPStatus.INACCURATE
         return QPResult(u, status, res.pivots, active, "lemke")
