@@ -5,6 +5,7 @@
     python launch.py run [options]   # one closed-loop run (see --help)
     python launch.py model-info      # the FE model's summary
     python launch.py export-model --out DIR
+    python launch.py monitor [--connect EP] [--namespace NS]   # live table of a run
 """
 from __future__ import annotations
 
@@ -39,6 +40,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(handler="launcher.model_cmds:export_model")
+
+    p = sub.add_parser("monitor", help="attach to a running system and show a live table")
+    from bus_schemas.zenoh_transport import add_bus_arguments
+
+    add_bus_arguments(p)
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds and print the final table")
+    p.add_argument("--once", action="store_true",
+                   help="no live display: gather briefly (or for --duration), print one table")
+    p.set_defaults(handler="coordinator.monitor:monitor")
     return parser
 
 
