@@ -50,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--once", action="store_true",
                    help="no live display: gather briefly (or for --duration), print one table")
     p.set_defaults(handler="coordinator.monitor:monitor")
+
+    p = sub.add_parser("bench", help="speed and scaling benchmarks: DIR/bench.json + bench.md")
+    p.add_argument("--quick", action="store_true", help="a short version (for tests)")
+    p.add_argument("--out", default=None, help="output directory (default runs/bench-<time>)")
+    p.set_defaults(handler="launcher.bench:bench")
     return parser
 
 
