@@ -1,0 +1,627 @@
+"""The live monitor of a run: ``python launch.py monitor`` (DESIGN.md sections 9-10, issue 4).
+
+- ``MonitorState``: a pure fold (no bus, no clock of its own: every update takes ``now``, a
+  monotonic time in seconds) of the ``<ns>/telemetry`` messages and the ``<ns>/alive/**``
+  liveliness events into the rows of the table: step, iterations, ρ, true RMS residual [m],
+  step time [ms], steps per second, plant / coordinator presence, per-agent state
+  (live / late / dead) with its last solve time [ms] and cost, rejected and ignored messages,
+  and the latest events.
+- ``render(state, now)``: the table as a rich renderable (rich tables; no escape codes).
+- ``follow(transport, state, ...)``: feeds a transport's inbox into a state, refreshing a rich
+  ``Live`` display a few times per second.
+- ``monitor(args)``: the CLI handler (opens a ``ZenohTransport`` from the bus options).
+
+What the run publishes (coordinator/node.py, plant/node.py), all ``Telemetry(kind, k, data)``:
+
+| kind        | data                                                                         |
+| ----------- | ---------------------------------------------------------------------------- |
+| "step"      | plant: ``role, rms_m, finished``                                             |
+| "step"      | coordinator: ``role, iterations, converged, step_ms, rho_max, live, late,``  |
+|             | ``u_min, u_max``                                                             |
+| "iteration" | coordinator: ``role, p, rho_max, cost {"i": Φ_i}, solve_ms {"i": ms},``      |
+|             | ``iteration_ms``                                                             |
+| "event"     | ``event`` ("agent-alive" / "agent-dead" / "agent-late"), ``agent``, ``k``    |
+
+Hostile input is expected: a payload that does not decode, or whose data lacks a field the
+table uses or holds one of the wrong type or range (agent ids outside 1..``max_agents``), is
+counted per kind (``RejectCounter``) and dropped; nothing raises out of ``fold``. Stale and
+duplicate step / iteration records (an old k, or an old (k, p)) are ignored and counted apart,
+except that a plant step that goes back in k after the run finished, or after the plant's
+liveliness token came back, starts a new run on the namespace.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from bus_schemas import keys
+from bus_schemas.messages import (Limits, MessageError, RejectCounter, StaleFilter, Telemetry)
+from bus_schemas.transport import LivelinessEvent, Message
+
+AGENT_LIVE = "live"
+AGENT_LATE = "late"
+AGENT_DEAD = "dead"
+AGENT_UNKNOWN = "unknown"  # named by telemetry but no liveliness news of it yet
+
+DEFAULT_MAX_AGENTS = 64            # agent ids accepted: 1..max_agents (the paper has S <= 30)
+TELEMETRY_MAX_BYTES = 1024 * 1024  # the run's telemetry is a few hundred bytes per message
+RATE_WINDOW_S = 5.0                # steps per second: over the arrivals of the last 5 s
+MAX_EVENTS_SHOWN = 6
+REFRESH_S = 0.25                   # display refresh period (4 per second)
+ONCE_DEFAULT_S = 1.0               # --once without --duration: gather this long, then print
+
+_KNOWN_EVENTS = ("agent-alive", "agent-dead", "agent-late")
+
+
+class MonitorArgumentError(ValueError):
+    """An invalid monitor option (e.g. a non-positive --duration)."""
+
+
+# ------------------------------------------------------------------------- field checks
+# Each reads one field of a telemetry data map and raises MessageError(kind, detail), with
+# the kinds of bus_schemas.messages.KINDS, when it is missing or not what the table needs.
+
+def _require(data: Mapping, name: str) -> Any:
+    if name not in data:
+        raise MessageError("missing-field", f"telemetry data has no {name!r}")
+    return data[name]
+
+
+def _number(data: Mapping, name: str, *, minimum: float | None = None,
+            required: bool = True) -> float | None:
+    if not required and name not in data:
+        return None
+    v = _require(data, name)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise MessageError("type", f"telemetry {name} must be a number, got {type(v).__name__}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise MessageError("non-finite", f"telemetry {name} = {f}")
+    if minimum is not None and f < minimum:
+        raise MessageError("value", f"telemetry {name} = {f} < {minimum}")
+    return f
+
+
+def _integer(data: Mapping, name: str, *, minimum: int, maximum: int) -> int:
+    v = _require(data, name)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MessageError("type", f"telemetry {name} must be an int, got {type(v).__name__}")
+    if not minimum <= v <= maximum:
+        raise MessageError("value", f"telemetry {name} = {v} outside {minimum}..{maximum}")
+    return v
+
+
+def _flag(data: Mapping, name: str, *, default: bool | None = None) -> bool:
+    if default is not None and name not in data:
+        return default
+    v = _require(data, name)
+    if not isinstance(v, bool):
+        raise MessageError("type", f"telemetry {name} must be a bool, got {type(v).__name__}")
+    return v
+
+
+def _agent_id(v: Any, max_agents: int, what: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MessageError("type", f"telemetry {what}: agent id must be an int, "
+                                   f"got {type(v).__name__}")
+    if not 1 <= v <= max_agents:
+        raise MessageError("id-range", f"telemetry {what}: agent id {v} outside 1..{max_agents}")
+    return v
+
+
+def _live_mask(data: Mapping, max_agents: int) -> list[bool]:
+    v = _require(data, "live")
+    if not isinstance(v, list):
+        raise MessageError("type", f"telemetry live must be a list, got {type(v).__name__}")
+    if len(v) > max_agents:
+        raise MessageError("id-range", f"telemetry live has {len(v)} entries "
+                                       f"(more than {max_agents} agents)")
+    if any(isinstance(x, bool) or x not in (0, 1) for x in v):
+        raise MessageError("value", "telemetry live entries must be 0 or 1")
+    return [x == 1 for x in v]
+
+
+def _id_list(data: Mapping, name: str, max_agents: int) -> list[int]:
+    if name not in data:
+        return []
+    v = data[name]
+    if not isinstance(v, list):
+        raise MessageError("type", f"telemetry {name} must be a list, got {type(v).__name__}")
+    return [_agent_id(x, max_agents, name) for x in v]
+
+
+def _per_agent(data: Mapping, name: str, max_agents: int, *,
+               minimum: float | None = None) -> dict[int, float]:
+    """A map {"i": number} of agent ids 1..max_agents (decimal keys, as the coordinator sends)."""
+    if name not in data:
+        return {}
+    v = data[name]
+    if not isinstance(v, Mapping):
+        raise MessageError("type", f"telemetry {name} must be a map, got {type(v).__name__}")
+    out: dict[int, float] = {}
+    for key in v:
+        if not key.isascii() or not key.isdigit() or len(key) > 6:
+            raise MessageError("id-range", f"telemetry {name}: key {key[:16]!r} is not an agent id")
+        out[_agent_id(int(key), max_agents, name)] = _number(v, key, minimum=minimum)
+    return out
+
+
+# ------------------------------------------------------------------------------- state
+
+@dataclass
+class AgentRow:
+    """What the monitor knows of agent ``agent`` (1..S).
+
+    token: its liveliness token is present (True), gone (False) or never seen (None), as the
+    latest of the monitor's own liveliness events and the coordinator's agent-alive/-dead
+    events says; late_k: the last step the coordinator dropped it for missing a deadline;
+    in_loop: it was live in the coordinator's last completed step; solve_ms / cost / solve_k:
+    its last reported LCP solve time [ms], cost Φ_i and the step they came from; since_k: the
+    step at which ``token`` last changed.
+    """
+
+    agent: int
+    token: bool | None = None
+    late_k: int | None = None
+    in_loop: bool | None = None
+    solve_ms: float | None = None
+    cost: float | None = None
+    solve_k: int | None = None
+    since_k: int | None = None
+
+
+class MonitorState:
+    """Pure fold of telemetry and liveliness into the monitor's rows (see the module docstring).
+
+    ``namespace``: the run's namespace (keys outside it are ignored); ``where``: how the
+    monitor reaches the bus, shown while it waits; ``max_agents``: agent ids beyond this are
+    rejected (bounds the table whatever a hostile peer sends).
+    """
+
+    def __init__(self, namespace: str = keys.DEFAULT_NAMESPACE, *, where: str = "",
+                 max_agents: int = DEFAULT_MAX_AGENTS):
+        self.namespace = keys.validate_namespace(namespace)
+        if isinstance(max_agents, bool) or not isinstance(max_agents, int) or max_agents < 1:
+            raise ValueError(f"max_agents must be a positive int, got {max_agents!r}")
+        self.where = where
+        self.max_agents = max_agents
+        self.limits = Limits.sizes_unknown(TELEMETRY_MAX_BYTES)
+        self.rejects = RejectCounter("monitor")
+        self._key_telemetry = keys.telemetry(namespace)
+        self.plant_token: bool | None = None
+        self.coordinator_token: bool | None = None
+        self.ignored = 0            # stale/duplicate records, unknown roles or kinds
+        self.received = 0           # telemetry messages accepted
+        self.runs = 0               # new runs seen after the first one
+        self._plant_returned = False
+        self._reset_run()
+
+    def _reset_run(self) -> None:
+        self.fresh = StaleFilter()
+        self.agents: dict[int, AgentRow] = {
+            i: AgentRow(i, token=row.token) for i, row in getattr(self, "agents", {}).items()}
+        self.k: int | None = None               # plant's latest step
+        self.rms_m: float | None = None
+        self.rms_initial_m: float | None = None
+        self.finished = False
+        self.coord_k: int | None = None         # coordinator's last completed step
+        self.iterations: int | None = None
+        self.converged: bool | None = None
+        self.step_ms: float | None = None
+        self.u_range: tuple[float, float] | None = None
+        self.iter_k: int | None = None          # last iteration record: step, p, ρ
+        self.iter_p: int | None = None
+        self.rho_max: float | None = None
+        self.n_agents: int | None = None        # S, from the coordinator's live mask
+        self.events: deque[str] = deque(maxlen=MAX_EVENTS_SHOWN)
+        self._arrivals: deque[tuple[float, int]] = deque()
+        self._last_step_at: float | None = None
+
+    # -- input ---------------------------------------------------------------------------------
+    def fold(self, item: Message | LivelinessEvent, now: float) -> None:
+        """Fold one inbox item (a telemetry Message or a LivelinessEvent) at time ``now`` [s]."""
+        if isinstance(item, LivelinessEvent):
+            self.fold_liveliness(item.key, item.alive, now)
+        elif isinstance(item, Message):
+            if item.key != self._key_telemetry:
+                self.ignored += 1
+                return
+            msg = self.rejects.decode(item.payload, self.limits, Telemetry, key=item.key)
+            if msg is not None:
+                self.fold_telemetry(msg, now, key=item.key)
+        else:
+            self.ignored += 1
+
+    def fold_telemetry(self, msg: Telemetry, now: float, key: str = "") -> bool:
+        """Fold one decoded Telemetry; returns whether it changed the rows. Data that lacks
+        a field the table uses, or holds one of the wrong type or range, is counted in
+        ``rejects`` and dropped."""
+        try:
+            if msg.kind == "event":
+                return self._on_event(msg.k, msg.data)
+            role = _require(msg.data, "role")
+            if role == keys.ROLE_PLANT and msg.kind == "step":
+                return self._on_plant_step(msg.k, msg.data, now)
+            if role == keys.ROLE_COORDINATOR and msg.kind == "step":
+                return self._on_coordinator_step(msg.k, msg.data)
+            if role == keys.ROLE_COORDINATOR and msg.kind == "iteration":
+                return self._on_iteration(msg.k, msg.data)
+            if not isinstance(role, str):
+                raise MessageError("type", f"telemetry role must be a str, "
+                                           f"got {type(role).__name__}")
+            self.ignored += 1                   # another role's or kind's figures
+            return False
+        except MessageError as e:
+            self.rejects.reject(e, key or self._key_telemetry)
+            return False
+
+    def fold_liveliness(self, key: str, alive: bool, now: float) -> bool:
+        """Fold a liveliness token appearing (alive) or disappearing at ``key``. Keys of this
+        namespace that are not ``<ns>/alive/<role>/<id>`` are counted as rejected."""
+        try:
+            role, ident = keys.parse_alive(key)
+        except keys.InvalidKey as e:
+            self.rejects.reject(MessageError("value", str(e)), key)
+            return False
+        if key != keys.alive(self.namespace, role, ident):   # another namespace
+            self.ignored += 1
+            return False
+        if role == keys.ROLE_PLANT:
+            if alive and self.plant_token is False:
+                self._plant_returned = True     # a new plant process: maybe a new run
+            self.plant_token = alive
+        elif role == keys.ROLE_COORDINATOR:
+            self.coordinator_token = alive
+        elif role == keys.ROLE_AGENT:
+            if not 1 <= ident <= self.max_agents:
+                self.rejects.reject(MessageError(
+                    "id-range", f"agent token id {ident} outside 1..{self.max_agents}"), key)
+                return False
+            self._set_token(ident, alive)
+        else:                                   # monitors and other tools
+            self.ignored += 1
+            return False
+        return True
+
+    # -- telemetry kinds -------------------------------------------------------------------------
+    def _agent(self, i: int) -> AgentRow:
+        row = self.agents.get(i)
+        if row is None:
+            row = self.agents[i] = AgentRow(i)
+        return row
+
+    def _set_token(self, i: int, alive: bool) -> None:
+        row = self._agent(i)
+        if row.token is not alive:
+            row.token = alive
+            row.since_k = self.k
+
+    def _on_plant_step(self, k: int, data: Mapping, now: float) -> bool:
+        rms = _number(data, "rms_m", minimum=0.0)
+        finished = _flag(data, "finished", default=False)
+        if not self.fresh.is_fresh("plant", k):
+            if self.k is not None and k < self.k and (self.finished or self._plant_returned):
+                self._reset_run()               # a new run on the same namespace
+                self.runs += 1
+            else:
+                self.ignored += 1
+                return False
+        self._plant_returned = False
+        self.fresh.accept("plant", k)
+        self.received += 1
+        if self.rms_initial_m is None:
+            self.rms_initial_m = rms
+        self.k, self.rms_m, self.finished = k, rms, finished
+        self._arrivals.append((now, k))
+        self._last_step_at = now
+        while self._arrivals and self._arrivals[0][0] < now - RATE_WINDOW_S:
+            self._arrivals.popleft()
+        return True
+
+    def _on_coordinator_step(self, k: int, data: Mapping) -> bool:
+        iterations = _integer(data, "iterations", minimum=0, maximum=10_000)
+        converged = _flag(data, "converged")
+        step_ms = _number(data, "step_ms", minimum=0.0)
+        rho = _number(data, "rho_max", minimum=0.0)
+        live = _live_mask(data, self.max_agents)
+        late = _id_list(data, "late", self.max_agents)
+        u_min = _number(data, "u_min", required=False)
+        u_max = _number(data, "u_max", required=False)
+        if not self.fresh.accept(("coordinator", "step"), k):
+            self.ignored += 1
+            return False
+        self.received += 1
+        self.coord_k, self.iterations, self.converged, self.step_ms = k, iterations, converged, step_ms
+        if self.iter_k is None or (self.iter_k, self.iter_p or 0) <= (k, iterations):
+            self.rho_max = rho
+        self.u_range = None if u_min is None or u_max is None else (u_min, u_max)
+        self.n_agents = len(live)
+        for i, flag in enumerate(live, start=1):
+            self._agent(i).in_loop = flag
+        for i in late:
+            row = self._agent(i)
+            row.late_k = k if row.late_k is None else max(row.late_k, k)
+        return True
+
+    def _on_iteration(self, k: int, data: Mapping) -> bool:
+        p = _integer(data, "p", minimum=1, maximum=10_000)
+        rho = _number(data, "rho_max", minimum=0.0)
+        costs = _per_agent(data, "cost", self.max_agents)
+        solve = _per_agent(data, "solve_ms", self.max_agents, minimum=0.0)
+        _number(data, "iteration_ms", minimum=0.0, required=False)
+        if not self.fresh.accept(("coordinator", "iteration"), k, p):
+            self.ignored += 1
+            return False
+        self.received += 1
+        self.iter_k, self.iter_p, self.rho_max = k, p, rho
+        for i in costs.keys() | solve.keys():
+            row = self._agent(i)
+            row.cost = costs.get(i, row.cost)
+            row.solve_ms = solve.get(i, row.solve_ms)
+            row.solve_k = k
+            if row.late_k is not None and k > row.late_k:
+                row.late_k = None               # answering again after a late step
+        return True
+
+    def _on_event(self, k: int, data: Mapping) -> bool:
+        name = _require(data, "event")
+        if not isinstance(name, str):
+            raise MessageError("type", f"telemetry event must be a str, got {type(name).__name__}")
+        if name not in _KNOWN_EVENTS:
+            self.received += 1
+            self.events.append(f"k={k}: {name[:40]}")
+            return True
+        i = _agent_id(_require(data, "agent"), self.max_agents, "agent")
+        self.received += 1
+        row = self._agent(i)
+        if name == "agent-late":
+            row.late_k = k if row.late_k is None else max(row.late_k, k)
+            self.events.append(f"k={k}: agent {i} late")
+        else:
+            self._set_token(i, name == "agent-alive")
+            self.events.append(f"k={k}: agent {i} {'alive' if name == 'agent-alive' else 'dead'}")
+        return True
+
+    # -- output --------------------------------------------------------------------------------
+    @property
+    def has_data(self) -> bool:
+        """Whether any telemetry or any token of the run arrived."""
+        return (self.received > 0 or self.plant_token is not None
+                or self.coordinator_token is not None or bool(self.agents))
+
+    def agent_state(self, i: int) -> str:
+        """live / late / dead / unknown for agent ``i`` (dead wins over late; late holds for
+        the step the coordinator dropped the agent in, until it answers in a later step)."""
+        row = self.agents.get(i)
+        if row is None:
+            return AGENT_UNKNOWN
+        if row.token is False:
+            return AGENT_DEAD
+        if row.late_k is not None and (self.coord_k is None or row.late_k >= self.coord_k):
+            return AGENT_LATE
+        if row.token is True:
+            return AGENT_LIVE
+        return AGENT_UNKNOWN
+
+    def steps_per_second(self, now: float) -> float | None:
+        """Plant steps per second over the last ``RATE_WINDOW_S`` seconds before ``now``
+        (0 when no step arrived in that window; None before two steps were seen)."""
+        if self._last_step_at is None:
+            return None
+        window = [(t, k) for t, k in self._arrivals if t >= now - RATE_WINDOW_S]
+        if not window:
+            return 0.0
+        (t0, k0), (t1, k1) = window[0], window[-1]
+        if len(window) < 2 or t1 <= t0:
+            return None
+        return (k1 - k0) / (t1 - t0)
+
+    def summary_rows(self, now: float) -> list[tuple[str, str]]:
+        """The run table as (label, text) rows."""
+        def pres(tok: bool | None) -> str:
+            return {True: "present", False: "gone", None: "not seen"}[tok]
+
+        step = "—" if self.k is None else f"{self.k}" + (" (finished)" if self.finished else "")
+        if self.iterations is None:
+            iters = "—"
+        else:
+            iters = (f"{self.iterations} ({'converged' if self.converged else 'not converged'}"
+                     f", step {self.coord_k})")
+        if self.iter_k is not None and (self.coord_k is None or self.iter_k > self.coord_k):
+            iters += f"; step {self.iter_k}: p = {self.iter_p}"
+        rho = "—" if self.rho_max is None else f"{self.rho_max:.3e}"
+        if self.rms_m is None:
+            rms = "—"
+        else:
+            rms = f"{self.rms_m * 1e6:.2f} µm"
+            if self.rms_initial_m:
+                rms += (f" (initial {self.rms_initial_m * 1e6:.2f} µm, "
+                        f"reduction {100.0 * (1.0 - self.rms_m / self.rms_initial_m):.1f} %)")
+        step_ms = "—" if self.step_ms is None else f"{self.step_ms:.2f} ms"
+        rate = self.steps_per_second(now)
+        rate_text = "—" if rate is None else f"{rate:.1f}"
+        volts = ("—" if self.u_range is None
+                 else f"{self.u_range[0]:.1f} .. {self.u_range[1]:.1f} V")
+        rej = str(self.rejects.total)
+        if self.rejects.total:
+            rej += " (" + ", ".join(f"{kind} {n}" for kind, n in sorted(self.rejects.counts.items())) + ")"
+        return [("step", step), ("iterations", iters), ("ρ max", rho), ("RMS residual", rms),
+                ("step time", step_ms), ("steps/s", rate_text), ("voltages", volts),
+                ("plant", pres(self.plant_token)), ("coordinator", pres(self.coordinator_token)),
+                ("rejected messages", rej), ("ignored (stale/other)", str(self.ignored))]
+
+    def agent_rows(self) -> list[tuple[str, ...]]:
+        """One row per agent 1..max(S, known ids): id, state, in loop, solve [ms], cost, since."""
+        top = max([self.n_agents or 0, *self.agents])
+        rows = []
+        for i in range(1, top + 1):
+            row = self.agents.get(i) or AgentRow(i)
+            solve = "—" if row.solve_ms is None else f"{row.solve_ms:.3f}"
+            cost = "—" if row.cost is None else f"{row.cost:.4g}"
+            loop = {True: "yes", False: "no", None: "—"}[row.in_loop]
+            since = "—" if row.since_k is None else str(row.since_k)
+            rows.append((str(i), self.agent_state(i), loop, solve, cost, since))
+        return rows
+
+    def status_line(self) -> str:
+        """One line: waiting for a run (and where), or the run's state."""
+        if not self.has_data:
+            return f"waiting for a run on namespace {self.namespace!r}" + (
+                f" ({self.where})" if self.where else "")
+        if self.received == 0:
+            return f"namespace {self.namespace!r}: processes present, waiting for telemetry"
+        state = f"finished at step {self.k}" if self.finished else "in progress"
+        return f"namespace {self.namespace!r}: run {state}"
+
+
+# ------------------------------------------------------------------------------ render
+
+_STATE_STYLE = {AGENT_LIVE: "green", AGENT_LATE: "yellow", AGENT_DEAD: "bold red",
+                AGENT_UNKNOWN: "dim"}
+
+
+def render(state: MonitorState, now: float | None = None):
+    """The monitor's display for ``state`` at ``now`` (default: time.monotonic()): a status
+    line, the run table, the agent table and the latest events, as a rich Group."""
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    now = time.monotonic() if now is None else now
+    parts: list = [Text(state.status_line(), style="bold")]
+    if not state.has_data:
+        if state.rejects.total:
+            parts.append(Text(f"rejected messages: {state.rejects.total}"))
+        return Group(*parts)
+    run = Table(title="run", show_header=False, title_justify="left")
+    run.add_column("", style="cyan", no_wrap=True)
+    run.add_column("")
+    for label, text in state.summary_rows(now):
+        run.add_row(label, text)
+    parts.append(run)
+    rows = state.agent_rows()
+    if rows:
+        agents = Table(title="agents", title_justify="left")
+        for name, justify in (("agent", "right"), ("state", "left"), ("in loop", "left"),
+                              ("solve ms", "right"), ("cost", "right"), ("since k", "right")):
+            agents.add_column(name, justify=justify, no_wrap=True)
+        for r in rows:
+            agents.add_row(r[0], Text(r[1], style=_STATE_STYLE[r[1]]), *r[2:])
+        parts.append(agents)
+    if state.events:
+        parts.append(Text("events: " + "; ".join(state.events), style="dim"))
+    return Group(*parts)
+
+
+# --------------------------------------------------------------------------------- CLI
+
+def describe_bus(options) -> str:
+    """How a BusOptions reaches the bus, in words (for the waiting line)."""
+    parts = []
+    if options.connect:
+        parts.append("connect " + ", ".join(options.connect))
+    if options.listen:
+        parts.append("listen " + ", ".join(options.listen))
+    if options.config_file:
+        parts.append(f"config {options.config_file}")
+    parts.append("multicast scouting " + ("on" if options.multicast_scouting else "off"))
+    return "; ".join(parts)
+
+
+def follow(transport, state: MonitorState, *, duration: float | None = None,
+           on_refresh=None, clock=time.monotonic) -> MonitorState:
+    """Fold ``transport``'s inbox into ``state`` until ``duration`` seconds have passed (None:
+    until KeyboardInterrupt, which propagates), calling ``on_refresh()`` every ``REFRESH_S``.
+    The transport must already subscribe to the telemetry and watch the liveliness keys."""
+    end = None if duration is None else clock() + duration
+    next_refresh = clock()
+    while True:
+        now = clock()
+        if end is not None and now >= end:
+            return state
+        if on_refresh is not None and now >= next_refresh:
+            on_refresh()
+            next_refresh = now + REFRESH_S
+        wait = next_refresh - now if on_refresh is not None else REFRESH_S
+        if end is not None:
+            wait = min(wait, end - now)
+        item = transport.receive(timeout=max(wait, 1e-3))
+        while item is not None:
+            state.fold(item, clock())
+            if clock() >= next_refresh:         # a flood must not freeze the display
+                break
+            item = transport.receive(timeout=0.0)
+
+
+def _check_duration(duration: float | None) -> float | None:
+    if duration is not None and not (math.isfinite(duration) and duration > 0.0):
+        raise MonitorArgumentError(f"--duration must be a positive number of seconds, "
+                                   f"got {duration}")
+    return duration
+
+
+def monitor(args) -> int:
+    """``launch.py monitor``: attach to the run on the bus options' namespace and show the
+    live table until Ctrl-C (exit code 0); with ``--duration S`` stop after S seconds, with
+    ``--once`` show no live display; both print the final table. Exit code 2 for bad
+    options or a bus that cannot be opened."""
+    from rich.console import Console
+    from rich.live import Live
+
+    from bus_schemas.zenoh_transport import BusConfigError, ZenohTransport, bus_options_from_args
+
+    console = Console()
+    try:
+        duration = _check_duration(getattr(args, "duration", None))
+        once = bool(getattr(args, "once", False))
+        if once and duration is None:
+            duration = ONCE_DEFAULT_S
+        options = bus_options_from_args(args)
+        state = MonitorState(options.namespace, where=describe_bus(options))
+        transport = ZenohTransport(options)
+    except (MonitorArgumentError, BusConfigError) as e:
+        print(f"monitor: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # zenoh.ZError and the like: the session did not open
+        print(f"monitor: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 2
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        def _terminate(signum, frame):
+            raise KeyboardInterrupt
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    live_display = console.is_terminal and not once
+    try:
+        ns = options.namespace
+        transport.subscribe(keys.telemetry(ns))
+        transport.watch_liveliness(keys.alive_all(ns))
+        transport.declare_token(keys.alive(ns, keys.ROLE_MONITOR, os.getpid()))
+        if live_display:
+            with Live(render(state), console=console, auto_refresh=False,
+                      redirect_stderr=True) as live:
+                try:
+                    follow(transport, state, duration=duration,
+                           on_refresh=lambda: live.update(render(state), refresh=True))
+                finally:
+                    live.update(render(state), refresh=True)
+        else:
+            try:
+                follow(transport, state, duration=duration)
+            finally:
+                console.print(render(state))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        transport.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    return 0
