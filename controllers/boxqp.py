@@ -15,7 +15,7 @@ Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
   KKT system, warm-started from a previous active set: primal-dual active-set
   (block) steps, then, if they stall, the primal active-set method; each step
   solves the equality-constrained problem of one set by a Cholesky factor of
-  the free block of P. For a set that has been optimal twice, the exact
+  the free block of P. For a set visited twice, the exact
   solution and the KKT test rows are cached as affine maps of q, so a warm
   solve whose active set did not change costs two small matrix-vector products.
   It falls back to Lemke after a bounded number of steps, so it is exact and
@@ -134,7 +134,7 @@ class BoxQP:
     max_iter : iteration bound of the active-set method before it falls back to
         Lemke (default 4n + 20).
     cache_size : number of active sets remembered (FIFO); a set's solution map
-        is built the second time it is optimal. 0 disables the cache.
+        is built on its second visit. 0 disables the cache.
     max_pivots : Lemke's pivot limit (default 50 · 2n).
 
     Offline work: Cholesky factor L of P (P = L Lᵀ), P⁻¹ = L⁻ᵀ L⁻¹, the LCP
@@ -195,7 +195,7 @@ class BoxQP:
         self.n_fallbacks = 0
         self.n_cache_builds = 0
 
-        self._cache: dict = {}   # key -> False (seen once) or (G, T, active)
+        self._cache: dict = {}   # key -> 1 (visited once) or (G, T, active)
         self._y = np.ones(2 * n + 1)       # [U; q; 1]: U = G @ y[n:], tests t = T @ y
         self._t = np.empty(2 * n)
         self._small = n <= 16               # pure-Python min is faster for short vectors
@@ -262,22 +262,22 @@ class BoxQP:
         act_ro.flags.writeable = False
         return G, T, act_ro
 
-    def _remember(self, key: bytes, active: np.ndarray) -> None:
-        """Cache policy: a set's map is built the second time it is the optimum.
-
-        The first time only the key is stored (value None marker ``False``), so
-        one-off sets of cold solves cost no O(n³) map build.
-        """
-        if self.cache_size <= 0:
-            return
-        entry = self._cache.get(key)
+    def _lookup(self, key: bytes, active: np.ndarray):
+        """Cache policy: a set's map is built on its second visit (as an iterate
+        or as the warm start), so one-off sets of cold solves cost no O(n³) build.
+        Returns the map entry (G, T, active) or None (first visit)."""
+        cache = self._cache
+        entry = cache.get(key)
         if entry is None:
-            if len(self._cache) >= self.cache_size:
-                del self._cache[next(iter(self._cache))]
-            self._cache[key] = False
-        elif entry is False:
+            if self.cache_size > 0:
+                if len(cache) >= self.cache_size:
+                    del cache[next(iter(cache))]
+                cache[key] = 1
+            return None
+        if entry == 1:
             self.n_cache_builds += 1
-            self._cache[key] = self._build(active)
+            entry = cache[key] = self._build(active)
+        return entry
 
     # ------------------------------------------------------------------ solve
     def solve(self, q, warm_start=None) -> QPResult:
@@ -302,7 +302,7 @@ class BoxQP:
             key = active.tobytes()
         # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
         entry = self._cache.get(key)
-        if entry:
+        if entry.__class__ is tuple:
             y, t = self._y, self._t
             y[n:2 * n] = q
             np.dot(entry[0], y[n:], out=y[:n])
@@ -345,16 +345,30 @@ class BoxQP:
         wrong = ~self.fixed & (((active > 0) & (g > tol)) | ((active < 0) & (g < -tol)))
         return below, above, wrong
 
-    def _done(self, u: np.ndarray, active: np.ndarray, it: int) -> QPResult:
-        key = active.tobytes()
-        self._remember(key, active)
-        entry = self._cache.get(key)
-        if entry:
-            act_ro = entry[2]
-        else:
-            act_ro = active.astype(np.int8, copy=True)
-            act_ro.flags.writeable = False
-        return QPResult(u, QPStatus.SOLVED, it, act_ro)
+    def _kkt(self, q: np.ndarray, active: np.ndarray):
+        """Minimizer of one set and its KKT violations (DESIGN.md section 5).
+
+        Uses the cached map of the set when there is one, else a direct
+        Cholesky solve (:meth:`_eqp`). Returns (u (n,), below, above, wrong,
+        dual_viol, act_ro): free inputs below lo / above hi, held inputs with a
+        wrong-sign multiplier, the size of that wrong sign (larger is worse) and
+        a read-only copy of the set.
+        """
+        entry = self._lookup(active.tobytes(), active)
+        if entry is not None:
+            G, T, act_ro = entry
+            n, y, t = self.n, self._y, self._t
+            y[n:2 * n] = q
+            np.dot(G, y[n:], out=y[:n])
+            np.dot(T, y, out=t)
+            viol_a = t[:n] < 0.0
+            free = act_ro == 0
+            return (y[:n].copy(), viol_a & free, t[n:] < 0.0, viol_a & ~free, -t[:n], act_ro)
+        u, g = self._eqp(q, active)
+        below, above, wrong = self._violations(u, g, active)
+        act_ro = active.astype(np.int8, copy=True)
+        act_ro.flags.writeable = False
+        return u, below, above, wrong, g * active, act_ro
 
     def _iterate(self, q: np.ndarray, active: np.ndarray) -> QPResult:
         """Active-set iterations on the KKT system of the box QP (DESIGN.md section 5).
@@ -381,11 +395,10 @@ class BoxQP:
         # ---- phase 1: primal-dual active-set (block) steps
         while it < self.max_iter:
             it += 1
-            u, g = self._eqp(q, active)
-            below, above, wrong = self._violations(u, g, active)
+            u, below, above, wrong, _, act_ro = self._kkt(q, active)
             count = int(np.count_nonzero(below | above | wrong))
             if count == 0:
-                return self._done(u, active, it)
+                return QPResult(u, QPStatus.SOLVED, it, act_ro)
             if count < best:
                 best, best_u, best_set, backup = count, u, active, self.pdas_backup
             else:
@@ -404,16 +417,15 @@ class BoxQP:
         work[free & (x >= hi)] = 1
         while it < self.max_iter:
             it += 1
-            u, g = self._eqp(q, work)
-            below, above, wrong = self._violations(u, g, work)
+            u, below, above, wrong, dual_viol, act_ro = self._kkt(q, work)
             free = work == 0
             if not (below.any() or above.any()):
                 if not wrong.any():
-                    return self._done(u, work, it)
+                    return QPResult(u, QPStatus.SOLVED, it, act_ro)
                 # x = u is the minimizer on the working set: release the held
                 # input with the most negative multiplier μ = −g·side.
                 x = u
-                viol = np.where(wrong, g * work, -np.inf)
+                viol = np.where(wrong, dual_viol, -np.inf)
                 work = work.copy()
                 work[int(np.argmax(viol))] = 0
             else:

@@ -1,0 +1,250 @@
+"""Solver benchmark (issue 6, item 3): the agents' box QP at the paper size and larger.
+
+For n = 5 (paper agent), 20 (4×), 30 (centralized controller), 80 (16× agent) and
+120 (4× CMPC) inputs, on random MPC-like Hessians P = WᵀQ̂W + R̂ at the real
+scale (DESIGN.md section 5; W smooth influence functions ~1e-6 m/V, Qu = 9e13,
+Qv = 1e8, R = 0.01, cond(P) ~1e6) and q giving many saturated inputs, it times
+per solve (median and p99):
+
+- ``lemke``            — controllers.boxqp, method="lemke" (the paper's LCP),
+- ``active-set cold``  — method="active-set", no warm start, its set cache on,
+- ``active-set nocache`` — the same with cache_size=0 (every solve from scratch),
+- ``active-set warm``  — warm-started from the previous result on a slowly moving
+  problem sequence (the MPC situation),
+- ``daqp``, ``osqp``   — the libraries (daqp.Model / osqp.OSQP set up once, only q
+  updated; OSQP at eps_abs = eps_rel = 1e-9 with polishing), on the same problems,
+
+with the largest |u − u_ref| over all solves, u_ref from scipy's BVLS
+(lsq_linear on the Cholesky form). "random" problems are independent draws of
+q; "sequence" problems are a random walk of the target (for the warm runs).
+
+Run:  python benchmarks/bench_solver.py [--quick]
+API:  run(quick: bool) -> list[dict] with keys method, inputs, problems,
+      time_us_median, time_us_p99, max_abs_diff, solves.
+"""
+from __future__ import annotations
+
+import os
+
+# Small dense problems: BLAS threads only add contention (must precede numpy's import).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import contextlib
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg as sla
+from scipy.optimize import lsq_linear
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controllers.boxqp import BoxQP, QPStatus  # noqa: E402
+
+U_MAX = 150.0
+SIZES = (5, 20, 30, 80, 120)
+
+
+def mpc_like_problem(n: int, rng: np.random.Generator, rows: int = 200) -> np.ndarray:
+    """P = WᵀQ̂W + R̂ (n, n) with W (max(rows, 2n), n): Gaussian influence bumps of
+    ~1e-6 m/V over a line of observation points plus their rates (DESIGN.md
+    section 5 weights Qu = 9e13, Qv = 1e8, R = 0.01)."""
+    npt = max(rows, 2 * n) // 2
+    x = np.linspace(0.0, 1.0, npt)
+    c = np.linspace(0.05, 0.95, n)
+    G = np.exp(-((x[:, None] - c[None, :]) / 0.25) ** 2) * 1e-6 * (1 + 0.1 * rng.standard_normal(n))
+    W = np.vstack([G, 0.3 * G * rng.standard_normal(n)])
+    qd = np.r_[np.full(npt, 9e13), np.full(npt, 1e8)]
+    return W.T @ (qd[:, None] * W) + 0.01 * np.eye(n)
+
+
+def random_qs(P: np.ndarray, count: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Independent q = −P·target, target ~ U(−150, 300) V: about half saturate."""
+    n = P.shape[0]
+    return [-P @ rng.uniform(-150.0, 300.0, n) for _ in range(count)]
+
+
+def sequence_qs(P: np.ndarray, count: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """q along a random walk of the target (steps of 2 V rms): consecutive MPC solves."""
+    n = P.shape[0]
+    target = rng.uniform(-150.0, 300.0, n)
+    out = []
+    for _ in range(count):
+        target = target + 2.0 * rng.standard_normal(n)
+        out.append(-P @ target)
+    return out
+
+
+def reference(P: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Independent box-QP solution: BVLS on ½‖Lᵀu + L⁻¹q‖², 0 <= u <= 150.
+
+    On these ill-conditioned P (smallest eigenvalue R = 0.01 next to ~1e4) BVLS
+    sometimes stops up to ~2 V away along the weak direction (cost higher by
+    ~0.01 out of ~1e9); the solution with the lower cost of BVLS and Lemke (the
+    KKT-checked LCP route) is the reference.
+    """
+    L = np.linalg.cholesky(P)
+    b = -sla.solve_triangular(L, q, lower=True)
+    u = lsq_linear(L.T, b, bounds=(0.0, U_MAX), method="bvls", tol=1e-15, lsmr_tol=None).x
+    res = BoxQP(P, 0.0, U_MAX, method="lemke").solve(q)
+    if res.status is QPStatus.SOLVED and _cost(P, q, res.u) < _cost(P, q, u):
+        return res.u
+    return u
+
+
+def _cost(P, q, u):
+    return 0.5 * float(u @ P @ u) + float(q @ u)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence C-level prints (OSQP's polish messages) during a timing loop."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(devnull)
+        os.close(saved)
+
+
+def _time(solve, qs):
+    """Per-solve wall times [µs] and solutions of ``solve(q)`` over qs."""
+    times = np.empty(len(qs))
+    sols = []
+    clock = time.perf_counter_ns
+    for k, q in enumerate(qs):
+        t0 = clock()
+        u = solve(q)
+        times[k] = (clock() - t0) * 1e-3
+        sols.append(u)
+    return times, sols
+
+
+def _boxqp_solver(P, **kw):
+    qp = BoxQP(P, 0.0, U_MAX, **kw)
+
+    def solve(q):
+        res = qp.solve(q)
+        if res.status is not QPStatus.SOLVED:
+            raise RuntimeError(f"BoxQP {kw}: {res.status}")
+        return res.u
+    return solve, qp
+
+
+def _boxqp_warm(P):
+    qp = BoxQP(P, 0.0, U_MAX)
+    state = {"prev": None}
+
+    def solve(q):
+        res = qp.solve(q, warm_start=state["prev"])
+        if res.status is not QPStatus.SOLVED:
+            raise RuntimeError(f"BoxQP warm: {res.status}")
+        state["prev"] = res
+        return res.u
+    return solve, qp
+
+
+def _daqp_solver(P, q0):
+    import daqp
+    n = P.shape[0]
+    model = daqp.Model()
+    model.setup(P, q0, np.zeros((0, n)), np.full(n, U_MAX), np.zeros(n), np.zeros(n, dtype=np.int32))
+
+    def solve(q):
+        model.update(f=q)
+        x, _, flag, _ = model.solve()
+        if flag != 1:
+            raise RuntimeError(f"DAQP exit flag {flag}")
+        return x
+    return solve
+
+
+def _osqp_solver(P, q0):
+    import osqp
+    import scipy.sparse as sp
+    n = P.shape[0]
+    s = osqp.OSQP()
+    s.setup(sp.csc_matrix(np.triu(P)), q0, sp.identity(n, format="csc"), np.zeros(n),
+            np.full(n, U_MAX), eps_abs=1e-9, eps_rel=1e-9, polish=True, verbose=False,
+            max_iter=100000)
+
+    def solve(q):
+        s.update(q=q)
+        r = s.solve()
+        return np.asarray(r.x)
+    return solve
+
+
+def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
+    """All methods on one size; returns the rows (see module docstring)."""
+    rng = np.random.default_rng(seed + n)
+    P = mpc_like_problem(n, rng)
+    qs_rand = random_qs(P, count, rng)
+    qs_seq = sequence_qs(P, count, rng)
+    refs = {"random": [reference(P, q) for q in qs_rand],
+            "sequence": [reference(P, q) for q in qs_seq]}
+    qs = {"random": qs_rand, "sequence": qs_seq}
+    cases = [
+        ("lemke", "random", _boxqp_solver(P, method="lemke")[0]),
+        ("active-set cold", "random", _boxqp_solver(P)[0]),
+        ("active-set nocache", "random", _boxqp_solver(P, cache_size=0)[0]),
+        ("active-set warm", "sequence", _boxqp_warm(P)[0]),
+        ("daqp", "random", _daqp_solver(P, qs_rand[0])),
+        ("daqp", "sequence", _daqp_solver(P, qs_seq[0])),
+        ("osqp", "random", _osqp_solver(P, qs_rand[0])),
+        ("osqp", "sequence", _osqp_solver(P, qs_seq[0])),
+    ]
+    rows = []
+    for method, problems, solve in cases:
+        for q in qs[problems][: min(20, count)]:        # warm-up (imports, caches of code)
+            solve(q)
+        with _quiet_stdout():
+            times, sols = _time(solve, qs[problems])
+        diff = max(float(np.abs(u - r).max()) for u, r in zip(sols, refs[problems]))
+        rows.append({
+            "method": method, "inputs": n, "problems": problems, "solves": len(times),
+            "time_us_median": float(np.median(times)),
+            "time_us_p99": float(np.percentile(times, 99)),
+            "max_abs_diff": diff,
+        })
+    return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Benchmark every method at every size; quick: sizes 5 and 30, 200 solves."""
+    sizes = (5, 30) if quick else SIZES
+    count = 200 if quick else 1000
+    rows = []
+    for n in sizes:
+        rows.extend(bench_size(n, count))
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    head = f"{'inputs':>6} {'method':<20} {'problems':<9} {'median µs':>10} {'p99 µs':>10} {'max |u-u_ref| V':>16}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['inputs']:>6} {r['method']:<20} {r['problems']:<9} "
+                     f"{r['time_us_median']:>10.1f} {r['time_us_p99']:>10.1f} {r['max_abs_diff']:>16.2e}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="sizes 5 and 30, 200 solves")
+    args = ap.parse_args(argv)
+    print(f"cores: {os.cpu_count()}  OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    rows = run(args.quick)
+    print(format_table(rows))
+
+
+if __name__ == "__main__":
+    main()
