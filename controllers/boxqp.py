@@ -198,6 +198,10 @@ class BoxQP:
         self._cache: dict = {}   # key -> 1 (visited once) or (G, T, active)
         self._y = np.ones(2 * n + 1)       # [U; q; 1]: U = G @ y[n:], tests t = T @ y
         self._t = np.empty(2 * n)
+        self._yu, self._yq, self._yqa = self._y[:n], self._y[n:2 * n], self._y[n:]
+        self._shape = (n,)
+        self._lemke = method == "lemke"
+        self._by_id: dict = {}   # id(cached active array) -> map entry, for QPResult warm starts
         self._small = n <= 16               # pure-Python min is faster for short vectors
         self.pdas_backup = 3                # PDAS steps allowed without fewer violations
         cold = np.where(self.fixed, -1, 0).astype(np.int8)
@@ -271,12 +275,15 @@ class BoxQP:
         if entry is None:
             if self.cache_size > 0:
                 if len(cache) >= self.cache_size:
-                    del cache[next(iter(cache))]
+                    old = cache.pop(next(iter(cache)))
+                    if old.__class__ is tuple:
+                        del self._by_id[id(old[2])]
                 cache[key] = 1
             return None
         if entry == 1:
             self.n_cache_builds += 1
             entry = cache[key] = self._build(active)
+            self._by_id[id(entry[2])] = entry
         return entry
 
     # ------------------------------------------------------------------ solve
@@ -288,27 +295,32 @@ class BoxQP:
         from the unconstrained minimizer.
         Returns a :class:`QPResult`; u is always within [lo, hi].
         """
-        q = np.asarray(q, dtype=float)
-        n = self.n
-        if q.shape != (n,):
-            raise BoxQPInputError(f"q must have shape ({n},), got {q.shape}")
+        if q.__class__ is not np.ndarray or q.dtype != np.float64:
+            q = np.asarray(q, dtype=float)
+        if q.shape != self._shape:
+            raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
         self.n_solves += 1
-        if self.method == "lemke":
+        if self._lemke:
             return self._solve_lemke(q)
+        # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
+        entry = None
+        if warm_start.__class__ is QPResult:
+            entry = self._by_id.get(id(warm_start.active))
+            if entry is not None and entry[2] is not warm_start.active:
+                entry = None
+        elif warm_start is None:
+            entry = self._cache.get(self._cold_key)
+        if entry.__class__ is tuple:
+            self._yq[:] = q
+            np.dot(entry[0], self._yqa, out=self._yu)
+            t = self._t
+            np.dot(entry[1], self._y, out=t)
+            if (min(t.tolist()) if self._small else t.min()) >= 0.0:
+                return QPResult(self._yu.copy(), QPStatus.SOLVED, 1, entry[2])
         if warm_start is None:
-            active, key = self._cold, self._cold_key
+            active = self._cold
         else:
             active = self._warm_active(warm_start)
-            key = active.tobytes()
-        # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
-        entry = self._cache.get(key)
-        if entry.__class__ is tuple:
-            y, t = self._y, self._t
-            y[n:2 * n] = q
-            np.dot(entry[0], y[n:], out=y[:n])
-            np.dot(entry[1], y, out=t)
-            if (min(t.tolist()) if self._small else t.min()) >= 0.0:
-                return QPResult(y[:n].copy(), QPStatus.SOLVED, 1, entry[2])
         return self._iterate(q, active)
 
     def _eqp(self, q: np.ndarray, active: np.ndarray):
