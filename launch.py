@@ -6,6 +6,7 @@
     python launch.py model-info      # the FE model's summary
     python launch.py export-model --out DIR
     python launch.py monitor [--connect EP] [--namespace NS]   # live table of a run
+    python launch.py plant|coordinator|agent --id I ...        # one role, for several hosts
 """
 from __future__ import annotations
 
@@ -26,11 +27,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="one closed-loop run (default: DMPC, paper scenario, 6 agents)")
+    from bus_schemas.zenoh_transport import add_bus_arguments
     from launcher.config import add_run_arguments
+    from launcher.roles import ROLES, add_role_arguments
 
+    p = sub.add_parser("run", help="one closed-loop run (default: DMPC, paper scenario, 6 agents)")
     add_run_arguments(p)
+    add_bus_arguments(p)
+    p.add_argument("--no-monitor", action="store_true",
+                   help="progress lines instead of the live monitor")
     p.set_defaults(handler="launcher.run:run")
+
+    for role in ROLES:
+        p = sub.add_parser(role, help=f"run only the {role} role (for several hosts)")
+        add_role_arguments(p, role)
 
     p = sub.add_parser("model-info", help="build the FE model and print its summary")
     p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")
@@ -42,8 +52,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler="launcher.model_cmds:export_model")
 
     p = sub.add_parser("monitor", help="attach to a running system and show a live table")
-    from bus_schemas.zenoh_transport import add_bus_arguments
-
     add_bus_arguments(p)
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds and print the final table")

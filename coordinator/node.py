@@ -9,7 +9,8 @@
 Agents are live while their liveliness token exists. A token that disappears mid-step, or a
 proposal missing at the iteration deadline (``deadline_s``; None = wait, as in the
 deterministic in-process run), drops the agent for the rest of the step: its actuators follow the
-failure policy and the others go on. An agent whose token exists at the start of a step is live
+failure policy and the others go on. With ``step_budget_s`` (real time) the iteration also stops
+once the step has used that much time: every iterate is box-feasible, so it can be applied. An agent whose token exists at the start of a step is live
 for that step (a restarted agent rejoins at the next step).
 """
 from __future__ import annotations
@@ -30,7 +31,8 @@ class CoordinatorNode:
 
     def __init__(self, transport, iteration: CooperativeIteration, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
-                 clock=time.perf_counter, steps: int | None = None):
+                 clock=time.perf_counter, steps: int | None = None,
+                 step_budget_s: float | None = None):
         self.bus = transport
         self.it = iteration
         self.limits = limits
@@ -38,6 +40,7 @@ class CoordinatorNode:
         self.deadline_s = deadline_s
         self.clock = clock
         self.steps = steps                       # measurement `steps` ends the run: no step
+        self.step_budget_s = step_budget_s       # realtime: stop iterating after this long
         self.finished = False
         self.rejects = RejectCounter("coordinator")
         self.fresh = StaleFilter()
@@ -167,7 +170,9 @@ class CoordinatorNode:
             "solve_ms": {str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
             "iteration_ms": 1e3 * (now - self.t_iter)})
         self.received, self.costs, self.solve_times = {}, {}, {}
-        if done or not self.expected:
+        over_budget = (self.step_budget_s is not None
+                       and now - self.t_meas > self.step_budget_s)
+        if done or over_budget or not self.expected:
             self._finish(converged=bool(rho) and rho_max <= self.it.eps)
         else:
             self._broadcast(U, done=False)

@@ -10,6 +10,8 @@ import math
 import re
 from dataclasses import asdict, dataclass, field
 
+from plant.simulator import DEFAULT_SUBSTEPS
+
 CONTROLLERS = ("dmpc", "cmpc", "ls", "pso")
 ESTIMATORS = ("kalman", "truth")
 TRANSPORTS = ("zenoh", "inproc")
@@ -64,10 +66,10 @@ class RunConfig:
     noise: float = 1e-5
     seed: int = 0
     plant_integrator: str = "dissipative"
-    plant_substeps: int = 10
+    plant_substeps: int = DEFAULT_SUBSTEPS
     kill: tuple = field(default_factory=tuple)
     restart: tuple = field(default_factory=tuple)
-    transport: str = "inproc"
+    transport: str = "inproc"         # the CLI's default is zenoh; library callers opt in
     clock: str = "sim"
 
     def __post_init__(self):
@@ -187,7 +189,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="kill agent I before step K (repeatable)")
     p.add_argument("--restart", action="append", default=[], metavar="I@K",
                    help="restart agent I before step K (repeatable)")
-    p.add_argument("--transport", choices=TRANSPORTS, default="inproc")
+    p.add_argument("--transport", choices=TRANSPORTS, default="zenoh",
+                   help="zenoh: one OS process per role (default); inproc: one process")
     p.add_argument("--clock", choices=CLOCKS, default=d.clock)
     p.add_argument("--out", default=None, help="run directory (default runs/<timestamp>)")
     p.add_argument("--quiet", action="store_true", help="no progress output")

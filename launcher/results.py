@@ -60,6 +60,19 @@ def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transpor
     return summary
 
 
+def failed_agents_report(kills, events) -> list:
+    """Each kill with the step it happened before and the coordinator's detection of it."""
+    out = []
+    for kill in kills:
+        det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
+                    and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
+        out.append({"id": kill["id"], "killed_before_step": kill["step"],
+                    "detected_at_step": None if det is None else det["k"],
+                    "detection_latency_ms": None if det is None
+                    else max(0.0, 1e3 * (det["wall_s"] - kill["wall_s"]))})
+    return out
+
+
 def write_run(out_dir, summary: dict, records: list, trajectory: dict) -> Path:
     """Write summary.json, telemetry.jsonl and trajectory.npz into ``out_dir`` (created)."""
     out = Path(out_dir)

@@ -12,7 +12,7 @@ import numpy as np
 
 from controllers.baselines import least_squares_command, pso_command
 from launcher.config import ConfigError, RunConfig, config_from_args
-from launcher.results import default_run_dir, summarize, write_run
+from launcher.results import default_run_dir, failed_agents_report, summarize, write_run
 from plant.statics import bounded_least_squares, static_influence_matrix
 
 PAPER_FIG7_REDUCTION_PCT = 80.8
@@ -24,22 +24,31 @@ def _progress_printer(stream=sys.stderr, every=None):
     def show(k, total, rms):
         step = every or max(1, total // 10)
         if k % step == 0 or k == total:
-            stream.write(f"  step {k:4d}/{total}  RMS {rms * 1e6:8.2f} µm  "
-                         f"({time.perf_counter() - start:5.1f} s)\n")
+            rms_text = "" if rms is None else f"  RMS {rms * 1e6:8.2f} µm"
+            stream.write(f"  step {k:4d}/{total}{rms_text}  ({time.perf_counter() - start:5.1f} s)\n")
             stream.flush()
     return show
 
 
-def execute(cfg: RunConfig, model=None, progress=None):
-    """Run ``cfg`` and return (summary, records, trajectory)."""
+def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, on_item=None):
+    """Run ``cfg`` and return (summary, records, trajectory).
+
+    In-process runs touch no files; Zenoh runs keep their role logs and files in ``run_dir``
+    (default: a fresh runs/<timestamp>) and use ``bus`` (a BusOptions: namespace, --listen,
+    --connect, --zenoh-config) for the launcher's router session.
+    """
     from launcher.system import load_run_model
 
     model = load_run_model(cfg) if model is None else model
-    bvls = bounded_least_squares(model)
     if cfg.controller in ("ls", "pso"):
-        return _execute_static(cfg, model, bvls, progress)
-    if cfg.transport != "inproc":
-        raise ConfigError("--transport zenoh is not available yet in this build; use --transport inproc")
+        return _execute_static(cfg, model, bounded_least_squares(model), progress)
+    if cfg.transport == "zenoh":
+        from bus_schemas.zenoh_transport import BusOptions
+        from launcher.zenoh_run import run_zenoh
+
+        return run_zenoh(cfg, run_dir or default_run_dir(), bus or BusOptions(), model=model,
+                         progress=progress, on_item=on_item)
+    bvls = bounded_least_squares(model)
     from launcher.inproc import run_inproc_loop
     from launcher.system import build_system
 
@@ -49,7 +58,7 @@ def execute(cfg: RunConfig, model=None, progress=None):
     nodes = run_inproc_loop(system, progress)
     plant, coord = nodes["plant"], nodes["coordinator"]
     steps = [r for r in coord.records if r["kind"] == "step"]
-    failed = _failed_agents(nodes["kills"], coord.events)
+    failed = failed_agents_report(nodes["kills"], coord.events)
     rejected = {}
     for node in [plant, coord, *nodes["agents"].values()]:
         for kind, n in node.rejects.counts.items():
@@ -60,19 +69,6 @@ def execute(cfg: RunConfig, model=None, progress=None):
                         extra={"build_s": build_s,
                                "plant_rejected_commands": plant.plant.rejected_commands})
     return summary, coord.records + [dict(e, kind="event") for e in coord.events], traj
-
-
-def _failed_agents(kills, events) -> list:
-    """Each kill with the step it happened before and the coordinator's detection."""
-    out = []
-    for kill in kills:
-        det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
-                    and e["wall_s"] >= kill["wall_s"]), None)
-        out.append({"id": kill["id"], "killed_before_step": kill["step"],
-                    "detected_at_step": None if det is None else det["k"],
-                    "detection_latency_ms": None if det is None
-                    else 1e3 * (det["wall_s"] - kill["wall_s"])})
-    return out
 
 
 def _execute_static(cfg, model, bvls, progress):
@@ -137,13 +133,24 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
 
 def run(args) -> int:
     """CLI handler of `launch.py run`."""
+    from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
+    from launcher.zenoh_run import RunFailed
+
+    out_dir = args.out or default_run_dir()
     try:
         cfg = config_from_args(args)
+        bus = bus_options_from_args(args)
         progress = None if args.quiet else _progress_printer()
-        summary, records, traj = execute(cfg, progress=progress)
-    except ConfigError as e:
+        summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus)
+    except (ConfigError, BusConfigError) as e:
         print(f"launch.py run: error: {e}", file=sys.stderr)
         return 2
-    out = write_run(args.out or default_run_dir(), summary, records, traj)
+    except RunFailed as e:
+        print(f"launch.py run: the run failed: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("launch.py run: interrupted; every role process was stopped", file=sys.stderr)
+        return 130
+    out = write_run(out_dir, summary, records, traj)
     print_summary(summary, out)
     return 0

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import os
+import pickle
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +44,7 @@ class System:
     agent_inputs: dict            # {agent id: (m_i,) global actuator indices}
     reduced: dict                 # {agent id: ReducedModel}
     _shared: dict
+    cache_dir: str | None = None  # estimator gains shared between processes (pickles)
 
     @property
     def agent_ids(self) -> tuple:
@@ -75,6 +79,10 @@ class System:
         if self.cfg.estimator == "truth":
             return TruthEstimator(rm.retained, self.model.n_dof)
         key = ("kalman", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
+        if key not in self._shared and self.cache_dir is not None:
+            cached = self._load_cached(rm)
+            if cached is not None:
+                self._shared[key] = cached
         if key not in self._shared:
             from controllers.estimator import default_kalman
 
@@ -86,7 +94,39 @@ class System:
                                                self.settings.ts, self.cfg.plant_substeps,
                                                max(self.cfg.noise, 1e-7),
                                                plant_rule.alpha, plant_rule.delta)
+            if self.cache_dir is not None:
+                self._store_cached(rm, self._shared[key])
         return KalmanObserver(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
+
+    def _cache_file(self, rm) -> Path:
+        """File of the estimator of ``rm`` in the cache, named by everything it depends on."""
+        h = hashlib.sha1()
+        for a in (rm.M, rm.K, rm.D, rm.obs_local, rm.obs_rows, rm.input_ids):
+            h.update(np.ascontiguousarray(a).tobytes())
+        h.update(repr((self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
+                       self.settings.ts)).encode())
+        return Path(self.cache_dir) / f"kalman-{h.hexdigest()[:20]}.pkl"
+
+    def _load_cached(self, rm):
+        path = self._cache_file(rm)
+        if not path.exists():
+            return None
+        with open(path, "rb") as f:         # written by this program (launch.py run), trusted
+            return pickle.load(f)
+
+    def _store_cached(self, rm, kalman) -> None:
+        path = self._cache_file(rm)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(kalman, f)
+        tmp.replace(path)
+
+    def warm_cache(self) -> None:
+        """Compute every agent's estimator once into ``cache_dir`` (before spawning agents)."""
+        if self.cfg.estimator == "kalman":
+            for i in self.agent_ids:
+                self.make_observer(i)
 
     def make_iteration(self) -> CooperativeIteration:
         c = self.cfg
@@ -119,7 +159,8 @@ def load_run_model(cfg: RunConfig) -> ReflectorModel:
     return build_model(load_scenario(cfg.scenario))
 
 
-def build_system(cfg: RunConfig, model: ReflectorModel | None = None) -> System:
+def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
+                 cache_dir=None) -> System:
     """Build the run's offline objects for an MPC controller (dmpc or cmpc)."""
     model = load_run_model(cfg) if model is None else model
     tree = DecompositionTree.from_model(model)
@@ -141,4 +182,5 @@ def build_system(cfg: RunConfig, model: ReflectorModel | None = None) -> System:
                                              cfg.interaction, cache) for i in agent_inputs}
     else:
         raise ConfigError(f"controller {cfg.controller!r} has no agents")
-    return System(cfg, model, tree, settings, agent_inputs, reduced, {})
+    return System(cfg, model, tree, settings, agent_inputs, reduced, {},
+                  None if cache_dir is None else str(cache_dir))

@@ -2,8 +2,15 @@
 
 `PlantNode` is transport-agnostic: it reacts to items from a `bus_schemas.transport.Transport`
 inbox (`handle`) and to time (`tick`). In ``clock="sim"`` the plant advances when the command
-for the current step arrives (deterministic, faster than real time). The same object runs in
-one process over the in-process bus and as its own OS process over Zenoh.
+for the current step arrives (deterministic, faster than real time). In ``clock="realtime"`` it
+advances every Ts of wall time and applies the latest valid command (zero-order hold); a step
+whose command has not arrived by then is a deadline miss and holds the previous command. The
+same object runs in one process over the in-process bus and as its own OS process over Zenoh.
+
+If the coordinator's liveliness token disappears after the start, the plant applies its
+``on_coordinator_loss`` policy (``hold`` the last command, or ``ramp`` to 0 V over
+``ramp_s``), says so in an event, and keeps stepping until the run's last step: nothing waits
+forever for a dead coordinator.
 
 Readiness handshake: measurement 0 is published once the coordinator and every expected agent
 have declared their liveliness tokens (no sleeps).
@@ -28,7 +35,12 @@ class PlantNode:
 
     def __init__(self, transport, plant: Plant, limits: Limits, *, steps: int,
                  agents=(), namespace: str = keys.DEFAULT_NAMESPACE,
-                 publish_state: bool = False):
+                 publish_state: bool = False, clock: str = "sim",
+                 on_coordinator_loss: str = "hold", ramp_s: float = 1.0, now=None):
+        if clock not in ("sim", "realtime"):
+            raise ValueError(f"clock must be sim or realtime, not {clock!r}")
+        if on_coordinator_loss not in ("hold", "ramp"):
+            raise ValueError(f"on_coordinator_loss must be hold or ramp, not {on_coordinator_loss!r}")
         self.bus = transport
         self.plant = plant
         self.limits = limits
@@ -42,6 +54,18 @@ class PlantNode:
         self.finished = False
         self.ignored_commands = 0
         self.history: list = []     # one dict per published measurement
+        self.events: list = []
+        self.clock = clock
+        self.on_coordinator_loss = on_coordinator_loss
+        self.ramp_s = float(ramp_s)
+        self.coordinator_lost = False
+        self.deadline_misses = 0
+        self.command_latency_s: list = []    # realtime: measurement publish → command arrival
+        self._pending_command = None         # realtime: command for the current step
+        self._held = np.zeros(plant.n_inputs)
+        self._t_next = None
+        self._t_published = 0.0
+        self._now = now or __import__("time").perf_counter
         self._token = None
 
     # -- wiring ------------------------------------------------------------------------------
@@ -60,7 +84,34 @@ class PlantNode:
                 self._on_command(cmd)
 
     def tick(self, now: float) -> None:
-        """Nothing is timed in ``clock="sim"``."""
+        """Realtime: advance every Ts. Sim: step on the loss policy once the coordinator is gone."""
+        if not self.started or self.finished:
+            return
+        if self.clock == "realtime":
+            if now >= self._t_next:
+                self._t_next += self.plant.ts
+                cmd = self._pending_command
+                if cmd is None:
+                    if not self.coordinator_lost:
+                        self.deadline_misses += 1
+                    cmd = self._policy_command() if self.coordinator_lost else self._held
+                self._advance(cmd)
+        elif self.coordinator_lost:
+            self._advance(self._policy_command())
+
+    def next_timeout(self, now: float) -> float | None:
+        """Seconds until the next tick is due (None: nothing timed)."""
+        if not self.started or self.finished:
+            return None
+        if self.clock == "realtime":
+            return max(0.0, self._t_next - now)
+        return 0.0 if self.coordinator_lost else None
+
+    def _policy_command(self) -> np.ndarray:
+        if self.on_coordinator_loss == "hold":
+            return self._held
+        lost_for = (self.plant.k - self._lost_at_k) * self.plant.ts
+        return self._held_at_loss * max(0.0, 1.0 - lost_for / self.ramp_s)
 
     # -- logic -------------------------------------------------------------------------------
     def _on_liveliness(self, ev: LivelinessEvent) -> None:
@@ -69,18 +120,42 @@ class PlantNode:
         except ValueError:
             return
         (self.alive.add if ev.alive else self.alive.discard)(who)
+        if (who == (keys.ROLE_COORDINATOR, 0) and not ev.alive and self.started
+                and not self.finished and not self.coordinator_lost):
+            self.coordinator_lost = True
+            self._lost_at_k = self.plant.k
+            self._held_at_loss = self._held.copy()
+            self._event({"event": "coordinator-lost", "k": self.plant.k,
+                         "policy": self.on_coordinator_loss})
         self._maybe_begin()
+
+    def _event(self, data: dict) -> None:
+        self.events.append(data)
+        self.bus.publish(keys.telemetry(self.ns), Telemetry(
+            kind="event", k=max(self.plant.k, 0), data={"role": "plant", **data}).encode())
 
     def _maybe_begin(self) -> None:
         if not self.started and self.waiting_for <= self.alive:
             self.started = True
+            self._t_next = self._now() + self.plant.ts
             self._publish(self.plant.measure())
 
     def _on_command(self, cmd: Command) -> None:
-        if not self.started or self.finished or cmd.k != self.plant.k:
+        if (not self.started or self.finished or cmd.k != self.plant.k
+                or self.coordinator_lost):
             self.ignored_commands += 1        # stale, duplicate or early: never applied
             return
-        meas = self.plant.step(cmd.u)
+        if self.clock == "realtime":
+            if self._pending_command is None:
+                self.command_latency_s.append(self._now() - self._t_published)
+                self._pending_command = cmd.u
+            return
+        self._advance(cmd.u)
+
+    def _advance(self, u) -> None:
+        meas = self.plant.step(u)
+        self._held = meas.u.copy()            # what the amplifier applied (clipped, held)
+        self._pending_command = None
         self.finished = self.plant.k >= self.steps
         self._publish(meas)
 
@@ -91,6 +166,7 @@ class PlantNode:
         self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms,
                              "max_abs_m": self.plant.max_abs_residual(),
                              "u": meas.u, "y": meas.y})
+        self._t_published = self._now()
         self.bus.publish(keys.measurement(self.ns), msg.encode())
         self.bus.publish(keys.telemetry(self.ns), Telemetry(
             kind="step", k=meas.k,

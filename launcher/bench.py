@@ -1,0 +1,463 @@
+"""`launch.py bench`: speed and scaling figures, side by side in one run (issue 6).
+
+Sections, in this order (each one's failure is recorded in the output, not raised):
+
+  bus           Zenoh ping-pong floor between two processes (benchmarks/bench_bus.py)
+  distributed   paper case, 6 agents, 200 steps (quick: 20), clock sim, over Zenoh when the
+                build has it (else in-process, labelled so): step time, iterations, the
+                per-iteration split into bus / solve / coordinator time and the figure of merit
+                overhead_ratio = step_time / (iterations × bus RTT + critical-path solve time)
+  solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py)
+  scaling       agents (6, 12, 24; benchmarks/bench_scaling.py says what is missing) and model
+                size (up to 21 006 DOFs; quick: two small meshes), one child process per size
+  realtime      clock realtime, Ts = 0.02 s, 1000 steps (quick: 50) over Zenoh: deadline
+                misses and the measurement → command latency distribution
+
+Writes ``DIR/bench.json`` (every figure; keys listed in `REQUIRED_KEYS`) and ``DIR/bench.md``
+(a table with the goals beside). Progress lines go to stderr.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "overhead_ratio", "solver",
+                 "solver_speed_ratio_vs_library", "scaling_agents", "scaling_dofs", "realtime")
+
+GOALS = {  # issue 6
+    "step_ms_median": 4.0,          # ms, ≤
+    "step_ms_p99": 20.0,            # ms, <
+    "overhead_ratio": 1.5,          # ≤
+    "solver_speed_ratio": 1.0,      # ≥ (library time / default solver time)
+    "solver_agreement": 1e-6,       # max |u − u_ref| [V]
+    "agent_growth": 2.0,            # step time 24 agents / 6 agents, ≤
+    "deadline_misses": 0,
+}
+DEFAULT_SOLVER_ROWS = {"random": "active-set cold", "sequence": "active-set warm"}
+LIBRARIES = ("daqp", "osqp")
+
+
+def _progress(msg: str) -> None:
+    sys.stderr.write(f"[bench {time.strftime('%H:%M:%S')}] {msg}\n")
+    sys.stderr.flush()
+
+
+def _stats(values) -> dict:
+    v = np.asarray(list(values), dtype=float)
+    if v.size == 0:
+        return {"median": None, "p99": None, "max": None, "n": 0}
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max()), "n": int(v.size)}
+
+
+def _error(e: BaseException) -> dict:
+    return {"error": f"{type(e).__name__}: {e}",
+            "traceback": traceback.format_exc(limit=6)}
+
+
+# ------------------------------------------------------------------------------ sections
+
+def section_bus(quick: bool) -> dict:
+    from benchmarks import bench_bus
+
+    return bench_bus.run(quick)
+
+
+def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None) -> dict:
+    """Per-step and per-iteration split of a run's coordinator records.
+
+    ``records``: the "step" records (k, step_ms, iterations) and "iteration" records
+    (k, solve_ms {agent: ms}, iteration_ms) of `launcher.run.execute`. Per iteration the
+    critical-path solve is the slowest agent's solve when the agents run in parallel
+    processes (``parallel``), else the sum of their solves (one process); bus time is
+    iteration_ms − critical-path solve (it holds the bus hops, the codec and the agents'
+    other work); coordinator time per step is step_ms − Σ iteration_ms (measurement
+    handling, warm start, the convex combinations, the command).
+    overhead_ratio (per step, then the median) = step_ms / (iterations × bus RTT +
+    Σ critical-path solves); without a bus (in-process) the RTT term is 0."""
+    by_k: dict = {}
+    for r in records:
+        if r.get("kind") == "iteration":
+            by_k.setdefault(r["k"], []).append(r)
+    crit, bus, coord, ratios = [], [], [], []
+    rtt = bus_rtt_ms or 0.0
+    for s in (r for r in records if r.get("kind") == "step"):
+        its = by_k.get(s["k"], [])
+        crit_step = 0.0
+        for it in its:
+            solves = [float(v) for v in it.get("solve_ms", {}).values()]
+            c = (max(solves) if parallel else sum(solves)) if solves else 0.0
+            crit.append(c)
+            bus.append(it["iteration_ms"] - c)
+            crit_step += c
+        coord.append(s["step_ms"] - sum(it["iteration_ms"] for it in its))
+        floor = s["iterations"] * rtt + crit_step
+        if floor > 0:
+            ratios.append(s["step_ms"] / floor)
+    return {"solve_critical_ms": _stats(crit), "bus_and_agent_ms": _stats(bus),
+            "coordinator_ms_per_step": _stats(coord), "overhead_ratio": _stats(ratios)}
+
+
+def section_distributed(quick: bool, model, bus_rtt_us: float | None) -> dict:
+    """Paper case, 6 agents, clock sim: over Zenoh if available, else in-process."""
+    from launcher.config import ConfigError, RunConfig
+    from launcher.run import execute
+
+    steps = 20 if quick else 200
+    note = None
+    try:
+        cfg = RunConfig(steps=steps, transport="zenoh", clock="sim")
+        summary, records, _ = execute(cfg, model=model)
+    except ConfigError as e:
+        note = f"Zenoh run not available ({e}); measured in-process instead"
+        _progress("distributed: " + note)
+        cfg = RunConfig(steps=steps, transport="inproc", clock="sim")
+        summary, records, _ = execute(cfg, model=model)
+    transport = summary.get("transport", cfg.transport)
+    over_bus = transport == "zenoh"
+    rtt_ms = bus_rtt_us / 1e3 if (over_bus and bus_rtt_us is not None) else None
+    split = step_breakdown(records, parallel=over_bus, bus_rtt_ms=rtt_ms)
+    st = summary["step_time_ms"]
+    return {"transport": transport, "clock": "sim", "steps": summary["steps"], "note": note,
+            "step_ms": {"median": st["median"], "p99": st["p99"], "max": st["max"]},
+            "iterations_mean": summary["iterations"]["mean"],
+            "iterations_max": summary["iterations"]["max"],
+            "converged_steps": summary.get("converged_steps"),
+            "build_s": summary.get("build_s"),
+            "rms_final_um": 1e6 * summary["rms_final_m"],
+            "reduction_pct": summary["reduction_pct"],
+            "bus_rtt_ms_used": rtt_ms, "split": split,
+            "overhead_ratio": split["overhead_ratio"]["median"]}
+
+
+def solver_ratio(rows: list) -> dict:
+    """Library time / default-solver time at the paper size (the smallest ``inputs``).
+
+    Two pairings of bench_solver's rows: independent problems ("random": active-set cold vs
+    each library) and the MPC sequence ("sequence": active-set warm-started, as the agents
+    run it, vs each library). The fastest library counts. The headline is the smaller of
+    the two ratios (≥ 1 means at least as fast in both)."""
+    if not rows:
+        return {"ratio": None}
+    n0 = min(r["inputs"] for r in rows)
+    at = [r for r in rows if r["inputs"] == n0]
+    out = {"inputs": n0}
+    for problems, ours in DEFAULT_SOLVER_ROWS.items():
+        mine = next((r for r in at if r["method"] == ours and r.get("problems") == problems), None)
+        libs = [r for r in at if r["method"] in LIBRARIES and r.get("problems") == problems]
+        if mine is None or not libs:
+            continue
+        best = min(libs, key=lambda r: r["time_us_median"])
+        out[problems] = {"default": ours, "default_us": mine["time_us_median"],
+                         "library": best["method"], "library_us": best["time_us_median"],
+                         "ratio": best["time_us_median"] / mine["time_us_median"],
+                         "default_max_abs_diff": mine["max_abs_diff"]}
+    ratios = [out[p]["ratio"] for p in DEFAULT_SOLVER_ROWS if p in out]
+    out["ratio"] = min(ratios) if ratios else None
+    return out
+
+
+def section_solver(quick: bool) -> dict:
+    from benchmarks import bench_solver
+
+    rows = bench_solver.run(quick)
+    return {"rows": rows, "ratio": solver_ratio(rows)}
+
+
+def section_realtime(quick: bool, model) -> dict:
+    """clock realtime, Ts = 0.02 s over Zenoh: deadline misses and command latency."""
+    from launcher.config import ConfigError, RunConfig
+    from launcher.run import execute
+
+    steps = 50 if quick else 1000
+    try:
+        cfg = RunConfig(steps=steps, transport="zenoh", clock="realtime", ts=0.02)
+        summary, records, _ = execute(cfg, model=model)
+    except ConfigError as e:
+        return {"available": False, "reason": str(e), "steps": 0, "deadline_misses": None,
+                "ts_s": 0.02}
+    lat = [r["step_ms"] for r in records if r.get("kind") == "step"]
+    hist_edges = [0, 1, 2, 4, 8, 12, 16, 20, 1e9]
+    counts = np.histogram(lat, bins=hist_edges)[0].tolist() if lat else []
+    return {"available": True, "steps": summary["steps"], "ts_s": 0.02,
+            "deadline_misses": summary["deadline_misses"],
+            "command_latency_ms": _stats(lat),
+            "latency_histogram_ms": {"edges": hist_edges[:-1] + ["inf"], "counts": counts},
+            "iterations_mean": summary["iterations"]["mean"],
+            "rms_final_um": 1e6 * summary["rms_final_m"],
+            "transport": summary.get("transport")}
+
+
+# ------------------------------------------------------------------------------- the run
+
+def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
+    """Run every section, write DIR/bench.json and DIR/bench.md, return the result dict."""
+    from benchmarks import bench_scaling
+    from launcher.config import RunConfig
+    from launcher.system import load_run_model
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except AttributeError:
+        affinity = os.cpu_count()
+    res: dict = {"quick": quick, "cores": os.cpu_count(), "cores_usable": affinity,
+                 "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                             "load_avg_start": list(os.getloadavg())},
+                 "command": "python launch.py bench" + (" --quick" if quick else ""),
+                 "started": time.strftime("%Y-%m-%d %H:%M:%S"), "sections": {}}
+
+    progress("bus floor: Zenoh ping-pong between two processes")
+    try:
+        bus = section_bus(quick)
+        res["bus_rtt_us"] = dict(bus["rtt_us"])
+        progress(f"bus floor: round trip median {bus['rtt_us']['median']:.0f} µs, "
+                 f"p99 {bus['rtt_us']['p99']:.0f} µs")
+    except Exception as e:  # noqa: BLE001 - recorded, the other sections still run
+        bus = _error(e)
+        res["bus_rtt_us"] = {"median": None, "p99": None}
+        progress(f"bus floor failed: {bus['error']}")
+    res["sections"]["bus"] = bus
+
+    progress("building the paper model")
+    model = load_run_model(RunConfig())
+
+    progress("distributed step: paper case, 6 agents, clock sim")
+    try:
+        dist = section_distributed(quick, model, res["bus_rtt_us"]["median"])
+        progress(f"distributed step ({dist['transport']}): median {dist['step_ms']['median']:.2f} ms, "
+                 f"p99 {dist['step_ms']['p99']:.2f} ms, {dist['iterations_mean']:.2f} iterations, "
+                 f"overhead ratio {dist['overhead_ratio']:.2f}")
+    except Exception as e:  # noqa: BLE001
+        dist = _error(e)
+        progress(f"distributed step failed: {dist['error']}")
+    res["sections"]["distributed"] = dist
+    res["step_ms"] = {"median": dist.get("step_ms", {}).get("median"),
+                      "p99": dist.get("step_ms", {}).get("p99")}
+    res["iterations_mean"] = dist.get("iterations_mean")
+    res["overhead_ratio"] = dist.get("overhead_ratio")
+    res["distributed_transport"] = dist.get("transport")
+
+    progress("solver: box QP vs DAQP / OSQP")
+    try:
+        sol = section_solver(quick)
+        r = sol["ratio"]
+        progress(f"solver: library / default at {r.get('inputs')} inputs = "
+                 + (f"{r['ratio']:.2f}" if r.get("ratio") is not None else "n/a"))
+    except Exception as e:  # noqa: BLE001
+        sol = {**_error(e), "rows": [], "ratio": {"ratio": None}}
+        progress(f"solver failed: {sol['error']}")
+    res["sections"]["solver"] = sol
+    res["solver"] = [{k: row.get(k) for k in ("method", "inputs", "problems", "time_us_median",
+                                              "time_us_p99", "max_abs_diff")}
+                     for row in sol["rows"]]
+    res["solver_speed_ratio_vs_library"] = sol["ratio"].get("ratio")
+
+    agents = bench_scaling.run_agents(quick, progress=progress)
+    res["sections"]["scaling_agents"] = agents
+    rows_a = [dict(r) for r in agents["rows"]]
+    if not agents["available"] and isinstance(dist.get("step_ms"), dict):
+        # the one size that exists: the distributed run above (6 agents)
+        rows_a = [{"agents": 6, "step_ms_median": dist["step_ms"]["median"],
+                   "iterations_mean": dist["iterations_mean"], "source": "distributed section"}]
+        rows_a += [{"agents": a, "step_ms_median": None, "status": "not available"}
+                   for a in bench_scaling.AGENT_COUNTS if a != 6]
+    res["scaling_agents"] = rows_a
+    res["scaling_agents_available"] = agents["available"]
+
+    progress("scaling in model size (one child process per mesh)")
+    try:
+        rows_d = bench_scaling.run_dofs(quick, progress=progress)
+    except Exception as e:  # noqa: BLE001
+        rows_d = [_error(e)]
+    res["sections"]["scaling_dofs"] = rows_d
+    res["scaling_dofs"] = [{k: r.get(k) for k in ("divisions", "dofs", "build_s", "peak_mib",
+                                                  "plant_step_ms", "step_ms_median",
+                                                  "retained_dofs_per_agent", "iterations_mean",
+                                                  "error") if k in r} for r in rows_d]
+
+    progress(f"real time: clock realtime, Ts = 0.02 s, {50 if quick else 1000} steps")
+    try:
+        rt = section_realtime(quick, model)
+        if rt["available"]:
+            progress(f"real time: {rt['deadline_misses']} deadline misses in {rt['steps']} steps, "
+                     f"latency median {rt['command_latency_ms']['median']:.2f} ms")
+        else:
+            progress(f"real time: not available ({rt['reason']})")
+    except Exception as e:  # noqa: BLE001
+        rt = {**_error(e), "available": False, "steps": 0, "deadline_misses": None}
+        progress(f"real time failed: {rt['error']}")
+    res["sections"]["realtime"] = rt
+    res["realtime"] = {k: rt.get(k) for k in ("available", "steps", "deadline_misses", "ts_s",
+                                               "command_latency_ms")}
+
+    res["machine"]["load_avg_end"] = list(os.getloadavg())
+    res["wall_s"] = time.perf_counter() - t_start
+    (out / "bench.json").write_text(json.dumps(res, indent=2, default=_jsonable) + "\n")
+    (out / "bench.md").write_text(format_markdown(res))
+    progress(f"wrote {out / 'bench.json'} and {out / 'bench.md'} ({res['wall_s']:.0f} s)")
+    return res
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# ----------------------------------------------------------------------------- markdown
+
+def _f(v, fmt="{:.2f}", none="n/a"):
+    return none if v is None else fmt.format(v)
+
+
+def _met(ok) -> str:
+    return "–" if ok is None else ("yes" if ok else "**no**")
+
+
+def format_markdown(res: dict) -> str:
+    """bench.md: the headline table with goals, then one table per section."""
+    s = res["sections"]
+    dist, sol, rt = s.get("distributed", {}), s.get("solver", {}), s.get("realtime", {})
+    sm, sp = res["step_ms"]["median"], res["step_ms"]["p99"]
+    ratio = res["overhead_ratio"]
+    sratio = res["solver_speed_ratio_vs_library"]
+    paper_rows = [r for r in res["solver"] if r["method"] in DEFAULT_SOLVER_ROWS.values()
+                  and r["inputs"] == sol.get("ratio", {}).get("inputs")]
+    agree = max((r["max_abs_diff"] for r in paper_rows), default=None)
+    growth = None
+    a = {r["agents"]: r.get("step_ms_median") for r in res["scaling_agents"]}
+    if a.get(6) and a.get(24):
+        growth = a[24] / a[6]
+    misses = res["realtime"].get("deadline_misses")
+    transport = res.get("distributed_transport")
+    L = [f"# Benchmarks ({'quick' if res['quick'] else 'full'} run, {res['started']})", "",
+         f"Command: `{res['command']}`. Machine: {res['cores']} cores "
+         f"({res['cores_usable']} usable), {res['machine']['platform']}, Python "
+         f"{res['machine']['python']}; load average at start "
+         f"{res['machine']['load_avg_start'][0]:.2f}, at end {res['machine']['load_avg_end'][0]:.2f}. "
+         f"Wall time {res['wall_s']:.0f} s.", "",
+         "| figure | measured | goal | met |", "|---|---:|---:|:---:|",
+         f"| bus round trip (Accepted → Proposal), median / p99 | "
+         f"{_f(res['bus_rtt_us']['median'], '{:.0f}')} / {_f(res['bus_rtt_us']['p99'], '{:.0f}')} µs | floor | – |",
+         f"| step time median ({transport}) | {_f(sm)} ms | ≤ {GOALS['step_ms_median']:g} ms | "
+         f"{_met(None if sm is None else sm <= GOALS['step_ms_median'])} |",
+         f"| step time p99 ({transport}) | {_f(sp)} ms | < {GOALS['step_ms_p99']:g} ms | "
+         f"{_met(None if sp is None else sp < GOALS['step_ms_p99'])} |",
+         f"| iterations per step, mean | {_f(res['iterations_mean'])} | – | – |",
+         f"| overhead ratio step / (iter × RTT + critical solve) | {_f(ratio)} | ≤ {GOALS['overhead_ratio']:g} | "
+         f"{_met(None if ratio is None else ratio <= GOALS['overhead_ratio'])} |",
+         f"| solver: library time / default time, paper size | {_f(sratio)} | ≥ 1 | "
+         f"{_met(None if sratio is None else sratio >= GOALS['solver_speed_ratio'])} |",
+         f"| solver: max abs difference to reference, paper size | {_f(agree, '{:.1e}')} V | ≤ 1e-6 | "
+         f"{_met(None if agree is None else agree <= GOALS['solver_agreement'])} |",
+         f"| step time growth 6 → 24 agents | {_f(growth)} | ≤ {GOALS['agent_growth']:g}× | "
+         f"{_met(None if growth is None else growth <= GOALS['agent_growth'])} |",
+         f"| real-time deadline misses | {_f(misses, '{:d}')} of {res['realtime'].get('steps')} | 0 | "
+         f"{_met(None if misses is None else misses == 0)} |", ""]
+    if dist.get("note"):
+        L += [f"Note: {dist['note']}.", ""]
+
+    if "split" in dist:
+        sp_ = dist["split"]
+        L += ["## Distributed step", "",
+              f"{dist['steps']} steps, transport {dist['transport']}, clock sim; "
+              f"{_f(dist['iterations_mean'])} iterations per step (max {dist['iterations_max']}), "
+              f"{dist.get('converged_steps')} steps converged; final RMS "
+              f"{_f(dist['rms_final_um'])} µm; build {_f(dist.get('build_s'))} s.", "",
+              "| part | median | p99 |", "|---|---:|---:|",
+              f"| step (measurement → command) | {_f(dist['step_ms']['median'])} ms | {_f(dist['step_ms']['p99'])} ms |",
+              f"| per iteration: critical-path solve | {_f(sp_['solve_critical_ms']['median'], '{:.3f}')} ms | "
+              f"{_f(sp_['solve_critical_ms']['p99'], '{:.3f}')} ms |",
+              f"| per iteration: bus + agents' other work | {_f(sp_['bus_and_agent_ms']['median'], '{:.3f}')} ms | "
+              f"{_f(sp_['bus_and_agent_ms']['p99'], '{:.3f}')} ms |",
+              f"| per step: coordinator | {_f(sp_['coordinator_ms_per_step']['median'], '{:.3f}')} ms | "
+              f"{_f(sp_['coordinator_ms_per_step']['p99'], '{:.3f}')} ms |",
+              f"| overhead ratio | {_f(sp_['overhead_ratio']['median'])} | {_f(sp_['overhead_ratio']['p99'])} |", ""]
+
+    bus = s.get("bus", {})
+    if "exchanges" in bus:
+        L += ["## Bus floor", "", f"{bus['transport']}; {bus['reps']} round trips each after "
+              f"{bus['warmup']} warm-up.", "",
+              "| exchange | median µs | p99 µs | min µs |", "|---|---:|---:|---:|"]
+        for name, st in bus["exchanges"].items():
+            L.append(f"| {name} | {st['median']:.0f} | {st['p99']:.0f} | {st['min']:.0f} |")
+        L += ["", "Codec (encode + validated decode, in process): " + ", ".join(
+            f"{k} {v['encode_decode_us']:.1f} µs ({v['bytes']} B)" for k, v in bus["codec"].items()), ""]
+
+    if res["solver"]:
+        L += ["## Solver", "", "| inputs | method | problems | median µs | p99 µs | max abs diff V |",
+              "|---:|---|---|---:|---:|---:|"]
+        for r in res["solver"]:
+            L.append(f"| {r['inputs']} | {r['method']} | {r.get('problems', '')} | "
+                     f"{r['time_us_median']:.1f} | {r['time_us_p99']:.1f} | {r['max_abs_diff']:.1e} |")
+        rr = sol.get("ratio", {})
+        for p in DEFAULT_SOLVER_ROWS:
+            if p in rr:
+                L.append(f"\n{p} problems at {rr['inputs']} inputs: {rr[p]['library']} "
+                         f"{rr[p]['library_us']:.1f} µs / {rr[p]['default']} {rr[p]['default_us']:.1f} µs "
+                         f"= {rr[p]['ratio']:.2f}.")
+        L.append("")
+
+    L += ["## Scaling in agents", ""]
+    agents = s.get("scaling_agents", {})
+    if not agents.get("available"):
+        L += ["Not available: only 6 subsystems can be built. Missing:", ""]
+        L += [f"- {m}" for m in agents.get("missing", [])]
+        L += ["", f"({agents.get('note', '')}.)", ""]
+    L += ["| agents | step median ms |", "|---:|---:|"]
+    L += [f"| {r['agents']} | {_f(r.get('step_ms_median'), none='not available')} |"
+          for r in res["scaling_agents"]]
+    L += ["", "## Scaling in model size", "",
+          "| divisions | DOFs | retained DOFs / agent | build s | peak MiB | plant step ms | on-line step median ms |",
+          "|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in res["scaling_dofs"]:
+        if "error" in r:
+            L.append(f"| {r.get('divisions')} | error: {r['error'][:120]} | | | | | |")
+        else:
+            L.append(f"| {r['divisions']} | {r['dofs']} | {r['retained_dofs_per_agent']} | "
+                     f"{r['build_s']:.2f} | {r['peak_mib']:.0f} | {r['plant_step_ms']:.2f} | "
+                     f"{r['step_ms_median']:.2f} |")
+    L += ["", "## Real time", ""]
+    if rt.get("available"):
+        lat = rt["command_latency_ms"]
+        L += [f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
+              f"{rt['deadline_misses']} deadline misses; command latency (measurement → command) "
+              f"median {_f(lat['median'])} ms, p99 {_f(lat['p99'])} ms, max {_f(lat['max'])} ms.", "",
+              "| latency ms | " + " | ".join(f"≥ {e}" for e in rt["latency_histogram_ms"]["edges"]) + " |",
+              "|---|" + "---:|" * len(rt["latency_histogram_ms"]["counts"]),
+              "| steps | " + " | ".join(str(c) for c in rt["latency_histogram_ms"]["counts"]) + " |", ""]
+    else:
+        L += [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
+    return "\n".join(L) + "\n"
+
+
+def default_bench_dir() -> Path:
+    return Path("runs") / f"bench-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def bench(args) -> int:
+    """CLI handler of `launch.py bench [--quick] [--out DIR]`."""
+    out = Path(args.out) if args.out else default_bench_dir()
+    res = run_bench(bool(args.quick), out)
+    missing = [k for k in REQUIRED_KEYS if k not in res]
+    if missing:
+        print(f"launch.py bench: missing keys {missing}", file=sys.stderr)
+        return 1
+    print(f"bench results: {out / 'bench.json'}, {out / 'bench.md'}")
+    return 0

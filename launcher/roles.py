@@ -1,0 +1,296 @@
+"""One role per OS process on Zenoh: `launch.py plant|coordinator|agent --id I ...`
+(DESIGN.md sections 1, 6, 9).
+
+Each process builds the same offline objects as the in-process run (launcher/system.py), opens
+a `ZenohTransport`, starts its node (plant/node.py, coordinator/node.py, controllers/node.py)
+and feeds it inbox items and time until its part of the run is over. The node logic is the very
+code the in-process run uses; this module is only the loop around it:
+
+- ends: plant after its last step; coordinator after measurement K; agents when the plant or
+  the coordinator leaves the bus after the start;
+- never hangs: it exits when its parent dies (``--parent-pid``, plus Linux's parent-death
+  signal), on SIGTERM/SIGINT, and (``--idle-timeout``) when nothing arrives for that long;
+- leaves ``<out>/<role>[-<id>].json`` with its counters (and the plant its trajectory, the
+  coordinator its telemetry records) so the launcher loses nothing.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bus_schemas import keys
+from bus_schemas.transport import LivelinessEvent
+from bus_schemas.zenoh_transport import (BusConfigError, ZenohTransport, add_bus_arguments,
+                                         bus_options_from_args)
+from launcher.config import ConfigError, RunConfig, add_run_arguments, config_from_args
+
+ROLES = ("plant", "coordinator", "agent")
+POLL_S = 0.05
+log = logging.getLogger("reflector-dmpc")
+
+
+def add_role_arguments(p, role: str) -> None:
+    """Options of a hand-started role: the run's options (or --run-config) plus bus options."""
+    add_run_arguments(p)
+    add_bus_arguments(p)
+    if role == "agent":
+        p.add_argument("--id", type=int, required=True, help="agent id, 1..S")
+    p.add_argument("--run-config", default=None, metavar="FILE",
+                   help="run-config.json written by `launch.py run` (overrides the run options)")
+    p.add_argument("--parent-pid", type=int, default=None, help=argparse_hidden())
+    p.add_argument("--offline-cache", default=None, metavar="DIR",
+                   help="directory of precomputed estimator gains (written by launch.py run)")
+    p.add_argument("--iteration-deadline", type=float, default=None, metavar="S",
+                   help="coordinator: seconds to wait for an iteration's proposals "
+                        "(default 1.0 in --clock sim, 0.4·Ts in --clock realtime)")
+    p.add_argument("--on-coordinator-loss", choices=("hold", "ramp"), default="hold",
+                   help="plant: what the amplifier does if the coordinator dies")
+    p.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
+                   help="exit when no message arrived for S seconds (default 120)")
+    p.set_defaults(handler=f"launcher.roles:{role}_main", role=role)
+
+
+def argparse_hidden():
+    import argparse
+
+    return argparse.SUPPRESS
+
+
+def load_run_config(path) -> RunConfig:
+    """RunConfig from a run-config.json written by `write_run_config`."""
+    from launcher.config import AgentEvent
+
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--run-config {path}: {e}") from None
+    d["kill"] = tuple(AgentEvent.parse(s, "--kill") for s in d.get("kill", ()))
+    d["restart"] = tuple(AgentEvent.parse(s, "--restart") for s in d.get("restart", ()))
+    try:
+        return RunConfig(**d)
+    except TypeError as e:
+        raise ConfigError(f"--run-config {path}: {e}") from None
+
+
+def write_run_config(cfg: RunConfig, path) -> None:
+    d = cfg.as_dict()
+    if cfg.horizon is None:
+        d["horizon"] = None
+    Path(path).write_text(json.dumps(d, indent=2) + "\n")
+
+
+# ---------------------------------------------------------------------------- process hygiene
+def _die_with_parent(parent_pid: int | None) -> None:
+    """Linux: SIGTERM this process when its parent dies (PR_SET_PDEATHSIG)."""
+    if parent_pid is None or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)     # PR_SET_PDEATHSIG = 1
+    except OSError:
+        pass
+    if os.getppid() != parent_pid:        # the parent died before prctl took effect
+        sys.exit(3)
+
+
+class _Stop:
+    def __init__(self):
+        self.requested = False
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._set)
+
+    def _set(self, *_):
+        self.requested = True
+
+
+def _setup(args, role: str):
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s {role} %(levelname)s %(message)s")
+    _die_with_parent(args.parent_pid)
+    cfg = load_run_config(args.run_config) if args.run_config else config_from_args(args)
+    return cfg, bus_options_from_args(args), _Stop()
+
+
+def _out_path(args, name: str) -> Path | None:
+    if not args.out:
+        return None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out / name
+
+
+def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
+    """Feed ``node`` until ``done()``; returns why it stopped."""
+    parent = args.parent_pid
+    last_item = time.monotonic()
+    while True:
+        if done():
+            return "done"
+        if stop.requested:
+            return "signal"
+        if parent is not None and os.getppid() != parent:
+            return "parent-died"
+        if time.monotonic() - last_item > args.idle_timeout:
+            return "idle-timeout"
+        now = time.perf_counter()
+        timeout = node.next_timeout(now) if hasattr(node, "next_timeout") else None
+        timeout = POLL_S if timeout is None else min(timeout, POLL_S)
+        item = transport.receive(timeout)
+        if item is not None:
+            last_item = time.monotonic()
+            if on_item is not None:
+                on_item(item)
+            try:
+                node.handle(item)
+            except Exception:             # a logic bug must not kill the role silently
+                log.exception("error while handling %r", getattr(item, "key", item))
+                raise
+        node.tick(time.perf_counter())
+
+
+def _open(bus_opts, role: str) -> ZenohTransport:
+    try:
+        return ZenohTransport(bus_opts)
+    except BusConfigError as e:
+        raise ConfigError(str(e)) from None
+
+
+def _system(cfg, args):
+    from launcher.system import build_system
+
+    return build_system(cfg, cache_dir=args.offline_cache)
+
+
+def _role_entry(fn):
+    def main(args) -> int:
+        try:
+            return fn(args)
+        except ConfigError as e:
+            print(f"launch.py {args.role}: error: {e}", file=sys.stderr)
+            return 2
+    main.__name__ = fn.__name__
+    return main
+
+
+# -------------------------------------------------------------------------------- the roles
+@_role_entry
+def plant_main(args) -> int:
+    from plant.node import PlantNode
+
+    cfg, bus_opts, stop = _setup(args, "plant")
+    system = _system(cfg, args)
+    transport = _open(bus_opts, "plant")
+    node = PlantNode(transport, system.make_plant(), system.limits(), steps=cfg.steps,
+                     agents=system.agent_ids, namespace=bus_opts.namespace,
+                     publish_state=cfg.estimator == "truth", clock=cfg.clock,
+                     on_coordinator_loss=args.on_coordinator_loss)
+    node.start()
+    log.info("plant ready, waiting for the coordinator and agents %s", list(system.agent_ids))
+    why = _serve(transport, node, stop, args, lambda: node.finished)
+    if why == "done":                    # let the last measurement reach the others
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end and transport.receive(0.05) is not None:
+            pass
+    log.info("plant stops: %s at step %d", why, node.plant.k)
+    out = _out_path(args, "plant.npz")
+    if out is not None:
+        np.savez(out, **node.trajectory())
+        _write_json(_out_path(args, "plant.json"), {
+            "why": why, "k": node.plant.k, "rejected": node.rejects.counts,
+            "ignored_commands": node.ignored_commands,
+            "rejected_commands": node.plant.rejected_commands,
+            "deadline_misses": node.deadline_misses,
+            "command_latency_ms": [1e3 * s for s in node.command_latency_s],
+            "events": node.events})
+    node.close()
+    transport.close()
+    return 0 if why == "done" else 1
+
+
+@_role_entry
+def coordinator_main(args) -> int:
+    from coordinator.node import CoordinatorNode
+
+    cfg, bus_opts, stop = _setup(args, "coordinator")
+    system = _system(cfg, args)
+    deadline = args.iteration_deadline
+    if deadline is None:
+        deadline = 1.0 if cfg.clock == "sim" else 0.4 * cfg.ts
+    transport = _open(bus_opts, "coordinator")
+    node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
+                           namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
+                           step_budget_s=0.7 * cfg.ts if cfg.clock == "realtime" else None)
+    node.start()
+    plant_seen = {"up": False, "gone": False}
+
+    def watch(item):
+        if isinstance(item, LivelinessEvent) and item.key == keys.alive(bus_opts.namespace,
+                                                                        keys.ROLE_PLANT, 0):
+            plant_seen["up" if item.alive else "gone"] = True
+
+    why = _serve(transport, node, stop, args,
+                 lambda: node.finished or (plant_seen["up"] and plant_seen["gone"]), watch)
+    log.info("coordinator stops: %s at step %d", why, node.k)
+    _write_json(_out_path(args, "coordinator.json"), {
+        "why": why, "records": node.records, "events": node.events,
+        "rejected": node.rejects.counts})
+    node.close()
+    transport.close()
+    return 0 if why == "done" else 1
+
+
+@_role_entry
+def agent_main(args) -> int:
+    from controllers.node import AgentNode
+
+    cfg, bus_opts, stop = _setup(args, "agent")
+    system = _system(cfg, args)
+    if args.id not in system.agent_inputs:
+        raise ConfigError(f"--id {args.id}: agents of this run are {list(system.agent_ids)}")
+    mpc, observer = system.make_mpc(args.id), system.make_observer(args.id)
+    transport = _open(bus_opts, "agent")
+    transport.watch_liveliness(keys.alive_all(bus_opts.namespace))
+    node = AgentNode(transport, args.id, mpc, observer, system.limits(),
+                     namespace=bus_opts.namespace)
+    node.start()
+    others = {keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant",
+              keys.alive(bus_opts.namespace, keys.ROLE_COORDINATOR, 0): "coordinator"}
+    seen, gone = set(), set()
+
+    def watch(item):
+        if isinstance(item, LivelinessEvent) and item.key in others:
+            (seen if item.alive else gone).add(others[item.key])
+
+    log.info("agent %d ready", args.id)
+    why = _serve(transport, node, stop, args, lambda: bool(seen & gone), watch)
+    log.info("agent %d stops: %s after %d proposals", args.id, why, node.proposals_sent)
+    _write_json(_out_path(args, f"agent-{args.id}.json"), {
+        "why": why, "proposals": node.proposals_sent, "failed_solves": node.failed_solves,
+        "rejected": node.rejects.counts})
+    node.close()
+    transport.close()
+    return 0 if why == "done" else 1
+
+
+def _write_json(path, data) -> None:
+    if path is None:
+        return
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, default=_jsonable))
+    tmp.replace(path)
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o).__name__)
