@@ -3,6 +3,7 @@
 
     python launch.py                 # = run: DMPC on the paper scenario, 6 agents
     python launch.py run [options]   # one closed-loop run (see --help)
+    python launch.py experiment NAME # a study of the paper (table3 … cooperative, all)
     python launch.py model-info      # the FE model's summary
     python launch.py export-model --out DIR
     python launch.py monitor [--connect EP] [--namespace NS]   # live table of a run
@@ -41,6 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
     for role in ROLES:
         p = sub.add_parser(role, help=f"run only the {role} role (for several hosts)")
         add_role_arguments(p, role)
+
+    p = sub.add_parser("experiment", help="reproduce one of the paper's studies (tables, figures)")
+    p.add_argument("name", choices=("table3", "table4", "table5", "table6", "fig7", "fig8", "fig9",
+                                    "fig10", "moves", "cooperative", "all"), help="study to run (all = every one + REPORT.md)")
+    p.add_argument("--out", default=None, help="output directory (default runs/experiments-<time>)")
+    p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default 200)")
+    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler="launcher.experiments:experiment")
 
     p = sub.add_parser("model-info", help="build the FE model and print its summary")
     p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")
