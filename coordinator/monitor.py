@@ -286,7 +286,9 @@ class MonitorState:
                     "id-range", f"agent token id {ident} outside 1..{self.max_agents}"), key)
                 return False
             self._set_token(ident, alive)
-        else:                                   # monitors and other tools
+        elif role == keys.ROLE_MONITOR:         # this monitor and any other
+            return False
+        else:                                   # other tools' tokens
             self.ignored += 1
             return False
         return True
