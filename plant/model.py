@@ -124,7 +124,7 @@ def _rotate_lattice(pq: np.ndarray, steps: int) -> np.ndarray:
 
 
 def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Actuator end nodes (m, 2) and subsystems (m,) 1..6 (DESIGN.md section 3).
+    """Actuator end nodes (m, 2) and subsystems (m,) 1..S (DESIGN.md section 3).
 
     Frame "sector": the layout's nominal end points (sector-1 = global
     coordinates) are snapped to the nearest unclamped mesh nodes (``clamped``
@@ -133,6 +133,12 @@ def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np
     the six sectors are exact rotated copies (ties in snapping cannot break the
     symmetry); actuators numbered sector by sector. Frame "global": each end
     snapped on its own, subsystem = sector of the nominal midpoint.
+
+    With s = ``scenario.subsystems_per_sector`` > 1 the subsystem is
+    (k − 1)·s + j, j the part of the sector holding the nominal midpoint
+    (``scenario.actuators.parts``); in frame "sector" the actuators of a sector
+    are numbered by part, then in layout order, so each subsystem's actuators
+    are consecutive and the ids ascend with the input index.
     """
     from plant.mesh import N_SECTORS, sector_of_points
 
@@ -141,13 +147,23 @@ def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np
     layout = np.array([[a.start, a.end] for a in scenario.actuators.layout], dtype=float)  # (k, 2, 2)
     free_ids = np.flatnonzero(~clamped)
     snapped = free_ids[cKDTree(mesh.nodes[free_ids]).query(layout.reshape(-1, 2))[1]]
+    parts = getattr(scenario, "subsystems_per_sector", 1)
     if scenario.actuators.frame == "global":
+        if parts > 1:
+            return snapped.reshape(-1, 2), np.asarray(scenario.actuators.parts, dtype=np.int64)
         return snapped.reshape(-1, 2), sector_of_points(layout.mean(axis=1))
     lookup = {(int(p), int(q)): i for i, (p, q) in enumerate(mesh.lattice)}
     base = mesh.lattice[snapped]
+    order = np.arange(layout.shape[0])
+    local_part = np.ones(layout.shape[0], dtype=np.int64)
+    if parts > 1:
+        local_part = np.asarray(scenario.actuators.parts, dtype=np.int64)
+        order = np.argsort(local_part, kind="stable")
+        base = base.reshape(-1, 2, 2)[order].reshape(-1, 2)
     nodes = [np.array([lookup[(int(p), int(q))] for p, q in _rotate_lattice(base, k)]) for k in range(N_SECTORS)]
     ends = np.concatenate(nodes).reshape(-1, 2)
-    return ends, np.repeat(np.arange(1, N_SECTORS + 1), layout.shape[0])
+    sub = (np.arange(N_SECTORS)[:, None] * parts + local_part[order][None, :]).reshape(-1)
+    return ends, sub
 
 
 def actuator_load_matrix(nodes: np.ndarray, actuator_nodes: np.ndarray, dof_index: np.ndarray,
@@ -216,7 +232,7 @@ def build_model(scenario) -> ReflectorModel:
     """
     from plant.dkt import assemble, dkt_stiffness, plate_mass
     from plant.laminate import laminate_bending_stiffness
-    from plant.mesh import N_SECTORS, hexagon_mesh
+    from plant.mesh import element_subsystems, hexagon_mesh, node_subsystems
     from plant.scenario import Scenario, ScenarioError, load_scenario
     from plant.statics import lowest_eigenpairs
 
@@ -246,9 +262,14 @@ def build_model(scenario) -> ReflectorModel:
     if len(pairs) != act_nodes.shape[0]:
         raise ScenarioError(f"{sc.source}: actuators: two actuators snap to the same pair of nodes")
 
+    parts = sc.subsystems_per_sector
+    element_subsystem = element_subsystems(mesh, parts)
+    if parts > 1:
+        _check_actuator_subsystems(sc, mesh, element_subsystem, act_nodes, act_sub)
+
     K_sub, M_sub = [], []
-    for s in range(1, N_SECTORS + 1):
-        sel = mesh.element_sector == s
+    for s in range(1, sc.n_subsystems + 1):
+        sel = element_subsystem == s
         Ks = assemble(Ke[sel], mesh.triangles[sel], n_nodes)
         Ms = assemble(Me[sel], mesh.triangles[sel], n_nodes)
         if pzt.lumped_mass and pzt.mass_kg > 0:
@@ -269,6 +290,7 @@ def build_model(scenario) -> ReflectorModel:
     from plant.mesh import sector_of_points
 
     obs_xy = mesh.nodes[obs]
+    obs_subsystem = sector_of_points(obs_xy) if parts == 1 else node_subsystems(mesh, element_subsystem, obs, parts)
     target = (obs_xy[:, 0] ** 2 + obs_xy[:, 1] ** 2) / (4.0 * sc.target.focal_length_m)
 
     if sc.damping.gamma is not None:
@@ -282,7 +304,7 @@ def build_model(scenario) -> ReflectorModel:
         name=sc.name,
         nodes=mesh.nodes,
         triangles=mesh.triangles,
-        element_subsystem=mesh.element_sector.copy(),
+        element_subsystem=element_subsystem,
         dof_nodes=free // 3,
         dof_kinds=free % 3,
         M=M,
@@ -296,13 +318,35 @@ def build_model(scenario) -> ReflectorModel:
         actuator_subsystem=np.asarray(act_sub, dtype=np.int64),
         obs_nodes=obs,
         obs_dofs=dof_index[obs, W],
-        obs_subsystem=sector_of_points(obs_xy),
+        obs_subsystem=obs_subsystem,
         target=target,
         levels=sc.levels,
         u_min=pzt.voltage_min_v,
         u_max=pzt.voltage_max_v,
         noise_sigma_m=sc.sensors.noise_sigma_m,
     )
+
+
+def _check_actuator_subsystems(sc, mesh, element_subsystem: np.ndarray, act_nodes: np.ndarray,
+                               act_sub: np.ndarray) -> None:
+    """Every subsystem 1..S has an actuator, and both snapped end nodes of each
+    actuator are nodes of its subsystem's elements (its lumped mass and the
+    substructure matrices then agree); `ScenarioError` otherwise."""
+    from plant.scenario import ScenarioError
+
+    S = sc.n_subsystems
+    missing = sorted(set(range(1, S + 1)) - set(np.asarray(act_sub).tolist()))
+    if missing:
+        raise ScenarioError(f"{sc.source}: actuators: subsystem {missing[0]} has no actuator")
+    touched = np.zeros((mesh.n_nodes, S + 1), dtype=bool)
+    touched[mesh.triangles.reshape(-1), np.repeat(element_subsystem, 3)] = True
+    ok = touched[act_nodes, np.asarray(act_sub)[:, None]]  # (m, 2)
+    if not ok.all():
+        j, e = (int(v) for v in np.argwhere(~ok)[0])
+        raise ScenarioError(
+            f"{sc.source}: actuators: actuator {j + 1} (subsystem {int(act_sub[j])}) has its "
+            f"{'end' if e else 'start'} on node {int(act_nodes[j, e])} outside its subsystem; "
+            "keep each actuator inside one subsystem (or refine the mesh)")
 
 
 def _symmetric_part(A) -> sp.csr_matrix:

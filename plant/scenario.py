@@ -4,7 +4,10 @@ A scenario is a TOML file (read with the standard library's ``tomllib``) with
 the sections ``[geometry]``, ``[mesh]``, ``[laminate]``, ``[pzt]``,
 ``[actuators]``, ``[support]``, ``[damping]``, ``[sensors]``, ``[target]`` and
 ``[decomposition]``; ``scenarios/paper.toml`` is the built-in "paper" scenario
-and documents every key. Units are SI and part of the key names
+and documents every key. ``decomposition.subsystems_per_sector`` (1, 2 or 4;
+default 1) splits every sector into that many level-1 substructures (plant/mesh.py
+holds the regions and the numbering), for larger reflectors with 6·s agents of
+5 actuators each: ``scenarios/paper12.toml`` (s = 2) and ``paper24.toml`` (s = 4). Units are SI and part of the key names
 (``_m``, ``_pa``, ``_v``, ``_kg_m3``, ...).
 
 `load_scenario(name_or_path)` parses and validates a file into frozen
@@ -19,8 +22,9 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from plant.mesh import N_SECTORS, SUBSYSTEMS_PER_SECTOR
+
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-N_SECTORS = 6
 
 
 class ScenarioError(ValueError):
@@ -113,10 +117,15 @@ class Actuators:
     """``frame`` "sector": ``layout`` is repeated in every sector, rotated by
     (k − 1)·60°, actuators of sector k numbered after those of k − 1 and
     belonging to subsystem k; "global": ``layout`` lists every actuator in
-    global coordinates, subsystem = sector of its midpoint."""
+    global coordinates, subsystem = sector of its midpoint.
+
+    With s = ``subsystems_per_sector`` > 1, ``parts`` (len(layout),) holds the
+    part 1..s of the sector (frame "sector") or the subsystem 1..6s (frame
+    "global") of each actuator's nominal midpoint; () when s = 1."""
 
     frame: str
     layout: tuple
+    parts: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -162,7 +171,9 @@ class Target:
 @dataclass(frozen=True)
 class Scenario:
     """A validated scenario; ``levels`` is the decomposition tree above level 1
-    (one tuple of groups of sector ids per level 2, 3, ...)."""
+    (one tuple of groups of level-1 ids 1..6s per level 2, 3, ...);
+    ``subsystems_per_sector`` s splits each sector into s level-1
+    substructures (plant/mesh.py)."""
 
     name: str
     description: str
@@ -177,6 +188,12 @@ class Scenario:
     sensors: Sensors
     target: Target
     levels: tuple
+    subsystems_per_sector: int = 1
+
+    @property
+    def n_subsystems(self) -> int:
+        """Number S = 6·s of level-1 substructures (subsystems, agents)."""
+        return N_SECTORS * self.subsystems_per_sector
 
 
 # --------------------------------------------------------------------------- parsing helpers
@@ -373,14 +390,57 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
         focal_length_m=_number(ctx, "target.focal_length_m", t["focal_length_m"], positive=True),
     )
 
-    t = _table(ctx, doc, "decomposition", {"levels"})
-    levels = parse_levels(ctx, t["levels"], N_SECTORS)
+    t = _table(ctx, doc, "decomposition", {"levels"}, {"subsystems_per_sector"})
+    parts = 1
+    if "subsystems_per_sector" in t:
+        parts = _integer(ctx, "decomposition.subsystems_per_sector", t["subsystems_per_sector"])
+        if parts not in SUBSYSTEMS_PER_SECTOR:
+            raise ctx.error("decomposition.subsystems_per_sector",
+                            f"must be one of {', '.join(map(str, SUBSYSTEMS_PER_SECTOR))}, got {parts}")
+        if parts > 1 and mesh.divisions % 2:
+            raise ctx.error("mesh.divisions", f"must be even with subsystems_per_sector = {parts}, got {mesh.divisions}")
+    levels = parse_levels(ctx, t["levels"], N_SECTORS * parts)
+    if parts > 1:
+        actuators = Actuators(frame, actuators.layout, _actuator_parts(ctx, actuators, geometry, parts))
 
     return Scenario(
         name=name, description=description, source=source, geometry=geometry, mesh=mesh, laminate=laminate,
         pzt=pzt, actuators=actuators, support=support, damping=damping, sensors=sensors, target=target,
-        levels=levels,
+        levels=levels, subsystems_per_sector=parts,
     )
+
+
+def _actuator_parts(ctx, actuators: Actuators, geometry: Geometry, parts: int) -> tuple:
+    """Part 1..``parts`` (frame "sector") or subsystem 1..6·parts (frame
+    "global") of every actuator's nominal midpoint (plant/mesh.py regions);
+    a midpoint on an internal boundary, or outside the sector in frame
+    "sector", and a part or subsystem left without an actuator are errors."""
+    import numpy as np
+
+    from plant.mesh import sector_of_points, sector_rotation, subsector_of_local_points
+
+    mid = np.array([[(a.start[0] + a.end[0]) / 2, (a.start[1] + a.end[1]) / 2] for a in actuators.layout])
+    if actuators.frame == "sector":
+        local, sector = mid, np.ones(len(mid), dtype=np.int64)
+    else:
+        sector = sector_of_points(mid)
+        local = np.einsum("kji,kj->ki", np.stack([sector_rotation(int(k)) for k in sector]), mid)
+    part = subsector_of_local_points(local, geometry.apothem_m, parts)
+    for idx, pj in enumerate(part):
+        if pj == 0:
+            raise ctx.error(f"actuators.layout[{idx}]", f"midpoint {tuple(mid[idx])} lies on a boundary between "
+                            f"two of the sector's {parts} subsystems; move it inside one")
+        if pj < 0:
+            raise ctx.error(f"actuators.layout[{idx}]", f"midpoint {tuple(mid[idx])} lies outside the sector triangle")
+    if actuators.frame == "sector":
+        ids, expect = part, parts
+    else:
+        ids, expect = (sector - 1) * parts + part, N_SECTORS * parts
+    missing = sorted(set(range(1, expect + 1)) - set(int(i) for i in ids))
+    if missing:
+        what = "part of the sector" if actuators.frame == "sector" else "subsystem"
+        raise ctx.error("actuators.layout", f"{what} {missing[0]} has no actuator (every subsystem needs its own)")
+    return tuple(int(i) for i in ids)
 
 
 def parse_levels(ctx, raw, n_sub: int) -> tuple:
