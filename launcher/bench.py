@@ -7,7 +7,8 @@ Sections, in this order (each one's failure is recorded in the output, not raise
                 build has it (else in-process, labelled so): step time, iterations, the
                 per-iteration split into bus / solve / coordinator time and the figure of merit
                 overhead_ratio = step_time / (iterations × bus RTT + critical-path solve time)
-  solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py)
+  solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py; quick:
+                the paper size, 5 inputs, only)
   scaling       agents (6, 12, 24; benchmarks/bench_scaling.py says what is missing) and model
                 size (up to 21 006 DOFs; quick: two small meshes), one child process per size
   realtime      clock realtime, Ts = 0.02 s, 1000 steps (quick: 50) over Zenoh: deadline
@@ -74,13 +75,15 @@ def section_bus(quick: bool) -> dict:
     return bench_bus.run(quick)
 
 
-def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None) -> dict:
+def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None,
+                   cores: int = 1) -> dict:
     """Per-step and per-iteration split of a run's coordinator records.
 
     ``records``: the "step" records (k, step_ms, iterations) and "iteration" records
     (k, solve_ms {agent: ms}, iteration_ms) of `launcher.run.execute`. Per iteration the
-    critical-path solve is the slowest agent's solve when the agents run in parallel
-    processes (``parallel``), else the sum of their solves (one process); bus time is
+    critical-path solve is, when the agents run as parallel processes (``parallel``), the
+    larger of the slowest agent's solve and Σ solves / ``cores`` (S agents cannot solve at
+    once on fewer than S cores), else the sum of their solves (one process); bus time is
     iteration_ms − critical-path solve (it holds the bus hops, the codec and the agents'
     other work); coordinator time per step is step_ms − Σ iteration_ms (measurement
     handling, warm start, the convex combinations, the command).
@@ -97,7 +100,12 @@ def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None) -
         crit_step = 0.0
         for it in its:
             solves = [float(v) for v in it.get("solve_ms", {}).values()]
-            c = (max(solves) if parallel else sum(solves)) if solves else 0.0
+            if not solves:
+                c = 0.0
+            elif parallel:
+                c = max(max(solves), sum(solves) / max(1, cores))
+            else:
+                c = sum(solves)
             crit.append(c)
             bus.append(it["iteration_ms"] - c)
             crit_step += c
@@ -109,8 +117,10 @@ def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None) -
             "coordinator_ms_per_step": _stats(coord), "overhead_ratio": _stats(ratios)}
 
 
-def section_distributed(quick: bool, model, bus_rtt_us: float | None) -> dict:
-    """Paper case, 6 agents, clock sim: over Zenoh if available, else in-process."""
+def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: Path,
+                        cores: int) -> dict:
+    """Paper case, 6 agents, clock sim: over Zenoh if available, else in-process; the Zenoh
+    run's role logs and files go to ``run_dir``."""
     from launcher.config import ConfigError, RunConfig
     from launcher.run import execute
 
@@ -118,7 +128,7 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None) -> dict:
     note = None
     try:
         cfg = RunConfig(steps=steps, transport="zenoh", clock="sim")
-        summary, records, _ = execute(cfg, model=model)
+        summary, records, _ = execute(cfg, model=model, run_dir=run_dir)
     except ConfigError as e:
         note = f"Zenoh run not available ({e}); measured in-process instead"
         _progress("distributed: " + note)
@@ -127,7 +137,7 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None) -> dict:
     transport = summary.get("transport", cfg.transport)
     over_bus = transport == "zenoh"
     rtt_ms = bus_rtt_us / 1e3 if (over_bus and bus_rtt_us is not None) else None
-    split = step_breakdown(records, parallel=over_bus, bus_rtt_ms=rtt_ms)
+    split = step_breakdown(records, parallel=over_bus, bus_rtt_ms=rtt_ms, cores=cores)
     st = summary["step_time_ms"]
     return {"transport": transport, "clock": "sim", "steps": summary["steps"], "note": note,
             "step_ms": {"median": st["median"], "p99": st["p99"], "max": st["max"]},
@@ -137,7 +147,7 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None) -> dict:
             "build_s": summary.get("build_s"),
             "rms_final_um": 1e6 * summary["rms_final_m"],
             "reduction_pct": summary["reduction_pct"],
-            "bus_rtt_ms_used": rtt_ms, "split": split,
+            "bus_rtt_ms_used": rtt_ms, "cores_used": cores, "split": split,
             "overhead_ratio": split["overhead_ratio"]["median"]}
 
 
@@ -171,32 +181,52 @@ def solver_ratio(rows: list) -> dict:
 def section_solver(quick: bool) -> dict:
     from benchmarks import bench_solver
 
-    rows = bench_solver.run(quick)
+    if quick and hasattr(bench_solver, "bench_size"):
+        rows = bench_solver.bench_size(5, 200)     # quick: the paper size only
+    else:
+        rows = bench_solver.run(quick)
     return {"rows": rows, "ratio": solver_ratio(rows)}
 
 
-def section_realtime(quick: bool, model) -> dict:
-    """clock realtime, Ts = 0.02 s over Zenoh: deadline misses and command latency."""
+def section_realtime(quick: bool, model, run_dir: Path) -> dict:
+    """clock realtime, Ts = 0.02 s over Zenoh: deadline misses and command latency.
+
+    Two latency views: the plant's (measurement published → command arrived, for the
+    commands that made their deadline; late ones are counted by the plant as ignored) and
+    the coordinator's step time (measurement received → command sent, every step)."""
     from launcher.config import ConfigError, RunConfig
     from launcher.run import execute
 
     steps = 50 if quick else 1000
+    ts = 0.02
     try:
-        cfg = RunConfig(steps=steps, transport="zenoh", clock="realtime", ts=0.02)
-        summary, records, _ = execute(cfg, model=model)
+        cfg = RunConfig(steps=steps, transport="zenoh", clock="realtime", ts=ts)
+        summary, records, _ = execute(cfg, model=model, run_dir=run_dir)
     except ConfigError as e:
         return {"available": False, "reason": str(e), "steps": 0, "deadline_misses": None,
-                "ts_s": 0.02}
-    lat = [r["step_ms"] for r in records if r.get("kind") == "step"]
-    hist_edges = [0, 1, 2, 4, 8, 12, 16, 20, 1e9]
-    counts = np.histogram(lat, bins=hist_edges)[0].tolist() if lat else []
-    return {"available": True, "steps": summary["steps"], "ts_s": 0.02,
+                "ts_s": ts}
+    plant = {}
+    try:
+        plant = json.loads((Path(run_dir) / "roles" / "plant.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        pass
+    plant_lat = plant.get("command_latency_ms", [])
+    coord_lat = [r["step_ms"] for r in records if r.get("kind") == "step"]
+    edges = [0, 1, 2, 4, 8, 12, 16, 20, 30, 1e9]
+
+    def hist(v):
+        return np.histogram(v, bins=edges)[0].tolist() if len(v) else [0] * (len(edges) - 1)
+
+    return {"available": True, "steps": summary["steps"], "ts_s": ts,
             "deadline_misses": summary["deadline_misses"],
-            "command_latency_ms": _stats(lat),
-            "latency_histogram_ms": {"edges": hist_edges[:-1] + ["inf"], "counts": counts},
+            "late_commands": plant.get("ignored_commands"),
+            "command_latency_ms": _stats(plant_lat),
+            "coordinator_step_ms": _stats(coord_lat),
+            "latency_histogram_ms": {"edges": edges[:-1], "plant": hist(plant_lat),
+                                     "coordinator": hist(coord_lat)},
             "iterations_mean": summary["iterations"]["mean"],
             "rms_final_um": 1e6 * summary["rms_final_m"],
-            "transport": summary.get("transport")}
+            "transport": summary.get("transport"), "run_dir": str(run_dir)}
 
 
 # ------------------------------------------------------------------------------- the run
@@ -237,7 +267,8 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
 
     progress("distributed step: paper case, 6 agents, clock sim")
     try:
-        dist = section_distributed(quick, model, res["bus_rtt_us"]["median"])
+        dist = section_distributed(quick, model, res["bus_rtt_us"]["median"],
+                                   out / "distributed-run", affinity)
         progress(f"distributed step ({dist['transport']}): median {dist['step_ms']['median']:.2f} ms, "
                  f"p99 {dist['step_ms']['p99']:.2f} ms, {dist['iterations_mean']:.2f} iterations, "
                  f"overhead ratio {dist['overhead_ratio']:.2f}")
@@ -291,7 +322,7 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
 
     progress(f"real time: clock realtime, Ts = 0.02 s, {50 if quick else 1000} steps")
     try:
-        rt = section_realtime(quick, model)
+        rt = section_realtime(quick, model, out / "realtime-run")
         if rt["available"]:
             progress(f"real time: {rt['deadline_misses']} deadline misses in {rt['steps']} steps, "
                      f"latency median {rt['command_latency_ms']['median']:.2f} ms")
@@ -302,7 +333,8 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
         progress(f"real time failed: {rt['error']}")
     res["sections"]["realtime"] = rt
     res["realtime"] = {k: rt.get(k) for k in ("available", "steps", "deadline_misses", "ts_s",
-                                               "command_latency_ms")}
+                                               "late_commands", "command_latency_ms",
+                                               "coordinator_step_ms")}
 
     res["machine"]["load_avg_end"] = list(os.getloadavg())
     res["wall_s"] = time.perf_counter() - t_start
@@ -435,13 +467,19 @@ def format_markdown(res: dict) -> str:
                      f"{r['step_ms_median']:.2f} |")
     L += ["", "## Real time", ""]
     if rt.get("available"):
-        lat = rt["command_latency_ms"]
+        lat, cl = rt["command_latency_ms"], rt["coordinator_step_ms"]
+        h = rt["latency_histogram_ms"]
         L += [f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
-              f"{rt['deadline_misses']} deadline misses; command latency (measurement → command) "
-              f"median {_f(lat['median'])} ms, p99 {_f(lat['p99'])} ms, max {_f(lat['max'])} ms.", "",
-              "| latency ms | " + " | ".join(f"≥ {e}" for e in rt["latency_histogram_ms"]["edges"]) + " |",
-              "|---|" + "---:|" * len(rt["latency_histogram_ms"]["counts"]),
-              "| steps | " + " | ".join(str(c) for c in rt["latency_histogram_ms"]["counts"]) + " |", ""]
+              f"{rt['deadline_misses']} deadline misses, {rt.get('late_commands')} commands "
+              f"arrived after their deadline. Plant-side latency (measurement published → "
+              f"command arrived, on-time commands, n = {lat['n']}): median {_f(lat['median'])} ms, "
+              f"p99 {_f(lat['p99'])} ms. Coordinator step (measurement received → command sent, "
+              f"every step): median {_f(cl['median'])} ms, p99 {_f(cl['p99'])} ms, "
+              f"max {_f(cl['max'])} ms.", "",
+              "| latency ms | " + " | ".join(f"≥ {e:g}" for e in h["edges"]) + " |",
+              "|---|" + "---:|" * len(h["edges"]),
+              "| plant (on time) | " + " | ".join(str(c) for c in h["plant"]) + " |",
+              "| coordinator | " + " | ".join(str(c) for c in h["coordinator"]) + " |", ""]
     else:
         L += [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
     return "\n".join(L) + "\n"

@@ -1,0 +1,132 @@
+"""`launch.py bench` (launcher/bench.py): the bookkeeping of the figures on hand-made records,
+then one real `python launch.py bench --quick` run whose bench.json must hold every key with
+sane values. No timing assertions: speed is what bench measures, not what tests check."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from launcher.bench import REQUIRED_KEYS, solver_ratio, step_breakdown
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _records():
+    """Two steps: k=0 with 2 iterations, k=1 with 1 (times in ms, hand-checkable)."""
+    return [
+        {"kind": "iteration", "k": 0, "p": 1, "solve_ms": {"1": 1.0, "2": 3.0}, "iteration_ms": 5.0},
+        {"kind": "iteration", "k": 0, "p": 2, "solve_ms": {"1": 2.0, "2": 2.0}, "iteration_ms": 4.0},
+        {"kind": "step", "k": 0, "iterations": 2, "step_ms": 10.0},
+        {"kind": "iteration", "k": 1, "p": 1, "solve_ms": {"1": 0.5, "2": 0.5}, "iteration_ms": 2.0},
+        {"kind": "step", "k": 1, "iterations": 1, "step_ms": 3.0},
+        {"kind": "event", "event": "agent-alive", "agent": 1},
+    ]
+
+
+def test_step_breakdown_parallel_agents():
+    b = step_breakdown(_records(), parallel=True, bus_rtt_ms=0.5, cores=2)
+    # critical path per iteration: max(max, sum / 2 cores) = 3, 2, 0.5
+    assert b["solve_critical_ms"]["n"] == 3
+    assert b["solve_critical_ms"]["median"] == pytest.approx(2.0, abs=1e-12)
+    assert b["solve_critical_ms"]["max"] == pytest.approx(3.0, abs=1e-12)
+    # bus + agents' other work = iteration_ms − critical: 2, 2, 1.5
+    assert b["bus_and_agent_ms"]["median"] == pytest.approx(2.0, abs=1e-12)
+    assert b["bus_and_agent_ms"]["max"] == pytest.approx(2.0, abs=1e-12)
+    # coordinator per step = step − Σ iteration_ms: 10 − 9 = 1, 3 − 2 = 1
+    assert b["coordinator_ms_per_step"]["median"] == pytest.approx(1.0, abs=1e-12)
+    # overhead: 10 / (2·0.5 + 5) = 5/3, 3 / (1·0.5 + 0.5) = 3 → median 7/3
+    assert b["overhead_ratio"]["median"] == pytest.approx((5 / 3 + 3) / 2, rel=1e-12)
+
+
+def test_step_breakdown_core_bound_and_single_process():
+    recs = [{"kind": "iteration", "k": 0, "p": 1, "solve_ms": {str(i): 1.0 for i in range(1, 7)},
+             "iteration_ms": 4.0},
+            {"kind": "step", "k": 0, "iterations": 1, "step_ms": 6.0}]
+    # six 1-ms solves on 2 cores take at least 3 ms
+    par = step_breakdown(recs, parallel=True, bus_rtt_ms=1.0, cores=2)
+    assert par["solve_critical_ms"]["median"] == pytest.approx(3.0, abs=1e-12)
+    assert par["overhead_ratio"]["median"] == pytest.approx(6.0 / 4.0, rel=1e-12)
+    # one process, no bus: the solves add up, the RTT term is 0
+    one = step_breakdown(recs, parallel=False, bus_rtt_ms=None)
+    assert one["solve_critical_ms"]["median"] == pytest.approx(6.0, abs=1e-12)
+    assert one["bus_and_agent_ms"]["median"] == pytest.approx(-2.0, abs=1e-12)
+    assert one["overhead_ratio"]["median"] == pytest.approx(1.0, rel=1e-12)
+
+
+def test_solver_ratio_pairs_rows_at_the_paper_size():
+    rows = [
+        {"method": "active-set cold", "inputs": 5, "problems": "random", "time_us_median": 10.0, "max_abs_diff": 1e-12},
+        {"method": "active-set warm", "inputs": 5, "problems": "sequence", "time_us_median": 2.0, "max_abs_diff": 1e-13},
+        {"method": "daqp", "inputs": 5, "problems": "random", "time_us_median": 4.0, "max_abs_diff": 1e-12},
+        {"method": "osqp", "inputs": 5, "problems": "random", "time_us_median": 20.0, "max_abs_diff": 1e-6},
+        {"method": "daqp", "inputs": 5, "problems": "sequence", "time_us_median": 3.0, "max_abs_diff": 1e-12},
+        {"method": "lemke", "inputs": 5, "problems": "random", "time_us_median": 50.0, "max_abs_diff": 1e-12},
+        {"method": "daqp", "inputs": 30, "problems": "random", "time_us_median": 0.1, "max_abs_diff": 1e-12},
+    ]
+    r = solver_ratio(rows)
+    assert r["inputs"] == 5
+    assert r["random"]["library"] == "daqp"
+    assert r["random"]["ratio"] == pytest.approx(0.4, rel=1e-12)
+    assert r["sequence"]["ratio"] == pytest.approx(1.5, rel=1e-12)
+    assert r["ratio"] == pytest.approx(0.4, rel=1e-12)  # the smaller of the two
+    assert solver_ratio([])["ratio"] is None
+
+
+def _finite_pos(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+
+
+def test_bench_quick_writes_every_key(tmp_path):
+    out = tmp_path / "bench"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "launch.py", "bench", "--quick", "--out", str(out)],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "[bench" in proc.stderr                       # progress lines on stderr
+    res = json.loads((out / "bench.json").read_text())
+    for key in REQUIRED_KEYS:
+        assert key in res, key
+    assert isinstance(res["cores"], int) and res["cores"] >= 1
+
+    rtt = res["bus_rtt_us"]
+    assert _finite_pos(rtt["median"]) and rtt["p99"] >= rtt["median"]
+    assert "error" not in res["sections"]["distributed"], res["sections"]["distributed"]
+    assert _finite_pos(res["step_ms"]["median"]) and res["step_ms"]["p99"] >= res["step_ms"]["median"]
+    assert 1.0 <= res["iterations_mean"] <= 15.0              # p_max = 15
+    assert _finite_pos(res["overhead_ratio"])
+
+    methods = {r["method"] for r in res["solver"]}
+    assert {"lemke", "active-set cold", "active-set warm"} <= methods, res["sections"]["solver"]
+    assert methods & {"daqp", "osqp"}
+    for r in res["solver"]:
+        assert r["inputs"] >= 1 and _finite_pos(r["time_us_median"])
+        assert 0.0 <= r["max_abs_diff"] < 1.0
+    assert _finite_pos(res["solver_speed_ratio_vs_library"])
+
+    agents = {r["agents"]: r for r in res["scaling_agents"]}
+    assert set(agents) == {6, 12, 24}
+    assert agents[6]["step_ms_median"] == pytest.approx(res["step_ms"]["median"], rel=1e-12)
+    if not res["scaling_agents_available"]:
+        assert agents[12]["step_ms_median"] is None and agents[24]["step_ms_median"] is None
+
+    rows = res["scaling_dofs"]
+    assert len(rows) >= 2 and all("error" not in r for r in rows)
+    assert [r["dofs"] for r in rows] == sorted(r["dofs"] for r in rows)
+    for r in rows:
+        for k in ("build_s", "peak_mib", "plant_step_ms", "step_ms_median"):
+            assert _finite_pos(r[k]), (k, r)
+
+    rt = res["realtime"]
+    assert rt["steps"] == 50, res["sections"]["realtime"]
+    assert isinstance(rt["deadline_misses"], int) and 0 <= rt["deadline_misses"] <= 50
+
+    md = (out / "bench.md").read_text()
+    for text in ("| figure | measured | goal | met |", "≤ 4 ms", "< 20 ms", "≤ 1.5", "≥ 1",
+                 "≤ 2×", "deadline misses", "## Scaling in model size"):
+        assert text in md, text
