@@ -80,7 +80,11 @@ class CoordinatorNode:
                     self._on_proposal(item.key, prop)
 
     def tick(self, now: float) -> None:
-        """Iteration deadline: drop the agents whose proposal is missing."""
+        """Step budget: send the command now; iteration deadline: drop the missing agents."""
+        if (self.in_step and self.step_budget_s is not None
+                and now - self.t_meas > self.step_budget_s):
+            self._finish(converged=False)     # U^p is box-feasible: apply what we have
+            return
         if self.in_step and self.deadline_s is not None and now - self.t_iter > self.deadline_s:
             for i in sorted(self.expected - set(self.received)):
                 self._drop(i, "late")
@@ -88,9 +92,14 @@ class CoordinatorNode:
 
     def next_timeout(self, now: float) -> float | None:
         """Seconds until the current deadline (for a blocking receive), or None."""
-        if not self.in_step or self.deadline_s is None:
+        if not self.in_step:
             return None
-        return max(0.0, self.deadline_s - (now - self.t_iter))
+        waits = []
+        if self.deadline_s is not None:
+            waits.append(self.deadline_s - (now - self.t_iter))
+        if self.step_budget_s is not None:
+            waits.append(self.step_budget_s - (now - self.t_meas))
+        return max(0.0, min(waits)) if waits else None
 
     # -- logic -------------------------------------------------------------------------------
     def _on_liveliness(self, ev: LivelinessEvent) -> None:

@@ -4,7 +4,8 @@ on Zenoh, with fault drills (DESIGN.md sections 1, 6, 10).
 The launcher opens a Zenoh router session on a free loopback port (plus any ``--listen``
 endpoints, so outside processes can join), spawns every role with `launcher/roles.py` connected
 to it, watches the bus (commands, measurements, liveliness, telemetry), performs ``--kill I@K``
-(SIGKILL before step K) and ``--restart I@K``, and finally gathers the roles' files into the
+(SIGKILL before step K) and ``--restart I@K`` (in ``--clock sim`` the plant is paused while
+the agent starts, so the restart lands at step K), and finally gathers the roles' files into the
 run directory's summary. Children log to ``DIR/logs/``; they die with the launcher (parent-death
 signal and parent checks) and stop on Ctrl-C, so no orphan is left behind.
 """
@@ -143,12 +144,34 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
     def events_before(step):
         for ev in [e for e in pending_kills if e.step == step]:
             pending_kills.remove(ev)
+            t_kill = time.time()
             if children.kill(f"agent-{ev.agent}"):
-                kill_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
+                kill_log.append({"id": ev.agent, "step": step, "wall_s": t_kill})
         for ev in [e for e in pending_restarts if e.step == step]:
             pending_restarts.remove(ev)
             spawn_agent(ev.agent)
             restart_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
+            if cfg.clock == "sim":
+                _hold_plant_until_live(ev.agent)
+
+    def _hold_plant_until_live(i):
+        """Sim clock: freeze simulated time (SIGSTOP the plant) while agent i starts, so the
+        restart takes effect at the step it was asked for, whatever the start-up costs."""
+        plant_proc = children.procs["plant"]
+        key = keys.alive(ns, keys.ROLE_AGENT, i)
+        plant_proc.send_signal(signal.SIGSTOP)
+        try:
+            t_end = time.monotonic() + 120.0
+            while time.monotonic() < t_end:
+                item = session.receive(0.1)
+                if item is not None and on_item is not None:
+                    on_item(item)
+                if isinstance(item, LivelinessEvent) and item.key == key and item.alive:
+                    return
+                if children.procs[f"agent-{i}"].poll() is not None:
+                    return                    # it failed to start: see its log; go on
+        finally:
+            plant_proc.send_signal(signal.SIGCONT)
 
     budget = timeout_s if timeout_s is not None else 120.0 + cfg.steps * (
         1.0 if cfg.clock == "sim" else 2 * cfg.ts)

@@ -64,7 +64,7 @@ class PlantNode:
         self._pending_command = None         # realtime: command for the current step
         self._held = np.zeros(plant.n_inputs)
         self._t_next = None
-        self._t_published = 0.0
+        self._t_published_k: dict = {}       # realtime: step -> publish time of its measurement
         self._now = now or __import__("time").perf_counter
         self._token = None
 
@@ -141,13 +141,15 @@ class PlantNode:
             self._publish(self.plant.measure())
 
     def _on_command(self, cmd: Command) -> None:
+        if self.clock == "realtime" and cmd.k in self._t_published_k:
+            # latency of every command of a known step, also of those that came too late
+            self.command_latency_s.append(self._now() - self._t_published_k.pop(cmd.k))
         if (not self.started or self.finished or cmd.k != self.plant.k
                 or self.coordinator_lost):
             self.ignored_commands += 1        # stale, duplicate or early: never applied
             return
         if self.clock == "realtime":
             if self._pending_command is None:
-                self.command_latency_s.append(self._now() - self._t_published)
                 self._pending_command = cmd.u
             return
         self._advance(cmd.u)
@@ -166,7 +168,9 @@ class PlantNode:
         self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms,
                              "max_abs_m": self.plant.max_abs_residual(),
                              "u": meas.u, "y": meas.y})
-        self._t_published = self._now()
+        if self.clock == "realtime":
+            self._t_published_k = {k: t for k, t in self._t_published_k.items() if k > meas.k - 5}
+            self._t_published_k[meas.k] = self._now()
         self.bus.publish(keys.measurement(self.ns), msg.encode())
         self.bus.publish(keys.telemetry(self.ns), Telemetry(
             kind="step", k=meas.k,

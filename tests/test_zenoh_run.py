@@ -1,0 +1,211 @@
+"""The distributed runtime end to end (issue 4): real processes, one per role, on Zenoh over
+loopback (a free port, multicast scouting off)."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from bus_schemas import keys
+from bus_schemas.messages import Accepted, Command, Measurement, Proposal
+from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
+from launcher.config import AgentEvent, RunConfig
+from launcher.run import execute
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bus(ns, listen=()):
+    return BusOptions(namespace=ns, listen=tuple(listen), multicast_scouting=False)
+
+
+def test_zenoh_run_equals_inproc_run(tmp_path):
+    cfg = RunConfig(steps=15, seed=3)
+    s_in, _, t_in = execute(cfg)
+    s_z, rec, t_z = execute(RunConfig(**{**cfg.__dict__, "transport": "zenoh"}),
+                            run_dir=tmp_path, bus=bus("eq"))
+    assert s_z["transport"] == "zenoh" and s_z["steps"] == 15
+    np.testing.assert_allclose(t_z["rms_m"], t_in["rms_m"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(t_z["u"], t_in["u"], rtol=0, atol=1e-9)
+    assert s_z["rejected_messages_total"] == 0
+    assert (tmp_path / "logs" / "plant.log").exists()
+    assert len(list((tmp_path / "logs").glob("agent-*.log"))) == 6
+
+
+def test_kill_and_restart_drill(tmp_path):
+    """Kill 1, then 2, then 3 agents (paper Table VI), restart one: every step completes and
+    every kill is detected within the step it happened before."""
+    cfg = RunConfig(steps=40, estimator="truth", noise=0.0, transport="zenoh",
+                    kill=(AgentEvent(1, 6), AgentEvent(2, 12), AgentEvent(4, 18)),
+                    restart=(AgentEvent(2, 24),))
+    summary, records, traj = execute(cfg, run_dir=tmp_path, bus=bus("drill"))
+    assert summary["steps"] == 40 and len(traj["rms_m"]) == 41
+    failed = {f["id"]: f for f in summary["failed_agents"]}
+    assert set(failed) == {1, 2, 4}
+    for i, step in ((1, 6), (2, 12), (4, 18)):
+        assert failed[i]["killed_before_step"] == step
+        assert failed[i]["detected_at_step"] in (step - 1, step), failed[i]
+        assert failed[i]["detection_latency_ms"] < 1000.0
+    steps = {r["k"]: r for r in records if r["kind"] == "step"}
+    assert steps[20]["live"] == [0, 0, 1, 0, 1, 1]
+    assert steps[26]["live"] == [0, 1, 1, 0, 1, 1]         # agent 2 rejoined
+    rows1 = np.flatnonzero(np.repeat(np.arange(1, 7), 5) == 1)
+    assert np.all(traj["u"][8:, rows1] == 0.0)              # policy zero on agent 1's actuators
+    assert 0.0 <= summary["voltage_min_v"] and summary["voltage_max_v"] <= 150.0
+    assert summary["restarted_agents"][0]["id"] == 2
+
+
+def _garbage(ns):
+    """Hostile payloads for every key of the namespace: noise, wrong schema, wrong shapes,
+    NaN, huge arrays, wrong ids, old steps."""
+    rng = np.random.default_rng(7)
+    arr = lambda shape, fill=1.0: {"dtype": "<f8", "shape": list(shape),
+                                   "data": np.full(shape, fill).tobytes()}
+    items = []
+    for key in (keys.measurement(ns), keys.command(ns), keys.accepted(ns), keys.telemetry(ns),
+                keys.proposal(ns, 1), keys.proposal(ns, 3), f"{ns}/agent/9/proposal"):
+        items.append((key, rng.bytes(64)))
+        items.append((key, msgpack.packb({"schema": "nope", "v": 1})))
+        items.append((key, msgpack.packb({"schema": "command", "v": 1, "k": 1,
+                                          "u": arr((7,)), "iterations": 1, "converged": True})))
+        items.append((key, msgpack.packb({"schema": "command", "v": 1, "k": 1,
+                                          "u": arr((30,), np.nan), "iterations": 1,
+                                          "converged": True})))
+        items.append((key, msgpack.packb({"schema": "accepted", "v": 1, "k": 1, "p": 1,
+                                          "U": {"dtype": "<f8", "shape": [10**9, 10**3],
+                                                "data": b"\0" * 64},
+                                          "live": arr((6,)), "done": False})))
+        items.append((key, b"\xff" * 200_000))
+    items.append((keys.proposal(ns, 2), Proposal(agent_id=5, k=1, p=1, U=np.zeros((5, 1)),
+                                                 cost=0.0, status="SOLVED", pivots=0,
+                                                 solve_time_s=0.0).encode()))   # spoofed id
+    items.append((keys.command(ns), Command(k=0, u=np.full(30, 150.0), iterations=1,
+                                            converged=True).encode()))        # an old step
+    return items
+
+
+def test_garbage_on_every_key_changes_nothing(tmp_path):
+    port = free_port()
+    ns = "garbage"
+    cfg = RunConfig(steps=25, estimator="truth", noise=0.0)
+    _, _, clean = execute(cfg)
+    stop = threading.Event()
+    sent = {"n": 0}
+
+    def attack():
+        tool = ZenohTransport(BusOptions(namespace=ns, connect=(f"tcp/127.0.0.1:{port}",),
+                                         multicast_scouting=False))
+        tool.subscribe(keys.measurement(ns))
+        try:
+            while not stop.is_set():          # start once the run is live, then keep going
+                if tool.receive(0.1) is None and sent["n"] == 0:
+                    continue
+                for key, payload in _garbage(ns):
+                    tool.publish(key, payload)
+                    sent["n"] += 1
+                time.sleep(0.02)
+        finally:
+            tool.close()
+
+    t = threading.Thread(target=attack, daemon=True)
+    t.start()
+    try:
+        summary, _, traj = execute(RunConfig(**{**cfg.__dict__, "transport": "zenoh"}),
+                                   run_dir=tmp_path, bus=bus(ns, [f"tcp/127.0.0.1:{port}"]))
+    finally:
+        stop.set()
+        t.join(timeout=10)
+    assert sent["n"] > 0
+    np.testing.assert_allclose(traj["rms_m"], clean["rms_m"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(traj["u"], clean["u"], rtol=0, atol=1e-9)
+    assert summary["rejected_messages_total"] > 0
+    assert summary["voltage_max_v"] <= 150.0
+
+
+def test_realtime_clock_reports_deadline_misses(tmp_path):
+    cfg = RunConfig(steps=60, estimator="truth", transport="zenoh", clock="realtime")
+    summary, records, traj = execute(cfg, run_dir=tmp_path, bus=bus("rt"))
+    assert summary["steps"] == 60
+    assert isinstance(summary["deadline_misses"], int) and summary["deadline_misses"] >= 0
+    assert summary["command_latency_ms"]["median"] is not None
+    np.testing.assert_allclose(np.diff(traj["t"]), 0.02)
+
+
+def _children_of(pid):
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
+    return [int(x) for x in out.stdout.split()]
+
+
+def _alive(pids):
+    return [p for p in pids if os.path.exists(f"/proc/{p}") and
+            "Z" not in open(f"/proc/{p}/stat").read().split()[2]]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
+    proc = subprocess.Popen([sys.executable, "launch.py", "run", "--steps", "100000",
+                             "--estimator", "truth", "--out", str(tmp_path), "--no-monitor",
+                             "--namespace", f"orphans{int(sig)}", "--no-multicast"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        kids = []
+        while time.monotonic() < deadline:     # wait for the run to be stepping
+            kids = _children_of(proc.pid)
+            if (tmp_path / "logs" / "plant.log").exists() and len(kids) >= 8 and \
+                    "step" in (tmp_path / "logs" / "plant.log").read_text() + "step":
+                line = proc.stderr.readline()
+                if "step" in line:
+                    break
+            time.sleep(0.2)
+        assert len(kids) == 8, kids
+        proc.send_signal(sig)
+        proc.wait(timeout=30)
+        t_end = time.monotonic() + 20
+        while _alive(kids) and time.monotonic() < t_end:
+            time.sleep(0.2)
+        assert not _alive(kids), f"orphans left after {sig!r}: {_alive(kids)}"
+        if sig == signal.SIGINT:
+            assert proc.returncode in (130, 1, 0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in _alive(_children_of(proc.pid)):
+            os.kill(p, signal.SIGKILL)
+
+
+def test_hand_started_role_errors_are_clear():
+    proc = subprocess.run([sys.executable, "launch.py", "agent", "--id", "9", "--no-multicast",
+                           "--estimator", "truth"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and "--id 9" in proc.stderr
+    proc = subprocess.run([sys.executable, "launch.py", "plant", "--connect", "nonsense"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "endpoint" in proc.stderr
+
+
+@pytest.mark.slow
+def test_default_run_over_zenoh_200_steps(tmp_path):
+    proc = subprocess.run([sys.executable, "launch.py", "run", "--out", str(tmp_path),
+                           "--no-monitor", "--namespace", "default200", "--no-multicast"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["transport"] == "zenoh" and s["steps"] == 200 and s["agents"] == 6
+    assert s["reduction_pct"] >= 70.0
+    assert s["rms_final_m"] <= 1.10 * s["bvls_limit_rms_m"]
+    assert 0.0 <= s["voltage_min_v"] and s["voltage_max_v"] <= 150.0
