@@ -1,0 +1,302 @@
+"""Tests of the larger reflectors (issue 6 item 4): sectors split into 2 or 4 level-1
+substructures (plant/mesh.py, plant/scenario.py, plant/model.py), scenarios paper12 and
+paper24 (12 / 24 subsystems of 5 actuators), and the controller stack running on them."""
+import copy
+import tomllib
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from controllers.substructuring import DecompositionTree, multilevel_solve
+from plant.mesh import (
+    MeshError, element_subsectors, element_subsystems, hexagon_mesh, node_subsystems, sector_of_points,
+    sector_rotation, subsector_of_local_points, to_sector_lattice,
+)
+from plant.model import W, build_model
+from plant.scenario import SCENARIO_DIR, ScenarioError, load_scenario, parse_scenario
+from plant.statics import bounded_least_squares, static_influence_matrix
+
+A = 0.327  # apothem [m]
+R = A / np.cos(np.pi / 6)
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {s: build_model(name) for s, name in ((2, "paper12"), (4, "paper24"))}
+
+
+# --------------------------------------------------------------------------- mesh: the regions
+
+
+def test_to_sector_lattice_inverts_the_sector_rotation():
+    mesh = hexagon_mesh(A, 6)
+    sec = sector_of_points(mesh.nodes)
+    local = to_sector_lattice(mesh.lattice, sec)
+    basis = np.array([[np.cos(-np.pi / 6), np.sin(-np.pi / 6)], [np.cos(np.pi / 6), np.sin(np.pi / 6)]]) * mesh.edge_length
+    # rotating the sector-1 position back by (k-1)·60° gives the node: exact lattice rotation
+    back = np.einsum("kij,kj->ki", np.stack([sector_rotation(int(k)) for k in sec]), local @ basis)
+    np.testing.assert_allclose(back, mesh.nodes, atol=1e-12)
+    assert np.array_equal(to_sector_lattice(mesh.lattice, 1), mesh.lattice)
+
+
+@pytest.mark.parametrize("parts", [1, 2, 4])
+@pytest.mark.parametrize("n", [2, 8, 16])
+def test_element_parts_balanced_and_match_geometry(parts, n):
+    mesh = hexagon_mesh(A, n)
+    ids = element_subsystems(mesh, parts)
+    assert ids.min() == 1 and ids.max() == 6 * parts
+    assert np.array_equal(np.bincount(ids)[1:], np.full(6 * parts, n * n // parts))  # equal element counts
+    assert np.array_equal((ids - 1) // parts + 1, mesh.element_sector)  # each part inside its sector
+    # the exact lattice rule agrees with the continuous regions wherever a centroid is off the boundaries
+    c = mesh.element_centroids()
+    local = np.einsum("kji,kj->ki", np.stack([sector_rotation(int(k)) for k in mesh.element_sector]), c)
+    geo = subsector_of_local_points(local, A, parts)
+    part = element_subsectors(mesh, parts)
+    assert np.all(geo >= 0)
+    assert np.array_equal(part[geo > 0], geo[geo > 0])
+    if parts == 4:
+        assert np.all(geo > 0)  # quarters follow lattice lines: no centroid on a boundary
+    if parts == 2:
+        assert np.sum(geo == 0) == 6 * n  # the strip of elements cut by the centre lines
+
+
+def test_element_parts_need_even_divisions_and_known_split():
+    with pytest.raises(MeshError, match="even number of divisions"):
+        element_subsectors(hexagon_mesh(A, 5), 2)
+    with pytest.raises(MeshError, match="one of"):
+        element_subsectors(hexagon_mesh(A, 4), 3)
+
+
+def test_point_regions_hand_checked():
+    pts = np.array([
+        [0.2, -0.01], [0.2, 0.01], [0.2, 0.0],               # halves: cw, ccw, on the centre line
+        [0.05, 0.0], [0.3, -0.15], [0.25, 0.0], [0.3, 0.15],  # quarters: inner, cw corner, middle, ccw corner
+        [A / 2, 0.0], [0.4, 0.0],                             # on the inner/middle line; outside the hexagon
+    ])
+    assert subsector_of_local_points(pts[:3], A, 2).tolist() == [1, 2, 0]
+    assert subsector_of_local_points(pts[3:], A, 4).tolist() == [1, 2, 3, 4, 0, -1]
+    assert subsector_of_local_points(pts, A, 1).tolist() == [1] * 8 + [-1]
+
+
+def test_node_subsystem_is_one_of_its_elements():
+    mesh = hexagon_mesh(A, 8)
+    for parts in (1, 2, 4):
+        es = element_subsystems(mesh, parts)
+        ids = np.arange(1, mesh.n_nodes)  # all but the centre
+        sub = node_subsystems(mesh, es, ids, parts)
+        touched = np.zeros((mesh.n_nodes, 6 * parts + 1), dtype=bool)
+        touched[mesh.triangles.reshape(-1), np.repeat(es, 3)] = True
+        assert np.all(touched[ids, sub])
+        assert np.array_equal((sub - 1) // parts + 1, sector_of_points(mesh.nodes[ids]))
+    assert np.array_equal(node_subsystems(mesh, element_subsystems(mesh, 1), ids, 1), sector_of_points(mesh.nodes[ids]))
+
+
+# --------------------------------------------------------------------------- scenario files
+
+
+@pytest.mark.parametrize("name, parts", [("paper", 1), ("paper12", 2), ("paper24", 4)])
+def test_scenarios_parse(name, parts):
+    sc = load_scenario(name)
+    assert sc.subsystems_per_sector == parts and sc.n_subsystems == 6 * parts
+    assert len(sc.actuators.layout) == 5 * parts
+    S = 6 * parts
+    assert sc.levels[-1] == (tuple(range(1, S + 1)),)
+    if parts > 1:
+        assert sc.mesh.divisions == 32
+        assert sorted(sc.actuators.parts) == sorted(list(range(1, parts + 1)) * 5)
+        assert sc.levels[0] == tuple(tuple(range(parts * k + 1, parts * (k + 1) + 1)) for k in range(6))  # sectors
+    paper = load_scenario("paper")
+    for field in ("geometry", "laminate", "pzt", "support", "damping", "sensors", "target"):
+        assert getattr(sc, field) == getattr(paper, field), field  # only mesh, layout, decomposition differ
+
+
+@pytest.fixture(scope="module")
+def doc12():
+    with (SCENARIO_DIR / "paper12.toml").open("rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda d: d["decomposition"].update(subsystems_per_sector=3), ["subsystems_per_sector", "one of 1, 2, 4"]),
+        (lambda d: d["decomposition"].update(subsystems_per_sector=True), ["subsystems_per_sector", "integer"]),
+        (lambda d: d["mesh"].update(divisions=31), ["mesh.divisions", "even"]),
+        (lambda d: d["actuators"]["layout"].__setitem__(2, {"start": [0.1, -0.02], "end": [0.1, 0.02]}),
+         ["actuators.layout[2]", "boundary"]),
+        (lambda d: d["actuators"]["layout"].__setitem__(2, {"start": [0.1, -0.2], "end": [0.1, -0.1]}),
+         ["actuators.layout[2]", "outside"]),
+        (lambda d: d["actuators"].update(layout=d["actuators"]["layout"][:5]), ["actuators.layout", "part of the sector 2"]),
+        (lambda d: d["decomposition"].update(levels=[[[1, 2, 3, 4, 5, 6]]]), ["level 2", "partition"]),
+        (lambda d: d["decomposition"].update(levels=[[[1, 2], [3, 4], [5, 6], [7, 8], [9, 10], [11, 13]], [list(range(1, 13))]]),
+         ["level 2", "out of range 1..12"]),
+    ],
+)
+def test_scenario_errors(doc12, edit, words):
+    d = copy.deepcopy(doc12)
+    edit(d)
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(d, "paper12.toml")
+    for w in words:
+        assert w in str(exc.value), (w, str(exc.value))
+
+
+def test_global_frame_with_split_sectors(doc12):
+    d = copy.deepcopy(doc12)
+    d["actuators"]["frame"] = "global"
+    d["actuators"]["layout"] = d["actuators"]["layout"][:5]  # five actuators in sector 1's cw half only
+    with pytest.raises(ScenarioError, match="subsystem 2 has no actuator"):
+        parse_scenario(d, "x.toml")
+
+
+def test_actuator_crossing_into_another_subsystem_is_rejected(doc12):
+    d = copy.deepcopy(doc12)
+    # midpoint y > 0 (half 2), start one row into half 1: crosses the centre line
+    d["actuators"]["layout"][4] = {"start": [0.16350, -0.01180], "end": [0.16350, 0.05]}
+    sc = parse_scenario(d, "x.toml")
+    with pytest.raises(ScenarioError, match="outside its subsystem"):
+        build_model(sc)
+
+
+# --------------------------------------------------------------------------- the built models
+
+
+@pytest.mark.parametrize("parts", [2, 4])
+def test_counts_and_numbering(models, parts):
+    m = models[parts]
+    S = 6 * parts
+    assert m.n_subsystems == S and len(m.M_sub) == S and m.n_inputs == 5 * S
+    assert np.array_equal(m.actuator_subsystem, np.repeat(np.arange(1, S + 1), 5))  # 5 each, consecutive
+    assert m.n_dof == 3 * (3169 - 19) == 9450 and m.n_obs == 168  # the paper's observation points
+    np.testing.assert_allclose(np.sqrt(np.mean(m.target**2)), 150.58e-6, rtol=1e-3)
+    # element sets partition the mesh, equally
+    assert m.element_subsystem.shape == (m.triangles.shape[0],)
+    assert np.array_equal(np.bincount(m.element_subsystem, minlength=S + 1)[1:], np.full(S, 6144 // S))
+    # observation points: each in a subsystem whose elements hold its node, within its own sector
+    counts = np.bincount(m.obs_subsystem, minlength=S + 1)[1:]
+    assert counts.sum() == 168 and counts.min() >= 5
+    touched = np.zeros((m.nodes.shape[0], S + 1), dtype=bool)
+    touched[m.triangles.reshape(-1), np.repeat(m.element_subsystem, 3)] = True
+    assert np.all(touched[m.obs_nodes, m.obs_subsystem])
+    assert np.all(touched[m.actuator_nodes, m.actuator_subsystem[:, None]])  # both ends inside
+    assert np.array_equal((m.obs_subsystem - 1) // parts + 1, sector_of_points(m.nodes[m.obs_nodes]))
+
+
+@pytest.mark.parametrize("parts", [2, 4])
+def test_layout_is_rotated_copies_on_nodes(models, parts):
+    m = models[parts]
+    sc = load_scenario({2: "paper12", 4: "paper24"}[parts])
+    xy = m.nodes[m.actuator_nodes]  # (m, 2, 2)
+    k = 5 * parts
+    for sector in range(2, 7):
+        np.testing.assert_allclose(xy[k * (sector - 1):k * sector], xy[:k] @ sector_rotation(sector).T, atol=1e-12)
+    order = np.argsort(sc.actuators.parts, kind="stable")
+    nominal = np.array([[a.start, a.end] for a in sc.actuators.layout])[order]
+    np.testing.assert_allclose(xy[:k], nominal, atol=1e-5)  # every nominal end point is a node
+    pairs = {tuple(sorted(p)) for p in m.actuator_nodes.tolist()}
+    assert len(pairs) == m.n_inputs  # no two actuators on the same pair of nodes
+
+
+@pytest.mark.parametrize("parts", [2, 4])
+def test_substructure_matrices_sum_to_global(models, parts):
+    m = models[parts]
+    for total, subs in ((m.K, m.K_sub), (m.M, m.M_sub)):
+        diff = abs(sum(subs[1:], subs[0]) - total)
+        assert diff.nnz == 0 or diff.max() <= 1e-12 * abs(total).max()
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(m.n_dof)
+    for s, Ks in enumerate(m.K_sub, start=1):
+        assert abs(Ks - Ks.T).max() == 0.0 and x @ (Ks @ x) > 0
+        nodes = np.unique(m.triangles[m.element_subsystem == s])
+        assert set(m.dof_nodes[np.unique(Ks.nonzero()[0])]) <= set(nodes)  # only its own elements
+    # lumped actuator masses: subsystem s holds the 5 masses of its own actuators
+    mass = np.array([Ms.diagonal()[m.dof_kinds == W].sum() for Ms in m.M_sub])
+    bare = np.array([_free_plate_mass(m, s) for s in range(1, m.n_subsystems + 1)])
+    np.testing.assert_allclose(mass - bare, 5 * 8000 * 113.10e-6 * 0.10, rtol=1e-9)
+
+
+def _free_plate_mass(m, s):
+    """Lumped plate mass of subsystem s on free w DOFs: ρh·area/3 per unclamped corner [kg]."""
+    tri = m.triangles[m.element_subsystem == s]
+    xy = m.nodes[tri]
+    e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    free_corners = np.isin(tri, m.dof_nodes).sum(axis=1)
+    return 1800 * 1e-3 * float(np.sum(area / 3 * free_corners))
+
+
+@pytest.mark.parametrize("parts", [2, 4])
+def test_decomposition_tree(models, parts):
+    m = models[parts]
+    S = 6 * parts
+    tree = DecompositionTree.from_model(m)
+    assert tree.n_substructures == S and tree.n_levels == 4
+    assert tree.groups(2) == tuple(tuple(range(parts * k + 1, parts * (k + 1) + 1)) for k in range(6))
+    assert tree.groups("top") == (tuple(range(1, S + 1)),)
+    adj = np.array([[j in tree.neighbors(i) for j in range(1, S + 1)] for i in range(1, S + 1)])
+    assert np.array_equal(adj, adj.T)
+    for level in (2, 3):  # every group of every level is connected in the level-1 adjacency graph
+        for g in tree.groups(level):
+            seen, todo = {g[0]}, [g[0]]
+            while todo:
+                i = todo.pop()
+                for j in tree.neighbors(i):
+                    if j in g and j not in seen:
+                        seen.add(j)
+                        todo.append(j)
+            assert seen == set(g), (level, g)
+    if parts == 2:  # a half touches its mirror half, the neighbouring sector's half, and the hub's halves
+        assert {2, 12} <= set(tree.neighbors(1))
+    else:  # the middle quarter touches the three other quarters of its sector
+        assert {1, 2, 4} <= set(tree.neighbors(3))
+    # the multilevel solve over the new tree equals a direct sparse solve (eqs. 22–26)
+    F = m.D @ np.full(m.n_inputs, 100.0)
+    x_ml = multilevel_solve(m.K_sub, F, tree)
+    x = spla.spsolve(sp.csc_matrix(m.K), F)
+    np.testing.assert_allclose(x_ml, x, rtol=1e-8, atol=1e-10 * np.abs(x).max())
+
+
+@pytest.mark.parametrize("parts, limit", [(2, 0.15), (4, 0.06)])
+def test_positive_voltage_curves_up_and_bvls_limit(models, parts, limit):
+    m = models[parts]
+    G = static_influence_matrix(m)
+    y = G @ np.full(m.n_inputs, 100.0)
+    assert np.mean(y) > 0 and np.corrcoef(y, m.target)[0, 1] > 0.5  # all actuators together: paraboloid-like
+    # each actuator alone (1 V) bends the plate concave up between its ends
+    widx = -np.ones(m.nodes.shape[0], dtype=int)
+    widx[m.dof_nodes[m.dof_kinds == W]] = np.flatnonzero(m.dof_kinds == W)
+    X = spla.splu(sp.csc_matrix(m.K)).solve(m.D)
+    for j, (a, b) in enumerate(m.actuator_nodes):
+        k = np.argmin(np.linalg.norm(m.nodes - m.nodes[[a, b]].mean(axis=0), axis=1))
+        assert X[widx[k], j] - 0.5 * (X[widx[a], j] + X[widx[b], j]) < 0, f"actuator {j + 1}"
+    res = bounded_least_squares(m, G)
+    assert res.success and res.residual_rms_m < limit * res.uncontrolled_rms_m  # paper: 0.18 (27.6 / 150.6 µm)
+    paper = bounded_least_squares(build_model("paper"))
+    assert res.residual_rms_m < paper.residual_rms_m  # more actuators, lower static limit
+
+
+# --------------------------------------------------------------------------- the controller stack
+
+
+@pytest.mark.parametrize("parts", [2, 4])
+def test_closed_loop_runs(models, parts):
+    from launcher.config import ConfigError, RunConfig
+    from launcher.run import execute
+
+    m = models[parts]
+    S = 6 * parts
+    cfg = RunConfig(scenario={2: "paper12", 4: "paper24"}[parts], agents=S, steps=5, estimator="truth",
+                    transport="inproc")
+    summary, records, traj = execute(cfg, model=m)
+    assert summary["agents"] == S and summary["steps"] == 5 and not summary["failed_agents"]
+    u = traj["u"]
+    assert u.shape[1] == 5 * S and np.all(np.isfinite(u))
+    assert np.all(u >= m.u_min) and np.all(u <= m.u_max)
+    assert summary["voltage_min_v"] >= 0.0 and summary["voltage_max_v"] <= 150.0
+    assert summary["voltage_max_v"] > 100.0  # the actuators are used
+    assert summary["rms_final_m"] < 0.7 * summary["rms_initial_m"]  # already well on the way down after 5 steps
+    np.testing.assert_allclose(summary["bvls_limit_rms_m"], bounded_least_squares(m).residual_rms_m, rtol=1e-9)
+    with pytest.raises(ConfigError, match=f"defines {S} subsystems"):
+        execute(RunConfig(scenario=cfg.scenario, agents=6, steps=1, estimator="truth"), model=m)
