@@ -303,13 +303,14 @@ class BoxQP:
         if self._lemke:
             return self._solve_lemke(q)
         # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
-        entry = None
-        if warm_start.__class__ is QPResult:
-            entry = self._by_id.get(id(warm_start.active))
-            if entry is not None and entry[2] is not warm_start.active:
-                entry = None
-        elif warm_start is None:
+        if warm_start is None:
             entry = self._cache.get(self._cold_key)
+        else:
+            # a result's active array (or the result) from this solver's cache
+            a = warm_start.active if warm_start.__class__ is QPResult else warm_start
+            entry = self._by_id.get(id(a))
+            if entry is not None and entry[2] is not a:
+                entry = None
         if entry.__class__ is tuple:
             self._yq[:] = q
             np.dot(entry[0], self._yqa, out=self._yu)

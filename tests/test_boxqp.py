@@ -262,8 +262,13 @@ def test_warm_start_gives_the_same_answer_and_uses_the_cache():
         prev = warm
     assert one_step > 100                      # most warm solves: cached set still optimal
     assert qp.n_fallbacks == 0
-    # warm start given as a plain array, and a deliberately wrong warm start
+    # the active array of a result works as a warm start too (what the agents pass)
     q = q_for_target(P, target)
+    r1 = qp.solve(q, warm_start=prev)
+    r2 = qp.solve(q, warm_start=r1.active)
+    assert r2.iterations == 1
+    np.testing.assert_array_equal(r2.u, r1.u)
+    # warm start given as a plain int array, and a deliberately wrong warm start
     r_arr = qp.solve(q, warm_start=np.array(prev.active, dtype=int))
     r_bad = qp.solve(q, warm_start=-np.asarray(prev.active, dtype=int))
     np.testing.assert_allclose(r_arr.u, r_bad.u, rtol=0, atol=1e-9 * U_MAX)
