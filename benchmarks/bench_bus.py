@@ -16,6 +16,12 @@ trajectories U 30×1 with a live mask of 6):
              agent does), encodes a Proposal and publishes it, the parent decodes it.
              This is the bus round trip of the figure of merit ``overhead_ratio``.
 
+Topologies: ``direct`` — the parent listens, the child connects (peer ↔ peer); ``routed`` —
+as `launch.py run --transport zenoh` wires its roles: a third process opens a Zenoh router
+session on the port and both peers connect to it (peers may then find each other by gossip
+and link directly, or stay routed: this measures which it costs). The headline ``rtt_us`` is
+the iteration exchange of the routed topology, the one the distributed run uses.
+
 Plus the in-process codec cost (encode + decode, µs) of both messages. Each exchange runs
 ``warmup`` unmeasured round trips, then ``reps`` measured ones, one at a time (the next ping
 goes out when the pong is in); median and p99 in µs.
@@ -175,21 +181,60 @@ def _stop_child(proc: subprocess.Popen, bus: ZenohTransport | None, ns: str) -> 
             proc.wait(timeout=3.0)
 
 
-def measure_round_trips(reps: int, warmup: int) -> dict:
-    """Start the echo child, run the three exchanges, return {exchange: stats_us}."""
+def router_main(endpoint: str, lifetime_s: float = 600.0) -> int:
+    """The router child of the ``routed`` topology: a router session listening on
+    ``endpoint`` until stdin closes (the parent is gone or done) or ``lifetime_s``."""
+    import select
+
+    bus = ZenohTransport(BusOptions(listen=(endpoint,), mode="router", multicast_scouting=False))
+    try:
+        print("ready", flush=True)
+        select.select([sys.stdin], [], [], lifetime_s)
+    finally:
+        bus.close()
+    return 0
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 3.0) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=timeout)
+
+
+def measure_round_trips(reps: int, warmup: int, topology: str = "direct") -> dict:
+    """Start the echo child (and for ``routed`` the router child), run the three exchanges,
+    return {exchange: stats_us}."""
+    if topology not in ("direct", "routed"):
+        raise ValueError(f"topology must be 'direct' or 'routed', got {topology!r}")
     ns = f"bench/{uuid.uuid4().hex[:12]}"
     ep = f"tcp/127.0.0.1:{free_port()}"
     prop, acc = sample_messages()
     payload = {"proposal": prop.encode(), "accepted": acc.encode(), "iteration": acc.encode()}
     limits = paper_limits()
-    bus = ZenohTransport(BusOptions(namespace=ns, listen=(ep,), multicast_scouting=False))
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    router = None
+    if topology == "routed":
+        router = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--router", ep],
+                                  cwd=REPO, env=env, stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        line = router.stdout.readline()
+        if line.strip() != "ready":
+            _stop(router)
+            raise BusBenchError("bench_bus: the router process did not start")
+        opts = BusOptions(namespace=ns, connect=(ep,), multicast_scouting=False)
+    else:
+        opts = BusOptions(namespace=ns, listen=(ep,), multicast_scouting=False)
+    bus = ZenohTransport(opts)
     proc = None
     try:
         for x in EXCHANGES:
             bus.subscribe(f"{ns}/bench/pong/{x}")
         token = keys.alive(ns, "bench", 1)
         bus.watch_liveliness(token)
-        env = dict(os.environ, PYTHONPATH=str(REPO))
         proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--echo", ns, ep],
                                 cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE)
@@ -231,22 +276,33 @@ def measure_round_trips(reps: int, warmup: int) -> dict:
                 if proc.returncode not in (0, None) and err:
                     print(f"bench_bus: echo process stderr:\n{err[-2000:]}", file=sys.stderr)
         bus.close()
+        if router is not None:
+            router.stdin.close()
+            try:
+                router.wait(timeout=3.0)
+            except subprocess.TimeoutExpired:
+                _stop(router)
+            router.stdout.close()
 
 
 def run(quick: bool = False, reps: int | None = None) -> dict:
     """Bus floor figures (see the module docstring).
 
-    Returns {"rtt_us": {median, p99} of the iteration exchange, "exchanges": {name: {median,
-    p99, min, n}}, "codec": {proposal|accepted: {encode_decode_us, bytes}}, "reps", "warmup",
-    "transport": description}. ``quick``: 200 round trips per exchange (else 3000)."""
+    Returns {"rtt_us": {median, p99} of the routed iteration exchange, "exchanges": {name:
+    {median, p99, min, n}} of the routed topology, "direct": the same for peer ↔ peer,
+    "codec": {proposal|accepted: {encode_decode_us, bytes}}, "reps", "warmup", "transport":
+    description}. ``quick``: 200 round trips per exchange (else 3000)."""
     reps = reps if reps is not None else (200 if quick else 3000)
     warmup = max(20, reps // 10)
-    rt = measure_round_trips(reps, warmup)
+    direct = measure_round_trips(reps, warmup, "direct")
+    rt = measure_round_trips(reps, warmup, "routed")
     return {"rtt_us": {"median": rt["iteration"]["median"], "p99": rt["iteration"]["p99"]},
-            "exchanges": rt, "codec": codec_us(500 if quick else 5000), "reps": reps,
+            "exchanges": rt, "direct": direct, "codec": codec_us(500 if quick else 5000),
+            "reps": reps,
             "warmup": warmup,
-            "transport": "ZenohTransport peer↔peer, tcp/127.0.0.1, multicast scouting off, "
-                         "express, congestion control BLOCK"}
+            "transport": "ZenohTransport peers on tcp/127.0.0.1 (routed: both connected to a "
+                         "router process, as launch.py wires the roles), multicast scouting "
+                         "off, express, congestion control BLOCK"}
 
 
 def main(argv=None) -> int:
@@ -254,9 +310,12 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="200 round trips per exchange")
     ap.add_argument("--reps", type=int, default=None, help="round trips per exchange")
     ap.add_argument("--echo", nargs=2, metavar=("NS", "EP"), help=argparse.SUPPRESS)
+    ap.add_argument("--router", metavar="EP", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.echo:
         return echo_main(*args.echo)
+    if args.router:
+        return router_main(args.router)
     res = run(args.quick, args.reps)
     print(json.dumps(res, indent=2))
     return 0

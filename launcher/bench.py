@@ -2,7 +2,8 @@
 
 Sections, in this order (each one's failure is recorded in the output, not raised):
 
-  bus           Zenoh ping-pong floor between two processes (benchmarks/bench_bus.py)
+  bus           Zenoh ping-pong floor between two processes, direct and through a router
+                process as the distributed run wires them (benchmarks/bench_bus.py)
   distributed   paper case, 6 agents, 200 steps (quick: 20), clock sim, over Zenoh when the
                 build has it (else in-process, labelled so): step time, iterations, the
                 per-iteration split into bus / solve / coordinator time and the figure of merit
@@ -139,7 +140,20 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: P
     rtt_ms = bus_rtt_us / 1e3 if (over_bus and bus_rtt_us is not None) else None
     split = step_breakdown(records, parallel=over_bus, bus_rtt_ms=rtt_ms, cores=cores)
     st = summary["step_time_ms"]
+    reference = None
+    if over_bus and not quick:
+        # the same run in one process over the in-process bus: the compute a step needs
+        # with no bus, no process wake-ups and no core sharing between roles
+        ref_cfg = RunConfig(steps=steps, transport="inproc", clock="sim")
+        ref_summary, ref_records, _ = execute(ref_cfg, model=model)
+        ref_split = step_breakdown(ref_records, parallel=False, bus_rtt_ms=None)
+        reference = {"transport": "inproc", "step_ms": dict(ref_summary["step_time_ms"]),
+                     "iterations_mean": ref_summary["iterations"]["mean"],
+                     "solve_sum_ms_per_iteration": ref_split["solve_critical_ms"],
+                     "other_ms_per_iteration": ref_split["bus_and_agent_ms"],
+                     "coordinator_ms_per_step": ref_split["coordinator_ms_per_step"]}
     return {"transport": transport, "clock": "sim", "steps": summary["steps"], "note": note,
+            "inproc_reference": reference,
             "step_ms": {"median": st["median"], "p99": st["p99"], "max": st["max"]},
             "iterations_mean": summary["iterations"]["mean"],
             "iterations_max": summary["iterations"]["max"],
@@ -421,14 +435,25 @@ def format_markdown(res: dict) -> str:
               f"| per step: coordinator | {_f(sp_['coordinator_ms_per_step']['median'], '{:.3f}')} ms | "
               f"{_f(sp_['coordinator_ms_per_step']['p99'], '{:.3f}')} ms |",
               f"| overhead ratio | {_f(sp_['overhead_ratio']['median'])} | {_f(sp_['overhead_ratio']['p99'])} |", ""]
+        ref = dist.get("inproc_reference")
+        if ref:
+            L += [f"The same {dist['steps']} steps in one process (in-process bus, agents solved "
+                  f"one after another): step median {_f(ref['step_ms']['median'])} ms, p99 "
+                  f"{_f(ref['step_ms']['p99'])} ms, {_f(ref['iterations_mean'])} iterations; per "
+                  f"iteration Σ solves {_f(ref['solve_sum_ms_per_iteration']['median'], '{:.3f}')} ms "
+                  f"and {_f(ref['other_ms_per_iteration']['median'], '{:.3f}')} ms of codec, "
+                  f"estimation and dispatch; coordinator "
+                  f"{_f(ref['coordinator_ms_per_step']['median'], '{:.3f}')} ms per step.", ""]
 
     bus = s.get("bus", {})
     if "exchanges" in bus:
         L += ["## Bus floor", "", f"{bus['transport']}; {bus['reps']} round trips each after "
               f"{bus['warmup']} warm-up.", "",
-              "| exchange | median µs | p99 µs | min µs |", "|---|---:|---:|---:|"]
-        for name, st in bus["exchanges"].items():
-            L.append(f"| {name} | {st['median']:.0f} | {st['p99']:.0f} | {st['min']:.0f} |")
+              "| topology | exchange | median µs | p99 µs | min µs |", "|---|---|---:|---:|---:|"]
+        for topo, key in (("routed", "exchanges"), ("direct", "direct")):
+            for name, st in bus.get(key, {}).items():
+                L.append(f"| {topo} | {name} | {st['median']:.0f} | {st['p99']:.0f} | "
+                         f"{st['min']:.0f} |")
         L += ["", "Codec (encode + validated decode, in process): " + ", ".join(
             f"{k} {v['encode_decode_us']:.1f} µs ({v['bytes']} B)" for k, v in bus["codec"].items()), ""]
 
