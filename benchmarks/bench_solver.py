@@ -218,10 +218,14 @@ def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
     return rows
 
 
+def plan(quick: bool) -> tuple[tuple[int, ...], int]:
+    """(sizes, solves per method): quick = sizes 5 and 30 with 200 solves."""
+    return ((5, 30), 200) if quick else (SIZES, 1000)
+
+
 def run(quick: bool = False) -> list[dict]:
-    """Benchmark every method at every size; quick: sizes 5 and 30, 200 solves."""
-    sizes = (5, 30) if quick else SIZES
-    count = 200 if quick else 1000
+    """Benchmark every method at every size (see :func:`plan`); returns the rows."""
+    sizes, count = plan(quick)
     rows = []
     for n in sizes:
         rows.extend(bench_size(n, count))
@@ -242,7 +246,11 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="sizes 5 and 30, 200 solves")
     args = ap.parse_args(argv)
     print(f"cores: {os.cpu_count()}  OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
-    rows = run(args.quick)
+    sizes, count = plan(args.quick)
+    rows = []
+    for n in sizes:                              # the same as run(), printed as it goes
+        rows.extend(bench_size(n, count))
+        print(format_table([r for r in rows if r["inputs"] == n]), "\n", flush=True)
     print(format_table(rows))
 
 
