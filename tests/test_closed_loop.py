@@ -121,3 +121,35 @@ def test_bad_options_get_clear_errors():
                            "--transport", "inproc", "--quiet", "--estimator", "truth"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--agents 4" in proc.stderr
+
+
+def test_default_closed_loop_with_kalman_and_dic_noise(model):
+    """Issue 3's acceptance: top level, condensed, cooperative, all, Kalman, DIC noise, 200
+    steps: ≥ 70 % reduction, within 10 % of the bounded least-squares limit, voltages in box."""
+    summary, _, traj = execute(RunConfig(steps=200), model)
+    assert summary["reduction_pct"] >= 70.0
+    assert summary["rms_final_m"] <= 1.10 * summary["bvls_limit_rms_m"]
+    assert traj["u"].min() >= 0.0 and traj["u"].max() <= 150.0
+
+
+def test_kalman_estimate_converges_to_truth_without_noise(model):
+    """Top-level model, no DIC noise, a constant command: the offset-free estimate converges
+    to the true outputs and to the true state of the retained DOFs (DESIGN.md section 7)."""
+    from bus_schemas.messages import Measurement
+
+    system = build_system(RunConfig(noise=0.0), model)
+    obs, rm, plant = system.make_observer(1), system.reduced[1], system.make_plant()
+    u = np.full(model.n_inputs, 60.0)
+    meas = plant.measure()
+    for k in range(300):
+        z, d = obs.observe(Measurement(k=meas.k, t=meas.t, y=meas.y, u=meas.u))
+        if k < 299:
+            meas = plant.step(u)
+    n = rm.n_retained
+    x_true = meas.x[rm.retained]
+    scale = np.abs(x_true).max()
+    assert scale > 1e-4                          # the plate is deflected, the test is not void
+    np.testing.assert_allclose(z[:n][rm.obs_local] + d, meas.y_true[rm.obs_rows],
+                               rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(z[:n], x_true, rtol=0, atol=1e-5 * scale)
+    np.testing.assert_allclose(d, 0.0, atol=1e-6 * scale)
