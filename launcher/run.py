@@ -131,17 +131,46 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     console.print(f"run directory: {out_dir}")
 
 
+def _live_monitor(namespace: str):
+    """A rich Live view of the run, fed with the launcher's own bus items (coordinator/monitor.py)."""
+    from rich.console import Console
+    from rich.live import Live
+
+    from coordinator.monitor import MonitorState, render
+
+    state = MonitorState(namespace, where="this run")
+    live = Live(render(state), console=Console(file=sys.stderr), refresh_per_second=4,
+                transient=False)
+    live.start()
+    last = [0.0]
+
+    def on_item(item):
+        now = time.monotonic()
+        state.fold(item, now)
+        if now - last[0] > 0.2:
+            last[0] = now
+            live.update(render(state, now))
+    return live, on_item
+
+
 def run(args) -> int:
     """CLI handler of `launch.py run`."""
     from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
     from launcher.zenoh_run import RunFailed
 
     out_dir = args.out or default_run_dir()
+    live = None
     try:
         cfg = config_from_args(args)
         bus = bus_options_from_args(args)
         progress = None if args.quiet else _progress_printer()
-        summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus)
+        on_item = None
+        if (cfg.transport == "zenoh" and not args.no_monitor and not args.quiet
+                and sys.stderr.isatty()):
+            live, on_item = _live_monitor(bus.namespace)
+            progress = None
+        summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus,
+                                         on_item=on_item)
     except (ConfigError, BusConfigError) as e:
         print(f"launch.py run: error: {e}", file=sys.stderr)
         return 2
@@ -151,6 +180,9 @@ def run(args) -> int:
     except KeyboardInterrupt:
         print("launch.py run: interrupted; every role process was stopped", file=sys.stderr)
         return 130
+    finally:
+        if live is not None:
+            live.stop()
     out = write_run(out_dir, summary, records, traj)
     print_summary(summary, out)
     return 0
