@@ -148,16 +148,21 @@ def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np
     free_ids = np.flatnonzero(~clamped)
     snapped = free_ids[cKDTree(mesh.nodes[free_ids]).query(layout.reshape(-1, 2))[1]]
     parts = getattr(scenario, "subsystems_per_sector", 1)
+    act_parts = scenario.actuators.parts
+    if parts > 1 and len(act_parts) != layout.shape[0]:  # layout replaced in code: classify it now
+        from plant.scenario import actuator_parts
+
+        act_parts = actuator_parts(scenario)
     if scenario.actuators.frame == "global":
         if parts > 1:
-            return snapped.reshape(-1, 2), np.asarray(scenario.actuators.parts, dtype=np.int64)
+            return snapped.reshape(-1, 2), np.asarray(act_parts, dtype=np.int64)
         return snapped.reshape(-1, 2), sector_of_points(layout.mean(axis=1))
     lookup = {(int(p), int(q)): i for i, (p, q) in enumerate(mesh.lattice)}
     base = mesh.lattice[snapped]
     order = np.arange(layout.shape[0])
     local_part = np.ones(layout.shape[0], dtype=np.int64)
     if parts > 1:
-        local_part = np.asarray(scenario.actuators.parts, dtype=np.int64)
+        local_part = np.asarray(act_parts, dtype=np.int64)
         order = np.argsort(local_part, kind="stable")
         base = base.reshape(-1, 2, 2)[order].reshape(-1, 2)
     nodes = [np.array([lookup[(int(p), int(q))] for p, q in _rotate_lattice(base, k)]) for k in range(N_SECTORS)]
@@ -225,10 +230,13 @@ def build_model(scenario) -> ReflectorModel:
     `plant.scenario.load_scenario`. DKT stiffness with the laminate's bending
     stiffness D, lumped mass (ρh translational, ρh³/12 rotary, plus the
     actuators' mass if ``pzt.lumped_mass``), hub clamp (`clamped_nodes`; its
-    DOFs removed), per-sector K_sub / M_sub in free-DOF numbering (K = Σ K_sub
-    exactly as assembled), actuators (`actuator_load_matrix`, ends snapped to
+    DOFs removed), per-substructure K_sub / M_sub in free-DOF numbering (the
+    6·s element sets of `plant.mesh.element_subsystems`, s =
+    ``decomposition.subsystems_per_sector``; K = Σ K_sub exactly as assembled), actuators (`actuator_load_matrix`, ends snapped to
     the nearest nodes), observation points (`observation_nodes`), target
     z = r²/(4f), Rayleigh γ, β (fitted to ζ at two modes or given).
+    Observation points belong to the sector of `sector_of_points` (s = 1) or
+    to the subsystem of `plant.mesh.node_subsystems` (s > 1).
     """
     from plant.dkt import assemble, dkt_stiffness, plate_mass
     from plant.laminate import laminate_bending_stiffness

@@ -410,6 +410,16 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
     )
 
 
+def actuator_parts(scenario: "Scenario") -> tuple:
+    """``scenario.actuators.parts`` recomputed and validated for a scenario
+    built or edited in code (e.g. by ``dataclasses.replace``): part of the
+    sector (frame "sector") or subsystem (frame "global") of every actuator's
+    nominal midpoint; () when ``subsystems_per_sector`` is 1."""
+    if scenario.subsystems_per_sector == 1:
+        return ()
+    return _actuator_parts(_Ctx(scenario.source), scenario.actuators, scenario.geometry, scenario.subsystems_per_sector)
+
+
 def _actuator_parts(ctx, actuators: Actuators, geometry: Geometry, parts: int) -> tuple:
     """Part 1..``parts`` (frame "sector") or subsystem 1..6·parts (frame
     "global") of every actuator's nominal midpoint (plant/mesh.py regions);

@@ -300,3 +300,17 @@ def test_closed_loop_runs(models, parts):
     np.testing.assert_allclose(summary["bvls_limit_rms_m"], bounded_least_squares(m).residual_rms_m, rtol=1e-9)
     with pytest.raises(ConfigError, match=f"defines {S} subsystems"):
         execute(RunConfig(scenario=cfg.scenario, agents=6, steps=1, estimator="truth"), model=m)
+
+
+def test_layout_replaced_in_code_is_classified():
+    import dataclasses
+
+    from plant.scenario import ActuatorSpec, Actuators
+
+    sc = load_scenario("paper12")
+    layout = sc.actuators.layout[5:] + sc.actuators.layout[:5]  # halves swapped, parts not given
+    m = build_model(dataclasses.replace(sc, actuators=Actuators("sector", layout)))
+    assert np.array_equal(m.actuator_subsystem, np.repeat(np.arange(1, 13), 5))
+    bad = Actuators("sector", (ActuatorSpec((0.1, -0.02), (0.1, 0.02)),) + layout[1:])
+    with pytest.raises(ScenarioError, match="boundary"):
+        build_model(dataclasses.replace(sc, actuators=bad))
