@@ -201,6 +201,28 @@ def execute_with_agent_levels(cfg: RunConfig, model, agent_levels: dict):
     return summary, coord.records, traj
 
 
+def static_model_error(model, levels: dict, exterior: str, G=None) -> float:
+    """Static prediction error of the agents' models for their own inputs (DESIGN.md section 4):
+    mean over agents i of ‖G_i − G[obs_i, own_i]‖_F / ‖G[obs_i, own_i]‖_F, G_i the model's static
+    response (r_i, m_i) [m/V], G the plant's (r, m); ``levels`` {agent id: level}."""
+    from controllers.reduced_model import PredictionModelCache, build_prediction_model
+    from controllers.substructuring import DecompositionTree
+    from plant.statics import static_influence_matrix
+
+    G = static_influence_matrix(model) if G is None else G
+    tree = DecompositionTree.from_model(model)
+    cache = PredictionModelCache(model, tree)
+    errs = []
+    for i, lvl in sorted(levels.items()):
+        rm = build_prediction_model(model, tree, i, lvl if lvl == "top" else int(lvl), exterior,
+                                    "all", cache)
+        own = rm.own_inputs
+        Gi = rm.static_response()[:, own]
+        Gt = G[np.ix_(rm.obs_rows, rm.input_ids[own])]
+        errs.append(np.linalg.norm(Gi - Gt) / np.linalg.norm(Gt))
+    return float(np.mean(errs))
+
+
 def static_field(model, u: np.ndarray) -> np.ndarray:
     """Static z-displacement of every mesh node (n_nodes,) [m] under voltages u (m,) V
     (DESIGN.md section 3 with ẍ = ẋ = 0): the settled plate under a held command."""
@@ -287,9 +309,13 @@ def exp_table3(model, opt: Options) -> ExperimentResult:
         findings=[f"The model responds linearly as the paper's does (RMS ∝ V), but {ratio:.2f}× "
                   "stronger: with the actuator eccentricity chosen so that the bounded "
                   "least-squares limit gives the paper's ≈ 80 % reduction (DESIGN.md section 3), "
-                  "the uniform-voltage response cannot also match Table III. The 70 V field "
-                  "is the same kind of bowl as the paper's Fig. 6, with six-fold sector "
-                  "structure from the actuator layout and the anisotropic laminate."])
+                  "the uniform-voltage response cannot also match Table III.",
+                  "The 70 V field is a trough rather than a bowl: the laminate is much stiffer "
+                  "along x (0° fibres outermost, D11 ≈ 4.4 D22), so the uniform actuator moments "
+                  "bend the plate mainly about the x axis and it rises toward the corners at "
+                  "±y. The paper's Fig. 6 is a picture without numbers; its text calls the "
+                  "numerical and measured fields 'very close' to each other, which we cannot "
+                  "check in detail."])
 
 
 def exp_table4(model, opt: Options) -> ExperimentResult:
@@ -318,13 +344,19 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
                                     "RMS residual over time, LS / PSO / CMPC / DMPC",
                                     hlines=[("bounded LS static limit", bvls)])
     r = {row["method"]: row for row in rows}
+    ls_gap = r["LS"]["rms_um"] - bvls * UM
+    mpc_gap = max(r["CMPC"]["rms_um"], r["DMPC"]["rms_um"]) - bvls * UM
     findings = [
-        f"Ordering of residuals: ours LS {r['LS']['rms_um']:.1f}, PSO {r['PSO']['rms_um']:.1f}, "
-        f"CMPC {r['CMPC']['rms_um']:.1f}, DMPC {r['DMPC']['rms_um']:.1f} µm; paper 69.84 / "
-        "84.77 / 26.97 / 30.32 µm. The paper's LS is far worse than its MPCs because it ran "
-        "open loop on the real structure (model error, no feedback). In simulation the LS command "
-        "is computed on the plant's own model, so LS reaches the static limit exactly and the "
-        "MPCs (with feedback) reach the same limit; PSO stops short of it.",
+        f"Residuals: ours LS {r['LS']['rms_um']:.1f}, PSO {r['PSO']['rms_um']:.1f}, "
+        f"CMPC {r['CMPC']['rms_um']:.1f}, DMPC {r['DMPC']['rms_um']:.1f} µm (static limit "
+        f"{bvls * UM:.1f} µm); paper 69.84 / 84.77 / 26.97 / 30.32 µm. In simulation the LS "
+        f"command is computed on the plant's own model, so LS ends {ls_gap:+.2f} µm from the "
+        f"limit, and the MPCs end within {mpc_gap:+.2f} µm of it; the paper's LS is far worse "
+        "than its MPCs because on the real structure an open-loop command computed from a model "
+        "carries all the model's error, while the MPCs correct it with feedback. PSO stops "
+        f"{r['PSO']['rms_um'] - bvls * UM:.1f} µm short of the limit (a 30-dimensional "
+        "box-constrained search with 40 particles × 200 iterations), as in the paper it is "
+        "the worst of the four.",
         f"CPU time: CMPC median {r['CMPC']['cpu_ms']:.2f} ms vs DMPC {r['DMPC']['cpu_ms']:.2f} ms "
         f"per step (paper 41.36 / 8.20 ms). Our DMPC runs its 6 agents one after another in one "
         f"process for up to p_max = 15 iterations, so its step time is the sum of ≈ 90 small "
@@ -366,48 +398,67 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
         ("top", "all controllers at the top level", None, opt.config(level="top", exterior="free"),
          None),
     ]
-    rows = []
-    first = None
-    curves = []
+    from plant.statics import static_influence_matrix
+
+    G = static_influence_matrix(model)
+    rows, curves, first = [], [], None
     for label, desc, pkey, cfg, levels in cases:
         if levels and cfg.transport != "inproc":
             cfg = opt.config(level="1", exterior="free", transport="inproc")
             desc += " (in-process: per-agent levels are not a run option)"
         run = run_case(model, opt, label, cfg, agent_levels=levels, tag="table5")
         first = first or run
+        if cfg.controller == "cmpc":
+            err = 0.0
+        else:
+            lv = {i: cfg.level for i in range(1, model.n_subsystems + 1)}
+            lv.update(levels or {})
+            err = static_model_error(model, lv, cfg.exterior, G)
         rows.append({"case": label, "description": desc, "rms_um": run.rms_um,
                      "paper_rms_um": PAPER_TABLE5.get(pkey) if pkey else None,
                      "max_abs_um": run.max_abs_um,
-                     "iterations_mean": run.summary["iterations"]["mean"]})
+                     "iterations_mean": run.summary["iterations"]["mean"],
+                     "model_error_pct": 100 * err})
         curves.append((f"{label}: {desc}", run.traj["t"], run.traj["rms_m"]))
     rows.insert(0, {"case": "uncontrolled", "description": "u = 0 (target RMS)",
                     "rms_um": first.summary["rms_initial_m"] * UM,
                     "paper_rms_um": PAPER_TABLE5["uncontrolled"],
-                    "max_abs_um": float(np.max(np.abs(model.target))) * UM, "iterations_mean": None})
+                    "max_abs_um": float(np.max(np.abs(model.target))) * UM, "iterations_mean": None,
+                    "model_error_pct": None})
     fig = figures.rms_curves_figure(curves, opt.out / "table5_rms.png",
                                     "DMPC with exterior free: decomposition level (Table V)",
                                     hlines=[("bounded LS static limit", model_bvls(model))])
     r = {row["case"]: row["rms_um"] for row in rows}
+    e = {row["case"]: row["model_error_pct"] for row in rows}
     monotone = r["case 1"] >= r["case 2"] >= r["case 3"] >= r["top"] - 1e-6
     findings = [
         f"Ours: case 1 {r['case 1']:.1f}, case 2 {r['case 2']:.1f}, case 3 {r['case 3']:.1f}, top "
         f"{r['top']:.1f}, CMPC {r['CMPC']:.1f} µm; paper 30.32 / 29.35 / 27.71, CMPC 26.97 µm. "
         + ("The trend is the paper's: the higher the level, the more of the structure a model "
            "holds, the smaller the residual." if monotone else
-           "The trend is not monotone here (see the table)."),
-        "The spread is much larger than the paper's: a level-1 model with its interface left free "
-        "misses the neighbouring sectors' stiffness, and this plate is strongly coupled "
-        "(anisotropic laminate, actuators near the sector boundaries), so the predictions of "
-        "the level-1 models are far off; in the paper the spread is 3 µm. At the top level the "
-        "free and condensed exteriors coincide, and the DMPC equals the CMPC.",
+           "Only part of the paper's trend appears: the top level (whole structure) equals the "
+           "CMPC and is far better than levels 1 and 2, but levels 1, mixed and 2 do not "
+           "improve in the paper's order."),
+        f"Why the spread is so much larger than the paper's 3 µm: a model with its exterior "
+        f"left free misses the neighbouring sectors' stiffness, and this plate is strongly "
+        f"coupled, so its static prediction of the agent's own inputs is far off: "
+        f"{e['case 1']:.0f} % error at level 1, {e['case 2']:.0f} % mixed, {e['case 3']:.0f} % "
+        f"at level 2, 0 % at the top (`model_error_pct`). The models do improve with the level, "
+        "as the paper argues; what the closed loop makes of errors of 100 % and more depends on "
+        "how the offset-free Kalman filter absorbs them and on which inputs saturate, and is "
+        "not ordered by the error. The paper's level-1 models must have been much closer to its "
+        "structure (its 6 sectors are likely far less coupled than our anisotropic plate).",
     ]
     return ExperimentResult(
         "table5", "Decomposition level with exterior free", "Table V",
-        ["case", "description", "rms_um", "paper_rms_um", "max_abs_um", "iterations_mean"], rows,
+        ["case", "description", "rms_um", "paper_rms_um", "max_abs_um", "iterations_mean",
+         "model_error_pct"], rows,
         notes=[f"Final RMS after {opt.n_steps} steps. DMPC with `--exterior free` (only the region's "
                "own elements, the decoupled subsystem of eq. 12), cooperative cost, interaction "
                "all, ω = 1/6. Case 2 builds the system with agent 1's model at level 2 "
-               "(launcher.experiments.execute_with_agent_levels)."],
+               "(launcher.experiments.execute_with_agent_levels). `model_error_pct`: mean over "
+               "agents of the relative Frobenius error of the model's static response to its own "
+               "inputs at its observation points, against the plant's."],
         figures=[fig], findings=findings)
 
 
@@ -652,7 +703,7 @@ def free_moves_hessian_check(model, cfg: RunConfig) -> dict:
 
 def exp_moves(model, opt: Options) -> ExperimentResult:
     """The paper's literal T = Ts, N = 10 free moves against the default held block."""
-    cases = [("held blocks (default: T = 0.16 s, N = 10, Nu = 1)", opt.config()),
+    cases = [("held blocks (T = 0.16 s, N = 10, Nu = 1)", opt.config()),
              ("paper literal (T = 0.02 s, N = 10, free moves)", opt.config(moves="free"))]
     rows, curves, volt = [], [], []
     for label, cfg in cases:
@@ -673,12 +724,11 @@ def exp_moves(model, opt: Options) -> ExperimentResult:
                      "eigvec_alternation": chk["alternation"], "replay_check_um": replay_err * UM,
                      "paper": "the paper's setting (its result: 30.32 µm)" if "literal" in label
                      else None})
-        curves.append((label + ", sampled", run.traj["t"], run.traj["rms_m"]))
-        curves.append((label + ", between samples", t_f, rms_f))
+        curves.append((label, t_f, rms_f, run.traj["t"], run.traj["rms_m"]))
         volt.append((label, run))
-    f1 = figures.rms_curves_figure(curves, opt.out / "moves_rms.png",
-                                   "Held blocks vs the paper's literal free moves",
-                                   hlines=[("bounded LS static limit", model_bvls(model))])
+    f1 = figures.sampled_rms_figure(curves, opt.out / "moves_rms.png",
+                                    "Held blocks vs the paper's literal free moves (DMPC)",
+                                    hline=("bounded LS static limit", model_bvls(model)))
     f2 = _moves_voltage_figure(volt, opt.out / "moves_voltages.png")
     lit = rows[1]
     findings = [
@@ -726,47 +776,58 @@ def _moves_voltage_figure(volt, path):
     return figures._save(fig, path)
 
 
-def cooperative_iteration_study(model, cfg: RunConfig, P: int):
+def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None) -> dict:
     """Iterate Algorithm 1 (DESIGN.md section 6) offline from rest (x = ẋ = 0, U⁰ = 0; the first
-    step of every run, the largest move) for ``P`` iterations with ``cfg``'s agents, and return
-    the relative gap (Φ(Uᵖ) − Φ*) / Φ* (P,) of the centralized cost of each accepted Uᵖ, where
-    Φ* is the CMPC optimum (the box QP of the whole problem)."""
+    step of every run, the largest move) for ``P`` iterations with ``cfg``'s agents and each ω of
+    ``omegas``; returns {ω: gaps (P,)}, the relative gap (Φ(Uᵖ) − Φ*) / Φ* of the centralized
+    cost of each accepted Uᵖ, Φ* the CMPC optimum (the box QP of the whole problem).
+    ``cent``: a CMPC `System` of the same settings, built if not given."""
+    from coordinator.iteration import CooperativeIteration, shift_moves_for
     from launcher.system import build_system
 
     dist = build_system(cfg, model)
-    cent = build_system(replace(cfg, controller="cmpc", kill=(), restart=()), model)
+    if cent is None:
+        cent = build_system(replace(cfg, controller="cmpc", kill=(), restart=()), model)
     cmpc = cent.make_mpc(1)
     cmpc.set_state(np.zeros(2 * cmpc.model.n_retained))
     nm = dist.settings.n_moves
-    U0 = np.zeros((model.n_inputs, nm))
-    u_star = cmpc.solve(U0).U
-    phi_star = cmpc.cost(u_star.ravel())
-    mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
-    for m in mpcs.values():
-        m.set_state(np.zeros(2 * m.model.n_retained))
-    it = dist.make_iteration()
-    U = it.start_step(0, {i: True for i in mpcs})
-    gaps = np.empty(P)
-    for p in range(P):
-        U, rho, _ = it.combine({i: m.solve(U).U for i, m in mpcs.items()})
-        gaps[p] = (cmpc.cost(U.ravel()) - phi_star) / abs(phi_star)
-    return gaps
+    phi_star = cmpc.cost(cmpc.solve(np.zeros((model.n_inputs, nm))).U.ravel())
+    out = {}
+    for om in omegas:
+        mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
+        for m in mpcs.values():
+            m.set_state(np.zeros(2 * m.model.n_retained))
+        it = CooperativeIteration(dist.agent_inputs, model.n_inputs, nm, omega=om, eps=0.0,
+                                  pmax=P, u_min=model.u_min, u_max=model.u_max,
+                                  shift_moves=shift_moves_for(dist.settings))
+        U = it.start_step(0, {i: True for i in mpcs})
+        gaps = np.empty(P)
+        for p in range(P):
+            U, _, _ = it.combine({i: m.solve(U).U for i, m in mpcs.items()})
+            gaps[p] = (cmpc.cost(U.ravel()) - phi_star) / abs(phi_star)
+        out[om] = gaps
+    return out
 
 
 def exp_cooperative(model, opt: Options) -> ExperimentResult:
     """Beyond the paper: local vs cooperative cost and ω, iterations to reach the CMPC cost."""
+    from launcher.system import build_system
+
     P = opt.coop_iterations
     omegas = [(1 / 6, "1/6"), (1 / 3, "1/3"), (0.5, "1/2"), (1.0, "1")]
-    rows, panels = [], []
+    rows, panels, cent = [], [], None
     for level in ("1", "2", "top"):
         curves = []
         for cost in ("cooperative", "local"):
             closed = run_case(model, opt, f"closed loop, level {level}, {cost}",
                               opt.config(level=level, cost=cost), tag="cooperative")
+            t0 = time.perf_counter()
+            cfg = opt.config(level=level, cost=cost, estimator="truth", noise=0.0)
+            if cent is None:
+                cent = build_system(replace(cfg, controller="cmpc"), model)
+            study = cooperative_iteration_study(model, cfg, [om for om, _ in omegas], P, cent)
             for om, om_txt in omegas:
-                t0 = time.perf_counter()
-                cfg = opt.config(level=level, cost=cost, omega=om, estimator="truth", noise=0.0)
-                gaps = cooperative_iteration_study(model, cfg, P)
+                gaps = study[om]
                 hit = np.flatnonzero(gaps <= COST_GAP)
                 rows.append({"level": level, "cost": cost, "omega": om_txt,
                              "iterations_to_0.1pct": int(hit[0]) + 1 if hit.size else None,
@@ -777,8 +838,9 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
                 curves.append((f"{cost}, ω = {om_txt}", gaps))
                 opt.say(f"  [cooperative] level {level}, {cost}, ω = {om_txt}: "
                         + (f"0.1 % after {hit[0] + 1} iterations" if hit.size else
-                           f"gap {100 * gaps[-1]:.3g} % after {P}")
-                        + f" ({time.perf_counter() - t0:.1f} s)")
+                           f"gap {100 * gaps[-1]:.3g} % after {P}"))
+            opt.say(f"  [cooperative] offline study, level {level}, {cost}: "
+                    f"{time.perf_counter() - t0:.1f} s")
         panels.append((f"level {level}", curves))
     fig = _coop_figure(panels, opt.out / "cooperative.png", P)
     top = [r for r in rows if r["level"] == "top" and r["cost"] == "cooperative"]

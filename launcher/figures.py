@@ -260,3 +260,26 @@ def convergence_figure(curves, path, title: str) -> Path:
     ax.legend(fontsize=7, ncol=2, loc="upper right")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def sampled_rms_figure(cases, path, title: str, *, hline=None) -> Path:
+    """RMS between and at the samples: ``cases`` list of (label, t_fine [s], rms_fine [m],
+    t_samples [s], rms_samples [m]); the fine curve is a line, the samples dots of the same
+    colour. ``hline`` (label, value [m]) is drawn dashed."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8.5, 4.6))
+    for j, (label, tf, rf, ts, rs) in enumerate(cases):
+        c = f"C{j}"
+        ax.plot(np.asarray(tf), np.asarray(rf) * UM, lw=1.0, color=c,
+                label=f"{label}: between samples")
+        ax.plot(np.asarray(ts), np.asarray(rs) * UM, "o", ms=2.5, color=c,
+                label=f"{label}: at the samples")
+    if hline is not None:
+        ax.axhline(hline[1] * UM, ls="--", lw=1.0, color="0.3", label=hline[0])
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("RMS residual [µm]")
+    ax.set_title(title, fontsize=10.5)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7.5, loc="upper right")
+    fig.tight_layout()
+    return _save(fig, path)
