@@ -7,7 +7,9 @@ liveliness token, no sleeps)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -392,22 +394,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_monitor_cli_end_to_end():
-    """A Zenoh peer plays the run; ``launch.py monitor --duration 3`` shows what it sent."""
+@contextlib.contextmanager
+def monitored_run(*monitor_args, preexec_fn=None):
+    """A Zenoh peer listening on a free loopback port (the "run"), and ``launch.py monitor``
+    connected to it; yields (run transport, telemetry publisher, namespace, process) once the
+    monitor's liveliness token is seen (it is declared after the subscriptions)."""
+    import zenoh
+
     from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
 
     ns = f"test/{uuid.uuid4().hex[:12]}"
     ep = f"tcp/127.0.0.1:{free_port()}"
-    tkey = keys.telemetry(ns)
     env = dict(os.environ, COLUMNS="160", PYTHONPATH=str(REPO))
     with ZenohTransport(BusOptions(namespace=ns, listen=(ep,), multicast_scouting=False)) as run:
         run.watch_liveliness(keys.alive_all(ns))
         proc = subprocess.Popen(
             [sys.executable, "launch.py", "monitor", "--connect", ep, "--no-multicast",
-             "--namespace", ns, "--duration", "3"],
-            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             "--namespace", ns, *monitor_args],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            preexec_fn=preexec_fn)
         try:
-            # readiness: the monitor declares its token after subscribing
             deadline = time.monotonic() + 15.0
             while True:
                 assert time.monotonic() < deadline, "the monitor's token never appeared"
@@ -416,35 +422,43 @@ def test_monitor_cli_end_to_end():
                         keys.parse_alive(item.key)[0] == keys.ROLE_MONITOR:
                     break
                 assert proc.poll() is None, proc.communicate()
-            tokens = [run.declare_token(keys.alive(ns, role, i)) for role, i in
-                      [("plant", 0), ("coordinator", 0), ("agent", 1), ("agent", 2),
-                       ("agent", 3)]]
-            for k in range(5):
-                run.publish(tkey, Telemetry("step", k, {"role": "plant",
-                                                        "rms_m": 150e-6 - 25e-6 * k,
-                                                        "finished": False}).encode())
-                run.publish(tkey, Telemetry("iteration", k, {
-                    "role": "coordinator", "p": 2, "rho_max": 5e-7,
-                    "cost": {"1": 1.5, "2": 2.5, "3": 3.5},
-                    "solve_ms": {"1": 0.125, "2": 0.25, "3": 0.5},
-                    "iteration_ms": 1.0}).encode())
-                run.publish(tkey, Telemetry("step", k, {
-                    "role": "coordinator", "iterations": 2, "converged": True,
-                    "step_ms": 3.75, "rho_max": 5e-7, "live": [1, 1, 1], "late": [],
-                    "u_min": 0.0, "u_max": 150.0}).encode())
-            run.publish(tkey, Telemetry("event", 4, {"event": "agent-late", "agent": 2,
-                                                     "k": 4}).encode())
-            tokens[4].undeclare()                                  # agent 3 dies
-            run.publish(tkey, b"\x93random garbage")               # not-msgpack
-            run.publish(tkey, raw_telemetry("step", 5, {"role": "plant",
-                                                        "rms_m": float("nan")}))
-            run.publish(tkey, raw_telemetry("event", 5, {"event": "agent-dead",
-                                                         "agent": 10**6}))
-            out, err = proc.communicate(timeout=30)
+            # The transport sends telemetry with congestion control DROP (a slow monitor must
+            # not hold up a run; bursts do lose messages): this test's bursts must all arrive.
+            publisher = run.session.declare_publisher(
+                keys.telemetry(ns), express=True,
+                congestion_control=zenoh.CongestionControl.BLOCK)
+            yield run, publisher, ns, proc
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
+
+
+def test_monitor_cli_end_to_end():
+    """A Zenoh peer plays the run; ``launch.py monitor --duration 3`` shows what it sent."""
+    with monitored_run("--duration", "3") as (run, publisher, ns, proc):
+        tokens = [run.declare_token(keys.alive(ns, role, i)) for role, i in
+                  [("plant", 0), ("coordinator", 0), ("agent", 1), ("agent", 2),
+                   ("agent", 3)]]
+        for k in range(5):
+            publisher.put(Telemetry("step", k, {"role": "plant", "rms_m": 150e-6 - 25e-6 * k,
+                                                "finished": False}).encode())
+            publisher.put(Telemetry("iteration", k, {
+                "role": "coordinator", "p": 2, "rho_max": 5e-7,
+                "cost": {"1": 1.5, "2": 2.5, "3": 3.5},
+                "solve_ms": {"1": 0.125, "2": 0.25, "3": 0.5},
+                "iteration_ms": 1.0}).encode())
+            publisher.put(Telemetry("step", k, {
+                "role": "coordinator", "iterations": 2, "converged": True,
+                "step_ms": 3.75, "rho_max": 5e-7, "live": [1, 1, 1], "late": [],
+                "u_min": 0.0, "u_max": 150.0}).encode())
+        publisher.put(Telemetry("event", 4, {"event": "agent-late", "agent": 2,
+                                             "k": 4}).encode())
+        tokens[4].undeclare()                                   # agent 3 dies
+        publisher.put(b"\x93random garbage")                    # not-msgpack
+        publisher.put(raw_telemetry("step", 5, {"role": "plant", "rms_m": float("nan")}))
+        publisher.put(raw_telemetry("event", 5, {"event": "agent-dead", "agent": 10**6}))
+        out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     cells = table_cells(out)
     assert f"namespace '{ns}': run in progress" in out
@@ -458,3 +472,27 @@ def test_monitor_cli_end_to_end():
     assert agents["1"][1:4] == ["live", "yes", "0.125"]
     assert agents["2"][1:4] == ["late", "yes", "0.250"]
     assert agents["3"][1:4] == ["dead", "yes", "0.500"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_monitor_cli_stops_cleanly_on_signal(sig):
+    """Without --duration the monitor runs until Ctrl-C (or SIGTERM): exit code 0, final table."""
+    def ctrl_c_raises():  # a child of a background job may inherit SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    with monitored_run(preexec_fn=ctrl_c_raises) as (run, publisher, ns, proc):
+        run.declare_token(keys.alive(ns, "plant", 0))
+        publisher.put(Telemetry("step", 7, {"role": "plant", "rms_m": 31e-6,
+                                            "finished": False}).encode())
+        # A put has no delivery receipt and the monitor publishes nothing back, so give the
+        # loopback delivery 1 s (it takes ~1 ms) before stopping the monitor.
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            assert proc.poll() is None
+            run.receive(timeout=0.1)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0, err
+    cells = table_cells(out)
+    assert ["step", "7"] in cells and ["plant", "present"] in cells
+    assert "Traceback" not in err
