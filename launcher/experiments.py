@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -76,6 +77,7 @@ class Options:
     noise: float | None = None
     progress: Callable[[str], None] | None = None
     coop_iterations: int = 300
+    load: tuple = field(default_factory=os.getloadavg)
     _runs: dict = field(default_factory=dict)
 
     @property
@@ -581,8 +583,8 @@ def exp_fig8(model, opt: Options) -> ExperimentResult:
                f"empty). Panel (b) shows subset {figures.SUBSET_LETTERS[subset - 1]} "
                f"(agent {subset}), the paper's F subset."],
         figures=[fig],
-        findings=[f"{sat} of {model.n_inputs} voltages sit at a bound (0 or 150 V), as the paper's "
-                  "Fig. 8 shows many at the limit; all stay within 0–150 V. The converged "
+        findings=[f"{sat} of {model.n_inputs} voltages sit at a bound (0 or 150 V); all stay "
+                  "within 0–150 V, which the LCP / box QP guarantees. The converged "
                   f"voltages differ from the static optimum by at most {dev:.1f} V (noise and "
                   "the R weight). Voltages differ between sectors because the laminate is "
                   "anisotropic."])
@@ -617,9 +619,10 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
                   f"{its.size} steps stop at p_max = {cfg.pmax} instead of ε = {cfg.eps:g}. With "
                   "ω = 1/6 (a safe convex weight, DESIGN.md section 11) each iteration moves "
                   "only a sixth of the way, and with measurement noise the target moves every "
-                  "step, so ε = 1e-8 V is rarely met; the paper's Fig. 9 shows counts that "
-                  "drop once the surface settles. The stop at p_max costs nothing in accuracy: "
-                  "every iterate is feasible and the warm start carries the progress over."])
+                  "step, so ε = 1e-8 V is rarely met (the paper's Fig. 9 has no numbers in its "
+                  "text to compare with). Stopping at p_max costs little here: every iterate is "
+                  "feasible, the warm start carries the progress over to the next step, and the "
+                  "run still ends at the static limit (fig7)."])
 
 
 def exp_fig10(model, opt: Options) -> ExperimentResult:
@@ -742,8 +745,9 @@ def exp_moves(model, opt: Options) -> ExperimentResult:
         f"weight R = {lit['r_weight']:g}, and its eigenvector alternates (alternation index "
         f"{lit['eigvec_alternation']:.3f}, 1 = perfectly alternating). The optimizer is free "
         "to pick bang-bang 0/150 V sequences that the plant (which holds each command for a whole "
-        "Ts) does feel. The paper reports 30.32 µm with this setting in its experiment; its "
-        "hardware and prediction details must differ from what the text states.",
+        "Ts) does feel. The paper reports 30.32 µm with this setting in its experiment, so its "
+        "implementation must differ from the text as we read it in some detail we cannot "
+        "identify (e.g. how the inputs are held between prediction points).",
     ]
     return ExperimentResult(
         "moves", "The paper's literal parametrization vs held blocks", "DESIGN.md section 5",
@@ -973,7 +977,10 @@ def write_report(results: list, out: Path, options: Options, model, seconds: flo
         "limit whenever its predictions are exact; the differences between settings come from "
         "model approximations (levels, interaction modes, exterior) and from failed actuators.",
         "- **Same seed, same numbers.** Residuals, voltages and iteration counts are "
-        "deterministic for a given seed; CPU times are measurements and vary.", "",
+        "deterministic for a given seed; CPU times are measurements and vary: this run had "
+        f"{os.cpu_count()} CPUs and a 1-minute load average of {options.load[0]:.1f} at the "
+        f"start and {os.getloadavg()[0]:.1f} at the end (other jobs shared the machine when "
+        "the load exceeds the CPU count).", "",
     ]
     for res in results:
         lines.append(result_markdown(res, heading="##"))
