@@ -49,6 +49,7 @@ from bus_schemas.transport import LivelinessEvent, Message
 AGENT_LIVE = "live"
 AGENT_LATE = "late"
 AGENT_DEAD = "dead"
+AGENT_EXITED = "exited"    # token withdrawn as the run finished (in its last step or after)
 AGENT_UNKNOWN = "unknown"  # named by telemetry but no liveliness news of it yet
 
 DEFAULT_MAX_AGENTS = 64            # agent ids accepted: 1..max_agents (the paper has S <= 30)
@@ -198,7 +199,7 @@ class MonitorState:
         self._key_telemetry = keys.telemetry(namespace)
         self.plant_token: bool | None = None
         self.coordinator_token: bool | None = None
-        self.ignored = 0            # stale/duplicate records, unknown roles or kinds
+        self.ignored = 0            # stale/duplicate records, other roles' figures and tokens
         self.received = 0           # telemetry messages accepted
         self.runs = 0               # new runs seen after the first one
         self._plant_returned = False
@@ -224,15 +225,17 @@ class MonitorState:
         self.events: deque[str] = deque(maxlen=MAX_EVENTS_SHOWN)
         self._arrivals: deque[tuple[float, int]] = deque()
         self._last_step_at: float | None = None
+        self._first_step: tuple[float, int] | None = None
 
     # -- input ---------------------------------------------------------------------------------
     def fold(self, item: Message | LivelinessEvent, now: float) -> None:
-        """Fold one inbox item (a telemetry Message or a LivelinessEvent) at time ``now`` [s]."""
+        """Fold one inbox item at time ``now`` [s]: a Message on the telemetry key or a
+        LivelinessEvent. Messages on other keys are skipped (so a session that also carries
+        the run's other keys, like the launcher's, can feed every item here)."""
         if isinstance(item, LivelinessEvent):
             self.fold_liveliness(item.key, item.alive, now)
         elif isinstance(item, Message):
-            if item.key != self._key_telemetry:
-                self.ignored += 1
+            if item.key != self._key_telemetry:  # a shared session's other keys: not ours
                 return
             msg = self.rejects.decode(item.payload, self.limits, Telemetry, key=item.key)
             if msg is not None:
@@ -324,6 +327,8 @@ class MonitorState:
         self.k, self.rms_m, self.finished = k, rms, finished
         self._arrivals.append((now, k))
         self._last_step_at = now
+        if self._first_step is None:
+            self._first_step = (now, k)
         while self._arrivals and self._arrivals[0][0] < now - RATE_WINDOW_S:
             self._arrivals.popleft()
         return True
@@ -400,13 +405,17 @@ class MonitorState:
                 or self.coordinator_token is not None or bool(self.agents))
 
     def agent_state(self, i: int) -> str:
-        """live / late / dead / unknown for agent ``i`` (dead wins over late; late holds for
-        the step the coordinator dropped the agent in, until it answers in a later step)."""
+        """live / late / dead / exited / unknown for agent ``i``. Dead wins over late; late
+        holds for the step the coordinator dropped the agent in, until it answers in a later
+        step; a token withdrawn in the last step of a finished run or after it is "exited"
+        (the run's normal end; the last step, since cross-key order is not guaranteed)."""
         row = self.agents.get(i)
         if row is None:
             return AGENT_UNKNOWN
         if row.token is False:
-            return AGENT_DEAD
+            at_end = (self.finished and self.k is not None and row.since_k is not None
+                      and row.since_k >= self.k - 1)
+            return AGENT_EXITED if at_end else AGENT_DEAD
         if row.late_k is not None and (self.coord_k is None or row.late_k >= self.coord_k):
             return AGENT_LATE
         if row.token is True:
@@ -425,6 +434,13 @@ class MonitorState:
         if len(window) < 2 or t1 <= t0:
             return None
         return (k1 - k0) / (t1 - t0)
+
+    def run_steps_per_second(self) -> float | None:
+        """Plant steps per second from the first to the last step seen (None before two)."""
+        if self._first_step is None or self._last_step_at is None:
+            return None
+        (t0, k0), t1 = self._first_step, self._last_step_at
+        return None if t1 <= t0 else (self.k - k0) / (t1 - t0)
 
     def summary_rows(self, now: float) -> list[tuple[str, str]]:
         """The run table as (label, text) rows."""
@@ -448,8 +464,12 @@ class MonitorState:
                 rms += (f" (initial {self.rms_initial_m * 1e6:.2f} µm, "
                         f"reduction {100.0 * (1.0 - self.rms_m / self.rms_initial_m):.1f} %)")
         step_ms = "—" if self.step_ms is None else f"{self.step_ms:.2f} ms"
-        rate = self.steps_per_second(now)
-        rate_text = "—" if rate is None else f"{rate:.1f}"
+        if self.finished:
+            rate = self.run_steps_per_second()
+            rate_text = "—" if rate is None else f"{rate:.1f} (run average)"
+        else:
+            rate = self.steps_per_second(now)
+            rate_text = "—" if rate is None else f"{rate:.1f}"
         volts = ("—" if self.u_range is None
                  else f"{self.u_range[0]:.1f} .. {self.u_range[1]:.1f} V")
         rej = str(self.rejects.total)
@@ -487,7 +507,7 @@ class MonitorState:
 # ------------------------------------------------------------------------------ render
 
 _STATE_STYLE = {AGENT_LIVE: "green", AGENT_LATE: "yellow", AGENT_DEAD: "bold red",
-                AGENT_UNKNOWN: "dim"}
+                AGENT_EXITED: "dim", AGENT_UNKNOWN: "dim"}
 
 
 def render(state: MonitorState, now: float | None = None):

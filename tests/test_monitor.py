@@ -25,7 +25,7 @@ from rich.console import Console
 from bus_schemas import keys
 from bus_schemas.messages import Command, Telemetry
 from bus_schemas.transport import InProcBus, LivelinessEvent, Message
-from coordinator.monitor import (AGENT_DEAD, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
+from coordinator.monitor import (AGENT_DEAD, AGENT_EXITED, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
                                  RATE_WINDOW_S, TELEMETRY_MAX_BYTES, MonitorState, follow,
                                  monitor, render)
 
@@ -120,6 +120,7 @@ def test_plant_steps_give_step_rms_and_rate():
     assert rows["steps/s"] == "2.0"
     s.fold(plant_step(3, 30e-6, finished=True), 1.5)
     assert s.finished and summary(s, 1.5)["step"] == "3 (finished)"
+    assert summary(s, 60.0)["steps/s"] == "2.0 (run average)"   # k 0..3 over 1.5 s
     assert s.rejects.total == 0 and s.ignored == 0
 
 
@@ -165,6 +166,18 @@ def test_dead_agent_by_token_and_by_event_then_rejoin():
     assert s.agent_state(2) == AGENT_DEAD
     assert list(s.events) == ["k=2: agent 3 dead", "k=2: agent 2 dead", "k=3: agent 3 alive"]
     assert s.rejects.total == 0
+
+
+def test_agents_exit_at_the_end_of_a_finished_run():
+    s = running_state()
+    s.fold(token("agent", 1, alive=False), 1.0)      # killed mid-run, at step 1
+    s.fold(plant_step(2, 60e-6), 1.5)
+    s.fold(plant_step(3, 60e-6, finished=True), 2.0)
+    s.fold(token("agent", 2, alive=False), 2.0)      # the run's normal end
+    s.fold(token("plant", 0, alive=False), 2.0)
+    assert [s.agent_state(i) for i in (1, 2, 3)] == [AGENT_DEAD, AGENT_EXITED, AGENT_LIVE]
+    assert summary(s, 2.0)["plant"] == "gone"
+    assert "namespace 'lab/run7': run finished at step 3" in text_of(render(s, 2.0))
 
 
 def test_late_agent_until_it_answers_again():
@@ -290,13 +303,13 @@ def test_garbage_is_counted_and_dropped(name, item, kind):
 
 def test_ignored_items_are_not_rejections():
     s = running_state()
-    s.fold(Message(f"{NS}/plant/measurement", b"x"), 1.0)          # not the telemetry key
+    s.fold(Message(f"{NS}/plant/measurement", b"x"), 1.0)   # not the telemetry key: skipped
     s.fold(Message(TKEY, Telemetry("step", 9, {"role": "agent"}).encode()), 1.0)
     s.fold(LivelinessEvent(keys.alive("other", "plant", 0), False), 1.0)  # another namespace
     s.fold(LivelinessEvent(keys.alive(NS, "tool", 3), True), 1.0)
     s.fold(LivelinessEvent(keys.alive(NS, "monitor", 4242), True), 1.0)  # not even counted
     s.fold(event("custom-thing", 1, 1), 1.0)                      # shown, not rejected
-    assert s.ignored == 4 and s.rejects.total == 0
+    assert s.ignored == 3 and s.rejects.total == 0
     assert s.plant_token is True and s.k == 1
     assert list(s.events)[-1] == "k=1: custom-thing"
 
