@@ -202,6 +202,7 @@ class MonitorState:
         self.ignored = 0            # stale/duplicate records, other roles' figures and tokens
         self.received = 0           # telemetry messages accepted
         self.runs = 0               # new runs seen after the first one
+        self.version = 0            # bumped by every folded item (redraw only on change)
         self._plant_returned = False
         self._reset_run()
 
@@ -226,12 +227,14 @@ class MonitorState:
         self._arrivals: deque[tuple[float, int]] = deque()
         self._last_step_at: float | None = None
         self._first_step: tuple[float, int] | None = None
+        self.missed_steps = 0                   # plant step records never received (gaps in k)
 
     # -- input ---------------------------------------------------------------------------------
     def fold(self, item: Message | LivelinessEvent, now: float) -> None:
         """Fold one inbox item at time ``now`` [s]: a Message on the telemetry key or a
         LivelinessEvent. Messages on other keys are skipped (so a session that also carries
         the run's other keys, like the launcher's, can feed every item here)."""
+        self.version += 1
         if isinstance(item, LivelinessEvent):
             self.fold_liveliness(item.key, item.alive, now)
         elif isinstance(item, Message):
@@ -320,6 +323,8 @@ class MonitorState:
                 self.ignored += 1
                 return False
         self._plant_returned = False
+        if self.k is not None and k > self.k + 1:
+            self.missed_steps += k - self.k - 1  # telemetry is sent droppable
         self.fresh.accept("plant", k)
         self.received += 1
         if self.rms_initial_m is None:
@@ -478,7 +483,8 @@ class MonitorState:
         return [("step", step), ("iterations", iters), ("ρ max", rho), ("RMS residual", rms),
                 ("step time", step_ms), ("steps/s", rate_text), ("voltages", volts),
                 ("plant", pres(self.plant_token)), ("coordinator", pres(self.coordinator_token)),
-                ("rejected messages", rej), ("ignored (stale/other)", str(self.ignored))]
+                ("rejected messages", rej), ("ignored (stale/other)", str(self.ignored)),
+                ("missed plant steps", str(self.missed_steps))]
 
     def agent_rows(self) -> list[tuple[str, ...]]:
         """One row per agent 1..max(S, known ids): id, state, in loop, solve [ms], cost, since."""
@@ -562,15 +568,20 @@ def follow(transport, state: MonitorState, *, duration: float | None = None,
            on_refresh=None, clock=time.monotonic) -> MonitorState:
     """Fold ``transport``'s inbox into ``state`` until ``duration`` seconds have passed (None:
     until KeyboardInterrupt, which propagates), calling ``on_refresh()`` every ``REFRESH_S``.
-    The transport must already subscribe to the telemetry and watch the liveliness keys."""
+    The transport must already subscribe to the telemetry and watch the liveliness keys.
+    A refresh with nothing new since the last one is skipped, but at least one a second is
+    made (the steps/s figure ages)."""
     end = None if duration is None else clock() + duration
     next_refresh = clock()
+    shown, shown_at = None, -math.inf
     while True:
         now = clock()
         if end is not None and now >= end:
             return state
         if on_refresh is not None and now >= next_refresh:
-            on_refresh()
+            if state.version != shown or now - shown_at >= 1.0:
+                on_refresh()
+                shown, shown_at = state.version, now
             next_refresh = now + REFRESH_S
         wait = next_refresh - now if on_refresh is not None else REFRESH_S
         if end is not None:

@@ -122,6 +122,11 @@ def test_plant_steps_give_step_rms_and_rate():
     assert s.finished and summary(s, 1.5)["step"] == "3 (finished)"
     assert summary(s, 60.0)["steps/s"] == "2.0 (run average)"   # k 0..3 over 1.5 s
     assert s.rejects.total == 0 and s.ignored == 0
+    # a gap in k: telemetry is sent droppable, the lost step records are counted
+    s2 = MonitorState(NS)
+    for k in (0, 1, 4, 5, 9):
+        s2.fold(plant_step(k, 1e-4), 0.1 * k)
+    assert s2.missed_steps == 5 and summary(s2, 1.0)["missed plant steps"] == "5"
 
 
 def test_iteration_and_coordinator_step():
