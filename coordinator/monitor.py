@@ -212,7 +212,8 @@ class MonitorState:
             i: AgentRow(i, token=row.token) for i, row in getattr(self, "agents", {}).items()}
         self.k: int | None = None               # plant's latest step
         self.rms_m: float | None = None
-        self.rms_initial_m: float | None = None
+        self.rms_initial_m: float | None = None  # RMS of the first step seen, at step k0
+        self.rms_initial_k: int | None = None
         self.finished = False
         self.coord_k: int | None = None         # coordinator's last completed step
         self.iterations: int | None = None
@@ -235,16 +236,20 @@ class MonitorState:
         LivelinessEvent. Messages on other keys are skipped (so a session that also carries
         the run's other keys, like the launcher's, can feed every item here)."""
         self.version += 1
-        if isinstance(item, LivelinessEvent):
-            self.fold_liveliness(item.key, item.alive, now)
-        elif isinstance(item, Message):
-            if item.key != self._key_telemetry:  # a shared session's other keys: not ours
-                return
-            msg = self.rejects.decode(item.payload, self.limits, Telemetry, key=item.key)
-            if msg is not None:
-                self.fold_telemetry(msg, now, key=item.key)
-        else:
-            self.ignored += 1
+        try:
+            if isinstance(item, LivelinessEvent):
+                self.fold_liveliness(item.key, item.alive, now)
+            elif isinstance(item, Message):
+                if item.key != self._key_telemetry:  # a shared session's other keys: not ours
+                    return
+                msg = self.rejects.decode(item.payload, self.limits, Telemetry, key=item.key)
+                if msg is not None:
+                    self.fold_telemetry(msg, now, key=item.key)
+            else:
+                self.ignored += 1
+        except Exception as e:  # a bug here must not take the display down with it
+            self.rejects.reject(MessageError("internal", f"{type(e).__name__}: {e}"),
+                                getattr(item, "key", ""))
 
     def fold_telemetry(self, msg: Telemetry, now: float, key: str = "") -> bool:
         """Fold one decoded Telemetry; returns whether it changed the rows. Data that lacks
@@ -328,7 +333,7 @@ class MonitorState:
         self.fresh.accept("plant", k)
         self.received += 1
         if self.rms_initial_m is None:
-            self.rms_initial_m = rms
+            self.rms_initial_m, self.rms_initial_k = rms, k
         self.k, self.rms_m, self.finished = k, rms, finished
         self._arrivals.append((now, k))
         self._last_step_at = now
@@ -466,7 +471,9 @@ class MonitorState:
         else:
             rms = f"{self.rms_m * 1e6:.2f} µm"
             if self.rms_initial_m:
-                rms += (f" (initial {self.rms_initial_m * 1e6:.2f} µm, "
+                first = (f"initial {self.rms_initial_m * 1e6:.2f} µm" if self.rms_initial_k == 0
+                         else f"{self.rms_initial_m * 1e6:.2f} µm at step {self.rms_initial_k}")
+                rms += (f" ({first}, "
                         f"reduction {100.0 * (1.0 - self.rms_m / self.rms_initial_m):.1f} %)")
         step_ms = "—" if self.step_ms is None else f"{self.step_ms:.2f} ms"
         if self.finished:

@@ -127,6 +127,11 @@ def test_plant_steps_give_step_rms_and_rate():
     for k in (0, 1, 4, 5, 9):
         s2.fold(plant_step(k, 1e-4), 0.1 * k)
     assert s2.missed_steps == 5 and summary(s2, 1.0)["missed plant steps"] == "5"
+    # attached mid-run: the reduction is against the first step seen, and says so
+    s3 = MonitorState(NS)
+    s3.fold(plant_step(57, 100e-6), 0.0)
+    s3.fold(plant_step(58, 75e-6), 0.1)
+    assert summary(s3, 0.1)["RMS residual"] == "75.00 µm (100.00 µm at step 57, reduction 25.0 %)"
 
 
 def test_iteration_and_coordinator_step():
@@ -317,6 +322,16 @@ def test_ignored_items_are_not_rejections():
     assert s.ignored == 3 and s.rejects.total == 0
     assert s.plant_token is True and s.k == 1
     assert list(s.events)[-1] == "k=1: custom-thing"
+
+
+def test_a_bug_in_folding_is_counted_not_raised(monkeypatch):
+    s = running_state()
+
+    def broken(k, data, now):
+        raise KeyError("rms")
+    monkeypatch.setattr(s, "_on_plant_step", broken)
+    s.fold(plant_step(2, 1e-5), 1.0)
+    assert s.rejects.counts == {"internal": 1} and s.k == 1
 
 
 def test_state_validates_its_arguments():
