@@ -138,6 +138,12 @@ class CaseRun:
     def u_final(self) -> np.ndarray:
         return np.asarray(self.traj["u"][-1], dtype=float)
 
+    def tail_stats(self, n: int = 50) -> tuple[float, float]:
+        """(mean, peak-to-peak) of the RMS residual over the last n steps [µm]: whether the
+        final value is a settled level or a snapshot of an oscillation."""
+        tail = np.asarray(self.traj["rms_m"][-min(n, len(self.traj["rms_m"]) - 1):]) * UM
+        return float(tail.mean()), float(np.ptp(tail))
+
     def steps(self) -> list:
         return [r for r in self.records if r.get("kind") == "step"]
 
@@ -419,6 +425,7 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
         rows.append({"case": label, "description": desc, "rms_um": run.rms_um,
                      "paper_rms_um": PAPER_TABLE5.get(pkey) if pkey else None,
                      "max_abs_um": run.max_abs_um,
+                     "mean_last_50_um": run.tail_stats()[0], "ptp_last_50_um": run.tail_stats()[1],
                      "iterations_mean": run.summary["iterations"]["mean"],
                      "model_error_pct": 100 * err})
         curves.append((f"{label}: {desc}", run.traj["t"], run.traj["rms_m"]))
@@ -426,12 +433,14 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
                     "rms_um": first.summary["rms_initial_m"] * UM,
                     "paper_rms_um": PAPER_TABLE5["uncontrolled"],
                     "max_abs_um": float(np.max(np.abs(model.target))) * UM, "iterations_mean": None,
-                    "model_error_pct": None})
+                    "mean_last_50_um": None, "ptp_last_50_um": None, "model_error_pct": None})
     fig = figures.rms_curves_figure(curves, opt.out / "table5_rms.png",
                                     "DMPC with exterior free: decomposition level (Table V)",
                                     hlines=[("bounded LS static limit", model_bvls(model))])
     r = {row["case"]: row["rms_um"] for row in rows}
     e = {row["case"]: row["model_error_pct"] for row in rows}
+    ptp = {row["case"]: row["ptp_last_50_um"] for row in rows}
+    osc = [c for c in ("case 1", "case 2", "case 3") if ptp[c] is not None and ptp[c] > 10.0]
     monotone = r["case 1"] >= r["case 2"] >= r["case 3"] >= r["top"] - 1e-6
     findings = [
         f"Ours: case 1 {r['case 1']:.1f}, case 2 {r['case 2']:.1f}, case 3 {r['case 3']:.1f}, top "
@@ -451,10 +460,17 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
         "not ordered by the error. The paper's level-1 models must have been much closer to its "
         "structure (its 6 sectors are likely far less coupled than our anisotropic plate).",
     ]
+    if osc:
+        findings.append(
+            "Not every case settles: " + ", ".join(
+                f"{c} swings by {ptp[c]:.0f} µm peak to peak over the last 50 steps" for c in osc)
+            + ", so their final values are snapshots of an oscillation (compare "
+            "`mean_last_50_um`): with model errors this large the cooperative iteration, "
+            "stopped at p_max every step, does not give a stable closed loop.")
     return ExperimentResult(
         "table5", "Decomposition level with exterior free", "Table V",
-        ["case", "description", "rms_um", "paper_rms_um", "max_abs_um", "iterations_mean",
-         "model_error_pct"], rows,
+        ["case", "description", "rms_um", "paper_rms_um", "max_abs_um", "mean_last_50_um",
+         "ptp_last_50_um", "iterations_mean", "model_error_pct"], rows,
         notes=[f"Final RMS after {opt.n_steps} steps. DMPC with `--exterior free` (only the region's "
                "own elements, the decoupled subsystem of eq. 12), cooperative cost, interaction "
                "all, ω = 1/6. Case 2 builds the system with agent 1's model at level 2 "
@@ -478,7 +494,8 @@ def exp_table6(model, opt: Options) -> ExperimentResult:
                  "paper_rms_um": PAPER_UNCONTROLLED_RMS_UM,
                  "max_abs_um": float(np.max(np.abs(model.target))) * UM,
                  "paper_max_abs_um": PAPER_UNCONTROLLED_MAX_UM, "static_limit_rms_um": u_rms * UM,
-                 "static_limit_max_um": u_max * UM, "detected_at_step": None})
+                 "static_limit_max_um": u_max * UM, "mean_last_50_um": None,
+                 "ptp_last_50_um": None, "detected_at_step": None})
     for failed, (p_max, p_rms) in PAPER_TABLE6.items():
         kill = tuple(AgentEvent(i, kstep) for i in failed)
         label = "{" + ", ".join(map(str, failed)) + "}"
@@ -488,6 +505,7 @@ def exp_table6(model, opt: Options) -> ExperimentResult:
         rows.append({"failed": label, "rms_um": run.rms_um, "paper_rms_um": p_rms,
                      "max_abs_um": run.max_abs_um, "paper_max_abs_um": p_max,
                      "static_limit_rms_um": lim_rms * UM, "static_limit_max_um": lim_max * UM,
+                     "mean_last_50_um": run.tail_stats()[0], "ptp_last_50_um": run.tail_stats()[1],
                      "detected_at_step": ",".join("" if d is None else str(d) for d in det)})
         curves.append((f"failed {label}", run.traj["t"], run.traj["rms_m"]))
         hlines.append((f"static limit, {label} at 0 V", lim_rms))
@@ -504,14 +522,17 @@ def exp_table6(model, opt: Options) -> ExperimentResult:
            "keeps running: no failure stalls it." if all(np.diff(ours) >= -1e-6) else
            "Here the residual is not monotone in the number of failures (see the table)."),
         f"The surviving agents reach the static limit of the reduced actuator set to within "
-        f"{max(gaps):.2f} µm: the drills lose no more than the physics forces. The paper's "
+        f"{max(gaps):.2f} µm at the last step (where a case still oscillates, see "
+        "`ptp_last_50_um`, the oscillation decays toward the limit): the drills lose no more "
+        "than the physics forces. The paper's "
         "larger numbers are experiments on the real structure; the order of magnitude of the "
         "loss per failed sector is the same.",
     ]
     return ExperimentResult(
         "table6", "Failed controllers (kill drills)", "Table VI",
         ["failed", "rms_um", "paper_rms_um", "max_abs_um", "paper_max_abs_um",
-         "static_limit_rms_um", "static_limit_max_um", "detected_at_step"], rows,
+         "static_limit_rms_um", "static_limit_max_um", "mean_last_50_um", "ptp_last_50_um",
+         "detected_at_step"], rows,
         notes=[f"Each drill runs the default DMPC and kills the listed agents before step {kstep} "
                "(their bus endpoints close, the coordinator sees the liveliness token go and "
                "applies the failure policy: 0 V). Final figures after "
@@ -857,6 +878,9 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
         + " iterations from rest (Stewart et al. 2010). "
         + ("" if len(reached) == len(top) else "Larger ω can fail: the Jacobi-type iteration "
            "overshoots when several agents move the same coupled surface at once."),
+        "At level 1 the cooperative and the local cost give the same iterates: an agent's model "
+        "then holds only its own sector's observation points, and the cooperative weights 1/S "
+        "only scale its cost. "
         "With the local cost, or with level-1/2 models (an agent holds only its region's "
         "observation points), the fixed point is not the centralized optimum: the gap stalls "
         "above 0.1 % (see the table), and the closed-loop residual is larger. The paper's "
