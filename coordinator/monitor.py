@@ -356,7 +356,8 @@ class MonitorState:
             self.ignored += 1
             return False
         self.received += 1
-        self.coord_k, self.iterations, self.converged, self.step_ms = k, iterations, converged, step_ms
+        self.coord_k, self.iterations = k, iterations
+        self.converged, self.step_ms = converged, step_ms
         if self.iter_k is None or (self.iter_k, self.iter_p or 0) <= (k, iterations):
             self.rho_max = rho
         self.u_range = None if u_min is None or u_max is None else (u_min, u_max)
@@ -486,7 +487,8 @@ class MonitorState:
                  else f"{self.u_range[0]:.1f} .. {self.u_range[1]:.1f} V")
         rej = str(self.rejects.total)
         if self.rejects.total:
-            rej += " (" + ", ".join(f"{kind} {n}" for kind, n in sorted(self.rejects.counts.items())) + ")"
+            per_kind = sorted(self.rejects.counts.items())
+            rej += " (" + ", ".join(f"{kind} {n}" for kind, n in per_kind) + ")"
         return [("step", step), ("iterations", iters), ("ρ max", rho), ("RMS residual", rms),
                 ("step time", step_ms), ("steps/s", rate_text), ("voltages", volts),
                 ("plant", pres(self.plant_token)), ("coordinator", pres(self.coordinator_token)),
