@@ -4,12 +4,17 @@
   monotonic time in seconds) of the ``<ns>/telemetry`` messages and the ``<ns>/alive/**``
   liveliness events into the rows of the table: step, iterations, ρ, true RMS residual [m],
   step time [ms], steps per second, plant / coordinator presence, per-agent state
-  (live / late / dead) with its last solve time [ms] and cost, rejected and ignored messages,
-  and the latest events.
+  (live / late / dead, or exited at the run's end) with its last solve time [ms] and cost,
+  rejected and ignored messages, missed plant step records (telemetry is sent droppable, so
+  a busy bus may lose some), and the latest events.
 - ``render(state, now)``: the table as a rich renderable (rich tables; no escape codes).
 - ``follow(transport, state, ...)``: feeds a transport's inbox into a state, refreshing a rich
   ``Live`` display a few times per second.
-- ``monitor(args)``: the CLI handler (opens a ``ZenohTransport`` from the bus options).
+- ``monitor(args)``: the CLI handler. It opens a ``ZenohTransport`` from the bus options,
+  subscribes, then declares its own token ``<ns>/alive/monitor/<pid>`` (so a tool or test
+  knows it is listening), and shows a live table (on a terminal) until Ctrl-C / SIGTERM;
+  ``--duration S`` stops after S s, ``--once`` gathers for 1 s (or S) without a live display;
+  the final table is printed in every case. Exit code 0, or 2 for bad options.
 
 What the run publishes (coordinator/node.py, plant/node.py), all ``Telemetry(kind, k, data)``:
 
