@@ -619,8 +619,10 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
     its = np.array([s["iterations"] for s in steps])
     k = np.array([s["k"] for s in steps])
     conv = np.array([bool(s["converged"]) for s in steps])
+    rho = np.array([s.get("rho_max", np.nan) for s in steps], dtype=float)
     fig = figures.iterations_figure(k, its, cfg.pmax, opt.out / "fig9.png",
-                                    f"Cooperative iterations per step (ε = {cfg.eps:g}, ω = 1/6)")
+                                    f"Cooperative iterations per step (DMPC, ω = 1/6)",
+                                    rho=rho, eps=cfg.eps)
     tail = its[-min(50, its.size):]
     rows = [
         {"statistic": "mean iterations per step", "ours": float(its.mean()), "paper": None},
@@ -629,6 +631,8 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
         {"statistic": f"steps stopped at p_max = {cfg.pmax}", "ours": int(np.sum(its >= cfg.pmax)),
          "paper": None},
         {"statistic": f"mean iterations, last {tail.size} steps", "ours": float(tail.mean()),
+         "paper": None},
+        {"statistic": "median max_i ρ_i at the stop [V]", "ours": float(np.nanmedian(rho)),
          "paper": None},
     ]
     return ExperimentResult(
@@ -640,7 +644,8 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
                   f"{its.size} steps stop at p_max = {cfg.pmax} instead of ε = {cfg.eps:g}. With "
                   "ω = 1/6 (a safe convex weight, DESIGN.md section 11) each iteration moves "
                   "only a sixth of the way, and with measurement noise the target moves every "
-                  "step, so ε = 1e-8 V is rarely met (the paper's Fig. 9 has no numbers in its "
+                  f"step, so ε = 1e-8 V is rarely met: the median max_i ρ_i when a step stops is "
+                  f"{np.nanmedian(rho):.3g} V (the paper's Fig. 9 has no numbers in its "
                   "text to compare with). Stopping at p_max costs little here: every iterate is "
                   "feasible, the warm start carries the progress over to the next step, and the "
                   "run still ends at the static limit (fig7)."])

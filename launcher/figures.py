@@ -228,18 +228,34 @@ def voltage_figure(u_final, subsystem, t, u_hist, subset: int, path, title: str)
     return _save(fig, path)
 
 
-def iterations_figure(k, iterations, pmax: int, path, title: str) -> Path:
-    """Paper Fig. 9: cooperative iterations per sampling step (k (K,), iterations (K,))."""
+def iterations_figure(k, iterations, pmax: int, path, title: str, rho=None, eps=None) -> Path:
+    """Paper Fig. 9: cooperative iterations per sampling step (k (K,), iterations (K,)); with
+    ``rho`` (K,) [V] a second panel shows max_i ρ_i at the last iteration of each step against
+    the convergence threshold ``eps`` (how far from converged a step stopped)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(8.0, 3.8))
+    from matplotlib.ticker import MaxNLocator
+
+    n = 2 if rho is not None else 1
+    fig, axes = plt.subplots(n, 1, figsize=(8.0, 3.3 * n), sharex=True, squeeze=False)
+    ax = axes[0, 0]
     ax.bar(np.asarray(k), np.asarray(iterations), width=1.0, color="C0")
     ax.axhline(pmax, color="C3", ls="--", lw=1.0, label=f"p_max = {pmax}")
-    ax.set_xlabel("sampling step k")
     ax.set_ylabel("iterations")
     ax.set_ylim(0, pmax * 1.15 + 1)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(title, fontsize=10.5)
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3, axis="y")
+    if rho is not None:
+        b = axes[1, 0]
+        b.semilogy(np.asarray(k), np.maximum(np.asarray(rho, dtype=float), 1e-16), lw=1.0, color="C0",
+                   label="max_i ρ_i at the last iteration")
+        if eps is not None:
+            b.axhline(eps, color="C3", ls="--", lw=1.0, label=f"ε = {eps:g} V")
+        b.set_ylabel("ρ [V]")
+        b.grid(alpha=0.3, which="both")
+        b.legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("sampling step k")
     fig.tight_layout()
     return _save(fig, path)
 

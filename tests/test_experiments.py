@@ -34,7 +34,7 @@ def short(model, tmp_path_factory):
     return out, {r.name: r for r in results}
 
 
-ROWS = {"table3": 3, "table4": 5, "table5": 6, "table6": 5, "fig7": 5, "fig8": 30, "fig9": 5,
+ROWS = {"table3": 3, "table4": 5, "table5": 6, "table6": 5, "fig7": 5, "fig8": 30, "fig9": 6,
         "fig10": 4, "moves": 2, "cooperative": 24}
 
 
