@@ -276,18 +276,6 @@ def static_limit(model, failed=()) -> tuple[float, float]:
     return float(np.sqrt(np.mean(res ** 2))), float(np.max(np.abs(res)))
 
 
-def _fmt(v, nd=2):
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return ""
-    if isinstance(v, float):
-        return f"{v:.{nd}f}"
-    return str(v)
-
-
-def _pct(ours, paper):
-    return 100.0 * (ours / paper - 1.0)
-
-
 # ============================================================================ experiments
 def exp_table3(model, opt: Options) -> ExperimentResult:
     """Table III / Fig. 6: static response to a uniform voltage on all actuators."""
@@ -623,7 +611,7 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
     conv = np.array([bool(s["converged"]) for s in steps])
     rho = np.array([s.get("rho_max", np.nan) for s in steps], dtype=float)
     fig = figures.iterations_figure(k, its, cfg.pmax, opt.out / "fig9.png",
-                                    f"Cooperative iterations per step (DMPC, ω = 1/6)",
+                                    "Cooperative iterations per step (DMPC, ω = 1/6)",
                                     rho=rho, eps=cfg.eps)
     tail = its[-min(50, its.size):]
     rows = [

@@ -260,24 +260,6 @@ def iterations_figure(k, iterations, pmax: int, path, title: str, rho=None, eps=
     return _save(fig, path)
 
 
-def convergence_figure(curves, path, title: str) -> Path:
-    """Relative cost gap (Φ(U^p) − Φ*)/|Φ*| over iterations p, log scale:
-    ``curves`` list of (label, gaps (P,))."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(8.0, 4.8))
-    for label, gap in curves:
-        g = np.maximum(np.asarray(gap, dtype=float), 1e-12)
-        ax.semilogy(np.arange(1, g.size + 1), g, lw=1.2, label=label)
-    ax.axhline(1e-3, color="k", ls="--", lw=0.9, label="0.1 %")
-    ax.set_xlabel("iteration p")
-    ax.set_ylabel("(Φ(Uᵖ) − Φ_CMPC) / Φ_CMPC")
-    ax.set_title(title, fontsize=10.5)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, ncol=2, loc="upper right")
-    fig.tight_layout()
-    return _save(fig, path)
-
-
 def sampled_rms_figure(cases, path, title: str, *, hline=None) -> Path:
     """RMS between and at the samples: ``cases`` list of (label, t_fine [s], rms_fine [m],
     t_samples [s], rms_samples [m]); the fine curve is a line, the samples dots of the same
