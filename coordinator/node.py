@@ -32,7 +32,7 @@ class CoordinatorNode:
     def __init__(self, transport, iteration: CooperativeIteration, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
                  clock=time.perf_counter, steps: int | None = None,
-                 step_budget_s: float | None = None):
+                 step_budget_s: float | None = None, ready_timeout_s: float = 60.0):
         self.bus = transport
         self.it = iteration
         self.limits = limits
@@ -56,15 +56,28 @@ class CoordinatorNode:
         self.records: list = []                  # telemetry dicts, step and iteration
         self.events: list = []                   # agent deaths / late / rejoin, with timing
         self.late_agents: set = set()
+        self.ready_timeout_s = float(ready_timeout_s)
+        self._t_start = 0.0
+        self._closed = False
         self._token = None
         self._key_meas = keys.measurement(namespace)
 
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
+        """Subscribe; the liveliness token follows once every agent is seen (readiness)."""
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(keys.proposals(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))
-        self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_COORDINATOR, 0))
+        self._t_start = self.clock()
+        self._maybe_ready()
+
+    def _maybe_ready(self) -> None:
+        """Declare the coordinator's token when all agents are live (or after ``ready_timeout_s``):
+        the plant starts step 0 only when it sees it, so every agent is live in step 0."""
+        if self._token is None and not self._closed and (
+                set(self.it.agents) <= self.tokens
+                or self.clock() - self._t_start > self.ready_timeout_s):
+            self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_COORDINATOR, 0))
 
     def handle(self, item) -> None:
         if isinstance(item, LivelinessEvent):
@@ -81,6 +94,8 @@ class CoordinatorNode:
 
     def tick(self, now: float) -> None:
         """Step budget: send the command now; iteration deadline: drop the missing agents."""
+        if self._token is None:
+            self._maybe_ready()
         if (self.in_step and self.step_budget_s is not None
                 and now - self.t_meas > self.step_budget_s):
             self._finish(converged=False)     # U^p is box-feasible: apply what we have
@@ -92,6 +107,8 @@ class CoordinatorNode:
 
     def next_timeout(self, now: float) -> float | None:
         """Seconds until the current deadline (for a blocking receive), or None."""
+        if self._token is None:
+            return 0.1
         if not self.in_step:
             return None
         waits = []
@@ -113,6 +130,7 @@ class CoordinatorNode:
             if i not in self.tokens:
                 self.tokens.add(i)
                 self._event("agent-alive", i)
+                self._maybe_ready()
         else:
             self.tokens.discard(i)
             self._event("agent-dead", i)
@@ -213,6 +231,7 @@ class CoordinatorNode:
                          Telemetry(kind=kind, k=self.k, data={"role": "coordinator", **data}).encode())
 
     def close(self) -> None:
+        self._closed = True
         if self._token is not None:
             self._token.undeclare()
             self._token = None

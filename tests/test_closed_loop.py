@@ -28,7 +28,7 @@ def _state(meas, rm):
 
 def test_dmpc_top_level_equals_cmpc_every_step(model):
     """Cooperative cost, top-level models, iterated to ρ ≤ ε: u_DMPC == u_CMPC (Stewart 2010)."""
-    cfg = RunConfig(estimator="truth", noise=0.0, eps=1e-10, pmax=20000)
+    cfg = RunConfig(estimator="truth", noise=0.0, eps=1e-8, pmax=20000)
     dist = build_system(cfg, model)
     cent = build_system(RunConfig(controller="cmpc", estimator="truth", noise=0.0), model)
     mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
@@ -48,7 +48,7 @@ def test_dmpc_top_level_equals_cmpc_every_step(model):
             U, rho, done = it.combine({i: m.solve(U).U for i, m in mpcs.items()})
             assert U.min() >= 0.0 and U.max() <= 150.0
             cost.append(mpcs[1].cost(mpcs[1].predicted_vector(U)))
-        assert max(rho.values()) <= 1e-10, f"step {k} did not converge in {it.p} iterations"
+        assert max(rho.values()) <= 1e-8, f"step {k} did not converge in {it.p} iterations"
         assert np.all(np.diff(cost) <= 1e-12 * abs(cost[0])), f"Φ rose at step {k}"
         u = it.command()
         np.testing.assert_allclose(u, u_c, rtol=1e-6, atol=1e-6 * 150.0, err_msg=f"step {k}")

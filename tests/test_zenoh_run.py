@@ -93,9 +93,30 @@ def _garbage(ns):
     items.append((keys.proposal(ns, 2), Proposal(agent_id=5, k=1, p=1, U=np.zeros((5, 1)),
                                                  cost=0.0, status="SOLVED", pivots=0,
                                                  solve_time_s=0.0).encode()))   # spoofed id
-    items.append((keys.command(ns), Command(k=0, u=np.full(30, 150.0), iterations=1,
-                                            converged=True).encode()))        # an old step
     return items
+
+
+def _stale(ns, k_latest):
+    """Well-formed messages of steps already over (the plant is at ``k_latest`` or later)."""
+    if k_latest < 1:
+        return []
+    k = k_latest - 1
+    return [(keys.command(ns), Command(k=k, u=np.full(30, 150.0), iterations=1,
+                                       converged=True).encode()),
+            (keys.measurement(ns), Measurement(k=k, t=0.02 * k, y=np.zeros(168),
+                                               u=np.zeros(30)).encode()),
+            (keys.accepted(ns), Accepted(k=k, p=1, U=np.full((30, 1), 150.0),
+                                         live=np.ones(6, bool), done=False).encode()),
+            (keys.proposal(ns, 1), Proposal(agent_id=1, k=k, p=1, U=np.full((5, 1), 150.0),
+                                            cost=0.0, status="SOLVED", pivots=0,
+                                            solve_time_s=0.0).encode())]
+
+
+def _k_of(payload) -> int:
+    try:
+        return int(msgpack.unpackb(payload).get("k", -1))
+    except Exception:
+        return -1
 
 
 def test_garbage_on_every_key_changes_nothing(tmp_path):
@@ -110,11 +131,16 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
         tool = ZenohTransport(BusOptions(namespace=ns, connect=(f"tcp/127.0.0.1:{port}",),
                                          multicast_scouting=False))
         tool.subscribe(keys.measurement(ns))
+        k_latest = -1
         try:
             while not stop.is_set():          # start once the run is live, then keep going
-                if tool.receive(0.1) is None and sent["n"] == 0:
+                item = tool.receive(0.01)
+                while item is not None:
+                    k_latest = max(k_latest, _k_of(item.payload))
+                    item = tool.receive(0)
+                if k_latest < 0:
                     continue
-                for key, payload in _garbage(ns):
+                for key, payload in _garbage(ns) + _stale(ns, k_latest):
                     tool.publish(key, payload)
                     sent["n"] += 1
                 time.sleep(0.02)
