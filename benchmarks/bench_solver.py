@@ -15,7 +15,9 @@ per solve (median and p99):
   updated; OSQP at eps_abs = eps_rel = 1e-9 with polishing), on the same problems,
 
 with the largest |u − u_ref| over all solves, u_ref from scipy's BVLS
-(lsq_linear on the Cholesky form). "random" problems are independent draws of
+(lsq_linear on the Cholesky form). Each method gets 1000 solves (200 quick) or
+as many as fit in 30 s (at least 20): only OSQP at n >= 80 hits that budget;
+``solves`` in each row says how many were timed. "random" problems are independent draws of
 q; "sequence" problems are a random walk of the target (for the warm runs).
 
 Run:  python benchmarks/bench_solver.py [--quick]
@@ -46,6 +48,8 @@ from controllers.boxqp import BoxQP, QPStatus  # noqa: E402
 
 U_MAX = 150.0
 SIZES = (5, 20, 30, 80, 120)
+BUDGET_S = 30.0      # per method and size: OSQP at 1e-9 takes ~2 s per solve at n = 120
+MIN_SOLVES = 20
 
 
 def mpc_like_problem(n: int, rng: np.random.Generator, rows: int = 200) -> np.ndarray:
@@ -115,17 +119,22 @@ def _quiet_stdout():
         os.close(saved)
 
 
-def _time(solve, qs):
-    """Per-solve wall times [µs] and solutions of ``solve(q)`` over qs."""
-    times = np.empty(len(qs))
+def _time(solve, qs, budget_s: float = BUDGET_S):
+    """Per-solve wall times [µs] and solutions of ``solve(q)`` over qs, stopping
+    early once ``budget_s`` is spent (after at least MIN_SOLVES solves)."""
+    times = []
     sols = []
     clock = time.perf_counter_ns
-    for k, q in enumerate(qs):
+    start = clock()
+    for q in qs:
         t0 = clock()
         u = solve(q)
-        times[k] = (clock() - t0) * 1e-3
+        t1 = clock()
+        times.append((t1 - t0) * 1e-3)
         sols.append(u)
-    return times, sols
+        if len(times) >= MIN_SOLVES and (t1 - start) * 1e-9 > budget_s:
+            break
+    return np.array(times), sols
 
 
 def _boxqp_solver(P, **kw):
@@ -204,13 +213,13 @@ def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
     ]
     rows = []
     for method, problems, solve in cases:
-        for q in qs[problems][: min(20, count)]:        # warm-up (imports, caches of code)
+        for q in qs[problems][:3]:                      # warm-up (first-call overheads)
             solve(q)
         with _quiet_stdout():
             times, sols = _time(solve, qs[problems])
         diff = max(float(np.abs(u - r).max()) for u, r in zip(sols, refs[problems]))
         rows.append({
-            "method": method, "inputs": n, "problems": problems, "solves": len(times),
+            "method": method, "inputs": n, "problems": problems, "solves": int(times.size),
             "time_us_median": float(np.median(times)),
             "time_us_p99": float(np.percentile(times, 99)),
             "max_abs_diff": diff,
@@ -233,10 +242,11 @@ def run(quick: bool = False) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'inputs':>6} {'method':<20} {'problems':<9} {'median µs':>10} {'p99 µs':>10} {'max |u-u_ref| V':>16}"
+    head = (f"{'inputs':>6} {'method':<20} {'problems':<9} {'solves':>6} {'median µs':>10} "
+            f"{'p99 µs':>10} {'max |u-u_ref| V':>16}")
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['inputs']:>6} {r['method']:<20} {r['problems']:<9} "
+        lines.append(f"{r['inputs']:>6} {r['method']:<20} {r['problems']:<9} {r['solves']:>6} "
                      f"{r['time_us_median']:>10.1f} {r['time_us_p99']:>10.1f} {r['max_abs_diff']:>16.2e}")
     return "\n".join(lines)
 
