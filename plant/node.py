@@ -4,7 +4,8 @@
 inbox (`handle`) and to time (`tick`). In ``clock="sim"`` the plant advances when the command
 for the current step arrives (deterministic, faster than real time). In ``clock="realtime"`` it
 advances every Ts of wall time and applies the latest valid command (zero-order hold); a step
-whose command has not arrived by then is a deadline miss and holds the previous command. The
+whose own command has not arrived by then is a deadline miss, and the newest command received
+(at most one step late) is applied instead. The
 same object runs in one process over the in-process bus and as its own OS process over Zenoh.
 
 If the coordinator's liveliness token disappears after the start, the plant applies its
@@ -61,7 +62,8 @@ class PlantNode:
         self.coordinator_lost = False
         self.deadline_misses = 0
         self.command_latency_s: list = []    # realtime: measurement publish → command arrival
-        self._pending_command = None         # realtime: command for the current step
+        self._latest_command = np.zeros(plant.n_inputs)   # realtime: newest valid command
+        self._latest_k = -1
         self._held = np.zeros(plant.n_inputs)
         self._t_next = None
         self._t_published_k: dict = {}       # realtime: step -> publish time of its measurement
@@ -90,11 +92,12 @@ class PlantNode:
         if self.clock == "realtime":
             if now >= self._t_next:
                 self._t_next += self.plant.ts
-                cmd = self._pending_command
-                if cmd is None:
-                    if not self.coordinator_lost:
-                        self.deadline_misses += 1
-                    cmd = self._policy_command() if self.coordinator_lost else self._held
+                if self.coordinator_lost:
+                    cmd = self._policy_command()
+                else:
+                    if self._latest_k != self.plant.k:
+                        self.deadline_misses += 1     # step k's command is not here (yet)
+                    cmd = self._latest_command        # the latest valid one, held (ZOH)
                 self._advance(cmd)
         elif self.coordinator_lost:
             self._advance(self._policy_command())
@@ -144,20 +147,20 @@ class PlantNode:
         if self.clock == "realtime" and cmd.k in self._t_published_k:
             # latency of every command of a known step, also of those that came too late
             self.command_latency_s.append(self._now() - self._t_published_k.pop(cmd.k))
-        if (not self.started or self.finished or cmd.k != self.plant.k
-                or self.coordinator_lost):
+        on_time = cmd.k == self.plant.k
+        late = self.clock == "realtime" and self.plant.k - 2 < cmd.k < self.plant.k
+        if not self.started or self.finished or self.coordinator_lost or not (on_time or late):
             self.ignored_commands += 1        # stale, duplicate or early: never applied
             return
         if self.clock == "realtime":
-            if self._pending_command is None:
-                self._pending_command = cmd.u
+            if cmd.k > self._latest_k:                # newest wins, late ones too
+                self._latest_k, self._latest_command = cmd.k, cmd.u
             return
         self._advance(cmd.u)
 
     def _advance(self, u) -> None:
         meas = self.plant.step(u)
         self._held = meas.u.copy()            # what the amplifier applied (clipped, held)
-        self._pending_command = None
         self.finished = self.plant.k >= self.steps
         self._publish(meas)
 

@@ -235,3 +235,24 @@ def test_default_run_over_zenoh_200_steps(tmp_path):
     assert s["reduction_pct"] >= 70.0
     assert s["rms_final_m"] <= 1.10 * s["bvls_limit_rms_m"]
     assert 0.0 <= s["voltage_min_v"] and s["voltage_max_v"] <= 150.0
+
+
+@pytest.mark.slow
+def test_restart_drill_residual_recovers(tmp_path):
+    """A killed agent restarted later rejoins and the residual returns to within 10 % of the
+    no-failure run."""
+    base, _, _ = execute(RunConfig(steps=200), )
+    cfg = RunConfig(steps=200, transport="zenoh", kill=(AgentEvent(3, 40),),
+                    restart=(AgentEvent(3, 80),))
+    s, records, _ = execute(cfg, run_dir=tmp_path, bus=bus("restart200"))
+    steps = {r["k"]: r for r in records if r["kind"] == "step"}
+    assert steps[60]["live"][2] == 0 and steps[199]["live"][2] == 1
+    assert s["rms_final_m"] <= 1.10 * base["rms_final_m"]
+
+
+@pytest.mark.slow
+def test_realtime_500_steps(tmp_path):
+    s, _, traj = execute(RunConfig(steps=500, transport="zenoh", clock="realtime"),
+                         run_dir=tmp_path, bus=bus("rt500"))
+    assert s["steps"] == 500 and "deadline_misses" in s
+    assert traj["u"].min() >= 0.0 and traj["u"].max() <= 150.0
