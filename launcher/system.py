@@ -147,6 +147,21 @@ class System:
         return sub
 
 
+class LazyModels(dict):
+    """{agent id: ReducedModel}, each built on first use: a role process builds only what it
+    needs (the plant and the coordinator none, an agent its own)."""
+
+    def __init__(self, build, ids):
+        super().__init__()
+        self._build, self.ids = build, tuple(ids)
+
+    def __missing__(self, i):
+        if i not in self.ids:
+            raise KeyError(i)
+        self[i] = model = self._build(i)
+        return model
+
+
 def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
     return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.points,
                        blocks=cfg.blocks, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
@@ -168,7 +183,7 @@ def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
     cache = PredictionModelCache(model, tree)
     if cfg.controller == "cmpc":
         agent_inputs = {1: np.arange(model.n_inputs)}
-        reduced = {1: build_centralized_model(model, tree, cache)}
+        reduced = LazyModels(lambda i: build_centralized_model(model, tree, cache), (1,))
     elif cfg.controller == "dmpc":
         S = model.n_subsystems
         if cfg.agents != S:
@@ -178,8 +193,9 @@ def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
         if level != "top" and level > tree.n_levels:
             raise ConfigError(f"--level {level}: the scenario's tree has levels 1..{tree.n_levels}")
         agent_inputs = {i: np.flatnonzero(model.actuator_subsystem == i) for i in range(1, S + 1)}
-        reduced = {i: build_prediction_model(model, tree, i, level, cfg.exterior,
-                                             cfg.interaction, cache) for i in agent_inputs}
+        reduced = LazyModels(lambda i: build_prediction_model(model, tree, i, level, cfg.exterior,
+                                                              cfg.interaction, cache),
+                             tuple(agent_inputs))
     else:
         raise ConfigError(f"controller {cfg.controller!r} has no agents")
     return System(cfg, model, tree, settings, agent_inputs, reduced, {},

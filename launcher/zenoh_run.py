@@ -114,6 +114,8 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
     model = load_run_model(cfg) if model is None else model
     t0 = time.perf_counter()
     system = build_system(cfg, model, cache_dir=run_dir / "offline")
+    for i in system.agent_ids:                # validate every agent's model before spawning
+        system.reduced[i]
     system.warm_cache()                       # one Riccati solve, shared by all agents
     build_s = time.perf_counter() - t0
     bvls = bounded_least_squares(model)
