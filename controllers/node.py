@@ -15,44 +15,27 @@ import numpy as np
 from bus_schemas import keys
 from bus_schemas.messages import Accepted, Limits, Measurement, Proposal, RejectCounter, StaleFilter
 from bus_schemas.transport import Message
+from controllers.estimator import EstimatorError
 from controllers.mpc import LocalMPC
 
 
-class TruthEstimator:
-    """``--estimator truth``: the exact plant state (x, ẋ) restricted to the retained DOFs."""
+class Observer:
+    """Feeds an estimator (controllers/estimator.py: `OffsetFreeKalman` or `TruthEstimator`)
+    from measurements: the applied voltages of the inputs its model predicts, the DIC values
+    of the observation points it holds, and (truth mode) the plant's state (DESIGN.md section 7).
+    """
 
-    def __init__(self, retained: np.ndarray, n_full: int):
-        self.retained = np.asarray(retained)
-        self.n_full = int(n_full)
-        self.state = np.zeros(2 * self.retained.size)
-
-    def observe(self, meas: Measurement) -> tuple:
-        """(z (2nr,), None): the exact state, no disturbance."""
-        if meas.x_true is None or meas.x_true.size != 2 * self.n_full:
-            raise ValueError("truth estimation needs the plant's state in every measurement")
-        x, v = meas.x_true[:self.n_full], meas.x_true[self.n_full:]
-        self.state = np.concatenate([x[self.retained], v[self.retained]])
-        return self.state, None
-
-
-class KalmanObserver:
-    """Offset-free steady-state Kalman filter fed from measurements (DESIGN.md section 7)."""
-
-    def __init__(self, kalman, obs_rows: np.ndarray, input_ids: np.ndarray):
-        self.kalman = kalman
+    def __init__(self, estimator, obs_rows: np.ndarray, input_ids: np.ndarray):
+        self.estimator = estimator
         self.obs_rows = np.asarray(obs_rows)
         self.input_ids = np.asarray(input_ids)
 
     def observe(self, meas: Measurement) -> tuple:
-        """(z (2nr,), d (r_i,)): the filtered estimate at step k."""
+        """(z (2nr,), d (r_i,)): the estimate at step k."""
         if meas.k > 0:
-            self.kalman.predict(meas.u[self.input_ids])
-        est = self.kalman.update(meas.y[self.obs_rows])
+            self.estimator.predict(meas.u[self.input_ids])
+        est = self.estimator.update(meas.y[self.obs_rows], meas.x_true)
         return est.z, est.d
-
-    @property
-    def state(self) -> np.ndarray:
-        return self.kalman.state
 
 
 class AgentNode:
@@ -98,7 +81,11 @@ class AgentNode:
         """Agents are purely reactive."""
 
     def _on_measurement(self, meas: Measurement) -> None:
-        z, d = self.observer.observe(meas)
+        try:
+            z, d = self.observer.observe(meas)
+        except EstimatorError as e:           # e.g. truth mode without the plant's state
+            self.rejects.reject(_EstimatorRejection(str(e)), self._key_meas)
+            return
         self.mpc.set_state(z, d)
         self.k = meas.k
         if self._pending is not None and self._pending.k == self.k:
@@ -124,3 +111,13 @@ class AgentNode:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+
+
+class _EstimatorRejection(Exception):
+    """A measurement the estimator cannot use (counted like a rejected message)."""
+
+    kind = "estimator"
+
+    def __init__(self, detail: str):
+        super().__init__(detail)
+        self.detail = detail

@@ -77,16 +77,17 @@ def write_run(out_dir, summary: dict, records: list, trajectory: dict) -> Path:
     """Write summary.json, telemetry.jsonl and trajectory.npz into ``out_dir`` (created)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=jsonable) + "\n")
     with open(out / "telemetry.jsonl", "w") as f:
         for rec in records:
-            f.write(json.dumps(rec, default=_jsonable) + "\n")
+            f.write(json.dumps(rec, default=jsonable) + "\n")
     np.savez(out / "trajectory.npz", t=trajectory["t"], rms_m=trajectory["rms_m"],
              u=trajectory["u"], y=trajectory["y"], max_abs_m=trajectory["max_abs_m"])
     return out
 
 
-def _jsonable(o):
+def jsonable(o):
+    """json.dumps default for numpy arrays and scalars."""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):

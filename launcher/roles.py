@@ -31,6 +31,7 @@ from bus_schemas.transport import LivelinessEvent
 from bus_schemas.zenoh_transport import (BusConfigError, ZenohTransport, add_bus_arguments,
                                          bus_options_from_args)
 from launcher.config import ConfigError, RunConfig, add_run_arguments, config_from_args
+from launcher.results import jsonable
 
 ROLES = ("plant", "coordinator", "agent")
 POLL_S = 0.05
@@ -284,13 +285,5 @@ def _write_json(path, data) -> None:
     if path is None:
         return
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, default=_jsonable))
+    tmp.write_text(json.dumps(data, default=jsonable))
     tmp.replace(path)
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o).__name__)

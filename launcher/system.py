@@ -19,7 +19,8 @@ import numpy as np
 from bus_schemas.messages import Limits
 
 from controllers.mpc import LocalMPC, MPCSettings, cost_matrices, cost_weights
-from controllers.node import KalmanObserver, TruthEstimator
+from controllers.estimator import TruthEstimator
+from controllers.node import Observer
 from controllers.prediction import prediction_matrices
 from controllers.reduced_model import (PredictionModelCache, build_centralized_model,
                                        build_prediction_model)
@@ -77,7 +78,8 @@ class System:
         """A fresh estimator of agent ``agent_id`` (its own state; gains shared)."""
         rm = self.reduced[agent_id]
         if self.cfg.estimator == "truth":
-            return TruthEstimator(rm.retained, self.model.n_dof)
+            return Observer(TruthEstimator(rm.retained, self.model.n_dof, rm.n_obs),
+                            rm.obs_rows, rm.input_ids)
         key = ("kalman", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
         if key not in self._shared and self.cache_dir is not None:
             cached = self._load_cached(rm)
@@ -96,7 +98,7 @@ class System:
                                                plant_rule.alpha, plant_rule.delta)
             if self.cache_dir is not None:
                 self._store_cached(rm, self._shared[key])
-        return KalmanObserver(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
+        return Observer(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
 
     def _cache_file(self, rm) -> Path:
         """File of the estimator of ``rm`` in the cache, named by everything it depends on."""
