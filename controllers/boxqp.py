@@ -18,6 +18,9 @@ Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
   the free block of P. For a set visited twice, the exact
   solution and the KKT test rows are cached as affine maps of q, so a warm
   solve whose active set did not change costs two small matrix-vector products.
+  With at most 3^6 sets (n <= 6, the paper's agents) all maps are built
+  offline and the block steps run as scalar Python (numpy call overhead
+  dominates at that size).
   It falls back to Lemke after a bounded number of steps, so it is exact and
   finite.
 
@@ -27,6 +30,7 @@ says whether it is a verified solution.
 from __future__ import annotations
 
 import enum
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +45,7 @@ _ROUNDOFF_RTOL = 1e-10   # recovered U may leave the box by this x scale of the 
 _DUAL_RTOL = 1e-12       # a wrong-sign multiplier smaller than this x |P| |U| scale is round-off
 _KKT_RTOL = 1e-8         # final gradient check of the Lemke path
 _SYM_RTOL = 1e-10        # P must be symmetric to this relative accuracy
+_PRECOMPUTE_MAX_SETS = 729  # build all active-set maps offline up to 3^6 sets
 
 
 class QPStatus(enum.Enum):
@@ -136,6 +141,9 @@ class BoxQP:
     cache_size : number of active sets remembered (FIFO); a set's solution map
         is built on its second visit. 0 disables the cache.
     max_pivots : Lemke's pivot limit (default 50 · 2n).
+    precompute : build the maps of all 3^n active sets offline (default: when
+        3^n <= 729, i.e. n <= 6 free inputs — the paper's agents have 5), so
+        that every active-set step online is a map evaluation.
 
     Offline work: Cholesky factor L of P (P = L Lᵀ), P⁻¹ = L⁻ᵀ L⁻¹, the LCP
     matrix M = [[P⁻¹, −P⁻¹], [−P⁻¹, P⁻¹]] (2n, 2n) of eq. 47. ``solve`` forms
@@ -148,7 +156,8 @@ class BoxQP:
     METHODS = ("active-set", "lemke")
 
     def __init__(self, P, lo, hi, method: str = "active-set", *, max_iter: int | None = None,
-                 cache_size: int = 1024, max_pivots: int | None = None):
+                 cache_size: int = 1024, max_pivots: int | None = None,
+                 precompute: bool | None = None):
         P = np.asarray(P, dtype=float)
         if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
             raise BoxQPInputError(f"P must be a non-empty square matrix, got shape {P.shape}")
@@ -208,8 +217,24 @@ class BoxQP:
         cold.flags.writeable = False
         self._cold = cold
         self._cold_key = cold.tobytes()
+        n_sets = 3 ** int(np.count_nonzero(~self.fixed))
+        if precompute is None:
+            precompute = n_sets <= _PRECOMPUTE_MAX_SETS and method == "active-set"
+        if precompute and n_sets <= self.cache_size:
+            self._precompute()
 
     # ----------------------------------------------------------------- helpers
+    def _precompute(self) -> None:
+        """Offline: the maps of every active set (3^n of them, inputs with lo == hi held)."""
+        free_idx = np.flatnonzero(~self.fixed)
+        for combo in itertools.product((-1, 0, 1), repeat=free_idx.size):
+            active = self._cold.copy()
+            active[free_idx] = combo
+            entry = self._build(active)
+            self._cache[active.tobytes()] = entry
+            self._by_id[id(entry[2])] = entry
+        self.n_cache_builds += 3 ** free_idx.size
+
     def _warm_active(self, warm_start) -> np.ndarray:
         a = warm_start.active if isinstance(warm_start, QPResult) else warm_start
         a = np.asarray(a)
@@ -316,13 +341,61 @@ class BoxQP:
             np.dot(entry[0], self._yqa, out=self._yu)
             t = self._t
             np.dot(entry[1], self._y, out=t)
-            if (min(t.tolist()) if self._small else t.min()) >= 0.0:
+            if self._small:
+                tl = t.tolist()
+                # (the sum is NaN, so the test fails, if q had a NaN)
+                if min(tl) >= 0.0 and sum(tl) >= 0.0:
+                    return QPResult(self._yu.copy(), QPStatus.SOLVED, 1, entry[2])
+                res = self._pdas_small(entry, tl)
+                if res is not None:
+                    return res
+            elif t.min() >= 0.0:
                 return QPResult(self._yu.copy(), QPStatus.SOLVED, 1, entry[2])
         if warm_start is None:
             active = self._cold
         else:
             active = self._warm_active(warm_start)
         return self._iterate(q, active)
+
+    def _pdas_small(self, entry, tl: list) -> QPResult | None:
+        """Phase 1 of :meth:`_iterate` in scalar Python for small n (numpy call
+        overhead dominates there), while every visited set has a cached map.
+
+        Expects U and the test rows of ``entry``'s set already evaluated in the
+        buffers (``tl`` = the rows as a list). Returns the solution, or None to
+        hand over to :meth:`_iterate` (which also rejects a non-finite q).
+        """
+        n, cache = self.n, self._cache
+        yu, yqa, y, t = self._yu, self._yqa, self._y, self._t
+        act = entry[2].tolist()
+        best, backup = n + 1, self.pdas_backup
+        for it in range(1, self.max_iter + 1):
+            if it > 1:
+                entry = cache.get(bytes([v & 0xFF for v in act]))
+                if entry.__class__ is not tuple:
+                    return None
+                np.dot(entry[0], yqa, out=yu)
+                np.dot(entry[1], y, out=t)
+                tl = t.tolist()
+            count = 0
+            new = act[:]
+            for i in range(n):
+                if not tl[i] >= 0.0:              # (NaN counts as a violation)
+                    count += 1
+                    new[i] = -1 if act[i] == 0 else 0
+                elif not tl[n + i] >= 0.0:
+                    count += 1
+                    new[i] = 1
+            if count == 0:
+                return QPResult(yu.copy(), QPStatus.SOLVED, it, entry[2])
+            if count < best:
+                best, backup = count, self.pdas_backup
+            else:
+                backup -= 1
+                if backup <= 0:
+                    return None
+            act = new
+        return None
 
     def _eqp(self, q: np.ndarray, active: np.ndarray):
         """Equality-constrained minimizer for one set (DESIGN.md section 5).

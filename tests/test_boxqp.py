@@ -228,11 +228,12 @@ def test_active_set_equals_lemke_on_thousands_of_problems():
     rng = np.random.default_rng(31)
     count = 0
     for n in (2, 3, 5, 8):
-        for _ in range(500):
+        for k in range(500):
             P = random_spd(n, rng, cond=10.0 ** rng.uniform(0, 4))
             q = q_for_target(P, rng.uniform(-150.0, 300.0, n))
             r1 = BoxQP(P, 0.0, U_MAX, method="lemke").solve(q)
-            r2 = BoxQP(P, 0.0, U_MAX, method="active-set").solve(q)
+            # direct reduced solves, and 1 in 10 with all maps precomputed (n <= 6)
+            r2 = BoxQP(P, 0.0, U_MAX, method="active-set", precompute=k % 10 == 0).solve(q)
             assert r1.status is QPStatus.SOLVED and r2.status is QPStatus.SOLVED
             assert_in_box(r2.u, 0.0, U_MAX)
             np.testing.assert_allclose(r2.u, r1.u, rtol=0, atol=1e-8 * U_MAX)
@@ -331,6 +332,10 @@ def test_input_validation():
         qp.solve(np.zeros(3))
     with pytest.raises(BoxQPInputError, match="finite"):
         qp.solve(np.array([np.nan, 0.0]))
+    fixed0 = BoxQP(P, [1.0, 0.0], [1.0, 1.0])           # a NaN behind a fixed input
+    for _ in range(3):
+        with pytest.raises(BoxQPInputError, match="finite"):
+            fixed0.solve(np.array([0.0, np.nan]), warm_start=fixed0.solve(np.zeros(2)))
     with pytest.raises(BoxQPInputError, match="-1, 0 or"):
         qp.solve(np.zeros(2), warm_start=np.array([2, 0]))
     assert issubclass(BoxQPInputError, ValueError)
