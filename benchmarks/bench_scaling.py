@@ -7,7 +7,7 @@
       build_s        offline build: FE assembly (`build_model`), condensation and prediction
                      models (`build_system`), prediction and cost matrices (`make_mpc`) and
                      Kalman gains (`make_observer`) for all 6 agents, wall clock [s]
-      peak_mib       the child's peak resident set (``ru_maxrss``) after build and run [MiB];
+      peak_mib       the child's peak resident set (VmHWM) after build and run [MiB];
                      ``baseline_mib`` is the same figure right after the imports
       plant_step_ms  median of `Plant.step` (one Ts with all Newmark sub-steps) over random
                      commands in [0, 150] V [ms]
@@ -52,7 +52,18 @@ class ScalingError(RuntimeError):
 
 
 def _rss_mib() -> float:
-    """Peak resident set of this process so far [MiB] (Linux ru_maxrss is in KiB)."""
+    """Peak resident set of this process so far [MiB].
+
+    Linux: VmHWM of /proc/self/status, the high-water mark of this process image. Not
+    ``ru_maxrss``: Linux carries that over ``exec`` from the parent's image, so a child of a
+    big parent would report the parent's peak (measured: 214 MiB for every size)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0          # kB
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
