@@ -225,19 +225,23 @@ def test_mpc_like_real_scale_both_methods_agree_with_reference():
 
 # -------------------------------------------------------- active-set == Lemke, warm
 def test_active_set_equals_lemke_on_thousands_of_problems():
+    # 4 sizes x 50 Hessians x 10 q = 2000 problems; every other Hessian with all
+    # active-set maps precomputed (the n <= 6 default), the others without.
     rng = np.random.default_rng(31)
     count = 0
     for n in (2, 3, 5, 8):
-        for k in range(500):
+        for k in range(50):
             P = random_spd(n, rng, cond=10.0 ** rng.uniform(0, 4))
-            q = q_for_target(P, rng.uniform(-150.0, 300.0, n))
-            r1 = BoxQP(P, 0.0, U_MAX, method="lemke").solve(q)
-            # direct reduced solves, and 1 in 10 with all maps precomputed (n <= 6)
-            r2 = BoxQP(P, 0.0, U_MAX, method="active-set", precompute=k % 10 == 0).solve(q)
-            assert r1.status is QPStatus.SOLVED and r2.status is QPStatus.SOLVED
-            assert_in_box(r2.u, 0.0, U_MAX)
-            np.testing.assert_allclose(r2.u, r1.u, rtol=0, atol=1e-8 * U_MAX)
-            count += 1
+            lem = BoxQP(P, 0.0, U_MAX, method="lemke")
+            act = BoxQP(P, 0.0, U_MAX, method="active-set", precompute=k % 2 == 0)
+            for _ in range(10):
+                q = q_for_target(P, rng.uniform(-150.0, 300.0, n))
+                r1, r2 = lem.solve(q), act.solve(q)
+                assert r1.status is QPStatus.SOLVED and r2.status is QPStatus.SOLVED
+                assert_in_box(r2.u, 0.0, U_MAX)
+                np.testing.assert_allclose(r2.u, r1.u, rtol=0, atol=1e-8 * U_MAX)
+                count += 1
+            assert act.n_fallbacks == 0
     assert count == 2000
 
 
