@@ -53,9 +53,8 @@ class QPStatus(enum.Enum):
 
     SOLVED: u satisfies the KKT conditions (checked). RAY_TERMINATION,
     PIVOT_LIMIT: Lemke stopped that way (cannot happen for SPD P and lo <= hi
-    unless the data are numerically broken). MAX_ITER: reserved for the
-    iterative method's own limit (it falls back to Lemke instead, so it is only
-    reported if that is disabled). INACCURATE: the recovered u failed the
+    unless the data are numerically broken or max_pivots is small). MAX_ITER:
+    the active-set method reached max_iter with its Lemke fallback disabled. INACCURATE: the recovered u failed the
     box/KKT check by more than round-off. For every status other than SOLVED,
     u is the projection onto the box of the best available point.
     """
@@ -141,6 +140,8 @@ class BoxQP:
     cache_size : number of active sets remembered (FIFO); a set's solution map
         is built on its second visit. 0 disables the cache.
     max_pivots : Lemke's pivot limit (default 50 · 2n).
+    fallback : after max_iter active-set steps, solve by Lemke (default); if
+        False, return the current feasible point with status MAX_ITER.
     precompute : build the maps of all 3^n active sets offline (default: when
         3^n <= 729, i.e. n <= 6 free inputs — the paper's agents have 5), so
         that every active-set step online is a map evaluation.
@@ -157,7 +158,7 @@ class BoxQP:
 
     def __init__(self, P, lo, hi, method: str = "active-set", *, max_iter: int | None = None,
                  cache_size: int = 1024, max_pivots: int | None = None,
-                 precompute: bool | None = None):
+                 precompute: bool | None = None, fallback: bool = True):
         P = np.asarray(P, dtype=float)
         if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
             raise BoxQPInputError(f"P must be a non-empty square matrix, got shape {P.shape}")
@@ -192,6 +193,7 @@ class BoxQP:
         self.M_lcp = np.block([[self.Pinv, -self.Pinv], [-self.Pinv, self.Pinv]])
         self.max_iter = 4 * n + 20 if max_iter is None else int(max_iter)
         self.max_pivots = max_pivots
+        self.fallback = bool(fallback)
         self.cache_size = int(cache_size)
 
         self.fixed = lo == hi
@@ -531,6 +533,10 @@ class BoxQP:
                 x[j] = hi[j] if side > 0 else lo[j]
                 work = work.copy()
                 work[j] = side                # hold the blocking bound
+        if not self.fallback:
+            act_ro = work.astype(np.int8, copy=True)
+            act_ro.flags.writeable = False
+            return QPResult(np.clip(x, lo, hi), QPStatus.MAX_ITER, it, act_ro)
         self.n_fallbacks += 1
         res = self._solve_lemke(q)
         return QPResult(res.u, res.status, it + res.iterations, res.active, "lemke-fallback")

@@ -301,6 +301,9 @@ def test_bounds_hold_even_when_not_solved():
     res = BoxQP(P, 0.0, U_MAX, max_iter=1, max_pivots=2).solve(q)
     assert res.status is QPStatus.PIVOT_LIMIT and res.method == "lemke-fallback"
     assert_in_box(res.u, 0.0, U_MAX)
+    res = BoxQP(P, 0.0, U_MAX, max_iter=2, fallback=False).solve(q)
+    assert res.status is QPStatus.MAX_ITER
+    assert_in_box(res.u, 0.0, U_MAX)
 
 
 def test_result_is_frozen_and_active_read_only():
