@@ -353,8 +353,9 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
         "than its MPCs because on the real structure an open-loop command computed from a model "
         "carries all the model's error, while the MPCs correct it with feedback. PSO stops "
         f"{r['PSO']['rms_um'] - bvls * UM:.1f} µm short of the limit (a 30-dimensional "
-        "box-constrained search with 40 particles × 200 iterations), as in the paper it is "
-        "the worst of the four.",
+        "box-constrained search with 40 particles × 200 iterations)"
+        + ("; as in the paper it is the worst of the four." if r["PSO"]["rms_um"] >= max(
+            r[m]["rms_um"] for m in ("LS", "CMPC", "DMPC")) else "."),
         f"CPU time: CMPC median {r['CMPC']['cpu_ms']:.2f} ms vs DMPC {r['DMPC']['cpu_ms']:.2f} ms "
         f"per step (paper 41.36 / 8.20 ms). Our DMPC runs its 6 agents one after another in one "
         f"process for up to p_max = 15 iterations, so its step time is the sum of ≈ 90 small "
@@ -454,7 +455,7 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
         findings.append(
             "Not every case settles: " + ", ".join(
                 f"{c} swings by {ptp[c]:.0f} µm peak to peak over the last 50 steps" for c in osc)
-            + ", so their final values are snapshots of an oscillation (compare "
+            + ", so the final values of these cases are snapshots of an oscillation (compare "
             "`mean_last_50_um`): with model errors this large the cooperative iteration, "
             "stopped at p_max every step, does not give a stable closed loop.")
     return ExperimentResult(
@@ -566,8 +567,10 @@ def exp_fig7(model, opt: Options) -> ExperimentResult:
                   f"(−{s['reduction_pct']:.1f} %), paper 158 → 30.3 µm (−80.8 %): agreement by "
                   "construction of the model (the eccentricity was chosen for this reduction), "
                   "and the DMPC reaches the model's static limit "
-                  f"({s['bvls_limit_rms_m'] * UM:.1f} µm). The final residual is concentrated "
-                  "between the actuators and toward the rim, where the 0–150 V range saturates."])
+                  f"({s['bvls_limit_rms_m'] * UM:.1f} µm). The final residual keeps the "
+                  "anisotropic pattern of the plate: too high in two lobes toward ±y, too low "
+                  "at the rim near ±x (along the stiff 0° fibres), where the actuators that "
+                  "would correct it already sit at 0 or 150 V."])
 
 
 def exp_fig8(model, opt: Options) -> ExperimentResult:
@@ -582,7 +585,8 @@ def exp_fig8(model, opt: Options) -> ExperimentResult:
                                  subset, opt.out / "fig8.png",
                                  f"voltages at t = {run.traj['t'][-1]:.2f} s (DMPC)")
     rows = [{"actuator": j + 1, "subset": figures.SUBSET_LETTERS[int(s) - 1], "agent": int(s),
-             "u_final_v": float(run.u_final[j]), "u_static_optimum_v": float(bv[j]), "paper": None}
+             "u_final_v": round(float(run.u_final[j]), 9),
+             "u_static_optimum_v": round(float(bv[j]), 9), "paper": None}
             for j, s in enumerate(model.actuator_subsystem)]
     sat = int(np.sum((run.u_final <= 1e-6) | (run.u_final >= 150 - 1e-6)))
     dev = float(np.max(np.abs(run.u_final - bv)))
