@@ -338,7 +338,7 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
     bvls = model_bvls(model)
     fig = figures.rms_curves_figure(curves, opt.out / "table4_rms.png",
                                     "RMS residual over time, LS / PSO / CMPC / DMPC",
-                                    hlines=[("bounded LS static limit", bvls)])
+                                    hlines=[("bounded LS static limit", bvls)], reference="CMPC")
     r = {row["method"]: row for row in rows}
     ls_gap = r["LS"]["rms_um"] - bvls * UM
     mpc_gap = max(r["CMPC"]["rms_um"], r["DMPC"]["rms_um"]) - bvls * UM
@@ -419,7 +419,8 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
                      "mean_last_50_um": run.tail_stats()[0], "ptp_last_50_um": run.tail_stats()[1],
                      "iterations_mean": run.summary["iterations"]["mean"],
                      "model_error_pct": 100 * err})
-        curves.append((f"{label}: {desc}", run.traj["t"], run.traj["rms_m"]))
+        curves.append((label if label == "CMPC" else f"{label}: {desc}", run.traj["t"],
+                       run.traj["rms_m"]))
     rows.insert(0, {"case": "uncontrolled", "description": "u = 0 (target RMS)",
                     "rms_um": first.summary["rms_initial_m"] * UM,
                     "paper_rms_um": PAPER_TABLE5["uncontrolled"],
@@ -427,7 +428,8 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
                     "mean_last_50_um": None, "ptp_last_50_um": None, "model_error_pct": None})
     fig = figures.rms_curves_figure(curves, opt.out / "table5_rms.png",
                                     "DMPC with exterior free: decomposition level (Table V)",
-                                    hlines=[("bounded LS static limit", model_bvls(model))])
+                                    hlines=[("bounded LS static limit", model_bvls(model))],
+                                    reference="CMPC")
     r = {row["case"]: row["rms_um"] for row in rows}
     e = {row["case"]: row["model_error_pct"] for row in rows}
     ptp = {row["case"]: row["ptp_last_50_um"] for row in rows}
@@ -666,7 +668,8 @@ def exp_fig10(model, opt: Options) -> ExperimentResult:
                               "Residual fields at the last step (static response to the final "
                               "command)", symmetric=True, shared_scale=True, ncols=2)
     f2 = figures.rms_curves_figure(curves, opt.out / "fig10_rms.png",
-                                   "RMS residual over time: interaction modes and CMPC")
+                                   "RMS residual over time: interaction modes and CMPC",
+                                   reference="CMPC")
     r = {row["mode"]: row["rms_um"] for row in rows}
     order_ok = r["DMPC1 (all)"] <= r["DMPC2 (neighbors)"] <= r["DMPC3 (none)"]
     return ExperimentResult(
@@ -675,7 +678,9 @@ def exp_fig10(model, opt: Options) -> ExperimentResult:
         notes=["Default DMPC (top level, exterior condensed, cooperative) with each interaction "
                "mode: which other agents' inputs an agent predicts with. Inputs left out are not "
                "predicted; the Kalman filter's disturbance absorbs what it can. The paper gives "
-               "Fig. 10 without numbers; `paper` states its ordering."],
+               "Fig. 10 without numbers; `paper` states its ordering. The fields are the static "
+               "response to each run's last command: for a mode that has not settled (compare "
+               "`rms_um` with `mean_rms_last_20_um` and the curves) they are a snapshot."],
         figures=[f1, f2],
         findings=[f"Ours: all {r['DMPC1 (all)']:.1f}, neighbors {r['DMPC2 (neighbors)']:.1f}, none "
                   f"{r['DMPC3 (none)']:.1f}, CMPC {r['CMPC']:.1f} µm. "
