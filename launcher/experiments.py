@@ -192,7 +192,7 @@ def execute_with_agent_levels(cfg: RunConfig, model, agent_levels: dict):
     system = build_system(cfg, model)
     cache = PredictionModelCache(model, system.tree)
     for i, lvl in agent_levels.items():
-        if int(i) not in system.reduced:
+        if int(i) not in system.agent_ids:
             raise ExperimentError(f"agent {i} is not one of {system.agent_ids}")
         lvl = lvl if lvl == "top" else int(lvl)
         system.reduced[int(i)] = build_prediction_model(model, system.tree, int(i), lvl,

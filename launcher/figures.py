@@ -128,7 +128,7 @@ def field_figure(model, panels, path, suptitle: str | None = None, *, symmetric=
 def rms_curves_figure(curves, path, title: str, *, hlines=(), logy=False,
                       ylabel="RMS residual [µm]", reference: str | None = None) -> Path:
     """RMS residual over time: ``curves`` list of (label, t (K+1,) [s], rms (K+1,) [m]);
-    ``hlines`` list of (label, value [m]) drawn dashed (e.g. static limits); the curve labelled
+    ``hlines`` list of (label, value [m]) drawn dotted (e.g. static limits); the curve labelled
     ``reference`` is drawn thin, black and dashed on top, so a curve equal to it stays visible."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8.0, 4.6))
@@ -141,7 +141,7 @@ def rms_curves_figure(curves, path, title: str, *, hlines=(), logy=False,
             ax.plot(np.asarray(t), np.asarray(rms) * UM, lw=1.4, label=label,
                     color=colours[j % len(colours)])
     for j, (label, value) in enumerate(hlines):
-        ax.axhline(value * UM, ls="--", lw=1.0, color=colours[j % len(colours)] if len(hlines) > 1
+        ax.axhline(value * UM, ls=":", lw=1.3, color=colours[j % len(colours)] if len(hlines) > 1
                    else "0.3", label=label)
     if logy:
         ax.set_yscale("log")
