@@ -8,8 +8,8 @@ Sections, in this order (each one's failure is recorded in the output, not raise
                 build has it (else in-process, labelled so): step time, iterations, the
                 per-iteration split into bus / solve / coordinator time and the figure of merit
                 overhead_ratio = step_time / (iterations × bus RTT + critical-path solve time)
-  solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py; quick:
-                the paper size, 5 inputs, only)
+  solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py) at 5, 20,
+                30 and 80 inputs (`SOLVER_PLAN`; quick: the paper size, 5 inputs, only)
   scaling       agents (6, 12, 24; benchmarks/bench_scaling.py says what is missing) and model
                 size (up to 21 006 DOFs; quick: two small meshes), one child process per size
   realtime      clock realtime, Ts = 0.02 s, 1000 steps (quick: 50) over Zenoh: deadline
@@ -46,6 +46,11 @@ GOALS = {  # issue 6
     "agent_growth": 2.0,            # step time 24 agents / 6 agents, ≤
     "deadline_misses": 0,
 }
+# (inputs, problems per method): paper agent, 4×, the centralized controller's 30, 16×.
+# Fewer problems at 80 inputs: OSQP at eps 1e-9 takes ~0.5 s per solve there (measured), so
+# bench_solver.run()'s 1000 problems at 80 and 120 inputs would take hours.
+SOLVER_PLAN = ((5, 1000), (20, 1000), (30, 300), (80, 40))
+SOLVER_PLAN_QUICK = ((5, 200),)
 DEFAULT_SOLVER_ROWS = {"random": "active-set cold", "sequence": "active-set warm"}
 LIBRARIES = ("daqp", "osqp")
 
@@ -195,19 +200,23 @@ def solver_ratio(rows: list) -> dict:
 def section_solver(quick: bool) -> dict:
     from benchmarks import bench_solver
 
-    if quick and hasattr(bench_solver, "bench_size"):
-        rows = bench_solver.bench_size(5, 200)     # quick: the paper size only
-    else:
+    if not hasattr(bench_solver, "bench_size"):
         rows = bench_solver.run(quick)
-    return {"rows": rows, "ratio": solver_ratio(rows)}
+        return {"rows": rows, "ratio": solver_ratio(rows), "plan": "bench_solver.run"}
+    plan = SOLVER_PLAN_QUICK if quick else SOLVER_PLAN
+    rows = []
+    for n, count in plan:
+        rows.extend(bench_solver.bench_size(n, count))
+    return {"rows": rows, "ratio": solver_ratio(rows),
+            "plan": [{"inputs": n, "problems_each": c} for n, c in plan]}
 
 
 def section_realtime(quick: bool, model, run_dir: Path) -> dict:
     """clock realtime, Ts = 0.02 s over Zenoh: deadline misses and command latency.
 
-    Two latency views: the plant's (measurement published → command arrived, for the
-    commands that made their deadline; late ones are counted by the plant as ignored) and
-    the coordinator's step time (measurement received → command sent, every step)."""
+    Two latency views: the plant's (measurement k published → command k received, as the
+    plant records it; commands it could not use are counted as ignored) and the
+    coordinator's step time (measurement received → command sent, every step)."""
     from launcher.config import ConfigError, RunConfig
     from launcher.run import execute
 
@@ -495,15 +504,16 @@ def format_markdown(res: dict) -> str:
         lat, cl = rt["command_latency_ms"], rt["coordinator_step_ms"]
         h = rt["latency_histogram_ms"]
         L += [f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
-              f"{rt['deadline_misses']} deadline misses, {rt.get('late_commands')} commands "
-              f"arrived after their deadline. Plant-side latency (measurement published → "
-              f"command arrived, on-time commands, n = {lat['n']}): median {_f(lat['median'])} ms, "
+              f"{rt['deadline_misses']} deadline misses (steps whose own command was not there "
+              f"at the tick), {rt.get('late_commands')} commands ignored by the plant (stale). "
+              f"Plant-side latency (measurement published → command of that step received, "
+              f"n = {lat['n']}): median {_f(lat['median'])} ms, "
               f"p99 {_f(lat['p99'])} ms. Coordinator step (measurement received → command sent, "
               f"every step): median {_f(cl['median'])} ms, p99 {_f(cl['p99'])} ms, "
               f"max {_f(cl['max'])} ms.", "",
               "| latency ms | " + " | ".join(f"≥ {e:g}" for e in h["edges"]) + " |",
               "|---|" + "---:|" * len(h["edges"]),
-              "| plant (on time) | " + " | ".join(str(c) for c in h["plant"]) + " |",
+              "| plant | " + " | ".join(str(c) for c in h["plant"]) + " |",
               "| coordinator | " + " | ".join(str(c) for c in h["coordinator"]) + " |", ""]
     else:
         L += [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
