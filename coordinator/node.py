@@ -222,7 +222,8 @@ class CoordinatorNode:
             "rho_max": self.rho_history[-1] if self.rho_history else 0.0,
             "live": [int(self.it.live[i]) for i in self.it.agents],
             "late": sorted(int(i) for i in self.late_agents),
-            "u_min": float(u.min()), "u_max": float(u.max())})
+            "u_min": float(u.min()), "u_max": float(u.max()),
+            "t_measurement_s": self.t_meas, "t_command_s": self.clock()})
 
     def _record(self, kind: str, data: dict) -> None:
         rec = {"kind": kind, "k": int(self.k), **data}

@@ -52,6 +52,10 @@ def add_role_arguments(p, role: str) -> None:
     p.add_argument("--iteration-deadline", type=float, default=None, metavar="S",
                    help="coordinator: seconds to wait for an iteration's proposals "
                         "(default 1.0 in --clock sim, 0.4·Ts in --clock realtime)")
+    p.add_argument("--step-budget", type=float, default=None, metavar="S",
+                   help="coordinator, --clock realtime: send the command after S seconds of "
+                        "iterating (default 0.35·Ts: the command, the plant's integration of "
+                        "the period and the bus must all fit in Ts)")
     p.add_argument("--on-coordinator-loss", choices=("hold", "ramp"), default="hold",
                    help="plant: what the amplifier does if the coordinator dies")
     p.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
@@ -216,6 +220,12 @@ def plant_main(args) -> int:
     return 0 if why == "done" else 1
 
 
+def _step_budget(args, cfg) -> float | None:
+    if cfg.clock != "realtime":
+        return None
+    return args.step_budget if args.step_budget is not None else 0.35 * cfg.ts
+
+
 @_role_entry
 def coordinator_main(args) -> int:
     from coordinator.node import CoordinatorNode
@@ -228,7 +238,7 @@ def coordinator_main(args) -> int:
     transport = _open(bus_opts, "coordinator")
     node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
-                           step_budget_s=0.7 * cfg.ts if cfg.clock == "realtime" else None)
+                           step_budget_s=_step_budget(args, cfg))
     node.start()
     plant_seen = {"up": False, "gone": False}
 

@@ -5,7 +5,9 @@ inbox (`handle`) and to time (`tick`). In ``clock="sim"`` the plant advances whe
 for the current step arrives (deterministic, faster than real time). In ``clock="realtime"`` it
 advances every Ts of wall time and applies the latest valid command (zero-order hold); a step
 whose own command has not arrived by then is a deadline miss, and the newest command received
-(at most one step late) is applied instead. The
+(at most one step late) is applied instead. An on-time command is integrated over its period as
+soon as it arrives and the result published at the next tick, so the simulator's own compute
+time lies in the slack of the period, as a physical plant's would not exist at all. The
 same object runs in one process over the in-process bus and as its own OS process over Zenoh.
 
 If the coordinator's liveliness token disappears after the start, the plant applies its
@@ -64,6 +66,8 @@ class PlantNode:
         self.command_latency_s: list = []    # realtime: measurement publish → command arrival
         self._latest_command = np.zeros(plant.n_inputs)   # realtime: newest valid command
         self._latest_k = -1
+        self._pub_k = -1                     # step of the last published measurement
+        self._ready = None                   # realtime: the next measurement, integrated ahead
         self._held = np.zeros(plant.n_inputs)
         self._t_next = None
         self._t_published_k: dict = {}       # realtime: step -> publish time of its measurement
@@ -92,11 +96,15 @@ class PlantNode:
         if self.clock == "realtime":
             if now >= self._t_next:
                 self._t_next += self.plant.ts
+                if self._ready is not None:           # integrated when its command came
+                    meas, self._ready = self._ready, None
+                    self.finished = self.plant.k >= self.steps
+                    self._publish(meas)
+                    return
                 if self.coordinator_lost:
                     cmd = self._policy_command()
                 else:
-                    if self._latest_k != self.plant.k:
-                        self.deadline_misses += 1     # step k's command is not here (yet)
+                    self.deadline_misses += 1         # step k's command is not here (yet)
                     cmd = self._latest_command        # the latest valid one, held (ZOH)
                 self._advance(cmd)
         elif self.coordinator_lost:
@@ -147,16 +155,19 @@ class PlantNode:
         if self.clock == "realtime" and cmd.k in self._t_published_k:
             # latency of every command of a known step, also of those that came too late
             self.command_latency_s.append(self._now() - self._t_published_k.pop(cmd.k))
-        on_time = cmd.k == self.plant.k
-        late = self.clock == "realtime" and self.plant.k - 2 < cmd.k < self.plant.k
+        on_time = cmd.k == self._pub_k
+        late = self.clock == "realtime" and self._pub_k - 2 < cmd.k < self._pub_k
         if not self.started or self.finished or self.coordinator_lost or not (on_time or late):
             self.ignored_commands += 1        # stale, duplicate or early: never applied
             return
-        if self.clock == "realtime":
-            if cmd.k > self._latest_k:                # newest wins, late ones too
-                self._latest_k, self._latest_command = cmd.k, cmd.u
+        if self.clock == "sim":
+            self._advance(cmd.u)
             return
-        self._advance(cmd.u)
+        if cmd.k > self._latest_k:            # newest wins, late ones too
+            self._latest_k, self._latest_command = cmd.k, cmd.u
+        if on_time and self._ready is None:   # integrate the period now, publish at the tick
+            self._ready = self.plant.step(cmd.u)
+            self._held = self._ready.u.copy()
 
     def _advance(self, u) -> None:
         meas = self.plant.step(u)
@@ -165,10 +176,11 @@ class PlantNode:
         self._publish(meas)
 
     def _publish(self, meas) -> None:
+        self._pub_k = meas.k
         state = np.concatenate([meas.x, meas.v]) if self.publish_state else None
         msg = Measurement(k=meas.k, t=meas.t, y=meas.y, u=meas.u, x_true=state)
         rms = self.plant.true_rms()
-        self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms,
+        self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms, "t_pub_s": self._now(),
                              "max_abs_m": self.plant.max_abs_residual(),
                              "u": meas.u, "y": meas.y})
         if self.clock == "realtime":
@@ -184,6 +196,7 @@ class PlantNode:
         h = self.history
         return {"t": np.array([r["t"] for r in h]), "rms_m": np.array([r["rms_m"] for r in h]),
                 "max_abs_m": np.array([r["max_abs_m"] for r in h]),
+                "t_published_s": np.array([r["t_pub_s"] for r in h]),
                 "u": np.array([r["u"] for r in h]), "y": np.array([r["y"] for r in h])}
 
     def close(self) -> None:
