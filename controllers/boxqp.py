@@ -15,7 +15,7 @@ Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
   KKT system, warm-started from a previous active set: primal-dual active-set
   (block) steps, then, if they stall, the primal active-set method; each step
   solves the equality-constrained problem of one set by a Cholesky factor of
-  the free block of P. For a set visited twice, the exact
+  the free block of P. For a set visited in two solves, the exact
   solution and the KKT test rows are cached as affine maps of q, so a warm
   solve whose active set did not change costs two small matrix-vector products.
   With at most 3^6 sets (n <= 6, the paper's agents) all maps are built
@@ -138,7 +138,7 @@ class BoxQP:
     max_iter : iteration bound of the active-set method before it falls back to
         Lemke (default 4n + 20).
     cache_size : number of active sets remembered (FIFO); a set's solution map
-        is built on its second visit. 0 disables the cache.
+        is built when it is visited again in a later solve. 0 disables the cache.
     max_pivots : Lemke's pivot limit (default 50 · 2n).
     fallback : after max_iter active-set steps, solve by Lemke (default); if
         False, return the current feasible point with status MAX_ITER.
@@ -206,7 +206,7 @@ class BoxQP:
         self.n_fallbacks = 0
         self.n_cache_builds = 0
 
-        self._cache: dict = {}   # key -> 1 (visited once) or (G, T, active)
+        self._cache: dict = {}   # key -> solve number of the first visit, or the map entry
         self._y = np.ones(2 * n + 1)       # [U; q; 1]: U = G @ y[n:], tests t = T @ y
         self._t = np.empty(2 * n)
         self._yu, self._yq, self._yqa = self._y[:n], self._y[n:2 * n], self._y[n:]
@@ -214,6 +214,9 @@ class BoxQP:
         self._lemke = method == "lemke"
         self._by_id: dict = {}   # id(cached active array) -> map entry, for QPResult warm starts
         self._small = n <= 16               # pure-Python min is faster for short vectors
+        self._refine = not self._small      # iterative refinement of the maps' U (see _apply)
+        self._R = np.hstack([P, np.eye(n), np.zeros((n, 1))])   # g = P U + q = R @ [U; q; 1]
+        self._g = np.empty(n)
         self.pdas_backup = 3                # PDAS steps allowed without fewer violations
         cold = np.where(self.fixed, -1, 0).astype(np.int8)
         cold.flags.writeable = False
@@ -253,14 +256,15 @@ class BoxQP:
 
         With F the free and A the held inputs at b_A (hi or lo):
         U_F = −P_FF⁻¹ (q_F + P_FA b_A), U_A = b_A (P_FF⁻¹ from its Cholesky
-        factor), multipliers μ = −(P U + q). Returns (G, T, active):
+        factor), multipliers μ = −(P U + q). Returns (G, T, active, G_q):
         G (n, n+1) with U = G @ [q; 1]; T (2n, 2n+1) with t = T @ [U; q; 1] the
         KKT test rows, all >= 0 exactly when the set is optimal: for free i,
         t_i = U_i − lo_i and t_{n+i} = hi_i − U_i; for i held at hi (lo),
         t_i = μ_i (−μ_i) + tolerance and t_{n+i} = 1; for a fixed input
         (lo == hi) both are 1. μ is formed from U (not folded into one map) so
         that its round-off stays at ε·(|P||U| + |q|) on ill-conditioned P.
-        active is returned as a read-only int8 copy.
+        active is returned as a read-only int8 copy; G_q = G[:, :n] (contiguous)
+        serves the iterative refinement of :meth:`_apply`.
         """
         n, P = self.n, self.P
         free = np.flatnonzero(active == 0)
@@ -291,12 +295,30 @@ class BoxQP:
         T[fx, c] = 1.0
         act_ro = active.astype(np.int8, copy=True)
         act_ro.flags.writeable = False
-        return G, T, act_ro
+        return G, T, act_ro, np.ascontiguousarray(G[:, :n])
+
+    def _apply(self, entry) -> None:
+        """Evaluate a set's maps: U into self._yu, the KKT test rows into self._t.
+
+        For n > 16 one step of iterative refinement, U += G_q (P U + q), runs
+        before the test: on ill-conditioned P (cond ~1e7, n ~100) the explicit
+        P_FF⁻¹ leaves U errors of ~1e-7 V that P turns into multiplier errors
+        larger than the dual tolerance (wrong active sets, 0.1 V off).
+        """
+        G, T = entry[0], entry[1]
+        yu = self._yu
+        np.dot(G, self._yqa, out=yu)
+        if self._refine:
+            g = self._g
+            np.dot(self._R, self._y, out=g)
+            yu += np.dot(entry[3], g)
+        np.dot(T, self._y, out=self._t)
 
     def _lookup(self, key: bytes, active: np.ndarray):
-        """Cache policy: a set's map is built on its second visit (as an iterate
-        or as the warm start), so one-off sets of cold solves cost no O(n³) build.
-        Returns the map entry (G, T, active) or None (first visit)."""
+        """Cache policy: a set's map is built when the set is visited again in a
+        later solve (as an iterate or as the warm start), so the one-off sets
+        of cold solves cost no O(n³) build. Returns the map entry
+        (G, T, active, G_q), or None (direct solve this time)."""
         cache = self._cache
         entry = cache.get(key)
         if entry is None:
@@ -305,9 +327,11 @@ class BoxQP:
                     old = cache.pop(next(iter(cache)))
                     if old.__class__ is tuple:
                         del self._by_id[id(old[2])]
-                cache[key] = 1
+                cache[key] = self.n_solves          # the solve of the first visit
             return None
-        if entry == 1:
+        if entry.__class__ is not tuple:
+            if entry == self.n_solves:
+                return None
             self.n_cache_builds += 1
             entry = cache[key] = self._build(active)
             self._by_id[id(entry[2])] = entry
@@ -340,9 +364,12 @@ class BoxQP:
                 entry = None
         if entry.__class__ is tuple:
             self._yq[:] = q
-            np.dot(entry[0], self._yqa, out=self._yu)
             t = self._t
-            np.dot(entry[1], self._y, out=t)
+            if self._small:
+                np.dot(entry[0], self._yqa, out=self._yu)
+                np.dot(entry[1], self._y, out=t)
+            else:
+                self._apply(entry)
             if self._small:
                 tl = t.tolist()
                 # (the sum is NaN, so the test fails, if q had a NaN)
@@ -444,11 +471,10 @@ class BoxQP:
         """
         entry = self._lookup(active.tobytes(), active)
         if entry is not None:
-            G, T, act_ro = entry
+            act_ro = entry[2]
             n, y, t = self.n, self._y, self._t
-            y[n:2 * n] = q
-            np.dot(G, y[n:], out=y[:n])
-            np.dot(T, y, out=t)
+            self._yq[:] = q
+            self._apply(entry)
             viol_a = t[:n] < 0.0
             free = act_ro == 0
             return (y[:n].copy(), viol_a & free, t[n:] < 0.0, viol_a & ~free, -t[:n], act_ro)
