@@ -346,3 +346,27 @@ def test_input_validation():
     with pytest.raises(BoxQPInputError, match="-1, 0 or"):
         qp.solve(np.zeros(2), warm_start=np.array([2, 0]))
     assert issubclass(BoxQPInputError, ValueError)
+
+
+def test_warm_cached_maps_stay_exact_at_large_n():
+    # n = 80, cond(P) ~1e7: the cached maps' U must be refined, or multiplier
+    # round-off (P times ~1e-7 V) accepts wrong active sets (0.06 V off).
+    rng = np.random.default_rng(80)
+    n = 80
+    P = mpc_like_P(n, rng)
+    warm = BoxQP(P, 0.0, U_MAX)
+    direct = BoxQP(P, 0.0, U_MAX, cache_size=0)
+    for _ in range(1000):                 # (the state of benchmarks/bench_solver.py's case)
+        rng.uniform(-150.0, 300.0, n)
+    target = rng.uniform(-150.0, 300.0, n)
+    prev = None
+    hits = 0
+    for _ in range(60):
+        target = target + 2.0 * rng.standard_normal(n)
+        q = q_for_target(P, target)
+        prev = warm.solve(q, warm_start=prev)
+        ref = direct.solve(q)
+        assert prev.status is QPStatus.SOLVED
+        np.testing.assert_allclose(prev.u, ref.u, rtol=0, atol=ATOL_U)
+        hits += prev.iterations == 1
+    assert hits > 20
