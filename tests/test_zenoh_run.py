@@ -256,3 +256,34 @@ def test_realtime_500_steps(tmp_path):
                          run_dir=tmp_path, bus=bus("rt500"))
     assert s["steps"] == 500 and "deadline_misses" in s
     assert traj["u"].min() >= 0.0 and traj["u"].max() <= 150.0
+
+
+def test_roles_started_by_hand_find_each_other(tmp_path):
+    """The multi-host way: each role started on its own with `launch.py ROLE`, meeting at the
+    plant's --listen endpoint; the result equals the in-process run."""
+    port = free_port()
+    common = ["--steps", "8", "--estimator", "truth", "--no-multicast", "--namespace", "byhand",
+              "--out", str(tmp_path), "--idle-timeout", "60"]
+    joiner = ["--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
+    procs = [subprocess.Popen([sys.executable, "launch.py", "plant", *common, "--listen",
+                               f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)]
+    procs.append(subprocess.Popen([sys.executable, "launch.py", "coordinator", *common, *joiner],
+                                  cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    for i in range(1, 7):
+        procs.append(subprocess.Popen([sys.executable, "launch.py", "agent", "--id", str(i),
+                                       *common, *joiner], cwd=ROOT,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    try:
+        assert procs[0].wait(timeout=180) == 0, procs[0].stderr.read().decode()[-2000:]
+        for p in procs[1:]:
+            assert p.wait(timeout=30) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+    _, _, ref = execute(RunConfig(steps=8, estimator="truth"))
+    traj = np.load(tmp_path / "plant.npz")
+    np.testing.assert_allclose(traj["rms_m"], ref["rms_m"], rtol=0, atol=1e-9)
+    assert json.loads((tmp_path / "coordinator.json").read_text())["why"] == "done"
