@@ -14,11 +14,17 @@
       step_ms_median median on-line step (measurement → command, coordinator clock) of a short
                      in-process DMPC run [ms]; it depends on the agents' retained DOFs
                      (observation and actuator nodes), not on the full DOF count
-(b) Agents (6, 12, 24 agents of 5 actuators each) needs reflectors with 12 and 24
-    subsystems. `agent_scaling_support()` checks the scenario machinery and says exactly what
-    is missing; while it is missing the section reports "not available" (no fake figures).
+(b) Agents: 6, 12 and 24 agents of 5 actuators each, the scenarios paper, paper12 and
+    paper24 (the paper's sectors split into 1, 2 or 4 subsystems; docs/model.md). Besides
+    the agent count these change the mesh (paper12/paper24: 32 divisions, 9 450 DOFs, against
+    16 and 2 430 for paper), the actuators (30 / 60 / 120) and so the agents' models; each row
+    says so (dofs, n_inputs, n_obs, retained DOFs and predicted inputs per agent). Per count,
+    in one child process: the distributed run over Zenoh, clock sim, one OS process per role
+    (S + 2 role processes plus the launcher on this machine's cores), and the in-process run
+    for reference.
 
     python benchmarks/bench_scaling.py [--quick] [--divisions 8 16 24 34 48] [--steps 30]
+                                       [--agents 6 12 24] [--out DIR]
 
 `run_dofs(quick)` and `run_agents(quick)` are what `launch.py bench` calls.
 """
@@ -169,50 +175,147 @@ def run_dofs(quick: bool = False, divisions=None, steps: int | None = None,
 
 # ----------------------------------------------------------------------------- agents
 
-# What the scenario machinery lacks for 12 and 24 subsystems of 5 actuators (checked by
-# reading plant/scenario.py, plant/mesh.py and plant/model.py; plant/ is another area's).
-AGENT_SCALING_MISSING = (
-    "plant/scenario.py: N_SECTORS = 6 is fixed and parse_levels checks every subsystem id "
-    "against 1..6; there is no scenario key to split a sector into several subsystems "
-    "(e.g. [decomposition] sector_split = 2 or 4, by angle or by ring)",
-    "plant/mesh.py: hexagon_mesh labels elements by the 6 sectors only (element_sector 1..6)",
-    "plant/model.py build_model: K_sub / M_sub are assembled per sector (range(1, N_SECTORS + 1)), "
-    "so the level-1 substructures are always the 6 sectors",
-    "plant/model.py actuator_layout: frame 'sector' repeats one layout in the 6 sectors, "
-    "numbering subsystems 1..6; frame 'global' assigns subsystem = sector of the actuator's "
-    "midpoint (1..6): no layout yields 12 or 24 subsystems of 5 actuators (60 / 120 actuators, "
-    "which also need a mesh fine enough for distinct snapped end nodes)",
-)
+# agents -> scenario: the paper's reflector with each 60° sector split into 1, 2 or 4
+# subsystems of 5 actuators (scenarios/paper*.toml, `[decomposition] subsystems_per_sector`)
+AGENT_SCENARIOS = {6: "paper", 12: "paper12", 24: "paper24"}
+AGENT_STEPS = {"zenoh": (5, 100), "inproc": (3, 30)}     # (quick, full) steps per run
 
 
-def agent_scaling_support() -> dict:
-    """Whether reflectors with 12 and 24 subsystems (5 actuators each) can be built.
+def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
+                   seed: int = 0) -> dict:
+    """One agent count, in this process (call it in a fresh child: the larger models need
+    ~1 GiB): the scenario's model, the in-process DMPC run (reference: the same numerics with
+    no bus, the agents solved one after another) and the distributed run over Zenoh in clock
+    sim, one OS process per role (S agents + plant + coordinator + the launcher's router).
 
-    Returns {"available": bool, "missing": [...], "note": str}. Available only if the scenario
-    module no longer fixes six sectors; the list above says what is missing today."""
-    from plant import scenario
+    Figures: step time (measurement → command, coordinator clock) median / p99 [ms],
+    iterations per step, and what else changes with the scenario: DOFs, actuators m,
+    observation points r, the agents' retained DOFs and predicted inputs."""
+    from launcher.config import ConfigError, RunConfig
+    from launcher.inproc import run_inproc_loop
+    from launcher.run import execute
+    from launcher.system import build_system, load_run_model
 
-    fixed = getattr(scenario, "N_SECTORS", None) == 6
-    return {"available": not fixed, "missing": list(AGENT_SCALING_MISSING) if fixed else [],
-            "note": "a user model (plant.model.load_model, model.json with n_subsystems) "
-                    "accepts any S, so 12- and 24-subsystem reflectors could also come as "
-                    "files once something generates them"}
+    scenario = AGENT_SCENARIOS[agents]
+    base = RunConfig(scenario=scenario, agents=agents, seed=seed)
+    t0 = time.perf_counter()
+    model = load_run_model(base)
+    t_model = time.perf_counter() - t0
+    if model.n_subsystems != agents:
+        raise ScalingError(f"scenario {scenario!r} has {model.n_subsystems} subsystems, "
+                           f"not {agents}")
+    ipa = np.bincount(model.actuator_subsystem, minlength=agents + 1)[1:]
+
+    system = build_system(dataclasses.replace(base, steps=inproc_steps), model)
+    for i in system.agent_ids:        # the offline build, outside the timed loop (System's
+        system.make_mpc(i)            # shared cache: the loop reuses it)
+        system.make_observer(i)
+    t1 = time.perf_counter()
+    nodes = run_inproc_loop(system)
+    t_inproc = time.perf_counter() - t1
+    recs = [r for r in nodes["coordinator"].records if r["kind"] == "step"]
+    retained = [int(system.reduced[i].retained.size) for i in system.agent_ids]
+    predicted = [int(system.reduced[i].input_ids.size) for i in system.agent_ids]
+    row = {"agents": agents, "scenario": scenario, "dofs": int(model.n_dof),
+           "n_inputs": int(model.n_inputs), "n_obs": int(model.n_obs),
+           "actuators_per_agent": sorted(set(int(v) for v in ipa)),
+           "retained_dofs_per_agent": {"min": min(retained), "max": max(retained)},
+           "predicted_inputs_per_agent": {"min": min(predicted), "max": max(predicted)},
+           "model_build_s": t_model,
+           "inproc": {"steps": inproc_steps,
+                      "step_ms_median": float(np.median([r["step_ms"] for r in recs])),
+                      "step_ms_p99": float(np.percentile([r["step_ms"] for r in recs], 99)),
+                      "iterations_mean": float(np.mean([r["iterations"] for r in recs])),
+                      "wall_s": t_inproc}}
+    del system, nodes
+
+    cfg = dataclasses.replace(base, steps=zenoh_steps, transport="zenoh", clock="sim")
+    t2 = time.perf_counter()
+    try:
+        summary, records, _ = execute(cfg, model=model, run_dir=Path(run_dir))
+    except ConfigError as e:
+        row.update(transport="inproc", step_ms_median=row["inproc"]["step_ms_median"],
+                   step_ms_p99=row["inproc"]["step_ms_p99"],
+                   iterations_mean=row["inproc"]["iterations_mean"],
+                   note=f"Zenoh run not available ({e}): in-process figures")
+        return row
+    st = summary["step_time_ms"]
+    row.update(transport=summary.get("transport", "zenoh"), steps=summary["steps"],
+               role_processes=agents + 2, step_ms_median=st["median"], step_ms_p99=st["p99"],
+               step_ms_max=st["max"], iterations_mean=summary["iterations"]["mean"],
+               converged_steps=summary.get("converged_steps"),
+               rms_final_um=1e6 * summary["rms_final_m"],
+               zenoh_build_s=summary.get("build_s"), zenoh_wall_s=time.perf_counter() - t2,
+               run_dir=str(run_dir))
+    return row
 
 
-def run_agents(quick: bool = False, progress=None) -> dict:
-    """Agent-count scaling: {"available", "missing", "rows": [{agents, step_ms_median, ...}]}.
-    Only the 6-agent paper case can be built today (see `agent_scaling_support`)."""
-    support = agent_scaling_support()
-    if progress is not None:
-        progress("scaling agents: " + ("not available: plant/ builds 6 subsystems only"
-                                       if not support["available"] else
-                                       "plant/ changed; this section is not wired to it yet"))
-    if support["available"]:
-        support["available"] = False
-        support["missing"] = ["benchmarks/bench_scaling.py: wire run_agents to the new "
-                              "multi-sector scenarios of plant/"]
-    return {**support, "agent_counts": list(AGENT_COUNTS),
-            "actuators_per_agent": ACTUATORS_PER_AGENT, "rows": []}
+def measure_agents_in_child(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
+                            timeout: float = CHILD_TIMEOUT_S) -> dict:
+    """`measure_agents` in a fresh Python process; its JSON is the last stdout line."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--agents-child", str(agents),
+           "--steps", str(zenoh_steps), "--inproc-steps", str(inproc_steps),
+           "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate(timeout=30)
+        raise ScalingError(f"{agents} agents: child timed out after {timeout:.0f} s") from None
+    if proc.returncode != 0:
+        raise ScalingError(f"{agents} agents: child exited {proc.returncode}: "
+                           f"{err.strip()[-1500:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def run_agents(quick: bool = False, progress=None, run_root=None, counts=None,
+               steps: int | None = None) -> dict:
+    """Agent-count scaling: {"available", "rows": [{agents, step_ms_median, ...}], ...}.
+
+    6, 12 and 24 agents (scenarios paper, paper12, paper24), one child process each; per
+    count the distributed run over Zenoh in clock sim (``steps``; default 5 quick, 100 full)
+    and the in-process reference (3 / 30 steps). Role logs go to ``run_root/agents-<S>``
+    (default: a temporary directory). A count that fails gives a row {agents, error}."""
+    import tempfile
+
+    counts = tuple(counts or AGENT_COUNTS)
+    z_steps = steps or AGENT_STEPS["zenoh"][0 if quick else 1]
+    i_steps = AGENT_STEPS["inproc"][0 if quick else 1]
+    tmp = None
+    if run_root is None:
+        tmp = tempfile.TemporaryDirectory(prefix="bench-agents-")
+        run_root = tmp.name
+    rows = []
+    try:
+        for a in counts:
+            if progress is not None:
+                progress(f"scaling agents: {a} agents ({AGENT_SCENARIOS[a]}), "
+                         f"{z_steps} steps over Zenoh + {i_steps} in process ...")
+            try:
+                row = measure_agents_in_child(a, z_steps, i_steps, Path(run_root) / f"agents-{a}")
+            except ScalingError as e:
+                row = {"agents": a, "scenario": AGENT_SCENARIOS[a], "step_ms_median": None,
+                       "error": str(e)}
+            if progress is not None and "error" not in row:
+                progress(f"scaling agents: {a} agents, {row['dofs']} DOFs: step "
+                         f"{row['step_ms_median']:.2f} ms ({row['transport']}), "
+                         f"{row['iterations_mean']:.2f} iterations; in process "
+                         f"{row['inproc']['step_ms_median']:.2f} ms")
+            rows.append(row)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    ok = [r for r in rows if r.get("step_ms_median") is not None]
+    by = {r["agents"]: r["step_ms_median"] for r in ok}
+    return {"available": len(ok) == len(rows), "agent_counts": list(counts),
+            "actuators_per_agent": ACTUATORS_PER_AGENT, "scenarios": AGENT_SCENARIOS,
+            "growth_6_to_24": (by[24] / by[6]) if 6 in by and 24 in by else None,
+            "rows": rows}
 
 
 def main(argv=None) -> int:
@@ -222,7 +325,17 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="closed-loop steps per size")
     ap.add_argument("--plant-steps", type=int, default=50, help=argparse.SUPPRESS)
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--agents-child", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--inproc-steps", type=int, default=30, help=argparse.SUPPRESS)
+    ap.add_argument("--run-dir", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--agents", type=int, nargs="+", default=None, choices=AGENT_COUNTS,
+                    help="agent counts of the agent scaling (default 6 12 24)")
+    ap.add_argument("--out", default=None, help="directory for the Zenoh runs' role logs")
     args = ap.parse_args(argv)
+    if args.agents_child is not None:
+        print(json.dumps(measure_agents(args.agents_child, args.steps or 100, args.inproc_steps,
+                                        args.run_dir), default=float))
+        return 0
     if args.child is not None:
         print(json.dumps(measure_size(args.child, args.steps or 30, args.plant_steps)))
         return 0
@@ -231,7 +344,7 @@ def main(argv=None) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     rows = run_dofs(args.quick, args.divisions, args.steps, progress=say)
-    agents = run_agents(args.quick, progress=say)
+    agents = run_agents(args.quick, progress=say, run_root=args.out, counts=args.agents)
     print(json.dumps({"scaling_dofs": rows, "scaling_agents": agents}, indent=2))
     return 0
 

@@ -271,7 +271,36 @@ def _array_from_wire(name: str, obj: Any, dtype: str,
                      expected: tuple[int | None, ...]) -> np.ndarray:
     """Validate a wire array against ``dtype`` and ``expected`` shape (None = any size >= 1)
     and return a read-only view of its bytes. Nothing is allocated before the declared
-    shape has matched the limits and the byte count."""
+    shape has matched the limits and the byte count.
+
+    Hot path: a well-formed array passes the same checks in a few flat comparisons; anything
+    else goes through `_array_from_wire_checked`, which names the first failing check."""
+    if type(obj) is dict and len(obj) == 3:
+        dt, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
+        if (dt == dtype and type(dt) is str and type(shape) is list
+                and len(shape) == len(expected) and type(data) is bytes):
+            n = 8 if dtype == F8 else 1
+            for d, e in zip(shape, expected):
+                if type(d) is not int or (d < 1 if e is None else d != e):
+                    break
+                n *= d
+            else:
+                if len(data) == n:
+                    if dtype == B1:
+                        raw = np.frombuffer(data, dtype=np.uint8)
+                        if raw.size and raw.max() > 1:
+                            raise MessageError("value", f"{name}: bool bytes must be 0 or 1")
+                        return raw.view(np.bool_).reshape(shape)
+                    arr = np.frombuffer(data, dtype=np.float64).reshape(shape)
+                    if not np.isfinite(arr).all():
+                        raise MessageError("non-finite", f"{name} contains NaN or inf")
+                    return arr
+    return _array_from_wire_checked(name, obj, dtype, expected)
+
+
+def _array_from_wire_checked(name: str, obj: Any, dtype: str,
+                             expected: tuple[int | None, ...]) -> np.ndarray:
+    """`_array_from_wire` one check at a time, each with its own error (the reference)."""
     if not isinstance(obj, dict):
         raise MessageError("type", f"{name} must be an array map, got {type(obj).__name__}")
     for f in ("dtype", "shape", "data"):
@@ -401,6 +430,16 @@ class _MessageBase:
     """Shared behaviour: field-wise equality (arrays compared exactly) and encode()."""
 
     SCHEMA: ClassVar[str]
+    FIELDS: ClassVar[tuple[str, ...]]
+
+    @classmethod
+    def _validated(cls, *values: Any) -> Any:
+        """An instance from field values that ``_from_wire`` has already checked one by one
+        (every check of ``__post_init__``, in the wire order): the checks are not run twice."""
+        obj = object.__new__(cls)
+        for name, v in zip(cls.FIELDS, values):
+            object.__setattr__(obj, name, v)
+        return obj
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -455,7 +494,7 @@ class Measurement(_MessageBase):
         u = _array_from_wire("u", m["u"], F8, (limits.n_inputs,))
         x = m["x_true"]
         x_true = None if x is None else _array_from_wire("x_true", x, F8, (limits.n_state,))
-        return cls(k, t, y, u, x_true)
+        return cls._validated(k, t, y, u, x_true)
 
 
 @dataclass(frozen=True, eq=False)
@@ -505,7 +544,9 @@ class Proposal(_MessageBase):
         pivots = _check_int("pivots", m["pivots"])
         solve_time_s = _check_float("solve_time_s", m["solve_time_s"], nonnegative=True)
         U = _array_from_wire("U", m["U"], F8, (limits.agent_inputs(agent_id), limits.n_moves))
-        return cls(agent_id, k, p, U, cost, status, pivots, solve_time_s)
+        if not 0 <= pivots <= MAX_PIVOTS:
+            raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_PIVOTS}")
+        return cls._validated(agent_id, k, p, U, cost, status, pivots, solve_time_s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -541,7 +582,7 @@ class Accepted(_MessageBase):
         done = _check_bool("done", m["done"])
         U = _array_from_wire("U", m["U"], F8, (limits.n_inputs, limits.n_moves))
         live = _array_from_wire("live", m["live"], B1, (limits.n_agents,))
-        return cls(k, p, U, live, done)
+        return cls._validated(k, p, U, live, done)
 
 
 @dataclass(frozen=True, eq=False)
@@ -574,7 +615,7 @@ class Command(_MessageBase):
         iterations = _check_iteration("iterations", m["iterations"], 0)
         converged = _check_bool("converged", m["converged"])
         u = _array_from_wire("u", m["u"], F8, (limits.n_inputs,))
-        return cls(k, u, iterations, converged)
+        return cls._validated(k, u, iterations, converged)
 
 
 @dataclass(frozen=True, eq=False)

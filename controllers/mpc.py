@@ -19,6 +19,7 @@ subsystem whose observation points the model holds; ``local`` (eq. 38): only age
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,6 +197,7 @@ class LocalMPC:
         self.qp = BoxQP(self.G[np.ix_(self.own_cols, self.own_cols)],
                         settings.u_min, settings.u_max, method=settings.solver)
         self._f = np.zeros(self.G.shape[0])
+        self._f_own = self._f[self.own_cols]
         self._cz = 0.0
         self._warm = None
 
@@ -211,6 +213,7 @@ class LocalMPC:
         if d is not None:
             self._f += cm.Fd @ d
             self._cz += float(z @ (cm.HQS @ d)) + 0.5 * float(d @ (cm.SQS * d)) - float(cm.SQy @ d)
+        self._f_own = self._f[self.own_cols]      # the own rows of f: once per step, not per solve
 
     def predicted_vector(self, U_global: np.ndarray) -> np.ndarray:
         """The predicted inputs' moves (m_pred·nm,) taken from a global (m, nm) trajectory."""
@@ -222,11 +225,9 @@ class LocalMPC:
 
     def solve(self, U_global: np.ndarray) -> Proposal:
         """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50."""
-        import time
-
         t0 = time.perf_counter()
         U_pred = self.predicted_vector(U_global)
-        q = self._f[self.own_cols] + self.G_own_other @ U_pred[self.other_cols]
+        q = self._f_own + self.G_own_other @ U_pred[self.other_cols]
         res = self.qp.solve(q, warm_start=self._warm)
         self._warm = res.active
         elapsed = time.perf_counter() - t0

@@ -61,6 +61,14 @@ class CoordinatorNode:
         self._closed = False
         self._token = None
         self._key_meas = keys.measurement(namespace)
+        self._key_acc = keys.accepted(namespace)
+        self._key_cmd = keys.command(namespace)
+        self._key_tel = keys.telemetry(namespace)
+        # the proposal key of every agent of the run, parsed once (hot path: 1 lookup per proposal)
+        self._proposal_sender = {keys.proposal(namespace, i): i for i in self.it.agents}
+        self._live_mask = np.ones(len(self.it.agents), dtype=bool)
+        self._pending_iteration = None           # the step's last iteration record, published
+                                                 # with the step record after the command
 
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -169,10 +177,12 @@ class CoordinatorNode:
             self._finish(converged=False)
 
     def _on_proposal(self, key: str, prop: Proposal) -> None:
-        try:
-            sender = keys.parse_proposal(key)
-        except ValueError:
-            sender = None
+        sender = self._proposal_sender.get(key)
+        if sender is None:
+            try:
+                sender = keys.parse_proposal(key)
+            except ValueError:
+                sender = None
         if sender != prop.agent_id:
             self.rejects.reject(_Mismatch(), key)
             return
@@ -185,17 +195,20 @@ class CoordinatorNode:
         self._maybe_combine()
 
     def _maybe_combine(self) -> None:
-        if not self.in_step or not self.expected <= set(self.received):
+        if not self.in_step or len(self.received) < len(self.expected) \
+                or not self.expected <= self.received.keys():
             return
         U, rho, done = self.it.combine(self.received)
         rho_max = max(rho.values(), default=0.0)
         self.rho_history.append(rho_max)
         now = self.clock()
-        self._record("iteration", {
+        # every iteration is recorded; only the step's last one goes on the bus, after the
+        # command (`_finish`): no telemetry encoding or publishing between two iterations
+        self._pending_iteration = self._record("iteration", {
             "p": self.it.p, "rho_max": rho_max,
             "cost": {str(i): float(c) for i, c in self.costs.items()},
             "solve_ms": {str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
-            "iteration_ms": 1e3 * (now - self.t_iter)})
+            "iteration_ms": 1e3 * (now - self.t_iter)}, publish=False)
         self.received, self.costs, self.solve_times = {}, {}, {}
         over_budget = (self.step_budget_s is not None
                        and now - self.t_meas > self.step_budget_s)
@@ -205,31 +218,43 @@ class CoordinatorNode:
             self._broadcast(U, done=False)
 
     def _broadcast(self, U: np.ndarray, done: bool) -> None:
-        live = np.array([self.it.live[i] for i in self.it.agents], dtype=bool)
+        live = self._live_mask
+        for j, i in enumerate(self.it.agents):
+            live[j] = self.it.live[i]
         self.t_iter = self.clock()
-        self.bus.publish(keys.accepted(self.ns),
+        self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
 
     def _finish(self, converged: bool) -> None:
         u = self.it.command()
         self.in_step = False
         self._broadcast(self.it.U, done=True)
-        self.bus.publish(keys.command(self.ns),
+        self.bus.publish(self._key_cmd,
                          Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
-        step_ms = 1e3 * (self.clock() - self.t_meas)
+        t_cmd = self.clock()
+        if self._pending_iteration is not None:
+            rec, self._pending_iteration = self._pending_iteration, None
+            self._publish_record(rec)
+        step_ms = 1e3 * (t_cmd - self.t_meas)
         self._record("step", {
             "iterations": self.it.p, "converged": converged, "step_ms": step_ms,
             "rho_max": self.rho_history[-1] if self.rho_history else 0.0,
             "live": [int(self.it.live[i]) for i in self.it.agents],
             "late": sorted(int(i) for i in self.late_agents),
             "u_min": float(u.min()), "u_max": float(u.max()),
-            "t_measurement_s": self.t_meas, "t_command_s": self.clock()})
+            "t_measurement_s": self.t_meas, "t_command_s": t_cmd})
 
-    def _record(self, kind: str, data: dict) -> None:
+    def _record(self, kind: str, data: dict, publish: bool = True) -> dict:
         rec = {"kind": kind, "k": int(self.k), **data}
         self.records.append(rec)
-        self.bus.publish(keys.telemetry(self.ns),
-                         Telemetry(kind=kind, k=self.k, data={"role": "coordinator", **data}).encode())
+        if publish:
+            self._publish_record(rec)
+        return rec
+
+    def _publish_record(self, rec: dict) -> None:
+        data = {k: v for k, v in rec.items() if k not in ("kind", "k")}
+        self.bus.publish(self._key_tel, Telemetry(kind=rec["kind"], k=rec["k"],
+                                                  data={"role": "coordinator", **data}).encode())
 
     def close(self) -> None:
         self._closed = True

@@ -10,8 +10,9 @@ Sections, in this order (each one's failure is recorded in the output, not raise
                 overhead_ratio = step_time / (iterations × bus RTT + critical-path solve time)
   solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py) at 5, 20,
                 30 and 80 inputs (`SOLVER_PLAN`; quick: the paper size, 5 inputs, only)
-  scaling       agents (6, 12, 24; benchmarks/bench_scaling.py says what is missing) and model
-                size (up to 21 006 DOFs; quick: two small meshes), one child process per size
+  scaling       agents (6, 12, 24: scenarios paper, paper12, paper24; Zenoh, clock sim, 100
+                steps, quick 5, plus the in-process reference) and model size (up to 21 006
+                DOFs; quick: two small meshes), one child process per size / agent count
   realtime      clock realtime, Ts = 0.02 s, 1000 steps (quick: 50) over Zenoh: deadline
                 misses and the measurement → command latency distribution
 
@@ -320,16 +321,18 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                      for row in sol["rows"]]
     res["solver_speed_ratio_vs_library"] = sol["ratio"].get("ratio")
 
-    agents = bench_scaling.run_agents(quick, progress=progress)
+    progress("scaling in agents: 6, 12, 24 agents (one child process each)")
+    try:
+        agents = bench_scaling.run_agents(quick, progress=progress, run_root=out)
+    except Exception as e:  # noqa: BLE001
+        agents = {**_error(e), "available": False, "rows": []}
     res["sections"]["scaling_agents"] = agents
-    rows_a = [dict(r) for r in agents["rows"]]
-    if not agents["available"] and isinstance(dist.get("step_ms"), dict):
-        # the one size that exists: the distributed run above (6 agents)
-        rows_a = [{"agents": 6, "step_ms_median": dist["step_ms"]["median"],
-                   "iterations_mean": dist["iterations_mean"], "source": "distributed section"}]
-        rows_a += [{"agents": a, "step_ms_median": None, "status": "not available"}
-                   for a in bench_scaling.AGENT_COUNTS if a != 6]
-    res["scaling_agents"] = rows_a
+    res["scaling_agents"] = [
+        {k: r.get(k) for k in ("agents", "scenario", "step_ms_median", "step_ms_p99",
+                               "iterations_mean", "steps", "transport", "dofs", "n_inputs",
+                               "n_obs", "error") if k in r}
+        | {"inproc_step_ms_median": r.get("inproc", {}).get("step_ms_median")}
+        for r in agents["rows"]]
     res["scaling_agents_available"] = agents["available"]
 
     progress("scaling in model size (one child process per mesh)")
@@ -482,13 +485,25 @@ def format_markdown(res: dict) -> str:
 
     L += ["## Scaling in agents", ""]
     agents = s.get("scaling_agents", {})
-    if not agents.get("available"):
-        L += ["Not available: only 6 subsystems can be built. Missing:", ""]
-        L += [f"- {m}" for m in agents.get("missing", [])]
-        L += ["", f"({agents.get('note', '')}.)", ""]
-    L += ["| agents | step median ms |", "|---:|---:|"]
-    L += [f"| {r['agents']} | {_f(r.get('step_ms_median'), none='not available')} |"
-          for r in res["scaling_agents"]]
+    if agents.get("error"):
+        L += [f"Failed: {agents['error']}.", ""]
+    L += ["Scenarios paper, paper12, paper24 (each sector split into 1, 2, 4 subsystems of 5 "
+          "actuators); paper12/paper24 also use the finer 32-division mesh. Distributed = "
+          "Zenoh, clock sim, S + 2 role processes (plus the launcher with the Zenoh router); "
+          "in-process = the same numerics in one process.", "",
+          "| agents | scenario | DOFs | actuators | obs. points | retained DOFs / agent | "
+          "predicted inputs / agent | steps | step median ms | step p99 ms | iterations | "
+          "in-process step ms |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in agents.get("rows", []):
+        if "error" in r:
+            L.append(f"| {r['agents']} | {r.get('scenario')} | error: {r['error'][:120]} "
+                     "| | | | | | | | | |")
+            continue
+        rd, pi = r["retained_dofs_per_agent"], r["predicted_inputs_per_agent"]
+        L.append(f"| {r['agents']} | {r['scenario']} | {r['dofs']} | {r['n_inputs']} | "
+                 f"{r['n_obs']} | {rd['min']}–{rd['max']} | {pi['min']}–{pi['max']} | "
+                 f"{r.get('steps')} | {_f(r['step_ms_median'])} | {_f(r.get('step_ms_p99'))} | "
+                 f"{_f(r['iterations_mean'])} | {_f(r['inproc']['step_ms_median'])} |")
     L += ["", "## Scaling in model size", "",
           "| divisions | DOFs | retained DOFs / agent | build s | peak MiB | plant step ms | on-line step median ms |",
           "|---:|---:|---:|---:|---:|---:|---:|"]

@@ -132,8 +132,29 @@ def _out_path(args, name: str) -> Path | None:
     return out / name
 
 
+PROFILE_ENV = "REFLECTOR_PROFILE_DIR"
+
+
 def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
-    """Feed ``node`` until ``done()``; returns why it stopped."""
+    """Feed ``node`` until ``done()``; returns why it stopped.
+
+    With the environment variable ``REFLECTOR_PROFILE_DIR`` set (profiling, issue 6), the loop
+    runs under cProfile and leaves ``<dir>/<role>[-<id>].prof`` (pstats format)."""
+    prof_dir = os.environ.get(PROFILE_ENV)
+    if not prof_dir:
+        return _serve_loop(transport, node, stop, args, done, on_item)
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(_serve_loop, transport, node, stop, args, done, on_item)
+    finally:
+        name = args.role + (f"-{args.id}" if getattr(args, "id", None) is not None else "")
+        Path(prof_dir).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(Path(prof_dir) / f"{name}.prof"))
+
+
+def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     parent = args.parent_pid
     last_item = time.monotonic()
     while True:

@@ -86,7 +86,7 @@ def test_bench_quick_writes_every_key(tmp_path):
     out = tmp_path / "bench"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run([sys.executable, "launch.py", "bench", "--quick", "--out", str(out)],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "[bench" in proc.stderr                       # progress lines on stderr
     res = json.loads((out / "bench.json").read_text())
@@ -111,9 +111,18 @@ def test_bench_quick_writes_every_key(tmp_path):
 
     agents = {r["agents"]: r for r in res["scaling_agents"]}
     assert set(agents) == {6, 12, 24}
-    assert agents[6]["step_ms_median"] == pytest.approx(res["step_ms"]["median"], rel=1e-12)
-    if not res["scaling_agents_available"]:
-        assert agents[12]["step_ms_median"] is None and agents[24]["step_ms_median"] is None
+    assert res["scaling_agents_available"], res["sections"]["scaling_agents"]
+    scen = {6: ("paper", 30), 12: ("paper12", 60), 24: ("paper24", 120)}   # 5 actuators each
+    for a, r in agents.items():
+        assert "error" not in r, r
+        assert (r["scenario"], r["n_inputs"]) == scen[a]
+        assert r["transport"] == "zenoh" and r["steps"] == 5
+        assert _finite_pos(r["step_ms_median"]) and r["step_ms_p99"] >= r["step_ms_median"]
+        assert _finite_pos(r["inproc_step_ms_median"])
+        assert 1.0 <= r["iterations_mean"] <= 15.0
+    assert agents[12]["dofs"] == agents[24]["dofs"] > agents[6]["dofs"]   # the finer mesh
+    rows_a = {r["agents"]: r for r in res["sections"]["scaling_agents"]["rows"]}
+    assert rows_a[24]["actuators_per_agent"] == [5] and rows_a[24]["role_processes"] == 26
 
     rows = res["scaling_dofs"]
     assert len(rows) >= 2 and all("error" not in r for r in rows)
@@ -128,5 +137,6 @@ def test_bench_quick_writes_every_key(tmp_path):
 
     md = (out / "bench.md").read_text()
     for text in ("| figure | measured | goal | met |", "≤ 4 ms", "< 20 ms", "≤ 1.5", "≥ 1",
-                 "≤ 2×", "deadline misses", "## Scaling in model size"):
+                 "≤ 2×", "deadline misses", "## Scaling in agents", "| 24 | paper24 |",
+                 "## Scaling in model size"):
         assert text in md, text
