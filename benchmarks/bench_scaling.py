@@ -191,6 +191,7 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     Figures: step time (measurement → command, coordinator clock) median / p99 [ms],
     iterations per step, and what else changes with the scenario: DOFs, actuators m,
     observation points r, the agents' retained DOFs and predicted inputs."""
+    from launcher.bench import role_cpu
     from launcher.config import ConfigError, RunConfig
     from launcher.inproc import run_inproc_loop
     from launcher.run import execute
@@ -246,7 +247,7 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
                converged_steps=summary.get("converged_steps"),
                rms_final_um=1e6 * summary["rms_final_m"],
                zenoh_build_s=summary.get("build_s"), zenoh_wall_s=time.perf_counter() - t2,
-               run_dir=str(run_dir))
+               run_dir=str(run_dir), role_cpu=role_cpu(run_dir, summary["steps"]))
     return row
 
 

@@ -124,6 +124,29 @@ def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None,
             "coordinator_ms_per_step": _stats(coord), "overhead_ratio": _stats(ratios)}
 
 
+def role_cpu(run_dir, steps: int) -> dict | None:
+    """CPU time per step of each role process of a Zenoh run [ms] (all its threads, while it
+    served its loop: ``loop.cpu_s`` of ``roles/<role>.json``, launcher/roles.py), their sum,
+    and the sum over the loop's wall time of the busiest role (utilisation of the cores)."""
+    roles = Path(run_dir) / "roles"
+    out, wall = {}, 0.0
+    for f in sorted(roles.glob("*.json")):
+        try:
+            loop = json.loads(f.read_text()).get("loop") or {}
+        except (OSError, json.JSONDecodeError):
+            continue
+        if "cpu_s" in loop and steps > 0:
+            out[f.stem] = 1e3 * loop["cpu_s"] / steps
+            wall = max(wall, loop.get("wall_s", 0.0))
+    if not out:
+        return None
+    agents = [v for k, v in out.items() if k.startswith("agent-")]
+    total = sum(out.values())
+    return {"per_role_ms_per_step": out, "agents_ms_per_step": sum(agents),
+            "total_ms_per_step": total,
+            "cores_busy": (total * steps / 1e3) / wall if wall > 0 else None}
+
+
 def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: Path,
                         cores: int) -> dict:
     """Paper case, 6 agents, clock sim: over Zenoh if available, else in-process; the Zenoh
@@ -168,6 +191,7 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: P
             "rms_final_um": 1e6 * summary["rms_final_m"],
             "reduction_pct": summary["reduction_pct"],
             "bus_rtt_ms_used": rtt_ms, "cores_used": cores, "split": split,
+            "role_cpu": role_cpu(run_dir, summary["steps"]) if over_bus else None,
             "overhead_ratio": split["overhead_ratio"]["median"]}
 
 
@@ -447,6 +471,14 @@ def format_markdown(res: dict) -> str:
               f"| per step: coordinator | {_f(sp_['coordinator_ms_per_step']['median'], '{:.3f}')} ms | "
               f"{_f(sp_['coordinator_ms_per_step']['p99'], '{:.3f}')} ms |",
               f"| overhead ratio | {_f(sp_['overhead_ratio']['median'])} | {_f(sp_['overhead_ratio']['p99'])} |", ""]
+        rc = dist.get("role_cpu")
+        if rc:
+            per = rc["per_role_ms_per_step"]
+            L += [f"CPU per step of the role processes (all threads, while serving): "
+                  f"coordinator {_f(per.get('coordinator'))} ms, plant {_f(per.get('plant'))} ms, "
+                  f"agents {_f(rc['agents_ms_per_step'])} ms in all; total "
+                  f"{_f(rc['total_ms_per_step'])} ms per step, "
+                  f"{_f(rc['cores_busy'])} cores busy on average.", ""]
         ref = dist.get("inproc_reference")
         if ref:
             L += [f"The same {dist['steps']} steps in one process (in-process bus, agents solved "

@@ -140,6 +140,18 @@ def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
 
     With the environment variable ``REFLECTOR_PROFILE_DIR`` set (profiling, issue 6), the loop
     runs under cProfile and leaves ``<dir>/<role>[-<id>].prof`` (pstats format)."""
+    t_cpu, t_wall = time.process_time(), time.perf_counter()
+    try:
+        return _serve_profiled(transport, node, stop, args, done, on_item)
+    finally:
+        # CPU of the whole process (every thread: Zenoh's too) while it served the loop
+        LOOP_STATS.update(cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
+
+
+LOOP_STATS: dict = {}          # cpu_s, wall_s of the last `_serve` (into the role's JSON)
+
+
+def _serve_profiled(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     prof_dir = os.environ.get(PROFILE_ENV)
     if not prof_dir:
         return _serve_loop(transport, node, stop, args, done, on_item)
@@ -235,7 +247,7 @@ def plant_main(args) -> int:
             "rejected_commands": node.plant.rejected_commands,
             "deadline_misses": node.deadline_misses,
             "command_latency_ms": [1e3 * s for s in node.command_latency_s],
-            "events": node.events})
+            "events": node.events, "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -273,7 +285,7 @@ def coordinator_main(args) -> int:
     log.info("coordinator stops: %s at step %d", why, node.k)
     _write_json(_out_path(args, "coordinator.json"), {
         "why": why, "records": node.records, "events": node.events,
-        "rejected": node.rejects.counts})
+        "rejected": node.rejects.counts, "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -306,7 +318,7 @@ def agent_main(args) -> int:
     log.info("agent %d stops: %s after %d proposals", args.id, why, node.proposals_sent)
     _write_json(_out_path(args, f"agent-{args.id}.json"), {
         "why": why, "proposals": node.proposals_sent, "failed_solves": node.failed_solves,
-        "rejected": node.rejects.counts})
+        "rejected": node.rejects.counts, "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
