@@ -57,6 +57,14 @@ _HOST_PORT_RE = re.compile(r"^(?:\[(?P<v6>[0-9A-Fa-f:.%\w]+)\]|(?P<host>[^\s:\[\
 
 _CLOSED = object()  # inbox sentinel put by close()
 
+# Zenoh's tokio runtimes (RON, read once per process when the first session starts): one rx
+# worker instead of the default two. Every sample ends in a Python callback that needs the
+# GIL, so a second rx thread cannot run in parallel; it only adds wake-ups. Measured on the
+# 6-agent paper run over Zenoh (2 cores, 60 steps, 2 runs each): step median 23.5 / 22.9 ms
+# against 26.5 / 28.0 ms with the default. An explicit ZENOH_RUNTIME in the environment wins.
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+
 
 class BusConfigError(ValueError):
     """Invalid bus options (endpoint, mode, namespace, config file)."""
@@ -238,6 +246,7 @@ class ZenohTransport:
         self._watchers: dict[str, zenoh.Subscriber] = {}
         self._tokens: set[ZenohToken] = set()
         self._closed = False
+        os.environ.setdefault(ZENOH_RUNTIME_ENV, DEFAULT_ZENOH_RUNTIME)
         self.session = zenoh.open(self.options.to_zenoh_config())
 
     @property
