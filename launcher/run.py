@@ -73,7 +73,6 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
 
 def _execute_static(cfg, model, bvls, progress):
     """LS / PSO baselines: one static command computed once, applied as a step (section 8)."""
-    from launcher.system import System  # noqa: F401  (same plant construction as MPC runs)
     from plant.simulator import Plant
 
     G = static_influence_matrix(model)

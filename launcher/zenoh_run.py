@@ -188,10 +188,6 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
             if time.monotonic() - t_start > budget:
                 raise RunFailed(f"the run did not finish within {budget:.0f} s "
                                 f"(last step {last_k}); see {run_dir / 'logs'}")
-            for name in ("coordinator",):
-                code = children.procs[name].poll()
-                if code not in (None, 0) and last_k < cfg.steps:
-                    pass                      # the plant applies its loss policy and finishes
             item = session.receive(0.05)
             if item is None:
                 continue
