@@ -6,6 +6,10 @@
     proposals p    →  eq. 34, ρ_i, broadcast accepted (k, p) … until ε or p_max
     done           →  broadcast accepted (k, p, done), command u(k) to the plant, telemetry
 
+Every iteration is kept in ``records``; on the bus the step's telemetry is its last iteration
+record and its step record, both published after the command (nothing is encoded or published
+for telemetry between two iterations: the hot path carries only Accepted and Proposal).
+
 Agents are live while their liveliness token exists. A token that disappears mid-step, or a
 proposal missing at the iteration deadline (``deadline_s``; None = wait, as in the
 deterministic in-process run), drops the agent for the rest of the step: its actuators follow the
