@@ -54,7 +54,7 @@ def add_role_arguments(p, role: str) -> None:
                         "(default 1.0 in --clock sim, 0.4·Ts in --clock realtime)")
     p.add_argument("--step-budget", type=float, default=None, metavar="S",
                    help="coordinator, --clock realtime: send the command after S seconds of "
-                        "iterating (default 0.35·Ts: the command, the plant's integration of "
+                        "iterating (default 0.25·Ts: the command, the plant's integration of "
                         "the period and the bus must all fit in Ts)")
     p.add_argument("--on-coordinator-loss", choices=("hold", "ramp"), default="hold",
                    help="plant: what the amplifier does if the coordinator dies")
@@ -256,7 +256,7 @@ def plant_main(args) -> int:
 def _step_budget(args, cfg) -> float | None:
     if cfg.clock != "realtime":
         return None
-    return args.step_budget if args.step_budget is not None else 0.35 * cfg.ts
+    return args.step_budget if args.step_budget is not None else 0.25 * cfg.ts
 
 
 @_role_entry
