@@ -60,9 +60,11 @@ def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transpor
     return summary
 
 
-def failed_agents_report(kills, events) -> list:
-    """Each kill with the step it happened before and the coordinator's detection of it."""
+def failed_agents_report(kills, events, rms_m=None) -> list:
+    """Each kill with the step it happened before, the coordinator's detection of it, and what
+    happened to the true RMS residual: at the kill and just before the next kill (or the end)."""
     out = []
+    steps = sorted({k["step"] for k in kills})
     for kill in kills:
         det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
                     and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
@@ -70,6 +72,11 @@ def failed_agents_report(kills, events) -> list:
                     "detected_at_step": None if det is None else det["k"],
                     "detection_latency_ms": None if det is None
                     else max(0.0, 1e3 * (det["wall_s"] - kill["wall_s"]))})
+        if rms_m is not None and len(rms_m):
+            later = [k for k in steps if k > kill["step"]]
+            until = min(later[0] if later else len(rms_m) - 1, len(rms_m) - 1)
+            out[-1]["rms_at_kill_m"] = float(rms_m[min(kill["step"], len(rms_m) - 1)])
+            out[-1]["rms_before_next_event_m"] = float(rms_m[until])
     return out
 
 

@@ -58,7 +58,7 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
     nodes = run_inproc_loop(system, progress)
     plant, coord = nodes["plant"], nodes["coordinator"]
     steps = [r for r in coord.records if r["kind"] == "step"]
-    failed = failed_agents_report(nodes["kills"], coord.events)
+    failed = failed_agents_report(nodes["kills"], coord.events, plant.trajectory()["rms_m"])
     rejected = {}
     for node in [plant, coord, *nodes["agents"].values()]:
         for kind, n in node.rejects.counts.items():

@@ -241,7 +241,8 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
     steps = [r for r in records if r["kind"] == "step"]
     latency = plant.get("command_latency_ms", [])
     summary = summarize(cfg, traj, steps, bvls_rms_m, transport="zenoh",
-                        failed_agents=failed_agents_report(kill_log, coord["events"]),
+                        failed_agents=failed_agents_report(kill_log, coord["events"],
+                                                             traj["rms_m"]),
                         rejected=rejected, deadline_misses=plant.get("deadline_misses", 0),
                         extra={"build_s": build_s, "restarted_agents": restart_log,
                                "plant_rejected_commands": plant.get("rejected_commands", 0),

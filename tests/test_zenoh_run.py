@@ -60,6 +60,7 @@ def test_kill_and_restart_drill(tmp_path):
         assert failed[i]["killed_before_step"] == step
         assert failed[i]["detected_at_step"] in (step - 1, step), failed[i]
         assert failed[i]["detection_latency_ms"] < 1000.0
+        assert failed[i]["rms_at_kill_m"] > 0 and failed[i]["rms_before_next_event_m"] > 0
     steps = {r["k"]: r for r in records if r["kind"] == "step"}
     assert steps[20]["live"] == [0, 0, 1, 0, 1, 1]
     assert steps[26]["live"] == [0, 1, 1, 0, 1, 1]         # agent 2 rejoined
