@@ -126,26 +126,31 @@ def measure_size(divisions: int, steps: int, plant_steps: int, seed: int = 0) ->
     }
 
 
-def measure_size_in_child(divisions: int, steps: int, plant_steps: int,
-                          timeout: float = CHILD_TIMEOUT_S) -> dict:
-    """`measure_size` in a fresh Python process; its JSON is the last stdout line."""
+def _run_child(cmd: list, what: str, timeout: float) -> dict:
+    """Run a measuring child process (one BLAS thread, as launch.py sets for every role);
+    its JSON result is the last line of its stdout."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")  # as launch.py sets for every role
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", str(divisions),
-           "--steps", str(steps), "--plant-steps", str(plant_steps)]
+        env.setdefault(var, "1")
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
-        proc.communicate(timeout=10)
-        raise ScalingError(f"divisions {divisions}: child timed out after {timeout:.0f} s") from None
+        proc.communicate(timeout=30)
+        raise ScalingError(f"{what}: child timed out after {timeout:.0f} s") from None
     if proc.returncode != 0:
-        raise ScalingError(f"divisions {divisions}: child exited {proc.returncode}: "
-                           f"{err.strip()[-1500:]}")
+        raise ScalingError(f"{what}: child exited {proc.returncode}: {err.strip()[-1500:]}")
     return json.loads(out.strip().splitlines()[-1])
+
+
+def measure_size_in_child(divisions: int, steps: int, plant_steps: int,
+                          timeout: float = CHILD_TIMEOUT_S) -> dict:
+    """`measure_size` in a fresh Python process; its JSON is the last stdout line."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", str(divisions),
+           "--steps", str(steps), "--plant-steps", str(plant_steps)]
+    return _run_child(cmd, f"divisions {divisions}", timeout)
 
 
 def run_dofs(quick: bool = False, divisions=None, steps: int | None = None,
@@ -254,24 +259,10 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
 def measure_agents_in_child(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
                             timeout: float = CHILD_TIMEOUT_S) -> dict:
     """`measure_agents` in a fresh Python process; its JSON is the last stdout line."""
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")
     cmd = [sys.executable, str(Path(__file__).resolve()), "--agents-child", str(agents),
            "--steps", str(zenoh_steps), "--inproc-steps", str(inproc_steps),
            "--run-dir", str(run_dir)]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate(timeout=30)
-        raise ScalingError(f"{agents} agents: child timed out after {timeout:.0f} s") from None
-    if proc.returncode != 0:
-        raise ScalingError(f"{agents} agents: child exited {proc.returncode}: "
-                           f"{err.strip()[-1500:]}")
-    return json.loads(out.strip().splitlines()[-1])
+    return _run_child(cmd, f"{agents} agents", timeout)
 
 
 def run_agents(quick: bool = False, progress=None, run_root=None, counts=None,
