@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from bus_schemas import keys
-from bus_schemas.messages import Accepted, Command, Measurement, Proposal
+from bus_schemas.messages import (Accepted, Command, DecodeError, Limits, Measurement, Proposal,
+                                  decode)
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
 from launcher.config import AgentEvent, RunConfig
 from launcher.run import execute
@@ -113,10 +114,17 @@ def _stale(ns, k_latest):
                                             solve_time_s=0.0).encode())]
 
 
+_ANY_SIZE = Limits(n_obs=None, n_inputs=None, n_agents=None, inputs_per_agent=None,
+                   n_moves=None)
+
+
 def _k_of(payload) -> int:
+    """The step of a valid measurement, else -1. The tool hears its own garbage too (some of
+    it carries k = 1 on the measurement key): counting that as the plant's step would make
+    its "stale" command the current one."""
     try:
-        return int(msgpack.unpackb(payload).get("k", -1))
-    except Exception:
+        return decode(payload, _ANY_SIZE, Measurement).k
+    except DecodeError:
         return -1
 
 
