@@ -22,7 +22,10 @@ Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
   offline and the block steps run as scalar Python (numpy call overhead
   dominates at that size).
   It falls back to Lemke after a bounded number of steps, so it is exact and
-  finite.
+  finite. When numba can be imported (and ``kernel=True``, the default), the
+  iterations run in the compiled kernel :mod:`controllers.boxqp_kernel` (the same
+  method and tests on dense arrays: the offline maps for n <= 6 free inputs,
+  else a Cholesky factor of the free block per step); otherwise in numpy/Python.
 
 Both return a :class:`QPResult` whose ``u`` is always inside [lo, hi]; the status
 says whether it is a verified solution.
@@ -38,7 +41,16 @@ import scipy.linalg as sla
 
 from controllers.lcp import LCPStatus, lemke
 
-__all__ = ["QPStatus", "QPResult", "BoxQP", "BoxQPInputError", "NotPositiveDefiniteError"]
+try:
+    from controllers import boxqp_kernel as _bk
+except ImportError:           # numba missing: the numpy path is used, silently
+    _bk = None
+
+#: True when the compiled kernel can be used (numba importable); tests may set it False.
+HAVE_KERNEL = _bk is not None
+
+__all__ = ["QPStatus", "QPResult", "BoxQP", "BoxQPInputError", "NotPositiveDefiniteError",
+           "HAVE_KERNEL"]
 
 # Backend tolerances (relative to the problem scales; see BoxQP.__init__).
 _ROUNDOFF_RTOL = 1e-10   # recovered U may leave the box by this x scale of the terms (then clipped)
@@ -90,6 +102,25 @@ class QPResult:
     iterations: int
     active: np.ndarray
     method: str = "active-set"
+
+
+_SOLVED = QPStatus.SOLVED
+_new_object = object.__new__
+_set_fields = tuple(QPResult.__dict__[f].__set__ for f in ("u", "status", "iterations", "active",
+                                                          "method"))
+
+
+def _result(u, status, iterations, active, method="active-set") -> QPResult:
+    """QPResult(u, status, iterations, active, method), built through the slot
+    descriptors (the frozen dataclass's __init__ costs ~0.3 µs more per solve)."""
+    r = _new_object(QPResult)
+    su, ss, si, sa, sm = _set_fields
+    su(r, u)
+    ss(r, status)
+    si(r, iterations)
+    sa(r, active)
+    sm(r, method)
+    return r
 
 
 class BoxQPInputError(ValueError):
@@ -145,6 +176,12 @@ class BoxQP:
     precompute : build the maps of all 3^n active sets offline (default: when
         3^n <= 729, i.e. n <= 6 free inputs — the paper's agents have 5), so
         that every active-set step online is a map evaluation.
+    kernel : run the active-set method in the compiled kernel
+        (:mod:`controllers.boxqp_kernel`) when numba is importable (default);
+        False forces the numpy path. ``uses_kernel`` says which one runs. The
+        kernel and the numpy path take the same steps; their solutions agree to
+        round-off. With the kernel the set cache holds only the offline maps
+        (precompute); without precompute every step is a Cholesky solve.
 
     Offline work: Cholesky factor L of P (P = L Lᵀ), P⁻¹ = L⁻ᵀ L⁻¹, the LCP
     matrix M = [[P⁻¹, −P⁻¹], [−P⁻¹, P⁻¹]] (2n, 2n) of eq. 47. ``solve`` forms
@@ -158,7 +195,7 @@ class BoxQP:
 
     def __init__(self, P, lo, hi, method: str = "active-set", *, max_iter: int | None = None,
                  cache_size: int = 1024, max_pivots: int | None = None,
-                 precompute: bool | None = None, fallback: bool = True):
+                 precompute: bool | None = None, fallback: bool = True, kernel: bool = True):
         P = np.asarray(P, dtype=float)
         if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
             raise BoxQPInputError(f"P must be a non-empty square matrix, got shape {P.shape}")
@@ -183,6 +220,7 @@ class BoxQP:
         if np.any(np.diag(L) <= 0.0) or not np.all(np.isfinite(L)):
             raise NotPositiveDefiniteError("P is not positive definite (Cholesky failed)")
 
+        self._B = None                      # the compiled kernel's buffer (_setup_kernel)
         self.n = n
         self.method = method
         self.P = P
@@ -191,7 +229,7 @@ class BoxQP:
         self.L = L
         self.Pinv = _spd_inverse(P)
         self.M_lcp = np.block([[self.Pinv, -self.Pinv], [-self.Pinv, self.Pinv]])
-        self.max_iter = 4 * n + 20 if max_iter is None else int(max_iter)
+        self.max_iter = 4 * n + 20 if max_iter is None else max_iter
         self.max_pivots = max_pivots
         self.fallback = bool(fallback)
         self.cache_size = int(cache_size)
@@ -225,8 +263,13 @@ class BoxQP:
         n_sets = 3 ** int(np.count_nonzero(~self.fixed))
         if precompute is None:
             precompute = n_sets <= _PRECOMPUTE_MAX_SETS and method == "active-set"
-        if precompute and n_sets <= self.cache_size:
+        self._precomputed = bool(precompute and n_sets <= self.cache_size)
+        if self._precomputed:
             self._precompute()
+        self._kernel = None
+        self.uses_kernel = bool(kernel and HAVE_KERNEL and method == "active-set")
+        if self.uses_kernel:
+            self._setup_kernel()
 
     # ----------------------------------------------------------------- helpers
     def _precompute(self) -> None:
@@ -239,6 +282,57 @@ class BoxQP:
             self._cache[active.tobytes()] = entry
             self._by_id[id(entry[2])] = entry
         self.n_cache_builds += 3 ** free_idx.size
+
+    def _setup_kernel(self) -> None:
+        """Offline: the buffer of the compiled kernel with, when all maps are
+        precomputed, their stack G (3^m, n, n+1) indexed by the sets' base-3
+        codes (see :mod:`controllers.boxqp_kernel`)."""
+        n = self.n
+        self._code_of = {}                 # id(active array of a map) -> its code
+        maps = None
+        if self._precomputed:
+            entries = [e for e in self._cache.values() if e.__class__ is tuple]
+            codes = _bk.set_codes(np.array([e[2] for e in entries]), self.fixed)
+            maps = np.empty((3 ** int(np.count_nonzero(~self.fixed)), n, n + 1))
+            acts = [None] * maps.shape[0]
+            for c, e in zip(codes.tolist(), entries):
+                maps[c] = e[0]
+                acts[c] = e[2]
+                self._code_of[id(e[2])] = c
+            self._act_of = acts
+        B, F, _, _ = _bk.pack(self.P, self.lo, self.hi, self.fixed, self._dual_tol,
+                              self._max_iter, self._pdas_backup, maps)
+        self._B = B
+        self._ku = F[2 * n + 3]            # U of a solved set (a view: copied per result)
+        self._kx = F[2 * n + 5]            # the projected point after max_iter
+        self._kact = B[B[5] + 2 * n:B[5] + 3 * n]   # I[2], the set (in and out)
+        self._cold_code = int(_bk.set_codes(self._cold, self.fixed))
+        self._kernel = _bk.active_set_kernel
+
+    @property
+    def max_iter(self) -> int:
+        """Iteration bound of the active-set method (>= 1) before the Lemke fallback."""
+        return self._max_iter
+
+    @max_iter.setter
+    def max_iter(self, value: int) -> None:
+        value = int(value)
+        if value < 1:
+            raise BoxQPInputError(f"max_iter must be >= 1, got {value}")
+        self._max_iter = value
+        if self._B is not None:
+            self._B[1] = value
+
+    @property
+    def pdas_backup(self) -> int:
+        """Primal-dual steps allowed without fewer KKT violations (phase 1 of _iterate)."""
+        return self._pdas_backup
+
+    @pdas_backup.setter
+    def pdas_backup(self, value: int) -> None:
+        self._pdas_backup = int(value)
+        if self._B is not None:
+            self._B[2] = int(value)
 
     def _warm_active(self, warm_start) -> np.ndarray:
         a = warm_start.active if isinstance(warm_start, QPResult) else warm_start
@@ -353,6 +447,23 @@ class BoxQP:
         self.n_solves += 1
         if self._lemke:
             return self._solve_lemke(q)
+        kernel = self._kernel
+        if kernel is not None:
+            if warm_start is None:
+                code = self._cold_code
+            else:
+                a = warm_start.active if warm_start.__class__ is QPResult else warm_start
+                code = self._code_of.get(id(a), -1)    # an array of an offline map: its code
+                if code < 0:
+                    self._kact[:] = self._warm_active(warm_start)
+            if not q.flags.c_contiguous:
+                q = np.ascontiguousarray(q)
+            status, it, code = kernel(q, self._B, code)
+            if status == 0:
+                if code >= 0:
+                    return _result(self._ku.copy(), _SOLVED, it, self._act_of[code])
+                return _result(self._ku.copy(), _SOLVED, it, self._kernel_active())
+            return self._kernel_failed(q, status, it, code)
         # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
         if warm_start is None:
             entry = self._cache.get(self._cold_key)
@@ -385,6 +496,26 @@ class BoxQP:
         else:
             active = self._warm_active(warm_start)
         return self._iterate(q, active)
+
+    def _kernel_active(self) -> np.ndarray:
+        """The kernel's final set as a new read-only int8 array (n,)."""
+        act = self._kact.astype(np.int8)
+        act.flags.writeable = False
+        return act
+
+    def _kernel_failed(self, q: np.ndarray, status: int, it: int, code: int) -> QPResult:
+        """A kernel solve that did not end SOLVED: raise on bad data, else the
+        max_iter outcome of :meth:`_iterate` (Lemke fallback or MAX_ITER)."""
+        if status == _bk.STATUS_NONFINITE:
+            raise BoxQPInputError("q must be finite")
+        if status == _bk.STATUS_NOT_PD:
+            raise NotPositiveDefiniteError("free block of P not positive definite (Cholesky)")
+        if not self.fallback:
+            act = self._act_of[code] if code >= 0 else self._kernel_active()
+            return QPResult(self._kx.copy(), QPStatus.MAX_ITER, it, act)
+        self.n_fallbacks += 1
+        res = self._solve_lemke(q)
+        return QPResult(res.u, res.status, it + res.iterations, res.active, "lemke-fallback")
 
     def _pdas_small(self, entry, tl: list) -> QPResult | None:
         """Phase 1 of :meth:`_iterate` in scalar Python for small n (numpy call
