@@ -105,6 +105,7 @@ class QPResult:
 
 
 _SOLVED = QPStatus.SOLVED
+_F64 = np.dtype(np.float64)
 _new_object = object.__new__
 _set_fields = tuple(QPResult.__dict__[f].__set__ for f in ("u", "status", "iterations", "active",
                                                           "method"))
@@ -440,13 +441,11 @@ class BoxQP:
         from the unconstrained minimizer.
         Returns a :class:`QPResult`; u is always within [lo, hi].
         """
-        if q.__class__ is not np.ndarray or q.dtype != np.float64:
+        if q.__class__ is not np.ndarray or q.dtype is not _F64:
             q = np.asarray(q, dtype=float)
         if q.shape != self._shape:
             raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
         self.n_solves += 1
-        if self._lemke:
-            return self._solve_lemke(q)
         kernel = self._kernel
         if kernel is not None:
             if warm_start is None:
@@ -464,6 +463,8 @@ class BoxQP:
                     return _result(self._ku.copy(), _SOLVED, it, self._act_of[code])
                 return _result(self._ku.copy(), _SOLVED, it, self._kernel_active())
             return self._kernel_failed(q, status, it, code)
+        if self._lemke:
+            return self._solve_lemke(q)
         # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
         if warm_start is None:
             entry = self._cache.get(self._cold_key)

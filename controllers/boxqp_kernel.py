@@ -87,77 +87,76 @@ def set_codes(active: np.ndarray, fixed: np.ndarray) -> np.ndarray:
     return (np.asarray(active, dtype=np.int64)[..., free_idx] + 1) @ pw
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _minimizer(q, F, I, G, maps, code):
     """U and the held rows of g = P U + q for the set in I[2] (code: its base-3
     number when the maps G are used, else ignored). Writes F rows 2n+3, 2n+4.
-    Returns False if the free block of P is not positive definite."""
+    Returns False if the free block of P is not positive definite.
+    (Rows are indexed in place, without views: each view costs reference counts.)"""
     n = q.size
-    u = F[2 * n + 3]
-    g = F[2 * n + 4]
-    act = I[_I_ACT]
-    lo = F[n + _R_LO]
-    hi = F[n + _R_HI]
+    ru = 2 * n + 3
+    rg = ru + 1
+    rlo = n + _R_LO
+    rhi = n + _R_HI
     if maps:
-        Gc = G[code]
         for i in range(n):
-            s = Gc[i, n]
+            s = G[code, i, n]
             for j in range(n):
-                s += Gc[i, j] * q[j]
-            u[i] = s
+                s += G[code, i, j] * q[j]
+            F[ru, i] = s
     else:
-        fr = I[_I_FREE]
         m = 0
         for i in range(n):
-            if act[i] == 0:
-                fr[m] = i
+            a = I[_I_ACT, i]
+            if a == 0:
+                I[_I_FREE, m] = i
                 m += 1
-            elif act[i] > 0:
-                u[i] = hi[i]
+            elif a > 0:
+                F[ru, i] = F[rhi, i]
             else:
-                u[i] = lo[i]
-        L = F[n + _R_L:2 * n + _R_L]
-        rhs = F[2 * n + 7]
-        # rhs = −(q_F + P_FA b_A); Cholesky P_FF = L Lᵀ (lower, in place)
+                F[ru, i] = F[rlo, i]
+        rl = n + _R_L                              # L (m, m) in rows rl.., lower
+        rr = 2 * n + 7                             # rhs, then U_F
+        # rhs = −(q_F + P_FA b_A); Cholesky P_FF = L Lᵀ in place
         for ii in range(m):
-            i = fr[ii]
+            i = I[_I_FREE, ii]
             s = -q[i]
             for j in range(n):
-                if act[j] != 0:
-                    s -= F[i, j] * u[j]
-            rhs[ii] = s
+                if I[_I_ACT, j] != 0:
+                    s -= F[i, j] * F[ru, j]
+            F[rr, ii] = s
         for jj in range(m):
-            j = fr[jj]
+            j = I[_I_FREE, jj]
             s = F[j, j]
             for kk in range(jj):
-                s -= L[jj, kk] * L[jj, kk]
+                s -= F[rl + jj, kk] * F[rl + jj, kk]
             if not s > 0.0:
                 return False
             d = np.sqrt(s)
-            L[jj, jj] = d
+            F[rl + jj, jj] = d
             for ii in range(jj + 1, m):
-                t = F[fr[ii], j]
+                t = F[I[_I_FREE, ii], j]
                 for kk in range(jj):
-                    t -= L[ii, kk] * L[jj, kk]
-                L[ii, jj] = t / d
+                    t -= F[rl + ii, kk] * F[rl + jj, kk]
+                F[rl + ii, jj] = t / d
         for ii in range(m):                      # L y = rhs
-            s = rhs[ii]
+            s = F[rr, ii]
             for kk in range(ii):
-                s -= L[ii, kk] * rhs[kk]
-            rhs[ii] = s / L[ii, ii]
+                s -= F[rl + ii, kk] * F[rr, kk]
+            F[rr, ii] = s / F[rl + ii, ii]
         for ii in range(m - 1, -1, -1):          # Lᵀ U_F = y
-            s = rhs[ii]
+            s = F[rr, ii]
             for kk in range(ii + 1, m):
-                s -= L[kk, ii] * rhs[kk]
-            rhs[ii] = s / L[ii, ii]
+                s -= F[rl + kk, ii] * F[rr, kk]
+            F[rr, ii] = s / F[rl + ii, ii]
         for ii in range(m):
-            u[fr[ii]] = rhs[ii]
+            F[ru, I[_I_FREE, ii]] = F[rr, ii]
     for i in range(n):
-        if act[i] != 0:
+        if I[_I_ACT, i] != 0:
             s = q[i]
             for j in range(n):
-                s += F[i, j] * u[j]
-            g[i] = s
+                s += F[i, j] * F[ru, j]
+            F[rg, i] = s
     return True
 
 
@@ -166,8 +165,8 @@ def active_set_kernel(q, B, code):
     """Active-set solve of min ½UᵀPU + qᵀU, lo <= U <= hi (DESIGN.md section 5).
 
     q (n,) float64; B from :func:`pack` (its I[2] holds the warm-start set when
-    code < 0); code: base-3 number of the warm-start set (with the maps; < 0:
-    read I[2]). Without maps each step is a Cholesky solve of the free block.
+    code < 0); code: base-3 number of the warm-start set (< 0: read I[2]).
+    Without maps each step is a Cholesky solve of the free block.
     Phase 1: primal-dual active-set steps while the number of KKT violations
     falls (pdas_backup steps of grace); phase 2: the primal active-set method
     from the projection of the best phase-1 point (see
@@ -190,37 +189,32 @@ def active_set_kernel(q, B, code):
     F = B[B[4]:B[5]].view(np.float64).reshape((2 * n + 8, n))
     I = B[B[5]:B[6]].reshape((7, n))
     G = B[B[6]:].view(np.float64).reshape((nmaps, n, n + 1))
-    lo = F[n + _R_LO]
-    hi = F[n + _R_HI]
+    rlo = n + _R_LO
+    rhi = n + _R_HI
     tol = F[n + _R_TOL, 0]
-    u = F[2 * n + 3]
-    g = F[2 * n + 4]
-    x = F[2 * n + 5]
-    best_u = F[2 * n + 6]
-    p = F[2 * n + 7]
-    pw = I[_I_PW]
-    fixed = I[_I_FIXED]
-    act = I[_I_ACT]
-    best_set = I[_I_BEST]
-    new = I[_I_NEW]
+    ru = 2 * n + 3                               # U
+    rg = ru + 1                                  # g (held rows)
+    rx = ru + 2                                  # x, the phase-2 point
+    rb = ru + 3                                  # best U
+    rp = ru + 4                                  # step p
+    A, BEST, NEW, PW, FX = _I_ACT, _I_BEST, _I_NEW, _I_PW, _I_FIXED
     if maps and code >= nmaps:
         code = -1
     if code >= 0:                               # decode the set from its number
         c = code
         for i in range(n):
-            if fixed[i]:
-                act[i] = -1
-        for i in range(n):
-            if not fixed[i]:
-                act[i] = c % 3 - 1
+            if I[FX, i]:
+                I[A, i] = -1
+            else:
+                I[A, i] = c % 3 - 1
                 c //= 3
     else:                                       # sanitise a given set
         code = 0
         for i in range(n):
-            a = act[i]
-            a = -1 if (a < 0 or fixed[i]) else (1 if a > 0 else 0)
-            act[i] = a
-            code += (a + 1) * pw[i]
+            a = I[A, i]
+            a = -1 if (a < 0 or I[FX, i]) else (1 if a > 0 else 0)
+            I[A, i] = a
+            code += (a + 1) * I[PW, i]
     best = n + 1
     backup = pdas_backup
     it = 0
@@ -231,55 +225,59 @@ def active_set_kernel(q, B, code):
             return STATUS_NOT_PD, it, -1
         count = 0
         for i in range(n):
-            a = act[i]
-            new[i] = a
+            a = I[A, i]
+            b = a
             if a == 0:
-                if u[i] < lo[i]:
-                    new[i] = -1
+                ui = F[ru, i]
+                if ui < F[rlo, i]:
+                    b = -1
                     count += 1
-                elif u[i] > hi[i]:
-                    new[i] = 1
+                elif ui > F[rhi, i]:
+                    b = 1
                     count += 1
-            elif not fixed[i]:
-                if (a > 0 and g[i] > tol) or (a < 0 and g[i] < -tol):
-                    new[i] = 0
+            elif not I[FX, i]:
+                gi = F[rg, i]
+                if (a > 0 and gi > tol) or (a < 0 and gi < -tol):
+                    b = 0
                     count += 1
+            I[NEW, i] = b
         if count == 0:
             return STATUS_SOLVED, it, code if maps else -1
         if count < best:
             best = count
             backup = pdas_backup
             for i in range(n):
-                best_u[i] = u[i]
-                best_set[i] = act[i]
+                F[rb, i] = F[ru, i]
+                I[BEST, i] = I[A, i]
         else:
             backup -= 1
             if backup <= 0:
                 break
         code = 0
         for i in range(n):
-            act[i] = new[i]
-            code += (new[i] + 1) * pw[i]
+            b = I[NEW, i]
+            I[A, i] = b
+            code += (b + 1) * I[PW, i]
     # ---- phase 2: primal active-set method from the projected best point
     code = 0
     for i in range(n):
-        xi = min(max(best_u[i], lo[i]), hi[i])
-        x[i] = xi
-        a = best_set[i]
+        xi = min(max(F[rb, i], F[rlo, i]), F[rhi, i])
+        F[rx, i] = xi
+        a = I[BEST, i]
         if a == 0:
-            if xi <= lo[i]:
+            if xi <= F[rlo, i]:
                 a = -1
-            elif xi >= hi[i]:
+            elif xi >= F[rhi, i]:
                 a = 1
-        act[i] = a
-        code += (a + 1) * pw[i]
+        I[A, i] = a
+        code += (a + 1) * I[PW, i]
     while it < max_iter:
         it += 1
         if not _minimizer(q, F, I, G, maps, code):
             return STATUS_NOT_PD, it, -1
         outside = False
         for i in range(n):
-            if act[i] == 0 and (u[i] < lo[i] or u[i] > hi[i]):
+            if I[A, i] == 0 and (F[ru, i] < F[rlo, i] or F[ru, i] > F[rhi, i]):
                 outside = True
                 break
         if not outside:
@@ -288,19 +286,20 @@ def active_set_kernel(q, B, code):
             jbest = -1
             vbest = -np.inf
             for i in range(n):
-                a = act[i]
-                if a != 0 and not fixed[i]:
-                    if (a > 0 and g[i] > tol) or (a < 0 and g[i] < -tol):
-                        v = g[i] * a
+                a = I[A, i]
+                if a != 0 and not I[FX, i]:
+                    gi = F[rg, i]
+                    if (a > 0 and gi > tol) or (a < 0 and gi < -tol):
+                        v = gi * a
                         if v > vbest:
                             vbest = v
                             jbest = i
             if jbest < 0:
                 return STATUS_SOLVED, it, code if maps else -1
             for i in range(n):
-                x[i] = u[i]
-            code -= (act[jbest] + 1) * pw[jbest] - pw[jbest]
-            act[jbest] = 0
+                F[rx, i] = F[ru, i]
+            code -= I[A, jbest] * I[PW, jbest]
+            I[A, jbest] = 0
         else:
             # step from x towards u until the first free input hits a bound
             s_hi = np.inf
@@ -308,16 +307,17 @@ def active_set_kernel(q, B, code):
             s_lo = np.inf
             j_lo = 0
             for i in range(n):
-                pi = u[i] - x[i]
-                p[i] = pi
-                if act[i] == 0:
+                xi = F[rx, i]
+                pi = F[ru, i] - xi
+                F[rp, i] = pi
+                if I[A, i] == 0:
                     if pi > 0.0:
-                        s = (hi[i] - x[i]) / pi
+                        s = (F[rhi, i] - xi) / pi
                         if s < s_hi:
                             s_hi = s
                             j_hi = i
                     elif pi < 0.0:
-                        s = (lo[i] - x[i]) / pi
+                        s = (F[rlo, i] - xi) / pi
                         if s < s_lo:
                             s_lo = s
                             j_lo = i
@@ -327,8 +327,8 @@ def active_set_kernel(q, B, code):
                 alpha, j, side = s_lo, j_lo, -1
             alpha = min(max(alpha, 0.0), 1.0)
             for i in range(n):
-                x[i] = min(max(x[i] + alpha * p[i], lo[i]), hi[i])
-            x[j] = hi[j] if side > 0 else lo[j]
-            code += (side - act[j]) * pw[j]
-            act[j] = side                       # hold the blocking bound
+                F[rx, i] = min(max(F[rx, i] + alpha * F[rp, i], F[rlo, i]), F[rhi, i])
+            F[rx, j] = F[rhi, j] if side > 0 else F[rlo, j]
+            code += (side - I[A, j]) * I[PW, j]
+            I[A, j] = side                       # hold the blocking bound
     return STATUS_MAX_ITER, it, code if maps else -1
