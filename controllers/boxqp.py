@@ -307,7 +307,7 @@ class BoxQP:
         self._ku = F[2 * n + 3]            # U of a solved set (a view: copied per result)
         self._kx = F[2 * n + 5]            # the projected point after max_iter
         self._kact = B[B[5] + 2 * n:B[5] + 3 * n]   # I[2], the set (in and out)
-        self._cold_code = int(_bk.set_codes(self._cold, self.fixed))
+        self._cold_code = int(_bk.set_codes(self._cold, self.fixed)) if maps is not None else _bk.COLD
         self._kernel = _bk.active_set_kernel
 
     @property

@@ -24,7 +24,7 @@ offset of F, offset of I, offset of G, 0]; then the sections, viewed as
     n+2 [dual tolerance, ...]; n+3..2n+2 Cholesky work; 2n+3 U; 2n+4 g = P U + q
     (held rows); 2n+5 x (phase-2 point); 2n+6 best U; 2n+7 step p.
 ``I`` int64 (7, n):  row 0 base-3 place value of each input (0 for fixed inputs,
-    lo == hi); 1 fixed flag; 2 the set (in: warm start when code < 0; out: the
+    lo == hi, and without maps); 1 fixed flag; 2 the set (in: warm start when code = −1; out: the
     final set, −1 lower / 0 free / +1 upper); 3 best set; 4 free list; 5 next set.
 ``G`` float64 (3^m, n, n + 1): the offline maps U = G[c] @ [q; 1] (absent when
     3^m = 0).
@@ -34,9 +34,10 @@ from __future__ import annotations
 import numpy as np
 import numba
 
-__all__ = ["active_set_kernel", "pack", "set_codes", "STATUS_SOLVED", "STATUS_MAX_ITER",
+__all__ = ["active_set_kernel", "pack", "set_codes", "COLD", "STATUS_SOLVED", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "STATUS_NOT_PD"]
 
+COLD = -2               # code argument: start from the unconstrained minimizer
 STATUS_SOLVED = 0       # the returned set's minimizer passed the KKT test
 STATUS_MAX_ITER = 1     # max_iter steps: U is the projected phase-2 point
 STATUS_NONFINITE = 2    # q has a NaN or an infinity (nothing computed)
@@ -71,8 +72,9 @@ def pack(P: np.ndarray, lo: np.ndarray, hi: np.ndarray, fixed: np.ndarray,
     F[n + _R_LO] = lo
     F[n + _R_HI] = hi
     F[n + _R_TOL, 0] = dual_tol
-    free_idx = np.flatnonzero(~fixed)
-    I[_I_PW, free_idx] = 3 ** np.arange(free_idx.size, dtype=np.int64)
+    if nmaps:
+        free_idx = np.flatnonzero(~fixed)
+        I[_I_PW, free_idx] = 3 ** np.arange(free_idx.size, dtype=np.int64)
     I[_I_FIXED] = fixed
     if nmaps:
         G[:] = maps
@@ -160,12 +162,69 @@ def _minimizer(q, F, I, G, maps, code):
     return True
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _two_prod(a, b):
+    """a·b = p + e exactly (Dekker's product, no FMA needed)."""
+    p = a * b
+    c = 134217729.0 * a                       # 2^27 + 1 splits a double in halves
+    ah = c - (c - a)
+    al = a - ah
+    c = 134217729.0 * b
+    bh = c - (c - b)
+    bl = b - bh
+    return p, ((ah * bh - p) + ah * bl + al * bh) + al * bl
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _refine(q, F, I):
+    """One step of iterative refinement of the free inputs of the last Cholesky
+    solve: r_F = −(q + P U)_F summed in double-double (TwoSum / Dekker
+    products), U_F += P_FF⁻¹ r_F with the factor still in the work rows, then
+    clipped into the box. Leaves U within ~ε|U| of the exact minimizer of the
+    set where the plain solve is off by up to cond(P_FF)·ε|U| (~1e-7 V at
+    cond 1e7), so the kernel's U is the most accurate of all the paths."""
+    n = q.size
+    ru = 2 * n + 3
+    rl = n + _R_L
+    rr = 2 * n + 7
+    m = 0
+    for i in range(n):
+        if I[_I_ACT, i] == 0:
+            m += 1
+    for ii in range(m):
+        i = I[_I_FREE, ii]
+        hi_ = -q[i]
+        lo_ = 0.0
+        for j in range(n):
+            p, e = _two_prod(F[i, j], F[ru, j])
+            p = -p
+            s = hi_ + p                            # TwoSum(hi_, p)
+            bb = s - hi_
+            lo_ += (hi_ - (s - bb)) + (p - bb) - e
+            hi_ = s
+        F[rr, ii] = hi_ + lo_
+    for ii in range(m):                          # L y = r
+        s = F[rr, ii]
+        for kk in range(ii):
+            s -= F[rl + ii, kk] * F[rr, kk]
+        F[rr, ii] = s / F[rl + ii, ii]
+    for ii in range(m - 1, -1, -1):              # Lᵀ d = y
+        s = F[rr, ii]
+        for kk in range(ii + 1, m):
+            s -= F[rl + kk, ii] * F[rr, kk]
+        F[rr, ii] = s / F[rl + ii, ii]
+    for ii in range(m):
+        i = I[_I_FREE, ii]
+        F[ru, i] = min(max(F[ru, i] + F[rr, ii], F[n + _R_LO, i]), F[n + _R_HI, i])
+
+
 @numba.njit(cache=True, nogil=True)
 def active_set_kernel(q, B, code):
     """Active-set solve of min ½UᵀPU + qᵀU, lo <= U <= hi (DESIGN.md section 5).
 
     q (n,) float64; B from :func:`pack` (its I[2] holds the warm-start set when
-    code < 0); code: base-3 number of the warm-start set (< 0: read I[2]).
+    code = −1); code: base-3 number of the warm-start set (with the maps), −1:
+    read I[2], COLD (−2): start from all inputs free.
     Without maps each step is a Cholesky solve of the free block.
     Phase 1: primal-dual active-set steps while the number of KKT violations
     falls (pdas_backup steps of grace); phase 2: the primal active-set method
@@ -200,7 +259,12 @@ def active_set_kernel(q, B, code):
     A, BEST, NEW, PW, FX = _I_ACT, _I_BEST, _I_NEW, _I_PW, _I_FIXED
     if maps and code >= nmaps:
         code = -1
-    if code >= 0:                               # decode the set from its number
+    if code == COLD:                            # all free (fixed inputs held at lo)
+        code = 0
+        for i in range(n):
+            I[A, i] = -1 if I[FX, i] else 0
+            code += (I[A, i] + 1) * I[PW, i]
+    elif code >= 0:                             # decode the set from its number
         c = code
         for i in range(n):
             if I[FX, i]:
@@ -242,7 +306,10 @@ def active_set_kernel(q, B, code):
                     count += 1
             I[NEW, i] = b
         if count == 0:
-            return STATUS_SOLVED, it, code if maps else -1
+            if maps:
+                return STATUS_SOLVED, it, code
+            _refine(q, F, I)
+            return STATUS_SOLVED, it, -1
         if count < best:
             best = count
             backup = pdas_backup
@@ -295,7 +362,10 @@ def active_set_kernel(q, B, code):
                             vbest = v
                             jbest = i
             if jbest < 0:
-                return STATUS_SOLVED, it, code if maps else -1
+                if maps:
+                    return STATUS_SOLVED, it, code
+                _refine(q, F, I)
+                return STATUS_SOLVED, it, -1
             for i in range(n):
                 F[rx, i] = F[ru, i]
             code -= I[A, jbest] * I[PW, jbest]
