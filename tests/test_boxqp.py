@@ -1,18 +1,32 @@
 """Tests of controllers.boxqp.BoxQP (DESIGN.md section 5, eqs. 42-50): Lemke and
 the active-set method against an independent solver (scipy lsq_linear BVLS on
 the Cholesky form ½‖Lᵀu + L⁻¹q‖²), KKT conditions, degenerate and
-ill-conditioned cases, MPC-scale Hessians, warm starts, bounds always held."""
+ill-conditioned cases, MPC-scale Hessians, warm starts, bounds always held.
+Each test runs with the compiled kernel and with the numpy path (fixture
+``active_set_path``); tests/test_boxqp_kernel.py compares the two directly."""
 import numpy as np
 import pytest
 import scipy.linalg as sla
 from scipy.optimize import lsq_linear
 
+import controllers.boxqp as boxqp
 from controllers.boxqp import BoxQP, BoxQPInputError, NotPositiveDefiniteError, QPResult, QPStatus
 
 U_MAX = 150.0
 RTOL = 1e-6                      # relative to the box scale (|u| <= 150 V)
 ATOL_U = RTOL * U_MAX
 METHODS = ("lemke", "active-set")
+
+
+@pytest.fixture(autouse=True, params=["kernel", "numpy"])
+def active_set_path(request, monkeypatch):
+    """Every test runs twice: with the compiled kernel (the default when numba
+    imports) and with the numpy path (what runs when numba is missing)."""
+    if request.param == "numpy":
+        monkeypatch.setattr(boxqp, "HAVE_KERNEL", False)
+    elif not boxqp.HAVE_KERNEL:
+        pytest.skip("numba not importable")
+    return request.param
 
 
 def reference(P, q, lo, hi):
