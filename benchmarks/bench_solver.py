@@ -7,10 +7,14 @@ Qv = 1e8, R = 0.01, cond(P) ~1e6) and q giving many saturated inputs, it times
 per solve (median and p99):
 
 - ``lemke``            — controllers.boxqp, method="lemke" (the paper's LCP),
-- ``active-set cold``  — method="active-set", no warm start, its set cache on,
-- ``active-set nocache`` — the same with cache_size=0 (every solve from scratch),
+- ``active-set cold``  — method="active-set" (the default: the compiled kernel of
+  controllers/boxqp_kernel.py when numba imports), no warm start, set cache on,
+- ``active-set nocache`` — the same with cache_size=0 (no offline maps: every
+  step a Cholesky solve),
 - ``active-set warm``  — warm-started from the previous result on a slowly moving
   problem sequence (the MPC situation),
+- ``active-set numpy cold`` / ``active-set numpy warm`` — the same with
+  kernel=False (the numpy path, what runs without numba),
 - ``daqp``, ``osqp``   — the libraries (daqp.Model / osqp.OSQP set up once, only q
   updated; OSQP at eps_abs = eps_rel = 1e-9 with polishing), on the same problems,
 
@@ -20,9 +24,26 @@ as many as fit in 30 s (at least 20): only OSQP at n >= 80 hits that budget;
 ``solves`` in each row says how many were timed. "random" problems are independent draws of
 q; "sequence" problems are a random walk of the target (for the warm runs).
 
+Fairness: every method is timed the same way, a Python call from q to the
+solution vector, wrapper included — ``BoxQP.solve(q)`` (input checks, kernel
+call, QPResult) plus the status check, against ``model.update(f=q);
+model.solve()`` (DAQP's Python interface, its exit flag checked) and
+``update(q=q); solve()`` for OSQP; one perf_counter_ns pair per solve, the same
+q vectors in the same order, 3 untimed warm-up solves each (first-call costs:
+numba's compile or cache load happens there). The methods are interleaved in
+blocks of 50 solves, so that load from other processes on the machine falls on
+all of them alike. DAQP warm-starts itself from its previous working set; the
+"active-set warm" row passes the previous QPResult.
+
+The summary gives library time / default time per size (DAQP "random" vs
+"active-set cold", DAQP "sequence" vs "active-set warm"; >= 1: ours is faster),
+and the kernel's first-call cost in fresh processes: compile with an empty numba
+cache, then load from that cache (:func:`compile_times`).
+
 Run:  python benchmarks/bench_solver.py [--quick]
 API:  run(quick: bool) -> list[dict] with keys method, inputs, problems,
-      time_us_median, time_us_p99, max_abs_diff, solves.
+      time_us_median, time_us_p99, max_abs_diff, solves;
+      ratios(rows) -> list[dict]; compile_times() -> dict.
 """
 from __future__ import annotations
 
@@ -119,22 +140,30 @@ def _quiet_stdout():
         os.close(saved)
 
 
-def _time(solve, qs, budget_s: float = BUDGET_S):
-    """Per-solve wall times [µs] and solutions of ``solve(q)`` over qs, stopping
-    early once ``budget_s`` is spent (after at least MIN_SOLVES solves)."""
-    times = []
-    sols = []
+def _time_interleaved(cases, qs: dict, budget_s: float = BUDGET_S, block: int = 50):
+    """Per-solve wall times [µs] and solutions of each case's ``solve(q)`` over
+    its problem list, the cases taking turns in blocks of ``block`` solves; a
+    case stops once it has spent ``budget_s`` (after at least MIN_SOLVES)."""
     clock = time.perf_counter_ns
-    start = clock()
-    for q in qs:
-        t0 = clock()
-        u = solve(q)
-        t1 = clock()
-        times.append((t1 - t0) * 1e-3)
-        sols.append(u)
-        if len(times) >= MIN_SOLVES and (t1 - start) * 1e-9 > budget_s:
-            break
-    return np.array(times), sols
+    times = [[] for _ in cases]
+    sols = [[] for _ in cases]
+    spent = [0] * len(cases)
+    active = list(range(len(cases)))
+    count = max(len(qs[c[1]]) for c in cases)
+    for start in range(0, count, block):
+        for k in list(active):
+            solve, tk, sk = cases[k][2], times[k], sols[k]
+            for q in qs[cases[k][1]][start:start + block]:
+                t0 = clock()
+                u = solve(q)
+                t1 = clock()
+                tk.append((t1 - t0) * 1e-3)
+                sk.append(u)
+                spent[k] += t1 - t0
+                if len(tk) >= MIN_SOLVES and spent[k] * 1e-9 > budget_s:
+                    active.remove(k)
+                    break
+    return [np.array(t) for t in times], sols
 
 
 def _boxqp_solver(P, **kw):
@@ -148,8 +177,8 @@ def _boxqp_solver(P, **kw):
     return solve, qp
 
 
-def _boxqp_warm(P):
-    qp = BoxQP(P, 0.0, U_MAX)
+def _boxqp_warm(P, **kw):
+    qp = BoxQP(P, 0.0, U_MAX, **kw)
     state = {"prev": None}
 
     def solve(q):
@@ -206,17 +235,20 @@ def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
         ("active-set cold", "random", _boxqp_solver(P)[0]),
         ("active-set nocache", "random", _boxqp_solver(P, cache_size=0)[0]),
         ("active-set warm", "sequence", _boxqp_warm(P)[0]),
+        ("active-set numpy cold", "random", _boxqp_solver(P, kernel=False)[0]),
+        ("active-set numpy warm", "sequence", _boxqp_warm(P, kernel=False)[0]),
         ("daqp", "random", _daqp_solver(P, qs_rand[0])),
         ("daqp", "sequence", _daqp_solver(P, qs_seq[0])),
         ("osqp", "random", _osqp_solver(P, qs_rand[0])),
         ("osqp", "sequence", _osqp_solver(P, qs_seq[0])),
     ]
+    with _quiet_stdout():
+        for method, problems, solve in cases:
+            for q in qs[problems][:3]:                  # warm-up (first-call overheads)
+                solve(q)
+        all_times, all_sols = _time_interleaved(cases, qs)
     rows = []
-    for method, problems, solve in cases:
-        for q in qs[problems][:3]:                      # warm-up (first-call overheads)
-            solve(q)
-        with _quiet_stdout():
-            times, sols = _time(solve, qs[problems])
+    for (method, problems, _), times, sols in zip(cases, all_times, all_sols):
         diff = max(float(np.abs(u - r).max()) for u, r in zip(sols, refs[problems]))
         rows.append({
             "method": method, "inputs": n, "problems": problems, "solves": int(times.size),
@@ -227,27 +259,72 @@ def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
     return rows
 
 
-def plan(quick: bool) -> tuple[tuple[int, ...], int]:
-    """(sizes, solves per method): quick = sizes 5 and 30 with 200 solves."""
-    return ((5, 30), 200) if quick else (SIZES, 1000)
+def ratios(rows: list[dict]) -> list[dict]:
+    """Per size: DAQP median / default median, cold ("random": active-set cold) and
+    warm ("sequence": active-set warm); >= 1 means the default is faster."""
+    out = []
+    for n in sorted({r["inputs"] for r in rows}):
+        at = {(r["method"], r["problems"]): r["time_us_median"] for r in rows if r["inputs"] == n}
+        row = {"inputs": n}
+        for key, ours, problems in (("cold", "active-set cold", "random"),
+                                    ("warm", "active-set warm", "sequence")):
+            if (ours, problems) in at and ("daqp", problems) in at:
+                row[f"{key}_us"] = at[(ours, problems)]
+                row[f"daqp_{key}_us"] = at[("daqp", problems)]
+                row[f"ratio_{key}"] = at[("daqp", problems)] / at[(ours, problems)]
+        out.append(row)
+    return out
 
 
-def run(quick: bool = False) -> list[dict]:
-    """Benchmark every method at every size (see :func:`plan`); returns the rows."""
-    sizes, count = plan(quick)
-    rows = []
-    for n in sizes:
-        rows.extend(bench_size(n, count))
-    return rows
+_FIRST_CALL = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+from controllers.boxqp import BoxQP
+P = np.array([[2.0, 0.5], [0.5, 1.0]])
+q = np.array([-1.0, 0.3])
+t1 = time.perf_counter()
+qp = BoxQP(P, 0.0, 1.0)
+t2 = time.perf_counter()
+qp.solve(q)
+t3 = time.perf_counter()
+BoxQP(P, 0.0, 1.0)
+t4 = time.perf_counter()
+print(qp.uses_kernel, t1 - t0, t2 - t1, t3 - t2, t4 - t3)
+"""
 
 
-def format_table(rows: list[dict]) -> str:
-    head = (f"{'inputs':>6} {'method':<20} {'problems':<9} {'solves':>6} {'median µs':>10} "
-            f"{'p99 µs':>10} {'max |u-u_ref| V':>16}")
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(f"{r['inputs']:>6} {r['method']:<20} {r['problems']:<9} {r['solves']:>6} "
-                     f"{r['time_us_median']:>10.1f} {r['time_us_p99']:>10.1f} {r['max_abs_diff']:>16.2e}")
+def compile_times() -> dict:
+    """First-call cost of the compiled kernel in fresh processes [s]: with an empty
+    numba cache (compiled, then written to the cache) and again with that cache
+    (loaded). Each: import of controllers.boxqp (numba included), the first
+    BoxQP set-up (which runs the kernel once: compile or cache load happen there),
+    the first solve, a second set-up."""
+    import subprocess
+    import tempfile
+    root = str(Path(__file__).resolve().parents[1])
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=root)
+        for label in ("compile", "cached"):
+            res = subprocess.run([sys.executable, "-c", _FIRST_CALL], env=env, cwd=root,
+                                 capture_output=True, text=True, check=True)
+            kern, imp, setup, first, setup2 = res.stdout.split()
+            out[label] = {"uses_kernel": kern == "True", "import_s": float(imp),
+                          "first_setup_s": float(setup), "first_solve_s": float(first),
+                          "second_setup_s": float(setup2)}
+    return out
+
+
+def format_ratios(rat: list[dict]) -> str:
+    head = (f"{'inputs':>6} {'cold µs':>9} {'daqp µs':>9} {'ratio':>6}   "
+            f"{'warm µs':>9} {'daqp µs':>9} {'ratio':>6}")
+    lines = ["DAQP time / default time (>= 1: default faster)", head, "-" * len(head)]
+    for r in rat:
+        if "ratio_cold" in r and "ratio_warm" in r:
+            lines.append(f"{r['inputs']:>6} {r['cold_us']:>9.1f} {r['daqp_cold_us']:>9.1f} "
+                         f"{r['ratio_cold']:>6.2f}   {r['warm_us']:>9.1f} {r['daqp_warm_us']:>9.1f} "
+                         f"{r['ratio_warm']:>6.2f}")
     return "\n".join(lines)
 
 
@@ -256,12 +333,21 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="sizes 5 and 30, 200 solves")
     args = ap.parse_args(argv)
     print(f"cores: {os.cpu_count()}  OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    ct = compile_times()
+    for label, c in ct.items():
+        print(f"kernel first call, numba cache {label:7s}: import {c['import_s']:.2f} s, "
+              f"first BoxQP set-up {c['first_setup_s']:.2f} s, first solve "
+              f"{1e6 * c['first_solve_s']:.0f} µs, second set-up {1e3 * c['second_setup_s']:.1f} ms"
+              f" (kernel used: {c['uses_kernel']})")
+    print(flush=True)
     sizes, count = plan(args.quick)
     rows = []
     for n in sizes:                              # the same as run(), printed as it goes
         rows.extend(bench_size(n, count))
         print(format_table([r for r in rows if r["inputs"] == n]), "\n", flush=True)
     print(format_table(rows))
+    print()
+    print(format_ratios(ratios(rows)))
 
 
 if __name__ == "__main__":

@@ -309,6 +309,9 @@ class BoxQP:
         self._kact = B[B[5] + 2 * n:B[5] + 3 * n]   # I[2], the set (in and out)
         self._cold_code = int(_bk.set_codes(self._cold, self.fixed)) if maps is not None else _bk.COLD
         self._kernel = _bk.active_set_kernel
+        # numba compiles (first run on a machine, ~5 s) or loads from its disk
+        # cache (~0.2 s) at the first call in a process: do it here, offline.
+        self._kernel(np.zeros(n), B, _bk.COLD)
 
     @property
     def max_iter(self) -> int:
