@@ -316,6 +316,30 @@ def compile_times() -> dict:
     return out
 
 
+def plan(quick: bool) -> tuple[tuple[int, ...], int]:
+    """(sizes, solves per method): quick = sizes 5 and 30 with 200 solves."""
+    return ((5, 30), 200) if quick else (SIZES, 1000)
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Benchmark every method at every size (see :func:`plan`); returns the rows."""
+    sizes, count = plan(quick)
+    rows = []
+    for n in sizes:
+        rows.extend(bench_size(n, count))
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    head = (f"{'inputs':>6} {'method':<22} {'problems':<9} {'solves':>6} {'median µs':>10} "
+            f"{'p99 µs':>10} {'max |u-u_ref| V':>16}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['inputs']:>6} {r['method']:<22} {r['problems']:<9} {r['solves']:>6} "
+                     f"{r['time_us_median']:>10.1f} {r['time_us_p99']:>10.1f} {r['max_abs_diff']:>16.2e}")
+    return "\n".join(lines)
+
+
 def format_ratios(rat: list[dict]) -> str:
     head = (f"{'inputs':>6} {'cold µs':>9} {'daqp µs':>9} {'ratio':>6}   "
             f"{'warm µs':>9} {'daqp µs':>9} {'ratio':>6}")
