@@ -106,22 +106,10 @@ class QPResult:
 
 _SOLVED = QPStatus.SOLVED
 _F64 = np.dtype(np.float64)
+_NDARRAY = np.ndarray
 _new_object = object.__new__
-_set_fields = tuple(QPResult.__dict__[f].__set__ for f in ("u", "status", "iterations", "active",
-                                                          "method"))
-
-
-def _result(u, status, iterations, active, method="active-set") -> QPResult:
-    """QPResult(u, status, iterations, active, method), built through the slot
-    descriptors (the frozen dataclass's __init__ costs ~0.3 µs more per solve)."""
-    r = _new_object(QPResult)
-    su, ss, si, sa, sm = _set_fields
-    su(r, u)
-    ss(r, status)
-    si(r, iterations)
-    sa(r, active)
-    sm(r, method)
-    return r
+_set_u, _set_status, _set_iterations, _set_active, _set_method = (
+    QPResult.__dict__[f].__set__ for f in ("u", "status", "iterations", "active", "method"))
 
 
 class BoxQPInputError(ValueError):
@@ -444,7 +432,7 @@ class BoxQP:
         from the unconstrained minimizer.
         Returns a :class:`QPResult`; u is always within [lo, hi].
         """
-        if q.__class__ is not np.ndarray or q.dtype is not _F64:
+        if q.__class__ is not _NDARRAY or q.dtype is not _F64:
             q = np.asarray(q, dtype=float)
         if q.shape != self._shape:
             raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
@@ -462,9 +450,15 @@ class BoxQP:
                 q = np.ascontiguousarray(q)
             status, it, code = kernel(q, self._B, code)
             if status == 0:
-                if code >= 0:
-                    return _result(self._ku.copy(), _SOLVED, it, self._act_of[code])
-                return _result(self._ku.copy(), _SOLVED, it, self._kernel_active())
+                # QPResult(...) through the slot descriptors: the frozen dataclass's
+                # __init__ costs ~0.3 µs more per solve (hot path)
+                r = _new_object(QPResult)
+                _set_u(r, self._ku.copy())
+                _set_status(r, _SOLVED)
+                _set_iterations(r, it)
+                _set_active(r, self._act_of[code] if code >= 0 else self._kernel_active())
+                _set_method(r, "active-set")
+                return r
             return self._kernel_failed(q, status, it, code)
         if self._lemke:
             return self._solve_lemke(q)
