@@ -178,6 +178,7 @@ class BoxQP:
     warm-start set is not optimal (or its map is not cached yet).
 
     Counters: n_solves, n_fallbacks (active-set → Lemke), n_cache_builds.
+    ``solve`` works in buffers of the object: one BoxQP per thread.
     """
 
     METHODS = ("active-set", "lemke")

@@ -2,18 +2,22 @@
 
 :func:`active_set_kernel` is the method of :meth:`controllers.boxqp.BoxQP._iterate`
 (primal-dual active-set block steps, then the primal active-set method) on dense
-arrays, compiled by numba (``@njit(cache=True)``: compiled once per machine and
-loaded from ``__pycache__`` by later processes). It makes the same decisions on
-the same tests; only the order of floating-point summation differs, so its
-solutions agree with the numpy path to round-off.
+arrays, compiled by numba (``@njit(cache=True)``: compiled once per machine, ~5 s,
+and loaded from ``__pycache__`` by later processes, ~0.2 s, when a BoxQP is set
+up). It makes the same decisions on the same tests (same iterations, same sets);
+only the order of floating-point summation differs, so its U agrees with the
+numpy path to round-off. The GIL is kept (the kernel runs for < 1 µs at the
+paper size; releasing it would let other threads delay its return).
 
 The equality-constrained minimizer of one active set (free inputs F, held inputs
 A at their bounds b_A), U_F = −P_FF⁻¹ (q_F + P_FA b_A), U_A = b_A, is formed
 
 - from the offline maps, U = G[c] @ [q; 1] with G (3^m, n, n+1) and c the base-3
-  code of the set (m ≤ 6 free inputs: the paper's agents), when ``G`` has more
-  than one map, so that every step online costs O(n²) with vectors only;
-- otherwise by a Cholesky factor of P_FF, formed in the work rows of ``F``.
+  code of the set, when BoxQP precomputed them (m ≤ 6 free inputs: the paper's
+  agents have 5), so that every step online costs O(n²) with vectors only;
+- otherwise by a Cholesky factor of P_FF formed in the work rows of ``F``; the
+  final U is then refined once with a double-double residual (exact to rounding,
+  where a plain Cholesky solve is off by up to cond(P_FF)·ε·|U|).
 
 All data live in one int64 buffer ``B`` built by :func:`pack` and owned by a
 BoxQP (three arguments per call keep numba's dispatch cheap; no allocation per
@@ -21,18 +25,22 @@ call). Header B[0:8] = [n, max_iter, pdas_backup, 3^m (number of maps, or 0),
 offset of F, offset of I, offset of G, 0]; then the sections, viewed as
 
 ``F`` float64 (2n + 8, n):  rows 0..n−1 P (V⁻² cost units); n lo; n+1 hi [V];
-    n+2 [dual tolerance, ...]; n+3..2n+2 Cholesky work; 2n+3 U; 2n+4 g = P U + q
-    (held rows); 2n+5 x (phase-2 point); 2n+6 best U; 2n+7 step p.
+    n+2 [dual tolerance (gradient units), ...]; n+3..2n+2 Cholesky work; 2n+3 U;
+    2n+4 g = P U + q (held rows); 2n+5 x (phase-2 point); 2n+6 best U; 2n+7 step
+    p / right-hand side.
 ``I`` int64 (7, n):  row 0 base-3 place value of each input (0 for fixed inputs,
-    lo == hi, and without maps); 1 fixed flag; 2 the set (in: warm start when code = −1; out: the
-    final set, −1 lower / 0 free / +1 upper); 3 best set; 4 free list; 5 next set.
-``G`` float64 (3^m, n, n + 1): the offline maps U = G[c] @ [q; 1] (absent when
-    3^m = 0).
+    lo == hi, and without maps); 1 fixed flag; 2 the set (in: warm start when
+    code = −1; out: the final set, −1 lower / 0 free / +1 upper); 3 best set;
+    4 free list; 5 next set.
+``G`` float64 (3^m, n, n + 1): the offline maps (no rows without maps).
 """
 from __future__ import annotations
 
-import numpy as np
 import numba
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 __all__ = ["active_set_kernel", "pack", "set_codes", "COLD", "STATUS_SOLVED", "STATUS_MAX_ITER",
            "STATUS_NONFINITE", "STATUS_NOT_PD"]
@@ -89,7 +97,7 @@ def set_codes(active: np.ndarray, fixed: np.ndarray) -> np.ndarray:
     return (np.asarray(active, dtype=np.int64)[..., free_idx] + 1) @ pw
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, inline="always")
 def _minimizer(q, F, I, G, maps, code):
     """U and the held rows of g = P U + q for the set in I[2] (code: its base-3
     number when the maps G are used, else ignored). Writes F rows 2n+3, 2n+4.
@@ -162,23 +170,29 @@ def _minimizer(q, F, I, G, maps, code):
     return True
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a·b + c rounded once (LLVM's llvm.fma.f64: the FMA instruction, or libm)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+    return sig, codegen
+
+
+@numba.njit(cache=True, inline="always")
 def _two_prod(a, b):
-    """a·b = p + e exactly (Dekker's product, no FMA needed)."""
+    """a·b = p + e exactly (e = fma(a, b, −p))."""
     p = a * b
-    c = 134217729.0 * a                       # 2^27 + 1 splits a double in halves
-    ah = c - (c - a)
-    al = a - ah
-    c = 134217729.0 * b
-    bh = c - (c - b)
-    bl = b - bh
-    return p, ((ah * bh - p) + ah * bl + al * bh) + al * bl
+    return p, _fma(a, b, -p)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, inline="always")
 def _refine(q, F, I):
     """One step of iterative refinement of the free inputs of the last Cholesky
-    solve: r_F = −(q + P U)_F summed in double-double (TwoSum / Dekker
+    solve: r_F = −(q + P U)_F summed in double-double (TwoSum / FMA
     products), U_F += P_FF⁻¹ r_F with the factor still in the work rows, then
     clipped into the box. Leaves U within ~ε|U| of the exact minimizer of the
     set where the plain solve is off by up to cond(P_FF)·ε|U| (~1e-7 V at
@@ -218,7 +232,7 @@ def _refine(q, F, I):
         F[ru, i] = min(max(F[ru, i] + F[rr, ii], F[n + _R_LO, i]), F[n + _R_HI, i])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def active_set_kernel(q, B, code):
     """Active-set solve of min ½UᵀPU + qᵀU, lo <= U <= hi (DESIGN.md section 5).
 
