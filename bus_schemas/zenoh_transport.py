@@ -66,6 +66,11 @@ ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 
 
+# Seconds between two liveliness queries of the reconciler (`ZenohTransport.reconcile_liveliness`);
+# a missed token is corrected after two polls, i.e. within 2 periods. 0 turns it off.
+RECONCILE_PERIOD_S = 0.5
+
+
 class BusConfigError(ValueError):
     """Invalid bus options (endpoint, mode, namespace, config file)."""
 
@@ -246,6 +251,12 @@ class ZenohTransport:
         self._watchers: dict[str, zenoh.Subscriber] = {}
         self._tokens: set[ZenohToken] = set()
         self._closed = False
+        # liveliness as the node was told it: key -> alive (events, and the reconciler's fixes)
+        self._told: dict[str, bool] = {}
+        self._differs: set[str] = set()        # unknown keys the last poll answered
+        self._reconciler: threading.Thread | None = None
+        self._stop_reconciler = threading.Event()
+        self.liveliness_fixes = 0              # events the reconciler had to supply
         os.environ.setdefault(ZENOH_RUNTIME_ENV, DEFAULT_ZENOH_RUNTIME)
         self.session = zenoh.open(self.options.to_zenoh_config())
 
@@ -263,8 +274,57 @@ class ZenohTransport:
             self._inbox.put(Message(str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        self._inbox.put(LivelinessEvent(str(sample.key_expr),
-                                        sample.kind == zenoh.SampleKind.PUT))
+        self._tell(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _tell(self, key: str, alive: bool) -> None:
+        with self._told_lock:
+            self._told[key] = alive
+            self._differs.discard(key)
+            self._inbox.put(LivelinessEvent(key, alive))
+
+    _told_lock = threading.Lock()
+
+    def reconcile_liveliness(self, timeout: float = 1.0) -> int:
+        """Ask the network which tokens exist (a liveliness query on every watched expression)
+        and supply the appearance events the subscription missed; returns how many.
+
+        Zenoh 1.x peers occasionally miss a token declared while they link to each other
+        (seen here in about 1 run of 10 under load: one agent's token never reached the
+        coordinator, which then waited for it until its ready timeout). Only keys the node was
+        never told about are supplied, and only when two polls in a row answer them: a query
+        can come back incomplete while the network forms (so absence proves nothing and no
+        withdrawal is ever inferred), and a token that was seen and withdrawn stays withdrawn
+        until the subscription itself reports it again."""
+        with self._lock:
+            if self._closed:
+                return 0
+            exprs = list(self._watchers)
+        present: set[str] = set()
+        for expr in exprs:
+            try:
+                for reply in self.session.liveliness().get(expr, timeout=timeout):
+                    if reply.ok is not None:
+                        present.add(str(reply.ok.key_expr))
+            except zenoh.ZError:
+                return 0                          # session closing: nothing to fix
+        fixed = 0
+        with self._told_lock:
+            unknown = {k for k in present if k not in self._told}
+            for key in unknown & self._differs:   # second poll in a row: supply it
+                self._told[key] = True
+                self._inbox.put(LivelinessEvent(key, True))
+                fixed += 1
+            self._differs = unknown - self._differs
+        self.liveliness_fixes += fixed
+        return fixed
+
+    def _reconcile_forever(self, period_s: float) -> None:
+        while not self._stop_reconciler.wait(period_s):
+            try:
+                self.reconcile_liveliness()
+            except Exception:         # never let the helper thread take the process down
+                if self._closed:
+                    return
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
@@ -318,12 +378,18 @@ class ZenohTransport:
             if key_expr not in self._watchers:
                 self._watchers[key_expr] = self.session.liveliness().declare_subscriber(
                     validate_key_expr(key_expr), self._on_liveliness, history=True)
+            if self._reconciler is None and RECONCILE_PERIOD_S > 0:
+                self._reconciler = threading.Thread(
+                    target=self._reconcile_forever, args=(RECONCILE_PERIOD_S,),
+                    name="liveliness-reconciler", daemon=True)
+                self._reconciler.start()
 
     def close(self) -> None:
         """Undeclare tokens, subscribers and publishers, then close the session."""
         with self._lock:
             if self._closed:
                 return
+            self._stop_reconciler.set()
             for tok in list(self._tokens):
                 tok.undeclare()
             for ent in [*self._watchers.values(), *self._subscribers.values(),

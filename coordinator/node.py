@@ -19,6 +19,7 @@ for that step (a restarted agent rejoins at the next step).
 """
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -28,6 +29,8 @@ from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Propos
                                   StaleFilter, Telemetry)
 from bus_schemas.transport import LivelinessEvent, Message
 from coordinator.iteration import CooperativeIteration
+
+log = logging.getLogger(__name__)
 
 
 class CoordinatorNode:
@@ -89,6 +92,10 @@ class CoordinatorNode:
         if self._token is None and not self._closed and (
                 set(self.it.agents) <= self.tokens
                 or self.clock() - self._t_start > self.ready_timeout_s):
+            for i in sorted(set(self.it.agents) - self.tokens):   # ready timeout: say who
+                self._event("agent-missing-at-start", i)
+                log.warning("coordinator: starting after %.0f s without agent %d (never seen)",
+                            self.ready_timeout_s, i)
             self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_COORDINATOR, 0))
 
     def handle(self, item) -> None:

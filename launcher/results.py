@@ -50,6 +50,7 @@ def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transpor
         "converged_steps": int(sum(bool(s.get("converged")) for s in steps)),
         "deadline_misses": int(deadline_misses),
         "failed_agents": list(failed_agents),
+        "absent_agent_steps": absent_agent_steps(steps),
         "voltage_min_v": float(np.min(u)),
         "voltage_max_v": float(np.max(u)),
         "rejected_messages": dict(rejected or {}),
@@ -58,6 +59,17 @@ def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transpor
     if extra:
         summary.update(extra)
     return summary
+
+
+def absent_agent_steps(steps) -> dict:
+    """{agent id: steps it was not live in}, for the agents absent at least once (killed, late,
+    or never seen: a run that had to start without an agent says so here)."""
+    out: dict[str, int] = {}
+    for rec in steps:
+        for i, live in enumerate(rec.get("live") or (), start=1):
+            if not live:
+                out[str(i)] = out.get(str(i), 0) + 1
+    return out
 
 
 def failed_agents_report(kills, events, rms_m=None) -> list:

@@ -16,6 +16,7 @@ code the in-process run uses; this module is only the loop around it:
 from __future__ import annotations
 
 import ctypes
+import gc
 import json
 import logging
 import os
@@ -140,6 +141,11 @@ def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
 
     With the environment variable ``REFLECTOR_PROFILE_DIR`` set (profiling, issue 6), the loop
     runs under cProfile and leaves ``<dir>/<role>[-<id>].prof`` (pstats format)."""
+    # The offline build leaves ~50 000 long-lived objects; a full collection over them takes
+    # 13-17 ms (measured in an agent), most of a sampling period. Freeze them first so that
+    # the collector only ever scans what the loop allocates.
+    gc.collect()
+    gc.freeze()
     t_cpu, t_wall = time.process_time(), time.perf_counter()
     try:
         return _serve_profiled(transport, node, stop, args, done, on_item)

@@ -124,6 +124,10 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
     table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V", "0 … 150 V")
     table.add_row("failed agents", ", ".join(str(f["id"]) for f in s["failed_agents"]) or "none", "")
+    absent = s.get("absent_agent_steps") or {}
+    table.add_row("agents absent (steps)",
+                  ", ".join(f"{i} ({n})" for i, n in sorted(absent.items(), key=lambda x: int(x[0])))
+                  or "none", "")
     table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
     console = Console(file=stream)
     console.print(table)

@@ -33,13 +33,17 @@ class PlantNode:
 
     ``steps``: the run's number of commands; ``publish_state``: include the true state
     (x, ẋ) (2n,) in every measurement (for ``--estimator truth``); ``agents``: the agent ids the
-    readiness handshake waits for.
+    readiness handshake waits for: the plant starts when the coordinator and every agent are
+    live, or ``agent_grace_s`` after the coordinator went live (the coordinator declares its
+    token only when it sees every agent, or after its own ready timeout: then it has decided
+    to go on without the absent ones, and the plant follows; an event names them).
     """
 
     def __init__(self, transport, plant: Plant, limits: Limits, *, steps: int,
                  agents=(), namespace: str = keys.DEFAULT_NAMESPACE,
                  publish_state: bool = False, clock: str = "sim",
-                 on_coordinator_loss: str = "hold", ramp_s: float = 1.0, now=None):
+                 on_coordinator_loss: str = "hold", ramp_s: float = 1.0, now=None,
+                 agent_grace_s: float = 5.0):
         if clock not in ("sim", "realtime"):
             raise ValueError(f"clock must be sim or realtime, not {clock!r}")
         if on_coordinator_loss not in ("hold", "ramp"):
@@ -73,6 +77,8 @@ class PlantNode:
         self._t_published_k: dict = {}       # realtime: step -> publish time of its measurement
         self._now = now or __import__("time").perf_counter
         self._token = None
+        self.agent_grace_s = float(agent_grace_s)
+        self._coordinator_since = None       # when the coordinator's token appeared
 
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -91,7 +97,10 @@ class PlantNode:
 
     def tick(self, now: float) -> None:
         """Realtime: advance every Ts. Sim: step on the loss policy once the coordinator is gone."""
-        if not self.started or self.finished:
+        if not self.started:
+            self._maybe_begin()
+            return
+        if self.finished:
             return
         if self.clock == "realtime":
             if now >= self._t_next:
@@ -112,7 +121,11 @@ class PlantNode:
 
     def next_timeout(self, now: float) -> float | None:
         """Seconds until the next tick is due (None: nothing timed)."""
-        if not self.started or self.finished:
+        if not self.started:
+            if self._coordinator_since is None:
+                return None
+            return max(0.0, self._coordinator_since + self.agent_grace_s - self._now())
+        if self.finished:
             return None
         if self.clock == "realtime":
             return max(0.0, self._t_next - now)
@@ -131,6 +144,8 @@ class PlantNode:
         except ValueError:
             return
         (self.alive.add if ev.alive else self.alive.discard)(who)
+        if who == (keys.ROLE_COORDINATOR, 0):
+            self._coordinator_since = self._now() if ev.alive else None
         if (who == (keys.ROLE_COORDINATOR, 0) and not ev.alive and self.started
                 and not self.finished and not self.coordinator_lost):
             self.coordinator_lost = True
@@ -146,7 +161,16 @@ class PlantNode:
             kind="event", k=max(self.plant.k, 0), data={"role": "plant", **data}).encode())
 
     def _maybe_begin(self) -> None:
-        if not self.started and self.waiting_for <= self.alive:
+        if self.started:
+            return
+        everyone = self.waiting_for <= self.alive
+        coordinator_decided = (self._coordinator_since is not None
+                               and self._now() - self._coordinator_since >= self.agent_grace_s)
+        if everyone or coordinator_decided:
+            if not everyone:
+                missing = sorted(i for role, i in self.waiting_for - self.alive
+                                 if role == keys.ROLE_AGENT)
+                self._event({"event": "started-without-agents", "agents": missing})
             self.started = True
             self._t_next = self._now() + self.plant.ts
             self._publish(self.plant.measure())

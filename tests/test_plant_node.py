@@ -94,3 +94,19 @@ def test_stale_future_and_garbage_commands_never_reach_the_amplifier(model):
     coord.publish(keys.command(), b"\x00garbage")
     pump(node)
     assert node.plant.k == 0 and node.ignored_commands == 1 and node.rejects.total == 1
+
+
+def test_follows_the_coordinator_after_the_grace_when_an_agent_never_shows(model):
+    """The coordinator goes live without agent 1 (its ready timeout): the plant starts
+    ``agent_grace_s`` later, not never, and says which agent it started without."""
+    t = {"now": 100.0}
+    bus, node, coord, agent = setup(model, now=lambda: t["now"], agent_grace_s=5.0)
+    coord.declare_token(keys.alive(keys.DEFAULT_NAMESPACE, "coordinator", 0))
+    pump(node)
+    t["now"] = 104.9
+    node.tick(t["now"])
+    assert not node.started and node.next_timeout(t["now"]) == pytest.approx(0.1)
+    t["now"] = 105.0
+    node.tick(t["now"])
+    assert node.started and measurements(coord) == [0]
+    assert node.events[-1] == {"event": "started-without-agents", "agents": [1]}

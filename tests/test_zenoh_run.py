@@ -43,6 +43,7 @@ def test_zenoh_run_equals_inproc_run(tmp_path):
     np.testing.assert_allclose(t_z["rms_m"], t_in["rms_m"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(t_z["u"], t_in["u"], rtol=0, atol=1e-9)
     assert s_z["rejected_messages_total"] == 0
+    assert s_z["absent_agent_steps"] == {}              # every agent took part in every step
     assert (tmp_path / "logs" / "plant.log").exists()
     assert len(list((tmp_path / "logs").glob("agent-*.log"))) == 6
 
@@ -69,6 +70,9 @@ def test_kill_and_restart_drill(tmp_path):
     assert np.all(traj["u"][8:, rows1] == 0.0)              # policy zero on agent 1's actuators
     assert 0.0 <= summary["voltage_min_v"] and summary["voltage_max_v"] <= 150.0
     assert summary["restarted_agents"][0]["id"] == 2
+    absent = summary["absent_agent_steps"]
+    assert set(absent) == {"1", "2", "4"}
+    assert 40 - 6 <= absent["1"] <= 40 - 5 and 12 <= absent["2"] <= 14, absent
 
 
 def _garbage(ns):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_schemas import keys
+from bus_schemas import keys, zenoh_transport
 from bus_schemas.transport import LivelinessEvent, Message, Transport, TransportClosed
 from bus_schemas.zenoh_transport import (
     BusConfigError,
@@ -302,3 +302,54 @@ def test_close_wakes_a_waiting_receive():
         bus.close()
     with pytest.raises(TransportClosed):
         bus.receive()
+
+
+# ------------------------------------------------------------ liveliness reconciliation
+
+def test_reconciler_supplies_a_missed_token_after_two_polls(pair, monkeypatch):
+    """What Zenoh's subscription occasionally loses (a token declared while peers link up),
+    the reconciler's liveliness queries put back: after two polls that answer it, not one."""
+    monkeypatch.setattr(zenoh_transport, "RECONCILE_PERIOD_S", 0)   # polls by hand only
+    a, b, ns = pair
+    a.watch_liveliness(keys.alive_all(ns))
+    k1 = keys.alive(ns, "agent", 1)
+    b.declare_token(k1)
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
+    assert a.reconcile_liveliness() == 0            # told == network: nothing to fix
+    with a._told_lock:                              # as if the PUT had never arrived
+        del a._told[k1]
+    assert a.reconcile_liveliness() == 0            # one poll is not enough
+    assert a.reconcile_liveliness() == 1
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
+    assert a.liveliness_fixes == 1
+    assert a.reconcile_liveliness() == 0 and a.reconcile_liveliness() == 0
+    assert_quiet(a, 0.2)
+
+
+def test_reconciler_never_infers_or_undoes_a_withdrawal(pair, monkeypatch):
+    monkeypatch.setattr(zenoh_transport, "RECONCILE_PERIOD_S", 0)
+    a, b, ns = pair
+    a.watch_liveliness(keys.alive_all(ns))
+    k1, ghost = keys.alive(ns, "agent", 1), keys.alive(ns, "agent", 2)
+    with a._told_lock:
+        a._told[ghost] = True                       # told alive, absent on the network
+    tok = b.declare_token(k1)
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
+    tok.undeclare()
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, False)]
+    for _ in range(3):
+        assert a.reconcile_liveliness() == 0
+    assert a.liveliness_fixes == 0
+    assert_quiet(a, 0.2)
+
+
+def test_reconciler_thread_runs_by_default(pair):
+    a, b, ns = pair
+    a.watch_liveliness(keys.alive_all(ns))
+    k1 = keys.alive(ns, "agent", 1)
+    b.declare_token(k1)
+    assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
+    with a._told_lock:
+        del a._told[k1]                             # "missed"
+    got = wait_for(a, lambda items: len(items) >= 1, timeout=5.0)
+    assert got == [LivelinessEvent(k1, True)] and a.liveliness_fixes == 1
