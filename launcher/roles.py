@@ -122,7 +122,32 @@ def _setup(args, role: str):
                         format=f"%(asctime)s {role} %(levelname)s %(message)s")
     _die_with_parent(args.parent_pid)
     cfg = load_run_config(args.run_config) if args.run_config else config_from_args(args)
+    if cfg.clock == "realtime":
+        _realtime_priority(role)
     return cfg, bus_options_from_args(args), _Stop()
+
+
+RT_NICE_ENV = "REFLECTOR_RT_NICE"
+DEFAULT_RT_NICE = -10
+
+
+def _realtime_priority(role: str) -> None:
+    """``--clock realtime``: ask for a higher CPU priority (nice ``REFLECTOR_RT_NICE``, default
+    −10; 0 keeps the default), as a control loop on a shared host should. Called before the
+    Zenoh session exists, so its threads inherit it. Without the privilege (CAP_SYS_NICE) the
+    role says so once and runs at normal priority."""
+    try:
+        nice = int(os.environ.get(RT_NICE_ENV, DEFAULT_RT_NICE))
+    except ValueError:
+        raise ConfigError(f"{RT_NICE_ENV} must be an integer nice value (-20..19), got "
+                          f"{os.environ[RT_NICE_ENV]!r}") from None
+    if nice == 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(-20, min(19, nice)))
+    except OSError as e:
+        log.warning("%s: cannot raise the CPU priority to nice %d (%s); running at normal "
+                    "priority (more deadline misses on a busy machine)", role, nice, e.strerror)
 
 
 def _out_path(args, name: str) -> Path | None:
