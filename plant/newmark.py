@@ -232,6 +232,17 @@ class NewmarkIntegrator:
         v_new = v + c.c6 * a + c.c7 * a_new
         return x_new, v_new, a_new
 
+    def step_block(self, X: np.ndarray, V: np.ndarray, A: np.ndarray, F: np.ndarray):
+        """`step` for m states at once: X, V, A, F (n, m), column j one state and its load
+        (the responses to unit inputs, plant/simulator.py). Returns new (n, m) arrays."""
+        c = self.consts
+        fbar = self._rhs @ np.vstack([X, V, A])
+        fbar += F
+        X_new = self._lu.solve(fbar)
+        A_new = c.c0 * (X_new - X) - c.c2 * V - c.c3 * A
+        V_new = V + c.c6 * A + c.c7 * A_new
+        return X_new, V_new, A_new
+
     def run(self, x, v, a, f, steps: int):
         """`steps` steps with the same load f (n,) held (zero-order hold).
         Returns the final (x, ẋ, ẍ)."""

@@ -78,6 +78,8 @@ class PlantNode:
         self._now = now or __import__("time").perf_counter
         self._token = None
         self.agent_grace_s = float(agent_grace_s)
+        if clock == "realtime":
+            plant.unit_response()            # offline: the superposition of prepare_period
         self._coordinator_since = None       # when the coordinator's token appeared
 
     # -- wiring ------------------------------------------------------------------------------
@@ -116,6 +118,7 @@ class PlantNode:
                     self.deadline_misses += 1         # step k's command is not here (yet)
                     cmd = self._latest_command        # the latest valid one, held (ZOH)
                 self._advance(cmd)
+                self._prepare()
         elif self.coordinator_lost:
             self._advance(self._policy_command())
 
@@ -174,6 +177,7 @@ class PlantNode:
             self.started = True
             self._t_next = self._now() + self.plant.ts
             self._publish(self.plant.measure())
+            self._prepare()
 
     def _on_command(self, cmd: Command) -> None:
         if self.clock == "realtime" and cmd.k in self._t_published_k:
@@ -192,6 +196,13 @@ class PlantNode:
         if on_time and self._ready is None:   # integrate the period now, publish at the tick
             self._ready = self.plant.step(cmd.u)
             self._held = self._ready.u.copy()
+            self._prepare()
+
+    def _prepare(self) -> None:
+        """Real time: integrate the coming period ahead with the held command, so that its
+        command, when it comes, costs one small product (`Plant.prepare_period`)."""
+        if self.clock == "realtime" and not self.finished:
+            self.plant.prepare_period()
 
     def _advance(self, u) -> None:
         meas = self.plant.step(u)

@@ -132,6 +132,8 @@ class Plant:
         self.rejected_commands = 0
         self.clipped_commands = 0
         self.last_command_status = "none"
+        self._prepared = None        # real time: (k, u held, x, v, a) of `prepare_period`
+        self._unit_response = None   # (X, V, A) (n, m) each: one period from rest, unit inputs
         self._measurement = self._make_measurement()
 
     # ------------------------------------------------------------------ state
@@ -164,16 +166,55 @@ class Plant:
         measurement of step k + 1 (DESIGN.md section 3: saturation, ZOH,
         Newmark sub-steps). An invalid command holds the last valid one."""
         u = self._accept(command)
-        f = self._D @ u
-        x, v, a = self.x, self.v, self.a
-        integrator = self._integrator
-        for _ in range(self.substeps):
-            x, v, a = integrator.step(x, v, a, f)
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and prepared[0] == self.k:
+            x, v, a = self._superpose(prepared, u)
+        else:
+            x, v, a = self._integrate(u)
         self.x, self.v, self.a = x, v, a
         self.u = u
         self.k += 1
         self._measurement = self._make_measurement()
         return self._measurement
+
+    def prepare_period(self) -> None:
+        """Real time (plant/node.py): integrate the coming period now, before its command
+        arrives, with the held command; `step` then only adds the response to the change,
+        R Δu with R (3n, m) the period's response to unit inputs from rest (the sub-stepped
+        Newmark map is linear in the state and the load: superposition). On the command's
+        arrival one (3n × m) product replaces `substeps` sparse solves. Equal to the direct
+        integration to rounding (tested to 1e-12 relative), not bit for bit, so the
+        deterministic sim clock never calls it. R is computed on the first call."""
+        u = self._u_hold.copy()
+        self._prepared = (self.k, u, *self._integrate(u))
+
+    def _integrate(self, u: np.ndarray):
+        """(x, v, a) at t_{k+1} from the current state with u (m,) held over the period."""
+        f = self._D @ u
+        x, v, a = self.x, self.v, self.a
+        integrator = self._integrator
+        for _ in range(self.substeps):
+            x, v, a = integrator.step(x, v, a, f)
+        return x, v, a
+
+    def _superpose(self, prepared, u: np.ndarray):
+        _, u0, x, v, a = prepared
+        du = u - u0
+        if not np.any(du):
+            return x, v, a
+        X, V, A = self.unit_response()
+        return x + X @ du, v + V @ du, a + A @ du
+
+    def unit_response(self):
+        """(X, V, A), each (n, m): the state after one period from rest with input j held at
+        1 V in column j (computed once, `substeps` block solves; offline for real time)."""
+        if self._unit_response is None:
+            n, m = self.model.n_dof, self.model.n_inputs
+            X, V, A = np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, m))
+            for _ in range(self.substeps):
+                X, V, A = self._integrator.step_block(X, V, A, self._D)
+            self._unit_response = (X, V, A)
+        return self._unit_response
 
     def _accept(self, command) -> np.ndarray:
         """Validated, clipped command (m,); the held one if ``command`` is invalid."""

@@ -319,3 +319,29 @@ def _state_after(model, u, substeps):
     for _ in range(substeps):
         meas = p.step(u)
     return meas.x
+
+
+def test_prepared_periods_equal_the_direct_integration():
+    """Real time: the period integrated ahead with the held command plus the response to the
+    change (superposition) equals stepping directly, for new, repeated, clipped and invalid
+    commands, and a step without preparation falls back to the direct path."""
+    from plant.model import build_model
+    from plant.scenario import load_scenario
+
+    model = build_model(load_scenario("paper"))
+    direct, ahead = Plant(model, seed=5), Plant(model, seed=5)
+    rng = np.random.default_rng(11)
+    commands = [rng.uniform(-20, 170, model.n_inputs) for _ in range(12)]
+    commands[3] = commands[2].copy()          # repeated: Δu = 0
+    commands[6] = np.full(model.n_inputs, np.nan)  # invalid: the held command
+    scale = 0.0
+    for k, u in enumerate(commands):
+        if k != 8:                            # step 8 unprepared: the direct path
+            ahead.prepare_period()
+        md, ma = direct.step(u), ahead.step(u)
+        scale = max(scale, np.max(np.abs(md.x)))
+        assert ma.k == md.k and np.array_equal(ma.u, md.u)
+        np.testing.assert_allclose(ma.x, md.x, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(ma.v, md.v, rtol=0, atol=1e-10 * np.max(np.abs(md.v)))
+        np.testing.assert_allclose(ma.y, md.y, rtol=0, atol=1e-12 * scale)   # same noise draws
+    assert ahead.rejected_commands == direct.rejected_commands == 1
