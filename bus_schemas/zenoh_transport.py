@@ -251,8 +251,8 @@ class ZenohTransport:
         self._watchers: dict[str, zenoh.Subscriber] = {}
         self._tokens: set[ZenohToken] = set()
         self._closed = False
-        # liveliness as the node was told it: key -> alive (events, and the reconciler's fixes)
-        self._told: dict[str, bool] = {}
+        self._told_lock = threading.Lock()
+        self._told: set[str] = set()           # token keys the node has had an event for
         self._differs: set[str] = set()        # unknown keys the last poll answered
         self._reconciler: threading.Thread | None = None
         self._stop_reconciler = threading.Event()
@@ -278,11 +278,9 @@ class ZenohTransport:
 
     def _tell(self, key: str, alive: bool) -> None:
         with self._told_lock:
-            self._told[key] = alive
+            self._told.add(key)
             self._differs.discard(key)
             self._inbox.put(LivelinessEvent(key, alive))
-
-    _told_lock = threading.Lock()
 
     def reconcile_liveliness(self, timeout: float = 1.0) -> int:
         """Ask the network which tokens exist (a liveliness query on every watched expression)
@@ -311,7 +309,7 @@ class ZenohTransport:
         with self._told_lock:
             unknown = {k for k in present if k not in self._told}
             for key in unknown & self._differs:   # second poll in a row: supply it
-                self._told[key] = True
+                self._told.add(key)
                 self._inbox.put(LivelinessEvent(key, True))
                 fixed += 1
             self._differs = unknown - self._differs

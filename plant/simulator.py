@@ -184,7 +184,7 @@ class Plant:
         Newmark map is linear in the state and the load: superposition). On the command's
         arrival one (3n × m) product replaces `substeps` sparse solves. Equal to the direct
         integration to rounding (tested to 1e-12 relative), not bit for bit, so the
-        deterministic sim clock never calls it. R is computed on the first call."""
+        deterministic sim clock never calls it. R comes from `unit_response` (computed once)."""
         u = self._u_hold.copy()
         self._prepared = (self.k, u, *self._integrate(u))
 

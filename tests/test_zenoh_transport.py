@@ -317,7 +317,7 @@ def test_reconciler_supplies_a_missed_token_after_two_polls(pair, monkeypatch):
     assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
     assert a.reconcile_liveliness() == 0            # told == network: nothing to fix
     with a._told_lock:                              # as if the PUT had never arrived
-        del a._told[k1]
+        a._told.discard(k1)
     assert a.reconcile_liveliness() == 0            # one poll is not enough
     assert a.reconcile_liveliness() == 1
     assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
@@ -332,7 +332,7 @@ def test_reconciler_never_infers_or_undoes_a_withdrawal(pair, monkeypatch):
     a.watch_liveliness(keys.alive_all(ns))
     k1, ghost = keys.alive(ns, "agent", 1), keys.alive(ns, "agent", 2)
     with a._told_lock:
-        a._told[ghost] = True                       # told alive, absent on the network
+        a._told.add(ghost)                          # told alive, absent on the network
     tok = b.declare_token(k1)
     assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
     tok.undeclare()
@@ -350,6 +350,6 @@ def test_reconciler_thread_runs_by_default(pair):
     b.declare_token(k1)
     assert wait_for(a, lambda items: len(items) >= 1) == [LivelinessEvent(k1, True)]
     with a._told_lock:
-        del a._told[k1]                             # "missed"
+        a._told.discard(k1)                         # "missed"
     got = wait_for(a, lambda items: len(items) >= 1, timeout=5.0)
     assert got == [LivelinessEvent(k1, True)] and a.liveliness_fixes == 1
