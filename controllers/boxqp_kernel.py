@@ -98,6 +98,22 @@ def set_codes(active: np.ndarray, fixed: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, inline="always")
+def _cholesky_solve(F, rl, rr, m):
+    """Solve L Lᵀ x = b in place: b in F[rr, :m], L (m, m) lower in F[rl:rl+m, :m]
+    (forward, then back substitution)."""
+    for ii in range(m):                          # L y = b
+        s = F[rr, ii]
+        for kk in range(ii):
+            s -= F[rl + ii, kk] * F[rr, kk]
+        F[rr, ii] = s / F[rl + ii, ii]
+    for ii in range(m - 1, -1, -1):              # Lᵀ x = y
+        s = F[rr, ii]
+        for kk in range(ii + 1, m):
+            s -= F[rl + kk, ii] * F[rr, kk]
+        F[rr, ii] = s / F[rl + ii, ii]
+
+
+@numba.njit(cache=True, inline="always")
 def _minimizer(q, F, I, G, maps, code):
     """U and the held rows of g = P U + q for the set in I[2] (code: its base-3
     number when the maps G are used, else ignored). Writes F rows 2n+3, 2n+4.
@@ -149,16 +165,7 @@ def _minimizer(q, F, I, G, maps, code):
                 for kk in range(jj):
                     t -= F[rl + ii, kk] * F[rl + jj, kk]
                 F[rl + ii, jj] = t / d
-        for ii in range(m):                      # L y = rhs
-            s = F[rr, ii]
-            for kk in range(ii):
-                s -= F[rl + ii, kk] * F[rr, kk]
-            F[rr, ii] = s / F[rl + ii, ii]
-        for ii in range(m - 1, -1, -1):          # Lᵀ U_F = y
-            s = F[rr, ii]
-            for kk in range(ii + 1, m):
-                s -= F[rl + kk, ii] * F[rr, kk]
-            F[rr, ii] = s / F[rl + ii, ii]
+        _cholesky_solve(F, rl, rr, m)            # U_F = L⁻ᵀ L⁻¹ rhs, in row rr
         for ii in range(m):
             F[ru, I[_I_FREE, ii]] = F[rr, ii]
     for i in range(n):
@@ -217,16 +224,7 @@ def _refine(q, F, I):
             lo_ += (hi_ - (s - bb)) + (p - bb) - e
             hi_ = s
         F[rr, ii] = hi_ + lo_
-    for ii in range(m):                          # L y = r
-        s = F[rr, ii]
-        for kk in range(ii):
-            s -= F[rl + ii, kk] * F[rr, kk]
-        F[rr, ii] = s / F[rl + ii, ii]
-    for ii in range(m - 1, -1, -1):              # Lᵀ d = y
-        s = F[rr, ii]
-        for kk in range(ii + 1, m):
-            s -= F[rl + kk, ii] * F[rr, kk]
-        F[rr, ii] = s / F[rl + ii, ii]
+    _cholesky_solve(F, rl, rr, m)                # d = L⁻ᵀ L⁻¹ r, in row rr
     for ii in range(m):
         i = I[_I_FREE, ii]
         F[ru, i] = min(max(F[ru, i] + F[rr, ii], F[n + _R_LO, i]), F[n + _R_HI, i])
