@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.bench_model import best_of  # noqa: E402
 from controllers.estimator import default_kalman  # noqa: E402
 from controllers.prediction import input_schedule, prediction_matrices  # noqa: E402
 from controllers.reduced_model import PredictionModelCache, build_centralized_model  # noqa: E402
@@ -33,15 +33,6 @@ from plant.model import build_model  # noqa: E402
 from plant.newmark import setting_by_name  # noqa: E402
 from plant.scenario import load_scenario  # noqa: E402
 from plant.simulator import Plant  # noqa: E402
-
-
-def best_of(fn, repeat: int):
-    best, out = np.inf, None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def main(integrator: str, substeps: int, threshold: float, blocks: int, steps: int, repeat: int,
