@@ -20,7 +20,9 @@ The in-process bus is stricter (one global order) and so a special case of this.
 Configuration (``BusOptions.to_zenoh_config``): a Zenoh json5 config file, when given, is
 loaded first (so TLS, authentication and access control of Zenoh are available), then the
 explicit options are inserted: connect/listen endpoints when given, and mode and multicast
-scouting when there is no config file or they differ from the defaults ("peer", on).
+scouting when there is no config file or they differ from the defaults ("peer", on). A peer
+that connects only to loopback endpoints and is given no listen endpoint (and no config file)
+listens on ``tcp/127.0.0.1:0``: a bus on one machine stays on its loopback.
 Without any option, peers on one machine find each other by multicast scouting.
 """
 from __future__ import annotations
@@ -69,6 +71,7 @@ DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 # Seconds between two liveliness queries of the reconciler (`ZenohTransport.reconcile_liveliness`);
 # a missed token is corrected after two polls, i.e. within 2 periods. 0 turns it off.
 RECONCILE_PERIOD_S = 0.5
+RECONCILE_QUERY_TIMEOUT_S = 0.5   # how long one liveliness query waits for replies
 
 
 class BusConfigError(ValueError):
@@ -94,6 +97,23 @@ def validate_endpoint(endpoint: str, *, listen: bool = False) -> str:
             raise BusConfigError(f"endpoint {endpoint!r}: port {port} outside "
                                  f"{0 if listen else 1}..65535")
     return endpoint
+
+
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True for an ip endpoint on this machine's loopback (127.0.0.0/8, ::1, localhost)."""
+    m = _ENDPOINT_RE.match(endpoint)
+    if not m or m["proto"] not in _HOST_PORT_PROTOS:
+        return False
+    hp = _HOST_PORT_RE.match(m["addr"])
+    if not hp:
+        return False
+    if hp["v6"] is not None:
+        return hp["v6"] == "::1"
+    host = hp["host"]
+    return host == "localhost" or host.startswith("127.")
 
 
 @dataclass(frozen=True)
@@ -152,6 +172,12 @@ class BusOptions:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        elif not from_file and self.mode == "peer" and self.connect and all(
+                map(is_loopback_endpoint, self.connect)):
+            # a peer that joins a bus on this machine listens on this machine only; Zenoh's
+            # default (tcp/[::]:0) would open a port on every interface, and gossip would link
+            # the peers over a non-loopback address
+            conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
         if not from_file or not self.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         return conf
@@ -282,7 +308,7 @@ class ZenohTransport:
             self._differs.discard(key)
             self._inbox.put(LivelinessEvent(key, alive))
 
-    def reconcile_liveliness(self, timeout: float = 1.0) -> int:
+    def reconcile_liveliness(self, timeout: float = RECONCILE_QUERY_TIMEOUT_S) -> int:
         """Ask the network which tokens exist (a liveliness query on every watched expression)
         and supply the appearance events the subscription missed; returns how many.
 
@@ -383,11 +409,17 @@ class ZenohTransport:
                 self._reconciler.start()
 
     def close(self) -> None:
-        """Undeclare tokens, subscribers and publishers, then close the session."""
+        """Stop the reconciler, undeclare tokens, subscribers and publishers, then close the
+        session."""
+        self._stop_reconciler.set()
+        reconciler = self._reconciler
+        if reconciler is not None and reconciler is not threading.current_thread():
+            # a query in flight ends within its timeout; the thread must not be inside Zenoh
+            # when the session (or the interpreter) goes away
+            reconciler.join(timeout=RECONCILE_QUERY_TIMEOUT_S + 1.0)
         with self._lock:
             if self._closed:
                 return
-            self._stop_reconciler.set()
             for tok in list(self._tokens):
                 tok.undeclare()
             for ent in [*self._watchers.values(), *self._subscribers.values(),

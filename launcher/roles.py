@@ -241,12 +241,30 @@ def _system(cfg, args):
 def _role_entry(fn):
     def main(args) -> int:
         try:
-            return fn(args)
+            rc = fn(args)
         except ConfigError as e:
             print(f"launch.py {args.role}: error: {e}", file=sys.stderr)
-            return 2
+            rc = 2
+        _exit_now(rc)
     main.__name__ = fn.__name__
     return main
+
+
+def _exit_now(rc: int) -> None:
+    """End the role process without the interpreter's finalization.
+
+    Zenoh's native threads can still be inside the runtime when Python finalizes; a thread
+    that then asks for the GIL is ended by ``pthread_exit``, whose forced unwind through Rust
+    frames aborts the process ("FATAL: exception not rethrown", exit −6, seen once in a
+    200-step run after the plant had written its files). Everything the role produces is
+    written and closed by now, so flush the logs and streams and leave at once."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(rc)
 
 
 # -------------------------------------------------------------------------------- the roles

@@ -207,9 +207,13 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
                         events_before(0)
                     if progress is not None:
                         progress(meas.k, cfg.steps, None)
-        if children.procs["plant"].returncode != 0:
-            raise RunFailed(f"the plant process exited with {children.procs['plant'].returncode}; "
+        plant_rc = children.procs["plant"].returncode
+        if plant_rc != 0 and not _finished(run_dir / "roles" / "plant.json"):
+            raise RunFailed(f"the plant process exited with {plant_rc}; "
                             f"see {run_dir / 'logs' / 'plant.log'}")
+        if plant_rc != 0:
+            print(f"launch.py run: warning: the plant process exited with {plant_rc} after "
+                  f"writing its results; see {run_dir / 'logs' / 'plant.log'}", file=sys.stderr)
         children.wait("coordinator", 15.0)
         for i in list(agent_pids):
             children.wait(f"agent-{i}", 5.0)
@@ -217,6 +221,15 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
         children.stop_all()
         session.close()
     return _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log, rejects, build_s)
+
+
+def _finished(role_file: Path) -> bool:
+    """True when a role's result file says it ran to the end (``why == "done"``): an exit
+    code lost after that (a crash while the process went down) loses nothing of the run."""
+    try:
+        return json.loads(role_file.read_text()).get("why") == "done"
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _read_json(path: Path, what: str) -> dict:

@@ -300,3 +300,20 @@ def test_roles_started_by_hand_find_each_other(tmp_path):
     traj = np.load(tmp_path / "plant.npz")
     np.testing.assert_allclose(traj["rms_m"], ref["rms_m"], rtol=0, atol=1e-9)
     assert json.loads((tmp_path / "coordinator.json").read_text())["why"] == "done"
+
+
+def test_a_crash_after_the_plant_wrote_its_results_loses_nothing(tmp_path):
+    """A plant exit code lost while the process went down after ``why: done`` does not fail
+    the run (its files are complete); without that file, or before the end, it does."""
+    from launcher.zenoh_run import _finished
+
+    f = tmp_path / "plant.json"
+    assert not _finished(f)                          # missing
+    f.write_text("{ not json")
+    assert not _finished(f)
+    f.write_text(json.dumps({"why": "parent-died", "k": 17}))
+    assert not _finished(f)
+    f.write_text(json.dumps([1, 2]))
+    assert not _finished(f)
+    f.write_text(json.dumps({"why": "done", "k": 200}))
+    assert _finished(f)

@@ -22,11 +22,13 @@ import pytest
 from bus_schemas import keys, zenoh_transport
 from bus_schemas.transport import LivelinessEvent, Message, Transport, TransportClosed
 from bus_schemas.zenoh_transport import (
+    LOOPBACK_LISTEN,
     BusConfigError,
     BusOptions,
     ZenohTransport,
     add_bus_arguments,
     bus_options_from_args,
+    is_loopback_endpoint,
     validate_endpoint,
 )
 
@@ -118,6 +120,37 @@ def test_bus_options_to_zenoh_config():
         BusOptions(namespace="a/*")
     with pytest.raises(BusConfigError, match="host:port"):
         BusOptions(connect=("tcp/localhost",))
+
+
+def test_a_peer_joining_a_loopback_bus_listens_on_loopback_only():
+    """Zenoh's default listen endpoint (tcp/[::]:0) opens a port on every interface and lets
+    gossip link the peers of a local run over a non-loopback address."""
+    def listen(**kw):
+        conf = BusOptions(multicast_scouting=False, **kw).to_zenoh_config()
+        return json.loads(conf.get_json("listen/endpoints"))
+
+    for ep in ("tcp/127.0.0.1:7447", "tcp/127.0.0.2:9", "tcp/localhost:7447", "tcp/[::1]:7447"):
+        assert listen(connect=(ep,)) == [LOOPBACK_LISTEN], ep
+    assert LOOPBACK_LISTEN == "tcp/127.0.0.1:0"
+    assert listen(connect=("tcp/127.0.0.1:1",), listen=("tcp/127.0.0.1:5",)) == ["tcp/127.0.0.1:5"]
+    # a bus reaching another host, or a router, keeps Zenoh's default
+    assert listen(connect=("tcp/127.0.0.1:1", "tcp/10.0.0.2:7447")) != [LOOPBACK_LISTEN]
+    assert listen(connect=("tcp/127.0.0.1:1",), mode="router") != [LOOPBACK_LISTEN]
+    assert listen() != [LOOPBACK_LISTEN]
+    assert not is_loopback_endpoint("tcp/[fd00::2]:1")
+    assert not is_loopback_endpoint("unixsock-stream/tmp/x")
+
+
+def test_close_waits_for_the_reconciler_thread(pair):
+    """The liveliness reconciler must not be inside Zenoh when the session goes away (a native
+    thread still in the runtime when Python finalizes can abort the process)."""
+    a, b, ns = pair
+    b.watch_liveliness(f"{ns}/alive/**")
+    thread = b._reconciler
+    assert thread is not None and thread.is_alive()
+    time.sleep(0.6)                       # let a query be in flight or just done
+    b.close()
+    assert not thread.is_alive()
 
 
 def test_config_file_first_then_explicit_options(tmp_path):
