@@ -63,7 +63,8 @@ _CLOSED = object()  # inbox sentinel put by close()
 # worker instead of the default two. Every sample ends in a Python callback that needs the
 # GIL, so a second rx thread cannot run in parallel; it only adds wake-ups. Measured on the
 # 6-agent paper run over Zenoh (2 cores, 60 steps, 2 runs each): step median 23.5 / 22.9 ms
-# against 26.5 / 28.0 ms with the default. An explicit ZENOH_RUNTIME in the environment wins.
+# against 26.5 / 28.0 ms with the default. A non-blank ZENOH_RUNTIME in the environment wins
+# (a bad one makes Zenoh panic; the transport reports it as a BusConfigError).
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 
@@ -283,8 +284,20 @@ class ZenohTransport:
         self._reconciler: threading.Thread | None = None
         self._stop_reconciler = threading.Event()
         self.liveliness_fixes = 0              # events the reconciler had to supply
-        os.environ.setdefault(ZENOH_RUNTIME_ENV, DEFAULT_ZENOH_RUNTIME)
-        self.session = zenoh.open(self.options.to_zenoh_config())
+        if not os.environ.get(ZENOH_RUNTIME_ENV, "").strip():   # unset or blank
+            os.environ[ZENOH_RUNTIME_ENV] = DEFAULT_ZENOH_RUNTIME
+        conf = self.options.to_zenoh_config()
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise BusConfigError(f"cannot open the Zenoh session: {e}") from None
+        except BaseException as e:            # a Rust panic (pyo3 PanicException), e.g. a bad
+            if type(e).__name__ != "PanicException":   # ZENOH_RUNTIME, comes as BaseException
+                raise
+            raise BusConfigError(
+                f"cannot open the Zenoh session (Zenoh panicked: {e}); check the "
+                f"{ZENOH_RUNTIME_ENV} environment variable "
+                f"({os.environ.get(ZENOH_RUNTIME_ENV)!r}), e.g. {DEFAULT_ZENOH_RUNTIME!r}") from None
 
     @property
     def namespace(self) -> str:

@@ -386,3 +386,28 @@ def test_reconciler_thread_runs_by_default(pair):
         a._told.discard(k1)                         # "missed"
     got = wait_for(a, lambda items: len(items) >= 1, timeout=5.0)
     assert got == [LivelinessEvent(k1, True)] and a.liveliness_fixes == 1
+
+
+@pytest.mark.parametrize("value, opens", [("", True), ("   ", True), ("garbage", False)])
+def test_zenoh_runtime_variable_blank_is_the_default_and_bad_is_a_clear_error(value, opens):
+    """Zenoh reads ZENOH_RUNTIME once per process and panics on a bad value; the transport
+    turns that into a BusConfigError naming the variable (so roles exit 2 with one line)."""
+    code = textwrap.dedent("""\
+        from bus_schemas.zenoh_transport import BusConfigError, BusOptions, ZenohTransport
+        try:
+            t = ZenohTransport(BusOptions(multicast_scouting=False, listen=("tcp/127.0.0.1:0",)))
+        except BusConfigError as e:
+            print("ERROR", e)
+        else:
+            t.close()
+            print("OPENED")
+        """)
+    env = dict(os.environ, ZENOH_RUNTIME=value, RUST_BACKTRACE="0")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    if opens:
+        assert out.stdout.strip() == "OPENED"
+    else:
+        assert out.stdout.startswith("ERROR cannot open the Zenoh session")
+        assert "ZENOH_RUNTIME" in out.stdout and "'garbage'" in out.stdout
