@@ -27,6 +27,7 @@ from controllers.reduced_model import (PredictionModelCache, build_centralized_m
 from controllers.substructuring import DecompositionTree
 from coordinator.iteration import CooperativeIteration, shift_moves_for
 from launcher.config import ConfigError, RunConfig
+from plant.modal import MODAL_MAX_DOFS, ModalPlant
 from plant.model import ReflectorModel
 from plant.newmark import setting_by_name
 from plant.scenario import load_scenario
@@ -138,9 +139,15 @@ class System:
                                     shift_moves=shift_moves_for(self.settings))
 
     def make_plant(self) -> Plant:
+        """The plant simulator. ``--clock realtime``: the modal plant (plant/modal.py: a period
+        in O(n), the same Newmark numbers to 1e-7 of the peak) when the model is small enough
+        for its dense eigenbasis; otherwise, and always in ``--clock sim``, the direct path."""
         c = self.cfg
-        return Plant(self.model, ts=c.ts, substeps=c.plant_substeps,
-                     integrator=c.plant_integrator, noise_sigma=c.noise, seed=c.seed)
+        kw = dict(ts=c.ts, substeps=c.plant_substeps, integrator=c.plant_integrator,
+                  noise_sigma=c.noise, seed=c.seed)
+        if c.clock == "realtime" and self.model.n_dof <= MODAL_MAX_DOFS:
+            return ModalPlant(self.model, full_state=c.estimator == "truth", **kw)
+        return Plant(self.model, **kw)
 
     def _input_subsystem(self) -> np.ndarray:
         sub = np.zeros(self.model.n_inputs, dtype=int)

@@ -200,7 +200,8 @@ class PlantNode:
 
     def _prepare(self) -> None:
         """Real time: integrate the coming period ahead with the held command, so that its
-        command, when it comes, costs one small product (`Plant.prepare_period`)."""
+        command, when it comes, costs one small product (`Plant.prepare_period`; the modal
+        plant of plant/modal.py has nothing to prepare)."""
         if self.clock == "realtime" and not self.finished:
             self.plant.prepare_period()
 

@@ -49,7 +49,8 @@ class PlantMeasurement:
     displacement plus noise); u (m,) the voltages applied over the interval
     that ended at t [V] (zeros at k = 0); y_true (r,) noise-free observation
     displacement [m]; x, v, a (n,) the full plant state [m, m/s, m/s² and rad
-    equivalents]. Arrays are read-only copies.
+    equivalents], None from a `plant.modal.ModalPlant` that keeps only its modal state.
+    Arrays are read-only copies.
     """
 
     k: int
