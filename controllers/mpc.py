@@ -182,11 +182,12 @@ class LocalMPC:
         self.model = rm
         self.settings = settings
         nm = settings.n_moves
-        pred = prediction if prediction is not None else prediction_matrices(
-            rm.M, rm.C, rm.K, rm.D, rm.obs_local, settings.eta, settings.points,
-            settings.schedule(), settings.alpha, settings.delta)
-        cm = cost if cost is not None else cost_matrices(
-            pred, *cost_weights(rm, settings, n_agents, input_subsystem))
+        cm = cost
+        if cm is None:                       # the prediction matrices are needed only here
+            pred = prediction if prediction is not None else prediction_matrices(
+                rm.M, rm.C, rm.K, rm.D, rm.obs_local, settings.eta, settings.points,
+                settings.schedule(), settings.alpha, settings.delta)
+            cm = cost_matrices(pred, *cost_weights(rm, settings, n_agents, input_subsystem))
         self.cost_terms = cm
         self.G, self.F, self.c = cm.G, cm.F, cm.c
         own_pos = np.asarray(np.arange(rm.input_ids.size)[rm.own_inputs])

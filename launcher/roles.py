@@ -31,12 +31,23 @@ from bus_schemas import keys
 from bus_schemas.transport import LivelinessEvent
 from bus_schemas.zenoh_transport import (BusConfigError, ZenohTransport, add_bus_arguments,
                                          bus_options_from_args)
-from launcher.config import ConfigError, RunConfig, add_run_arguments, config_from_args
+from launcher.config import (ConfigError, RunConfig, _positive_float, add_run_arguments,
+                             config_from_args)
 from launcher.results import jsonable
 
 ROLES = ("plant", "coordinator", "agent")
 POLL_S = 0.05
 log = logging.getLogger("reflector-dmpc")
+
+
+DEFAULT_READY_TIMEOUT_S = 60.0
+
+
+def ready_timeout_for(n_agents: int) -> float:
+    """The coordinator's ready timeout for ``n_agents`` agents started together on one machine:
+    each needs ~2 s of CPU to start (imports, model, offline matrices from the cache) and the
+    Zenoh mesh grows with them; 24 agents on 2 cores took 45–75 s, measured."""
+    return max(DEFAULT_READY_TIMEOUT_S, 10.0 * n_agents)
 
 
 def add_role_arguments(p, role: str) -> None:
@@ -50,10 +61,15 @@ def add_role_arguments(p, role: str) -> None:
     p.add_argument("--parent-pid", type=int, default=None, help=argparse_hidden())
     p.add_argument("--offline-cache", default=None, metavar="DIR",
                    help="directory of precomputed estimator gains (written by launch.py run)")
-    p.add_argument("--iteration-deadline", type=float, default=None, metavar="S",
+    p.add_argument("--iteration-deadline", type=_positive_float, default=None, metavar="S",
                    help="coordinator: seconds to wait for an iteration's proposals "
                         "(default 1.0 in --clock sim, 0.4·Ts in --clock realtime)")
-    p.add_argument("--step-budget", type=float, default=None, metavar="S",
+    p.add_argument("--ready-timeout", type=_positive_float, default=DEFAULT_READY_TIMEOUT_S,
+                   metavar="S",
+                   help="coordinator: seconds to wait for every agent's token before starting "
+                        f"without the missing ones (default {DEFAULT_READY_TIMEOUT_S:.0f}; "
+                        "launch.py run gives max(60, 10·S) for its S agents)")
+    p.add_argument("--step-budget", type=_positive_float, default=None, metavar="S",
                    help="coordinator, --clock realtime: send the command after S seconds of "
                         "iterating (default 0.25·Ts: the command, the plant's integration of "
                         "the period and the bus must all fit in Ts)")
@@ -320,7 +336,8 @@ def coordinator_main(args) -> int:
     transport = _open(bus_opts, "coordinator")
     node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
-                           step_budget_s=_step_budget(args, cfg))
+                           step_budget_s=_step_budget(args, cfg),
+                           ready_timeout_s=args.ready_timeout)
     node.start()
     plant_seen = {"up": False, "gone": False}
 

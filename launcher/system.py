@@ -61,19 +61,27 @@ class System:
                       n_moves=self.settings.n_moves, n_state=n_state)
 
     def make_mpc(self, agent_id: int) -> LocalMPC:
+        """Agent ``agent_id``'s MPC; its offline matrices are shared by identical models in
+        this process and, with ``cache_dir``, between processes (`warm_cache`)."""
         rm = self.reduced[agent_id]
         key = ("pred", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
-        if key not in self._shared:
-            s = self.settings
-            self._shared[key] = prediction_matrices(rm.M, rm.C, rm.K, rm.D, rm.obs_local, s.eta,
-                                                    s.points, s.schedule(), s.alpha, s.delta)
-        pred = self._shared[key]
         weights = cost_weights(rm, self.settings, len(self.agent_inputs), self._input_subsystem())
         ckey = key + tuple(hashlib.sha1(w.tobytes()).hexdigest() for w in weights)
+        if ckey not in self._shared and self.cache_dir is not None:
+            cached = self._load_cached(self._cache_file("mpc", rm, *weights))
+            if cached is not None:
+                self._shared[ckey] = cached
         if ckey not in self._shared:
-            self._shared[ckey] = cost_matrices(pred, *weights)
+            if key not in self._shared:
+                s = self.settings
+                self._shared[key] = prediction_matrices(rm.M, rm.C, rm.K, rm.D, rm.obs_local,
+                                                        s.eta, s.points, s.schedule(), s.alpha,
+                                                        s.delta)
+            self._shared[ckey] = cost_matrices(self._shared[key], *weights)
+            if self.cache_dir is not None:
+                self._store_cached(self._cache_file("mpc", rm, *weights), self._shared[ckey])
         return LocalMPC(rm, self.settings, len(self.agent_inputs), self._input_subsystem(),
-                        prediction=pred, cost=self._shared[ckey])
+                        cost=self._shared[ckey])
 
     def make_observer(self, agent_id: int):
         """A fresh estimator of agent ``agent_id`` (its own state; gains shared)."""
@@ -83,7 +91,7 @@ class System:
                             rm.obs_rows, rm.input_ids)
         key = ("kalman", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
         if key not in self._shared and self.cache_dir is not None:
-            cached = self._load_cached(rm)
+            cached = self._load_cached(self._cache_file("kalman", rm))
             if cached is not None:
                 self._shared[key] = cached
         if key not in self._shared:
@@ -98,37 +106,41 @@ class System:
                                                max(self.cfg.noise, 1e-7),
                                                plant_rule.alpha, plant_rule.delta)
             if self.cache_dir is not None:
-                self._store_cached(rm, self._shared[key])
+                self._store_cached(self._cache_file("kalman", rm), self._shared[key])
         return Observer(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
 
-    def _cache_file(self, rm) -> Path:
-        """File of the estimator of ``rm`` in the cache, named by everything it depends on."""
+    def _cache_file(self, kind: str, rm, *extra: np.ndarray) -> Path:
+        """File of ``kind`` ("kalman": the estimator, "mpc": the cost matrices) of ``rm`` in
+        the cache, named by everything it depends on (``extra``: the cost weights)."""
         h = hashlib.sha1()
-        for a in (rm.M, rm.K, rm.D, rm.obs_local, rm.obs_rows, rm.input_ids):
+        for a in (rm.M, rm.C, rm.K, rm.D, rm.obs_local, rm.obs_rows, rm.input_ids, *extra):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update(repr((self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
-                       self.settings.ts)).encode())
-        return Path(self.cache_dir) / f"kalman-{h.hexdigest()[:20]}.pkl"
+                       self.settings)).encode())
+        return Path(self.cache_dir) / f"{kind}-{h.hexdigest()[:20]}.pkl"
 
-    def _load_cached(self, rm):
-        path = self._cache_file(rm)
+    @staticmethod
+    def _load_cached(path: Path):
         if not path.exists():
             return None
         with open(path, "rb") as f:         # written by this program (launch.py run), trusted
             return pickle.load(f)
 
-    def _store_cached(self, rm, kalman) -> None:
-        path = self._cache_file(rm)
+    @staticmethod
+    def _store_cached(path: Path, value) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         with open(tmp, "wb") as f:
-            pickle.dump(kalman, f)
+            pickle.dump(value, f)
         tmp.replace(path)
 
     def warm_cache(self) -> None:
-        """Compute every agent's estimator once into ``cache_dir`` (before spawning agents)."""
-        if self.cfg.estimator == "kalman":
-            for i in self.agent_ids:
+        """Compute every agent's estimator and MPC matrices once into ``cache_dir`` (before
+        spawning the agents, which then load them: 3.6 s of prediction and cost matrices per
+        agent at 24 agents, measured, would otherwise run 24 times side by side)."""
+        for i in self.agent_ids:
+            self.make_mpc(i)
+            if self.cfg.estimator == "kalman":
                 self.make_observer(i)
 
     def make_iteration(self) -> CooperativeIteration:

@@ -27,7 +27,7 @@ from bus_schemas.messages import Command, Measurement, RejectCounter
 from bus_schemas.transport import LivelinessEvent, Message
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
 from launcher.results import failed_agents_report, summarize
-from launcher.roles import write_run_config
+from launcher.roles import ready_timeout_for, write_run_config
 from launcher.system import build_system
 
 LAUNCH_PY = Path(__file__).resolve().parent.parent / "launch.py"
@@ -89,11 +89,13 @@ class Children:
 
 
 def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
-               agent_id: int | None = None) -> list:
+               agent_id: int | None = None, n_agents: int | None = None) -> list:
     argv = [sys.executable, str(LAUNCH_PY), role, "--run-config", str(run_dir / "run-config.json"),
             "--out", str(run_dir / "roles"), "--parent-pid", str(os.getpid()),
             "--offline-cache", str(run_dir / "offline"), "--connect", endpoint,
             "--namespace", bus.namespace, "--no-multicast"]
+    if n_agents is not None:
+        argv += ["--ready-timeout", str(ready_timeout_for(n_agents))]
     if bus.config_file:
         argv += ["--zenoh-config", bus.config_file]
     if agent_id is not None:
@@ -116,7 +118,7 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
     system = build_system(cfg, model, cache_dir=run_dir / "offline")
     for i in system.agent_ids:                # validate every agent's model before spawning
         system.reduced[i]
-    system.warm_cache()                       # one Riccati solve, shared by all agents
+    system.warm_cache()                       # estimator + MPC matrices, once for all agents
     build_s = time.perf_counter() - t0
     bvls = bounded_least_squares(model)
 
@@ -175,12 +177,14 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
         finally:
             plant_proc.send_signal(signal.SIGCONT)
 
-    budget = timeout_s if timeout_s is not None else 120.0 + cfg.steps * (
-        1.0 if cfg.clock == "sim" else 2 * cfg.ts)
+    budget = timeout_s if timeout_s is not None else (
+        120.0 + ready_timeout_for(len(system.agent_ids))
+        + cfg.steps * (1.0 if cfg.clock == "sim" else 2 * cfg.ts))
     t_start = time.monotonic()
     last_k = -1
     try:
-        children.spawn("coordinator", _role_argv("coordinator", run_dir, endpoint, bus))
+        children.spawn("coordinator", _role_argv("coordinator", run_dir, endpoint, bus,
+                                                 n_agents=len(system.agent_ids)))
         for i in system.agent_ids:
             spawn_agent(i)
         children.spawn("plant", _role_argv("plant", run_dir, endpoint, bus))
