@@ -196,10 +196,14 @@ def _alive(pids):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
+    def ctrl_c_raises():  # a child of a background job (no job control) inherits SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
     proc = subprocess.Popen([sys.executable, "launch.py", "run", "--steps", "100000",
                              "--estimator", "truth", "--out", str(tmp_path), "--no-monitor",
                              "--namespace", f"orphans{int(sig)}", "--no-multicast"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=ctrl_c_raises)
     try:
         deadline = time.monotonic() + 120
         kids = []
