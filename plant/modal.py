@@ -103,6 +103,7 @@ class ModalPlant(Plant):
         self._Phi_obs = np.ascontiguousarray(Phi[self._obs])
         self._Dm = Phi.T @ self._D                   # modal load per volt (n, m)
         self._s = np.zeros((self.model.n_dof, 3))    # (q, q̇, q̈) per mode
+        self._obs_x = np.zeros(self._obs.size)       # x at the observation points
         self._modes = w2
 
     def step(self, command) -> PlantMeasurement:
@@ -112,6 +113,7 @@ class ModalPlant(Plant):
         self._s = np.einsum("nij,nj->ni", self._T, self._s) + self._g * f[:, None]
         self.u = u
         self.k += 1
+        self._obs_x = self._Phi_obs @ self._s[:, 0]
         if self.full_state:
             xva = self._Phi @ self._s
             self.x, self.v, self.a = (np.ascontiguousarray(xva[:, j]) for j in range(3))
@@ -125,28 +127,10 @@ class ModalPlant(Plant):
         """Not needed by the modal plant (its command costs O(n) anyway); returns None."""
         return None
 
-    def true_rms(self) -> float:
-        e = self._y_true - self._target
-        return float(np.sqrt(np.mean(e * e)))
-
-    def max_abs_residual(self) -> float:
-        return float(np.max(np.abs(self._y_true - self._target)))
-
-    def _make_measurement(self) -> PlantMeasurement:
-        if self._modes is None:
+    def _y_true(self) -> np.ndarray:
+        if self._modes is None:               # first called from Plant.__init__
             self._setup_modes()
-        y_true = self._Phi_obs @ self._s[:, 0]
-        self._y_true = y_true
-        if self.noise_sigma > 0.0:
-            y = y_true + self.noise_sigma * self._rng.standard_normal(y_true.size)
-        else:
-            y = y_true.copy()
-        u = self.u.copy()
-        y_true = y_true.copy()
-        state = ((self.x.copy(), self.v.copy(), self.a.copy()) if self.full_state
-                 else (None, None, None))
-        for arr in (y, u, y_true, *state):
-            if arr is not None:
-                arr.setflags(write=False)
-        return PlantMeasurement(k=self.k, t=self.t, y=y, u=u, y_true=y_true, x=state[0],
-                                v=state[1], a=state[2])
+        return self._obs_x
+
+    def _full_state(self) -> tuple:
+        return (self.x, self.v, self.a) if self.full_state else (None, None, None)

@@ -154,12 +154,12 @@ class Plant:
 
     def true_rms(self) -> float:
         """RMS over the observation points of (y_true − target) at step k [m]."""
-        e = self.x[self._obs] - self._target
+        e = self._y_true() - self._target
         return float(np.sqrt(np.mean(e * e)))
 
     def max_abs_residual(self) -> float:
         """max |y_true − target| over the observation points at step k [m]."""
-        return float(np.max(np.abs(self.x[self._obs] - self._target)))
+        return float(np.max(np.abs(self._y_true() - self._target)))
 
     # ------------------------------------------------------------------ input
     def step(self, command) -> PlantMeasurement:
@@ -247,15 +247,25 @@ class Plant:
         return u.copy()
 
     # ------------------------------------------------------------ measurement
+    def _y_true(self) -> np.ndarray:
+        """Noise-free displacement at the observation points (r,) at step k [m] (a view)."""
+        return self.x[self._obs]
+
+    def _full_state(self) -> tuple:
+        """(x, ẋ, ẍ) at step k for the measurement (views; None each when not kept)."""
+        return self.x, self.v, self.a
+
     def _make_measurement(self) -> PlantMeasurement:
-        y_true = self.x[self._obs].copy()
+        y_true = self._y_true().copy()
         if self.noise_sigma > 0.0:
             y = y_true + self.noise_sigma * self._rng.standard_normal(y_true.size)
         else:
             y = y_true.copy()
-        arrays = [y, self.u.copy(), y_true, self.x.copy(), self.v.copy(), self.a.copy()]
+        arrays = [y, self.u.copy(), y_true,
+                  *(None if s is None else s.copy() for s in self._full_state())]
         for arr in arrays:
-            arr.setflags(write=False)
+            if arr is not None:
+                arr.setflags(write=False)
         y, u, y_true, x, v, a = arrays
         return PlantMeasurement(k=self.k, t=self.t, y=y, u=u, y_true=y_true, x=x, v=v, a=a)
 
