@@ -151,7 +151,8 @@ def _nonneg_float(text: str) -> float:
     return v
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (also used by the role options)."""
     v = _nonneg_float(text)
     if v == 0:
         raise argparse.ArgumentTypeError("expected a number > 0")
@@ -169,12 +170,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--interaction", choices=("all", "neighbors", "none"), default=d.interaction)
     p.add_argument("--cost", choices=("cooperative", "local"), default=d.cost)
     p.add_argument("--exterior", choices=("condensed", "free"), default=d.exterior)
-    p.add_argument("--horizon", type=_positive_float, default=None,
+    p.add_argument("--horizon", type=positive_float, default=None,
                    help="prediction horizon T [s] (default 0.16; Ts with --moves free)")
     p.add_argument("--points", type=_positive_int, default=d.points, help="prediction points N (default 10)")
     p.add_argument("--blocks", type=_positive_int, default=d.blocks, help="input blocks Nu (default 1)")
     p.add_argument("--moves", choices=("blocks", "free"), default=d.moves)
-    p.add_argument("--omega", type=_positive_float, default=None, help="convex weight ω (default 1/S)")
+    p.add_argument("--omega", type=positive_float, default=None, help="convex weight ω (default 1/S)")
     p.add_argument("--pmax", type=_positive_int, default=d.pmax, help="max iterations per step (15)")
     p.add_argument("--eps", type=_nonneg_float, default=d.eps, help="convergence threshold ε (1e-8)")
     p.add_argument("--policy", choices=("zero", "hold"), default=d.policy,

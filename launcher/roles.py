@@ -31,8 +31,8 @@ from bus_schemas import keys
 from bus_schemas.transport import LivelinessEvent
 from bus_schemas.zenoh_transport import (BusConfigError, ZenohTransport, add_bus_arguments,
                                          bus_options_from_args)
-from launcher.config import (ConfigError, RunConfig, _positive_float, add_run_arguments,
-                             config_from_args)
+from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
+                             positive_float)
 from launcher.results import jsonable
 
 ROLES = ("plant", "coordinator", "agent")
@@ -61,15 +61,15 @@ def add_role_arguments(p, role: str) -> None:
     p.add_argument("--parent-pid", type=int, default=None, help=argparse_hidden())
     p.add_argument("--offline-cache", default=None, metavar="DIR",
                    help="directory of precomputed estimator gains (written by launch.py run)")
-    p.add_argument("--iteration-deadline", type=_positive_float, default=None, metavar="S",
+    p.add_argument("--iteration-deadline", type=positive_float, default=None, metavar="S",
                    help="coordinator: seconds to wait for an iteration's proposals "
                         "(default 1.0 in --clock sim, 0.4·Ts in --clock realtime)")
-    p.add_argument("--ready-timeout", type=_positive_float, default=DEFAULT_READY_TIMEOUT_S,
+    p.add_argument("--ready-timeout", type=positive_float, default=DEFAULT_READY_TIMEOUT_S,
                    metavar="S",
                    help="coordinator: seconds to wait for every agent's token before starting "
                         f"without the missing ones (default {DEFAULT_READY_TIMEOUT_S:.0f}; "
                         "launch.py run gives max(60, 10·S) for its S agents)")
-    p.add_argument("--step-budget", type=_positive_float, default=None, metavar="S",
+    p.add_argument("--step-budget", type=positive_float, default=None, metavar="S",
                    help="coordinator, --clock realtime: send the command after S seconds of "
                         "iterating (default 0.25·Ts: the command, the plant's integration of "
                         "the period and the bus must all fit in Ts)")

@@ -10,8 +10,9 @@ sampling period with the command held (ZOH: the load D u is constant over the su
 
 T_i = P_i^S, g_i = Σ_{j<S} P_i^j p_i, with P_i, p_i one sub-step of mode i (`newmark_period_maps`).
 A period then costs O(n) plus the observation product Φ_obs q (r × n), instead of `substeps`
-sparse solves: the same numbers as the direct integration to rounding (tested), for the price
-of a dense eigenbasis (n × n: 47 MB at 2 430 DOFs, computed once when the plant starts).
+sparse solves, for the price of a dense eigenbasis (n × n: 47 MB at 2 430 DOFs, computed once
+when the plant starts). Its numbers equal the direct integration's to ~5e-8 of the peak, not to
+rounding: the dense eigenbasis is accurate relative to the stiffest mode (tested to 1e-6).
 
 `ModalPlant` is the plant with its state kept in modal coordinates; the real-time plant role
 uses it (plant/node.py: the period's command must cost nothing when it arrives, and the plant's
@@ -99,7 +100,7 @@ class ModalPlant(Plant):
         damping = self.model.rayleigh_gamma + self.model.rayleigh_beta * w2
         consts = NewmarkConstants.from_setting(self.setting, self.dt)
         self._T, self._g = newmark_period_maps(w2, damping, consts, self.substeps)
-        self._Phi = Phi
+        self._Phi = Phi if self.full_state else None   # the full basis only for x, ẋ, ẍ
         self._Phi_obs = np.ascontiguousarray(Phi[self._obs])
         self._Dm = Phi.T @ self._D                   # modal load per volt (n, m)
         self._s = np.zeros((self.model.n_dof, 3))    # (q, q̇, q̈) per mode
