@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""reflector-dmpc command line (DESIGN.md section 10).
+"""reflector-dmpc command line (docs/design.md section 10).
 
     python launch.py                 # = run: DMPC on the paper scenario, 6 agents
     python launch.py run [options]   # one closed-loop run (see --help)

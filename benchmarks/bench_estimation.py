@@ -1,5 +1,5 @@
 """Benchmark of the prediction matrices and the offset-free Kalman filter
-(DESIGN.md sections 5 and 7) on the paper scenario's centralized (top-level,
+(docs/design.md sections 5 and 7) on the paper scenario's centralized (top-level,
 condensed) reduced model.
 
 Times, best of ``--repeat`` runs (wall clock, seconds):

@@ -1,4 +1,4 @@
-"""Build-time benchmark of the reflector FE model (DESIGN.md section 3).
+"""Build-time benchmark of the reflector FE model (docs/design.md section 3).
 
 For the default mesh and finer ones (≥ 10 000 DOFs) it times, best of
 ``--repeat`` runs (wall clock, seconds):

@@ -1,4 +1,4 @@
-"""Plant simulator benchmark (DESIGN.md section 3; plant/newmark.py, plant/simulator.py).
+"""Plant simulator benchmark (docs/design.md section 3; plant/newmark.py, plant/simulator.py).
 
 Table 1, for the default paper mesh and a fine mesh (≥ 10 000 DOFs, from
 ``load_scenario("paper")`` with ``mesh.divisions`` replaced), median over

@@ -2,7 +2,7 @@
 
 For n = 5 (paper agent), 20 (4×), 30 (centralized controller), 80 (16× agent) and
 120 (4× CMPC) inputs, on random MPC-like Hessians P = WᵀQ̂W + R̂ at the real
-scale (DESIGN.md section 5; W smooth influence functions ~1e-6 m/V, Qu = 9e13,
+scale (docs/design.md section 5; W smooth influence functions ~1e-6 m/V, Qu = 9e13,
 Qv = 1e8, R = 0.01, cond(P) ~1e6) and q giving many saturated inputs, it times
 per solve (median and p99):
 
@@ -75,7 +75,7 @@ MIN_SOLVES = 20
 
 def mpc_like_problem(n: int, rng: np.random.Generator, rows: int = 200) -> np.ndarray:
     """P = WᵀQ̂W + R̂ (n, n) with W (max(rows, 2n), n): Gaussian influence bumps of
-    ~1e-6 m/V over a line of observation points plus their rates (DESIGN.md
+    ~1e-6 m/V over a line of observation points plus their rates (docs/design.md
     section 5 weights Qu = 9e13, Qv = 1e8, R = 0.01)."""
     npt = max(rows, 2 * n) // 2
     x = np.linspace(0.0, 1.0, npt)

@@ -1,4 +1,4 @@
-"""Benchmark of the substructuring and prediction-model builds (DESIGN.md section 4).
+"""Benchmark of the substructuring and prediction-model builds (docs/design.md section 4).
 
 Times, for the paper scenario at the given mesh divisions: the multilevel
 solve of K̄x = F̄ against a direct sparse solve (with the max relative

@@ -1,3 +1,3 @@
 """Bus key expressions, message types with their msgpack codec, and the
 transport interface (Zenoh and in-process). Imports nothing of ours
-(DESIGN.md section 9)."""
+(docs/design.md section 9)."""

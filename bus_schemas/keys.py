@@ -1,4 +1,4 @@
-"""Key expressions of the bus (DESIGN.md section 9), all under one namespace.
+"""Key expressions of the bus (docs/design.md section 9), all under one namespace.
 
 Every key the processes use is built here and nowhere else:
 

@@ -1,4 +1,4 @@
-"""Bus messages (DESIGN.md section 9) and their validating msgpack codec.
+"""Bus messages (docs/design.md section 9) and their validating msgpack codec.
 
 Message types (frozen dataclasses; arrays are float64, read-only; SI units):
 
@@ -11,7 +11,7 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
 - ``Accepted(k, p, U, live, done)``: coordinator -> agents. The accepted trajectories
   U^p (m, Nu) [V] of all agents stacked in agent order, the live mask (S,) and whether the
   iteration of step k has ended. **p = 0 means "start of step k"**: U^0 is the warm start
-  (DESIGN.md section 6, item 2) and agents answer it with proposals p = 1.
+  (docs/design.md section 6, item 2) and agents answer it with proposals p = 1.
 - ``Command(k, u, iterations, converged)``: coordinator -> plant. The first block u (m,) [V]
   of the accepted trajectories; ``iterations`` may be 0 (no live agent: failure policy only).
 - ``Telemetry(kind, k, data)``: all -> monitor, ``kind`` in "iteration" | "step" | "event";
@@ -653,7 +653,7 @@ _BY_SCHEMA: dict[str, type] = {cls.SCHEMA: cls for cls in MESSAGE_TYPES}
 
 
 def decode(payload: bytes, limits: Limits, expected: type | None = None) -> AnyMessage:
-    """Decode and validate a payload (DESIGN.md section 9).
+    """Decode and validate a payload (docs/design.md section 9).
 
     ``expected``: a message class; a valid message of another schema is rejected with kind
     "schema". Raises only DecodeError (see the module docstring for the kinds and the

@@ -2,7 +2,7 @@
 
 The same node logic runs over Zenoh (``zenoh_transport.ZenohTransport``, one OS process per
 role) and over ``InProcBus`` (all roles in one process, deterministic: tests and fast
-experiments; DESIGN.md section 2). A transport has one inbox: messages of the key
+experiments; docs/design.md section 2). A transport has one inbox: messages of the key
 expressions it subscribed to and liveliness events of the key expressions it watches
 arrive there in order, and the node takes them with ``receive(timeout)`` on its own thread.
 

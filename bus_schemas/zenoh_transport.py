@@ -1,6 +1,6 @@
 """The Transport interface over Eclipse Zenoh (eclipse-zenoh 1.x), and the bus options
 every role shares (``--connect``, ``--listen``, ``--zenoh-config``, ``--namespace``,
-``--no-multicast``; DESIGN.md sections 9-10).
+``--no-multicast``; docs/design.md sections 9-10).
 
 Zenoh delivers samples on its own threads; the callbacks here only wrap the sample into a
 ``Message`` / ``LivelinessEvent`` and put it on a ``queue.SimpleQueue``. All work happens

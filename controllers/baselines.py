@@ -1,4 +1,4 @@
-"""Static baselines of the paper's Table IV (DESIGN.md section 8).
+"""Static baselines of the paper's Table IV (docs/design.md section 8).
 
 Both act on the static influence matrix G (r, m) [m/V] (y = G u at equilibrium) and the target
 z_d (r,) [m], within the amplifier box [u_min, u_max] V, and are applied as a step command:

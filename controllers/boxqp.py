@@ -1,4 +1,4 @@
-"""Exact solvers of the agents' box-constrained QP (DESIGN.md section 5, eqs. 42-50).
+"""Exact solvers of the agents' box-constrained QP (docs/design.md section 5, eqs. 42-50).
 
 Every MPC agent solves, at each cooperative iteration,
 
@@ -148,7 +148,7 @@ def _as_bound(b, n: int, name: str) -> np.ndarray:
 
 
 class BoxQP:
-    """The box QP min ½UᵀPU + qᵀU, lo <= U <= hi, set up once (DESIGN.md section 5).
+    """The box QP min ½UᵀPU + qᵀU, lo <= U <= hi, set up once (docs/design.md section 5).
 
     Parameters
     ----------
@@ -339,7 +339,7 @@ class BoxQP:
         return a
 
     def _build(self, active: np.ndarray):
-        """Exact KKT solution for one active set, as two affine maps (DESIGN.md section 5).
+        """Exact KKT solution for one active set, as two affine maps (docs/design.md section 5).
 
         With F the free and A the held inputs at b_A (hi or lo):
         U_F = −P_FF⁻¹ (q_F + P_FA b_A), U_A = b_A (P_FF⁻¹ from its Cholesky
@@ -426,7 +426,7 @@ class BoxQP:
 
     # ------------------------------------------------------------------ solve
     def solve(self, q, warm_start=None) -> QPResult:
-        """Solve min ½UᵀPU + qᵀU, lo <= U <= hi for q (n,) (DESIGN.md section 5).
+        """Solve min ½UᵀPU + qᵀU, lo <= U <= hi for q (n,) (docs/design.md section 5).
 
         warm_start: a previous :class:`QPResult` or an active-set array (n,) of
         −1/0/+1 (used by the active-set method; Lemke ignores it). None starts
@@ -557,7 +557,7 @@ class BoxQP:
         return None
 
     def _eqp(self, q: np.ndarray, active: np.ndarray):
-        """Equality-constrained minimizer for one set (DESIGN.md section 5).
+        """Equality-constrained minimizer for one set (docs/design.md section 5).
 
         U_A = b_A (the held bounds), U_F = −P_FF⁻¹(q_F + P_FA b_A) by a
         Cholesky solve of the free block; returns (U (n,), g = P U + q (n,)).
@@ -591,7 +591,7 @@ class BoxQP:
         return below, above, wrong
 
     def _kkt(self, q: np.ndarray, active: np.ndarray):
-        """Minimizer of one set and its KKT violations (DESIGN.md section 5).
+        """Minimizer of one set and its KKT violations (docs/design.md section 5).
 
         Uses the cached map of the set when there is one, else a direct
         Cholesky solve (:meth:`_eqp`). Returns (u (n,), below, above, wrong,
@@ -615,7 +615,7 @@ class BoxQP:
         return u, below, above, wrong, g * active, act_ro
 
     def _iterate(self, q: np.ndarray, active: np.ndarray) -> QPResult:
-        """Active-set iterations on the KKT system of the box QP (DESIGN.md section 5).
+        """Active-set iterations on the KKT system of the box QP (docs/design.md section 5).
 
         Phase 1, primal-dual active-set steps (block principal pivoting,
         Hintermüller, Ito & Kunisch 2003): from the equality-constrained

@@ -1,4 +1,4 @@
-"""Compiled kernel of the box-QP active-set method (DESIGN.md section 5, eqs. 42-50).
+"""Compiled kernel of the box-QP active-set method (docs/design.md section 5, eqs. 42-50).
 
 :func:`active_set_kernel` is the method of :meth:`controllers.boxqp.BoxQP._iterate`
 (primal-dual active-set block steps, then the primal active-set method) on dense
@@ -232,7 +232,7 @@ def _refine(q, F, I):
 
 @numba.njit(cache=True)
 def active_set_kernel(q, B, code):
-    """Active-set solve of min ½UᵀPU + qᵀU, lo <= U <= hi (DESIGN.md section 5).
+    """Active-set solve of min ½UᵀPU + qᵀU, lo <= U <= hi (docs/design.md section 5).
 
     q (n,) float64; B from :func:`pack` (its I[2] holds the warm-start set when
     code = −1); code: base-3 number of the warm-start set (with the maps), −1:

@@ -1,4 +1,4 @@
-"""State estimation for the local MPC (DESIGN.md section 7).
+"""State estimation for the local MPC (docs/design.md section 7).
 
 Holds
 
@@ -51,7 +51,7 @@ class RiccatiError(EstimatorError):
 
 @dataclass(frozen=True, eq=False)
 class PeriodModel:
-    """Reduced model over one sampling period (DESIGN.md sections 3 and 7):
+    """Reduced model over one sampling period (docs/design.md sections 3 and 7):
 
         z_{k+1} = A z_k + B u_k + B_prev u_{k−1}
 
@@ -87,7 +87,7 @@ def _matrix_power(A: np.ndarray, k: int) -> np.ndarray:
 
 def discrete_period_model(M, C, K, D, ts, substeps, alpha, delta) -> PeriodModel:
     """The reduced model over one sampling period with the input held (zero-order
-    hold), as `substeps` Newmark sub-steps of Δt = ts/substeps (DESIGN.md
+    hold), as `substeps` Newmark sub-steps of Δt = ts/substeps (docs/design.md
     sections 3 and 7).
 
     State choice: z = (x, ẋ) (2n,); ẍ is not a state because every Newmark
@@ -100,7 +100,7 @@ def discrete_period_model(M, C, K, D, ts, substeps, alpha, delta) -> PeriodModel
 
     This equals a Newmark integrator of M, C, K with the same α, δ and Δt,
     started at z_k with ẍ_k in equilibrium with u_{k−1} and loaded with D u_k
-    at every sub-step (the plant, DESIGN.md section 3), to round-off.
+    at every sub-step (the plant, docs/design.md section 3), to round-off.
 
     M, C, K (n, n) [kg, N·s/m, N/m], D (n, m) [N/V]; ts [s] > 0; substeps ≥ 1;
     alpha, delta the Newmark parameters of the plant's integrator. Returns a
@@ -212,7 +212,7 @@ def _check_detectable(T: np.ndarray, Q1: np.ndarray, Cy: np.ndarray,
 
 
 class OffsetFreeKalman:
-    """Steady-state Kalman filter with an output disturbance (DESIGN.md section 7).
+    """Steady-state Kalman filter with an output disturbance (docs/design.md section 7).
 
     Model, augmented state ξ = (z, d) (nz + r,):
 
@@ -376,7 +376,7 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
                    state_noise_ratio: float = 0.1, disturbance_noise_ratio: float = 0.1,
                    modal_threshold: float = 0.05) -> OffsetFreeKalman:
     """`OffsetFreeKalman` on the reduced model's `discrete_period_model` with this
-    project's default covariances (DESIGN.md section 7):
+    project's default covariances (docs/design.md section 7):
 
     - measurement noise: R = σ² I_r, σ [m] the DIC noise (1e-5 m by default
       elsewhere); σ must be > 0;
@@ -431,7 +431,7 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
 
 class TruthEstimator:
     """``--estimator truth``: the exact plant state restricted to the retained
-    DOFs (DESIGN.md section 7), for verification.
+    DOFs (docs/design.md section 7), for verification.
 
     ``retained`` (nr,) indices of the reduced model's DOFs among the plant's
     n_full free DOFs (a Guyan reduction keeps those DOFs as they are);

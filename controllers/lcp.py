@@ -1,4 +1,4 @@
-"""The linear complementarity problem and Lemke's algorithm (DESIGN.md section 5,
+"""The linear complementarity problem and Lemke's algorithm (docs/design.md section 5,
 paper eqs. 42-50).
 
 Holds :func:`lemke`, a dense implementation of Lemke's complementary pivoting
@@ -91,7 +91,7 @@ def _lexico_min_row(T: np.ndarray, rows: np.ndarray, d: np.ndarray, n: int) -> i
 
 
 def lemke(M, q, max_pivots: int | None = None) -> LCPResult:
-    """Solve LCP(M, q) by Lemke's algorithm (DESIGN.md section 5, paper eqs. 42-50).
+    """Solve LCP(M, q) by Lemke's algorithm (docs/design.md section 5, paper eqs. 42-50).
 
     Complementary pivoting on the tableau ``w - M z - e z0 = q`` with covering
     vector e = 1 and the lexicographic minimum-ratio test, so degenerate problems

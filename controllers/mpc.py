@@ -1,4 +1,4 @@
-"""Local MPC of one agent: offline set-up and the online solve (DESIGN.md section 5).
+"""Local MPC of one agent: offline set-up and the online solve (docs/design.md section 5).
 
 Agent i predicts the observation outputs Y (N·2r,) of its reduced model from its state
 z = (x, ẋ) (2 nr,) and the input trajectories of the agents it predicts with (eq. 41):
@@ -38,7 +38,7 @@ class SettingsError(ValueError):
 
 @dataclass(frozen=True)
 class MPCSettings:
-    """Horizon, weights and bounds of every local MPC (DESIGN.md section 5 defaults).
+    """Horizon, weights and bounds of every local MPC (docs/design.md section 5 defaults).
 
     ``horizon`` T [s] with ``points`` N prediction points at η = T/N; ``blocks`` Nu input
     blocks of whole sampling periods ``ts`` [s] (``moves="free"``: the paper's N + 1 free moves
@@ -172,7 +172,7 @@ def cost_matrices(pred, q_diag: np.ndarray, r_diag: np.ndarray, y_d: np.ndarray)
 
 
 class LocalMPC:
-    """Agent i's MPC: offline matrices at construction, ``solve`` online (DESIGN.md section 5).
+    """Agent i's MPC: offline matrices at construction, ``solve`` online (docs/design.md section 5).
 
     ``input_subsystem`` (m,) is the subsystem id of every actuator of the whole reflector.
     """
@@ -206,7 +206,7 @@ class LocalMPC:
         """Once per step: f = Wᵀ Q̂ (H z + S d − Y_d) and the constant c(z, d) (eq. 43).
 
         z (2nr,) the state estimate; d (r_i,) the output-disturbance estimate [m] (offset-free
-        prediction, DESIGN.md section 7), None for none.
+        prediction, docs/design.md section 7), None for none.
         """
         cm = self.cost_terms
         self._f = self.F @ z - self.c

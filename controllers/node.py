@@ -1,5 +1,5 @@
 """The agent role on the bus: estimate, then answer every iteration with a proposal
-(DESIGN.md sections 5–7, 9).
+(docs/design.md sections 5–7, 9).
 
 `AgentNode` is transport-agnostic (see plant/node.py). Per step k: on measurement k it updates
 its state estimate (driven by the voltages the plant applied, measured by the DIC values of the
@@ -22,7 +22,7 @@ from controllers.mpc import LocalMPC
 class Observer:
     """Feeds an estimator (controllers/estimator.py: `OffsetFreeKalman` or `TruthEstimator`)
     from measurements: the applied voltages of the inputs its model predicts, the DIC values
-    of the observation points it holds, and (truth mode) the plant's state (DESIGN.md section 7).
+    of the observation points it holds, and (truth mode) the plant's state (docs/design.md section 7).
     """
 
     def __init__(self, estimator, obs_rows: np.ndarray, input_ids: np.ndarray):

@@ -1,4 +1,4 @@
-"""Explicit Newmark prediction of a reduced model (DESIGN.md sections 3 and 5,
+"""Explicit Newmark prediction of a reduced model (docs/design.md sections 3 and 5,
 paper eqs. 27–32 and 41).
 
 Model: M ẍ + C ẋ + K x = D u over n reduced DOFs (dense (n, n) matrices
@@ -114,7 +114,7 @@ def _check_obs(obs_local, n: int) -> np.ndarray:
 
 
 def _newmark_constants(dt: float, alpha: float, delta: float) -> tuple[float, ...]:
-    """c0..c7 of DESIGN.md section 3 for step dt [s]."""
+    """c0..c7 of docs/design.md section 3 for step dt [s]."""
     c0 = 1.0 / (alpha * dt * dt)
     c1 = delta / (alpha * dt)
     c2 = 1.0 / (alpha * dt)
@@ -146,7 +146,7 @@ def _solve(A: np.ndarray, B: np.ndarray, what: str) -> np.ndarray:
 
 
 def newmark_one_step_map(M, C, K, D, dt, alpha=0.25, delta=0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Explicit Newmark step v_q = Φ v_{q−1} + Γ u_q (DESIGN.md sections 3 and 5,
+    """Explicit Newmark step v_q = Φ v_{q−1} + Γ u_q (docs/design.md sections 3 and 5,
     paper eqs. 27–29), v = (x, ẋ, ẍ) (3n,).
 
     With K̄ = K + c0 M + c1 C and G = [c0 M + c1 C, c2 M + c4 C, c3 M + c5 C] (n, 3n):
@@ -184,7 +184,7 @@ def newmark_one_step_map(M, C, K, D, dt, alpha=0.25, delta=0.5) -> tuple[np.ndar
 
 
 def initial_state_map(M, C, K, D) -> tuple[np.ndarray, np.ndarray]:
-    """Initial Newmark state v_0 = g1 z + g2 u_0 (DESIGN.md section 5, paper eqs. 30–31).
+    """Initial Newmark state v_0 = g1 z + g2 u_0 (docs/design.md section 5, paper eqs. 30–31).
 
     z = (x_0, ẋ_0) (2n,); the acceleration is the equilibrium one,
     ẍ_0 = M⁻¹ (D u_0 − C ẋ_0 − K x_0):
@@ -206,7 +206,7 @@ def initial_state_map(M, C, K, D) -> tuple[np.ndarray, np.ndarray]:
 
 
 def consistent_step_map(M, C, K, D, dt, alpha=0.25, delta=0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The Newmark step on z = (x, ẋ) alone (DESIGN.md sections 3 and 5):
+    """The Newmark step on z = (x, ẋ) alone (docs/design.md sections 3 and 5):
 
         z_q = Ψ z_{q−1} + Θ0 u_{q−1} + Θ1 u_q,
         Ψ = P Φ g1 (2n, 2n),  Θ0 = P Φ g2 (2n, m),  Θ1 = P Γ (2n, m),
@@ -236,7 +236,7 @@ def consistent_step_map(M, C, K, D, dt, alpha=0.25, delta=0.5) -> tuple[np.ndarr
 def input_schedule(n_points, eta, ts, n_blocks, moves="blocks") -> np.ndarray:
     """0/1 matrix E ((N+1), n_moves): u_q = U E[q]ᵀ maps the decision moves
     U (m, n_moves) [V] to the input u_q at prediction points q = 0..N
-    (DESIGN.md section 5).
+    (docs/design.md section 5).
 
     ``moves="blocks"``: the horizon T = N·η [s] must be a whole number
     n_per = T/ts of sampling periods ts [s]; ``n_blocks`` blocks, block b
@@ -303,7 +303,7 @@ def input_schedule(n_points, eta, ts, n_blocks, moves="blocks") -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Prediction:
-    """Stacked prediction Y = H z + W U (paper eq. 41, DESIGN.md section 5).
+    """Stacked prediction Y = H z + W U (paper eq. 41, docs/design.md section 5).
 
     Y (N·2r,) stacks q = 1..N, each block [x_obs (r) [m]; ẋ_obs (r) [m/s]];
     z = (x, ẋ) (2n,); U (m·n_moves,) is an (m, n_moves) array of moves [V]
@@ -321,7 +321,7 @@ class Prediction:
 
     def offset(self, d: np.ndarray) -> np.ndarray:
         """Contribution (N·2r,) of a constant output disturbance d (r,) [m] (the estimator's
-        offset-free state, DESIGN.md section 7) to Y: d on every x_obs block, 0 on ẋ_obs.
+        offset-free state, docs/design.md section 7) to Y: d on every x_obs block, 0 on ẋ_obs.
         The offset-free prediction is Y = H z + W U + offset(d)."""
         d = np.asarray(d, dtype=float)
         if d.shape != (self.n_obs,):
@@ -340,7 +340,7 @@ class Prediction:
 
 def prediction_matrices(M, C, K, D, obs_local, eta, n_points, E, alpha=0.25, delta=0.5) -> Prediction:
     """Prediction matrices H, W of Y = H z + W U (paper eqs. 29–32 and 41,
-    DESIGN.md section 5).
+    docs/design.md section 5).
 
     The Newmark step of size η [s] (`newmark_one_step_map`) starts from
     v_0 = g1 z + g2 u_0 (`initial_state_map`) and is applied N times with

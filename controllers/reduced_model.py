@@ -1,4 +1,4 @@
-"""The agents' prediction models: static condensations of the FE model (DESIGN.md section 4).
+"""The agents' prediction models: static condensations of the FE model (docs/design.md section 4).
 
 Agent i's model is the Guyan reduction (eqs. 19–24) of the reflector onto a
 retained set of free DOFs, computed the physics-guided way (level-1
@@ -13,7 +13,7 @@ inputs u_pred (m_pred,) the voltages [V] of the actuators it predicts with
 z-displacements [m] of the observation points it holds (``obs_rows``, indices
 into the model's observation list).
 
-Choices (DESIGN.md section 4):
+Choices (docs/design.md section 4):
 
 - region R: the level-``level`` group of the tree that holds agent i's
   substructure; the model holds R's observation points;
@@ -83,7 +83,7 @@ def _frozen(a, dtype=None) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class ReducedModel:
-    """Agent ``agent_id``'s prediction model (DESIGN.md section 4).
+    """Agent ``agent_id``'s prediction model (docs/design.md section 4).
 
     M, C, K: (nr, nr) dense reduced mass [kg…], damping, stiffness [N/m…],
     C = γM + βK; D: (nr, m_pred) load per volt of the predicted inputs
@@ -289,7 +289,7 @@ def _assemble(cache: PredictionModelCache, members: tuple, obs_rows: np.ndarray,
 
 def build_prediction_model(model, tree: DecompositionTree, agent_id: int, level="top", exterior: str = "condensed",
                            interaction: str = "all", cache: PredictionModelCache | None = None) -> ReducedModel:
-    """Agent ``agent_id``'s prediction model (DESIGN.md section 4; eqs. 2–4, 12, 19–24).
+    """Agent ``agent_id``'s prediction model (docs/design.md section 4; eqs. 2–4, 12, 19–24).
 
     model: ReflectorModel; tree: its DecompositionTree; agent_id 1..S; level
     1..L or "top" (region R = the level's group holding agent_id); exterior
@@ -346,7 +346,7 @@ def build_prediction_models(model, tree: DecompositionTree, level="top", exterio
 
 
 def build_centralized_model(model, tree: DecompositionTree, cache: PredictionModelCache | None = None) -> ReducedModel:
-    """The centralized (CMPC) model: one agent, S = 1 view (DESIGN.md sections 4, 8).
+    """The centralized (CMPC) model: one agent, S = 1 view (docs/design.md sections 4, 8).
 
     The whole structure condensed onto every observation DOF and every
     actuator-node DOF, all inputs predicted and owned, all observation points

@@ -1,4 +1,4 @@
-"""Physics-guided multilevel substructuring (DESIGN.md section 4, paper eqs. 19–26).
+"""Physics-guided multilevel substructuring (docs/design.md section 4, paper eqs. 19–26).
 
 What this module holds:
 
@@ -243,7 +243,7 @@ def condense_load(K, F, boundary, interior, factor: InteriorFactor | None = None
 
 
 def condense_mass(M, factor: InteriorFactor) -> np.ndarray:
-    """Guyan-condensed mass of a subsystem (DESIGN.md section 4): M* = T_sᵀ M T_s.
+    """Guyan-condensed mass of a subsystem (docs/design.md section 4): M* = T_sᵀ M T_s.
 
     T_s = [I; −X] with X = K_ss⁻¹K_sb from ``factor`` (``schur_complement`` of
     the stiffness); M (n, n) symmetric, same partition [kg, kg·m, kg·m²].
@@ -275,7 +275,7 @@ def recover_interior(K, F, x_b, boundary, interior, factor: InteriorFactor | Non
 
 
 # --------------------------------------------------------------------------
-# decomposition tree (DESIGN.md section 4)
+# decomposition tree (docs/design.md section 4)
 # --------------------------------------------------------------------------
 
 def _touched_dofs(A) -> np.ndarray:
@@ -286,7 +286,7 @@ def _touched_dofs(A) -> np.ndarray:
 
 
 class DecompositionTree:
-    """Nested decomposition of a structure into subsystems (DESIGN.md section 4).
+    """Nested decomposition of a structure into subsystems (docs/design.md section 4).
 
     Level 1: substructures 1..S, substructure s owning the DOF set
     ``dofs(s)``. Levels 2..L: ``levels[l-2]`` is a tuple of groups of level-1
@@ -503,7 +503,7 @@ class _Node:
 
 
 def _mass_condense(M, b, i, X) -> np.ndarray:
-    """M* = T_sᵀ M T_s with T_s = [I; −X] (DESIGN.md section 4), (nb, nb)."""
+    """M* = T_sᵀ M T_s with T_s = [I; −X] (docs/design.md section 4), (nb, nb)."""
     W = np.asarray(_block(M, b, i) @ X)          # M_bs X, (nb, nb)
     Mstar = _dense(_block(M, b, b)) - W - W.T + X.T @ np.asarray(_block(M, i, i) @ X)
     return 0.5 * (Mstar + Mstar.T)
@@ -773,11 +773,11 @@ def multilevel_solve(K_subs: Sequence, F, tree: DecompositionTree) -> np.ndarray
 
 
 # --------------------------------------------------------------------------
-# Guyan reduction (DESIGN.md section 4)
+# Guyan reduction (docs/design.md section 4)
 # --------------------------------------------------------------------------
 
 def guyan_reduce_direct(K, M, retained) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Static (Guyan) reduction of the global matrices (DESIGN.md section 4).
+    """Static (Guyan) reduction of the global matrices (docs/design.md section 4).
 
     T = [I; −K_ss⁻¹K_sb] (rows: all n DOFs; T[retained] = I), K_r = TᵀKT =
     K_bb − K_bs K_ss⁻¹ K_sb, M_r = TᵀMT.
@@ -805,7 +805,7 @@ def guyan_reduce_direct(K, M, retained) -> tuple[np.ndarray, np.ndarray, np.ndar
 def guyan_reduce_multilevel(K_subs: Sequence, M_subs: Sequence, retained, tree: DecompositionTree,
                             members: Sequence[int] | None = None, level1_extra=None,
                             level1_cache: dict | None = None) -> MultilevelCondensation:
-    """Physics-guided Guyan reduction onto ``retained`` (DESIGN.md section 4, eqs. 22–24).
+    """Physics-guided Guyan reduction onto ``retained`` (docs/design.md section 4, eqs. 22–24).
 
     Each level-1 substructure's interior (neither retained nor shared) is
     condensed on its own with M* = T_sᵀ M_s T_s (exact: an interior DOF

@@ -1,4 +1,4 @@
-"""The cooperative iteration, Algorithm 1 of the paper (DESIGN.md section 6).
+"""The cooperative iteration, Algorithm 1 of the paper (docs/design.md section 6).
 
 State: the accepted trajectories U^p (m, Nu) [V] of all m actuators, where agent i owns the rows
 ``agent_inputs[i]``. One sampling step:
@@ -33,7 +33,7 @@ class StepOutcome:
 
 
 class CooperativeIteration:
-    """Algorithm 1's bookkeeping, free of any bus or model (DESIGN.md section 6).
+    """Algorithm 1's bookkeeping, free of any bus or model (docs/design.md section 6).
 
     ``agent_inputs``: {agent id: (m_i,) global actuator indices}; ``n_moves``: Nu;
     ``shift_moves``: how many moves one sampling period shifts the trajectory by (1 when every

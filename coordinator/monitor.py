@@ -1,4 +1,4 @@
-"""The live monitor of a run: ``python launch.py monitor`` (DESIGN.md sections 9-10, issue 4).
+"""The live monitor of a run: ``python launch.py monitor`` (docs/design.md sections 9-10, issue 4).
 
 - ``MonitorState``: a pure fold (no bus, no clock of its own: every update takes ``now``, a
   monotonic time in seconds) of the ``<ns>/telemetry`` messages and the ``<ns>/alive/**``

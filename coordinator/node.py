@@ -1,4 +1,4 @@
-"""The coordinator role on the bus: Algorithm 1 across the agents (DESIGN.md sections 6, 9).
+"""The coordinator role on the bus: Algorithm 1 across the agents (docs/design.md sections 6, 9).
 
 `CoordinatorNode` is transport-agnostic (see plant/node.py). Per step k:
 

@@ -1,4 +1,4 @@
-"""Run configuration: the options of `launch.py run` (DESIGN.md section 10), validated once.
+"""Run configuration: the options of `launch.py run` (docs/design.md section 10), validated once.
 
 `RunConfig` is a frozen dataclass; `add_run_arguments` declares the CLI options and
 `config_from_args` turns parsed arguments into a RunConfig with clear errors for bad values.
@@ -39,7 +39,7 @@ class AgentEvent:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything a closed-loop run needs besides the model (defaults: DESIGN.md sections 3–7)."""
+    """Everything a closed-loop run needs besides the model (defaults: docs/design.md sections 3–7)."""
 
     scenario: str = "paper"
     steps: int = 200
@@ -160,7 +160,7 @@ def positive_float(text: str) -> float:
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of `launch.py run` (DESIGN.md section 10)."""
+    """The options of `launch.py run` (docs/design.md section 10)."""
     d = RunConfig()
     p.add_argument("--scenario", default=d.scenario, help="scenario name or FILE.toml (default: paper)")
     p.add_argument("--steps", type=_positive_int, default=d.steps, help="sampling steps (default 200)")

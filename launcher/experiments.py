@@ -1,4 +1,4 @@
-"""`launch.py experiment NAME`: the paper's studies (Section V; issue 5; DESIGN.md sections 10, 11).
+"""`launch.py experiment NAME`: the paper's studies (Section V; issue 5; docs/design.md sections 10, 11).
 
 A registry `EXPERIMENTS` maps a name to a function ``(model, options) -> ExperimentResult``:
 
@@ -10,7 +10,7 @@ A registry `EXPERIMENTS` maps a name to a function ``(model, options) -> Experim
     fig8    voltages at convergence and one subset's voltage history (Fig. 8)
     fig9    cooperative iterations per step (Fig. 9)
     fig10   interaction modes all / neighbors / none beside CMPC (Fig. 10)
-    moves   the paper's literal T = Ts with free moves against held blocks (DESIGN.md section 5)
+    moves   the paper's literal T = Ts with free moves against held blocks (docs/design.md section 5)
     cooperative  local vs cooperative cost and ω: iterations to reach the CMPC cost (beyond the paper)
     all     everything, plus REPORT.md
 
@@ -39,7 +39,7 @@ from launcher.config import AgentEvent, ConfigError, RunConfig
 
 UM = 1e6
 
-# The paper's numbers (DESIGN.md section 11 and the paper's Tables III–VI).
+# The paper's numbers (docs/design.md section 11 and the paper's Tables III–VI).
 PAPER_TABLE3 = {  # voltage: (max exp, max num, rms exp, rms num) [µm]
     30: (102.51, 108.99, 55.32, 57.91),
     70: (273.81, 254.32, 139.53, 135.12),
@@ -177,7 +177,7 @@ def run_case(model, options: Options, label: str, cfg: RunConfig, agent_levels: 
 
 def execute_with_agent_levels(cfg: RunConfig, model, agent_levels: dict):
     """A DMPC run whose agents use different levels: agent i's prediction model at
-    ``agent_levels[i]`` (1, 2, … or "top"), the others at ``cfg.level`` (DESIGN.md section 4;
+    ``agent_levels[i]`` (1, 2, … or "top"), the others at ``cfg.level`` (docs/design.md section 4;
     the paper's Table V case 2). In-process bus only (the per-agent level is not a run option).
     Returns (summary, records, trajectory) like `launcher.run.execute`."""
     from controllers.reduced_model import PredictionModelCache, build_prediction_model
@@ -210,7 +210,7 @@ def execute_with_agent_levels(cfg: RunConfig, model, agent_levels: dict):
 
 
 def static_model_error(model, levels: dict, exterior: str, G=None) -> float:
-    """Static prediction error of the agents' models for their own inputs (DESIGN.md section 4):
+    """Static prediction error of the agents' models for their own inputs (docs/design.md section 4):
     mean over agents i of ‖G_i − G[obs_i, own_i]‖_F / ‖G[obs_i, own_i]‖_F, G_i the model's static
     response (r_i, m_i) [m/V], G the plant's (r, m); ``levels`` {agent id: level}."""
     from controllers.reduced_model import PredictionModelCache, build_prediction_model
@@ -233,7 +233,7 @@ def static_model_error(model, levels: dict, exterior: str, G=None) -> float:
 
 def static_field(model, u: np.ndarray) -> np.ndarray:
     """Static z-displacement of every mesh node (n_nodes,) [m] under voltages u (m,) V
-    (DESIGN.md section 3 with ẍ = ẋ = 0): the settled plate under a held command."""
+    (docs/design.md section 3 with ẍ = ẋ = 0): the settled plate under a held command."""
     from plant.statics import static_displacement
 
     return figures.nodal_w(model, static_displacement(model, np.asarray(u, dtype=float)))
@@ -261,7 +261,7 @@ def step_cpu_ms(run: CaseRun) -> dict:
 
 def static_limit(model, failed=()) -> tuple[float, float]:
     """Bounded least-squares limit (RMS, max |residual|) [m] with the inputs of the ``failed``
-    subsystems fixed at 0 V (DESIGN.md section 8; the static counterpart of Table VI)."""
+    subsystems fixed at 0 V (docs/design.md section 8; the static counterpart of Table VI)."""
     from scipy.optimize import lsq_linear
     from plant.statics import static_influence_matrix
 
@@ -304,7 +304,7 @@ def exp_table3(model, opt: Options) -> ExperimentResult:
         figures=[fig],
         findings=[f"The model responds linearly as the paper's does (RMS ∝ V), but {ratio:.2f}× "
                   "stronger: with the actuator eccentricity chosen so that the bounded "
-                  "least-squares limit gives the paper's ≈ 80 % reduction (DESIGN.md section 3), "
+                  "least-squares limit gives the paper's ≈ 80 % reduction (docs/design.md section 3), "
                   "the uniform-voltage response cannot also match Table III.",
                   "The 70 V field is a trough rather than a bowl: the laminate is much stiffer "
                   "along x (0° fibres outermost, D11 ≈ 4.4 D22), so the uniform actuator moments "
@@ -385,7 +385,7 @@ def model_bvls(model) -> float:
 
 
 def exp_table5(model, opt: Options) -> ExperimentResult:
-    """Table V: levels with exterior free (DESIGN.md section 4)."""
+    """Table V: levels with exterior free (docs/design.md section 4)."""
     cases = [
         ("CMPC", "centralized MPC (S = 1)", "CMPC", opt.config(controller="cmpc"), None),
         ("case 1", "all controllers at level 1", "case 1",
@@ -638,7 +638,7 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
         figures=[fig],
         findings=[f"Mean {its.mean():.1f} iterations per step, {int(np.sum(its >= cfg.pmax))} of "
                   f"{its.size} steps stop at p_max = {cfg.pmax} instead of ε = {cfg.eps:g}. With "
-                  "ω = 1/6 (a safe convex weight, DESIGN.md section 11) each iteration moves "
+                  "ω = 1/6 (a safe convex weight, docs/design.md section 11) each iteration moves "
                   "only a sixth of the way, and with measurement noise the target moves every "
                   f"step, so ε = 1e-8 V is rarely met: the median max_i ρ_i when a step stops is "
                   f"{np.nanmedian(rho):.3g} V (the paper's Fig. 9 has no numbers in its "
@@ -694,7 +694,7 @@ def exp_fig10(model, opt: Options) -> ExperimentResult:
 def replay_between_samples(model, cfg: RunConfig, u_hist: np.ndarray) -> tuple:
     """Replay the applied commands u_hist (K+1, m) [V] (row k ≥ 1 held over (t_{k−1}, t_k]) on a
     noise-free plant with the run's integrator, recording the true RMS at every Newmark sub-step
-    (DESIGN.md section 3, ZOH): (t (K·substeps + 1,) [s], rms (…,) [m])."""
+    (docs/design.md section 3, ZOH): (t (K·substeps + 1,) [s], rms (…,) [m])."""
     from plant.simulator import Plant
 
     n = cfg.plant_substeps
@@ -711,7 +711,7 @@ def replay_between_samples(model, cfg: RunConfig, u_hist: np.ndarray) -> tuple:
 
 def free_moves_hessian_check(model, cfg: RunConfig) -> dict:
     """Smallest eigenvalue of the CMPC Hessian P = Wᵀ Q̂ W + R̂ for ``cfg``'s move setting and
-    how much its eigenvector alternates from move to move (DESIGN.md section 5): a smallest
+    how much its eigenvector alternates from move to move (docs/design.md section 5): a smallest
     eigenvalue equal to R means W has a null space that the cost cannot see."""
     from launcher.system import build_system
 
@@ -764,7 +764,7 @@ def exp_moves(model, opt: Options) -> ExperimentResult:
         f"{lit['rms_um']:.1f} µm (mean over the last steps {lit['mean_rms_last_um']:.1f} µm) "
         f"against {rows[0]['rms_um']:.1f} µm with held blocks, with "
         f"{lit['switches_over_100V_per_step']:.1f} actuators per step jumping by more than 100 V.",
-        f"Why (DESIGN.md section 5): with α = ¼ Newmark at η = 2 ms the predicted outputs depend on "
+        f"Why (docs/design.md section 5): with α = ¼ Newmark at η = 2 ms the predicted outputs depend on "
         f"u_(q−1) + u_q only, so an alternating input sequence is invisible to the output cost. "
         f"The Hessian's smallest eigenvalue is {lit['hessian_min_eig']:.4g}, equal to the input "
         f"weight R = {lit['r_weight']:g}, and its eigenvector alternates (alternation index "
@@ -775,7 +775,7 @@ def exp_moves(model, opt: Options) -> ExperimentResult:
         "identify (e.g. how the inputs are held between prediction points).",
     ]
     return ExperimentResult(
-        "moves", "The paper's literal parametrization vs held blocks", "DESIGN.md section 5",
+        "moves", "The paper's literal parametrization vs held blocks", "docs/design.md section 5",
         ["case", "rms_um", "mean_rms_last_um", "max_between_samples_last_um",
          "switches_over_100V_per_step", "hessian_min_eig", "r_weight", "eigvec_alternation",
          "replay_check_um", "paper"], rows,
@@ -806,7 +806,7 @@ def _moves_voltage_figure(volt, path):
 
 
 def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None) -> dict:
-    """Iterate Algorithm 1 (DESIGN.md section 6) offline from rest (x = ẋ = 0, U⁰ = 0; the first
+    """Iterate Algorithm 1 (docs/design.md section 6) offline from rest (x = ẋ = 0, U⁰ = 0; the first
     step of every run, the largest move) for ``P`` iterations with ``cfg``'s agents and each ω of
     ``omegas``; returns {ω: gaps (P,)}, the relative gap (Φ(Uᵖ) − Φ*) / Φ* of the centralized
     cost of each accepted Uᵖ, Φ* the CMPC optimum (the box QP of the whole problem).
@@ -991,7 +991,7 @@ def write_report(results: list, out: Path, options: Options, model, seconds: flo
         "## Read this first", "",
         f"- **Model.** Our reflector is a DKT finite-element model ({model.n_dof} DOFs, "
         f"{model.n_obs} observation points, {model.n_inputs} actuators in {model.n_subsystems} "
-        "sectors) built from the paper's stated data (DESIGN.md section 3). Its "
+        "sectors) built from the paper's stated data (docs/design.md section 3). Its "
         f"uncontrolled RMS is {bv.uncontrolled_rms_m * UM:.1f} µm (paper 158.37 µm) and its "
         f"static limit with 0–150 V is {bv.residual_rms_m * UM:.1f} µm "
         f"({100 * bv.reduction:.1f} % reduction; paper's DMPC 80.8 %). The actuator eccentricity "

@@ -53,7 +53,7 @@ def nodal_w(model, x: np.ndarray) -> np.ndarray:
 
 
 def target_at_nodes(model, focal_length_m: float) -> np.ndarray:
-    """Target paraboloid z_d = r²/(4 f) at every mesh node (n_nodes,) [m] (DESIGN.md section 3)."""
+    """Target paraboloid z_d = r²/(4 f) at every mesh node (n_nodes,) [m] (docs/design.md section 3)."""
     r2 = np.sum(np.asarray(model.nodes, dtype=float) ** 2, axis=1)
     return r2 / (4.0 * float(focal_length_m))
 

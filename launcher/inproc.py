@@ -1,4 +1,4 @@
-"""The closed loop in one process over the in-process bus (DESIGN.md sections 2, 6).
+"""The closed loop in one process over the in-process bus (docs/design.md sections 2, 6).
 
 Plant, coordinator and agents are the very node objects the Zenoh processes run; here they
 share an `InProcBus` and are driven round-robin until every inbox is empty, which makes the

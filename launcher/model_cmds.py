@@ -1,4 +1,4 @@
-"""`model-info` and `export-model` commands of launch.py (DESIGN.md sections 3, 10, 11).
+"""`model-info` and `export-model` commands of launch.py (docs/design.md sections 3, 10, 11).
 
 `model_info(args)` builds the scenario's FE model and prints its size, first
 natural frequencies, the uniform-voltage responses beside the paper's
@@ -88,7 +88,7 @@ def _um(x: float) -> str:
 
 
 def model_info(args) -> int:
-    """Print the FE model's summary (DESIGN.md section 10, `model-info`)."""
+    """Print the FE model's summary (docs/design.md section 10, `model-info`)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -148,7 +148,7 @@ def model_info(args) -> int:
 
     lines = [
         "Note: the paper's Table III cannot be matched at the same time as its 80 % reduction",
-        "(DESIGN.md section 3). This model keeps the achievable reduction:",
+        "(docs/design.md section 3). This model keeps the achievable reduction:",
         f"  e = {s.eccentricity_m * 1e3:.2f} mm: limit {_um(b.residual_rms_m)} µm "
         f"({b.reduction * 100:.0f} % reduction), but 70 V gives {_um(s.uniform[70][0])} µm RMS "
         f"(paper {PAPER_TABLE3_UM[70]}).",
@@ -160,7 +160,7 @@ def model_info(args) -> int:
 
 
 def export_model(args) -> int:
-    """Write the scenario's model to ``args.out`` (DESIGN.md section 10, `export-model`)."""
+    """Write the scenario's model to ``args.out`` (docs/design.md section 10, `export-model`)."""
     from pathlib import Path
 
     from plant.model import build_model, save_model

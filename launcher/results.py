@@ -1,4 +1,4 @@
-"""Run directory outputs (DESIGN.md section 10): summary.json, telemetry.jsonl, trajectory.npz.
+"""Run directory outputs (docs/design.md section 10): summary.json, telemetry.jsonl, trajectory.npz.
 
 RMS figures are the true plant displacement at the observation points, not the noisy DIC.
 The trajectory arrays have one row per published measurement k = 0..K (row 0 is the initial
@@ -28,7 +28,7 @@ def _stats(values) -> dict:
 def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transport: str,
               failed_agents=(), rejected: dict | None = None, deadline_misses: int = 0,
               extra: dict | None = None) -> dict:
-    """The summary.json dictionary (DESIGN.md section 10 keys, plus a few more)."""
+    """The summary.json dictionary (docs/design.md section 10 keys, plus a few more)."""
     rms = trajectory["rms_m"]
     u = trajectory["u"][1:] if len(trajectory["u"]) > 1 else trajectory["u"]
     iters = [s["iterations"] for s in steps]

@@ -1,5 +1,5 @@
 """One role per OS process on Zenoh: `launch.py plant|coordinator|agent --id I ...`
-(DESIGN.md sections 1, 6, 9).
+(docs/design.md sections 1, 6, 9).
 
 Each process builds the same offline objects as the in-process run (launcher/system.py), opens
 a `ZenohTransport`, starts its node (plant/node.py, coordinator/node.py, controllers/node.py)

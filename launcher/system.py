@@ -1,5 +1,5 @@
 """Offline set-up of a closed-loop run: model, agents' prediction models, MPCs, estimators,
-the plant and the coordinator's iteration (DESIGN.md sections 3–7).
+the plant and the coordinator's iteration (docs/design.md sections 3–7).
 
 Pure construction, no bus: `build_system(cfg)` returns a `System` that the in-process runner
 and the per-role processes wire to a transport. Work shared between agents whose models

@@ -1,5 +1,5 @@
 """`launch.py run --transport zenoh`: plant, coordinator and S agents as separate OS processes
-on Zenoh, with fault drills (DESIGN.md sections 1, 6, 10).
+on Zenoh, with fault drills (docs/design.md sections 1, 6, 10).
 
 The launcher opens a Zenoh router session on a free loopback port (plus any ``--listen``
 endpoints, so outside processes can join), spawns every role with `launcher/roles.py` connected

@@ -1,6 +1,6 @@
 """Discrete Kirchhoff Triangle (DKT) plate bending element (Batoz, Bathe & Ho
 1980), its lumped mass, uniform pressure load and sparse global assembly
-(DESIGN.md section 3).  Every function is vectorised over elements.
+(docs/design.md section 3).  Every function is vectorised over elements.
 
 Degrees of freedom, three per node, in this order:
 
@@ -63,7 +63,7 @@ def _check_D(D) -> np.ndarray:
 def signed_areas(xy) -> np.ndarray:
     """Signed areas of triangles, positive for counter-clockwise corners.
 
-    DESIGN.md section 3.  xy (n_elem, 3, 2) m -> (n_elem,) m².
+    docs/design.md section 3.  xy (n_elem, 3, 2) m -> (n_elem,) m².
     """
     xy = _check_xy(xy)
     x21 = xy[:, 1, 0] - xy[:, 0, 0]
@@ -74,7 +74,7 @@ def signed_areas(xy) -> np.ndarray:
 
 
 def element_areas(xy) -> np.ndarray:
-    """Areas of counter-clockwise, non-degenerate triangles (DESIGN.md section 3).
+    """Areas of counter-clockwise, non-degenerate triangles (docs/design.md section 3).
 
     xy (n_elem, 3, 2) m -> (n_elem,) m².  Raises ElementGeometryError naming
     the first offending elements if any triangle is degenerate or clockwise.
@@ -100,7 +100,7 @@ def element_areas(xy) -> np.ndarray:
 
 def element_coordinates(nodes, triangles) -> np.ndarray:
     """Gather corner coordinates: nodes (n_nodes, 2) m, triangles (n_elem, 3)
-    node ids -> xy (n_elem, 3, 2) m (DESIGN.md section 3)."""
+    node ids -> xy (n_elem, 3, 2) m (docs/design.md section 3)."""
     nodes = np.asarray(nodes, dtype=float)
     if nodes.ndim != 2 or nodes.shape[1] != 2:
         raise ElementGeometryError(f"nodes must have shape (n_nodes, 2), got {nodes.shape}")
@@ -214,7 +214,7 @@ def _H_from_N(N: np.ndarray, a, b, c, d, e):
 def dkt_curvature_matrix(xy, xi: float, eta: float) -> np.ndarray:
     """DKT curvature–displacement matrix B at reference point (ξ, η).
 
-    Batoz et al. (1980), DESIGN.md section 3: κ = (∂βx/∂x, ∂βy/∂y,
+    Batoz et al. (1980), docs/design.md section 3: κ = (∂βx/∂x, ∂βy/∂y,
     ∂βx/∂y + ∂βy/∂x) = B U, which equals (−w,xx, −w,yy, −2w,xy) for Kirchhoff
     fields.  x = x1 + x21 ξ + x31 η, so ∂/∂x = (y31 ∂ξ − y21 ∂η)/2A and
     ∂/∂y = (−x31 ∂ξ + x21 ∂η)/2A.
@@ -245,7 +245,7 @@ def _curvature_matrix(xy, area, coeffs, xi, eta) -> np.ndarray:
 def dkt_stiffness(xy, D) -> np.ndarray:
     """DKT element stiffness matrices Ke = ∫ Bᵀ D B dA (Batoz et al. 1980).
 
-    DESIGN.md section 3.  3-point Gauss rule (exact: B is linear in ξ, η).
+    docs/design.md section 3.  3-point Gauss rule (exact: B is linear in ξ, η).
     xy (n_elem, 3, 2) m, corners counter-clockwise; D (3, 3) N·m, full
     anisotropic bending stiffness.  Returns Ke (n_elem, 9, 9) in N·m per
     (DOF unit)², DOF order (w1, θx1, θy1, w2, …, θy3) with θx = ∂w/∂y,
@@ -267,7 +267,7 @@ def dkt_stiffness(xy, D) -> np.ndarray:
 def plate_mass(xy, rho_h: float, rho_I: float) -> np.ndarray:
     """Lumped (diagonal) plate element mass with rotary inertia.
 
-    DESIGN.md section 3: translational mass ρh·A/3 on each w DOF and rotary
+    docs/design.md section 3: translational mass ρh·A/3 on each w DOF and rotary
     inertia ρI·A/3 on each θx and θy DOF, with ρh = ρ h [kg/m²] and
     ρI = ρ h³/12 [kg].  xy (n_elem, 3, 2) m, counter-clockwise.
     Returns Me (n_elem, 9, 9): kg on w, kg·m² on rotations.
@@ -288,7 +288,7 @@ def plate_mass(xy, rho_h: float, rho_I: float) -> np.ndarray:
 
 def element_dofs(triangles) -> np.ndarray:
     """Global DOF numbers of each element, (n_elem, 9): 3·node + component
-    for the corners in order, components (w, θx, θy) (DESIGN.md section 3)."""
+    for the corners in order, components (w, θx, θy) (docs/design.md section 3)."""
     tri = np.asarray(triangles, dtype=np.int64)
     return (3 * tri[:, :, None] + np.arange(3)[None, None, :]).reshape(tri.shape[0], 9)
 
@@ -296,7 +296,7 @@ def element_dofs(triangles) -> np.ndarray:
 def assemble(element_matrices, triangles, n_nodes: int) -> sp.csr_matrix:
     """Assemble element matrices into a global sparse matrix with one COO build.
 
-    DESIGN.md section 3.  element_matrices (n_elem, 9, 9), triangles
+    docs/design.md section 3.  element_matrices (n_elem, 9, 9), triangles
     (n_elem, 3) node ids in [0, n_nodes); global DOF of node a, component c
     is 3a + c.  Returns (3 n_nodes, 3 n_nodes) CSR with duplicates summed.
     """
@@ -320,7 +320,7 @@ def uniform_pressure_load(xy, triangles, n_nodes: int, pressure) -> np.ndarray:
     """Global load vector of a transverse pressure, lumped q·A/3 on each
     corner's w DOF (the rotation entries are zero).
 
-    DESIGN.md section 3.  ``xy`` is either the element coordinates
+    docs/design.md section 3.  ``xy`` is either the element coordinates
     (n_elem, 3, 2) m or the node coordinates (n_nodes, 2) m; triangles
     (n_elem, 3) node ids; pressure q [Pa = N/m², +z] scalar or (n_elem,) per
     element.  Returns F (3 n_nodes,) N; F.sum() = Σ q_e A_e.

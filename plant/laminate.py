@@ -2,7 +2,7 @@
 
 Holds the plane-stress ply stiffness Q, its rotation to the laminate axes
 Q̄(θ), and the laminate stiffness matrices A (membrane), B (coupling) and
-D (bending) of DESIGN.md section 3.  Voigt order (x, y, xy) with engineering
+D (bending) of docs/design.md section 3.  Voigt order (x, y, xy) with engineering
 shear strain γxy; all moduli in Pa, lengths in m, so A is N/m, B is N and
 D is N·m.
 
@@ -41,7 +41,7 @@ def _check_ply(E1: float, E2: float, G12: float, nu12: float) -> None:
 def ply_reduced_stiffness(E1: float, E2: float, G12: float, nu12: float) -> np.ndarray:
     """Plane-stress reduced stiffness Q of an orthotropic ply in its material axes.
 
-    DESIGN.md section 3 (CLT).  With ν21 = ν12 E2/E1 and Δ = 1 − ν12 ν21:
+    docs/design.md section 3 (CLT).  With ν21 = ν12 E2/E1 and Δ = 1 − ν12 ν21:
     Q11 = E1/Δ, Q22 = E2/Δ, Q12 = ν12 E2/Δ, Q66 = G12, Q16 = Q26 = 0.
 
     E1, E2, G12 in Pa; nu12 dimensionless.  Returns Q, shape (3, 3), Pa,
@@ -62,7 +62,7 @@ def rotated_ply_stiffness(Q: np.ndarray, angle_deg: float) -> np.ndarray:
     """Transformed reduced stiffness Q̄(θ) of a ply whose fibre axis 1 lies at
     θ (degrees, counter-clockwise from the laminate x axis).
 
-    DESIGN.md section 3 (CLT): Q̄ = T⁻¹ Q T⁻ᵀ with the stress transformation
+    docs/design.md section 3 (CLT): Q̄ = T⁻¹ Q T⁻ᵀ with the stress transformation
     T(θ) in Voigt form and engineering shear strain (the Reuter factor folded
     in), which gives the textbook expressions, m = cos θ, n = sin θ:
     Q̄11 = Q11 m⁴ + 2(Q12 + 2Q66) m²n² + Q22 n⁴, …,
@@ -99,7 +99,7 @@ def rotated_ply_stiffness(Q: np.ndarray, angle_deg: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LaminateStiffness:
-    """ABD matrices of a laminate (DESIGN.md section 3, CLT).
+    """ABD matrices of a laminate (docs/design.md section 3, CLT).
 
     A (3, 3) N/m, B (3, 3) N, D (3, 3) N·m; thickness h (m); z (n_plies+1,)
     ply interface coordinates from the top (+h/2) down to the bottom (−h/2), m.
@@ -117,7 +117,7 @@ def laminate_stiffness(
 ) -> LaminateStiffness:
     """A, B and D matrices of a laminate of identical-material plies.
 
-    DESIGN.md section 3 (CLT), z from the mid-plane:
+    docs/design.md section 3 (CLT), z from the mid-plane:
     A = Σ Q̄_k (z_top − z_bot),  B = Σ Q̄_k (z_top² − z_bot²)/2,
     D = Σ Q̄_k (z_top³ − z_bot³)/3.
 
@@ -159,7 +159,7 @@ def laminate_bending_stiffness(
 ) -> np.ndarray:
     """Bending stiffness D of a laminate, D = Σ Q̄_k (z_k³ − z_{k−1}³)/3.
 
-    DESIGN.md section 3 (CLT), z from the mid-plane, angles listed from the
+    docs/design.md section 3 (CLT), z from the mid-plane, angles listed from the
     top ply (first = outermost).  For the paper's [0/45/-45/90]s, 8 × 0.125 mm,
     E1 = 263 GPa, E2 = 11 GPa, G12 = 5.28 GPa, ν12 = 0.3 this gives
     D11 ≈ 15.30, D22 ≈ 3.44, D12 ≈ 2.37, D66 ≈ 2.53, D16 = D26 ≈ 0.99 N·m.
@@ -172,7 +172,7 @@ def laminate_bending_stiffness(
 
 
 def isotropic_bending_stiffness(E: float, nu: float, h: float) -> np.ndarray:
-    """Bending stiffness of a homogeneous isotropic plate (DESIGN.md section 3).
+    """Bending stiffness of a homogeneous isotropic plate (docs/design.md section 3).
 
     D_iso = E h³ / (12 (1 − ν²)); returns D_iso · [[1, ν, 0], [ν, 1, 0],
     [0, 0, (1 − ν)/2]], shape (3, 3), N·m.  E in Pa, h in m.

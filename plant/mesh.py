@@ -1,4 +1,4 @@
-"""Structured triangulation of the flat hexagonal reflector (DESIGN.md section 3).
+"""Structured triangulation of the flat hexagonal reflector (docs/design.md section 3).
 
 The regular hexagon (inscribed-circle radius a, i.e. apothem a; circumradius
 R = a / cos 30°) is cut into 6 triangular sectors, from the centre to each
@@ -15,7 +15,7 @@ e2 = h (cos 30°, sin 30°), integers (p, q). Node ids are sorted by (p, q).
 
 Units: metres. Elements are counter-clockwise.
 
-Splitting the sectors (``subsystems_per_sector`` s = 1, 2 or 4; DESIGN.md
+Splitting the sectors (``subsystems_per_sector`` s = 1, 2 or 4; docs/design.md
 sections 3–4): level-1 substructure (subsystem) ids are (k − 1)·s + j for part
 j = 1..s of sector k, so ids run counter-clockwise sector by sector.
 
@@ -112,7 +112,7 @@ def lattice_basis(apothem: float, divisions: int) -> np.ndarray:
 
 
 def sector_of_points(xy: np.ndarray) -> np.ndarray:
-    """Sector id 1..6 (= level-1 subsystem, DESIGN.md section 3) of points
+    """Sector id 1..6 (= level-1 subsystem, docs/design.md section 3) of points
     ``xy`` (k, 2) m → (k,) int.
 
     Sector k spans polar angles [φ_k − 30°, φ_k + 30°), φ_k = (k − 1)·60°; a point
@@ -137,7 +137,7 @@ def sector_rotation(sector: int) -> np.ndarray:
 
 def hexagon_mesh(apothem: float, divisions: int) -> HexMesh:
     """Structured mesh of the hexagon of inscribed-circle radius ``apothem`` [m],
-    each of the 6 sectors divided into ``divisions``² triangles (DESIGN.md
+    each of the 6 sectors divided into ``divisions``² triangles (docs/design.md
     section 3; numbering in the module docstring). Returns a `HexMesh`.
 
     Vectorised: no Python loop over nodes or elements (only over the 6 sectors).
@@ -186,7 +186,7 @@ def hexagon_mesh(apothem: float, divisions: int) -> HexMesh:
 
 
 def sublattice_nodes(mesh: HexMesh, stride: int, max_radius: float) -> np.ndarray:
-    """DIC observation grid (DESIGN.md section 3): nodes of the regular
+    """DIC observation grid (docs/design.md section 3): nodes of the regular
     sub-lattice of every ``stride``-th node along both
     lattice directions (p ≡ q ≡ 0 mod stride: a triangular grid of side
     stride·h through the centre) with r ≤ ``max_radius`` [m]: ids (k,),
@@ -229,7 +229,7 @@ def to_sector_lattice(pq: np.ndarray, sector) -> np.ndarray:
 
 def element_subsectors(mesh: HexMesh, parts: int) -> np.ndarray:
     """Part j = 1..``parts`` of its sector for every element, (n_elem,) int
-    (module docstring; DESIGN.md section 4, level-1 substructures).
+    (module docstring; docs/design.md section 4, level-1 substructures).
 
     Exact: with (P, Q) the sum of the element's three corners in its sector's
     local lattice coordinates (3 × the centroid; an "up" triangle (i, j),

@@ -1,4 +1,4 @@
-"""The plant's sampling period in modal coordinates, for real time (DESIGN.md section 3).
+"""The plant's sampling period in modal coordinates, for real time (docs/design.md section 3).
 
 With Rayleigh damping, C = γM + βK, the mass-normalised modes Φ (Φᵀ M Φ = I, Φᵀ K Φ = Ω²)
 diagonalise M, C and K at once, and the Newmark recurrence — linear in (x, ẋ, ẍ) and in the

@@ -4,7 +4,7 @@ States: nodal DOFs x (n,) over the free (unclamped) DOFs, three per node
 (w [m], θx [rad], θy [rad]); inputs: actuator voltages u (m,) [V];
 outputs: z-displacements of the r observation points [m].
 
-    M ẍ + C ẋ + K x = D u,   C = γ M + β K   (DESIGN.md section 3)
+    M ẍ + C ẋ + K x = D u,   C = γ M + β K   (docs/design.md section 3)
     y = Cobs x
 
 Besides the `ReflectorModel` contract this module holds `build_model`
@@ -96,7 +96,7 @@ class ReflectorModel:
 
 
 # =========================================================================== building
-# (DESIGN.md section 3; mesh in plant/mesh.py, element in plant/dkt.py, laminate in
+# (docs/design.md section 3; mesh in plant/mesh.py, element in plant/dkt.py, laminate in
 # plant/laminate.py, scenario in plant/scenario.py)
 
 
@@ -105,7 +105,7 @@ class ModelFormatError(ValueError):
 
 
 def clamped_nodes(mesh, hub_radius_m: float, min_rings: int) -> np.ndarray:
-    """Boolean mask (n_nodes,) of the hub clamp (DESIGN.md section 3): nodes with
+    """Boolean mask (n_nodes,) of the hub clamp (docs/design.md section 3): nodes with
     r ≤ ``hub_radius_m`` plus the nodes of the first ``min_rings`` rings of the
     lattice around the centre (hexagonal ring distance max(|p|, |q|, |p + q|))."""
     p, q = mesh.lattice[:, 0], mesh.lattice[:, 1]
@@ -124,7 +124,7 @@ def _rotate_lattice(pq: np.ndarray, steps: int) -> np.ndarray:
 
 
 def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Actuator end nodes (m, 2) and subsystems (m,) 1..S (DESIGN.md section 3).
+    """Actuator end nodes (m, 2) and subsystems (m,) 1..S (docs/design.md section 3).
 
     Frame "sector": the layout's nominal end points (sector-1 = global
     coordinates) are snapped to the nearest unclamped mesh nodes (``clamped``
@@ -173,7 +173,7 @@ def actuator_layout(scenario, mesh, clamped: np.ndarray) -> tuple[np.ndarray, np
 
 def actuator_load_matrix(nodes: np.ndarray, actuator_nodes: np.ndarray, dof_index: np.ndarray,
                          force_per_volt: float, eccentricity: float) -> np.ndarray:
-    """Load per volt D (n, m) of eccentric induced-strain actuators (DESIGN.md section 3).
+    """Load per volt D (n, m) of eccentric induced-strain actuators (docs/design.md section 3).
 
     Actuator j from node A to node B (unit vector t = (x_B − x_A)/|x_B − x_A|)
     lies a distance e below the mid-plane and, at V volts, pushes its ends
@@ -205,13 +205,13 @@ def actuator_load_matrix(nodes: np.ndarray, actuator_nodes: np.ndarray, dof_inde
 
 def rayleigh_coefficients(omega_i: float, omega_j: float, zeta: float) -> tuple[float, float]:
     """γ, β of C = γM + βK with damping ratio ζ at ω_i and ω_j [rad/s]
-    (DESIGN.md section 3; ζ(ω) = γ/(2ω) + βω/2): γ = 2ζ ω_i ω_j/(ω_i + ω_j),
+    (docs/design.md section 3; ζ(ω) = γ/(2ω) + βω/2): γ = 2ζ ω_i ω_j/(ω_i + ω_j),
     β = 2ζ/(ω_i + ω_j)."""
     return 2 * zeta * omega_i * omega_j / (omega_i + omega_j), 2 * zeta / (omega_i + omega_j)
 
 
 def observation_nodes(mesh, sensors, clamped: np.ndarray) -> np.ndarray:
-    """DIC observation nodes (DESIGN.md section 3): the regular sub-lattice of
+    """DIC observation nodes (docs/design.md section 3): the regular sub-lattice of
     mesh nodes with stride k = max(1, round(``sensors.grid_spacing_m`` / h))
     (a triangular grid of side k·h through the centre, aligned with the mesh;
     h = mesh edge), r ≤ ``sensors.max_radius_m``, clamped nodes left out.
@@ -224,7 +224,7 @@ def observation_nodes(mesh, sensors, clamped: np.ndarray) -> np.ndarray:
 
 
 def build_model(scenario) -> ReflectorModel:
-    """Assemble the reflector FE model of a scenario (DESIGN.md section 3).
+    """Assemble the reflector FE model of a scenario (docs/design.md section 3).
 
     ``scenario``: a `plant.scenario.Scenario` or a name/path for
     `plant.scenario.load_scenario`. DKT stiffness with the laminate's bending
@@ -375,7 +375,7 @@ def _sum_csr(mats) -> sp.csr_matrix:
 
 
 # =========================================================================== export / import
-# DESIGN.md section 3 ("users can bring their own model"): Matrix Market + JSON.
+# docs/design.md section 3 ("users can bring their own model"): Matrix Market + JSON.
 
 FORMAT_NAME = "reflector-dmpc-model"
 FORMAT_VERSION = 1

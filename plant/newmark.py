@@ -1,4 +1,4 @@
-"""Newmark-β time integration of M ẍ + C ẋ + K x = f (DESIGN.md section 3,
+"""Newmark-β time integration of M ẍ + C ẋ + K x = f (docs/design.md section 3,
 paper eqs. (13)–(18)).
 
 Holds the integration constants c0..c7 (`NewmarkConstants`), the two
@@ -36,7 +36,7 @@ class NewmarkSetting(NamedTuple):
 
 #: The paper's average-acceleration rule: second order, no numerical damping.
 PAPER = NewmarkSetting(alpha=0.25, delta=0.5)
-#: Slightly dissipative member: δ = 0.6, α = (δ + ½)²/4 = 0.3025 (DESIGN.md section 3).
+#: Slightly dissipative member: δ = 0.6, α = (δ + ½)²/4 = 0.3025 (docs/design.md section 3).
 DISSIPATIVE = NewmarkSetting(alpha=(0.6 + 0.5) ** 2 / 4.0, delta=0.6)
 
 SETTINGS = {"paper": PAPER, "dissipative": DISSIPATIVE}
@@ -57,7 +57,7 @@ def setting_by_name(name: str) -> NewmarkSetting:
 
 @dataclass(frozen=True)
 class NewmarkConstants:
-    """Integration constants c0..c7 of DESIGN.md section 3 (paper eqs. 13–18)
+    """Integration constants c0..c7 of docs/design.md section 3 (paper eqs. 13–18)
     for parameters α, δ and step Δt [s]:
 
     c0 = 1/(α Δt²) [1/s²], c1 = δ/(α Δt) [1/s], c2 = 1/(α Δt) [1/s],
@@ -111,7 +111,7 @@ class NewmarkConstants:
 
 
 def effective_stiffness(M, C, K, consts: NewmarkConstants) -> sp.csc_matrix:
-    """Equivalent static stiffness K̄ = K + c0 M + c1 C (DESIGN.md section 3).
+    """Equivalent static stiffness K̄ = K + c0 M + c1 C (docs/design.md section 3).
 
     M, C, K: (n, n) sparse or dense [kg, N·s/m, N/m]. Returns (n, n) CSC.
     """
@@ -121,7 +121,7 @@ def effective_stiffness(M, C, K, consts: NewmarkConstants) -> sp.csc_matrix:
 
 def consistent_acceleration(M, C, K, f, x, v) -> np.ndarray:
     """Acceleration that satisfies the equation of motion: ẍ = M⁻¹ (f − C ẋ − K x)
-    (DESIGN.md section 5, eq. 31's ẍ_0).
+    (docs/design.md section 5, eq. 31's ẍ_0).
 
     M, C, K: (n, n); f (n,) [N]; x (n,) [m]; v (n,) [m/s]. Returns ẍ (n,) [m/s²].
     """
@@ -133,7 +133,7 @@ def consistent_acceleration(M, C, K, f, x, v) -> np.ndarray:
 
 
 def factorize_effective_stiffness(kbar, rtol: float = 1e-8):
-    """Sparse LU of K̄ (n, n) for repeated solves (DESIGN.md section 3).
+    """Sparse LU of K̄ (n, n) for repeated solves (docs/design.md section 3).
 
     First SuperLU with the minimum-degree ordering on Kᵀ + K, symmetric mode
     and diagonal pivots (`SUPERLU_OPTIONS`, DiagPivotThresh = 0: any nonzero
@@ -161,7 +161,7 @@ def factorize_effective_stiffness(kbar, rtol: float = 1e-8):
 
 
 class NewmarkIntegrator:
-    """One-step Newmark map for M ẍ + C ẋ + K x = f (DESIGN.md section 3).
+    """One-step Newmark map for M ẍ + C ẋ + K x = f (docs/design.md section 3).
 
     The constructor forms K̄ = K + c0 M + c1 C and factorises it once
     (`factorize_effective_stiffness`; ``factorization`` names the method
@@ -207,7 +207,7 @@ class NewmarkIntegrator:
         return self._lu.solve(rhs)
 
     def step(self, x: np.ndarray, v: np.ndarray, a: np.ndarray, f: np.ndarray):
-        """Advance one step with load f (n,) [N] at the step's end (DESIGN.md
+        """Advance one step with load f (n,) [N] at the step's end (docs/design.md
         section 3):
 
             F̄ = f + M (c0 x + c2 ẋ + c3 ẍ) + C (c1 x + c4 ẋ + c5 ẍ)

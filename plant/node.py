@@ -1,4 +1,4 @@
-"""The plant role on the bus: publishes measurement k, applies command k (DESIGN.md sections 6, 9).
+"""The plant role on the bus: publishes measurement k, applies command k (docs/design.md sections 6, 9).
 
 `PlantNode` is transport-agnostic: it reacts to items from a `bus_schemas.transport.Transport`
 inbox (`handle`) and to time (`tick`). In ``clock="sim"`` the plant advances when the command
@@ -228,7 +228,7 @@ class PlantNode:
             data={"role": "plant", "rms_m": rms, "finished": self.finished}).encode())
 
     def trajectory(self) -> dict:
-        """Arrays of DESIGN.md section 10 over the published steps k = 0..K."""
+        """Arrays of docs/design.md section 10 over the published steps k = 0..K."""
         h = self.history
         return {"t": np.array([r["t"] for r in h]), "rms_m": np.array([r["rms_m"] for r in h]),
                 "max_abs_m": np.array([r["max_abs_m"] for r in h]),

@@ -1,4 +1,4 @@
-"""Scenario files: the physical set-up of a reflector run (DESIGN.md section 3).
+"""Scenario files: the physical set-up of a reflector run (docs/design.md section 3).
 
 A scenario is a TOML file (read with the standard library's ``tomllib``) with
 the sections ``[geometry]``, ``[mesh]``, ``[laminate]``, ``[pzt]``,
@@ -94,7 +94,7 @@ class Pzt:
 
     @property
     def force_per_volt(self) -> float:
-        """Blocked force per volt F/V = Ee·Ae·d33/le [N/V] (DESIGN.md section 3)."""
+        """Blocked force per volt F/V = Ee·Ae·d33/le [N/V] (docs/design.md section 3)."""
         return self.youngs_modulus_pa * self.area_m2 * self.d33_m_per_v / self.length_m
 
     @property
@@ -454,7 +454,7 @@ def _actuator_parts(ctx, actuators: Actuators, geometry: Geometry, parts: int) -
 
 
 def parse_levels(ctx, raw, n_sub: int) -> tuple:
-    """Validate the decomposition tree above level 1 (DESIGN.md section 4).
+    """Validate the decomposition tree above level 1 (docs/design.md section 4).
 
     ``raw``: list (levels 2, 3, ...) of lists of groups of level-1 ids 1..n_sub.
     Each level must partition 1..n_sub, each group must be a union of groups of

@@ -1,6 +1,6 @@
 """The plant simulator: the full FE reflector integrated with Newmark-β under a
 zero-order-hold, saturated amplifier command, measured by a noisy DIC
-(DESIGN.md section 3). A plain class with no bus code; the plant process
+(docs/design.md section 3). A plain class with no bus code; the plant process
 wraps it.
 
 Model: M ẍ + C ẋ + K x = D u (plant/model.py `ReflectorModel`).
@@ -43,7 +43,7 @@ class PlantError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class PlantMeasurement:
-    """What the plant reports at sampling step k (DESIGN.md sections 3 and 9).
+    """What the plant reports at sampling step k (docs/design.md sections 3 and 9).
 
     k: step number; t = k·Ts [s]; y (r,) DIC measurement [m] (true
     displacement plus noise); u (m,) the voltages applied over the interval
@@ -64,7 +64,7 @@ class PlantMeasurement:
 
 
 class Plant:
-    """The simulated reflector (DESIGN.md section 3).
+    """The simulated reflector (docs/design.md section 3).
 
     Parameters: ``model`` a ReflectorModel; ``ts`` sampling period [s];
     ``substeps`` Newmark sub-steps per period (int ≥ 1; Δt = ts/substeps;
@@ -164,7 +164,7 @@ class Plant:
     # ------------------------------------------------------------------ input
     def step(self, command) -> PlantMeasurement:
         """Apply ``command`` (m,) [V] over one sampling period and return the
-        measurement of step k + 1 (DESIGN.md section 3: saturation, ZOH,
+        measurement of step k + 1 (docs/design.md section 3: saturation, ZOH,
         Newmark sub-steps). An invalid command holds the last valid one."""
         u = self._accept(command)
         prepared, self._prepared = self._prepared, None

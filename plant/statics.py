@@ -1,4 +1,4 @@
-"""Static and modal analysis of the reflector model (DESIGN.md sections 3 and 8).
+"""Static and modal analysis of the reflector model (docs/design.md sections 3 and 8).
 
 Holds the static influence matrix G = Cobs K⁻¹ D (r × m, metres per volt at
 the observation points), the bounded least-squares optimum of the static
@@ -37,7 +37,7 @@ def spd_factor(A) -> spla.SuperLU:
 
 
 def static_influence_matrix(model: "ReflectorModel") -> np.ndarray:
-    """G = Cobs K⁻¹ D (DESIGN.md section 8, influence coefficients): (r, m) m/V.
+    """G = Cobs K⁻¹ D (docs/design.md section 8, influence coefficients): (r, m) m/V.
 
     Column j is the static z-displacement at the r observation points for 1 V
     on actuator j. One sparse LU of K (n, n), m solves.
@@ -48,7 +48,7 @@ def static_influence_matrix(model: "ReflectorModel") -> np.ndarray:
 
 def static_displacement(model: "ReflectorModel", u: np.ndarray) -> np.ndarray:
     """Static solution x = K⁻¹ D u over the free DOFs, u (m,) V → x (n,) [m, rad]
-    (DESIGN.md section 3 with ẍ = ẋ = 0)."""
+    (docs/design.md section 3 with ẍ = ẋ = 0)."""
     u = np.asarray(u, dtype=float)
     if u.shape != (model.n_inputs,):
         raise StaticsError(f"u must have shape ({model.n_inputs},), got {u.shape}")
@@ -63,7 +63,7 @@ def rms(v: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class BoundedLSResult:
-    """Bounded least-squares shape optimum (DESIGN.md section 8).
+    """Bounded least-squares shape optimum (docs/design.md section 8).
 
     ``u`` (m,) V; ``residual`` (r,) G u − z_d [m]; ``residual_rms_m``,
     ``max_abs_m`` of the residual; ``uncontrolled_rms_m`` = RMS of z_d;
@@ -91,7 +91,7 @@ class BoundedLSResult:
 
 
 def bounded_least_squares(model: "ReflectorModel", G: np.ndarray | None = None) -> BoundedLSResult:
-    """min ‖G u − z_d‖₂ subject to u_min ≤ u ≤ u_max (DESIGN.md section 8, the
+    """min ‖G u − z_d‖₂ subject to u_min ≤ u ≤ u_max (docs/design.md section 8, the
     LS baseline and static limit), by scipy.optimize.lsq_linear (BVLS).
 
     ``G`` (r, m) m/V, computed by `static_influence_matrix` if not given.
@@ -146,6 +146,6 @@ def natural_frequencies(model: "ReflectorModel", k: int = 10) -> np.ndarray:
 
 def modal_damping_ratios(model: "ReflectorModel", k: int = 10) -> np.ndarray:
     """Damping ratios of the first k modes under Rayleigh damping,
-    ζ = γ/(2ω) + βω/2 (DESIGN.md section 3), (k,)."""
+    ζ = γ/(2ω) + βω/2 (docs/design.md section 3), (k,)."""
     w = 2 * np.pi * natural_frequencies(model, k)
     return model.rayleigh_gamma / (2 * w) + model.rayleigh_beta * w / 2

@@ -1,4 +1,4 @@
-"""Tests of controllers.boxqp.BoxQP (DESIGN.md section 5, eqs. 42-50): Lemke and
+"""Tests of controllers.boxqp.BoxQP (docs/design.md section 5, eqs. 42-50): Lemke and
 the active-set method against an independent solver (scipy lsq_linear BVLS on
 the Cholesky form ½‖Lᵀu + L⁻¹q‖²), KKT conditions, degenerate and
 ill-conditioned cases, MPC-scale Hessians, warm starts, bounds always held.
@@ -66,7 +66,7 @@ def kkt_violation(P, q, lo, hi, u):
 
 
 def mpc_like_P(n, rng, rows=200, duplicate=False):
-    """P = WᵀQ̂W + R̂ at the real scale (DESIGN.md section 5): W (rows, n) smooth
+    """P = WᵀQ̂W + R̂ at the real scale (docs/design.md section 5): W (rows, n) smooth
     influence functions of ~1e-6 m/V (displacements) and their rates, Q̂ =
     diag(9e13, 1e8), R̂ = 0.01 I. ``duplicate`` makes two actuators identical
     (exact null space of W: smallest eigenvalue of P is R)."""

@@ -1,5 +1,5 @@
 """Tests of the compiled active-set kernel (controllers/boxqp_kernel.py) behind
-BoxQP(method="active-set") (DESIGN.md section 5): it takes the same steps as the
+BoxQP(method="active-set") (docs/design.md section 5): it takes the same steps as the
 numpy path (same iterations, same active sets) and returns the same U (to
 1e-12 V on the paper-size MPC QP, 1e-12 × 150 V on random QPs of cond 1e3; on
 ill-conditioned MPC Hessians to the numpy path's own round-off, cond(P)·ε·150 V,

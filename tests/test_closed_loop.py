@@ -134,7 +134,7 @@ def test_default_closed_loop_with_kalman_and_dic_noise(model):
 
 def test_kalman_estimate_converges_to_truth_without_noise(model):
     """Top-level model, no DIC noise, a constant command: the offset-free estimate converges
-    to the true outputs and to the true state of the retained DOFs (DESIGN.md section 7)."""
+    to the true outputs and to the true state of the retained DOFs (docs/design.md section 7)."""
     from bus_schemas.messages import Measurement
 
     system = build_system(RunConfig(noise=0.0), model)

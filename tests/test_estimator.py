@@ -1,5 +1,5 @@
 """Tests of controllers/estimator.py: the sampling-period model, the offset-free
-steady-state Kalman filter and the truth estimator (DESIGN.md section 7)."""
+steady-state Kalman filter and the truth estimator (docs/design.md section 7)."""
 from __future__ import annotations
 
 import numpy as np

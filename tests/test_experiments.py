@@ -76,7 +76,7 @@ def test_table_values_are_in_micrometres_beside_the_paper(short):
     assert t5["top"]["model_error_pct"] == pytest.approx(0.0, abs=1e-6)
     mv = {r["case"].split(" (")[0]: r for r in results["moves"].rows}
     assert mv["paper literal"]["replay_check_um"] == pytest.approx(0.0, abs=1e-6)
-    # the literal free moves: smallest Hessian eigenvalue = R (DESIGN.md section 5)
+    # the literal free moves: smallest Hessian eigenvalue = R (docs/design.md section 5)
     np.testing.assert_allclose(mv["paper literal"]["hessian_min_eig"], 0.01, rtol=1e-6)
     assert mv["held blocks"]["hessian_min_eig"] > 10 * 0.01
 

@@ -1,4 +1,4 @@
-"""Classical lamination theory (plant/laminate.py) against the DESIGN.md
+"""Classical lamination theory (plant/laminate.py) against the docs/design.md
 section 3 check value, hand-computed single plies and the isotropic plate."""
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from plant.laminate import (
     rotated_ply_stiffness,
 )
 
-# DESIGN.md section 3 material (T300-class CFRP) and layup.
+# docs/design.md section 3 material (T300-class CFRP) and layup.
 E1, E2, G12, NU12 = 263e9, 11e9, 5.28e9, 0.3
 LAYUP = [0, 45, -45, 90, 90, -45, 45, 0]  # [0/45/-45/90]s
 T_PLY = 0.125e-3
@@ -22,7 +22,7 @@ T_PLY = 0.125e-3
 
 def test_paper_layup_matches_design_check_value():
     D = laminate_bending_stiffness(LAYUP, T_PLY, E1, E2, G12, NU12)
-    # Rounded figures from DESIGN.md section 3.
+    # Rounded figures from docs/design.md section 3.
     expected = np.array([[15.30, 2.37, 0.99], [2.37, 3.44, 0.99], [0.99, 0.99, 2.53]])
     np.testing.assert_allclose(D, expected, rtol=1e-2)
     assert D.shape == (3, 3)

@@ -1,4 +1,4 @@
-"""Bus messages and their validating codec (bus_schemas/messages.py, DESIGN.md section 9):
+"""Bus messages and their validating codec (bus_schemas/messages.py, docs/design.md section 9):
 round trips, hostile payloads (each rejected with DecodeError of the right kind, never
 anything else), rejection counting and the stale/duplicate filter."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Newmark-β integration (plant/newmark.py, DESIGN.md section 3, eqs. 13–18):
+"""Newmark-β integration (plant/newmark.py, docs/design.md section 3, eqs. 13–18):
 constants, single-DOF oscillator against the exact solution and its
 convergence order, energy conservation of the paper's rule, unconditional
 stability, and the dissipative rule's damping of stiff modes."""

@@ -1,5 +1,5 @@
 """Tests of controllers/prediction.py: the explicit Newmark maps, the input
-schedule and the prediction matrices (DESIGN.md sections 3 and 5)."""
+schedule and the prediction matrices (docs/design.md sections 3 and 5)."""
 from __future__ import annotations
 
 import numpy as np
@@ -289,7 +289,7 @@ def test_prediction_offset_adds_disturbance_to_displacements(system):
 
 
 def test_free_moves_null_space_is_alternating_inputs(system):
-    """DESIGN.md section 5: with α = ¼, δ = ½ the outputs depend only on u_{q−1} + u_q,
+    """docs/design.md section 5: with α = ¼, δ = ½ the outputs depend only on u_{q−1} + u_q,
     so W (moves="free") has exactly the m-dimensional null space of alternating moves."""
     M, C, K, D, obs = system
     n, m = D.shape

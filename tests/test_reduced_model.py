@@ -1,5 +1,5 @@
 """Tests of controllers/reduced_model.py: the agents' prediction models
-(DESIGN.md section 4) — static exactness of the condensed models, equality
+(docs/design.md section 4) — static exactness of the condensed models, equality
 with the direct Guyan reduction and with the centralized model, interaction
 and exterior modes, and validation."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Plant simulator (plant/simulator.py, DESIGN.md section 3): saturation, bad
+"""Plant simulator (plant/simulator.py, docs/design.md section 3): saturation, bad
 commands, zero-order hold over Newmark sub-steps, DIC noise and seeding, the
 initial measurement, and the dissipative default's damping of stiff modes."""
 import dataclasses
@@ -229,7 +229,7 @@ def stiff_mode_velocity_history(model, integrator, steps=6):
 
 def test_default_plant_damps_stiff_mode_ringing_after_a_command_step(model):
     """Fails if the plant defaulted to the paper's rule: there the stiff mode's
-    velocity after a command step never decays (DESIGN.md section 3)."""
+    velocity after a command step never decays (docs/design.md section 3)."""
     default = stiff_mode_velocity_history(model, None)
     paper = stiff_mode_velocity_history(model, "paper")
     assert default[0] > 1e-9 and paper[0] > 1e-9  # the command step excites it

@@ -22,7 +22,7 @@ from controllers.substructuring import (
 )
 from test_substructuring_synthetic import synthetic_model
 
-# Newmark constants of the paper's α = 1/4, δ = 1/2 at Δt = 2 ms (DESIGN.md section 3)
+# Newmark constants of the paper's α = 1/4, δ = 1/2 at Δt = 2 ms (docs/design.md section 3)
 _DT, _ALPHA, _DELTA = 2e-3, 0.25, 0.5
 C0, C1 = 1 / (_ALPHA * _DT ** 2), _DELTA / (_ALPHA * _DT)
 
