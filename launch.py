@@ -21,9 +21,13 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 
+# the console script of an installed package (pyproject.toml [project.scripts]) or this file
+PROG = "reflector-dmpc" if os.path.basename(sys.argv[0]).startswith("reflector-dmpc") else "launch.py"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="launch.py",
+        prog=PROG,
         description="Physics-guided distributed MPC of a smart antenna reflector.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

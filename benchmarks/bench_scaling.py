@@ -196,9 +196,9 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     Figures: step time (measurement → command, coordinator clock) median / p99 [ms],
     iterations per step, and what else changes with the scenario: DOFs, actuators m,
     observation points r, the agents' retained DOFs and predicted inputs."""
-    from launcher.bench import role_cpu
     from launcher.config import ConfigError, RunConfig
     from launcher.inproc import run_inproc_loop
+    from launcher.results import role_cpu
     from launcher.run import execute
     from launcher.system import build_system, load_run_model
 

@@ -190,6 +190,12 @@ def _boxqp_warm(P, **kw):
     return solve, qp
 
 
+def library_available(name: str) -> bool:
+    """Whether the optional reference solver ``name`` ("daqp", "osqp") imports."""
+    import importlib.util
+    return importlib.util.find_spec(name) is not None
+
+
 def _daqp_solver(P, q0):
     import daqp
     n = P.shape[0]
@@ -237,11 +243,10 @@ def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
         ("active-set warm", "sequence", _boxqp_warm(P)[0]),
         ("active-set numpy cold", "random", _boxqp_solver(P, kernel=False)[0]),
         ("active-set numpy warm", "sequence", _boxqp_warm(P, kernel=False)[0]),
-        ("daqp", "random", _daqp_solver(P, qs_rand[0])),
-        ("daqp", "sequence", _daqp_solver(P, qs_seq[0])),
-        ("osqp", "random", _osqp_solver(P, qs_rand[0])),
-        ("osqp", "sequence", _osqp_solver(P, qs_seq[0])),
     ]
+    for lib, make in (("daqp", _daqp_solver), ("osqp", _osqp_solver)):
+        if library_available(lib):      # optional (extra "bench"): rows left out when missing
+            cases += [(lib, "random", make(P, qs_rand[0])), (lib, "sequence", make(P, qs_seq[0]))]
     with _quiet_stdout():
         for method, problems, solve in cases:
             for q in qs[problems][:3]:                  # warm-up (first-call overheads)
@@ -344,6 +349,8 @@ def format_ratios(rat: list[dict]) -> str:
     head = (f"{'inputs':>6} {'cold µs':>9} {'daqp µs':>9} {'ratio':>6}   "
             f"{'warm µs':>9} {'daqp µs':>9} {'ratio':>6}")
     lines = ["DAQP time / default time (>= 1: default faster)", head, "-" * len(head)]
+    if not library_available("daqp"):
+        lines.append("(daqp is not installed: pip install daqp, or the extra [bench])")
     for r in rat:
         if "ratio_cold" in r and "ratio_warm" in r:
             lines.append(f"{r['inputs']:>6} {r['cold_us']:>9.1f} {r['daqp_cold_us']:>9.1f} "

@@ -31,9 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+from launcher.results import role_cpu  # the role logs' CPU per step (bench_scaling uses it too)
 
 REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "overhead_ratio", "solver",
                  "solver_speed_ratio_vs_library", "scaling_agents", "scaling_dofs", "realtime")
@@ -122,29 +120,6 @@ def step_breakdown(records: list, *, parallel: bool, bus_rtt_ms: float | None,
             ratios.append(s["step_ms"] / floor)
     return {"solve_critical_ms": _stats(crit), "bus_and_agent_ms": _stats(bus),
             "coordinator_ms_per_step": _stats(coord), "overhead_ratio": _stats(ratios)}
-
-
-def role_cpu(run_dir, steps: int) -> dict | None:
-    """CPU time per step of each role process of a Zenoh run [ms] (all its threads, while it
-    served its loop: ``loop.cpu_s`` of ``roles/<role>.json``, launcher/roles.py), their sum,
-    and the sum over the loop's wall time of the busiest role (utilisation of the cores)."""
-    roles = Path(run_dir) / "roles"
-    out, wall = {}, 0.0
-    for f in sorted(roles.glob("*.json")):
-        try:
-            loop = json.loads(f.read_text()).get("loop") or {}
-        except (OSError, json.JSONDecodeError):
-            continue
-        if "cpu_s" in loop and steps > 0:
-            out[f.stem] = 1e3 * loop["cpu_s"] / steps
-            wall = max(wall, loop.get("wall_s", 0.0))
-    if not out:
-        return None
-    agents = [v for k, v in out.items() if k.startswith("agent-")]
-    total = sum(out.values())
-    return {"per_role_ms_per_step": out, "agents_ms_per_step": sum(agents),
-            "total_ms_per_step": total,
-            "cores_busy": (total * steps / 1e3) / wall if wall > 0 else None}
 
 
 def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: Path,

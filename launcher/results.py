@@ -112,3 +112,26 @@ def jsonable(o):
     if isinstance(o, np.generic):
         return o.item()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def role_cpu(run_dir, steps: int) -> dict | None:
+    """CPU time per step of each role process of a Zenoh run [ms] (all its threads, while it
+    served its loop: ``loop.cpu_s`` of ``roles/<role>.json``, launcher/roles.py), their sum,
+    and the sum over the loop's wall time of the busiest role (utilisation of the cores)."""
+    roles = Path(run_dir) / "roles"
+    out, wall = {}, 0.0
+    for f in sorted(roles.glob("*.json")):
+        try:
+            loop = json.loads(f.read_text()).get("loop") or {}
+        except (OSError, json.JSONDecodeError):
+            continue
+        if "cpu_s" in loop and steps > 0:
+            out[f.stem] = 1e3 * loop["cpu_s"] / steps
+            wall = max(wall, loop.get("wall_s", 0.0))
+    if not out:
+        return None
+    agents = [v for k, v in out.items() if k.startswith("agent-")]
+    total = sum(out.values())
+    return {"per_role_ms_per_step": out, "agents_ms_per_step": sum(agents),
+            "total_ms_per_step": total,
+            "cores_busy": (total * steps / 1e3) / wall if wall > 0 else None}

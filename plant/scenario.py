@@ -3,7 +3,8 @@
 A scenario is a TOML file (read with the standard library's ``tomllib``) with
 the sections ``[geometry]``, ``[mesh]``, ``[laminate]``, ``[pzt]``,
 ``[actuators]``, ``[support]``, ``[damping]``, ``[sensors]``, ``[target]`` and
-``[decomposition]``; ``scenarios/paper.toml`` is the built-in "paper" scenario
+``[decomposition]``, and an optional ``[run]`` of run options for the scenario (keys are the
+option names of launcher/config.py, which validates them); ``scenarios/paper.toml`` is the built-in "paper" scenario
 and documents every key. ``decomposition.subsystems_per_sector`` (1, 2 or 4;
 default 1) splits every sector into that many level-1 substructures (plant/mesh.py
 holds the regions and the numbering), for larger reflectors with 6·s agents of
@@ -19,12 +20,22 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from plant.mesh import N_SECTORS, SUBSYSTEMS_PER_SECTOR
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+def _scenario_dir() -> Path:
+    """The built-in scenarios: ``scenarios/`` of the source tree (a checkout, an editable
+    install), shipped in a wheel as the package data ``plant/scenarios/`` (pyproject.toml maps
+    the package ``plant.scenarios`` to the top-level ``scenarios/`` directory)."""
+    here = Path(__file__).resolve().parent
+    installed = here / "scenarios"
+    return installed if installed.is_dir() else here.parent / "scenarios"
+
+
+SCENARIO_DIR = _scenario_dir()
 
 
 class ScenarioError(ValueError):
@@ -189,6 +200,7 @@ class Scenario:
     target: Target
     levels: tuple
     subsystems_per_sector: int = 1
+    run: dict = field(default_factory=dict, compare=False, hash=False)
 
     @property
     def n_subsystems(self) -> int:
@@ -280,9 +292,12 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
     """Validate a parsed TOML document ``doc`` (dict) into a `Scenario`;
     ``source`` names the file in error messages."""
     ctx = _Ctx(source)
-    top_unknown = sorted(set(doc) - set(_SECTIONS) - {"name", "description"})
+    top_unknown = sorted(set(doc) - set(_SECTIONS) - {"name", "description", "run"})
     if top_unknown:
-        raise ctx.error(top_unknown[0], f"unknown key or section (allowed: name, description, {', '.join(_SECTIONS)})")
+        raise ctx.error(top_unknown[0], f"unknown key or section (allowed: name, description, {', '.join(_SECTIONS)}, run)")
+    run = doc.get("run", {})
+    if not isinstance(run, dict):
+        raise ctx.error("[run]", f"must be a table of run options, got {type(run).__name__}")
     if "name" not in doc:
         raise ctx.error("name", "missing key")
     name = _string(ctx, "name", doc["name"])
@@ -406,7 +421,7 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
     return Scenario(
         name=name, description=description, source=source, geometry=geometry, mesh=mesh, laminate=laminate,
         pzt=pzt, actuators=actuators, support=support, damping=damping, sensors=sensors, target=target,
-        levels=levels, subsystems_per_sector=parts,
+        levels=levels, subsystems_per_sector=parts, run=dict(run),
     )
 
 
@@ -511,6 +526,9 @@ def available_scenarios() -> list[str]:
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Read and validate a scenario by built-in name ("paper") or TOML path."""
     path = scenario_path(name_or_path)
+    if path.is_dir():
+        raise ScenarioError(f"{path}: is a directory, not a scenario file (a model directory in the "
+                            "export-model format is run with `launch.py run --model DIR`)")
     if not path.is_file():
         if path.parent == SCENARIO_DIR and path.suffix == ".toml" and not str(name_or_path).endswith(".toml"):
             raise ScenarioError(
