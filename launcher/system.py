@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
+import logging
 import os
-import pickle
+import zipfile
 from pathlib import Path
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 
 import numpy as np
 
@@ -46,7 +48,7 @@ class System:
     agent_inputs: dict            # {agent id: (m_i,) global actuator indices}
     reduced: dict                 # {agent id: ReducedModel}
     _shared: dict
-    cache_dir: str | None = None  # estimator gains shared between processes (pickles)
+    cache_dir: str | None = None  # offline matrices shared between processes (npz + json)
 
     @property
     def agent_ids(self) -> tuple:
@@ -109,30 +111,26 @@ class System:
                 self._store_cached(self._cache_file("kalman", rm), self._shared[key])
         return Observer(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
 
-    def _cache_file(self, kind: str, rm, *extra: np.ndarray) -> Path:
-        """File of ``kind`` ("kalman": the estimator, "mpc": the cost matrices) of ``rm`` in
-        the cache, named by everything it depends on (``extra``: the cost weights)."""
-        h = hashlib.sha1()
+    def _cache_file(self, kind: str, rm, *extra: np.ndarray) -> "CacheEntry":
+        """Entry of ``kind`` ("kalman": the estimator, "mpc": the cost matrices) of ``rm`` in
+        the cache, keyed by the SHA-256 of everything it depends on (``extra``: the cost
+        weights): every array's dtype, shape and bytes and the settings."""
+        h = hashlib.sha256()
         for a in (rm.M, rm.C, rm.K, rm.D, rm.obs_local, rm.obs_rows, rm.input_ids, *extra):
-            h.update(np.ascontiguousarray(a).tobytes())
-        h.update(repr((self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+        h.update(repr((kind, self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
                        self.settings)).encode())
-        return Path(self.cache_dir) / f"{kind}-{h.hexdigest()[:20]}.pkl"
+        return CacheEntry(Path(self.cache_dir), kind, h.hexdigest())
 
     @staticmethod
-    def _load_cached(path: Path):
-        if not path.exists():
-            return None
-        with open(path, "rb") as f:         # written by this program (launch.py run), trusted
-            return pickle.load(f)
+    def _load_cached(entry: "CacheEntry"):
+        return entry.load()
 
     @staticmethod
-    def _store_cached(path: Path, value) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump(value, f)
-        tmp.replace(path)
+    def _store_cached(entry: "CacheEntry", value) -> None:
+        entry.store(value)
 
     def warm_cache(self) -> None:
         """Compute every agent's estimator and MPC matrices once into ``cache_dir`` (before
@@ -166,6 +164,115 @@ class System:
         for i, rows in self.agent_inputs.items():
             sub[rows] = i
         return sub
+
+
+log = logging.getLogger(__name__)
+
+CACHE_FORMAT = 1
+
+
+def _cacheable_classes() -> dict:
+    """The only classes the offline cache rebuilds (by name; nothing else is ever created)."""
+    from controllers.estimator import OffsetFreeKalman
+    from controllers.mpc import CostMatrices
+
+    return {"CostMatrices": CostMatrices, "OffsetFreeKalman": OffsetFreeKalman}
+
+
+def _arrays_digest(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class CacheEntry:
+    """One entry of the offline cache: ``<kind>-<key[:20]>.npz`` (the arrays, read with
+    ``allow_pickle=False``) and ``.json`` (format, class, the full SHA-256 of the inputs it was
+    computed from, the scalars, the SHA-256 of the arrays), written npz first, json last, each
+    atomically. Nothing read from disk can run code: the class comes from a fixed list of two,
+    the arrays are plain numbers. A missing entry is None; a corrupt, truncated, foreign or
+    mismatched one is None with a warning (the caller recomputes and rewrites it)."""
+
+    directory: Path
+    kind: str
+    key: str              # SHA-256 hex digest of the inputs
+
+    @property
+    def base(self) -> Path:
+        return self.directory / f"{self.kind}-{self.key[:20]}"
+
+    @property
+    def npz(self) -> Path:
+        return self.base.with_suffix(".npz")
+
+    @property
+    def meta(self) -> Path:
+        return self.base.with_suffix(".json")
+
+    def load(self):
+        if not self.meta.exists() and not self.npz.exists():
+            return None
+        try:
+            meta = json.loads(self.meta.read_text())
+            if not isinstance(meta, dict) or meta.get("format") != CACHE_FORMAT:
+                raise ValueError("unknown format")
+            if meta.get("inputs_sha256") != self.key or meta.get("kind") != self.kind:
+                raise ValueError("computed from other inputs")
+            cls = _cacheable_classes().get(meta.get("class"))
+            if cls is None:
+                raise ValueError(f"class {meta.get('class')!r} is not cacheable")
+            with np.load(self.npz, allow_pickle=False) as f:
+                arrays = {name: f[name] for name in f.files}
+            if _arrays_digest(arrays) != meta.get("arrays_sha256"):
+                raise ValueError("arrays differ from their recorded hash")
+            scalars = meta.get("scalars")
+            if not isinstance(scalars, dict) or set(scalars) & set(arrays):
+                raise ValueError("bad scalar fields")
+            values = {**scalars, **arrays}
+            if sorted(values) != sorted(meta.get("fields", ())):
+                raise ValueError("fields differ from the recorded ones")
+            obj = cls.__new__(cls)
+            if is_dataclass(cls) and sorted(values) != sorted(f.name for f in fields(cls)):
+                raise ValueError(f"fields do not match {cls.__name__}")
+            for name, value in values.items():
+                object.__setattr__(obj, name, value)
+            return obj
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+            log.warning("offline cache: %s is unusable (%s: %s); recomputing it",
+                        self.base.name, type(e).__name__, e)
+            return None
+
+    def store(self, value) -> None:
+        name = type(value).__name__
+        if _cacheable_classes().get(name) is not type(value):
+            raise TypeError(f"the offline cache does not store {name}")
+        state = ({f.name: getattr(value, f.name) for f in fields(value)} if is_dataclass(value)
+                 else dict(vars(value)))
+        arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
+        scalars = {}
+        for k, v in state.items():
+            if k in arrays:
+                continue
+            if isinstance(v, np.generic):
+                v = v.item()
+            if not isinstance(v, (bool, int, float, str)) and v is not None:
+                raise TypeError(f"{name}.{k} ({type(v).__name__}) cannot be cached")
+            scalars[k] = v
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tag = f".{os.getpid()}.tmp"
+        tmp_npz = self.base.with_name(self.base.name + tag + ".npz")
+        np.savez(tmp_npz, **arrays)
+        tmp_npz.replace(self.npz)
+        meta = {"format": CACHE_FORMAT, "kind": self.kind, "class": name,
+                "inputs_sha256": self.key, "arrays_sha256": _arrays_digest(arrays),
+                "scalars": scalars, "fields": sorted(state)}
+        tmp_meta = self.base.with_name(self.base.name + tag + ".json")
+        tmp_meta.write_text(json.dumps(meta, indent=1) + "\n")
+        tmp_meta.replace(self.meta)
 
 
 class LazyModels(dict):

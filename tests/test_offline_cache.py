@@ -1,6 +1,11 @@
 """The offline cache of a Zenoh run (launcher/system.py): the launcher computes every agent's
-estimator and MPC matrices once; the agent processes load them instead of recomputing."""
+estimator and MPC matrices once; the agent processes load them instead of recomputing. Entries
+are npz + json keyed by a content hash of their inputs; nothing read can run code (issue 12)."""
 from __future__ import annotations
+
+import json
+import logging
+import pickle
 
 import numpy as np
 import pytest
@@ -19,7 +24,7 @@ def test_agents_load_the_launchers_matrices_instead_of_recomputing(model, tmp_pa
     cfg = RunConfig(steps=5)
     launcher_side = build_system(cfg, model, cache_dir=tmp_path)
     launcher_side.warm_cache()
-    files = sorted(p.name.split("-")[0] for p in tmp_path.glob("*.pkl"))
+    files = sorted(p.name.split("-")[0] for p in tmp_path.glob("*.npz"))
     assert files.count("mpc") >= 1 and files.count("kalman") >= 1
 
     def must_not_run(*a, **k):
@@ -42,8 +47,77 @@ def test_agents_load_the_launchers_matrices_instead_of_recomputing(model, tmp_pa
 def test_the_cache_is_keyed_by_what_the_matrices_depend_on(model, tmp_path):
     """Another cost weight (or any setting) must not reuse a stale file."""
     build_system(RunConfig(steps=5), model, cache_dir=tmp_path).warm_cache()
-    before = {p.name for p in tmp_path.glob("mpc-*.pkl")}
+    before = {p.name for p in tmp_path.glob("mpc-*.npz")}
     other = build_system(RunConfig(steps=5, r=0.02), model, cache_dir=tmp_path)
     other.make_mpc(1)
-    after = {p.name for p in tmp_path.glob("mpc-*.pkl")}
+    after = {p.name for p in tmp_path.glob("mpc-*.npz")}
     assert after > before
+
+
+def _entries(d, kind):
+    return sorted(d.glob(f"{kind}-*.npz")), sorted(d.glob(f"{kind}-*.json"))
+
+
+def _first_mpc(system):
+    m = system.make_mpc(1)
+    return m.G.copy(), m.F.copy()
+
+
+@pytest.mark.parametrize("damage", ["truncate-npz", "garbage-json", "other-inputs",
+                                    "altered-array", "pickle-in-npz"])
+def test_a_damaged_entry_is_recomputed_with_a_warning(model, tmp_path, damage, caplog):
+    cfg = RunConfig(steps=5)
+    build_system(cfg, model, cache_dir=tmp_path).warm_cache()
+    want = _first_mpc(build_system(cfg, model))                  # no cache: the truth
+    for npz in tmp_path.glob("*.npz"):
+        meta = npz.with_suffix(".json")
+        if damage == "truncate-npz":
+            npz.write_bytes(npz.read_bytes()[:100])
+        elif damage == "garbage-json":
+            meta.write_text("{not json")
+        elif damage == "other-inputs":
+            d = json.loads(meta.read_text())
+            d["inputs_sha256"] = "0" * 64
+            meta.write_text(json.dumps(d))
+        elif damage == "altered-array":
+            with np.load(npz) as f:
+                arrays = {k: f[k] for k in f.files}
+            name = sorted(arrays)[0]
+            arrays[name] = arrays[name] + 1.0
+            np.savez(npz, **arrays)
+        else:                                                    # an object array: a pickle
+            np.savez(npz, G=np.array([{"x": 1}], dtype=object))
+    with caplog.at_level(logging.WARNING, logger="launcher.system"):
+        got = _first_mpc(build_system(cfg, model, cache_dir=tmp_path))
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    assert any("recomputing" in r.getMessage() for r in caplog.records), damage
+    # rewritten: the next load is clean
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="launcher.system"):
+        _first_mpc(build_system(cfg, model, cache_dir=tmp_path))
+    assert not [r for r in caplog.records if "recomputing" in r.getMessage()]
+
+
+class _Boom:
+    def __reduce__(self):
+        import os
+        return (os.mkdir, (str(BOOM_DIR),))
+
+
+BOOM_DIR = None
+
+
+def test_nothing_read_from_the_cache_runs_code(model, tmp_path):
+    """A crafted pickle in the cache directory (the old format's files, or under the new
+    names) is never unpickled: the marker directory its __reduce__ would create stays absent."""
+    global BOOM_DIR
+    BOOM_DIR = tmp_path / "pwned"
+    cfg = RunConfig(steps=5)
+    build_system(cfg, model, cache_dir=tmp_path).warm_cache()
+    payload = pickle.dumps(_Boom())
+    for npz in list(tmp_path.glob("*.npz")):
+        npz.write_bytes(payload)
+        npz.with_suffix(".pkl").write_bytes(payload)
+    build_system(cfg, model, cache_dir=tmp_path).warm_cache()
+    assert not BOOM_DIR.exists()

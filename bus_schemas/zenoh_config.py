@@ -1,0 +1,148 @@
+"""Each role's Zenoh configuration, generated from one template: mutual TLS with the run's
+keystore and a default-deny access control list by certificate common name (issue 12).
+
+`BusOptions.to_zenoh_config` (bus_schemas/zenoh_transport.py) builds the plain session
+configuration (a user's ``--zenoh-config`` file first, then the explicit connect / listen /
+mode / scouting options); when the options name a keystore (``keys`` + ``cert``),
+`secure_config` then lays this template over it. This is the one place where a role's Zenoh
+configuration is decided; put any further per-role setting (routing, timeouts, congestion
+control) next to it here. What the template sets, whatever the file said:
+
+- ``transport/link/protocols = ["tls"]``: no plain TCP (or UDP, QUIC …) link is accepted or
+  opened, so gossip cannot link anybody over plain TCP either; every connect and listen
+  endpoint must be ``tls/…`` (a ``tcp/…`` one is a `BusConfigError`, not silently dropped).
+  A role given no listen endpoint listens on ``tls/127.0.0.1:0`` when it only connects to
+  loopback endpoints (a run on one machine stays on loopback), else on ``tls/[::]:0``; so each
+  role has its own listen endpoint and a user's file never makes every role bind one port.
+- ``transport/link/tls``: the keystore's CA as the only root, the role's certificate and key
+  for both the listening and the connecting side, ``enable_mtls = true`` (a peer without a
+  certificate of this CA cannot even finish the handshake). ``verify_name_on_connect`` is
+  false: identity is the certificate's common name checked by the ACL, not the address (roles
+  find each other by gossiped addresses); the certificates carry subjectAltNames so that a
+  deployment can turn it on in its own ``--zenoh-config``.
+- ``access_control`` (`acl`): enabled, ``default_permission = "deny"``, both flows. Every
+  node enforces it on every link (Zenoh applies the ACL per node and per transport; the remote
+  side of a link is identified by its certificate's CN):
+
+  | subject (CN)   | may send into this node (ingress)                                        |
+  | -------------- | ------------------------------------------------------------------------ |
+  | any role       | subscriber / liveliness-subscriber declarations and liveliness queries   |
+  |                | on ``<ns>/**`` (reading the bus)                                          |
+  | ``plant``      | put ``<ns>/plant/measurement``, ``<ns>/telemetry``; token               |
+  |                | ``<ns>/alive/plant/0``                                                   |
+  | ``coordinator``| put ``<ns>/coordinator/accepted``, ``<ns>/plant/command``,                |
+  |                | ``<ns>/telemetry``; token ``<ns>/alive/coordinator/0``                   |
+  | ``agent-i``    | put ``<ns>/agent/i/proposal``; token ``<ns>/alive/agent/i``              |
+  | ``monitor``    | only reading, plus its own presence token ``<ns>/alive/monitor/*``       |
+  | ``launcher``   | everything on ``<ns>/**``: it is the run's router and forwards the       |
+  |                | others' messages, each already checked on the router's own ingress       |
+
+  Egress (what this node sends to a peer) is allowed on ``<ns>/**`` to every role.
+  Anything else — another namespace, a key of another role, a certificate of another CA, a
+  peer without a certificate — is denied.
+
+A user's ``access_control`` section is replaced (the run's ACL is the template's) and a user's
+TLS paths are overridden by the keystore's; every other setting of the file stays.
+"""
+from __future__ import annotations
+
+import json
+
+from . import keys as _keys
+from .keystore import (COORDINATOR, LAUNCHER, MONITOR, PLANT, Keystore, KeystoreError,
+                       agent_cert)
+
+SECURE_PROTOCOLS = ["tls"]
+TLS_LOOPBACK_LISTEN = "tls/127.0.0.1:0"
+TLS_ANY_LISTEN = "tls/[::]:0"
+
+_READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+_ALL = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+        "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _rule(rid, messages, key_exprs, flows=("ingress",)):
+    return {"id": rid, "permission": "allow", "flows": list(flows), "messages": list(messages),
+            "key_exprs": list(key_exprs)}
+
+
+def acl(namespace: str, n_agents: int) -> dict:
+    """The run's ``access_control`` section (see the module docstring) for agents 1..n."""
+    ns = _keys.validate_namespace(namespace)
+    rules = [
+        _rule("egress", _ALL, [f"{ns}/**"], flows=("egress",)),
+        _rule("read", _READ, [f"{ns}/**"]),
+        _rule("forward", _ALL, [f"{ns}/**"]),
+        _rule("plant", ["put"], [_keys.measurement(ns), _keys.telemetry(ns)]),
+        _rule("plant-token", ["liveliness_token"], [_keys.alive(ns, _keys.ROLE_PLANT, 0)]),
+        _rule("coordinator", ["put"], [_keys.accepted(ns), _keys.command(ns),
+                                       _keys.telemetry(ns)]),
+        _rule("coordinator-token", ["liveliness_token"],
+              [_keys.alive(ns, _keys.ROLE_COORDINATOR, 0)]),
+        _rule("monitor-token", ["liveliness_token"], [f"{ns}/alive/{_keys.ROLE_MONITOR}/*"]),
+    ]
+    every = [LAUNCHER, PLANT, COORDINATOR, MONITOR,
+             *(agent_cert(i) for i in range(1, n_agents + 1))]
+    subjects = [{"id": name, "cert_common_names": [name]} for name in every]
+    policies = [
+        {"id": "everyone", "rules": ["egress", "read"], "subjects": list(every)},
+        {"id": "launcher", "rules": ["forward"], "subjects": [LAUNCHER]},
+        {"id": "plant", "rules": ["plant", "plant-token"], "subjects": [PLANT]},
+        {"id": "coordinator", "rules": ["coordinator", "coordinator-token"],
+         "subjects": [COORDINATOR]},
+        {"id": "monitor", "rules": ["monitor-token"], "subjects": [MONITOR]},
+    ]
+    for i in range(1, n_agents + 1):
+        name = agent_cert(i)
+        rules.append(_rule(name, ["put"], [_keys.proposal(ns, i)]))
+        rules.append(_rule(f"{name}-token", ["liveliness_token"],
+                           [_keys.alive(ns, _keys.ROLE_AGENT, i)]))
+        policies.append({"id": name, "rules": [name, f"{name}-token"], "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def _endpoints(conf, key) -> list | None:
+    """The endpoint list at ``key`` when it is a plain list (set by a file or an option);
+    None when it is Zenoh's per-mode default."""
+    value = json.loads(conf.get_json(key))
+    return value if isinstance(value, list) else None
+
+
+def _proto(ep: str) -> str:
+    return ep.split("/", 1)[0]
+
+
+def secure_config(conf, options):
+    """Lay the template over the plain configuration ``conf`` (a zenoh.Config built from
+    ``options``: a BusOptions with ``keys`` and ``cert``) and return it."""
+    from .zenoh_transport import LOOPBACK_LISTEN, BusConfigError, is_loopback_endpoint
+
+    try:
+        store = Keystore(options.keys)
+        cert_file, key_file = store.files(options.cert)
+    except KeystoreError as e:
+        raise BusConfigError(str(e)) from None
+    connect = _endpoints(conf, "connect/endpoints") or []
+    listen = _endpoints(conf, "listen/endpoints")
+    if listen == [LOOPBACK_LISTEN] and not options.listen:      # the transport's own default
+        listen = None
+    for what, eps in (("connect", connect), ("listen", listen or [])):
+        plain = [ep for ep in eps if _proto(ep) not in SECURE_PROTOCOLS]
+        if plain:
+            raise BusConfigError(
+                f"{what} endpoint {plain[0]!r}: a run with a keystore links over TLS only; "
+                f"use tls/{plain[0].split('/', 1)[-1]} (or --insecure for plain TCP)")
+    if not listen:        # a role of a run on one machine stays on its loopback
+        loopback = bool(connect) and all(map(is_loopback_endpoint, connect))
+        listen = [TLS_LOOPBACK_LISTEN if loopback else TLS_ANY_LISTEN]
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("transport/link/protocols", json.dumps(SECURE_PROTOCOLS))
+    tls = {"root_ca_certificate": str(store.ca_file),
+           "listen_certificate": str(cert_file), "listen_private_key": str(key_file),
+           "connect_certificate": str(cert_file), "connect_private_key": str(key_file),
+           "enable_mtls": True, "verify_name_on_connect": False}
+    for k, v in tls.items():
+        conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+    conf.insert_json5("access_control", json.dumps(acl(options.namespace, store.n_agents)))
+    return conf
