@@ -3,7 +3,8 @@ curves, voltage bars, iteration counts.
 
 Every function takes plain arrays (SI units: m, s, V) and writes one PNG; the plotted values
 are converted to µm where the axis or colour bar says so. matplotlib is imported lazily with
-the Agg backend, so the numerical modules never depend on it.
+the Agg backend, so the numerical modules never depend on it; without it a figure raises
+`FiguresUnavailable` (a `ConfigError`: `launch.py experiment` prints it as one line, exit 2).
 
 Fields: `nodal_w(model, x)` maps a free-DOF vector x (n,) to the z-displacement of every mesh
 node (n_nodes,) [m] (clamped nodes 0); `target_at_nodes` gives the paraboloid z_d at every node;
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from launcher.config import ConfigError
 from plant.model import W
 
 UM = 1e6
@@ -24,8 +26,17 @@ SUBSET_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17bec
 SUBSET_LETTERS = "ABCDEFGHIJ"
 
 
+class FiguresUnavailable(ConfigError):
+    """matplotlib, an optional dependency (the extra ``plot``), is not installed."""
+
+
 def _plt():
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise FiguresUnavailable(
+            "the experiments' figures need matplotlib, which is not installed: "
+            "pip install matplotlib (or the extra: pip install 'reflector-dmpc[plot]')") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.bench_solver import library_available
 from launcher.bench import REQUIRED_KEYS, solver_ratio, step_breakdown
 
 REPO = Path(__file__).resolve().parents[1]
@@ -103,11 +104,13 @@ def test_bench_quick_writes_every_key(tmp_path):
 
     methods = {r["method"] for r in res["solver"]}
     assert {"lemke", "active-set cold", "active-set warm"} <= methods, res["sections"]["solver"]
-    assert methods & {"daqp", "osqp"}
+    libs = {lib for lib in ("daqp", "osqp") if library_available(lib)}   # optional (extra bench)
+    assert methods & {"daqp", "osqp"} == libs
     for r in res["solver"]:
         assert r["inputs"] >= 1 and _finite_pos(r["time_us_median"])
         assert 0.0 <= r["max_abs_diff"] < 1.0
-    assert _finite_pos(res["solver_speed_ratio_vs_library"])
+    if libs:
+        assert _finite_pos(res["solver_speed_ratio_vs_library"])
 
     agents = {r["agents"]: r for r in res["scaling_agents"]}
     assert set(agents) == {6, 12, 24}

@@ -3,6 +3,7 @@ CSV with the paper's column) and figures; the same seed gives the same numbers; 
 directions theory guarantees — top-level cooperative DMPC equals CMPC (Stewart et al. 2010),
 more failed controllers never lower the residual (truth estimation, no noise)."""
 import csv
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,9 @@ from plant.model import build_model
 from plant.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
+# the studies draw figures with matplotlib, an optional dependency (extras plot, dev)
+needs_matplotlib = pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None,
+                                      reason="matplotlib is not installed")
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +42,7 @@ ROWS = {"table3": 3, "table4": 5, "table5": 6, "table6": 5, "fig7": 5, "fig8": 3
         "fig10": 4, "moves": 2, "cooperative": 24}
 
 
+@needs_matplotlib
 def test_every_experiment_writes_its_table_and_figures(short):
     out, results = short
     assert set(results) == set(EXPERIMENTS)
@@ -61,6 +66,7 @@ def test_every_experiment_writes_its_table_and_figures(short):
         assert f"## {res.title}" in report
 
 
+@needs_matplotlib
 def test_table_values_are_in_micrometres_beside_the_paper(short):
     _, results = short
     t3 = {r["voltage_v"]: r for r in results["table3"].rows}
@@ -81,6 +87,7 @@ def test_table_values_are_in_micrometres_beside_the_paper(short):
     assert mv["held blocks"]["hessian_min_eig"] > 10 * 0.01
 
 
+@needs_matplotlib
 def test_same_seed_same_numbers(model, tmp_path):
     rows = []
     for d in ("a", "b"):
@@ -104,6 +111,7 @@ def test_top_level_cooperative_dmpc_equals_cmpc(model):
     np.testing.assert_allclose(td["rms_m"], tc["rms_m"], rtol=0, atol=1e-6)
 
 
+@needs_matplotlib
 def test_more_failed_controllers_never_lower_the_residual(model, tmp_path):
     opt = Options(out=tmp_path, steps=30, estimator="truth", noise=0.0)
     res = exp_table6(model, opt)
@@ -120,6 +128,7 @@ def test_more_failed_controllers_never_lower_the_residual(model, tmp_path):
     np.testing.assert_allclose(u_rms, np.sqrt(np.mean(model.target ** 2)), rtol=1e-12)
 
 
+@needs_matplotlib
 def test_cli_writes_table3(tmp_path):
     out = tmp_path / "t3"
     proc = subprocess.run([sys.executable, "launch.py", "experiment", "table3", "--out", str(out)],

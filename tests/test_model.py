@@ -243,6 +243,7 @@ def test_model_info_command():
 
 
 def test_layout_figure(model, tmp_path):
+    pytest.importorskip("matplotlib")        # optional (extras plot, dev)
     from plant.figures import layout_figure
 
     out = layout_figure(model, tmp_path / "layout.png")
