@@ -133,6 +133,8 @@ class BusOptions:
     config_file: str | None = None
     mode: str = "peer"
     multicast_scouting: bool = True
+    keys: str | None = None       # keystore directory: mutual TLS + ACL (bus_schemas/zenoh_config.py)
+    cert: str | None = None       # the keystore certificate this session presents (its role)
 
     def __post_init__(self) -> None:
         try:
@@ -153,6 +155,10 @@ class BusOptions:
             raise BusConfigError("multicast_scouting must be a bool")
         if self.config_file is not None:
             object.__setattr__(self, "config_file", os.fspath(self.config_file))
+        if self.keys is not None:
+            object.__setattr__(self, "keys", os.fspath(self.keys))
+            if not self.cert:
+                raise BusConfigError("a keystore session needs the certificate it presents (cert)")
 
     def to_zenoh_config(self) -> zenoh.Config:
         """The zenoh.Config: the config file first (if any), then the explicit options."""
@@ -181,6 +187,10 @@ class BusOptions:
             conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_LISTEN]))
         if not from_file or not self.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        if self.keys is not None:           # mutual TLS + default-deny ACL over all of the above
+            from .zenoh_config import secure_config
+
+            conf = secure_config(conf, self)
         return conf
 
 
