@@ -45,6 +45,7 @@ import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from bus_schemas import keys
@@ -65,6 +66,9 @@ REFRESH_S = 0.25                   # display refresh period (4 per second)
 ONCE_DEFAULT_S = 1.0               # --once without --duration: gather this long, then print
 
 _KNOWN_EVENTS = ("agent-alive", "agent-dead", "agent-late")
+NOT_CONVERGED = "not converged*"
+NOT_CONVERGED_NOTE = ("* not converged: the iteration stopped at p_max before every ρ ≤ ε; "
+                      "the command sent is still feasible (docs/runtime.md)")
 
 
 class MonitorArgumentError(ValueError):
@@ -208,14 +212,31 @@ class MonitorState:
         self.received = 0           # telemetry messages accepted
         self.runs = 0               # new runs seen after the first one
         self.version = 0            # bumped by every folded item (redraw only on change)
+        self.expected_agents: int | None = None   # S, when the run's launcher says so
+        self.startup: str | None = None           # what the run is doing before step 0
+        self.startup_since: float | None = None   # ... since this monotonic time
         self._plant_returned = False
         self._reset_run()
+
+    def set_startup(self, text: str | None, now: float, *, steps: int | None = None,
+                    agents: int | None = None) -> None:
+        """What the run does before its first step (building the model, the offline
+        matrices, starting the processes), as its launcher reports it, with the run's step
+        total and number of agents when known."""
+        if text != self.startup:
+            self.startup, self.startup_since = text, now
+        if steps is not None:
+            self.total_steps = steps
+        if agents is not None:
+            self.expected_agents = agents
+        self.version += 1
 
     def _reset_run(self) -> None:
         self.fresh = StaleFilter()
         self.agents: dict[int, AgentRow] = {
             i: AgentRow(i, token=row.token) for i, row in getattr(self, "agents", {}).items()}
         self.k: int | None = None               # plant's latest step
+        self.total_steps: int | None = None     # K, from the plant's step records
         self.rms_m: float | None = None
         self.rms_initial_m: float | None = None  # RMS of the first step seen, at step k0
         self.rms_initial_k: int | None = None
@@ -325,6 +346,8 @@ class MonitorState:
     def _on_plant_step(self, k: int, data: Mapping, now: float) -> bool:
         rms = _number(data, "rms_m", minimum=0.0)
         finished = _flag(data, "finished", default=False)
+        total = (_integer(data, "steps", minimum=1, maximum=10**9) if "steps" in data
+                 else None)
         if not self.fresh.is_fresh("plant", k):
             if self.k is not None and k < self.k and (self.finished or self._plant_returned):
                 self._reset_run()               # a new run on the same namespace
@@ -340,6 +363,8 @@ class MonitorState:
         if self.rms_initial_m is None:
             self.rms_initial_m, self.rms_initial_k = rms, k
         self.k, self.rms_m, self.finished = k, rms, finished
+        if total is not None:
+            self.total_steps = total
         self._arrivals.append((now, k))
         self._last_step_at = now
         if self._first_step is None:
@@ -400,17 +425,26 @@ class MonitorState:
             raise MessageError("type", f"telemetry event must be a str, got {type(name).__name__}")
         if name not in _KNOWN_EVENTS:
             self.received += 1
-            self.events.append(f"k={k}: {name[:40]}")
+            self.events.append(f"step {k}: {name[:40]}")
             return True
         i = _agent_id(_require(data, "agent"), self.max_agents, "agent")
         self.received += 1
         row = self._agent(i)
+        # The coordinator's k is its last measurement; between steps (in_step false) what it
+        # saw takes effect at the next step, and a (re)joining agent always joins the next
+        # one: `--restart 1@120` reads "step 120: agent 1 back".
+        at_k = data.get("k")
+        if name == "agent-alive" and isinstance(at_k, int) and at_k < 0:
+            self._set_token(i, True)            # joining before step 0: startup, not an event
+            return True
+        step = k + 1 if name == "agent-alive" or data.get("in_step") is False else k
         if name == "agent-late":
             row.late_k = k if row.late_k is None else max(row.late_k, k)
-            self.events.append(f"k={k}: agent {i} late")
+            self.events.append(f"step {step}: agent {i} late")
         else:
             self._set_token(i, name == "agent-alive")
-            self.events.append(f"k={k}: agent {i} {'alive' if name == 'agent-alive' else 'dead'}")
+            what = "back" if name == "agent-alive" else "dead"
+            self.events.append(f"step {step}: agent {i} {what}")
         return True
 
     # -- output --------------------------------------------------------------------------------
@@ -463,11 +497,14 @@ class MonitorState:
         def pres(tok: bool | None) -> str:
             return {True: "present", False: "gone", None: "not seen"}[tok]
 
-        step = "—" if self.k is None else f"{self.k}" + (" (finished)" if self.finished else "")
+        step = "—" if self.k is None else f"{self.k}"
+        if self.k is not None and self.total_steps is not None:
+            step += f" of {self.total_steps}"
+        step += " (finished)" if self.finished else ""
         if self.iterations is None:
             iters = "—"
         else:
-            iters = (f"{self.iterations} ({'converged' if self.converged else 'not converged'}"
+            iters = (f"{self.iterations} ({'converged' if self.converged else NOT_CONVERGED}"
                      f", step {self.coord_k})")
         if self.iter_k is not None and (self.coord_k is None or self.iter_k > self.coord_k):
             iters += f"; step {self.iter_k}: p = {self.iter_p}"
@@ -494,15 +531,49 @@ class MonitorState:
         if self.rejects.total:
             per_kind = sorted(self.rejects.counts.items())
             rej += " (" + ", ".join(f"{kind} {n}" for kind, n in per_kind) + ")"
-        return [("step", step), ("iterations", iters), ("ρ max", rho), ("RMS residual", rms),
+        return [("step", step), ("ETA", self.eta_text(now)), ("iterations", iters),
+                ("ρ max", rho), ("RMS residual", rms),
                 ("step time", step_ms), ("steps/s", rate_text), ("voltages", volts),
                 ("plant", pres(self.plant_token)), ("coordinator", pres(self.coordinator_token)),
                 ("rejected messages", rej), ("ignored (stale/other)", str(self.ignored)),
                 ("missed plant steps", str(self.missed_steps))]
 
+    def eta(self, now: float) -> float | None:
+        """Seconds until the last step at the current rate (None: total or rate unknown)."""
+        if self.k is None or self.total_steps is None or self.finished:
+            return None
+        rate = self.steps_per_second(now)
+        if not rate:
+            return None
+        return max(0.0, (self.total_steps - self.k) / rate)
+
+    def eta_text(self, now: float) -> str:
+        if self.finished:
+            return "done"
+        eta = self.eta(now)
+        if eta is None:
+            return "—"
+        minutes, seconds = divmod(int(round(eta)), 60)
+        return f"{minutes} min {seconds:02d} s" if minutes else f"{seconds} s"
+
+    def startup_text(self, now: float) -> str | None:
+        """Before the first step: what the run is doing (and since when), and how many
+        agents have joined (k of S)."""
+        if self.k is not None:
+            return None
+        parts = []
+        if self.startup:
+            since = "" if self.startup_since is None else f" ({now - self.startup_since:.0f} s)"
+            parts.append(self.startup + since)
+        expected = self.expected_agents or self.n_agents
+        joined = sum(1 for r in self.agents.values() if r.token)
+        if expected and (joined or self.startup):
+            parts.append(f"agents joined {joined} of {expected}")
+        return "starting: " + "; ".join(parts) if parts else None
+
     def agent_rows(self) -> list[tuple[str, ...]]:
         """One row per agent 1..max(S, known ids): id, state, in loop, solve [ms], cost, since."""
-        top = max([self.n_agents or 0, *self.agents])
+        top = max([self.n_agents or self.expected_agents or 0, *self.agents])
         rows = []
         for i in range(1, top + 1):
             row = self.agents.get(i) or AgentRow(i)
@@ -530,15 +601,23 @@ _STATE_STYLE = {AGENT_LIVE: "green", AGENT_LATE: "yellow", AGENT_DEAD: "bold red
                 AGENT_EXITED: "dim", AGENT_UNKNOWN: "dim"}
 
 
-def render(state: MonitorState, now: float | None = None):
-    """The monitor's display for ``state`` at ``now`` (default: time.monotonic()): a status
-    line, the run table, the agent table and the latest events, as a rich Group."""
+def render(state: MonitorState, now: float | None = None, *, width: int | None = None,
+           height: int | None = None):
+    """The monitor's display for ``state`` at ``now`` (default: time.monotonic()), as a rich
+    Group: a status line, the run figures, one row per agent, the latest events (always) and
+    the footnote of "not converged". With a terminal ``height`` (and ``width``) the compact
+    layout that fits it (`render_compact`); without, the full tables (a final printout)."""
     from rich.console import Group
     from rich.table import Table
     from rich.text import Text
 
     now = time.monotonic() if now is None else now
+    if height is not None:
+        return render_compact(state, now, width or 80, height)
     parts: list = [Text(state.status_line(), style="bold")]
+    startup = state.startup_text(now)
+    if startup:
+        parts.append(Text(startup))
     if not state.has_data:
         if state.rejects.total:
             parts.append(Text(f"rejected messages: {state.rejects.total}"))
@@ -546,21 +625,111 @@ def render(state: MonitorState, now: float | None = None):
     run = Table(title="run", show_header=False, title_justify="left")
     run.add_column("", style="cyan", no_wrap=True)
     run.add_column("")
-    for label, text in state.summary_rows(now):
+    rows = state.summary_rows(now)
+    for label, text in rows:
         run.add_row(label, text)
     parts.append(run)
-    rows = state.agent_rows()
-    if rows:
+    agent_rows = state.agent_rows()
+    if agent_rows:
         agents = Table(title="agents", title_justify="left")
-        for name, justify in (("agent", "right"), ("state", "left"), ("in loop", "left"),
-                              ("solve ms", "right"), ("cost", "right"), ("since k", "right")):
+        for name, justify in zip(AGENT_COLUMNS, ("right", "left", "left", "right", "right",
+                                                 "right")):
             agents.add_column(name, justify=justify, no_wrap=True)
-        for r in rows:
+        for r in agent_rows:
             agents.add_row(r[0], Text(r[1], style=_STATE_STYLE[r[1]]), *r[2:])
         parts.append(agents)
-    if state.events:
-        parts.append(Text("events: " + "; ".join(state.events), style="dim"))
+    parts.append(Text(events_line(state), style="dim"))
+    if any(NOT_CONVERGED in text for _, text in rows):
+        parts.append(Text(NOT_CONVERGED_NOTE, style="dim"))
     return Group(*parts)
+
+
+AGENT_COLUMNS = ("agent", "state", "in loop", "solve ms", "cost", "since k")
+_AGENT_WIDTHS = (5, 8, 8, 9, 10, 8)
+
+
+def events_line(state: MonitorState) -> str:
+    return "events: " + ("; ".join(state.events) if state.events else "none")
+
+
+def render_compact(state: MonitorState, now: float, width: int, height: int):
+    """The live view in ``width`` × ``height`` cells: every line cut to the width; the run
+    figures in four lines; one line per agent when they fit, else several agents per line
+    (id, state, solve ms; for many, id and state); the events line and the footnote always
+    there. Fits 80 × 24 with the paper's 6 agents, and with 24."""
+    from rich.console import Group
+    from rich.text import Text
+
+    def line(text, style=""):
+        t = text if isinstance(text, Text) else Text(text, style=style)
+        t.truncate(width, overflow="ellipsis")
+        t.no_wrap = True
+        return t
+
+    top = [line(state.status_line(), "bold")]
+    startup = state.startup_text(now)
+    if startup:
+        top.append(line(startup))
+    bottom = []
+    if state.has_data:
+        r = dict(state.summary_rows(now))
+        top += [line(f"step {r['step']}   ETA {r['ETA']}   {r['steps/s']} steps/s   "
+                     f"step time {r['step time']}"),
+                line(f"RMS residual {r['RMS residual']}"),
+                line(f"iterations {r['iterations']}   ρ max {r['ρ max']}   "
+                     f"voltages {r['voltages']}"),
+                line(f"plant {r['plant']}   coordinator {r['coordinator']}   rejected "
+                     f"{r['rejected messages']}   ignored {r['ignored (stale/other)']}   "
+                     f"missed steps {r['missed plant steps']}")]
+        bottom.append(line(events_line(state), "dim"))
+        if NOT_CONVERGED in r["iterations"]:
+            bottom.append(line(NOT_CONVERGED_NOTE, "dim"))
+    elif state.rejects.total:
+        top.append(line(f"rejected messages: {state.rejects.total}"))
+    rows = state.agent_rows() if state.has_data else []
+    room = max(1, height - 1 - len(top) - len(bottom) - 1)   # 1: Live's cursor line
+    body = []
+    if rows:
+        counts: dict[str, int] = {}
+        for row in rows:
+            counts[row[1]] = counts.get(row[1], 0) + 1
+        body.append(line("agents: " + ", ".join(f"{n} {st}" for st, n in counts.items())
+                         + f" (of {len(rows)})", "bold"))
+        if len(rows) <= room - 1:               # one line per agent, every column
+            head = Text()
+            for name, w in zip(AGENT_COLUMNS, _AGENT_WIDTHS):
+                head.append(name.rjust(w) if name != "state" and name != "in loop"
+                            else " " + name.ljust(w - 1))
+            body.append(line(head, "cyan"))
+            for row in rows:
+                t = Text(row[0].rjust(_AGENT_WIDTHS[0]))
+                t.append(" " + row[1].ljust(_AGENT_WIDTHS[1] - 1), _STATE_STYLE[row[1]])
+                t.append(" " + row[2].ljust(_AGENT_WIDTHS[2] - 1))
+                for cell, w in zip(row[3:], _AGENT_WIDTHS[3:]):
+                    t.append(cell.rjust(w))
+                body.append(line(t))
+        else:                                   # several agents per line
+            lines_left = max(1, room - 1)
+            wide = 22
+            per_line = max(1, width // wide)
+            if math.ceil(len(rows) / per_line) > lines_left:
+                wide, per_line = 12, max(1, width // 12)
+            grid = []
+            for start in range(0, len(rows), per_line):
+                t = Text()
+                for row in rows[start:start + per_line]:
+                    t.append(row[0].rjust(4) + " ")
+                    t.append(row[1].ljust(7), _STATE_STYLE[row[1]])
+                    if wide > 12:
+                        t.append(row[3].rjust(8) + "ms" if row[3] != "—" else " " * 10)
+                    t.append(" ")
+                grid.append(line(t))
+            if len(grid) > lines_left:
+                hidden = len(grid) - (lines_left - 1)
+                grid = grid[:lines_left - 1] + [line(f"(+{hidden} lines of agents: a taller "
+                                                     "terminal shows them)", "dim")]
+            body += grid
+    return Group(*top, *body, *bottom)
 
 
 # --------------------------------------------------------------------------------- CLI
@@ -615,15 +784,52 @@ def _check_duration(duration: float | None) -> float | None:
     return duration
 
 
+def no_run_text(namespace: str | None) -> str:
+    from coordinator.local_runs import runs_dir
+
+    ns = "" if namespace is None else f" on namespace {namespace!r}"
+    return (f"no run{ns} on this machine (none recorded in {runs_dir()}): start one with "
+            "`python launch.py run` (in another terminal), or attach to a run elsewhere with "
+            "`monitor --connect tcp/HOST:PORT` (that run started with --listen tcp/0.0.0.0:PORT)")
+
+
+def _find_local_run(namespace, until, show) -> dict | None:
+    """The newest local run (coordinator/local_runs.py) whose bus endpoint is up, waiting
+    until ``until`` (monotonic; None: until Ctrl-C) and calling ``show(text)`` with what it
+    waits for."""
+    from coordinator.local_runs import local_runs
+
+    shown = None
+    while True:
+        runs = local_runs(namespace)
+        ready = [r for r in runs if isinstance(r.get("endpoint"), str)]
+        if ready:
+            return ready[0]
+        text = (f"waiting for run pid {runs[0]['pid']}: {runs[0].get('phase') or 'starting'}"
+                if runs else no_run_text(namespace))
+        if text != shown:
+            show(text)
+            shown = text
+        if until is not None and time.monotonic() >= until:
+            return None
+        time.sleep(0.25)
+
+
 def monitor(args) -> int:
-    """``launch.py monitor``: attach to the run on the bus options' namespace and show the
-    live table until Ctrl-C (exit code 0); with ``--duration S`` stop after S seconds, with
-    ``--once`` show no live display; both print the final table. Exit code 2 for bad
-    options or a bus that cannot be opened."""
+    """``launch.py monitor``: attach to a run and show the live table until Ctrl-C (exit code
+    0); with ``--duration S`` stop after S seconds, with ``--once`` show no live display; both
+    print the final table. With no --connect / --listen / --zenoh-config it attaches to the
+    newest run on this machine (coordinator/local_runs.py; loopback, multicast scouting off;
+    ``--namespace`` other than the default picks that run's), waiting for one and saying
+    what to do while there is none (exit code 1 if none came within --duration / --once).
+    Exit code 2 for bad options or a bus that cannot be opened."""
     from rich.console import Console
     from rich.live import Live
+    from rich.text import Text
 
-    from bus_schemas.zenoh_transport import BusConfigError, ZenohTransport, bus_options_from_args
+    from bus_schemas.zenoh_transport import (BusConfigError, BusOptions, ZenohTransport,
+                                             bus_options_from_args)
+    from coordinator.local_runs import read_record
 
     console = Console()
     try:
@@ -632,37 +838,82 @@ def monitor(args) -> int:
         if once and duration is None:
             duration = ONCE_DEFAULT_S
         options = bus_options_from_args(args)
-        state = MonitorState(options.namespace, where=describe_bus(options))
-        transport = ZenohTransport(options)
     except (MonitorArgumentError, BusConfigError) as e:
-        print(f"monitor: {e}", file=sys.stderr)
+        print(f"monitor: error: {e}", file=sys.stderr)
         return 2
-    except Exception as e:  # zenoh.ZError and the like: the session did not open
-        print(f"monitor: cannot open the Zenoh session: {e}", file=sys.stderr)
-        return 2
-
     previous = None
     if threading.current_thread() is threading.main_thread():
         def _terminate(signum, frame):
             raise KeyboardInterrupt
         previous = signal.signal(signal.SIGTERM, _terminate)
     live_display = console.is_terminal and not once
+    t_end = None if duration is None else time.monotonic() + duration
+    record = None
     try:
+        if not (options.connect or options.listen or options.config_file):
+            namespace = None if options.namespace == keys.DEFAULT_NAMESPACE else options.namespace
+            if live_display:
+                with Live(console=console, auto_refresh=False) as live:
+                    record = _find_local_run(namespace, t_end, lambda text: live.update(
+                        Text(text), refresh=True))
+            else:
+                record = _find_local_run(namespace, t_end,
+                                         lambda text: print(f"monitor: {text}", file=sys.stderr))
+            if record is None:
+                print(f"monitor: {no_run_text(namespace)}", file=sys.stderr)
+                return 1
+            options = BusOptions(namespace=record["namespace"], connect=(record["endpoint"],),
+                                 multicast_scouting=False)
+            where = f"the run of pid {record['pid']} on this machine, {record['endpoint']}"
+        else:
+            where = describe_bus(options)
+        state = MonitorState(options.namespace, where=where)
+        try:
+            transport = ZenohTransport(options)
+        except BusConfigError as e:
+            print(f"monitor: error: {e}", file=sys.stderr)
+            return 2
+        except Exception as e:  # zenoh.ZError and the like: the session did not open
+            print(f"monitor: error: cannot open the Zenoh session: {e}", file=sys.stderr)
+            return 2
+    except KeyboardInterrupt:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        return 0
+
+    def startup_from_record():
+        """Before step 0: the launcher's phase, step total and agents (from its record)."""
+        if record is None or state.k is not None:
+            return
+        rec = read_record(Path(record["_path"])) or {}
+        state.set_startup(rec.get("phase"), time.monotonic(),
+                          steps=_positive_or_none(rec.get("steps")),
+                          agents=_positive_or_none(rec.get("agents")))
+
+    def view():
+        startup_from_record()
+        return render(state, width=console.width, height=console.height)
+
+    try:
+        if record is not None:
+            startup_from_record()
+            state.total_steps = _positive_or_none(record.get("steps"))
         ns = options.namespace
         transport.subscribe(keys.telemetry(ns))
         transport.watch_liveliness(keys.alive_all(ns))
         transport.declare_token(keys.alive(ns, keys.ROLE_MONITOR, os.getpid()))
+        remaining = None if t_end is None else max(0.1, t_end - time.monotonic())
         if live_display:
-            with Live(render(state), console=console, auto_refresh=False,
+            with Live(view(), console=console, auto_refresh=False,
                       redirect_stderr=True) as live:
                 try:
-                    follow(transport, state, duration=duration,
-                           on_refresh=lambda: live.update(render(state), refresh=True))
+                    follow(transport, state, duration=remaining,
+                           on_refresh=lambda: live.update(view(), refresh=True))
                 finally:
-                    live.update(render(state), refresh=True)
+                    live.update(view(), refresh=True)
         else:
             try:
-                follow(transport, state, duration=duration)
+                follow(transport, state, duration=remaining)
             finally:
                 console.print(render(state))
     except KeyboardInterrupt:
@@ -672,3 +923,7 @@ def monitor(args) -> int:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def _positive_or_none(v) -> int | None:
+    return v if isinstance(v, int) and not isinstance(v, bool) and v > 0 else None

@@ -22,7 +22,8 @@ class StallError(RuntimeError):
 
 
 def run_inproc_loop(system: System, progress=None) -> dict:
-    """Run ``system.cfg.steps`` steps; returns the nodes' records (see `launcher.results`)."""
+    """Run ``system.cfg.steps`` steps; returns the nodes' records (see `launcher.results`),
+    with ``interrupted`` true when Ctrl-C ended the loop early (the nodes hold the steps done)."""
     cfg = system.cfg
     bus = InProcBus()
     limits = system.limits()
@@ -60,22 +61,27 @@ def run_inproc_loop(system: System, progress=None) -> dict:
     apply_events(0)
     plant.start()
     last_k = plant.plant.k
-    while True:
-        progressed = False
-        for node in [plant, coord, *agents.values()]:
-            item = None if node.bus.closed else node.bus.receive(0)
-            while item is not None:
-                node.handle(item)
-                progressed = True
-                if plant.plant.k != last_k:       # a new measurement was published
-                    last_k = plant.plant.k
-                    if progress is not None:
-                        progress(last_k, cfg.steps, plant.history[-1]["rms_m"])
-                    if not plant.finished:
-                        apply_events(last_k)
+    interrupted = False
+    try:
+        while True:
+            progressed = False
+            for node in [plant, coord, *agents.values()]:
                 item = None if node.bus.closed else node.bus.receive(0)
-        if plant.finished and not bus.pending():
-            break
-        if not progressed:
-            raise StallError(f"in-process loop stalled at step {plant.plant.k} of {cfg.steps}")
-    return {"plant": plant, "coordinator": coord, "agents": agents, "kills": kill_log}
+                while item is not None:
+                    node.handle(item)
+                    progressed = True
+                    if plant.plant.k != last_k:       # a new measurement was published
+                        last_k = plant.plant.k
+                        if progress is not None:
+                            progress(last_k, cfg.steps, plant.history[-1]["rms_m"])
+                        if not plant.finished:
+                            apply_events(last_k)
+                    item = None if node.bus.closed else node.bus.receive(0)
+            if plant.finished and not bus.pending():
+                break
+            if not progressed:
+                raise StallError(f"in-process loop stalled at step {plant.plant.k} of {cfg.steps}")
+    except KeyboardInterrupt:             # Ctrl-C: the steps done so far are the result
+        interrupted = True
+    return {"plant": plant, "coordinator": coord, "agents": agents, "kills": kill_log,
+            "interrupted": interrupted}

@@ -13,8 +13,48 @@ from pathlib import Path
 import numpy as np
 
 
-def default_run_dir() -> Path:
-    return Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+RUN_DIR_MARKERS = ("summary.json", "run-config.json", "telemetry.jsonl", "roles", "logs")
+
+
+def default_run_dir(parent="runs") -> Path:
+    """A new, empty ``runs/<timestamp>`` (created here): ``-2``, ``-3``, ... are appended when
+    runs start in the same second, and the creation itself claims the name, so two runs never
+    share a directory."""
+    base = Path(parent) / time.strftime("%Y%m%d-%H%M%S")
+    base.parent.mkdir(parents=True, exist_ok=True)
+    n = 1
+    while True:
+        d = base if n == 1 else base.with_name(f"{base.name}-{n}")
+        try:
+            d.mkdir()
+            return d
+        except FileExistsError:
+            n += 1
+
+
+def claim_run_dir(out=None, replace: bool = False) -> Path:
+    """The run directory: ``out`` (``--out``) or a new `default_run_dir`. An existing
+    ``out`` must be empty, so that no file of an older run mixes into this one; with
+    ``replace`` (``--force``) an older run directory (one holding a summary.json,
+    run-config.json, telemetry.jsonl, roles/ or logs/) is deleted first, never anything else.
+    ValueError with the reason otherwise."""
+    import shutil
+
+    if out is None:
+        return default_run_dir()
+    d = Path(out)
+    if d.exists() and not d.is_dir():
+        raise ValueError(f"--out {d}: exists and is not a directory")
+    if d.is_dir() and any(d.iterdir()):
+        if not replace:
+            raise ValueError(f"--out {d}: exists and is not empty (its files would mix with "
+                             "this run's); give a new directory, or --force to replace that run")
+        if not any((d / m).exists() for m in RUN_DIR_MARKERS):
+            raise ValueError(f"--out {d}: --force replaces only an older run directory (one "
+                             "with summary.json or run-config.json), and this is not one")
+        shutil.rmtree(d)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
 
 
 def _stats(values) -> dict:
