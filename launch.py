@@ -2,6 +2,7 @@
 """reflector-dmpc command line (docs/design.md section 10).
 
     python launch.py                 # = run: DMPC on the paper scenario, 6 agents
+    python launch.py --steps 50      # options without a command are options of run
     python launch.py run [options]   # one closed-loop run (see --help)
     python launch.py experiment NAME # a study of the paper (table3 … cooperative, all)
     python launch.py model-info      # the FE model's summary
@@ -25,10 +26,19 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 PROG = "reflector-dmpc" if os.path.basename(sys.argv[0]).startswith("reflector-dmpc") else "launch.py"
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with errors on one line (and exit code 2): the problem and where help is."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog=PROG,
-        description="Physics-guided distributed MPC of a smart antenna reflector.",
+        description="Physics-guided distributed MPC of a smart antenna reflector. "
+                    f"With no COMMAND the command is run; options without a command are "
+                    f"options of run ({PROG} --steps 50 = {PROG} run --steps 50).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -39,8 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="one closed-loop run (default: DMPC, paper scenario, 6 agents)")
     add_run_arguments(p)
     add_bus_arguments(p)
-    p.add_argument("--no-monitor", action="store_true",
-                   help="progress lines instead of the live monitor")
+    from launcher.run import add_launcher_arguments
+
+    add_launcher_arguments(p)
     p.set_defaults(handler="launcher.run:run")
 
     for role in ROLES:
@@ -89,10 +100,22 @@ def _resolve(handler: str):
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
+        argv = ["run", *argv]                 # the main job, and its options
     args = parser.parse_args(argv)
-    if args.command is None:  # the main job
-        args = parser.parse_args(["run"])
-    return int(_resolve(args.handler)(args) or 0)
+    from bus_schemas.zenoh_transport import BusConfigError
+    from launcher.config import ConfigError
+    from plant.model import ModelFormatError
+    from plant.scenario import ScenarioError
+
+    try:
+        return int(_resolve(args.handler)(args) or 0)
+    except (ConfigError, ScenarioError, ModelFormatError, BusConfigError) as e:
+        # any command's bad input: one line, exit 2 (the handlers say it themselves where
+        # they can; this is the net under all of them)
+        print(f"{PROG} {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

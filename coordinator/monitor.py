@@ -853,7 +853,7 @@ def monitor(args) -> int:
         if not (options.connect or options.listen or options.config_file):
             namespace = None if options.namespace == keys.DEFAULT_NAMESPACE else options.namespace
             if live_display:
-                with Live(console=console, auto_refresh=False) as live:
+                with Live(console=console, auto_refresh=False, transient=True) as live:
                     record = _find_local_run(namespace, t_end, lambda text: live.update(
                         Text(text), refresh=True))
             else:
@@ -862,8 +862,13 @@ def monitor(args) -> int:
             if record is None:
                 print(f"monitor: {no_run_text(namespace)}", file=sys.stderr)
                 return 1
+            secure = {}
+            if isinstance(record.get("keys"), str):       # a TLS run: its keystore's monitor
+                from bus_schemas.keystore import cert_name_for
+
+                secure = dict(keys=record["keys"], cert=cert_name_for("monitor"))
             options = BusOptions(namespace=record["namespace"], connect=(record["endpoint"],),
-                                 multicast_scouting=False)
+                                 multicast_scouting=False, **secure)
             where = f"the run of pid {record['pid']} on this machine, {record['endpoint']}"
         else:
             where = describe_bus(options)

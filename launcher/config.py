@@ -1,14 +1,47 @@
-"""Run configuration: the options of `launch.py run` (docs/design.md section 10), validated once.
+"""Run configuration: every option of a closed-loop run, defined once (docs/design.md section 10).
 
-`RunConfig` is a frozen dataclass; `add_run_arguments` declares the CLI options and
-`config_from_args` turns parsed arguments into a RunConfig with clear errors for bad values.
+`RunConfig` is a frozen dataclass whose fields are the run options. Each field is declared
+with `option(default, help, ...)`, which records in the field's metadata everything the rest
+of the program needs to know about it: its type, default, allowed values or range, help text
+and which role processes use it. From that one table come
+
+- the command line of `launch.py run` and of every role (`plant`, `coordinator`, `agent`):
+  `add_run_arguments(parser, role)`; every option a role uses is also an option of `run`, which
+  passes it on through ``run-config.json``;
+- the ``[run]`` section of a scenario TOML (keys = field names, e.g. ``steps = 300``): default
+  values for that scenario, below the command line (`config_from_args`, `run_section_values`);
+- validation when a RunConfig is constructed (``RunConfig(policy="bogus")`` raises
+  `ConfigError` naming ``--policy``), whoever constructs it: the CLI, a run-config.json, a
+  library caller;
+- ``run-config.json`` (`RunConfig.to_json` / `RunConfig.from_json`) and the summary's
+  ``config`` (`RunConfig.as_dict`).
+
+How to add an option (one entry, nothing else to touch for the CLI, TOML or JSON): add a field
+to `RunConfig`, e.g.::
+
+    tol: float = option(1e-6, "relative convergence tolerance", gt=0.0)
+
+Keyword arguments of `option`: ``kind`` ("int", "float", "str", "bool", "events"; default:
+the type of the default value), ``choices``, ``lo`` / ``hi`` (inclusive bounds), ``gt``
+(exclusive lower bound), ``optional=True`` (None allowed: "a default that depends on other
+options"; say which in the help), ``roles`` (the processes that use it; default all),
+``flag`` (default ``--`` + the name with dashes), ``aliases`` (more flags), ``metavar``,
+``cli_default`` (the command line's default when it differs from the library's), ``check``
+(a function value -> problem text or None, for rules the keywords cannot say). Checks that
+involve several options go in `RunConfig.__post_init__`. A field declared without `option`
+still becomes an option (its type from the default, a generic help text); give it a help.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
+import json
 import math
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
 
 from plant.simulator import DEFAULT_SUBSTEPS
 
@@ -16,6 +49,7 @@ CONTROLLERS = ("dmpc", "cmpc", "ls", "pso")
 ESTIMATORS = ("kalman", "truth")
 TRANSPORTS = ("zenoh", "inproc")
 CLOCKS = ("sim", "realtime")
+ROLES = ("plant", "coordinator", "agent")
 
 
 class ConfigError(ValueError):
@@ -24,94 +58,255 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class AgentEvent:
-    """``--kill I@K`` / ``--restart I@K``: agent I (1..S) before step K."""
+    """``--kill I@K`` / ``--restart I@K`` / ``--hang I@K``: agent I (1..S) before step K;
+    ``--kill coordinator@K`` / ``--kill plant@K``: that role (``agent`` is then its name)."""
 
-    agent: int
+    agent: int | str
     step: int
+
+    ROLE_TARGETS = ("coordinator", "plant")
 
     @classmethod
     def parse(cls, text: str, option: str) -> "AgentEvent":
-        m = re.fullmatch(r"\s*(\d+)\s*@\s*(\d+)\s*", text)
+        m = re.fullmatch(r"\s*(\d+|coordinator|plant)\s*@\s*(\d+)\s*", str(text))
         if not m:
-            raise ConfigError(f"{option} {text!r}: expected I@K, e.g. 1@50 (agent 1 before step 50)")
-        return cls(int(m.group(1)), int(m.group(2)))
+            raise ConfigError(f"{option} {text!r}: expected I@K, e.g. 1@50 (agent 1 before step 50)"
+                              + (" or coordinator@K / plant@K" if option == "--kill" else ""))
+        who = m.group(1)
+        return cls(who if who in cls.ROLE_TARGETS else int(who), int(m.group(2)))
+
+    def __str__(self) -> str:
+        return f"{self.agent}@{self.step}"
+
+
+_NO_DEFAULT = object()
+
+
+@dataclass(frozen=True)
+class Option:
+    """What the program knows of one run option (see the module docstring)."""
+
+    name: str
+    default: Any
+    help: str
+    kind: str
+    choices: tuple = ()
+    lo: float | None = None
+    hi: float | None = None
+    gt: float | None = None
+    optional: bool = False
+    roles: tuple = ROLES
+    flag: str = ""
+    aliases: tuple = ()
+    metavar: str | None = None
+    cli_default: Any = _NO_DEFAULT
+    check: Callable | None = None
+
+    @property
+    def flags(self) -> tuple:
+        return (self.flag or "--" + self.name.replace("_", "-"), *self.aliases)
+
+    @property
+    def command_line_default(self):
+        return self.default if self.cli_default is _NO_DEFAULT else self.cli_default
+
+    def validate(self, value, where: str):
+        """``value`` checked and normalized (ints given for floats become floats, "I@K" strings
+        become AgentEvents); ConfigError ``where: problem`` otherwise."""
+        def bad(problem):
+            raise ConfigError(f"{where}: {problem}")
+
+        if value is None:
+            if self.optional:
+                return None
+            bad("must be given (no default)")
+        k = self.kind
+        if k == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                bad(f"expected an integer, got {value!r}")
+        elif k == "float":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                bad(f"expected a number, got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                bad(f"expected a finite number, got {value}")
+        elif k == "str":
+            if not isinstance(value, str):
+                bad(f"expected a string, got {value!r}")
+        elif k == "bool":
+            if not isinstance(value, bool):
+                bad(f"expected true or false, got {value!r}")
+        elif k == "events":
+            if isinstance(value, (str, AgentEvent)):
+                value = (value,)
+            if not isinstance(value, (list, tuple)):
+                bad(f"expected a list of I@K, got {value!r}")
+            value = tuple(e if isinstance(e, AgentEvent) else AgentEvent.parse(e, self.flags[0])
+                          for e in value)
+        if self.choices and value not in self.choices:
+            bad(f"must be one of {', '.join(map(str, self.choices))}; got {value!r}")
+        if self.lo is not None and value < self.lo:
+            bad(f"must be ≥ {self.lo:g}, got {value:g}")
+        if self.hi is not None and value > self.hi:
+            bad(f"must be ≤ {self.hi:g}, got {value:g}")
+        if self.gt is not None and not value > self.gt:
+            bad(f"must be > {self.gt:g}, got {value:g}")
+        if self.check is not None:
+            problem = self.check(value)
+            if problem:
+                bad(problem)
+        return value
+
+    def parse_text(self, text: str):
+        """A command-line string as this option's value (argparse type)."""
+        try:
+            if self.kind == "int":
+                try:
+                    value = int(text)
+                except ValueError:
+                    raise ConfigError(f"expected an integer, got {text!r}") from None
+            elif self.kind == "float":
+                try:
+                    value = float(text)
+                except ValueError:
+                    raise ConfigError(f"expected a number, got {text!r}") from None
+            elif self.kind == "events":
+                return AgentEvent.parse(text, self.flags[0])
+            else:
+                value = text
+            return self.validate(value, "value")
+        except ConfigError as e:
+            raise argparse.ArgumentTypeError(str(e).removeprefix("value: ")) from None
+
+
+def option(default, help: str, **kw):
+    """A RunConfig field that is a run option (see the module docstring)."""
+    return field(default=default, metadata={"option": kw | {"help": help}})
+
+
+def _level_check(value: str):
+    if value != "top" and not (value.isdigit() and int(value) >= 1):
+        return f"must be 1, 2, ... or top, got {value!r}"
+    return None
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything a closed-loop run needs besides the model (defaults: docs/design.md sections 3–7)."""
+    """Everything a closed-loop run needs besides the model (defaults: docs/design.md sections 3–7).
 
-    scenario: str = "paper"
-    steps: int = 200
-    controller: str = "dmpc"
-    agents: int = 6
-    level: str = "top"
-    interaction: str = "all"
-    cost: str = "cooperative"
-    exterior: str = "condensed"
-    horizon: float | None = None      # None: 0.16 s (blocks) or Ts (free moves)
-    points: int = 10
-    blocks: int = 1
-    moves: str = "blocks"
-    omega: float | None = None        # None: 1/S
-    pmax: int = 15
-    eps: float = 1e-8
-    policy: str = "zero"
-    solver: str = "active-set"
-    qu: float = 9e13
-    qv: float = 1e8
-    r: float = 0.01
-    ts: float = 0.02
-    estimator: str = "kalman"
-    noise: float = 1e-5
-    seed: int = 0
-    plant_integrator: str = "dissipative"
-    plant_substeps: int = DEFAULT_SUBSTEPS
-    kill: tuple = field(default_factory=tuple)
-    restart: tuple = field(default_factory=tuple)
-    transport: str = "inproc"         # the CLI's default is zenoh; library callers opt in
-    clock: str = "sim"
+    The fields are the run options (module docstring: how to add one)."""
+
+    # -- what runs --------------------------------------------------------------------------
+    scenario: str = option("paper", "scenario: a built-in name, a FILE.toml or a model "
+                           "directory (export-model format)", aliases=("--model",),
+                           metavar="NAME|FILE|DIR")
+    steps: int = option(200, "sampling steps K", lo=1, metavar="K")
+    controller: str = option("dmpc", "controller", choices=CONTROLLERS)
+    agents: int | None = option(None, "number of agents S (default: the scenario's number of "
+                                "subsystems)", kind="int", optional=True, lo=1, metavar="S")
+    # -- the agents' models and MPC ------------------------------------------------------------
+    level: str = option("top", "decomposition level of the agents' models: 1, 2, ... or top",
+                        check=_level_check, roles=("agent",))
+    interaction: str = option("all", "whose inputs an agent predicts with",
+                              choices=("all", "neighbors", "none"), roles=("agent",))
+    cost: str = option("cooperative", "agent cost: cooperative (Σ of all) or local",
+                       choices=("cooperative", "local"), roles=("agent",))
+    exterior: str = option("condensed", "the rest of the structure in an agent's model",
+                           choices=("condensed", "free"), roles=("agent",))
+    horizon: float | None = option(None, "prediction horizon T [s] (default 0.16; Ts with "
+                                   "--moves free)", kind="float", optional=True, gt=0.0, metavar="T")
+    points: int = option(10, "prediction points N", lo=1, metavar="N")
+    blocks: int = option(1, "input blocks Nu", lo=1, metavar="NU")
+    moves: str = option("blocks", "input parametrization (free = the paper's literal moves)",
+                        choices=("blocks", "free"))
+    qu: float = option(9e13, "MPC weight Qu on the displacement outputs", lo=0.0,
+                       roles=("agent",))
+    qv: float = option(1e8, "MPC weight Qv on the velocity outputs", lo=0.0, roles=("agent",))
+    r: float = option(0.01, "MPC weight R on the inputs", gt=0.0, roles=("agent",))
+    solver: str = option("active-set", "box-QP method (lemke = the paper's LCP)",
+                         choices=("active-set", "lemke"), roles=("agent",))
+    # -- the cooperative iteration (coordinator) ---------------------------------------------------
+    omega: float | None = option(None, "convex weight ω (default 1/S)", kind="float", optional=True, gt=0.0,
+                                 hi=1.0, roles=("coordinator",), metavar="W")
+    pmax: int = option(15, "max iterations per step", lo=1, roles=("coordinator",),
+                       metavar="P")
+    eps: float = option(1e-8, "jacobi's convergence threshold ε on ρ_i = ‖U_i^p − U_i^{p−1}‖",
+                        lo=0.0, roles=("coordinator",), metavar="E")
+    combine: str = option("subspace", "combination rule of the cooperative iteration: subspace "
+                          "(exact minimisation over the agents' directions and the previous "
+                          "step) or jacobi (the paper's eq. 34 with ω)",
+                          choices=("subspace", "jacobi"), roles=("coordinator",))
+    tol: float = option(0.5, "subspace's stop: every agent's best response within TOL volts "
+                        "of the accepted trajectory", lo=0.0, roles=("coordinator",),
+                        metavar="VOLTS")
+    policy: str = option("zero", "what a failed agent's actuators do (zero: 0 V; hold: last "
+                         "command)", choices=("zero", "hold"), roles=("coordinator",))
+    iteration_deadline: float | None = option(
+        None, "seconds the coordinator waits for an iteration's proposals (default 1.0 in "
+        "--clock sim, 0.4·Ts in --clock realtime)", kind="float", optional=True, gt=0.0,
+        roles=("coordinator",), metavar="S")
+    step_budget: float | None = option(
+        None, "--clock realtime: the coordinator sends the command after S seconds of "
+        "iterating (default 0.25·Ts)", kind="float", optional=True, gt=0.0, roles=("coordinator",),
+        metavar="S")
+    ready_timeout: float | None = option(
+        None, "seconds the coordinator waits for every agent before starting without the "
+        "missing ones (default max(60, 10·S))", kind="float", optional=True, gt=0.0,
+        roles=("coordinator",), metavar="S")
+    # -- the plant ---------------------------------------------------------------------------
+    ts: float = option(0.02, "sampling period Ts [s]", gt=0.0)
+    estimator: str = option("kalman", "agents' state estimate (truth = the plant's state)",
+                            choices=ESTIMATORS)
+    noise: float = option(1e-5, "DIC noise σ [m]", lo=0.0, metavar="SIGMA")
+    seed: int = option(0, "random seed (DIC noise, PSO)", metavar="N")
+    plant_integrator: str = option("dissipative", "the plant's Newmark rule",
+                                   choices=("dissipative", "paper"), roles=("plant", "agent"))
+    plant_substeps: int = option(DEFAULT_SUBSTEPS, "plant integration steps per Ts", lo=1,
+                                 roles=("plant", "agent"), metavar="N")
+    on_coordinator_loss: str = option("hold", "what the plant's amplifier does if the "
+                                      "coordinator dies", choices=("hold", "ramp"),
+                                      roles=("plant",))
+    # -- drills and the runtime ----------------------------------------------------------------
+    kill: tuple = option((), "kill agent I, or the coordinator or the plant "
+                         "(coordinator@K, plant@K), before step K (repeatable)", kind="events",
+                         roles=(), metavar="I@K")
+    restart: tuple = option((), "restart agent I before step K (repeatable)", kind="events",
+                            roles=(), metavar="I@K")
+    hang: tuple = option((), "freeze agent I (SIGSTOP) before step K until the run ends: a hung "
+                         "agent whose token stays (repeatable)", kind="events", roles=(),
+                         metavar="I@K")
+    transport: str = option("inproc", "zenoh: one OS process per role; inproc: one process",
+                            choices=TRANSPORTS, cli_default="zenoh", roles=())
+    clock: str = option("sim", "sim: as fast as the computation allows; realtime: every Ts",
+                        choices=CLOCKS)
+    idle_timeout: float = option(120.0, "a role process exits when no message arrived for S "
+                                 "seconds", gt=0.0, metavar="S")
 
     def __post_init__(self):
-        def bad(opt, problem):
-            raise ConfigError(f"--{opt}: {problem}")
-
-        if self.steps < 1:
-            bad("steps", f"must be ≥ 1, got {self.steps}")
-        if self.controller not in CONTROLLERS:
-            bad("controller", f"must be one of {CONTROLLERS}, got {self.controller!r}")
-        if self.agents < 1:
-            bad("agents", f"must be ≥ 1, got {self.agents}")
-        if self.level != "top" and not (self.level.isdigit() and int(self.level) >= 1):
-            bad("level", f"must be 1, 2, ... or top, got {self.level!r}")
-        for opt, value in (("eps", self.eps), ("noise", self.noise)):
-            if not (math.isfinite(value) and value >= 0):
-                bad(opt, f"must be a finite number ≥ 0, got {value}")
-        if self.omega is not None and not 0 < self.omega <= 1:
-            bad("omega", f"must be in (0, 1], got {self.omega}")
-        if self.pmax < 1:
-            bad("pmax", f"must be ≥ 1, got {self.pmax}")
-        if self.estimator not in ESTIMATORS:
-            bad("estimator", f"must be one of {ESTIMATORS}, got {self.estimator!r}")
-        if self.transport not in TRANSPORTS:
-            bad("transport", f"must be one of {TRANSPORTS}, got {self.transport!r}")
-        if self.clock not in CLOCKS:
-            bad("clock", f"must be one of {CLOCKS}, got {self.clock!r}")
-        if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
-            bad("horizon", f"must be a positive number of seconds, got {self.horizon}")
-        if self.points < 1 or self.blocks < 1:
-            bad("points" if self.points < 1 else "blocks", "must be ≥ 1")
-        if self.plant_substeps < 1:
-            bad("plant-substeps", f"must be ≥ 1, got {self.plant_substeps}")
-        n_agents = 1 if self.controller == "cmpc" else self.agents
-        for opt, events in (("kill", self.kill), ("restart", self.restart)):
+        for opt in options():
+            value = opt.validate(getattr(self, opt.name), opt.flags[0])
+            object.__setattr__(self, opt.name, value)
+        if self.agents is None:
+            object.__setattr__(self, "agents", scenario_subsystems(self.scenario))
+        elif self.controller == "dmpc":
+            check_agents(self.scenario, self.agents)
+        n_agents = self.n_agents
+        for opt, events in (("--kill", self.kill), ("--restart", self.restart),
+                            ("--hang", self.hang)):
             if events and self.controller not in ("dmpc", "cmpc"):
-                bad(opt, f"needs an MPC controller, not {self.controller}")
+                raise ConfigError(f"{opt}: needs an MPC controller, not {self.controller}")
             for ev in events:
-                if not 1 <= ev.agent <= n_agents:
-                    bad(opt, f"agent {ev.agent} is not one of 1..{n_agents}")
+                if (isinstance(ev.agent, str) or opt == "--hang") and self.transport != "zenoh":
+                    raise ConfigError(f"{opt} {ev}: a process drill, needs --transport zenoh")
+                if isinstance(ev.agent, str):
+                    if opt != "--kill":
+                        raise ConfigError(f"{opt} {ev}: only --kill takes a role "
+                                          f"({', '.join(AgentEvent.ROLE_TARGETS)})")
+                elif not 1 <= ev.agent <= n_agents:
+                    raise ConfigError(f"{opt} {ev}: agent {ev.agent} is not one of 1..{n_agents}")
                 if not 0 <= ev.step < self.steps:
-                    bad(opt, f"step {ev.step} is not within 0..{self.steps - 1}")
+                    raise ConfigError(f"{opt} {ev}: step {ev.step} is not within "
+                                      f"0..{self.steps - 1}")
 
     @property
     def n_agents(self) -> int:
@@ -123,88 +318,195 @@ class RunConfig:
             return self.horizon
         return self.ts if self.moves == "free" else 0.16
 
+    def to_json(self) -> dict:
+        """The options as JSON values (None: the default that depends on other options)."""
+        return {opt.name: ([str(e) for e in getattr(self, opt.name)] if opt.kind == "events"
+                           else getattr(self, opt.name)) for opt in options()}
+
+    @classmethod
+    def from_json(cls, d: dict, source: str) -> "RunConfig":
+        """A RunConfig from `to_json` output (run-config.json); unknown keys are errors."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"{source}: expected a JSON object of run options")
+        unknown = sorted(set(d) - set(option_names()))
+        if unknown:
+            raise ConfigError(f"{source}: {unknown[0]}: unknown run option")
+        return cls(**d)
+
     def as_dict(self) -> dict:
-        d = asdict(self)
-        d["kill"] = [f"{e.agent}@{e.step}" for e in self.kill]
-        d["restart"] = [f"{e.agent}@{e.step}" for e in self.restart]
+        """The summary's ``config``: `to_json` with the horizon resolved."""
+        d = self.to_json()
         d["horizon"] = self.resolved_horizon
         return d
 
 
-def _positive_int(text: str) -> int:
+@functools.cache
+def options() -> tuple[Option, ...]:
+    """The option table: one `Option` per RunConfig field, in declaration order."""
+    out = []
+    for f in dataclasses.fields(RunConfig):
+        meta = dict(f.metadata.get("option") or {})
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kind = meta.pop("kind", None) or {bool: "bool", int: "int", float: "float",
+                                           str: "str", tuple: "events"}.get(type(default))
+        if kind is None:
+            raise TypeError(f"RunConfig.{f.name}: give option(..., kind=...) for a default "
+                            f"of {default!r}")
+        meta.setdefault("help", f.name.replace("_", " "))
+        out.append(Option(name=f.name, default=default, kind=kind, **meta))
+    return tuple(out)
+
+
+def option_names() -> tuple[str, ...]:
+    return tuple(o.name for o in options())
+
+
+def option_by_name(name: str) -> Option:
+    return {o.name: o for o in options()}[name]
+
+
+# ----------------------------------------------------------------- the scenario's subsystems
+@functools.lru_cache(maxsize=64)
+def _source_info(name: str, stamp) -> tuple:
+    from launcher.sources import source_info
+
+    return source_info(name)
+
+
+def _stamp(name: str):
+    from launcher.sources import source_path
+
     try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer ≥ 1, got {v}")
-    return v
+        st = source_path(name).stat()
+        return (st.st_mtime_ns, st.st_size)
+    except OSError:
+        return None
 
 
-def _nonneg_float(text: str) -> float:
+def scenario_info(name: str) -> tuple:
+    """(number of subsystems, the scenario's ``[run]`` values) of a scenario or model
+    directory; ConfigError (naming --scenario) when it cannot be read."""
+    from plant.model import ModelFormatError
+    from plant.scenario import ScenarioError
+
+    try:
+        return _source_info(name, _stamp(name))
+    except (ScenarioError, ModelFormatError) as e:
+        raise ConfigError(f"--scenario {name}: {e}") from None
+
+
+def scenario_subsystems(name: str) -> int:
+    return scenario_info(name)[0]
+
+
+def check_agents(scenario: str, agents: int) -> None:
+    """DMPC runs one agent per subsystem: ConfigError when ``agents`` is not the scenario's
+    number of subsystems, saying which scenarios have that many."""
+    S = scenario_subsystems(scenario)
+    if agents == S:
+        return
+    from plant.scenario import available_scenarios
+
+    fits = []
+    for name in available_scenarios():
+        try:
+            if scenario_subsystems(name) == agents:
+                fits.append(name)
+        except ConfigError:
+            continue
+    hint = (f"scenario {' or '.join(fits)} has {agents}" if fits
+            else "no built-in scenario has " + str(agents))
+    raise ConfigError(f"--agents {agents}: DMPC runs one agent per subsystem and scenario "
+                      f"{scenario!r} has {S} (agents 1..{S}); leave --agents out to follow the "
+                      f"scenario ({hint})")
+
+
+def run_section_values(scenario: str) -> dict:
+    """The scenario's ``[run]`` section, validated against the option table."""
+    return scenario_info(scenario)[1]
+
+
+def validate_run_section(section: dict, source: str) -> dict:
+    """Check a ``[run]`` table (keys: option names) value by value; ConfigError naming
+    ``source: run.key``. The scenario itself cannot be set there."""
+    if not isinstance(section, dict):
+        raise ConfigError(f"{source}: [run]: must be a table of run options")
+    table = {o.name: o for o in options()}
+    out = {}
+    for key, value in section.items():
+        if key not in table or key == "scenario":
+            allowed = ", ".join(n for n in table if n != "scenario")
+            raise ConfigError(f"{source}: run.{key}: unknown run option (allowed: {allowed})")
+        out[key] = table[key].validate(value, f"{source}: run.{key}")
+    return out
+
+
+# ------------------------------------------------------------------------------ command line
+def _help(opt: Option, role: str | None) -> str:
+    text = opt.help
+    default = opt.command_line_default
+    if default is not None and default != () and "default" not in text:
+        text += f" (default {default})"
+    if role is not None and opt.roles and role not in opt.roles:
+        text += f" [used by: {', '.join(opt.roles)}]"
+    return text
+
+
+def add_run_arguments(p: argparse.ArgumentParser, role: str | None = None) -> None:
+    """Every run option (docs/design.md section 10) on ``p``: `launch.py run` (``role`` None)
+    or a hand-started role, which takes the same options as `run` so that one command line
+    serves every host (the help names the roles that use each). Options not given are absent
+    from the parsed namespace; `config_from_args` fills them in."""
+    g = p.add_argument_group("run options (also the [run] section of a scenario TOML)")
+    for opt in options():
+        kw = dict(help=_help(opt, role), default=argparse.SUPPRESS, dest=opt.name)
+        if opt.metavar:
+            kw["metavar"] = opt.metavar
+        if opt.kind == "bool":
+            kw["action"] = argparse.BooleanOptionalAction
+        else:
+            kw["type"] = opt.parse_text
+        if opt.kind == "events":
+            kw["action"] = "append"
+        if opt.choices:
+            kw["choices"] = opt.choices
+            kw.pop("metavar", None)
+        g.add_argument(*opt.flags, **kw)
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The RunConfig of parsed arguments: the table's (command-line) defaults, then the
+    scenario's ``[run]`` section, then the options given."""
+    given = {o.name: getattr(args, o.name) for o in options() if hasattr(args, o.name)}
+    scenario = given.get("scenario", option_by_name("scenario").default)
+    kw = {o.name: o.command_line_default for o in options()}
+    kw.update(run_section_values(scenario))
+    kw.update(given)
+    kw["scenario"] = scenario
+    if "agents" not in given and "agents" not in run_section_values(scenario):
+        kw["agents"] = None
+    return RunConfig(**kw)
+
+
+def load_run_config(path) -> RunConfig:
+    """RunConfig from a run-config.json written by `write_run_config`."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--run-config {path}: {e}") from None
+    return RunConfig.from_json(d, f"--run-config {path}")
+
+
+def write_run_config(cfg: RunConfig, path) -> None:
+    Path(path).write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number ≥ 0, got {text}")
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
     return v
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0 (also used by the role options)."""
-    v = _nonneg_float(text)
-    if v == 0:
-        raise argparse.ArgumentTypeError("expected a number > 0")
-    return v
-
-
-def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of `launch.py run` (docs/design.md section 10)."""
-    d = RunConfig()
-    p.add_argument("--scenario", default=d.scenario, help="scenario name or FILE.toml (default: paper)")
-    p.add_argument("--steps", type=_positive_int, default=d.steps, help="sampling steps (default 200)")
-    p.add_argument("--controller", choices=CONTROLLERS, default=d.controller)
-    p.add_argument("--agents", type=_positive_int, default=d.agents, help="number of agents S (default 6)")
-    p.add_argument("--level", default=d.level, help="decomposition level of the models: 1, 2, ... or top")
-    p.add_argument("--interaction", choices=("all", "neighbors", "none"), default=d.interaction)
-    p.add_argument("--cost", choices=("cooperative", "local"), default=d.cost)
-    p.add_argument("--exterior", choices=("condensed", "free"), default=d.exterior)
-    p.add_argument("--horizon", type=positive_float, default=None,
-                   help="prediction horizon T [s] (default 0.16; Ts with --moves free)")
-    p.add_argument("--points", type=_positive_int, default=d.points, help="prediction points N (default 10)")
-    p.add_argument("--blocks", type=_positive_int, default=d.blocks, help="input blocks Nu (default 1)")
-    p.add_argument("--moves", choices=("blocks", "free"), default=d.moves)
-    p.add_argument("--omega", type=positive_float, default=None, help="convex weight ω (default 1/S)")
-    p.add_argument("--pmax", type=_positive_int, default=d.pmax, help="max iterations per step (15)")
-    p.add_argument("--eps", type=_nonneg_float, default=d.eps, help="convergence threshold ε (1e-8)")
-    p.add_argument("--policy", choices=("zero", "hold"), default=d.policy,
-                   help="what a failed agent's actuators do (default zero: 0 V)")
-    p.add_argument("--solver", choices=("active-set", "lemke"), default=d.solver,
-                   help="box-QP method (lemke = the paper's LCP)")
-    p.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator)
-    p.add_argument("--noise", type=_nonneg_float, default=d.noise, help="DIC noise σ [m] (1e-5)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--plant-integrator", choices=("dissipative", "paper"), default=d.plant_integrator)
-    p.add_argument("--kill", action="append", default=[], metavar="I@K",
-                   help="kill agent I before step K (repeatable)")
-    p.add_argument("--restart", action="append", default=[], metavar="I@K",
-                   help="restart agent I before step K (repeatable)")
-    p.add_argument("--transport", choices=TRANSPORTS, default="zenoh",
-                   help="zenoh: one OS process per role (default); inproc: one process")
-    p.add_argument("--clock", choices=CLOCKS, default=d.clock)
-    p.add_argument("--out", default=None, help="run directory (default runs/<timestamp>)")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
-
-
-def config_from_args(args: argparse.Namespace) -> RunConfig:
-    return RunConfig(
-        scenario=args.scenario, steps=args.steps, controller=args.controller, agents=args.agents,
-        level=str(args.level), interaction=args.interaction, cost=args.cost,
-        exterior=args.exterior, horizon=args.horizon, points=args.points, blocks=args.blocks,
-        moves=args.moves, omega=args.omega, pmax=args.pmax, eps=args.eps, policy=args.policy,
-        solver=args.solver, estimator=args.estimator, noise=args.noise, seed=args.seed,
-        plant_integrator=args.plant_integrator,
-        kill=tuple(AgentEvent.parse(s, "--kill") for s in args.kill),
-        restart=tuple(AgentEvent.parse(s, "--restart") for s in args.restart),
-        transport=args.transport, clock=args.clock)

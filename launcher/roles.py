@@ -32,7 +32,7 @@ from bus_schemas.transport import LivelinessEvent
 from bus_schemas.zenoh_transport import (BusConfigError, ZenohTransport, add_bus_arguments,
                                          bus_options_from_args)
 from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
-                             positive_float)
+                             load_run_config, write_run_config)
 from launcher.results import jsonable
 
 ROLES = ("plant", "coordinator", "agent")
@@ -43,6 +43,11 @@ log = logging.getLogger("reflector-dmpc")
 DEFAULT_READY_TIMEOUT_S = 60.0
 
 
+def ready_timeout(cfg: RunConfig) -> float:
+    """The coordinator's ready timeout: ``--ready-timeout``, or `ready_timeout_for` S agents."""
+    return cfg.ready_timeout if cfg.ready_timeout is not None else ready_timeout_for(cfg.n_agents)
+
+
 def ready_timeout_for(n_agents: int) -> float:
     """The coordinator's ready timeout for ``n_agents`` agents started together on one machine:
     each needs ~2 s of CPU to start (imports, model, offline matrices from the cache) and the
@@ -51,32 +56,20 @@ def ready_timeout_for(n_agents: int) -> float:
 
 
 def add_role_arguments(p, role: str) -> None:
-    """Options of a hand-started role: the run's options (or --run-config) plus bus options."""
-    add_run_arguments(p)
+    """Options of a hand-started role: every run option (launcher/config.py's table, the same
+    command line as `launch.py run`; or --run-config) plus the bus options and the process's
+    own wiring (--id, --run-config, --offline-cache)."""
+    add_run_arguments(p, role)
     add_bus_arguments(p)
     if role == "agent":
         p.add_argument("--id", type=int, required=True, help="agent id, 1..S")
     p.add_argument("--run-config", default=None, metavar="FILE",
                    help="run-config.json written by `launch.py run` (overrides the run options)")
     p.add_argument("--parent-pid", type=int, default=None, help=argparse_hidden())
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="directory for this role's result files (<role>[-<id>].json ...)")
     p.add_argument("--offline-cache", default=None, metavar="DIR",
                    help="directory of precomputed estimator gains (written by launch.py run)")
-    p.add_argument("--iteration-deadline", type=positive_float, default=None, metavar="S",
-                   help="coordinator: seconds to wait for an iteration's proposals "
-                        "(default 1.0 in --clock sim, 0.4·Ts in --clock realtime)")
-    p.add_argument("--ready-timeout", type=positive_float, default=DEFAULT_READY_TIMEOUT_S,
-                   metavar="S",
-                   help="coordinator: seconds to wait for every agent's token before starting "
-                        f"without the missing ones (default {DEFAULT_READY_TIMEOUT_S:.0f}; "
-                        "launch.py run gives max(60, 10·S) for its S agents)")
-    p.add_argument("--step-budget", type=positive_float, default=None, metavar="S",
-                   help="coordinator, --clock realtime: send the command after S seconds of "
-                        "iterating (default 0.25·Ts: the command, the plant's integration of "
-                        "the period and the bus must all fit in Ts)")
-    p.add_argument("--on-coordinator-loss", choices=("hold", "ramp"), default="hold",
-                   help="plant: what the amplifier does if the coordinator dies")
-    p.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
-                   help="exit when no message arrived for S seconds (default 120)")
     p.set_defaults(handler=f"launcher.roles:{role}_main", role=role)
 
 
@@ -84,29 +77,6 @@ def argparse_hidden():
     import argparse
 
     return argparse.SUPPRESS
-
-
-def load_run_config(path) -> RunConfig:
-    """RunConfig from a run-config.json written by `write_run_config`."""
-    from launcher.config import AgentEvent
-
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"--run-config {path}: {e}") from None
-    d["kill"] = tuple(AgentEvent.parse(s, "--kill") for s in d.get("kill", ()))
-    d["restart"] = tuple(AgentEvent.parse(s, "--restart") for s in d.get("restart", ()))
-    try:
-        return RunConfig(**d)
-    except TypeError as e:
-        raise ConfigError(f"--run-config {path}: {e}") from None
-
-
-def write_run_config(cfg: RunConfig, path) -> None:
-    d = cfg.as_dict()
-    if cfg.horizon is None:
-        d["horizon"] = None
-    Path(path).write_text(json.dumps(d, indent=2) + "\n")
 
 
 # ---------------------------------------------------------------------------- process hygiene
@@ -138,6 +108,7 @@ def _setup(args, role: str):
                         format=f"%(asctime)s {role} %(levelname)s %(message)s")
     _die_with_parent(args.parent_pid)
     cfg = load_run_config(args.run_config) if args.run_config else config_from_args(args)
+    args.idle_timeout = cfg.idle_timeout          # the serve loop's (_serve_loop)
     if cfg.clock == "realtime":
         _realtime_priority(role)
     return cfg, bus_options_from_args(args), _Stop()
@@ -215,6 +186,7 @@ def _serve_profiled(transport, node, stop: _Stop, args, done, on_item=None) -> s
 
 def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     parent = args.parent_pid
+    idle_timeout = args.idle_timeout
     last_item = time.monotonic()
     while True:
         if done():
@@ -223,7 +195,7 @@ def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
             return "signal"
         if parent is not None and os.getppid() != parent:
             return "parent-died"
-        if time.monotonic() - last_item > args.idle_timeout:
+        if time.monotonic() - last_item > idle_timeout:
             return "idle-timeout"
         now = time.perf_counter()
         timeout = node.next_timeout(now) if hasattr(node, "next_timeout") else None
@@ -294,7 +266,7 @@ def plant_main(args) -> int:
     node = PlantNode(transport, system.make_plant(), system.limits(), steps=cfg.steps,
                      agents=system.agent_ids, namespace=bus_opts.namespace,
                      publish_state=cfg.estimator == "truth", clock=cfg.clock,
-                     on_coordinator_loss=args.on_coordinator_loss)
+                     on_coordinator_loss=cfg.on_coordinator_loss)
     node.start()
     log.info("plant ready, waiting for the coordinator and agents %s", list(system.agent_ids))
     why = _serve(transport, node, stop, args, lambda: node.finished)
@@ -318,10 +290,10 @@ def plant_main(args) -> int:
     return 0 if why == "done" else 1
 
 
-def _step_budget(args, cfg) -> float | None:
+def _step_budget(cfg) -> float | None:
     if cfg.clock != "realtime":
         return None
-    return args.step_budget if args.step_budget is not None else 0.25 * cfg.ts
+    return cfg.step_budget if cfg.step_budget is not None else 0.25 * cfg.ts
 
 
 @_role_entry
@@ -330,14 +302,14 @@ def coordinator_main(args) -> int:
 
     cfg, bus_opts, stop = _setup(args, "coordinator")
     system = _system(cfg, args)
-    deadline = args.iteration_deadline
+    deadline = cfg.iteration_deadline
     if deadline is None:
         deadline = 1.0 if cfg.clock == "sim" else 0.4 * cfg.ts
     transport = _open(bus_opts, "coordinator")
     node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
-                           step_budget_s=_step_budget(args, cfg),
-                           ready_timeout_s=args.ready_timeout)
+                           step_budget_s=_step_budget(cfg),
+                           ready_timeout_s=ready_timeout(cfg))
     node.start()
     plant_seen = {"up": False, "gone": False}
 

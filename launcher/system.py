@@ -297,9 +297,10 @@ def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
 
 
 def load_run_model(cfg: RunConfig) -> ReflectorModel:
-    from plant.model import build_model
+    """The run's model: ``--scenario`` built, or a model directory loaded (launcher/sources.py)."""
+    from launcher.sources import load_source_model
 
-    return build_model(load_scenario(cfg.scenario))
+    return load_source_model(cfg.scenario)
 
 
 def build_system(cfg: RunConfig, model: ReflectorModel | None = None,

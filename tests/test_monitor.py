@@ -23,7 +23,7 @@ import pytest
 from rich.console import Console
 
 from bus_schemas import keys
-from bus_schemas.messages import Command, Telemetry
+from bus_schemas.messages import SCHEMA_VERSION, Command, Telemetry
 from bus_schemas.transport import InProcBus, LivelinessEvent, Message
 from coordinator.monitor import (AGENT_DEAD, AGENT_EXITED, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
                                  RATE_WINDOW_S, TELEMETRY_MAX_BYTES, MonitorState, follow,
@@ -67,7 +67,7 @@ def token(role, ident, alive=True):
 
 def raw_telemetry(kind, k, data, **extra):
     """A telemetry payload built by hand (so it may break what Telemetry() enforces)."""
-    return msgpack.packb({"schema": "telemetry", "v": 1, "kind": kind, "k": k, "data": data,
+    return msgpack.packb({"schema": "telemetry", "v": SCHEMA_VERSION, "kind": kind, "k": k, "data": data,
                           **extra}, use_bin_type=True)
 
 
@@ -150,7 +150,7 @@ def test_iteration_and_coordinator_step():
     assert s.agents[3].solve_ms == pytest.approx(0.9, rel=1e-12)
     s.fold(coord_step(2, iterations=2, rho=3e-5, converged=False, step_ms=4.25), 1.0)
     rows = summary(s, 1.0)
-    assert rows["iterations"] == "2 (not converged, step 2)"
+    assert rows["iterations"] == "2 (not converged*, step 2)"
     assert rows["step time"] == "4.25 ms"
     assert rows["voltages"] == "0.0 .. 150.0 V"
     assert rows["plant"] == "present" and rows["coordinator"] == "present"
@@ -174,7 +174,7 @@ def test_dead_agent_by_token_and_by_event_then_rejoin():
     s.fold(event("agent-alive", 3, 3), 1.3)
     assert s.agent_state(3) == AGENT_LIVE and s.agents[3].since_k == 3
     assert s.agent_state(2) == AGENT_DEAD
-    assert list(s.events) == ["k=2: agent 3 dead", "k=2: agent 2 dead", "k=3: agent 3 alive"]
+    assert list(s.events) == ["step 2: agent 3 dead", "step 2: agent 2 dead", "step 4: agent 3 back"]
     assert s.rejects.total == 0
 
 
@@ -250,7 +250,7 @@ GARBAGE = [
     ("wrong schema", Message(TKEY, Command(k=1, u=np.zeros(3), iterations=1,
                                            converged=True).encode()), "schema"),
     ("wrong version", Message(TKEY, raw_telemetry("step", 1, {"role": "plant"}).replace(
-        b"\xa1v\x01", b"\xa1v\x07")), "version"),
+        b"\xa1v" + bytes([SCHEMA_VERSION]), b"\xa1v\x7f")), "version"),
     ("unknown field", Message(TKEY, raw_telemetry("step", 3, {"role": "plant", "rms_m": 1.0},
                                                   x=1)), "unknown-field"),
     ("NaN rms", Message(TKEY, raw_telemetry("step", 3, {"role": "plant",
@@ -321,7 +321,7 @@ def test_ignored_items_are_not_rejections():
     s.fold(event("custom-thing", 1, 1), 1.0)                      # shown, not rejected
     assert s.ignored == 3 and s.rejects.total == 0
     assert s.plant_token is True and s.k == 1
-    assert list(s.events)[-1] == "k=1: custom-thing"
+    assert list(s.events)[-1] == "step 1: custom-thing"
 
 
 def test_a_bug_in_folding_is_counted_not_raised(monkeypatch):
@@ -374,7 +374,7 @@ def test_render_shows_the_rows():
     assert ["1", "live", "yes", "1.100", "10", "—"] in cells
     assert ["2", "late", "yes", "1.200", "20", "—"] in cells
     assert ["3", "dead", "yes", "1.300", "30", "2"] in cells
-    assert "events: k=2: agent 2 late" in text
+    assert "events: step 2: agent 2 late" in text
 
 
 def test_agent_rows_cover_unknown_ids():

@@ -298,7 +298,7 @@ def test_closed_loop_runs(models, parts):
     assert summary["voltage_max_v"] > 100.0  # the actuators are used
     assert summary["rms_final_m"] < 0.7 * summary["rms_initial_m"]  # already well on the way down after 5 steps
     np.testing.assert_allclose(summary["bvls_limit_rms_m"], bounded_least_squares(m).residual_rms_m, rtol=1e-9)
-    with pytest.raises(ConfigError, match=f"defines {S} subsystems"):
+    with pytest.raises(ConfigError, match=f"has {S} \\(agents 1..{S}\\)"):
         execute(RunConfig(scenario=cfg.scenario, agents=6, steps=1, estimator="truth"), model=m)
 
 

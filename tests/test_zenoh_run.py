@@ -325,20 +325,18 @@ def test_a_crash_after_the_plant_wrote_its_results_loses_nothing(tmp_path):
 
 def test_the_launcher_gives_many_agents_time_to_start(tmp_path):
     """24 agents starting together on 2 cores took 45-75 s (measured), past the coordinator's
-    60 s default: the launcher scales the ready timeout with its agents (and its own budget)."""
+    60 s default: the ready timeout scales with the run's agents unless --ready-timeout is
+    given (a run option: `run` passes it to the coordinator in run-config.json)."""
     from launch import build_parser
-    from launcher.roles import ready_timeout_for
-    from launcher.zenoh_run import _role_argv
+    from launcher.config import config_from_args
+    from launcher.roles import ready_timeout, ready_timeout_for
 
     assert ready_timeout_for(1) == ready_timeout_for(6) == 60.0
     assert ready_timeout_for(24) == 240.0
-    argv = _role_argv("coordinator", tmp_path, "tcp/127.0.0.1:7447", BusOptions(), n_agents=24)
-    assert argv[argv.index("--ready-timeout") + 1] == "240.0"
-    args = build_parser().parse_args(argv[2:])
-    assert args.ready_timeout == 240.0
-    assert "--ready-timeout" not in _role_argv("agent", tmp_path, "tcp/127.0.0.1:7447",
-                                               BusOptions(), agent_id=3)
-    assert build_parser().parse_args(["coordinator"]).ready_timeout == 60.0
+    assert ready_timeout(RunConfig(scenario="paper24")) == 240.0
+    assert ready_timeout(RunConfig()) == 60.0
+    for argv in (["run", "--ready-timeout", "90"], ["coordinator", "--ready-timeout", "90"]):
+        assert ready_timeout(config_from_args(build_parser().parse_args(argv))) == 90.0
     for bad in ("0", "-3", "nan"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(["coordinator", "--ready-timeout", bad])
