@@ -26,8 +26,9 @@ def _pyproject() -> dict:
 def test_every_package_and_scenario_is_shipped():
     st = _pyproject()["tool"]["setuptools"]
     packages = set(st["packages"])
-    on_disk = {".".join(p.parent.relative_to(ROOT).parts) for p in ROOT.glob("*/**/__init__.py")
-               if p.parent.relative_to(ROOT).parts[0] not in ("tests", "build", "runs")}
+    tops = [d for d in ROOT.iterdir() if (d / "__init__.py").is_file() and d.name != "tests"
+            and not d.name.startswith(".")]       # not a .venv, not build/ (no __init__.py)
+    on_disk = {".".join(p.parent.relative_to(ROOT).parts) for d in tops for p in d.rglob("__init__.py")}
     assert on_disk <= packages, f"not in pyproject.toml [tool.setuptools] packages: {on_disk - packages}"
     assert "benchmarks" in packages and "launch" in st["py-modules"]
     # scenarios/ becomes the package data plant/scenarios/*.toml
