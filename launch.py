@@ -111,11 +111,15 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(_resolve(args.handler)(args) or 0)
-    except (ConfigError, ScenarioError, ModelFormatError, BusConfigError) as e:
-        # any command's bad input: one line, exit 2 (the handlers say it themselves where
-        # they can; this is the net under all of them)
+    except (ConfigError, ScenarioError, ModelFormatError, BusConfigError, OSError) as e:
+        # any command's bad input (an option, a file it names, a directory it cannot write):
+        # one line, exit 2 (the handlers say it themselves where they can; this is the net
+        # under all of them)
         print(f"{PROG} {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

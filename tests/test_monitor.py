@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -27,7 +28,7 @@ from bus_schemas.messages import SCHEMA_VERSION, Command, Telemetry
 from bus_schemas.transport import InProcBus, LivelinessEvent, Message
 from coordinator.monitor import (AGENT_DEAD, AGENT_EXITED, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
                                  RATE_WINDOW_S, TELEMETRY_MAX_BYTES, MonitorState, follow,
-                                 monitor, render)
+                                 NOT_CONVERGED_NOTE, monitor, render)
 
 REPO = Path(__file__).resolve().parents[1]
 NS = "lab/run7"
@@ -529,3 +530,67 @@ def test_monitor_cli_stops_cleanly_on_signal(sig):
     cells = table_cells(out)
     assert ["step", "7"] in cells and ["plant", "present"] in cells
     assert "Traceback" not in err
+
+
+# ------------------------------------------------------------------- the live view (issue 10)
+
+def screen_of(state, now, width=80, height=24) -> list[str]:
+    console = Console(record=True, width=width, height=height, color_system=None)
+    console.print(render(state, now, width=width, height=height))
+    return console.export_text().rstrip("\n").split("\n")
+
+
+@pytest.mark.parametrize("n_agents", [6, 24])
+def test_live_view_fits_80x24_with_every_agent_the_events_and_the_eta(n_agents):
+    s = running_state(n_agents)
+    for k in range(2, 40):
+        s.fold(Message(TKEY, Telemetry("step", k, {"role": "plant", "rms_m": 40e-6,
+                                                    "finished": False, "steps": 200}).encode()),
+               0.5 * k)
+    s.fold(coord_step(39, iterations=15, live=[1] * n_agents, converged=False), 19.5)
+    s.fold(event("agent-dead", 2, 39), 19.5)
+    lines = screen_of(s, 19.5)
+    text = "\n".join(lines)
+    assert len(lines) <= 23 and max(len(line) for line in lines) <= 80   # one line spare
+    assert "step 39 of 200" in text
+    assert "ETA 1 min 20 s" in text                 # 161 steps at 2 steps/s: 80.5 s
+    assert "2.0 steps/s" in text
+    for i in range(1, n_agents + 1):                # every agent on the screen
+        assert re.search(rf"(^|\s){i} (live|dead)\b", text, re.M), (i, text)
+    assert "events: step 39: agent 2 dead" in text
+    assert "not converged*" in text and lines[-1] == NOT_CONVERGED_NOTE
+    assert s.eta(19.5) == pytest.approx(161 / 2.0, rel=1e-9)
+
+
+def test_live_view_degrades_legibly_in_a_small_terminal():
+    s = running_state(24)
+    lines = screen_of(s, 1.0, width=80, height=12)
+    assert len(lines) <= 11 and max(len(line) for line in lines) <= 80
+    assert lines[-1].startswith("events: ")
+    assert any("lines of agents: a taller terminal shows them" in line for line in lines)
+
+
+def test_a_restart_reads_as_the_step_it_joins():
+    """`--restart 1@120`: the coordinator sees the token between steps 119 and 120 (k = 119,
+    not in a step) and the agent takes part from step 120, so the event says step 120."""
+    s = running_state()
+    s.fold(Message(TKEY, Telemetry("event", 119, {"event": "agent-alive", "agent": 1,
+                                                   "k": 119, "in_step": False,
+                                                   "wall_s": 1.0}).encode()), 1.0)
+    s.fold(Message(TKEY, Telemetry("event", 49, {"event": "agent-dead", "agent": 3, "k": 49,
+                                                  "in_step": False, "wall_s": 1.0}).encode()), 1.0)
+    assert list(s.events) == ["step 120: agent 1 back", "step 50: agent 3 dead"]
+    # the agents joining before step 0 (k = -1) are the start-up, not events
+    s2 = MonitorState(NS)
+    s2.set_startup("starting the processes", 0.0, steps=200, agents=6)
+    for i in (1, 2, 3):
+        s2.fold(Message(TKEY, Telemetry("event", 0, {"event": "agent-alive", "agent": i,
+                                                      "k": -1, "in_step": False,
+                                                      "wall_s": 1.0}).encode()), 2.0)
+    assert not s2.events
+    assert s2.startup_text(4.0) == ("starting: starting the processes (4 s); "
+                                    "agents joined 3 of 6")
+    text = "\n".join(screen_of(s2, 4.0))
+    assert "starting: starting the processes (4 s); agents joined 3 of 6" in text
+    s2.fold(plant_step(0, 150e-6), 5.0)
+    assert s2.startup_text(5.0) is None              # the run has begun
