@@ -585,6 +585,9 @@ class MonitorState:
 
     def status_line(self) -> str:
         """One line: waiting for a run (and where), or the run's state."""
+        if not self.has_data and self.startup:
+            return f"namespace {self.namespace!r}: run starting" + (
+                f" ({self.where})" if self.where else "")
         if not self.has_data:
             return f"waiting for a run on namespace {self.namespace!r}" + (
                 f" ({self.where})" if self.where else "")

@@ -76,7 +76,8 @@ def test_run_config_json_and_summary_config_come_from_the_table(tmp_path):
     with pytest.raises(ConfigError, match="bogus: unknown run option"):
         load_run_config(tmp_path / "bad.json")
     assert set(cfg.as_dict()) == {o.name for o in options()}
-    assert cfg.as_dict()["horizon"] == pytest.approx(0.16, rel=1e-12)
+    assert d["horizon"] is None                                # the default that depends
+    assert cfg.as_dict()["horizon"] == cfg.resolved_horizon > 0  # ... resolved in the summary
 
 
 @pytest.mark.parametrize("kw, needle", [
