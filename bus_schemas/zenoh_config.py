@@ -146,3 +146,49 @@ def secure_config(conf, options):
         conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
     conf.insert_json5("access_control", json.dumps(acl(options.namespace, store.n_agents)))
     return conf
+
+
+# ----------------------------------------------------------------- links: timeouts, lease, queues
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+REALTIME_LEASE_MS = 1000          # zenoh's default is 10 000
+DEFAULT_LEASE_MS = 10000
+CONTROL_QUEUE = "interactive_high"  # the priority of the control keys (zenoh_transport.publisher_qos)
+CONTROL_QUEUE_BATCHES = 16        # zenoh's default is 2 (its maximum 16)
+
+
+def _unset(conf, key) -> bool:
+    return json.loads(conf.get_json(key)) is None
+
+
+def link_settings(conf, options):
+    """How a role's links come, go and come back (issue 13); a user's file wins where it says.
+
+    - connecting: Zenoh's own connect timeout needs every endpoint of a peer, so a peer or
+      router retries in the background for ever and `ZenohTransport` waits for *one* link
+      (``--connect-timeout``); a client (which only ever links to one router) uses Zenoh's
+      timeout. Retries every 0.25 s, backing off to 1 s (Zenoh: 1 s to 4 s): a host that comes
+      back after a partition is linked again within about a second, without any restart;
+    - ``--clock realtime``: a lease of 1 s (Zenoh: 10 s; keep-alives every 0.25 s): a link
+      that hears nothing for 1 s is closed, so a cut-off peer's liveliness token disappears
+      and the coordinator drops its agents by the failure policy (and the plant applies its
+      coordinator-loss policy) instead of waiting on them every step. Not with ``--clock sim``,
+      whose restart drill pauses the plant (SIGSTOP) for as long as an agent takes to start;
+    - the control keys' queue (priority interactive_high) holds 16 batches per link instead
+      of 2, so that a burst of the loop's messages to one peer is never dropped while the
+      link is healthy (real time drops messages only for a link that is really stuck).
+    """
+    if options.connect:
+        if _unset(conf, "connect/timeout_ms"):
+            client = options.mode == "client"
+            timeout = (int(1000 * options.connect_timeout_s) or -1) if client else -1
+            conf.insert_json5("connect/timeout_ms", json.dumps(timeout))
+            if _unset(conf, "connect/exit_on_failure"):
+                conf.insert_json5("connect/exit_on_failure", json.dumps(client))
+    if _unset(conf, "connect/retry"):
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    if options.realtime and json.loads(conf.get_json("transport/link/tx/lease")) == DEFAULT_LEASE_MS:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(REALTIME_LEASE_MS))
+    size_key = f"transport/link/tx/queue/size/{CONTROL_QUEUE}"
+    if json.loads(conf.get_json(size_key)) == 2:
+        conf.insert_json5(size_key, json.dumps(CONTROL_QUEUE_BATCHES))
+    return conf

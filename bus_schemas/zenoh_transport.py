@@ -33,6 +33,7 @@ import os
 import queue
 import re
 import threading
+import time
 from dataclasses import dataclass
 
 import zenoh
@@ -73,6 +74,12 @@ DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 # a missed token is corrected after two polls, i.e. within 2 periods. 0 turns it off.
 RECONCILE_PERIOD_S = 0.5
 RECONCILE_QUERY_TIMEOUT_S = 0.5   # how long one liveliness query waits for replies
+
+# A session given --connect endpoints must link to at least one of them within this many
+# seconds, else it is a BusConfigError (the role says so in one line and exits 2). 0: wait
+# for ever. Zenoh's own connect timeout needs *all* endpoints of a peer (measured, 1.10), so
+# peers and routers wait here instead (`ZenohTransport._await_link`); clients use Zenoh's.
+DEFAULT_CONNECT_TIMEOUT_S = 30.0
 
 
 class BusConfigError(ValueError):
@@ -135,6 +142,8 @@ class BusOptions:
     multicast_scouting: bool = True
     keys: str | None = None       # keystore directory: mutual TLS + ACL (bus_schemas/zenoh_config.py)
     cert: str | None = None       # the keystore certificate this session presents (its role)
+    connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S   # link to one --connect EP, or fail
+    realtime: bool = False        # --clock realtime: never block on a peer (see `publisher_qos`)
 
     def __post_init__(self) -> None:
         try:
@@ -155,6 +164,10 @@ class BusOptions:
             raise BusConfigError("multicast_scouting must be a bool")
         if self.config_file is not None:
             object.__setattr__(self, "config_file", os.fspath(self.config_file))
+        if not (isinstance(self.connect_timeout_s, (int, float))
+                and 0 <= self.connect_timeout_s < float("inf")):
+            raise BusConfigError(f"connect timeout must be a number of seconds ≥ 0, got "
+                                 f"{self.connect_timeout_s!r}")
         if self.keys is not None:
             object.__setattr__(self, "keys", os.fspath(self.keys))
             if not self.cert:
@@ -191,7 +204,9 @@ class BusOptions:
             from .zenoh_config import secure_config
 
             conf = secure_config(conf, self)
-        return conf
+        from .zenoh_config import link_settings   # timeouts, reconnection, lease, queues
+
+        return link_settings(conf, self)
 
 
 # ----------------------------------------------------------------------------- argparse
@@ -214,6 +229,19 @@ def _namespace_arg(text: str) -> str:
 
 
 _namespace_arg.__name__ = "namespace"
+
+
+def _seconds_arg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (0 <= v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds ≥ 0, got {text!r}")
+    return v
+
+
+_seconds_arg.__name__ = "seconds"
 
 
 def _config_file_arg(text: str) -> str:
@@ -241,17 +269,86 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
                    help=f"key prefix of this run (default: {DEFAULT_NAMESPACE})")
     g.add_argument("--no-multicast", action="store_true",
                    help="disable Zenoh multicast scouting (then give --connect/--listen)")
+    g.add_argument("--keys", metavar="DIR", default=None,
+                   help="keystore from `launch.py keys`: mutual TLS on every link and the run's "
+                        "access control, with this process's role certificate (run: an "
+                        "ephemeral keystore when not given)")
+    g.add_argument("--insecure", action="store_true",
+                   help="plain TCP, no authentication, no access control: anybody who can "
+                        "reach the bus can drive the actuators")
+    g.add_argument("--connect-timeout", metavar="S", type=_seconds_arg,
+                   default=DEFAULT_CONNECT_TIMEOUT_S,
+                   help="link to at least one --connect endpoint within S seconds, else say so "
+                        f"and exit 2 (default {DEFAULT_CONNECT_TIMEOUT_S:g}; 0 = wait for ever)")
+    g.add_argument("--mode", choices=("auto", *MODES), default="auto",
+                   help="Zenoh mode of this process's session (default auto: router when it "
+                        "listens (--listen) and connects to nobody, i.e. it is the meeting point "
+                        "of the run and forwards between roles that cannot reach each other; "
+                        "else peer)")
     return parser
+
+
+def resolve_mode(mode: str, connect, listen, config_file=None) -> str:
+    """``--mode auto``: a process that listens and connects to nobody is the run's meeting
+    point, so it runs as a Zenoh router (it forwards between the roles linked to it that cannot
+    link to each other: a hub host); everything else is a peer (full mesh where reachable). A
+    Zenoh config file keeps its own mode."""
+    if mode != "auto":
+        return mode
+    if listen and not connect and config_file is None:
+        return "router"
+    return "peer"
 
 
 def bus_options_from_args(args: argparse.Namespace) -> BusOptions:
     """BusOptions from arguments parsed with ``add_bus_arguments``."""
+    mode = resolve_mode(getattr(args, "mode", "auto"), args.connect, args.listen,
+                        args.zenoh_config)
+    keystore = getattr(args, "keys", None)
+    if keystore is not None and getattr(args, "insecure", False):
+        raise BusConfigError("--keys and --insecure exclude each other")
     return BusOptions(namespace=args.namespace, connect=tuple(args.connect),
                       listen=tuple(args.listen), config_file=args.zenoh_config,
-                      multicast_scouting=not args.no_multicast)
+                      multicast_scouting=not args.no_multicast, mode=mode,
+                      connect_timeout_s=getattr(args, "connect_timeout", DEFAULT_CONNECT_TIMEOUT_S),
+                      keys=keystore, cert=_cert_of(args) if keystore is not None else None)
+
+
+def _cert_of(args: argparse.Namespace) -> str:
+    """The keystore certificate of the process these arguments start: its role's
+    (``agent --id 3`` → agent-3), ``launcher`` for `launch.py run`, ``monitor`` for the
+    monitor."""
+    from .keystore import cert_name_for
+
+    role = getattr(args, "role", None) or getattr(args, "command", None) or "monitor"
+    return cert_name_for(role, getattr(args, "id", None))
 
 
 # ---------------------------------------------------------------------------- transport
+
+def publisher_qos(key: str, realtime: bool) -> dict:
+    """Congestion control and priority of the publisher of ``key`` (issue 13).
+
+    Zenoh queues each link's messages per priority; a publication that finds the queue of one
+    link full BLOCKs the publisher (so every other link waits too) or DROPs the message for that
+    link only. A peer whose link is cut (partition, dead host: the link lives on until its lease
+    expires) fills its queue within a second.
+
+    - telemetry: DROP at low priority (DATA_LOW): a slow or cut-off monitor never holds back the
+      loop, and telemetry never queues before a control message;
+    - control messages (measurement, accepted, proposal, command) at INTERACTIVE_HIGH:
+      BLOCK with ``--clock sim`` (lossless: every message of the deterministic loop arrives; a
+      burst is never dropped), DROP with ``--clock realtime``, where a late message is worth
+      nothing and the plant must publish every period whoever is cut off: a message for a
+      cut-off peer is dropped for that peer only, and the rest of the loop goes on.
+    """
+    if key.endswith("/telemetry"):
+        return {"congestion_control": zenoh.CongestionControl.DROP,
+                "priority": zenoh.Priority.DATA_LOW}
+    return {"congestion_control": (zenoh.CongestionControl.DROP if realtime
+                                   else zenoh.CongestionControl.BLOCK),
+            "priority": zenoh.Priority.INTERACTIVE_HIGH}
+
 
 class ZenohToken:
     """A Zenoh liveliness token (``undeclare`` is idempotent)."""
@@ -300,7 +397,7 @@ class ZenohTransport:
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
-            raise BusConfigError(f"cannot open the Zenoh session: {e}") from None
+            raise BusConfigError(self._open_error(e)) from None
         except BaseException as e:            # a Rust panic (pyo3 PanicException), e.g. a bad
             if type(e).__name__ != "PanicException":   # ZENOH_RUNTIME, comes as BaseException
                 raise
@@ -308,6 +405,36 @@ class ZenohTransport:
                 f"cannot open the Zenoh session (Zenoh panicked: {e}); check the "
                 f"{ZENOH_RUNTIME_ENV} environment variable "
                 f"({os.environ.get(ZENOH_RUNTIME_ENV)!r}), e.g. {DEFAULT_ZENOH_RUNTIME!r}") from None
+        self._await_link()
+
+    def _unreachable(self) -> str:
+        eps = ", ".join(self.options.connect)
+        return (f"cannot reach any of the --connect endpoints ({eps}) within "
+                f"{self.options.connect_timeout_s:g} s: is the process that listens there "
+                "running, and is its host reachable from this one? (--connect-timeout S)")
+
+    def _open_error(self, e: Exception) -> str:
+        if self.options.connect and "Unable to connect" in str(e):   # a client's timeout
+            return self._unreachable()
+        return f"cannot open the Zenoh session: {e}"
+
+    def _await_link(self) -> None:
+        """A session with --connect endpoints returns once it has linked to any Zenoh node, or
+        fails after ``connect_timeout_s`` (0: no limit) with one clear line (BusConfigError).
+        Zenoh keeps retrying in the background (also after a partition: reconnection)."""
+        opts = self.options
+        if not opts.connect or opts.connect_timeout_s == 0 or opts.mode == "client":
+            return                        # a client's zenoh.open already waited (Zenoh's timeout)
+        t_end = time.monotonic() + opts.connect_timeout_s
+        while True:
+            info = self.session.info
+            if any(True for _ in info.routers_zid()) or any(True for _ in info.peers_zid()):
+                return
+            if time.monotonic() >= t_end:
+                self.session.close()
+                self._closed = True
+                raise BusConfigError(self._unreachable())
+            time.sleep(0.05)
 
     @property
     def namespace(self) -> str:
@@ -380,11 +507,9 @@ class ZenohTransport:
                 self._check_open()
                 pub = self._publishers.get(key)
                 if pub is None:
-                    droppable = key.endswith("/telemetry")
                     pub = self.session.declare_publisher(
                         validate_key(key), express=True,
-                        congestion_control=(zenoh.CongestionControl.DROP if droppable
-                                            else zenoh.CongestionControl.BLOCK))
+                        **publisher_qos(key, self.options.realtime))
                     self._publishers[key] = pub
         if self._closed:
             raise TransportClosed("Zenoh transport is closed")
