@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 
 import numpy as np
 
@@ -32,6 +33,12 @@ from coordinator.iteration import CooperativeIteration
 
 log = logging.getLogger(__name__)
 
+# the adaptive iteration deadline of --clock sim (CoordinatorNode._follow_iteration_time)
+DEADLINE_FACTOR = 20.0
+DEADLINE_FLOOR_S = 0.25
+DEADLINE_WINDOW = 101
+DEADLINE_MIN_SAMPLES = 20
+
 
 class CoordinatorNode:
     """Coordinator process logic: ``start()`` once, then ``handle`` items and ``tick`` time."""
@@ -39,7 +46,8 @@ class CoordinatorNode:
     def __init__(self, transport, iteration: CooperativeIteration, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
                  clock=time.perf_counter, steps: int | None = None,
-                 step_budget_s: float | None = None, ready_timeout_s: float = 60.0):
+                 step_budget_s: float | None = None, ready_timeout_s: float = 60.0,
+                 adaptive_deadline: bool = False):
         self.bus = transport
         self.it = iteration
         self.limits = limits
@@ -63,6 +71,13 @@ class CoordinatorNode:
         self.records: list = []                  # telemetry dicts, step and iteration
         self.events: list = []                   # agent deaths / late / rejoin, with timing
         self.late_agents: set = set()
+        # liveliness is a claim, a proposal is proof: an agent that missed a deadline is
+        # suspended (not waited for, only probed) until it answers or its token reappears
+        self.suspended: set = set()
+        self._probe: set = set()                 # suspended agents asked in this step's U^0
+        self.adaptive_deadline = bool(adaptive_deadline) and deadline_s is not None
+        self._iteration_s: deque = deque(maxlen=DEADLINE_WINDOW)
+        self._late_this_iteration = False
         self.ready_timeout_s = float(ready_timeout_s)
         self._t_start = 0.0
         self._closed = False
@@ -148,10 +163,12 @@ class CoordinatorNode:
         if ev.alive:
             if i not in self.tokens:
                 self.tokens.add(i)
+                self.suspended.discard(i)        # a (re)appearing token: a candidate again
                 self._event("agent-alive", i)
                 self._maybe_ready()
         else:
             self.tokens.discard(i)
+            self.suspended.discard(i)
             self._event("agent-dead", i)
             if self.in_step and i in self.expected:
                 self._drop(i, "dead")
@@ -169,7 +186,12 @@ class CoordinatorNode:
         self.it.drop_agent(i)
         if why == "late":
             self.late_agents.add(i)
+            self.suspended.add(i)
+            self._late_this_iteration = True
             self._event("agent-late", i)
+            log.warning("agent %d missed the iteration deadline (%.0f ms) at step %d, "
+                        "iteration %d: dropped until it answers again (its actuators follow "
+                        "the failure policy)", i, 1e3 * self.deadline_s, self.k, self.it.p + 1)
 
     def _on_measurement(self, meas: Measurement) -> None:
         if self.steps is not None and meas.k >= self.steps:
@@ -177,7 +199,8 @@ class CoordinatorNode:
             return
         self.k = meas.k
         self.t_meas = self.clock()
-        live = {i: (i in self.tokens) for i in self.it.agents}
+        live = {i: (i in self.tokens and i not in self.suspended) for i in self.it.agents}
+        self._probe = self.tokens & self.suspended    # asked in U^0, never waited for
         U0 = self.it.start_step(meas.k, live)
         self.expected = {i for i, ok in live.items() if ok}
         self.late_agents = set()
@@ -197,6 +220,13 @@ class CoordinatorNode:
         if sender != prop.agent_id:
             self.rejects.reject(_Mismatch(), key)
             return
+        if sender in self.suspended:
+            if prop.k == self.k:              # it answered this step's probe: live next step
+                self.suspended.discard(sender)
+                self._event("agent-answered", sender)
+                log.info("agent %d answers again at step %d: live from the next step",
+                         sender, self.k)
+            return
         if (not self.in_step or prop.k != self.k or prop.p != self.it.p + 1
                 or prop.agent_id not in self.expected or prop.agent_id in self.received):
             return                            # stale, duplicate, or from a dropped agent
@@ -213,6 +243,7 @@ class CoordinatorNode:
         rho_max = max(rho.values(), default=0.0)
         self.rho_history.append(rho_max)
         now = self.clock()
+        self._follow_iteration_time(now - self.t_iter)
         # every iteration is recorded; only the step's last one goes on the bus, after the
         # command (`_finish`): no telemetry encoding or publishing between two iterations
         self._pending_iteration = self._record("iteration", {
@@ -228,10 +259,24 @@ class CoordinatorNode:
         else:
             self._broadcast(U, done=False)
 
+    def _follow_iteration_time(self, seconds: float) -> None:
+        """``--clock sim`` without an explicit deadline: the iteration deadline follows the
+        measured iteration time, DEADLINE_FACTOR × the running median of the last
+        DEADLINE_WINDOW on-time iterations, at least DEADLINE_FLOOR_S (the configured deadline
+        until DEADLINE_MIN_SAMPLES are in); a hung agent then costs one such deadline."""
+        late, self._late_this_iteration = self._late_this_iteration, False
+        if not self.adaptive_deadline or late:
+            return
+        self._iteration_s.append(seconds)
+        if len(self._iteration_s) >= DEADLINE_MIN_SAMPLES:
+            self.deadline_s = max(DEADLINE_FLOOR_S,
+                                  DEADLINE_FACTOR * float(np.median(self._iteration_s)))
+
     def _broadcast(self, U: np.ndarray, done: bool) -> None:
         live = self._live_mask
         for j, i in enumerate(self.it.agents):
-            live[j] = self.it.live[i]
+            live[j] = self.it.live[i] or (i in self._probe and not done)
+        self._probe = set()                      # only the step's first Accepted asks them
         self.t_iter = self.clock()
         self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())

@@ -69,3 +69,116 @@ def test_token_at_once_when_every_agent_is_live():
                                                             keys.ROLE_AGENT, i))
     _deliver(bus, node.bus, node, clock)
     assert node._token is not None and not _missing(node)
+
+
+# ------------------------------------------- liveliness is a claim, a proposal is proof (issue 12)
+def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=1.0,
+          hang_from=0):
+    """Plant, coordinator and agents on the in-process bus with a fake clock; agents in
+    ``hung`` hold a token but never answer (a SIGSTOPped process, or a stale token) until step
+    ``wake_at`` (from step ``hang_from``). Time advances only when nothing is left to deliver
+    (a wait for a deadline)."""
+    from controllers.node import AgentNode
+    from plant.node import PlantNode
+
+    bus = InProcBus()
+    limits = system.limits()
+    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+                            clock=clock, steps=steps, deadline_s=deadline,
+                            adaptive_deadline=adaptive)
+    coord.start()
+    agents, silent = {}, {}
+    for i in system.agent_ids:
+        ep = bus.endpoint(f"agent-{i}")
+        node = AgentNode(ep, i, system.make_mpc(i), system.make_observer(i), limits)
+        node.start()
+        (silent if i in hung and hang_from == 0 else agents)[i] = node
+    plant = PlantNode(bus.endpoint("plant"), system.make_plant(), limits, steps=steps,
+                      agents=system.agent_ids, publish_state=system.cfg.estimator == "truth")
+    plant.start()
+    waited = []
+    for _ in range(200000):
+        if hang_from and plant.plant.k >= hang_from:
+            silent.update({i: agents.pop(i) for i in hung if i in agents})
+        if wake_at is not None and plant.plant.k >= wake_at:
+            agents.update(silent)
+            silent = {}
+        progressed = False
+        for node in [plant, coord, *agents.values(), *silent.values()]:
+            while (item := node.bus.receive(0)) is not None:
+                if node in silent.values():
+                    continue                          # hung: takes nothing, sends nothing
+                node.handle(item)
+                progressed = True
+            node.tick(clock())
+        if plant.finished and not bus.pending():
+            break
+        if not progressed:
+            nxt = coord.next_timeout(clock())
+            assert nxt is not None, "stalled"
+            waited.append((coord.k, nxt))
+            clock.t += nxt + 1e-6
+    return coord, plant, waited
+
+
+def test_a_hung_agent_costs_one_deadline_then_is_only_probed():
+    system = build_system(RunConfig(steps=12, estimator="truth", noise=0.0))
+    clock = FakeClock()
+    coord, plant, waited = _loop(system, clock, 12, hung={2})
+    assert plant.finished
+    late = [e for e in coord.events if e["event"] == "agent-late"]
+    assert [(e["agent"], e["k"]) for e in late] == [(2, 0)]       # one deadline, not 12
+    assert len(waited) == 1 and abs(waited[0][1] - 1.0) < 1e-6
+    steps = [r for r in coord.records if r["kind"] == "step"]
+    assert all(r["live"][1] == 0 for r in steps[1:])            # rows under the policy
+    assert 2 in coord.suspended
+
+
+def test_a_suspended_agent_that_answers_again_is_live_from_the_next_step():
+    system = build_system(RunConfig(steps=12, estimator="truth", noise=0.0))
+    clock = FakeClock()
+    coord, plant, _ = _loop(system, clock, 12, hung={3}, wake_at=5)
+    answered = [e for e in coord.events if e["event"] == "agent-answered"]
+    assert [e["agent"] for e in answered] == [3] and answered[0]["k"] >= 5
+    steps = {r["k"]: r for r in coord.records if r["kind"] == "step"}
+    back = answered[0]["k"] + 1
+    assert steps[back - 1]["live"][2] == 0 and all(steps[k]["live"][2] == 1
+                                                   for k in range(back, 12))
+    assert [e["agent"] for e in coord.events if e["event"] == "agent-late"] == [3]
+
+
+def test_a_reappearing_token_makes_a_candidate_again():
+    system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(),
+                           system.limits(), deadline_s=1.0)
+    from bus_schemas.transport import LivelinessEvent
+
+    key = keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, 4)
+    node.handle(LivelinessEvent(key, True))
+    node.suspended.add(4)                                      # it missed a deadline
+    node.handle(LivelinessEvent(key, False))
+    node.handle(LivelinessEvent(key, True))                    # a new process: a candidate
+    assert 4 in node.tokens and 4 not in node.suspended
+
+
+def test_the_sim_deadline_follows_the_measured_iteration_time():
+    """Iterations of 2 ms: after the warm-up the deadline is max(floor, 20 × median), so a
+    hung agent costs 0.25 s, not the 1 s of the start."""
+    from coordinator import node as node_mod
+
+    system = build_system(RunConfig(steps=30, estimator="truth", noise=0.0))
+
+    class SlowClock(FakeClock):                 # every read is 0.1 ms later: iterations cost time
+        def __call__(self):
+            self.t += 1e-4
+            return self.t
+
+    clock = SlowClock()
+    coord, plant, waited = _loop(system, clock, 30, hung=(), adaptive=True)
+    assert plant.finished and not waited
+    assert coord.deadline_s == node_mod.DEADLINE_FLOOR_S       # 20 × a fraction of a ms < floor
+    coord2, _, waited2 = _loop(system, SlowClock(), 30, hung={5}, adaptive=True, deadline=1.0,
+                               hang_from=20)
+    assert len(waited2) == 1                                   # one deadline in all ...
+    assert waited2[0][1] <= node_mod.DEADLINE_FLOOR_S + 1e-3   # ... of the adaptive length
+    assert [e["k"] for e in coord2.events if e["event"] == "agent-late"] == [20]
