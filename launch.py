@@ -7,6 +7,7 @@
     python launch.py experiment NAME # a study of the paper (table3 … cooperative, all)
     python launch.py model-info      # the FE model's summary
     python launch.py export-model --out DIR
+    python launch.py keys --out DIR  # CA + one certificate per role (mutual TLS, ACL)
     python launch.py monitor [--connect EP] [--namespace NS]   # live table of a run
     python launch.py plant|coordinator|agent --id I ...        # one role, for several hosts
 """
@@ -66,6 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler="launcher.experiments:experiment")
+
+    p = sub.add_parser("keys", help="make a keystore: a CA and one certificate per role "
+                                     "(mutual TLS + access control of a run)")
+    p.add_argument("--out", required=True, metavar="DIR", help="new keystore directory")
+    p.add_argument("--agents", type=int, default=6, help="agents S of the runs (default 6)")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="extra subjectAltName (host name or IP of a role's host; repeatable)")
+    p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.set_defaults(handler="bus_schemas.keystore:keys_main")
 
     p = sub.add_parser("model-info", help="build the FE model and print its summary")
     p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")

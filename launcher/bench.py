@@ -254,6 +254,27 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
 
 # ------------------------------------------------------------------------------- the run
 
+def section_tls(quick: bool, model, run_dir: Path, secure: dict) -> dict:
+    """Cost of mutual TLS + the ACL (issue 12): the distributed run (secure, the default)
+    against the same run with --insecure (plain TCP), same steps, run right after it."""
+    from launcher.config import RunConfig
+    from launcher.run import execute
+
+    if secure.get("transport") != "zenoh":
+        return {"available": False, "note": "no Zenoh run to compare"}
+    cfg = RunConfig(steps=secure["steps"], transport="zenoh", clock="sim")
+    plain, _, _ = execute(cfg, model=model, run_dir=run_dir, insecure=True)
+    tls_ms, tcp_ms = secure["step_ms"], plain["step_time_ms"]
+    ratio = (tls_ms["median"] / tcp_ms["median"]) if tcp_ms["median"] else None
+    return {"available": True, "steps": secure["steps"],
+            "tls_step_ms": {"median": tls_ms["median"], "p99": tls_ms["p99"]},
+            "insecure_step_ms": {"median": tcp_ms["median"], "p99": tcp_ms["p99"]},
+            "tls_iterations_mean": secure["iterations_mean"],
+            "insecure_iterations_mean": plain["iterations"]["mean"],
+            "cost_pct_median": None if ratio is None else 100.0 * (ratio - 1.0),
+            "over_10_pct": None if ratio is None else ratio > 1.10}
+
+
 def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     """Run every section, write DIR/bench.json and DIR/bench.md, return the result dict."""
     from benchmarks import bench_scaling
@@ -304,6 +325,18 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["iterations_mean"] = dist.get("iterations_mean")
     res["overhead_ratio"] = dist.get("overhead_ratio")
     res["distributed_transport"] = dist.get("transport")
+
+    progress("TLS cost: the same run with --insecure (plain TCP, no ACL)")
+    try:
+        tls = section_tls(quick, model, out / "insecure-run", dist)
+        if tls.get("available"):
+            progress(f"TLS cost: step median {tls['tls_step_ms']['median']:.2f} ms with TLS, "
+                     f"{tls['insecure_step_ms']['median']:.2f} ms without "
+                     f"({tls['cost_pct_median']:+.1f} %)")
+    except Exception as e:  # noqa: BLE001
+        tls = _error(e)
+        progress(f"TLS cost failed: {tls['error']}")
+    res["sections"]["tls"] = tls
 
     progress("solver: box QP vs DAQP / OSQP")
     try:
@@ -463,6 +496,16 @@ def format_markdown(res: dict) -> str:
                   f"and {_f(ref['other_ms_per_iteration']['median'], '{:.3f}')} ms of codec, "
                   f"estimation and dispatch; coordinator "
                   f"{_f(ref['coordinator_ms_per_step']['median'], '{:.3f}')} ms per step.", ""]
+
+    tls = s.get("tls", {})
+    if tls.get("available"):
+        L += ["## TLS cost", "",
+              f"Mutual TLS + ACL (the default) against `--insecure`, {tls['steps']} steps each, "
+              f"clock sim: step median {_f(tls['tls_step_ms']['median'])} / "
+              f"{_f(tls['insecure_step_ms']['median'])} ms, p99 "
+              f"{_f(tls['tls_step_ms']['p99'])} / {_f(tls['insecure_step_ms']['p99'])} ms "
+              f"({_f(tls['cost_pct_median'], '{:+.1f}')} % at the median"
+              + ("; over 10 % of the step" if tls.get("over_10_pct") else "") + ").", ""]
 
     bus = s.get("bus", {})
     if "exchanges" in bus:

@@ -111,7 +111,33 @@ def _setup(args, role: str):
     args.idle_timeout = cfg.idle_timeout          # the serve loop's (_serve_loop)
     if cfg.clock == "realtime":
         _realtime_priority(role)
-    return cfg, bus_options_from_args(args), _Stop()
+    try:
+        bus_opts = bus_options_from_args(args)
+    except BusConfigError as e:
+        raise ConfigError(str(e)) from None
+    if bus_opts.keys is None and not getattr(args, "insecure", False):
+        raise ConfigError("give --keys DIR (a keystore from `launch.py keys`: mutual TLS and "
+                          "the run's access control) or --insecure (plain TCP, anybody on the "
+                          "network can drive the actuators)")
+    if bus_opts.keys is None:
+        log.warning("%s: --insecure: plain TCP, no authentication, no access control", role)
+    _zenoh_log()
+    # real time: never block on a cut-off peer, a short lease (bus_schemas/zenoh_config.py)
+    bus_opts = dataclasses.replace(bus_opts, realtime=cfg.clock == "realtime")
+    return cfg, bus_opts, _Stop()
+
+
+def _zenoh_log() -> None:
+    """Zenoh's own log into the role's log (stderr): warnings by default (a TLS handshake
+    refused, e.g. "peer sent no certificates"), more with RUST_LOG (e.g.
+    ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`` shows every message the
+    access control denies, with the sender's certificate name)."""
+    import zenoh
+
+    try:
+        zenoh.init_log_from_env_or("warn")
+    except Exception:                 # a second init (tests) or no logger: not worth a failure
+        pass
 
 
 RT_NICE_ENV = "REFLECTOR_RT_NICE"
@@ -309,7 +335,9 @@ def coordinator_main(args) -> int:
     node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
                            step_budget_s=_step_budget(cfg),
-                           ready_timeout_s=ready_timeout(cfg))
+                           ready_timeout_s=ready_timeout(cfg),
+                           adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None)
+    node.allow_missing = cfg.allow_missing
     node.start()
     plant_seen = {"up": False, "gone": False}
 

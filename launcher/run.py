@@ -7,15 +7,40 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from controllers.baselines import least_squares_command, pso_command
 from launcher.config import ConfigError, RunConfig, config_from_args
-from launcher.results import default_run_dir, failed_agents_report, summarize, write_run
+from launcher.results import (claim_run_dir, default_run_dir, failed_agents_report, summarize,
+                              write_run)
 from plant.statics import bounded_least_squares, static_influence_matrix
 
 PAPER_FIG7_REDUCTION_PCT = 80.8
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a run, after which the steps done were gathered: ``result`` is
+    (summary, records, trajectory) of those steps, the summary marked ``interrupted``."""
+
+    def __init__(self, result):
+        super().__init__("interrupted")
+        self.result = result
+
+
+def add_launcher_arguments(p) -> None:
+    """The options of `launch.py run` that are not run options: where the run directory
+    goes and how the run reports."""
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default=None, metavar="DIR",
+                   help="run directory (default: a new runs/<timestamp>); an existing one must "
+                        "be empty")
+    g.add_argument("--force", action="store_true",
+                   help="with --out: replace an older run directory there")
+    g.add_argument("--quiet", action="store_true", help="no progress output")
+    g.add_argument("--no-monitor", action="store_true",
+                   help="progress lines instead of the live monitor")
 
 
 def _progress_printer(stream=sys.stderr, every=None):
@@ -30,16 +55,22 @@ def _progress_printer(stream=sys.stderr, every=None):
     return show
 
 
-def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, on_item=None):
+def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, on_item=None,
+            insecure: bool = False, on_phase=None):
     """Run ``cfg`` and return (summary, records, trajectory).
 
     In-process runs touch no files; Zenoh runs keep their role logs and files in ``run_dir``
     (default: a fresh runs/<timestamp>) and use ``bus`` (a BusOptions: namespace, --listen,
-    --connect, --zenoh-config) for the launcher's router session.
+    --connect, --zenoh-config) for the launcher's router session. ``on_phase(text, **info)``
+    hears what the run does before its first step. Ctrl-C during the steps raises
+    `Interrupted` with the result of the steps done.
     """
     from launcher.system import load_run_model
 
-    model = load_run_model(cfg) if model is None else model
+    say = on_phase or (lambda text, **info: None)
+    if model is None:
+        say(f"building the FE model ({cfg.scenario})")
+        model = load_run_model(cfg)
     if cfg.controller in ("ls", "pso"):
         return _execute_static(cfg, model, bounded_least_squares(model), progress)
     if cfg.transport == "zenoh":
@@ -47,11 +78,13 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
         from launcher.zenoh_run import run_zenoh
 
         return run_zenoh(cfg, run_dir or default_run_dir(), bus or BusOptions(), model=model,
-                         progress=progress, on_item=on_item)
+                         progress=progress, on_item=on_item, insecure=insecure,
+                         on_phase=on_phase)
     bvls = bounded_least_squares(model)
     from launcher.inproc import run_inproc_loop
     from launcher.system import build_system
 
+    say(f"offline matrices for {cfg.n_agents} agents")
     t0 = time.perf_counter()
     system = build_system(cfg, model)
     build_s = time.perf_counter() - t0
@@ -68,7 +101,11 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
                         failed_agents=failed, rejected=rejected,
                         extra={"build_s": build_s,
                                "plant_rejected_commands": plant.plant.rejected_commands})
-    return summary, coord.records + [dict(e, kind="event") for e in coord.events], traj
+    result = summary, coord.records + [dict(e, kind="event") for e in coord.events], traj
+    if nodes.get("interrupted"):
+        summary["interrupted"] = True
+        raise Interrupted(result)
+    return result
 
 
 def _execute_static(cfg, model, bvls, progress):
@@ -128,22 +165,41 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     table.add_row("agents absent (steps)",
                   ", ".join(f"{i} ({n})" for i, n in sorted(absent.items(), key=lambda x: int(x[0])))
                   or "none", "")
+    late = s.get("late_agents") or []
+    if late:
+        table.add_row("late / hung agents (first step, deadlines missed)",
+                      ", ".join(f"{x['id']} ({x['first_step']}, {x['deadlines_missed']})"
+                                for x in late), "")
+    for x in s.get("lost_roles") or ():
+        table.add_row(f"{x['role']} lost", f"step {x['step']}"
+                      + (" (drill)" if x.get("planned") else " [bold red](unplanned)[/]"), "")
     table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
+    sec = s.get("security")
+    if sec is not None:
+        table.add_row("security", "mutual TLS + ACL" if sec.get("tls") else
+                      "[bold red]INSECURE[/]: plain TCP, no authentication", "")
     console = Console(file=stream)
     console.print(table)
     console.print(f"run directory: {out_dir}")
 
 
-def _live_monitor(namespace: str):
-    """A rich Live view of the run, fed with the launcher's own bus items (coordinator/monitor.py)."""
+def _live_monitor(namespace: str, cfg: RunConfig):
+    """A rich Live view of the run, fed with the launcher's own bus items (coordinator/monitor.py),
+    sized to the terminal; returns (live, on_item, state)."""
     from rich.console import Console
     from rich.live import Live
 
     from coordinator.monitor import MonitorState, render
 
+    console = Console(file=sys.stderr)
     state = MonitorState(namespace, where="this run")
-    live = Live(render(state), console=Console(file=sys.stderr), refresh_per_second=4,
-                transient=False)
+    state.set_startup("starting", time.monotonic(), steps=cfg.steps, agents=cfg.n_agents)
+
+    def view():
+        return render(state, width=console.width, height=console.height)
+
+    live = Live(view(), console=console, refresh_per_second=4, transient=False,
+                get_renderable=view)
     live.start()
     last = [0.0]
 
@@ -152,40 +208,104 @@ def _live_monitor(namespace: str):
         state.fold(item, now)
         if now - last[0] > 0.2:
             last[0] = now
-            live.update(render(state, now))
-    return live, on_item
+            live.refresh()
+    return live, on_item, state
+
+
+def _phase_reporter(record, state, stream):
+    """``on_phase(text, **info)`` of a CLI run: into the local-run record (the monitor reads
+    it; ``endpoint=``: where the run's bus is), the live view's state, and progress lines on
+    ``stream`` (None: quiet)."""
+    t0 = time.perf_counter()
+
+    def on_phase(text, **info):
+        if record is not None:
+            record.update(phase=text, **{k: v for k, v in info.items()
+                                         if k in ("endpoint", "keys") and v is not None})
+        if state is not None:
+            state.set_startup(text, time.monotonic())
+        if stream is not None:
+            stream.write(f"  {text}  ({time.perf_counter() - t0:5.1f} s)\n")
+            stream.flush()
+    return on_phase
+
+
+def _discard_if_empty(d) -> None:
+    try:
+        d.rmdir()
+    except OSError:
+        pass
 
 
 def run(args) -> int:
-    """CLI handler of `launch.py run`."""
+    """CLI handler of `launch.py run`: errors in options, the scenario or the model are one
+    line and exit code 2; Ctrl-C writes the summary of the steps done (exit code 130)."""
     from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
+    from coordinator.local_runs import RunRecord
     from launcher.zenoh_run import RunFailed
+    from plant.model import ModelFormatError
+    from plant.scenario import ScenarioError
 
-    out_dir = args.out or default_run_dir()
-    live = None
+    def error(e) -> int:
+        print(f"launch.py run: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+
     try:
         cfg = config_from_args(args)
         bus = bus_options_from_args(args)
-        progress = None if args.quiet else _progress_printer()
-        on_item = None
-        if (cfg.transport == "zenoh" and not args.no_monitor and not args.quiet
-                and sys.stderr.isatty()):
-            live, on_item = _live_monitor(bus.namespace)
+        existed = args.out is not None and Path(args.out).is_dir()
+        out_dir = claim_run_dir(args.out, replace=args.force)
+    except (ValueError, BusConfigError) as e:       # ConfigError, ScenarioError, --out
+        return error(e)
+    live = state = record = None
+    progress = None if args.quiet else _progress_printer()
+    on_item = None
+    if cfg.transport == "zenoh":
+        record = RunRecord(namespace=bus.namespace, run_dir=str(out_dir), steps=cfg.steps,
+                           agents=cfg.n_agents, scenario=cfg.scenario, phase="starting")
+        if not args.no_monitor and not args.quiet and sys.stderr.isatty():
+            live, on_item, state = _live_monitor(bus.namespace, cfg)
             progress = None
+    stream = None if (args.quiet or live is not None) else sys.stderr
+    if stream is not None:
+        stream.write(f"launch.py run: {cfg.controller.upper()}, {cfg.n_agents} agents, "
+                     f"{cfg.steps} steps ({cfg.transport}); run directory {out_dir}\n")
+    on_phase = _phase_reporter(record, state, stream)
+    interrupted = False
+    try:
         summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus,
-                                         on_item=on_item)
-    except (ConfigError, BusConfigError) as e:
-        print(f"launch.py run: error: {e}", file=sys.stderr)
-        return 2
+                                         on_item=on_item, insecure=args.insecure,
+                                         on_phase=on_phase)
+    except (ConfigError, BusConfigError, ScenarioError, ModelFormatError) as e:
+        if not existed:
+            _discard_if_empty(out_dir)
+        return error(e)
     except RunFailed as e:
         print(f"launch.py run: the run failed: {e}", file=sys.stderr)
         return 1
+    except Interrupted as e:
+        summary, records, traj = e.result
+        interrupted = True
     except KeyboardInterrupt:
-        print("launch.py run: interrupted; every role process was stopped", file=sys.stderr)
+        print("launch.py run: interrupted before the first step; every role process was "
+              "stopped, nothing to summarize", file=sys.stderr)
+        if not existed:
+            _discard_if_empty(out_dir)
         return 130
     finally:
         if live is not None:
             live.stop()
+        if record is not None:
+            record.remove()
     out = write_run(out_dir, summary, records, traj)
     print_summary(summary, out)
-    return 0
+    if interrupted:
+        print(f"launch.py run: interrupted after step {summary['steps']} of {cfg.steps}; the "
+              f"summary of the steps done is {out / 'summary.json'}", file=sys.stderr)
+        return 130
+    unplanned = [x for x in summary.get("lost_roles") or () if not x.get("planned")]
+    for x in unplanned:        # a role died that no drill asked for: the run dir is complete
+        print(f"launch.py run: the {x['role']} was lost at step {x['step']} (exit code "
+              f"{x.get('exit_code')}), no drill asked for it; see {out / 'logs'}",
+              file=sys.stderr)
+    return 1 if unplanned else 0

@@ -27,7 +27,8 @@ from bus_schemas.messages import Command, Measurement, RejectCounter
 from bus_schemas.transport import LivelinessEvent, Message
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
 from launcher.results import failed_agents_report, summarize
-from launcher.roles import ready_timeout_for, write_run_config
+from launcher.config import write_run_config
+from launcher.roles import ready_timeout
 from launcher.system import build_system
 
 LAUNCH_PY = Path(__file__).resolve().parent.parent / "launch.py"
@@ -89,13 +90,18 @@ class Children:
 
 
 def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
-               agent_id: int | None = None, n_agents: int | None = None) -> list:
+               agent_id: int | None = None, keystore: str | None = None) -> list:
+    """A role's command line: it connects to the launcher's router and listens on its own
+    loopback endpoint (a user's --zenoh-config is merged under these, never used for its listen
+    endpoints: only the launcher listens where the file says); with ``keystore`` on TLS with its
+    role's certificate and the run's ACL, else plain TCP (``--insecure``)."""
+    proto = endpoint.split("/", 1)[0]
     argv = [sys.executable, str(LAUNCH_PY), role, "--run-config", str(run_dir / "run-config.json"),
             "--out", str(run_dir / "roles"), "--parent-pid", str(os.getpid()),
             "--offline-cache", str(run_dir / "offline"), "--connect", endpoint,
+            "--listen", f"{proto}/127.0.0.1:0",
             "--namespace", bus.namespace, "--no-multicast"]
-    if n_agents is not None:
-        argv += ["--ready-timeout", str(ready_timeout_for(n_agents))]
+    argv += ["--keys", str(keystore)] if keystore is not None else ["--insecure"]
     if bus.config_file:
         argv += ["--zenoh-config", bus.config_file]
     if agent_id is not None:
@@ -103,9 +109,59 @@ def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
     return argv
 
 
+def run_keystore(cfg, bus: BusOptions, insecure: bool):
+    """(keystore directory or None, description, temporary directory to remove or None) of a
+    run: ``--insecure`` → none; ``--keys DIR`` → that keystore (checked: a certificate for every
+    role of the run); otherwise an ephemeral keystore made for this run alone in a private
+    temporary directory (its CA key is never written: nothing more can be issued by it), removed
+    when the run ends."""
+    import tempfile
+
+    from bus_schemas.keystore import (Keystore, KeystoreError, cert_name_for, create_keystore,
+                                      role_names)
+    from launcher.config import ConfigError
+
+    if insecure:
+        if bus.keys is not None:
+            raise ConfigError("--keys and --insecure exclude each other")
+        return None, "insecure", None
+    if bus.keys is not None:
+        try:
+            ks = Keystore(bus.keys)
+            for name in role_names(cfg.n_agents):
+                if name != cert_name_for("monitor"):
+                    ks.files(name)
+        except KeystoreError as e:
+            raise ConfigError(f"--keys: {e}") from None
+        return str(ks.path), str(ks.path), None
+    tmp = tempfile.mkdtemp(prefix="reflector-keys-")
+    create_keystore(tmp, cfg.n_agents, days=2, keep_ca_key=False, overwrite=True)
+    return tmp, "ephemeral", tmp
+
+
 def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=None,
-              timeout_s: float | None = None):
-    """Run ``cfg`` as separate processes; returns (summary, records, trajectory)."""
+              timeout_s: float | None = None, insecure: bool = False, on_phase=None):
+    """Run ``cfg`` as separate processes; returns (summary, records, trajectory).
+
+    Secure by default: mutual TLS on every link and the run's ACL (bus_schemas/zenoh_config.py)
+    with ``bus.keys`` or an ephemeral keystore (`run_keystore`); ``insecure`` = plain TCP."""
+    import shutil
+
+    keystore, security, tmp_keys = run_keystore(cfg, bus, insecure)
+    try:
+        return _run_zenoh(cfg, run_dir, bus, model, progress, on_item, timeout_s, keystore,
+                          security, on_phase or (lambda text, **info: None))
+    finally:
+        if tmp_keys is not None:
+            shutil.rmtree(tmp_keys, ignore_errors=True)
+
+
+def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_s, keystore,
+               security, say):
+    """`run_zenoh`'s body; ``say(text, **info)`` hears the start-up phases (``endpoint``:
+    where the launcher's bus listens on loopback; ``keys``: its keystore). Ctrl-C (SIGINT)
+    stops every role, which writes its files; the steps done are then gathered and raised as
+    launcher.run.Interrupted."""
     from launcher.system import load_run_model
     from plant.statics import bounded_least_squares
 
@@ -114,6 +170,7 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
         (run_dir / sub).mkdir(parents=True, exist_ok=True)
     write_run_config(cfg, run_dir / "run-config.json")
     model = load_run_model(cfg) if model is None else model
+    say(f"offline matrices for {cfg.n_agents} agents")
     t0 = time.perf_counter()
     system = build_system(cfg, model, cache_dir=run_dir / "offline")
     for i in system.agent_ids:                # validate every agent's model before spawning
@@ -123,34 +180,50 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
     bvls = bounded_least_squares(model)
 
     port = free_loopback_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{port}"
     session = ZenohTransport(BusOptions(namespace=bus.namespace, connect=bus.connect,
                                         listen=(endpoint, *bus.listen), mode="router",
                                         config_file=bus.config_file,
-                                        multicast_scouting=False))
+                                        multicast_scouting=False, keys=keystore,
+                                        cert="launcher" if keystore is not None else None,
+                                        realtime=cfg.clock == "realtime"))
     ns = bus.namespace
     session.subscribe(keys.command(ns))
     session.subscribe(keys.measurement(ns))
     session.subscribe(keys.telemetry(ns))
     session.watch_liveliness(keys.alive_all(ns))
+    say("starting the processes", endpoint=endpoint, keys=keystore)
+    joined = set()
     limits = system.limits()
     rejects = RejectCounter("launcher")
     children = Children(run_dir / "logs")
-    kill_log, restart_log = [], []
+    kill_log, restart_log, hang_log, role_kills = [], [], [], []
     pending_kills = sorted(cfg.kill, key=lambda e: e.step)
+    pending_hangs = sorted(getattr(cfg, "hang", ()), key=lambda e: e.step)
+    seen = BusRecord(ns, limits, rejects)
     pending_restarts = sorted(cfg.restart, key=lambda e: e.step)
     agent_pids = {}
 
     def spawn_agent(i):
-        proc = children.spawn(f"agent-{i}", _role_argv("agent", run_dir, endpoint, bus, i))
+        proc = children.spawn(f"agent-{i}", _role_argv("agent", run_dir, endpoint, bus, i,
+                                                       keystore=keystore))
         agent_pids[i] = proc.pid
 
     def events_before(step):
         for ev in [e for e in pending_kills if e.step == step]:
             pending_kills.remove(ev)
             t_kill = time.time()
-            if children.kill(f"agent-{ev.agent}"):
+            if isinstance(ev.agent, str):         # --kill coordinator@K / plant@K
+                if children.kill(ev.agent):
+                    role_kills.append({"role": ev.agent, "step": step, "wall_s": t_kill})
+            elif children.kill(f"agent-{ev.agent}"):
                 kill_log.append({"id": ev.agent, "step": step, "wall_s": t_kill})
+        for ev in [e for e in pending_hangs if e.step == step]:
+            pending_hangs.remove(ev)             # --hang I@K: SIGSTOP, resumed after the run
+            proc = children.procs.get(f"agent-{ev.agent}")
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGSTOP)
+                hang_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
         for ev in [e for e in pending_restarts if e.step == step]:
             pending_restarts.remove(ev)
             spawn_agent(ev.agent)
@@ -178,16 +251,17 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
             plant_proc.send_signal(signal.SIGCONT)
 
     budget = timeout_s if timeout_s is not None else (
-        120.0 + ready_timeout_for(len(system.agent_ids))
+        120.0 + ready_timeout(cfg)
         + cfg.steps * (1.0 if cfg.clock == "sim" else 2 * cfg.ts))
     t_start = time.monotonic()
     last_k = -1
+    interrupted = False
     try:
         children.spawn("coordinator", _role_argv("coordinator", run_dir, endpoint, bus,
-                                                 n_agents=len(system.agent_ids)))
+                                                 keystore=keystore))
         for i in system.agent_ids:
             spawn_agent(i)
-        children.spawn("plant", _role_argv("plant", run_dir, endpoint, bus))
+        children.spawn("plant", _role_argv("plant", run_dir, endpoint, bus, keystore=keystore))
         while children.procs["plant"].poll() is None:
             if time.monotonic() - t_start > budget:
                 raise RunFailed(f"the run did not finish within {budget:.0f} s "
@@ -197,8 +271,14 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
                 continue
             if on_item is not None:
                 on_item(item)
-            if isinstance(item, LivelinessEvent) or not isinstance(item, Message):
+            if isinstance(item, LivelinessEvent):
+                if last_k < 0 and item.alive and _is_agent_token(item.key):
+                    joined.add(item.key)
+                    say(f"agents joined {len(joined)} of {len(system.agent_ids)}")
                 continue
+            if not isinstance(item, Message):
+                continue
+            seen.fold(item)
             if item.key == keys.command(ns):
                 cmd = rejects.decode(item.payload, limits, Command, key=item.key)
                 if cmd is not None:
@@ -211,20 +291,138 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
                         events_before(0)
                     if progress is not None:
                         progress(meas.k, cfg.steps, None)
+        for h in hang_log:                    # the drill is over: let them see the end
+            proc = children.procs.get(f"agent-{h['id']}")
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)
         plant_rc = children.procs["plant"].returncode
+        _fail_if_never_joined(run_dir, children)
         if plant_rc != 0 and not _finished(run_dir / "roles" / "plant.json"):
-            raise RunFailed(f"the plant process exited with {plant_rc}; "
-                            f"see {run_dir / 'logs' / 'plant.log'}")
-        if plant_rc != 0:
+            if not (run_dir / "roles" / "plant.npz").exists() and not seen.steps:
+                raise RunFailed(f"the plant process exited with {plant_rc} before its first "
+                                f"step; see {run_dir / 'logs' / 'plant.log'}")
+        elif plant_rc != 0:
             print(f"launch.py run: warning: the plant process exited with {plant_rc} after "
                   f"writing its results; see {run_dir / 'logs' / 'plant.log'}", file=sys.stderr)
         children.wait("coordinator", 15.0)
+        while seen.fold(session.receive(0.05)):   # the last telemetry still on its way
+            pass
         for i in list(agent_pids):
             children.wait(f"agent-{i}", 5.0)
+    except KeyboardInterrupt:
+        interrupted = True
+        signal.signal(signal.SIGINT, signal.SIG_IGN)       # a second Ctrl-C: let them finish
     finally:
         children.stop_all()
         session.close()
-    return _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log, rejects, build_s)
+    if interrupted:
+        from launcher.run import Interrupted
+
+        try:
+            result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
+                             rejects, build_s)
+        except (RunFailed, OSError, KeyError, ValueError):
+            raise KeyboardInterrupt from None    # nothing of the steps to summarize
+        finally:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        result[0]["security"] = security_summary(security)
+        result[0]["interrupted"] = True
+        raise Interrupted(result)
+    exit_codes = {name: p.returncode for name, p in children.procs.items()}
+    summary, records, traj = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
+                                     rejects, build_s, seen=seen, role_kills=role_kills,
+                                     exit_codes=exit_codes)
+    summary["security"] = security_summary(security)
+    summary["hung_agents"] = hang_log
+    return summary, records, traj
+
+
+class BusRecord:
+    """What the launcher saw on the bus: each measurement (k, t, y, u), the plant's true RMS
+    per step (its telemetry), the coordinator's step / iteration records and every role's
+    events. It stands in for the files of a role that died without writing them (a killed
+    coordinator or plant), so the run directory is complete whatever dies."""
+
+    def __init__(self, ns: str, limits, rejects):
+        self.ns, self.limits, self.rejects = ns, limits, rejects
+        self.steps: dict = {}             # k -> {"t", "y", "u"}
+        self.rms: dict = {}               # k -> (rms_m, max_abs_m)
+        self.records: list = []           # the coordinator's, as in coordinator.json
+        self.events: list = []            # {"role", "event", ...}
+
+    def fold(self, item) -> bool:
+        """Record ``item`` if it is one of ours; False for None (nothing came)."""
+        from bus_schemas.messages import Telemetry
+
+        if item is None:
+            return False
+        if not isinstance(item, Message):
+            return True
+        if item.key == keys.measurement(self.ns):
+            m = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
+            if m is not None:
+                self.steps[m.k] = {"t": m.t, "y": np.asarray(m.y), "u": np.asarray(m.u)}
+        elif item.key == keys.telemetry(self.ns):
+            tel = self.rejects.decode(item.payload, self.limits, Telemetry, key=item.key)
+            if tel is None or not isinstance(tel.data, dict):
+                return True
+            data = dict(tel.data)
+            role = data.pop("role", None)
+            if tel.kind == "event":
+                self.events.append({"role": role, **data})
+            elif role == "plant" and tel.kind == "step" and "rms_m" in data:
+                self.rms[tel.k] = (float(data["rms_m"]),
+                                   float(data.get("max_abs_m", float("nan"))))
+            elif role == "coordinator" and tel.kind in ("step", "iteration"):
+                self.records.append({"kind": tel.kind, "k": int(tel.k), **data})
+        return True
+
+    def trajectory(self) -> dict:
+        """The plant's trajectory as far as the bus showed it (steps 0..K without a gap; an
+        RMS the droppable telemetry lost is NaN)."""
+        ks = []
+        while len(ks) in self.steps:
+            ks.append(len(ks))
+        nan = (float("nan"), float("nan"))
+        return {"t": np.array([self.steps[k]["t"] for k in ks]),
+                "rms_m": np.array([self.rms.get(k, nan)[0] for k in ks]),
+                "max_abs_m": np.array([self.rms.get(k, nan)[1] for k in ks]),
+                "u": np.array([self.steps[k]["u"] for k in ks]),
+                "y": np.array([self.steps[k]["y"] for k in ks])}
+
+
+def security_summary(security: str) -> dict:
+    """summary.json's ``security``: how the run's links were protected."""
+    if security == "insecure":
+        return {"tls": False, "acl": False, "keystore": None,
+                "note": "INSECURE: plain TCP, no authentication, no access control"}
+    return {"tls": True, "mutual": True, "acl": "default-deny by certificate common name",
+            "keystore": security}
+
+
+def _is_agent_token(key: str) -> bool:
+    try:
+        return keys.parse_alive(key)[0] == keys.ROLE_AGENT
+    except ValueError:
+        return False
+
+
+def _fail_if_never_joined(run_dir: Path, children) -> None:
+    """The plant did not start because roles never joined (issue 13: never silently
+    uncontrolled): summary.json says which, and the run fails (exit 1)."""
+    roles = run_dir / "roles"
+    plant = _read_optional(roles / "plant.json") or {}
+    if not plant.get("never_joined"):
+        return
+    children.wait("coordinator", 15.0)        # it stops at its own ready timeout, earlier
+    coord = _read_optional(roles / "coordinator.json") or {}
+    never = sorted(set(plant["never_joined"]) | set(coord.get("never_joined") or ()))
+    msg = (f"roles never joined: {', '.join(never)}; the plant did not start (see "
+           f"{run_dir / 'logs'}; --allow-missing to go on without them)")
+    (run_dir / "summary.json").write_text(json.dumps(
+        {"status": "not-started", "never_joined": never, "steps": 0, "error": msg},
+        indent=2) + "\n")
+    raise RunFailed(msg)
 
 
 def _finished(role_file: Path) -> bool:
@@ -243,33 +441,102 @@ def _read_json(path: Path, what: str) -> dict:
         raise RunFailed(f"{what} left no readable {path.name}: {e}") from None
 
 
-def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, build_s):
+def late_agents_report(events) -> list:
+    """Each agent that missed an iteration deadline: the first step it did, how many
+    deadlines it missed in all (a hung agent costs one per episode, coordinator/node.py)."""
+    out: dict = {}
+    for e in events:
+        if e.get("event") == "agent-late":
+            x = out.setdefault(int(e["agent"]), {"id": int(e["agent"]), "first_step": int(e["k"]),
+                                                 "deadlines_missed": 0})
+            x["deadlines_missed"] += 1
+    return [out[i] for i in sorted(out)]
+
+
+def _read_optional(path: Path):
+    """A role's JSON file, or None when the role died without (a complete) one."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, build_s,
+            seen: "BusRecord | None" = None, role_kills=(), exit_codes=None):
+    """The summary, records and trajectory from the roles' files; a role that died without
+    its files (a killed coordinator or plant) is replaced by what the launcher saw on the bus
+    (`BusRecord`), and the summary says which was lost, at which step and whether a drill
+    asked for it (``lost_roles``; ``coordinator_lost``, ``plant_lost``)."""
     roles = run_dir / "roles"
-    with np.load(roles / "plant.npz") as f:
-        traj = {k: f[k] for k in f.files}
-    plant = _read_json(roles / "plant.json", "the plant")
-    coord = _read_json(roles / "coordinator.json", "the coordinator")
+    exit_codes = exit_codes or {}
+    planned = {k["role"]: k["step"] for k in role_kills}
+    lost = []
+    traj = None
+    if (roles / "plant.npz").exists():
+        try:
+            with np.load(roles / "plant.npz", allow_pickle=False) as f:
+                traj = {k: f[k] for k in f.files}
+        except (OSError, ValueError):
+            traj = None
+    plant = _read_optional(roles / "plant.json")
+    if traj is None or plant is None:
+        if seen is None or not seen.steps:
+            raise RunFailed(f"the plant left no readable results in {roles}")
+        traj, plant = seen.trajectory(), {"events": [e for e in seen.events
+                                                     if e.get("role") == "plant"]}
+        lost.append({"role": "plant", "step": int(len(traj["rms_m"]) - 1),
+                     "planned": "plant" in planned, "exit_code": exit_codes.get("plant")})
+    coord = _read_optional(roles / "coordinator.json")
+    if coord is None:
+        if seen is None:
+            raise RunFailed(f"the coordinator left no readable coordinator.json in {roles}")
+        coord = {"records": list(seen.records),
+                 "events": [e for e in seen.events if e.get("role") is None
+                            or e.get("role") == "coordinator"], "rejected": {}}
+        steps_seen = [r["k"] for r in seen.records if r["kind"] == "step"]
+        lost.append({"role": "coordinator",
+                     "step": planned.get("coordinator",
+                                         (max(steps_seen) + 1) if steps_seen else 0),
+                     "planned": "coordinator" in planned,
+                     "exit_code": exit_codes.get("coordinator")})
+    coord_events = [e for e in coord["events"] if "event" in e and "agent" in e]
     rejected = dict(rejects.counts)
-    role_files = [plant, coord] + [_read_json(p, p.stem) for p in sorted(roles.glob("agent-*.json"))]
+    role_files = [plant, coord] + [r for r in (_read_optional(p) for p in
+                                               sorted(roles.glob("agent-*.json"))) if r]
     for role in role_files:
         for kind, n in role.get("rejected", {}).items():
             rejected[kind] = rejected.get(kind, 0) + n
     records = coord["records"]
     steps = [r for r in records if r["kind"] == "step"]
     latency = plant.get("command_latency_ms", [])
+    plant_saw_loss = next((e for e in plant.get("events", [])
+                           if e.get("event") == "coordinator-lost"), None)
+    coordinator_lost = next((x for x in lost if x["role"] == "coordinator"), None)
+    if coordinator_lost is None and plant_saw_loss is not None:
+        coordinator_lost = {"role": "coordinator", "step": int(plant_saw_loss.get("k", -1)),
+                            "planned": "coordinator" in planned,
+                            "exit_code": exit_codes.get("coordinator")}
+        lost.append(coordinator_lost)
+    if coordinator_lost is not None and plant_saw_loss is not None:
+        coordinator_lost["plant_policy"] = plant_saw_loss.get("policy")
+        coordinator_lost["plant_detected_at_step"] = plant_saw_loss.get("k")
     summary = summarize(cfg, traj, steps, bvls_rms_m, transport="zenoh",
-                        failed_agents=failed_agents_report(kill_log, coord["events"],
+                        failed_agents=failed_agents_report(kill_log, coord_events,
                                                              traj["rms_m"]),
                         rejected=rejected, deadline_misses=plant.get("deadline_misses", 0),
                         extra={"build_s": build_s, "restarted_agents": restart_log,
                                "plant_rejected_commands": plant.get("rejected_commands", 0),
-                               "coordinator_lost": any(e.get("event") == "coordinator-lost"
-                                                       for e in plant.get("events", [])),
+                               "coordinator_lost": coordinator_lost,
+                               "plant_lost": next((x for x in lost if x["role"] == "plant"),
+                                                  None),
+                               "lost_roles": lost,
                                "late_agent_events": sum(e["event"] == "agent-late"
-                                                        for e in coord["events"]),
+                                                        for e in coord_events),
+                               "late_agents": late_agents_report(coord_events),
                                "command_latency_ms": {
                                    "median": float(np.median(latency)) if latency else None,
                                    "p99": float(np.percentile(latency, 99)) if latency else None}})
     events = [dict(e, kind="event") for e in coord["events"]]
     events += [dict(e, kind="event", event="killed") for e in kill_log]
+    events += [dict(e, kind="event", event="killed") for e in role_kills]
     return summary, records + events, traj

@@ -225,7 +225,9 @@ class PlantNode:
         self.bus.publish(keys.measurement(self.ns), msg.encode())
         self.bus.publish(keys.telemetry(self.ns), Telemetry(
             kind="step", k=meas.k,
-            data={"role": "plant", "rms_m": rms, "finished": self.finished}).encode())
+            data={"role": "plant", "rms_m": rms, "finished": self.finished,
+                  "max_abs_m": self.history[-1]["max_abs_m"],
+                  **({"steps": self.steps} if self.steps is not None else {})}).encode())
 
     def trajectory(self) -> dict:
         """Arrays of docs/design.md section 10 over the published steps k = 0..K."""

@@ -233,12 +233,20 @@ def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
 
 def test_hand_started_role_errors_are_clear():
     proc = subprocess.run([sys.executable, "launch.py", "agent", "--id", "9", "--no-multicast",
-                           "--estimator", "truth"], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+                           "--estimator", "truth", "--insecure"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 2 and "--id 9" in proc.stderr
     proc = subprocess.run([sys.executable, "launch.py", "plant", "--connect", "nonsense"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "endpoint" in proc.stderr
+    # secure by default: a role needs a keystore (or says --insecure); a bad one is one line
+    for extra, words in (([], "--keys DIR"), (["--keys", "/nonexistent/keys"], "does not exist"),
+                         (["--keys", "/tmp", "--insecure"], "exclude")):
+        proc = subprocess.run([sys.executable, "launch.py", "plant", "--no-multicast",
+                               "--estimator", "truth", "--steps", "2", *extra], cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and words in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 @pytest.mark.slow
@@ -276,14 +284,18 @@ def test_realtime_500_steps(tmp_path):
 
 
 def test_roles_started_by_hand_find_each_other(tmp_path):
-    """The multi-host way: each role started on its own with `launch.py ROLE`, meeting at the
-    plant's --listen endpoint; the result equals the in-process run."""
+    """The multi-host way: each role started on its own with `launch.py ROLE --keys DIR`
+    (mutual TLS with its role's certificate, picked by role name, and the run's ACL), meeting
+    at the plant's --listen endpoint; the result equals the in-process run."""
+    from bus_schemas.keystore import create_keystore
+
+    create_keystore(tmp_path / "keys", 6)
     port = free_port()
     common = ["--steps", "8", "--estimator", "truth", "--no-multicast", "--namespace", "byhand",
-              "--out", str(tmp_path), "--idle-timeout", "60"]
-    joiner = ["--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
+              "--out", str(tmp_path), "--idle-timeout", "60", "--keys", str(tmp_path / "keys")]
+    joiner = ["--connect", f"tls/127.0.0.1:{port}", "--listen", "tls/127.0.0.1:0"]
     procs = [subprocess.Popen([sys.executable, "launch.py", "plant", *common, "--listen",
-                               f"tcp/127.0.0.1:{port}"], cwd=ROOT,
+                               f"tls/127.0.0.1:{port}"], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)]
     procs.append(subprocess.Popen([sys.executable, "launch.py", "coordinator", *common, *joiner],
                                   cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
