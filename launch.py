@@ -8,6 +8,7 @@
     python launch.py model-info      # the FE model's summary
     python launch.py export-model --out DIR
     python launch.py keys --out DIR  # CA + one certificate per role (mutual TLS, ACL)
+    python launch.py router --keys DIR --listen tls/0.0.0.0:7447   # hub of hand-started roles
     python launch.py monitor [--connect EP] [--namespace NS]   # live table of a run
     python launch.py plant|coordinator|agent --id I ...        # one role, for several hosts
 """
@@ -76,6 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extra subjectAltName (host name or IP of a role's host; repeatable)")
     p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
     p.set_defaults(handler="bus_schemas.keystore:keys_main")
+
+    p = sub.add_parser("router", help="the meeting point of hand-started roles on several "
+                                       "hosts (forwards under the run's ACL)")
+    add_bus_arguments(p)
+    p.set_defaults(handler="launcher.router:router")
 
     p = sub.add_parser("model-info", help="build the FE model and print its summary")
     p.add_argument("--scenario", default="paper", help="scenario name or FILE.toml (default: paper)")

@@ -330,3 +330,40 @@ def test_tls_run_keeps_out_every_impostor(stores, tmp_path, monkeypatch):
     assert listen and all(addr == "127.0.0.1" for addr, _, _ in listen), listen
     assert len(listen) == 1 + 1 + 1 + 6 + 1, listen     # launcher 2, plant, coordinator, 6 agents
     assert sockets["plain_links"] and not any(sockets["plain_links"])
+
+
+@pytest.mark.slow
+def test_hand_started_roles_meet_at_the_secure_router(stores, tmp_path):
+    """Several hosts' way with a keystore: `launch.py router --keys DIR --listen EP` is the hub
+    (the launcher certificate, the only one others accept forwarded messages from); plant,
+    coordinator and agents started by hand with --keys connect to it; the run completes."""
+    ks, _ = stores
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    common = ["--steps", "6", "--estimator", "truth", "--no-multicast", "--namespace", "hub",
+              "--out", str(tmp_path), "--idle-timeout", "60", "--keys", str(ks.path),
+              "--connect", ep, "--listen", "tls/127.0.0.1:0"]
+    router = subprocess.Popen([sys.executable, "launch.py", "router", "--keys", str(ks.path),
+                               "--listen", ep, "--no-multicast", "--namespace", "hub"],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs = []
+    try:
+        assert "listening" in router.stdout.readline()
+        procs = [subprocess.Popen([sys.executable, "launch.py", role, *common, *extra], cwd=ROOT,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                 for role, extra in [("plant", []), ("coordinator", []),
+                                     *[("agent", ["--id", str(i)]) for i in range(1, 7)]]]
+        assert procs[0].wait(timeout=240) == 0, procs[0].stderr.read().decode()[-2000:]
+        for p in procs[1:]:
+            assert p.wait(timeout=60) == 0
+    finally:
+        for p in [*procs, router]:
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    assert router.returncode == 0
+    assert json.loads((tmp_path / "coordinator.json").read_text())["why"] == "done"
+    assert len(np.load(tmp_path / "plant.npz")["rms_m"]) == 7
