@@ -5,7 +5,8 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
 - ``Measurement(k, t, y, u, x_true)``: plant -> all. Step k, time t [s], noisy DIC
   displacements y (r,) [m], applied voltages u (m,) [V], optional true state
   x_true (n_true,) (None when the plant does not share it).
-- ``Proposal(agent_id, k, p, U, cost, status, pivots, solve_time_s)``: agent i -> coordinator.
+- ``Proposal(agent_id, k, p, U, cost, status, pivots, solve_time_s, grad, gd, cost_accepted)``:
+  agent i -> coordinator.
   Agent i's proposed trajectory U_i^{p*} (m_i, Nu) [V] for iteration p of step k, its
   objective value, the LCP status string, Lemke pivot count and solve time [s].
 - ``Accepted(k, p, U, live, done)``: coordinator -> agents. The accepted trajectories
@@ -43,7 +44,7 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination)
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -499,7 +500,11 @@ class Measurement(_MessageBase):
 
 @dataclass(frozen=True, eq=False)
 class Proposal(_MessageBase):
-    """Agent i -> coordinator: U_i^{p*} (m_i, Nu) [V] for iteration p (1..) of step k."""
+    """Agent i -> coordinator: U_i^{p*} (m_i, Nu) [V] for iteration p (1..) of step k, with the
+    data of the subspace combination (docs/design.md section 6): ``grad`` (m_i, Nu) the own-block
+    gradient ∇_i Φ_i at the accepted U^{p−1}, ``gd`` (m, Nu) G_{:,i} d_i on the global rows, and
+    ``cost_accepted`` Φ_i(U^{p−1}); ``grad`` and ``gd`` None: no such data (the coordinator
+    then combines that iteration by eq. 34)."""
 
     agent_id: int
     k: int
@@ -509,10 +514,14 @@ class Proposal(_MessageBase):
     status: str
     pivots: int
     solve_time_s: float
+    grad: np.ndarray | None = None
+    gd: np.ndarray | None = None
+    cost_accepted: float = 0.0
 
     SCHEMA: ClassVar[str] = "proposal"
     FIELDS: ClassVar[tuple[str, ...]] = ("agent_id", "k", "p", "U", "cost", "status",
-                                         "pivots", "solve_time_s")
+                                         "pivots", "solve_time_s", "grad", "gd",
+                                         "cost_accepted")
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -528,11 +537,24 @@ class Proposal(_MessageBase):
         s(self, "pivots", pivots)
         s(self, "solve_time_s", _check_float("solve_time_s", self.solve_time_s,
                                              nonnegative=True))
+        if (self.grad is None) != (self.gd is None):
+            raise MessageError("value", "grad and gd come together or not at all")
+        if self.grad is not None:
+            s(self, "grad", _freeze_float_array("grad", self.grad, 2))
+            if self.grad.shape != self.U.shape:
+                raise MessageError("shape", f"grad has shape {self.grad.shape}, U {self.U.shape}")
+            s(self, "gd", _freeze_float_array("gd", self.gd, 2))
+            if self.gd.shape[1] != self.U.shape[1]:
+                raise MessageError("shape", f"gd has {self.gd.shape[1]} moves, U {self.U.shape[1]}")
+        s(self, "cost_accepted", _check_float("cost_accepted", self.cost_accepted))
 
     def _wire_fields(self) -> dict[str, Any]:
         return {"agent_id": self.agent_id, "k": self.k, "p": self.p,
                 "U": _array_to_wire(self.U), "cost": self.cost, "status": self.status,
-                "pivots": self.pivots, "solve_time_s": self.solve_time_s}
+                "pivots": self.pivots, "solve_time_s": self.solve_time_s,
+                "grad": None if self.grad is None else _array_to_wire(self.grad),
+                "gd": None if self.gd is None else _array_to_wire(self.gd),
+                "cost_accepted": self.cost_accepted}
 
     @classmethod
     def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Proposal":
@@ -543,10 +565,19 @@ class Proposal(_MessageBase):
         status = _check_status(m["status"])
         pivots = _check_int("pivots", m["pivots"])
         solve_time_s = _check_float("solve_time_s", m["solve_time_s"], nonnegative=True)
-        U = _array_from_wire("U", m["U"], F8, (limits.agent_inputs(agent_id), limits.n_moves))
+        own = (limits.agent_inputs(agent_id), limits.n_moves)
+        U = _array_from_wire("U", m["U"], F8, own)
+        grad, gd = m["grad"], m["gd"]
+        if (grad is None) != (gd is None):
+            raise MessageError("value", "grad and gd come together or not at all")
+        if grad is not None:
+            grad = _array_from_wire("grad", grad, F8, own)
+            gd = _array_from_wire("gd", gd, F8, (limits.n_inputs, limits.n_moves))
+        cost_accepted = _check_float("cost_accepted", m["cost_accepted"])
         if not 0 <= pivots <= MAX_PIVOTS:
             raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_PIVOTS}")
-        return cls._validated(agent_id, k, p, U, cost, status, pivots, solve_time_s)
+        return cls._validated(agent_id, k, p, U, cost, status, pivots, solve_time_s, grad, gd,
+                              cost_accepted)
 
 
 @dataclass(frozen=True, eq=False)

@@ -101,6 +101,9 @@ class Proposal:
     status: str            # the QP status name
     iterations: int        # pivots (Lemke) or active-set iterations
     solve_time_s: float
+    grad: np.ndarray       # (m_i, n_moves) ∇_i Φ_i at the accepted U (before the solve)
+    gd: np.ndarray         # (m, n_moves) G_{:,i} d_i, d_i = U_i* − U_i, on the global rows
+    cost_accepted: float   # Φ_i at the accepted U
 
 
 def output_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int) -> np.ndarray:
@@ -195,8 +198,10 @@ class LocalMPC:
         self.other_cols = np.setdiff1d(np.arange(rm.input_ids.size * nm), self.own_cols)
         self.own_ids = rm.input_ids[own_pos]                       # global actuator ids
         self.G_own_other = self.G[np.ix_(self.own_cols, self.other_cols)]
-        self.qp = BoxQP(self.G[np.ix_(self.own_cols, self.own_cols)],
-                        settings.u_min, settings.u_max, method=settings.solver)
+        self.G_own = np.ascontiguousarray(self.G[np.ix_(self.own_cols, self.own_cols)])
+        self.G_cols_own = np.ascontiguousarray(self.G[:, self.own_cols])
+        self.n_inputs = int(np.asarray(input_subsystem).size)
+        self.qp = BoxQP(self.G_own, settings.u_min, settings.u_max, method=settings.solver)
         self._f = np.zeros(self.G.shape[0])
         self._f_own = self._f[self.own_cols]
         self._cz = 0.0
@@ -225,14 +230,26 @@ class LocalMPC:
         return 0.5 * float(U_pred @ (self.G @ U_pred)) + float(self._f @ U_pred) + self._cz
 
     def solve(self, U_global: np.ndarray) -> Proposal:
-        """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50."""
+        """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50.
+
+        Also the data of the coordinator's subspace combination (docs/design.md section 6): the
+        own-block gradient g_i = G_ii U_i + q at the accepted moves, w_i = G_{:,i} d_i for
+        d_i = U_i* − U_i on the global (m, nm) rows, and Φ_i at the accepted moves.
+        """
         t0 = time.perf_counter()
         U_pred = self.predicted_vector(U_global)
         q = self._f_own + self.G_own_other @ U_pred[self.other_cols]
         res = self.qp.solve(q, warm_start=self._warm)
         self._warm = res.active
         elapsed = time.perf_counter() - t0
+        nm = self.settings.n_moves
+        own = U_pred[self.own_cols]
+        grad = self.G_own @ own + q
+        cost_accepted = self.cost(U_pred)
+        gd = np.zeros((self.n_inputs, nm))
+        gd[self.model.input_ids] = (self.G_cols_own @ (res.u - own)).reshape(-1, nm)
         U_pred[self.own_cols] = res.u
-        return Proposal(U=res.u.reshape(-1, self.settings.n_moves), cost=self.cost(U_pred),
+        return Proposal(U=res.u.reshape(-1, nm), cost=self.cost(U_pred),
                         status=res.status.name, iterations=int(res.iterations),
-                        solve_time_s=elapsed)
+                        solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=gd,
+                        cost_accepted=cost_accepted)

@@ -103,7 +103,8 @@ class AgentNode:
             self.failed_solves += 1
         msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
                        status=prop.status, pivots=prop.iterations,
-                       solve_time_s=prop.solve_time_s)
+                       solve_time_s=prop.solve_time_s, grad=prop.grad, gd=prop.gd,
+                       cost_accepted=prop.cost_accepted)
         self.bus.publish(self._key_prop, msg.encode())
         self.proposals_sent += 1
 

@@ -4,61 +4,68 @@ State: the accepted trajectories U^p (m, Nu) [V] of all m actuators, where agent
 ``agent_inputs[i]``. One sampling step:
 
     U^0   = shift(U(t_{k−1}))                          warm start
-    U_i^p = ω_i U_i^{p*} + (1 − ω_i) U_i^{p−1}          eq. 34, live agents only
-    ρ_i   = ‖U_i^p − U_i^{p−1}‖                          stop when all ρ_i ≤ ε or p = p_max
+    U^p   = combination of U^{p−1} and the proposals U_i^{p*}   (the combination rule)
+    stop  when the rule's residual ≤ its tolerance, or p = p_max
     u(k)  = first block of U^p                           the command
 
+A `Combiner` holds this bookkeeping (warm start, live agents, the failure policy, p, the
+command) for every combination rule; a rule is one subclass that implements ``_combine`` (and,
+if it needs them, ``_start``/``_dropped``), registered in `COMBINERS`. The coordinator node uses
+only the public members below. Two rules exist:
+
+- `JacobiCombiner` (``--combine jacobi``): the paper's eq. 34, U_i^p = ω_i U_i^{p*} + (1 − ω_i)
+  U_i^{p−1}, residual ρ_i = ‖U_i^p − U_i^{p−1}‖ with the stop ρ_i ≤ ε for all i;
+- `SubspaceCombiner` (``--combine subspace``, the default): the exact
+  minimiser of the cooperative cost over the agents' directions and the previous step, from the
+  gradient and Hessian-direction products each agent sends with its proposal (section 6).
+
 A dead agent's rows follow the failure policy (``zero``: 0 V, the paper's failed controller of
-Table VI; ``hold``: the last command) and stay fixed while the live agents iterate. Every U^p is
-a convex combination of box-feasible trajectories, so it stays in the box.
+Table VI; ``hold``: the last command) and stay fixed while the live agents iterate. Every rule
+keeps each U^p inside the box, so any iterate can be applied.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
+import scipy.linalg as sla
 
 FAILURE_POLICIES = ("zero", "hold")
 
 
-@dataclass
-class StepOutcome:
-    """What one step's iteration produced."""
+class Combination(NamedTuple):
+    """What one call of `Combiner.combine` produced."""
 
-    k: int
-    command: np.ndarray        # (m,) V
-    iterations: int
-    converged: bool
-    rho_history: list = field(default_factory=list)   # max_i ρ_i per iteration
+    U: np.ndarray          # (m, Nu) V, the accepted U^p
+    rho: dict              # {agent id: its residual this iteration} (the rule's measure)
+    done: bool             # stop now: converged or p = p_max
 
 
-class CooperativeIteration:
+class Combiner:
     """Algorithm 1's bookkeeping, free of any bus or model (docs/design.md section 6).
 
     ``agent_inputs``: {agent id: (m_i,) global actuator indices}; ``n_moves``: Nu;
     ``shift_moves``: how many moves one sampling period shifts the trajectory by (1 when every
     block is one period long, the whole horizon for the paper's free moves, 0 when blocks are
     longer than a period: the blocks do not allow a shift and U^0 = U(t_{k−1})).
+
+    Public state the coordinator reads: ``agents`` (sorted ids), ``agent_inputs``, ``U`` (the
+    accepted U^p), ``p`` (iterations of this step), ``live`` {id: bool}, ``converged`` (the last
+    combination met the tolerance) and ``residual`` (its largest residual).
     """
 
-    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, omega=None,
-                 eps: float = 1e-8, pmax: int = 15, policy: str = "zero",
-                 u_min: float = 0.0, u_max: float = 150.0, shift_moves: int = 0):
+    name = "base"
+
+    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, pmax: int = 15,
+                 policy: str = "zero", u_min: float = 0.0, u_max: float = 150.0,
+                 shift_moves: int = 0):
         if policy not in FAILURE_POLICIES:
             raise ValueError(f"failure policy must be one of {FAILURE_POLICIES}, not {policy!r}")
         if pmax < 1:
             raise ValueError(f"pmax must be ≥ 1, not {pmax}")
-        if not eps >= 0:
-            raise ValueError(f"eps must be ≥ 0, not {eps}")
         self.agent_inputs = {int(i): np.asarray(v, dtype=int) for i, v in agent_inputs.items()}
         self.agents = tuple(sorted(self.agent_inputs))
-        S = len(self.agents)
-        omega = 1.0 / S if omega is None else omega
-        self.omega = {i: float(omega[i] if isinstance(omega, dict) else omega) for i in self.agents}
-        for i, w in self.omega.items():
-            if not 0.0 < w <= 1.0:
-                raise ValueError(f"omega of agent {i} must be in (0, 1], not {w}")
-        self.eps, self.pmax, self.policy = float(eps), int(pmax), policy
+        self.pmax, self.policy = int(pmax), policy
         self.u_min, self.u_max = float(u_min), float(u_max)
         self.n_moves, self.shift_moves = int(n_moves), int(shift_moves)
         self.U = np.zeros((n_inputs, self.n_moves))           # accepted U^p
@@ -66,11 +73,14 @@ class CooperativeIteration:
         self.live = {i: True for i in self.agents}
         self.k = -1
         self.p = 0
+        self.converged = False
+        self.residual = 0.0
 
     # -- one step ---------------------------------------------------------------------------
     def start_step(self, k: int, live: dict) -> np.ndarray:
         """Warm start U^0 for step k with the given live mask; returns U^0 (m, Nu)."""
         self.k, self.p = int(k), 0
+        self.converged, self.residual = False, 0.0
         self.live = {i: bool(live.get(i, False)) for i in self.agents}
         U = self.U
         if self.shift_moves >= self.n_moves:
@@ -81,6 +91,7 @@ class CooperativeIteration:
         self.U = U.copy()
         for i in self.dead_agents():
             self.U[self.agent_inputs[i]] = self._failed_value(i)
+        self._start()
         return self.U.copy()
 
     def _failed_value(self, i: int) -> np.ndarray:
@@ -100,32 +111,82 @@ class CooperativeIteration:
         if self.live.get(i):
             self.live[i] = False
             self.U[self.agent_inputs[i]] = self._failed_value(i)
+            self._dropped(i)
 
-    def combine(self, proposals: dict) -> tuple[np.ndarray, dict, bool]:
-        """Eq. 34 for the proposals {agent id: U_i* (m_i, Nu)} of the live agents.
-
-        Agents without a proposal this iteration keep U_i^{p−1}. Returns (U^p, ρ, done) where
-        done means all ρ_i ≤ ε or p = p_max.
-        """
+    def combine(self, proposals: dict) -> Combination:
+        """One iteration from the proposals {agent id: proposal} of the live agents (a proposal
+        is the agent's message, bus_schemas.messages.Proposal, or for rules that need only the
+        trajectory an (m_i, Nu) array). Agents without a proposal keep U_i^{p−1}."""
         self.p += 1
+        rho, self.converged = self._combine(proposals)
+        self.residual = max(rho.values(), default=0.0)
+        return Combination(self.U.copy(), rho, self.p >= self.pmax or self.converged)
+
+    def command(self) -> np.ndarray:
+        """u(k|k): the first move of every actuator (m,), remembered for the ``hold`` policy."""
+        self.last_command = np.clip(self.U[:, 0], self.u_min, self.u_max)
+        return self.last_command.copy()
+
+    def stats(self) -> dict:
+        """The rule's own numbers of the last iteration, for telemetry (numbers only)."""
+        return {}
+
+    # -- what a rule provides ----------------------------------------------------------------
+    def _combine(self, proposals: dict) -> tuple[dict, bool]:
+        """Update ``self.U`` in place; return ({id: residual}, converged)."""
+        raise NotImplementedError
+
+    def _start(self) -> None:
+        """Called at the end of `start_step` (a rule's per-step state)."""
+
+    def _dropped(self, i: int) -> None:
+        """Called when agent i is dropped within the step."""
+
+    def _clipped(self, i: int, proposal) -> np.ndarray:
+        """Agent i's proposed U_i* (m_i, Nu), clipped to the box (it already is, to round-off)."""
+        U = getattr(proposal, "U", proposal)
+        rows = self.agent_inputs[i]
+        return np.clip(np.asarray(U, dtype=float).reshape(rows.size, self.n_moves),
+                       self.u_min, self.u_max)
+
+
+class JacobiCombiner(Combiner):
+    """The paper's convex combination, eq. 34, with the stop all ρ_i ≤ ε (section 6).
+
+    ``omega``: ω_i, a number or {id: number} in (0, 1] (default 1/S); ``eps``: ε ≥ 0 on
+    ρ_i = ‖U_i^p − U_i^{p−1}‖ (Frobenius, V).
+    """
+
+    name = "jacobi"
+
+    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, omega=None,
+                 eps: float = 1e-8, **kw):
+        super().__init__(agent_inputs, n_inputs, n_moves, **kw)
+        if not eps >= 0:
+            raise ValueError(f"eps must be ≥ 0, not {eps}")
+        S = len(self.agents)
+        omega = 1.0 / S if omega is None else omega
+        self.omega = {i: float(omega[i] if isinstance(omega, dict) else omega) for i in self.agents}
+        for i, w in self.omega.items():
+            if not 0.0 < w <= 1.0:
+                raise ValueError(f"omega of agent {i} must be in (0, 1], not {w}")
+        self.eps = float(eps)
+
+    def _combine(self, proposals: dict) -> tuple[dict, bool]:
         rho = {}
         for i in self.live_agents():
             rows = self.agent_inputs[i]
             if i not in proposals:
                 rho[i] = 0.0
                 continue
-            Ui = np.clip(np.asarray(proposals[i], dtype=float).reshape(rows.size, self.n_moves),
-                         self.u_min, self.u_max)
-            new = self.omega[i] * Ui + (1.0 - self.omega[i]) * self.U[rows]
+            new = self.omega[i] * self._clipped(i, proposals[i]) + (1.0 - self.omega[i]) * self.U[rows]
             rho[i] = float(np.linalg.norm(new - self.U[rows]))
             self.U[rows] = new
-        done = self.p >= self.pmax or all(r <= self.eps for r in rho.values())
-        return self.U.copy(), rho, done
+        return rho, bool(rho) and all(r <= self.eps for r in rho.values())
 
-    def command(self) -> np.ndarray:
-        """u(k|k): the first move of every actuator (m,), remembered for the ``hold`` policy."""
-        self.last_command = np.clip(self.U[:, 0], self.u_min, self.u_max)
-        return self.last_command.copy()
+
+#: The paper's name for Algorithm 1's bookkeeping with eq. 34 (kept for callers and tests).
+CooperativeIteration = JacobiCombiner
 
 
 def shift_moves_for(settings) -> int:
@@ -135,3 +196,254 @@ def shift_moves_for(settings) -> int:
     periods = int(round(settings.horizon / settings.ts))
     block_periods = -(-periods // settings.blocks)
     return 1 if block_periods == 1 else 0
+
+
+
+class SubspaceCombiner(Combiner):
+    """Exact minimisation of the cooperative cost over the agents' directions and the previous
+    step (docs/design.md section 6).
+
+    With a shared cost Φ(U) = ½ Uᵀ G U + fᵀ U + c (every agent's Φ_i is the same function: the
+    top level with interaction ``all`` and the cooperative cost, where Φ_i = Φ_CMPC / S), agent i
+    answers the accepted U^{p−1} with its best response U_i* and, in the same message, its
+    direction's data: the own-block gradient g_i = ∇_i Φ(U^{p−1}), the column-block product
+    w_i = G_{:,i} d_i of its direction d_i = U_i* − U_i^{p−1}, and Φ(U^{p−1}). The coordinator
+    then knows Φ exactly on U^{p−1} + span{d_1 … d_S, s} (s = the previous step U^{p−1} − U^{p−2},
+    with G s kept from the w of the iteration before), and takes
+
+        α* = argmin_{α ∈ B}  bᵀα + ½ αᵀ H α,   H_ab = d_aᵀ w_b,  b_a = g_aᵀ d_a
+        B  = {α : U_a^{p−1} + α_a d_a in the box for every a}      (a box in α: the box of U
+                                                                    is separable by agent)
+
+    (an S-dimensional box QP, solved exactly by `box_qp`), then adds the previous step: the
+    unconstrained minimiser x over (d_1 … d_S, s) of the same quadratic, taken only as far
+    along the segment from α* towards x as the box allows. Φ is convex, so every iterate is in
+    the box and Φ never increases (the property the cooperative-MPC stability argument needs,
+    Stewart et al. 2010). The agents' block Jacobi directions make the exact line search along
+    them a preconditioned descent; the previous step adds the momentum that the strongly
+    coupled sectors need (block-Jacobi-preconditioned Hessian eigenvalues 0.0022–4.66 at the
+    paper's settings: a fixed ω would need ~100 iterations).
+
+    Stop: the residual of agent i is max |U_i* − U_i^{p−1}| [V], the largest change its best
+    response asks for; all residuals ≤ ``tol`` V means U^{p−1} is, to that many volts, the
+    fixed point of the agents' best responses — the CMPC optimum for a shared convex cost with
+    a separable box. The combination is still applied: U^p is better than U^{p−1}.
+
+    Where the agents' costs differ (levels 1 and 2, ``--cost local``, interaction other than
+    ``all``, or a restarted agent whose estimate has not yet met the others'), no single merit
+    function is known to the coordinator: an iteration whose proposals report different
+    Φ(U^{p−1}) (relative spread > ``shared_rtol``) is a Jacobi step with ω = 1/S (eq. 34) and
+    is counted in ``fallbacks``; the launcher picks ``jacobi`` outright where the costs differ
+    by construction (launcher/system.py).
+    """
+
+    name = "subspace"
+
+    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 0.5,
+                 shared_rtol: float = 1e-6, memory: int = 1, **kw):
+        super().__init__(agent_inputs, n_inputs, n_moves, **kw)
+        if not (np.isfinite(tol) and tol >= 0):
+            raise ValueError(f"tol must be a finite number ≥ 0 [V], not {tol}")
+        self.tol, self.shared_rtol = float(tol), float(shared_rtol)
+        self.memory = int(memory)       # previous steps kept as directions
+        self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
+        self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
+        self._step = None               # (s, G s) of the previous iteration, flattened
+
+    def _start(self) -> None:
+        self._step = None
+
+    def stats(self) -> dict:
+        return {"predicted_decrease": self.predicted_decrease, "fallbacks": self.fallbacks}
+
+    def _dropped(self, i: int) -> None:
+        self._step = None               # the previous step moved rows that are now fixed
+
+    def _combine(self, proposals: dict) -> tuple[dict, bool]:
+        ids = [i for i in self.live_agents() if i in proposals]
+        rho = {i: 0.0 for i in self.live_agents()}
+        if not ids:
+            return rho, False
+        if any(getattr(proposals[i], "gd", None) is None for i in ids):
+            return self._jacobi_step(ids, proposals, rho)      # a proposal without the data
+        costs = np.array([float(proposals[i].cost_accepted) for i in ids])
+        if np.ptp(costs) > self.shared_rtol * max(np.abs(costs).max(), 1e-300):
+            return self._jacobi_step(ids, proposals, rho)      # the agents' costs differ
+        shape = self.U.shape
+        U = self.U.ravel()
+        D = np.zeros((len(ids), U.size))         # directions, global and flattened
+        Wd = np.empty((len(ids), U.size))        # G d_a
+        g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
+        for a, i in enumerate(ids):
+            rows = self.agent_inputs[i]
+            d = self._clipped(i, proposals[i]) - self.U[rows]
+            rho[i] = float(np.abs(d).max())
+            flat = (rows[:, None] * self.n_moves + np.arange(self.n_moves)).ravel()
+            D[a, flat] = d.ravel()
+            g[flat] = np.asarray(proposals[i].grad, dtype=float).ravel()
+            Wd[a] = np.asarray(proposals[i].gd, dtype=float).ravel()
+        phi = float(np.mean(costs))
+        moving = np.flatnonzero(np.abs(D).max(axis=1) > 0)
+        if moving.size == 0:
+            self._step = None
+            self.predicted_decrease = 0.0
+            return rho, True
+        D, Wd = D[moving], Wd[moving]
+        H = D @ Wd.T
+        H = 0.5 * (H + H.T)
+        b = D @ g
+        lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
+        alpha = box_qp(H, b, lo, hi)
+        x, dirs, Gdirs, Hx, bx = alpha, D, Wd, H, b
+        if self._step:                           # the previous steps as more directions
+            Sm = np.array([s for s, _ in self._step])
+            GSm = np.array([Gs for _, Gs in self._step])
+            dirs, Gdirs = np.vstack([D, Sm]), np.vstack([Wd, GSm])
+            Hx = dirs @ Gdirs.T
+            Hx = 0.5 * (Hx + Hx.T)
+            bx = dirs @ g
+            x = coefficient_qp(Hx, bx, dirs, U, self.u_min, self.u_max,
+                               np.append(alpha, np.zeros(len(Sm))))
+        step = x @ dirs
+        self.U = np.clip(U + step, self.u_min, self.u_max).reshape(shape)
+        self.predicted_decrease = -_quad(Hx, bx, x)
+        self._step = ([(step, x @ Gdirs)] + (self._step or []))[:self.memory]
+        return rho, self.predicted_decrease <= self.tol * abs(phi)
+
+    def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
+        """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
+        self.fallbacks += 1
+        self._step = None
+        w = 1.0 / len(self.agents)
+        for i in ids:
+            rows = self.agent_inputs[i]
+            d = self._clipped(i, proposals[i]) - self.U[rows]
+            rho[i] = float(np.abs(d).max())
+            self.U[rows] += w * d
+        self.predicted_decrease = 0.0
+        return rho, max(rho.values()) == 0.0
+
+
+def _quad(H: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
+    """bᵀx + ½ xᵀHx: the change of Φ along the directions with coefficients x."""
+    return float(b @ x + 0.5 * x @ (H @ x))
+
+
+def _segment_bounds(U: np.ndarray, D: np.ndarray, lo: float, hi: float):
+    """Per direction a, the interval [t_lo, t_hi] ∋ 0 of t with U + t D_a in [lo, hi] (each
+    direction moves one agent's rows; t_hi ≥ 1 when U + D_a is in the box)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = np.where(D > 0, (hi - U) / D, np.where(D < 0, (lo - U) / D, np.inf))
+        down = np.where(D > 0, (U - lo) / D, np.where(D < 0, (U - hi) / D, np.inf))
+    return -np.maximum(down.min(axis=1), 0.0), np.maximum(up.min(axis=1), 0.0)
+
+
+def _box_fraction(U: np.ndarray, step: np.ndarray, lo: float, hi: float) -> float:
+    """The largest τ in [0, 1] with U + τ step in [lo, hi] (U in the box)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(step > 0, (hi - U) / step, np.where(step < 0, (lo - U) / step, np.inf))
+    return float(np.clip(t.min(initial=1.0), 0.0, 1.0))
+
+
+def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, lo: float,
+                   hi: float, x0: np.ndarray, max_iter: int = 60) -> np.ndarray:
+    """min_x bᵀx + ½ xᵀHx subject to lo ≤ U + Aᵀx ≤ hi, from a feasible x0 (n small, A (n, N)).
+
+    The primal active-set method on the coordinates of U that the directions move: solve on
+    the null space of the active constraints, step to the first blocking one, drop the active
+    constraint with the most negative multiplier. Each step keeps x feasible and does not
+    raise the objective; ``max_iter`` bounds degenerate cycling (the last iterate is kept).
+    """
+    n = b.size
+    cols = np.flatnonzero(np.abs(A).max(axis=0) > 0)
+    A, U = A[:, cols], U[cols]
+    H = H + 1e-12 * max(float(np.trace(H)) / n, 1e-300) * np.eye(n)
+    x = x0.copy()
+    work: list = []                          # (column, +1 upper | −1 lower)
+    slack_tol = 1e-9 * max(hi - lo, 1.0)
+    for _ in range(max_iter):
+        grad = H @ x + b
+        if work:
+            Aw = np.array([sgn * A[:, c] for c, sgn in work])
+            Z = sla.null_space(Aw)
+        else:
+            Aw, Z = np.zeros((0, n)), np.eye(n)
+        p = np.zeros(n)
+        if Z.shape[1]:
+            p = -Z @ np.linalg.lstsq(Z.T @ H @ Z, Z.T @ grad, rcond=1e-12)[0]
+        if np.abs(A.T @ p).max(initial=0.0) <= slack_tol:
+            if not work:
+                return x
+            lam = np.linalg.lstsq(Aw.T, -grad, rcond=1e-12)[0]
+            j = int(np.argmin(lam))
+            if lam[j] >= -1e-12 * max(np.abs(grad).max(), 1e-300):
+                return x
+            work.pop(j)
+            continue
+        v, dv = U + A.T @ x, A.T @ p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(dv > slack_tol, (hi - v) / dv,
+                         np.where(dv < -slack_tol, (lo - v) / dv, np.inf))
+        active = {c for c, _ in work}
+        t[[i for i in range(t.size) if i in active]] = np.inf
+        j = int(np.argmin(t))
+        if t[j] >= 1.0:
+            x = x + p
+            continue
+        x = x + max(t[j], 0.0) * p
+        work.append((j, 1 if dv[j] > 0 else -1))
+    return x
+
+
+def box_qp(H: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+           max_iter: int | None = None) -> np.ndarray:
+    """min_x bᵀx + ½ xᵀHx, lo ≤ x ≤ hi, for a small PSD H (n ≤ a few dozen; lo ≤ 0 ≤ hi).
+
+    The primal active-set method from x = 0 (feasible): solve on the free set with the others
+    at their bounds, step to the first blocking bound, free the bound with the most wrong-signed
+    multiplier; every step lowers the objective, so it ends at the exact solution in finitely
+    many steps. A ridge of 1e-12·mean(diag H) keeps a semidefinite H (parallel directions)
+    solvable.
+    """
+    n = b.size
+    scale = max(float(np.trace(H)) / max(n, 1), 1e-300)
+    H = H + 1e-12 * scale * np.eye(n)
+    x = np.zeros(n)
+    fixed = np.zeros(n, dtype=bool)
+    tol = 1e-12 * max(np.abs(b).max(initial=0.0), scale)
+    for _ in range(max_iter or 10 * n + 10):
+        F = ~fixed
+        target = x.copy()
+        if F.any():
+            rhs = -(b[F] + H[np.ix_(F, fixed)] @ x[fixed])
+            target[F] = np.linalg.solve(H[np.ix_(F, F)], rhs)
+        p = target - x
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(p > 0, (hi - x) / p, np.where(p < 0, (lo - x) / p, np.inf))
+        t_min = float(t.min(initial=np.inf))
+        if t_min >= 1.0:
+            x = target
+            grad = H @ x + b
+            wrong = np.where(fixed & (x <= lo), -grad, 0.0) + np.where(fixed & (x >= hi), grad, 0.0)
+            j = int(np.argmax(wrong))
+            if wrong[j] <= tol:
+                return np.clip(x, lo, hi)
+            fixed[j] = False
+        else:
+            x = np.clip(x + t_min * p, lo, hi)
+            block = np.flatnonzero(t <= t_min * (1 + 1e-12))
+            fixed[block] = True
+            x[block] = np.where(p[block] > 0, hi[block], lo[block])
+    return np.clip(x, lo, hi)
+
+
+def make_combiner(rule: str, agent_inputs: dict, n_inputs: int, n_moves: int, **kw) -> Combiner:
+    """The combiner of ``rule`` (a key of `COMBINERS`) with the rule's options ``kw``."""
+    if rule not in COMBINERS:
+        raise ValueError(f"combination rule must be one of {tuple(COMBINERS)}, not {rule!r}")
+    return COMBINERS[rule](agent_inputs, n_inputs, n_moves, **kw)
+
+
+#: Every combination rule by its ``--combine`` name, the default first: a new rule is one
+#: `Combiner` subclass in this module and one entry here.
+COMBINERS = {"subspace": SubspaceCombiner, "jacobi": JacobiCombiner}

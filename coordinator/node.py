@@ -29,7 +29,7 @@ from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Proposal, RejectCounter,
                                   StaleFilter, Telemetry)
 from bus_schemas.transport import LivelinessEvent, Message
-from coordinator.iteration import CooperativeIteration
+from coordinator.iteration import Combiner
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,7 @@ DEADLINE_MIN_SAMPLES = 20
 class CoordinatorNode:
     """Coordinator process logic: ``start()`` once, then ``handle`` items and ``tick`` time."""
 
-    def __init__(self, transport, iteration: CooperativeIteration, limits: Limits, *,
+    def __init__(self, transport, iteration: Combiner, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
                  clock=time.perf_counter, steps: int | None = None,
                  step_budget_s: float | None = None, ready_timeout_s: float = 60.0,
@@ -101,13 +101,30 @@ class CoordinatorNode:
         self._t_start = self.clock()
         self._maybe_ready()
 
+    allow_missing = True    # launcher/roles.py: only with --allow-missing (issue 13)
+    not_ready = None        # the agent ids that never joined, when that stopped the coordinator
+
     def _maybe_ready(self) -> None:
         """Declare the coordinator's token when all agents are live (or after ``ready_timeout_s``):
-        the plant starts step 0 only when it sees it, so every agent is live in step 0."""
-        if self._token is None and not self._closed and (
+        the plant starts step 0 only when it sees it, so every agent is live in step 0.
+
+        At the ready timeout with agents missing and ``allow_missing`` false, the coordinator
+        does not start: an ERROR names them, ``not_ready`` lists them and ``finished`` ends
+        its loop (a run is never silently uncontrolled)."""
+        if self._token is None and not self._closed and self.not_ready is None and (
                 set(self.it.agents) <= self.tokens
                 or self.clock() - self._t_start > self.ready_timeout_s):
-            for i in sorted(set(self.it.agents) - self.tokens):   # ready timeout: say who
+            missing = sorted(set(self.it.agents) - self.tokens)
+            if missing and not self.allow_missing:
+                for i in missing:
+                    self._event("agent-missing-at-start", i)
+                log.error("coordinator: agents %s never joined within the ready timeout "
+                          "(%.0f s); not starting (--allow-missing starts without them)",
+                          missing, self.ready_timeout_s)
+                self.not_ready = missing
+                self.finished = True
+                return
+            for i in missing:                                      # ready timeout: say who
                 self._event("agent-missing-at-start", i)
                 log.warning("coordinator: starting after %.0f s without agent %d (never seen)",
                             self.ready_timeout_s, i)
@@ -230,7 +247,7 @@ class CoordinatorNode:
         if (not self.in_step or prop.k != self.k or prop.p != self.it.p + 1
                 or prop.agent_id not in self.expected or prop.agent_id in self.received):
             return                            # stale, duplicate, or from a dropped agent
-        self.received[prop.agent_id] = prop.U
+        self.received[prop.agent_id] = prop
         self.costs[prop.agent_id] = prop.cost
         self.solve_times[prop.agent_id] = prop.solve_time_s
         self._maybe_combine()
@@ -250,12 +267,12 @@ class CoordinatorNode:
             "p": self.it.p, "rho_max": rho_max,
             "cost": {str(i): float(c) for i, c in self.costs.items()},
             "solve_ms": {str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
-            "iteration_ms": 1e3 * (now - self.t_iter)}, publish=False)
+            "iteration_ms": 1e3 * (now - self.t_iter), **self.it.stats()}, publish=False)
         self.received, self.costs, self.solve_times = {}, {}, {}
         over_budget = (self.step_budget_s is not None
                        and now - self.t_meas > self.step_budget_s)
         if done or over_budget or not self.expected:
-            self._finish(converged=bool(rho) and rho_max <= self.it.eps)
+            self._finish(converged=self.it.converged)
         else:
             self._broadcast(U, done=False)
 

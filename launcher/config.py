@@ -213,10 +213,15 @@ class RunConfig:
                        choices=("cooperative", "local"), roles=("agent",))
     exterior: str = option("condensed", "the rest of the structure in an agent's model",
                            choices=("condensed", "free"), roles=("agent",))
-    horizon: float | None = option(None, "prediction horizon T [s] (default 0.16; Ts with "
-                                   "--moves free)", kind="float", optional=True, gt=0.0, metavar="T")
-    points: int = option(10, "prediction points N", lo=1, metavar="N")
-    blocks: int = option(1, "input blocks Nu", lo=1, metavar="NU")
+    horizon: float | None = option(None, "prediction horizon T [s] (default 0.32, above one "
+                                   "period of the first mode; Ts with --moves free)",
+                                   kind="float", optional=True, gt=0.0, metavar="T")
+    points: int | None = option(None, "prediction points N (default 32: η = 10 ms resolves the "
+                                "modes up to 10 Hz; 10 with --moves free)", kind="int",
+                                optional=True, lo=1, metavar="N")
+    blocks: int = option(16, "input blocks Nu (default 16: one sampling period each over the "
+                         "default horizon; 1 = one held input, the first round's default)",
+                         lo=1, metavar="NU")
     moves: str = option("blocks", "input parametrization (free = the paper's literal moves)",
                         choices=("blocks", "free"))
     qu: float = option(9e13, "MPC weight Qu on the displacement outputs", lo=0.0,
@@ -236,9 +241,10 @@ class RunConfig:
                           "(exact minimisation over the agents' directions and the previous "
                           "step) or jacobi (the paper's eq. 34 with ω)",
                           choices=("subspace", "jacobi"), roles=("coordinator",))
-    tol: float = option(0.5, "subspace's stop: every agent's best response within TOL volts "
-                        "of the accepted trajectory", lo=0.0, roles=("coordinator",),
-                        metavar="VOLTS")
+    tol: float = option(1e-3, "subspace's stop: the iteration lowered the predicted cost by "
+                        "less than TOL times the cost (1e-3: the predicted mean-square shape "
+                        "error over the horizon by 0.1 percent)", lo=0.0, roles=("coordinator",),
+                        metavar="TOL")
     policy: str = option("zero", "what a failed agent's actuators do (zero: 0 V; hold: last "
                          "command)", choices=("zero", "hold"), roles=("coordinator",))
     iteration_deadline: float | None = option(
@@ -250,9 +256,14 @@ class RunConfig:
         "iterating (default 0.25·Ts)", kind="float", optional=True, gt=0.0, roles=("coordinator",),
         metavar="S")
     ready_timeout: float | None = option(
-        None, "seconds the coordinator waits for every agent before starting without the "
-        "missing ones (default max(60, 10·S))", kind="float", optional=True, gt=0.0,
-        roles=("coordinator",), metavar="S")
+        None, "seconds the coordinator waits for every agent (default max(60, 10·S)); the "
+        "plant and the agents wait that long plus 30 s for the coordinator", kind="float",
+        optional=True, gt=0.0, roles=("coordinator", "plant", "agent"), metavar="S")
+    allow_missing: bool = option(
+        False, "go on without roles that never joined: the coordinator starts without the "
+        "agents it has not seen by --ready-timeout (the plant follows; agents keep waiting for "
+        "the coordinator); without it that is an error (exit 1, the summary names them)",
+        roles=("coordinator", "plant", "agent"))
     # -- the plant ---------------------------------------------------------------------------
     ts: float = option(0.02, "sampling period Ts [s]", gt=0.0)
     estimator: str = option("kalman", "agents' state estimate (truth = the plant's state)",
@@ -316,7 +327,13 @@ class RunConfig:
     def resolved_horizon(self) -> float:
         if self.horizon is not None:
             return self.horizon
-        return self.ts if self.moves == "free" else 0.16
+        return self.ts if self.moves == "free" else 0.32
+
+    @property
+    def resolved_points(self) -> int:
+        if self.points is not None:
+            return self.points
+        return 10 if self.moves == "free" else 32
 
     def to_json(self) -> dict:
         """The options as JSON values (None: the default that depends on other options)."""
@@ -337,6 +354,7 @@ class RunConfig:
         """The summary's ``config``: `to_json` with the horizon resolved."""
         d = self.to_json()
         d["horizon"] = self.resolved_horizon
+        d["points"] = self.resolved_points
         return d
 
 
@@ -446,7 +464,7 @@ def _help(opt: Option, role: str | None) -> str:
     text = opt.help
     default = opt.command_line_default
     if default is not None and default != () and "default" not in text:
-        text += f" (default {default})"
+        text += f" (default {default:g})" if isinstance(default, float) else f" (default {default})"
     if role is not None and opt.roles and role not in opt.roles:
         text += f" [used by: {', '.join(opt.roles)}]"
     return text

@@ -63,6 +63,14 @@ class ExperimentError(ValueError):
     """An experiment cannot run as asked (unknown name, bad option)."""
 
 
+#: The MPC of the paper's experiments (tables III–VI, figs. 7–10): one held input block over
+#: 0.16 s, N = 10, the paper's convex combination with ε = 1e-8 — the first round's defaults,
+#: kept so that every reproduced table is the paper's controller (docs/design.md section 5);
+#: the dynamics experiment compares them with today's defaults.
+PAPER_MPC = dict(points=10, blocks=1, combine="jacobi")
+PAPER_HORIZON_S = 0.16
+
+
 @dataclass
 class Options:
     """How to run the experiments: steps per closed loop (None: 200), transport, seed, the output
@@ -86,7 +94,9 @@ class Options:
 
     def config(self, **overrides) -> RunConfig:
         """The run configuration of one case: defaults, this invocation's options, overrides."""
-        kw = dict(steps=self.n_steps, seed=self.seed, transport=self.transport)
+        kw = dict(steps=self.n_steps, seed=self.seed, transport=self.transport, **PAPER_MPC)
+        if overrides.get("moves", "blocks") == "blocks":
+            kw["horizon"] = PAPER_HORIZON_S
         if self.estimator is not None:
             kw["estimator"] = self.estimator
         if self.noise is not None:
@@ -922,10 +932,45 @@ def _coop_figure(panels, path, P):
     return figures._save(fig, path)
 
 
+def exp_dynamics(model, opt: Options) -> ExperimentResult:
+    """Beyond the paper: settling, first-second mean, iterations (launcher/dynamics.py)."""
+    from launcher import dynamics
+
+    runs = [run_case(model, opt, label, cfg, tag="dynamics")
+            for label, cfg in dynamics.dynamics_cases(opt)]
+    rows = [dynamics.dynamics_row(r.label, r.traj, r.steps(), r.summary["bvls_limit_rms_m"])
+            for r in runs]
+    fig = dynamics.dynamics_figure(runs, opt.out / "dynamics.png")
+    old, new, cmpc = rows[0], rows[1], rows[3]
+    findings = [
+        f"The default DMPC settles at step {new['settle_step']} "
+        f"(first-round default: {old['settle_step']}), first-second mean "
+        f"{new['first_second_mean_um']:.2f} µm ({old['first_second_mean_um']:.2f}), final "
+        f"{new['final_rms_um']:.2f} µm, {new['above_limit_pct']:.2f} % above the static limit, "
+        f"with {new['iterations_mean']:.2f} iterations per step "
+        f"({100 * new['converged_fraction']:.0f} % stopped by the tolerance); the CMPC of the "
+        f"same settings settles at step {cmpc['settle_step']}.",
+        "The first samples are physics, not control: the plate starts at 150.6 µm and the "
+        "amplifiers saturate (150 V steps) in the first periods whatever the controller, so the "
+        "first-second mean has a floor near 31.9 µm (150.6 + ~104 + ~46 µm in the first three "
+        "samples, the limit after).",
+    ]
+    return ExperimentResult(
+        "dynamics", "From the initial condition to the static limit: settling and iterations",
+        "beyond the paper", ["case", "settle_step", "first_second_mean_um", "final_rms_um",
+                             "above_limit_pct", "largest_step_v", "iterations_mean",
+                             "converged_fraction"], rows,
+        notes=[f"{opt.n_steps}-step closed loops from the paper's initial condition, seed "
+               f"{opt.seed}. Settling: the first step from which the RMS stays within 5 % of its "
+               "final value (the mean of the last 20 steps); first-second mean over t ≤ 1 s; "
+               "largest step: max |u(k) − u(k−1)| over actuators and periods."],
+        figures=[fig], findings=findings)
+
+
 EXPERIMENTS = {
     "table3": exp_table3, "table4": exp_table4, "table5": exp_table5, "table6": exp_table6,
     "fig7": exp_fig7, "fig8": exp_fig8, "fig9": exp_fig9, "fig10": exp_fig10,
-    "moves": exp_moves, "cooperative": exp_cooperative,
+    "moves": exp_moves, "cooperative": exp_cooperative, "dynamics": exp_dynamics,
 }
 NAMES = tuple(EXPERIMENTS) + ("all",)
 

@@ -27,7 +27,7 @@ from controllers.prediction import prediction_matrices
 from controllers.reduced_model import (PredictionModelCache, build_centralized_model,
                                        build_prediction_model)
 from controllers.substructuring import DecompositionTree
-from coordinator.iteration import CooperativeIteration, shift_moves_for
+from coordinator.iteration import Combiner, make_combiner, shift_moves_for
 from launcher.config import ConfigError, RunConfig
 from plant.modal import MODAL_MAX_DOFS, ModalPlant
 from plant.model import ReflectorModel
@@ -141,12 +141,40 @@ class System:
             if self.cfg.estimator == "kalman":
                 self.make_observer(i)
 
-    def make_iteration(self) -> CooperativeIteration:
+    def make_iteration(self) -> Combiner:
+        """The coordinator's combiner of ``--combine`` (docs/design.md section 6)."""
         c = self.cfg
-        return CooperativeIteration(self.agent_inputs, self.model.n_inputs, self.settings.n_moves,
-                                    omega=c.omega, eps=c.eps, pmax=c.pmax, policy=c.policy,
-                                    u_min=self.model.u_min, u_max=self.model.u_max,
-                                    shift_moves=shift_moves_for(self.settings))
+        common = dict(pmax=c.pmax, policy=c.policy, u_min=self.model.u_min,
+                      u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings))
+        if self.combine_rule == "subspace":
+            return make_combiner("subspace", self.agent_inputs, self.model.n_inputs,
+                                 self.settings.n_moves, tol=c.tol, **common)
+        return make_combiner("jacobi", self.agent_inputs, self.model.n_inputs,
+                             self.settings.n_moves, omega=c.omega, eps=c.eps, **common)
+
+    @property
+    def shared_cost(self) -> bool:
+        """Every agent minimises the same function (the CMPC's, scaled by 1/S): the top level
+        with interaction ``all`` and the cooperative cost, or one agent."""
+        c = self.cfg
+        return len(self.agent_inputs) == 1 or (
+            c.level == "top" and c.interaction == "all" and c.cost == "cooperative")
+
+    @property
+    def combine_rule(self) -> str:
+        """The rule the run uses: ``--combine``, except that ``subspace`` needs a shared cost
+        and falls back to ``jacobi`` without one (`combine_note` says so)."""
+        return "jacobi" if self.cfg.combine == "subspace" and not self.shared_cost \
+            else self.cfg.combine
+
+    @property
+    def combine_note(self) -> str | None:
+        if self.combine_rule == self.cfg.combine:
+            return None
+        return (f"--combine subspace needs one cost shared by all agents (level top, "
+                f"interaction all, cost cooperative); level {self.cfg.level}, interaction "
+                f"{self.cfg.interaction}, cost {self.cfg.cost} give each agent its own: "
+                f"combining by jacobi (eq. 34, ω = {self.cfg.omega or '1/S'})")
 
     def make_plant(self) -> Plant:
         """The plant simulator. ``--clock realtime``: the modal plant (plant/modal.py: a period
@@ -291,7 +319,7 @@ class LazyModels(dict):
 
 
 def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
-    return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.points,
+    return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.resolved_points,
                        blocks=cfg.blocks, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
                        cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver)
 

@@ -26,33 +26,39 @@ def _state(meas, rm):
     return np.concatenate([meas.x[rm.retained], meas.v[rm.retained]])
 
 
-def test_dmpc_top_level_equals_cmpc_every_step(model):
-    """Cooperative cost, top-level models, iterated to ρ ≤ ε: u_DMPC == u_CMPC (Stewart 2010)."""
-    cfg = RunConfig(estimator="truth", noise=0.0, eps=1e-8, pmax=20000)
+@pytest.mark.parametrize("combine,tol", [("jacobi", {"eps": 1e-8}), ("subspace", {"tol": 1e-7})])
+def test_dmpc_top_level_equals_cmpc_every_step(model, combine, tol):
+    """Cooperative cost, top-level models, iterated to its tolerance by either rule:
+    u_DMPC == u_CMPC (Stewart 2010), Φ never rises, every iterate in the box."""
+    cfg = RunConfig(estimator="truth", noise=0.0, pmax=20000, combine=combine, **tol)
     dist = build_system(cfg, model)
     cent = build_system(RunConfig(controller="cmpc", estimator="truth", noise=0.0), model)
     mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
     cmpc = cent.make_mpc(1)
     it = dist.make_iteration()
+    assert it.name == combine
     plant = dist.make_plant()
+    iterations = []
     for k in range(50):
         meas = plant.measure()
         for m in mpcs.values():
             m.set_state(_state(meas, m.model))
         cmpc.set_state(_state(meas, cmpc.model))
-        u_c = cmpc.solve(np.zeros((model.n_inputs, 1))).U.ravel()
+        u_c = cmpc.solve(np.zeros((model.n_inputs, dist.settings.n_moves))).U[:, 0]
         U = it.start_step(k, {i: True for i in mpcs})
         cost = [mpcs[1].cost(mpcs[1].predicted_vector(U))]
         done = False
         while not done:
-            U, rho, done = it.combine({i: m.solve(U).U for i, m in mpcs.items()})
+            U, rho, done = it.combine({i: m.solve(U) for i, m in mpcs.items()})
             assert U.min() >= 0.0 and U.max() <= 150.0
             cost.append(mpcs[1].cost(mpcs[1].predicted_vector(U)))
-        assert max(rho.values()) <= 1e-8, f"step {k} did not converge in {it.p} iterations"
+        assert it.converged, f"step {k} did not converge in {it.p} iterations"
         assert np.all(np.diff(cost) <= 1e-12 * abs(cost[0])), f"Φ rose at step {k}"
+        iterations.append(it.p)
         u = it.command()
         np.testing.assert_allclose(u, u_c, rtol=1e-6, atol=1e-6 * 150.0, err_msg=f"step {k}")
         plant.step(u)
+    print(combine, "iterations per step", iterations)
 
 
 def test_inproc_run_directory_and_summary(tmp_path):

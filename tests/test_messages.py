@@ -48,6 +48,8 @@ def sample_messages(seed: int = 0) -> list:
                                    "converged": False, "note": "ok",
                                    "agents": {"1": 2.5e-4, "live": [1, 0, 1], "who": "x"}}),
         Telemetry("event", 9, {}),
+        Proposal(2, 5, 3, rng.uniform(0, 150, (3, 2)), -12.5, "solved", 17, 2.5e-4,
+                 rng.normal(size=(3, 2)), rng.normal(size=(6, 2)), -11.0),
     ]
 
 
@@ -96,13 +98,17 @@ def test_round_trip_keeps_special_floats_bit_exact():
 
 def test_wire_format_is_the_documented_one():
     m = wire(PROP)
-    assert m["schema"] == "proposal" and m["v"] == 1
+    assert m["schema"] == "proposal" and m["v"] == 2
+    assert m["grad"] is None and m["gd"] is None     # a proposal without subspace data
     assert m["U"]["dtype"] == "<f8" and m["U"]["shape"] == [3, 2]
     assert m["U"]["data"] == np.ascontiguousarray(PROP.U, "<f8").tobytes()
     live = wire(ACC)["live"]
     assert live == {"dtype": "|b1", "shape": [3], "data": b"\x01\x00\x01"}
     assert wire(MEAS)["x_true"]["shape"] == [7]
     assert wire(sample_messages()[1])["x_true"] is None
+    full = wire(sample_messages()[-1])
+    assert full["grad"]["shape"] == [3, 2] and full["gd"]["shape"] == [6, 2]
+    assert full["cost_accepted"] == -11.0
 
 
 def test_messages_are_frozen_and_own_their_arrays():
@@ -234,7 +240,7 @@ def test_missing_schema_and_expected_type():
     assert reject_kind(TEL.encode(), expected=Command) == "schema"
 
 
-@pytest.mark.parametrize("v", [2, 0, -1, "1", 1.0, True, None])
+@pytest.mark.parametrize("v", [1, 3, 0, -1, "2", 2.0, True, None])
 def test_wrong_version(v):
     m = wire(CMD)
     m["v"] = v

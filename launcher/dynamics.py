@@ -1,0 +1,96 @@
+"""The dynamics experiment (`launch.py experiment dynamics`, docs/design.md sections 5–6):
+how fast each controller takes the reflector from the paper's initial condition to its static
+limit, and what the cooperative iteration costs per step.
+
+Measures (pure functions below, tested in tests/test_dynamics.py):
+
+- settling step: the first step from which the RMS residual stays within ``band`` (5 %) of its
+  final value, the mean of the last ``tail`` (20) steps;
+- first-second mean: the mean RMS over the samples with t ≤ 1 s;
+- largest actuator step per period: max over k and actuators of |u(k) − u(k−1)| [V];
+- iterations per step (mean) and the fraction of steps stopped by the tolerance (not p_max).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+UM = 1e6
+
+
+def settling_step(rms, band: float = 0.05, tail: int = 20) -> int:
+    """The first step k from which |rms[j] − final| ≤ band·final for every j ≥ k, final the mean
+    of the last ``tail`` values (0 if the run never leaves the band)."""
+    rms = np.asarray(rms, dtype=float)
+    if rms.size == 0:
+        raise ValueError("settling_step needs at least one value")
+    final = rms[-min(tail, rms.size):].mean()
+    outside = np.flatnonzero(np.abs(rms - final) > band * abs(final))
+    return 0 if outside.size == 0 else int(outside[-1] + 1)
+
+
+def first_second_mean(t, rms, window_s: float = 1.0) -> float:
+    """Mean of the RMS values sampled at t ≤ ``window_s`` [s]."""
+    t, rms = np.asarray(t, dtype=float), np.asarray(rms, dtype=float)
+    return float(rms[t <= window_s + 1e-12].mean())
+
+
+def largest_step_v(u) -> float:
+    """max_k,j |u_j(k) − u_j(k−1)| [V] of a trajectory u (K+1, m) (row 0: before the first
+    command)."""
+    u = np.asarray(u, dtype=float)
+    return float(np.abs(np.diff(u, axis=0)).max()) if len(u) > 1 else 0.0
+
+
+def dynamics_row(label: str, traj: dict, steps: list, limit_m: float) -> dict:
+    """The table row of one run: the measures above from its trajectory and step records."""
+    rms = np.asarray(traj["rms_m"], dtype=float) * UM
+    iters = np.array([s["iterations"] for s in steps], dtype=float)
+    conv = np.array([bool(s["converged"]) for s in steps])
+    final = float(rms[-20:].mean())
+    return {"case": label, "settle_step": settling_step(rms),
+            "first_second_mean_um": first_second_mean(traj["t"], rms),
+            "final_rms_um": final, "above_limit_pct": 100.0 * (final / (limit_m * UM) - 1.0),
+            "largest_step_v": largest_step_v(traj["u"]),
+            "iterations_mean": float(iters.mean()) if iters.size else 0.0,
+            "converged_fraction": float(conv.mean()) if conv.size else 0.0}
+
+
+def dynamics_cases(opt):
+    """(label, RunConfig) of the compared controllers (same steps, seed and estimator)."""
+    from launcher.experiments import PAPER_HORIZON_S
+
+    new = dict(horizon=None, points=None, blocks=16, combine="subspace")
+    return [
+        ("DMPC, first-round default (Nu = 1, T = 0.16 s, jacobi)",
+         opt.config(horizon=PAPER_HORIZON_S, points=10, blocks=1, combine="jacobi")),
+        ("DMPC, default (16 one-period blocks, T = 0.32 s, subspace)", opt.config(**new)),
+        ("DMPC, paper literal (--moves free, jacobi)",
+         opt.config(moves="free", horizon=None, combine="jacobi")),
+        ("CMPC, default settings", opt.config(controller="cmpc", **new)),
+    ]
+
+
+def dynamics_figure(runs, path):
+    """RMS residual of every case and the voltages of sector 1 for two of them."""
+    from launcher import figures
+
+    plt = figures._plt()
+    fig, axes = plt.subplots(3, 1, figsize=(8.0, 9.0), sharex=True)
+    for run in runs:
+        axes[0].plot(run.traj["t"], np.asarray(run.traj["rms_m"]) * UM, lw=1.1, label=run.label)
+    axes[0].set_ylabel("RMS residual [µm]")
+    axes[0].set_ylim(20, 80)
+    axes[0].grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    for ax, run in zip(axes[1:], runs[:2]):
+        u = np.asarray(run.traj["u"])
+        for j in range(min(5, u.shape[1])):
+            ax.step(run.traj["t"], u[:, j], where="post", lw=1.0, label=f"actuator {j + 1}")
+        ax.set_ylabel("voltage [V]")
+        ax.set_title(f"{run.label}: sector 1", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, ncol=5)
+    axes[-1].set_xlabel("time [s]")
+    axes[-1].set_xlim(0, 1.0)
+    fig.tight_layout()
+    return figures._save(fig, path)

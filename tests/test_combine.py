@@ -1,0 +1,191 @@
+"""Combination rules of the cooperative iteration (coordinator/iteration.py): the subspace rule
+on random SPD box QPs (cost never rises, every iterate in the box, the centralized solution to
+1e-6), its coefficient QPs, the fallback, and jacobi == the paper's eq. 34 bit for bit."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from controllers.boxqp import BoxQP
+from coordinator.iteration import (COMBINERS, JacobiCombiner, SubspaceCombiner, box_qp,
+                                   coefficient_qp, make_combiner)
+
+LO, HI = 0.0, 150.0
+
+
+def random_problem(rng, sizes, nm, coupling):
+    """A shared cost Φ(u) = ½ uᵀGu + fᵀu over (m, nm) moves, agents owning ``sizes`` rows."""
+    m = sum(sizes)
+    n = m * nm
+    A = rng.normal(size=(n, n))
+    G = coupling * (A @ A.T) / n + np.diag(rng.uniform(0.5, 2.0, n))
+    f = -G @ rng.uniform(-60, 210, n)           # unconstrained optimum partly outside the box
+    bounds = np.cumsum([0, *sizes])
+    inputs = {i + 1: np.arange(bounds[i], bounds[i + 1]) for i in range(len(sizes))}
+    return G, f, inputs
+
+
+class Agents:
+    """Each agent's best response to U with the others fixed, and the data it sends."""
+
+    def __init__(self, G, f, inputs, nm):
+        self.G, self.f, self.inputs, self.nm = G, f, inputs, nm
+        self.cols = {i: (r[:, None] * nm + np.arange(nm)).ravel() for i, r in inputs.items()}
+        self.qp = {i: BoxQP(G[np.ix_(c, c)], LO, HI) for i, c in self.cols.items()}
+
+    def cost(self, U):
+        u = U.ravel()
+        return 0.5 * u @ self.G @ u + self.f @ u
+
+    def proposals(self, U, live=None):
+        u = U.ravel()
+        grad = self.G @ u + self.f
+        out = {}
+        for i, c in self.cols.items():
+            if live is not None and i not in live:
+                continue
+            q = grad[c] - self.G[np.ix_(c, c)] @ u[c]
+            ui = self.qp[i].solve(q).u
+            gd = (self.G[:, c] @ (ui - u[c])).reshape(U.shape)
+            out[i] = SimpleNamespace(U=ui.reshape(-1, self.nm), grad=grad[c].reshape(-1, self.nm),
+                                     gd=gd, cost_accepted=self.cost(U))
+        return out
+
+
+def centralized(G, f):
+    return BoxQP(G, LO, HI).solve(f).u
+
+
+@pytest.mark.parametrize("sizes,nm,coupling,seed", [
+    ((5, 5, 5, 5, 5, 5), 1, 4.0, 0), ((5, 5, 5, 5, 5, 5), 3, 2.0, 1), ((2, 3, 1), 2, 8.0, 2),
+    ((4, 4, 4, 4), 4, 1.0, 3), ((1,) * 12, 1, 3.0, 4)])
+def test_subspace_descends_in_the_box_to_the_centralized_solution(sizes, nm, coupling, seed):
+    rng = np.random.default_rng(seed)
+    G, f, inputs = random_problem(rng, sizes, nm, coupling)
+    agents = Agents(G, f, inputs, nm)
+    it = SubspaceCombiner(inputs, sum(sizes), nm, tol=0.0, pmax=10_000)
+    U = it.start_step(0, {i: True for i in inputs})
+    costs = [agents.cost(U)]
+    for _ in range(400):
+        U, rho, done = it.combine(agents.proposals(U))
+        assert U.min() >= LO and U.max() <= HI
+        costs.append(agents.cost(U))
+        if max(rho.values()) < 1e-9:
+            break
+    assert np.all(np.diff(costs) <= 1e-12 * np.abs(costs).max()), "the cost rose"
+    np.testing.assert_allclose(U.ravel(), centralized(G, f), atol=1e-6)
+    assert it.fallbacks == 0
+
+
+def test_subspace_beats_jacobi_on_a_coupled_problem():
+    rng = np.random.default_rng(7)
+    G, f, inputs = random_problem(rng, (5,) * 6, 2, 6.0)
+    agents = Agents(G, f, inputs, 2)
+    phi_star = agents.cost(centralized(G, f).reshape(-1, 2))
+    gaps = {}
+    for rule, kw in (("subspace", {"tol": 0.0}), ("jacobi", {"eps": 0.0})):
+        it = make_combiner(rule, inputs, 30, 2, pmax=1000, **kw)
+        U = it.start_step(0, {i: True for i in inputs})
+        for _ in range(10):
+            U, _, _ = it.combine(agents.proposals(U))
+        gaps[rule] = (agents.cost(U) - phi_star) / abs(phi_star)
+    assert gaps["subspace"] < 0.1 * gaps["jacobi"]
+
+
+def test_subspace_stop_is_the_relative_predicted_decrease():
+    rng = np.random.default_rng(3)
+    G, f, inputs = random_problem(rng, (3, 3), 1, 1.0)
+    agents = Agents(G, f, inputs, 1)
+    it = SubspaceCombiner(inputs, 6, 1, tol=1e-3, pmax=100)
+    U = it.start_step(0, {1: True, 2: True})
+    done = False
+    while not done:
+        before = agents.cost(U)
+        U, _, done = it.combine(agents.proposals(U))
+        assert it.predicted_decrease == pytest.approx(before - agents.cost(U), rel=1e-6, abs=1e-9)
+    assert it.converged and it.p < 100
+    assert it.predicted_decrease <= 1e-3 * abs(before)
+
+
+def test_subspace_falls_back_to_jacobi_when_costs_differ_or_data_is_missing():
+    rng = np.random.default_rng(4)
+    G, f, inputs = random_problem(rng, (2, 2), 1, 1.0)
+    agents = Agents(G, f, inputs, 1)
+    it = SubspaceCombiner(inputs, 4, 1, pmax=10)
+    U0 = it.start_step(0, {1: True, 2: True})
+    props = agents.proposals(U0)
+    props[2].cost_accepted += 1.0                      # agent 2 minimises another function
+    U, _, _ = it.combine(props)
+    expected = U0 + 0.5 * (np.vstack([props[1].U, props[2].U]) - U0)
+    np.testing.assert_allclose(U, expected, rtol=1e-12)
+    assert it.fallbacks == 1
+    U, _, _ = it.combine({i: p.U for i, p in agents.proposals(U).items()})   # no data
+    assert it.fallbacks == 2 and U.min() >= LO and U.max() <= HI
+
+
+def test_subspace_dead_agent_follows_the_policy_and_others_go_on():
+    rng = np.random.default_rng(5)
+    G, f, inputs = random_problem(rng, (2, 2, 2), 1, 2.0)
+    agents = Agents(G, f, inputs, 1)
+    it = SubspaceCombiner(inputs, 6, 1, tol=0.0, pmax=50, policy="zero")
+    U = it.start_step(0, {1: True, 2: False, 3: True})
+    assert np.all(U[2:4] == 0)
+    for _ in range(3):
+        U, rho, _ = it.combine(agents.proposals(U, live={1, 3}))
+        assert np.all(U[2:4] == 0) and set(rho) == {1, 3}
+    it.drop_agent(3)
+    assert np.all(it.U[4:6] == 0) and it.live_agents() == [1]
+
+
+def test_box_qp_matches_the_reference_solver():
+    rng = np.random.default_rng(6)
+    for n in (1, 3, 6, 12):
+        A = rng.normal(size=(n, n))
+        H = A @ A.T + 0.1 * np.eye(n)
+        b = rng.normal(size=n) * 10
+        lo, hi = -rng.uniform(0, 2, n), rng.uniform(0.5, 3, n)
+        x = box_qp(H, b, lo, hi)
+        ref = BoxQP(H, lo, hi).solve(b).u
+        np.testing.assert_allclose(x, ref, atol=1e-9)
+
+
+def test_coefficient_qp_is_feasible_and_optimal():
+    """Against a fine check of the KKT conditions: no feasible direction lowers the objective."""
+    rng = np.random.default_rng(8)
+    n, N = 4, 40
+    A = rng.normal(size=(n, N))
+    U = rng.uniform(10, 140, N)
+    M = rng.normal(size=(n, n))
+    H, b = M @ M.T + np.eye(n), rng.normal(size=n) * 50
+    x = coefficient_qp(H, b, A, U, LO, HI, np.zeros(n))
+    v = U + A.T @ x
+    assert v.min() >= LO - 1e-9 and v.max() <= HI + 1e-9
+    obj = lambda y: b @ y + 0.5 * y @ H @ y
+    for _ in range(2000):                     # random feasible points are never better
+        y = x + rng.normal(size=n) * rng.choice([1e-3, 1e-1, 1.0])
+        w = U + A.T @ y
+        if w.min() >= LO and w.max() <= HI:
+            assert obj(y) >= obj(x) - 1e-9
+
+
+def test_jacobi_reproduces_eq_34_bit_for_bit():
+    """The paper's rule as it was written before the combiner seam (the reference below)."""
+    inputs = {1: [0, 1], 2: [2], 3: [3, 4]}
+    rng = np.random.default_rng(9)
+    it = JacobiCombiner(inputs, 5, 3, omega=0.3, eps=0.0, pmax=100)
+    U_ref = it.start_step(0, {1: True, 2: True, 3: True})
+    for _ in range(20):
+        props = {i: rng.uniform(-20, 170, (len(r), 3)) for i, r in inputs.items()}
+        U, rho, _ = it.combine(props)
+        for i, rows in inputs.items():
+            Ui = np.clip(props[i].reshape(len(rows), 3), 0.0, 150.0)
+            new = 0.3 * Ui + (1.0 - 0.3) * U_ref[rows]
+            assert rho[i] == float(np.linalg.norm(new - U_ref[rows]))
+            U_ref[rows] = new
+        assert np.array_equal(U, U_ref)
+
+
+def test_registry_names_every_rule():
+    assert list(COMBINERS) == ["subspace", "jacobi"]
+    with pytest.raises(ValueError, match="combination rule"):
+        make_combiner("gauss-seidel", {1: [0]}, 1, 1)
