@@ -10,12 +10,19 @@ Every iteration is kept in ``records``; on the bus the step's telemetry is its l
 record and its step record, both published after the command (nothing is encoded or published
 for telemetry between two iterations: the hot path carries only Accepted and Proposal).
 
-Agents are live while their liveliness token exists. A token that disappears mid-step, or a
-proposal missing at the iteration deadline (``deadline_s``; None = wait, as in the
-deterministic in-process run), drops the agent for the rest of the step: its actuators follow the
-failure policy and the others go on. With ``step_budget_s`` (real time) the iteration also stops
-once the step has used that much time: every iterate is box-feasible, so it can be applied. An agent whose token exists at the start of a step is live
-for that step (a restarted agent rejoins at the next step).
+Liveliness is a claim, a proposal is proof. A (re)appearing token makes an agent a candidate:
+it is asked and waited for at the next step. A token that disappears mid-step, or a proposal
+missing at the iteration deadline (``deadline_s``; None = wait, as in the deterministic
+in-process run), drops the agent for the rest of the step: its actuators follow the failure
+policy and the others go on. An agent that missed a deadline is also *suspended*: it is no
+longer waited for, only probed (its bit set in the step's first Accepted, so a responsive
+process answers), until a valid proposal of the current step arrives (live again from the next
+step) or its token reappears (a new process: a candidate). So a hung agent or a stale token
+costs at most one deadline per episode, not one per step; each miss is a WARNING in the log
+and an ``agent-late`` event. With ``adaptive_deadline`` (``--clock sim`` without an explicit
+``--iteration-deadline``) the deadline follows the measured iteration time
+(`_follow_iteration_time`). With ``step_budget_s`` (real time) the iteration also stops once
+the step has used that much time: every iterate is box-feasible, so it can be applied.
 """
 from __future__ import annotations
 
