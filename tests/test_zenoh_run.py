@@ -2,6 +2,7 @@
 loopback (a free port, multicast scouting off)."""
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -212,7 +213,7 @@ def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
             if (tmp_path / "logs" / "plant.log").exists() and len(kids) >= 8 and \
                     "step" in (tmp_path / "logs" / "plant.log").read_text() + "step":
                 line = proc.stderr.readline()
-                if "step" in line:
+                if re.search(r"step\s+\d+/", line):       # a progress line: it is stepping
                     break
             time.sleep(0.2)
         assert len(kids) == 8, kids
