@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds and print the final table")
     p.add_argument("--once", action="store_true",
                    help="no live display: gather briefly (or for --duration), print one table")
-    p.set_defaults(handler="coordinator.monitor:monitor")
+    # a monitor is interactive: an endpoint where nothing answers is said within 5 s
+    p.set_defaults(handler="coordinator.monitor:monitor", connect_timeout=5.0)
 
     p = sub.add_parser("bench", help="speed and scaling benchmarks: DIR/bench.json + bench.md")
     p.add_argument("--quick", action="store_true", help="a short version (for tests)")

@@ -902,11 +902,6 @@ def monitor(args) -> int:
         return render(state, width=console.width, height=console.height)
 
     try:
-        if record is None and options.connect and not _linked(transport, CONNECT_CHECK_S):
-            print(f"monitor: error: nothing answers at {', '.join(options.connect)} (no Zenoh "
-                  f"link within {CONNECT_CHECK_S:.0f} s): is a run there, started with --listen "
-                  "at that endpoint?", file=sys.stderr)
-            return 2
         if record is not None:
             startup_from_record()
             state.total_steps = _positive_or_none(record.get("steps"))
@@ -935,21 +930,6 @@ def monitor(args) -> int:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     return 0
-
-
-CONNECT_CHECK_S = 5.0      # --connect: a link to the endpoint must come up within this
-
-
-def _linked(transport, within_s: float) -> bool:
-    """Whether the session links to any Zenoh router or peer within ``within_s`` seconds."""
-    info = transport.session.info
-    t_end = time.monotonic() + within_s
-    while True:
-        if list(info.routers_zid()) or list(info.peers_zid()):
-            return True
-        if time.monotonic() >= t_end:
-            return False
-        time.sleep(0.1)
 
 
 def _positive_or_none(v) -> int | None:

@@ -171,7 +171,7 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
                    "no such scenario 'nope'")
     one_line_error(cli("monitor", "--duration", "-1"), "--duration")
     one_line_error(cli("monitor", "--connect", "tcp/127.0.0.1:1", "--once"),
-                   "nothing answers at tcp/127.0.0.1:1")
+                   "cannot reach", "tcp/127.0.0.1:1", "within 5 s")   # the monitor's default
     one_line_error(cli("agent", "--id", "1", "--run-config", str(tmp_path / "none.json")),
                    "--run-config")
     one_line_error(cli("export-model", "--out", "/proc/no/such/dir"), "export-model",
