@@ -441,7 +441,7 @@ def check_agents(scenario: str, agents: int) -> None:
 
 def run_section_values(scenario: str) -> dict:
     """The scenario's ``[run]`` section, validated against the option table."""
-    return scenario_info(scenario)[1]
+    return dict(scenario_info(scenario)[1])
 
 
 def validate_run_section(section: dict, source: str) -> dict:
@@ -501,8 +501,6 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     kw.update(run_section_values(scenario))
     kw.update(given)
     kw["scenario"] = scenario
-    if "agents" not in given and "agents" not in run_section_values(scenario):
-        kw["agents"] = None
     return RunConfig(**kw)
 
 
