@@ -806,7 +806,7 @@ def _find_local_run(namespace, until, show) -> dict | None:
         runs = local_runs(namespace)
         ready = [r for r in runs if isinstance(r.get("endpoint"), str)]
         if ready:
-            return ready[0]
+            return dict(ready[0], _others=len(runs) - 1)
         text = (f"waiting for run pid {runs[0]['pid']}: {runs[0].get('phase') or 'starting'}"
                 if runs else no_run_text(namespace))
         if text != shown:
@@ -872,6 +872,9 @@ def monitor(args) -> int:
             options = BusOptions(namespace=record["namespace"], connect=(record["endpoint"],),
                                  multicast_scouting=False, **secure)
             where = f"the run of pid {record['pid']} on this machine, {record['endpoint']}"
+            if record["_others"]:
+                where += (f"; the newest of {record['_others'] + 1} local runs: --namespace NS "
+                          "picks another")
         else:
             where = describe_bus(options)
         state = MonitorState(options.namespace, where=where)

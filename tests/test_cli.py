@@ -388,3 +388,24 @@ def test_monitor_finds_a_local_run_with_no_options_in_80x24(tmp_path):
         if mon is not None and mon.isalive():
             mon.kill(signal.SIGTERM)
             mon.close(force=True)
+
+
+def test_local_run_records(tmp_path, monkeypatch):
+    from coordinator import local_runs
+
+    monkeypatch.setenv(local_runs.ENV, str(tmp_path / "reg"))
+    assert local_runs.local_runs() == []
+    mine = local_runs.RunRecord(namespace="dmpc", steps=200, agents=6, phase="starting")
+    assert oct((tmp_path / "reg").stat().st_mode & 0o777) == "0o700"
+    assert oct(mine.path.stat().st_mode & 0o777) == "0o600"
+    mine.update(phase="starting the processes", endpoint="tcp/127.0.0.1:5")
+    dead = tmp_path / "reg" / "run-999999999.json"               # a launcher that was killed
+    dead.write_text(json.dumps({"pid": 999999999, "namespace": "dmpc", "started": 1e12}))
+    (tmp_path / "reg" / "run-junk.json").write_text("{ not json")
+    runs = local_runs.local_runs()
+    assert [r["pid"] for r in runs] == [os.getpid()]
+    assert runs[0]["endpoint"] == "tcp/127.0.0.1:5" and runs[0]["steps"] == 200
+    assert not dead.exists()                                      # the stale record went
+    assert local_runs.local_runs("other/ns") == []
+    mine.remove()
+    assert local_runs.local_runs() == []
