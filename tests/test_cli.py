@@ -49,10 +49,15 @@ def one_line_error(proc, *needles):
 def test_every_option_is_an_option_of_run_and_of_every_role():
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices
-    for command in ("run", "plant", "coordinator", "agent"):
-        flags = {s for a in sub[command]._actions for s in a.option_strings}
+    flags = {command: {s for a in sub[command]._actions for s in a.option_strings}
+             for command in ("run", "plant", "coordinator", "agent")}
+    for command in flags:
         for opt in options():
-            assert opt.flags[0] in flags, (command, opt.name)
+            assert opt.flags[0] in flags[command], (command, opt.name)
+    # a role takes nothing that run does not, but its process wiring
+    wiring = {"--id", "--run-config", "--parent-pid", "--offline-cache"}
+    for role in ("plant", "coordinator", "agent"):
+        assert flags[role] - wiring <= flags["run"], flags[role] - wiring - flags["run"]
     # the options the roles used to own are run options now, and run passes them on
     argv = ["run", "--on-coordinator-loss", "ramp", "--step-budget", "0.004",
             "--iteration-deadline", "2.5", "--ready-timeout", "90", "--idle-timeout", "30",
