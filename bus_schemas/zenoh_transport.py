@@ -282,21 +282,35 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
                         f"and exit 2 (default {DEFAULT_CONNECT_TIMEOUT_S:g}; 0 = wait for ever)")
     g.add_argument("--mode", choices=("auto", *MODES), default="auto",
                    help="Zenoh mode of this process's session (default auto: router when it "
-                        "listens (--listen) and connects to nobody, i.e. it is the meeting point "
-                        "of the run and forwards between roles that cannot reach each other; "
-                        "else peer)")
+                        "only listens (--listen, no --connect): the run's meeting point, which "
+                        "forwards between the roles linked to it; client when it only connects: "
+                        "all its traffic goes through that router, so it works where hosts "
+                        "reach only the router's host, and a cut-off host never stalls it; peer "
+                        "when it does both: direct links to every role it can reach)")
     return parser
 
 
 def resolve_mode(mode: str, connect, listen, config_file=None) -> str:
-    """``--mode auto``: a process that listens and connects to nobody is the run's meeting
-    point, so it runs as a Zenoh router (it forwards between the roles linked to it that cannot
-    link to each other: a hub host); everything else is a peer (full mesh where reachable). A
-    Zenoh config file keeps its own mode."""
+    """``--mode auto`` (docs/runtime.md, Topology):
+
+    - listens and connects to nobody: the run's meeting point, a Zenoh **router** (it forwards
+      between the roles linked to it, which then need not reach each other: a hub host);
+    - connects and does not listen: a **client** of that router (Zenoh 1.9+ routers forward
+      between clients, not between peers that cannot link to each other; and only the router
+      holds links to other hosts, so a cut-off host never stalls this role: measured, a peer
+      with a link to a cut host stopped receiving from the lease expiry until the link came back);
+    - both (or neither): a **peer**, linking directly to every role it can reach (full mesh;
+      what `launch.py run` gives its children on one machine).
+
+    A Zenoh config file keeps its own mode."""
     if mode != "auto":
         return mode
-    if listen and not connect and config_file is None:
+    if config_file is not None:
+        return "peer"
+    if listen and not connect:
         return "router"
+    if connect and not listen:
+        return "client"
     return "peer"
 
 

@@ -16,6 +16,7 @@ code the in-process run uses; this module is only the loop around it:
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import gc
 import json
 import logging
@@ -281,6 +282,55 @@ def _exit_now(rc: int) -> None:
     os._exit(rc)
 
 
+# ------------------------------------------------------------------ who is there (issue 13)
+GONE_GRACE_S = 10.0     # a role gone before the run's end is waited for this long
+START_MARGIN_S = 30.0   # the plant and agents wait the coordinator's ready timeout plus this
+
+
+def _start_timeout(cfg) -> float | None:
+    """How long the plant and the agents wait for the coordinator before it is an error
+    (None with --allow-missing: as long as it takes)."""
+    return None if cfg.allow_missing else ready_timeout(cfg) + START_MARGIN_S
+
+
+def _never_joined(not_ready) -> list:
+    return [keys.ROLE_COORDINATOR if role == keys.ROLE_COORDINATOR else f"agent-{i}"
+            for role, i in not_ready]
+
+
+class _Presence:
+    """The liveliness of the roles a role depends on (``names``: token key -> role name).
+
+    A role that leaves the bus before the run's end (its token disappears: a crash, or a
+    partition whose link lease expired) is not the end of the run: the others wait
+    `GONE_GRACE_S` for it to come back (a healed link: Zenoh reconnects and the token
+    reappears) before they stop."""
+
+    def __init__(self, role: str, names: dict):
+        self.role = role
+        self.names = names
+        self.seen: set = set()
+        self.gone_since: dict = {}
+
+    def watch(self, item) -> None:
+        if not (isinstance(item, LivelinessEvent) and item.key in self.names):
+            return
+        name = self.names[item.key]
+        if item.alive:
+            if name in self.gone_since:
+                log.info("%s: the %s is back after %.1f s", self.role, name,
+                         time.monotonic() - self.gone_since.pop(name))
+            self.seen.add(name)
+        elif name in self.seen and name not in self.gone_since:
+            log.warning("%s: the %s left the bus (or its host is cut off); waiting up to %.0f s "
+                        "for it to come back", self.role, name, GONE_GRACE_S)
+            self.gone_since[name] = time.monotonic()
+
+    def gone_for_good(self) -> bool:
+        now = time.monotonic()
+        return any(now - t > GONE_GRACE_S for t in self.gone_since.values())
+
+
 # -------------------------------------------------------------------------------- the roles
 @_role_entry
 def plant_main(args) -> int:
@@ -292,10 +342,17 @@ def plant_main(args) -> int:
     node = PlantNode(transport, system.make_plant(), system.limits(), steps=cfg.steps,
                      agents=system.agent_ids, namespace=bus_opts.namespace,
                      publish_state=cfg.estimator == "truth", clock=cfg.clock,
-                     on_coordinator_loss=cfg.on_coordinator_loss)
+                     on_coordinator_loss=cfg.on_coordinator_loss,
+                     start_timeout_s=_start_timeout(cfg))
     node.start()
     log.info("plant ready, waiting for the coordinator and agents %s", list(system.agent_ids))
     why = _serve(transport, node, stop, args, lambda: node.finished)
+    never_joined = _never_joined(node.not_ready) if node.not_ready else []
+    if never_joined:
+        why = "not-ready"
+        log.error("plant: not started after %.0f s: never joined: %s (the coordinator goes live "
+                  "only once it has seen every agent: see its log; --allow-missing to go on "
+                  "without them)", node.start_timeout_s, ", ".join(never_joined))
     if why == "done":                    # let the last measurement reach the others
         t_end = time.monotonic() + 0.5
         while time.monotonic() < t_end and transport.receive(0.05) is not None:
@@ -310,7 +367,7 @@ def plant_main(args) -> int:
             "rejected_commands": node.plant.rejected_commands,
             "deadline_misses": node.deadline_misses,
             "command_latency_ms": [1e3 * s for s in node.command_latency_s],
-            "events": node.events, "loop": dict(LOOP_STATS)})
+            "events": node.events, "never_joined": never_joined, "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -339,19 +396,19 @@ def coordinator_main(args) -> int:
                            adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None)
     node.allow_missing = cfg.allow_missing
     node.start()
-    plant_seen = {"up": False, "gone": False}
-
-    def watch(item):
-        if isinstance(item, LivelinessEvent) and item.key == keys.alive(bus_opts.namespace,
-                                                                        keys.ROLE_PLANT, 0):
-            plant_seen["up" if item.alive else "gone"] = True
-
+    plant = _Presence("coordinator", {keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant"})
     why = _serve(transport, node, stop, args,
-                 lambda: node.finished or (plant_seen["up"] and plant_seen["gone"]), watch)
+                 lambda: node.finished or plant.gone_for_good(), plant.watch)
+    if why == "done" and not node.finished:
+        why = "plant-gone"
+    never_joined = [f"agent-{i}" for i in node.not_ready or ()]
+    if never_joined:
+        why = "not-ready"
     log.info("coordinator stops: %s at step %d", why, node.k)
     _write_json(_out_path(args, "coordinator.json"), {
         "why": why, "records": node.records, "events": node.events,
-        "rejected": node.rejects.counts, "loop": dict(LOOP_STATS)})
+        "rejected": node.rejects.counts, "never_joined": never_joined,
+        "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -371,16 +428,28 @@ def agent_main(args) -> int:
     node = AgentNode(transport, args.id, mpc, observer, system.limits(),
                      namespace=bus_opts.namespace)
     node.start()
-    others = {keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant",
-              keys.alive(bus_opts.namespace, keys.ROLE_COORDINATOR, 0): "coordinator"}
-    seen, gone = set(), set()
+    others = _Presence(f"agent {args.id}", {
+        keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant",
+        keys.alive(bus_opts.namespace, keys.ROLE_COORDINATOR, 0): "coordinator"})
+    start_timeout = _start_timeout(cfg)
+    t_start = time.monotonic()
 
-    def watch(item):
-        if isinstance(item, LivelinessEvent) and item.key in others:
-            (seen if item.alive else gone).add(others[item.key])
+    def never_saw_coordinator() -> bool:
+        return (start_timeout is not None and "coordinator" not in others.seen
+                and time.monotonic() - t_start > start_timeout)
 
     log.info("agent %d ready", args.id)
-    why = _serve(transport, node, stop, args, lambda: bool(seen & gone), watch)
+    # the end: the run's last measurement, or the plant / coordinator gone and not back
+    why = _serve(transport, node, stop, args,
+                 lambda: node.k >= cfg.steps or others.gone_for_good()
+                 or never_saw_coordinator(), others.watch)
+    if why == "done" and never_saw_coordinator():
+        why = "not-ready"
+        log.error("agent %d: the coordinator never went live within %.0f s (it waits for every "
+                  "agent; can this host reach it, directly or through a router?); stopping "
+                  "(--allow-missing to keep waiting)", args.id, start_timeout)
+    elif why == "done" and node.k < cfg.steps:
+        why = "peer-gone"
     log.info("agent %d stops: %s after %d proposals", args.id, why, node.proposals_sent)
     _write_json(_out_path(args, f"agent-{args.id}.json"), {
         "why": why, "proposals": node.proposals_sent, "failed_solves": node.failed_solves,

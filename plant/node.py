@@ -13,7 +13,10 @@ same object runs in one process over the in-process bus and as its own OS proces
 If the coordinator's liveliness token disappears after the start, the plant applies its
 ``on_coordinator_loss`` policy (``hold`` the last command, or ``ramp`` to 0 V over
 ``ramp_s``), says so in an event, and keeps stepping until the run's last step: nothing waits
-forever for a dead coordinator.
+forever for a dead coordinator. When its token comes back (a healed partition), the plant
+*resumes*: a ``coordinator-back`` event, and the coordinator's commands are applied again from
+the first one for a step published from then on (the coordinator's next step starts from the
+newest measurement, warm-started from its last accepted trajectory); until then the policy.
 
 Readiness handshake: measurement 0 is published once the coordinator and every expected agent
 have declared their liveliness tokens (no sleeps).
@@ -43,7 +46,7 @@ class PlantNode:
                  agents=(), namespace: str = keys.DEFAULT_NAMESPACE,
                  publish_state: bool = False, clock: str = "sim",
                  on_coordinator_loss: str = "hold", ramp_s: float = 1.0, now=None,
-                 agent_grace_s: float = 5.0):
+                 agent_grace_s: float = 5.0, start_timeout_s: float | None = None):
         if clock not in ("sim", "realtime"):
             raise ValueError(f"clock must be sim or realtime, not {clock!r}")
         if on_coordinator_loss not in ("hold", "ramp"):
@@ -81,6 +84,9 @@ class PlantNode:
         if clock == "realtime":
             plant.unit_response()            # offline: the superposition of prepare_period
         self._coordinator_since = None       # when the coordinator's token appeared
+        self.start_timeout_s = start_timeout_s   # never started by then: not_ready, finished
+        self.not_ready = None                # [(role, id)] never seen, when that ended the run
+        self._t_created = self._now()
 
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -149,6 +155,12 @@ class PlantNode:
         (self.alive.add if ev.alive else self.alive.discard)(who)
         if who == (keys.ROLE_COORDINATOR, 0):
             self._coordinator_since = self._now() if ev.alive else None
+        if who == (keys.ROLE_COORDINATOR, 0) and ev.alive and self.coordinator_lost \
+                and not self.finished:
+            # it is back (a healed partition, a restarted coordinator): its commands are
+            # applied again from the first one for a step published from now on
+            self.coordinator_lost = False
+            self._event({"event": "coordinator-back", "k": self.plant.k})
         if (who == (keys.ROLE_COORDINATOR, 0) and not ev.alive and self.started
                 and not self.finished and not self.coordinator_lost):
             self.coordinator_lost = True
@@ -169,6 +181,14 @@ class PlantNode:
         everyone = self.waiting_for <= self.alive
         coordinator_decided = (self._coordinator_since is not None
                                and self._now() - self._coordinator_since >= self.agent_grace_s)
+        if (not everyone and not coordinator_decided and self.start_timeout_s is not None
+                and self._now() - self._t_created > self.start_timeout_s):
+            self.not_ready = sorted(self.waiting_for - self.alive)
+            self._event({"event": "not-ready", "never_joined": [
+                keys.ROLE_COORDINATOR if role == keys.ROLE_COORDINATOR else f"agent-{i}"
+                for role, i in self.not_ready]})
+            self.finished = True
+            return
         if everyone or coordinator_decided:
             if not everyone:
                 missing = sorted(i for role, i in self.waiting_for - self.alive

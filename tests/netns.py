@@ -100,6 +100,21 @@ class Lab:
         self.links.append((a, b, ia, ib))
         return addr
 
+    def addresses(self, host: str) -> dict[str, str]:
+        """{neighbour: this host's address on the link to it}."""
+        out = {}
+        for n, (a, b, _, _) in enumerate(self.links, start=1):
+            if host == a:
+                out[b] = f"10.77.{n}.1"
+            elif host == b:
+                out[a] = f"10.77.{n}.2"
+        return out
+
+    def run(self, host: str, argv: list, timeout: float = 20) -> subprocess.CompletedProcess:
+        """Run a short command in ``host`` (e.g. ping) and return its result."""
+        return subprocess.run(["ip", "netns", "exec", self.hosts[host], *map(str, argv)],
+                              capture_output=True, text=True, timeout=timeout)
+
     def _link(self, a: str, b: str) -> tuple:
         for la, lb, ia, ib in self.links:
             if {la, lb} == {a, b}:
@@ -241,3 +256,19 @@ def _k_of(payload: bytes) -> int:
 
 if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "probe":
     probe_main(sys.argv[2], sys.argv[3])
+
+
+try:                                    # the fixture, for test modules that import it
+    import pytest
+
+    @pytest.fixture
+    def lab(tmp_path):
+        """A `Lab` in ``tmp_path/lab``; skipped (with the reason) where namespaces cannot be
+        made; everything it made is removed at the end of the test."""
+        reason = skip_reason()
+        if reason is not None:
+            pytest.skip(f"no network namespaces here: {reason}")
+        with Lab(tmp_path / "lab") as the_lab:
+            yield the_lab
+except ImportError:                     # `python tests/netns.py probe ...` needs no pytest
+    pass
