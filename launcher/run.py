@@ -185,7 +185,11 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
 
 def _live_monitor(namespace: str, cfg: RunConfig):
     """A rich Live view of the run, fed with the launcher's own bus items (coordinator/monitor.py),
-    sized to the terminal; returns (live, on_item, state)."""
+    sized to the terminal; returns (live, on_item, on_phase): fold a bus item, show a start-up
+    phase. Rich redraws from its own thread (so elapsed times tick while nothing arrives): a
+    lock keeps it from rendering the state while it is folded."""
+    import threading
+
     from rich.console import Console
     from rich.live import Live
 
@@ -194,36 +198,38 @@ def _live_monitor(namespace: str, cfg: RunConfig):
     console = Console(file=sys.stderr)
     state = MonitorState(namespace, where="this run")
     state.set_startup("starting", time.monotonic(), steps=cfg.steps, agents=cfg.n_agents)
+    lock = threading.Lock()
 
     def view():
-        return render(state, width=console.width, height=console.height)
+        with lock:
+            return render(state, width=console.width, height=console.height)
 
     live = Live(view(), console=console, refresh_per_second=4, transient=False,
                 get_renderable=view)
     live.start()
-    last = [0.0]
 
     def on_item(item):
-        now = time.monotonic()
-        state.fold(item, now)
-        if now - last[0] > 0.2:
-            last[0] = now
-            live.refresh()
-    return live, on_item, state
+        with lock:
+            state.fold(item, time.monotonic())
+
+    def on_phase(text):
+        with lock:
+            state.set_startup(text, time.monotonic())
+    return live, on_item, on_phase
 
 
-def _phase_reporter(record, state, stream):
+def _phase_reporter(record, show, stream):
     """``on_phase(text, **info)`` of a CLI run: into the local-run record (the monitor reads
-    it; ``endpoint=``: where the run's bus is), the live view's state, and progress lines on
-    ``stream`` (None: quiet)."""
+    it; ``endpoint=``: where the run's bus is), the live view (``show(text)``), and progress
+    lines on ``stream`` (None: quiet)."""
     t0 = time.perf_counter()
 
     def on_phase(text, **info):
         if record is not None:
             record.update(phase=text, **{k: v for k, v in info.items()
                                          if k in ("endpoint", "keys") and v is not None})
-        if state is not None:
-            state.set_startup(text, time.monotonic())
+        if show is not None:
+            show(text)
         if stream is not None:
             stream.write(f"  {text}  ({time.perf_counter() - t0:5.1f} s)\n")
             stream.flush()
@@ -257,20 +263,20 @@ def run(args) -> int:
         out_dir = claim_run_dir(args.out, replace=args.force)
     except (ValueError, BusConfigError) as e:       # ConfigError, ScenarioError, --out
         return error(e)
-    live = state = record = None
+    live = show = record = None
     progress = None if args.quiet else _progress_printer()
     on_item = None
     if cfg.transport == "zenoh":
         record = RunRecord(namespace=bus.namespace, run_dir=str(out_dir), steps=cfg.steps,
                            agents=cfg.n_agents, scenario=cfg.scenario, phase="starting")
         if not args.no_monitor and not args.quiet and sys.stderr.isatty():
-            live, on_item, state = _live_monitor(bus.namespace, cfg)
+            live, on_item, show = _live_monitor(bus.namespace, cfg)
             progress = None
     stream = None if (args.quiet or live is not None) else sys.stderr
     if stream is not None:
         stream.write(f"launch.py run: {cfg.controller.upper()}, {cfg.n_agents} agents, "
                      f"{cfg.steps} steps ({cfg.transport}); run directory {out_dir}\n")
-    on_phase = _phase_reporter(record, state, stream)
+    on_phase = _phase_reporter(record, show, stream)
     interrupted = False
     try:
         summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus,
