@@ -414,3 +414,48 @@ def test_local_run_records(tmp_path, monkeypatch):
     assert local_runs.local_runs("other/ns") == []
     mine.remove()
     assert local_runs.local_runs() == []
+
+
+def test_run_live_view_in_80x24_shows_the_startup_then_every_agent(tmp_path):
+    """`launch.py run` on a terminal: the start-up phases first (the model, the offline
+    matrices, agents joining k of S), then every agent, the step total and the events line,
+    each frame within 80 columns."""
+    import pexpect
+
+    env = dict(os.environ, REFLECTOR_RUNS_DIR=str(tmp_path / "registry"))
+    env.pop("COLUMNS", None)
+    env.pop("LINES", None)
+    proc = pexpect.spawn(sys.executable, ["launch.py", "run", "--steps", "60", "--estimator",
+                                          "truth", "--out", str(tmp_path / "run"),
+                                          "--namespace", f"test/live{os.getpid()}"],
+                         cwd=str(ROOT), env=env, dimensions=(24, 80), encoding="utf-8",
+                         codec_errors="replace")
+    screen = Screen(24, 80)
+    seen_startup, seen_agents = set(), False
+    try:
+        deadline = time.monotonic() + 300
+        while proc.isalive() and time.monotonic() < deadline:
+            try:
+                screen.feed(proc.read_nonblocking(100000, timeout=0.5))
+            except pexpect.TIMEOUT:
+                pass
+            except pexpect.EOF:
+                break
+            text = screen.text()
+            for phase in ("offline matrices for 6 agents", "agents joined"):
+                if "starting: " + phase in text or ("starting: " in text and phase in text):
+                    seen_startup.add(phase)
+            if re.search(r"step \d+ of 60", text) and "events: " in text and \
+                    all(re.search(rf"^\s+{i} live\s+yes", text, re.M) for i in range(1, 7)):
+                seen_agents = True
+        proc.expect(pexpect.EOF, timeout=120)
+    finally:
+        if proc.isalive():
+            proc.kill(signal.SIGINT)
+            proc.close(force=True)
+    proc.close()
+    assert proc.exitstatus == 0, screen.text()
+    assert seen_startup == {"offline matrices for 6 agents", "agents joined"}, seen_startup
+    assert seen_agents, screen.text()
+    assert screen.max_width <= 80
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["steps"] == 60
