@@ -266,7 +266,7 @@ def run(args) -> int:
     live = show = record = None
     progress = None if args.quiet else _progress_printer()
     on_item = None
-    if cfg.transport == "zenoh":
+    if cfg.transport == "zenoh" and cfg.controller in ("dmpc", "cmpc"):   # a bus to watch
         record = RunRecord(namespace=bus.namespace, run_dir=str(out_dir), steps=cfg.steps,
                            agents=cfg.n_agents, scenario=cfg.scenario, phase="starting")
         if not args.no_monitor and not args.quiet and sys.stderr.isatty():
