@@ -274,8 +274,9 @@ def run(args) -> int:
             progress = None
     stream = None if (args.quiet or live is not None) else sys.stderr
     if stream is not None:
-        stream.write(f"launch.py run: {cfg.controller.upper()}, {cfg.n_agents} agents, "
-                     f"{cfg.steps} steps ({cfg.transport}); run directory {out_dir}\n")
+        agents = f"{cfg.n_agents} agents, " if cfg.controller in ("dmpc", "cmpc") else ""
+        stream.write(f"launch.py run: {cfg.controller.upper()}, {agents}{cfg.steps} steps "
+                     f"({cfg.transport}); run directory {out_dir}\n")
     on_phase = _phase_reporter(record, show, stream)
     interrupted = False
     try:
