@@ -40,7 +40,7 @@ def test_agents_load_the_launchers_matrices_instead_of_recomputing(model, tmp_pa
         np.testing.assert_array_equal(got.cost_terms.HQH, want.cost_terms.HQH)
         z = np.linspace(-1e-4, 1e-4, got.F.shape[1])
         got.set_state(z), want.set_state(z)
-        U = np.full((model.n_inputs, 1), 70.0)
+        U = np.full((model.n_inputs, got.settings.n_moves), 70.0)
         assert got.solve(U).U.tolist() == want.solve(U).U.tolist()
 
 

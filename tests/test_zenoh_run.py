@@ -164,8 +164,11 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     t = threading.Thread(target=attack, daemon=True)
     t.start()
     try:
+        # --insecure: this drill is about the decoders, so the outside peer must get in (with
+        # the default keystore it cannot even link: tests/test_security.py)
         summary, _, traj = execute(RunConfig(**{**cfg.__dict__, "transport": "zenoh"}),
-                                   run_dir=tmp_path, bus=bus(ns, [f"tcp/127.0.0.1:{port}"]))
+                                   run_dir=tmp_path, bus=bus(ns, [f"tcp/127.0.0.1:{port}"]),
+                                   insecure=True)
     finally:
         stop.set()
         t.join(timeout=10)
