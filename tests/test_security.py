@@ -367,3 +367,30 @@ def test_hand_started_roles_meet_at_the_secure_router(stores, tmp_path):
     assert router.returncode == 0
     assert json.loads((tmp_path / "coordinator.json").read_text())["why"] == "done"
     assert len(np.load(tmp_path / "plant.npz")["rms_m"]) == 7
+
+
+def test_run_refuses_a_bad_keystore_or_plain_endpoints_in_one_line(stores, tmp_path):
+    ks, _ = stores
+    small = create_keystore(tmp_path / "small", 2)
+    cases = [(["--keys", str(tmp_path / "none")], "does not exist"),
+             (["--keys", str(ks.path), "--insecure"], "exclude"),
+             (["--keys", str(small.path)], "no certificate for 'agent-3'"),
+             (["--listen", "tcp/127.0.0.1:0"], "TLS only")]
+    for n, (extra, words) in enumerate(cases):
+        p = subprocess.run([sys.executable, "launch.py", "run", "--steps", "2", "--no-monitor",
+                            "--no-multicast", "--quiet", "--out", str(tmp_path / f"run{n}"),
+                            *extra], cwd=ROOT, capture_output=True, text=True, timeout=180)
+        assert p.returncode == 2 and words in p.stderr, (extra, p.stderr)
+        assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+@pytest.mark.slow
+def test_insecure_run_says_so(tmp_path):
+    out = tmp_path / "plain"
+    p = subprocess.run([sys.executable, "launch.py", "run", "--steps", "3", "--no-monitor",
+                        "--no-multicast", "--insecure", "--namespace", "plain", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["security"]["tls"] is False and "INSECURE" in s["security"]["note"]
+    assert "INSECURE" in p.stdout
