@@ -102,6 +102,23 @@ def acl(namespace: str, n_agents: int) -> dict:
             "subjects": subjects, "policies": policies}
 
 
+def file_listen_endpoints(config_file) -> list:
+    """The listen endpoints a user's Zenoh config file names (none when it leaves Zenoh's
+    default). `launch.py run` adds them to its own router's: they are where the operator wants
+    the run reachable, so only the launcher listens there, never every role."""
+    import zenoh
+
+    from .zenoh_transport import BusConfigError
+
+    if config_file is None:
+        return []
+    try:
+        conf = zenoh.Config.from_file(str(config_file))
+    except zenoh.ZError as e:
+        raise BusConfigError(f"cannot load Zenoh config {str(config_file)!r}: {e}") from None
+    return _endpoints(conf, "listen/endpoints") or []
+
+
 def _endpoints(conf, key) -> list | None:
     """The endpoint list at ``key`` when it is a plain list (set by a file or an option);
     None when it is Zenoh's per-mode default."""

@@ -181,8 +181,12 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
 
     port = free_loopback_port()
     endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{port}"
+    from bus_schemas.zenoh_config import file_listen_endpoints
+
+    listen = tuple(dict.fromkeys((endpoint, *bus.listen,
+                                  *file_listen_endpoints(bus.config_file))))
     session = ZenohTransport(BusOptions(namespace=bus.namespace, connect=bus.connect,
-                                        listen=(endpoint, *bus.listen), mode="router",
+                                        listen=listen, mode="router",
                                         config_file=bus.config_file,
                                         multicast_scouting=False, keys=keystore,
                                         cert="launcher" if keystore is not None else None,

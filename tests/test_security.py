@@ -394,3 +394,36 @@ def test_insecure_run_says_so(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["security"]["tls"] is False and "INSECURE" in s["security"]["note"]
     assert "INSECURE" in p.stdout
+
+
+@pytest.mark.slow
+def test_a_users_zenoh_config_with_a_listen_endpoint_is_the_launchers_only(stores, tmp_path):
+    """issue 12: a TLS listen endpoint in --zenoh-config made every role bind the same port.
+    Now only the launcher listens there; each role has its own endpoint and the run works."""
+    port = free_port()
+    user = tmp_path / "zenoh.json5"
+    user.write_text('{ // a site file\n listen: { endpoints: ["tls/127.0.0.1:%d"] },\n'
+                    ' transport: { unicast: { accept_timeout: 9000 } } }\n' % port)
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "launch.py", "run", "--steps", "30",
+                             "--no-monitor", "--no-multicast", "--quiet", "--namespace",
+                             "userconf", "--out", str(out), "--zenoh-config", str(user)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    reachable = False
+    try:
+        while proc.poll() is None and not reachable:      # the launcher listens there
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                reachable = True
+            except OSError:
+                time.sleep(0.2)
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert reachable
+    logs = "".join(f.read_text(errors="replace") for f in (out / "logs").glob("*.log"))
+    assert "Address already in use" not in logs
+    assert json.loads((out / "summary.json").read_text())["steps"] == 30
