@@ -184,9 +184,9 @@ class PlantNode:
         if (not everyone and not coordinator_decided and self.start_timeout_s is not None
                 and self._now() - self._t_created > self.start_timeout_s):
             self.not_ready = sorted(self.waiting_for - self.alive)
-            self._event({"event": "not-ready", "never_joined": [
+            self._event({"event": "not-ready", "never_joined": ", ".join(
                 keys.ROLE_COORDINATOR if role == keys.ROLE_COORDINATOR else f"agent-{i}"
-                for role, i in self.not_ready]})
+                for role, i in self.not_ready)})
             self.finished = True
             return
         if everyone or coordinator_decided:
