@@ -242,9 +242,48 @@ def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
 
 def _open(bus_opts, role: str) -> ZenohTransport:
     try:
+        if bus_opts.keys is not None and bus_opts.mode == "router":
+            return _open_behind_hub(bus_opts)
         return ZenohTransport(bus_opts)
     except BusConfigError as e:
         raise ConfigError(str(e)) from None
+
+
+def _open_behind_hub(opts) -> ZenohTransport:
+    """A role that is the run's meeting point (``--mode auto``: it listens and connects to
+    nobody, so it is the router) under a keystore. Zenoh's access control judges a message by
+    the certificate of the link it came over, so the node that forwards the others' messages
+    must present the one certificate they accept forwarded messages from, ``launcher``
+    (bus_schemas/zenoh_config.py): this process opens a router session with it on the role's
+    --listen endpoints (so this host needs launcher.pem and launcher.key too), and the role's
+    own session, with its own certificate and so its own rights, is a peer linked to that
+    router over loopback. Both close together."""
+    import dataclasses
+
+    from bus_schemas.keystore import LAUNCHER
+
+    proto, addr = opts.listen[0].split("/", 1)
+    host, port = addr.rsplit(":", 1)
+    if port == "0":
+        raise BusConfigError(f"--listen {opts.listen[0]}: the run's meeting point needs a fixed "
+                             "port (the others --connect to it)")
+    local = f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]", "*") else opts.listen[0]
+    hub = ZenohTransport(dataclasses.replace(opts, cert=LAUNCHER))
+    try:
+        own = ZenohTransport(dataclasses.replace(opts, mode="peer", connect=(local,),
+                                                 listen=(f"{proto}/127.0.0.1:0",)))
+    except BaseException:
+        hub.close()
+        raise
+    close_own = own.close
+
+    def close() -> None:
+        close_own()
+        hub.close()
+    own.close = close
+    log.info("meeting point: router session with the launcher certificate on %s; this role "
+             "links to it as a peer with its own", ", ".join(opts.listen))
+    return own
 
 
 def _system(cfg, args):

@@ -427,3 +427,34 @@ def test_a_users_zenoh_config_with_a_listen_endpoint_is_the_launchers_only(store
     logs = "".join(f.read_text(errors="replace") for f in (out / "logs").glob("*.log"))
     assert "Address already in use" not in logs
     assert json.loads((out / "summary.json").read_text())["steps"] == 30
+
+
+@pytest.mark.slow
+def test_a_listening_role_is_a_secure_meeting_point_for_clients(stores, tmp_path):
+    """README's several-hosts way under a keystore: the plant only listens (so it is the
+    run's router, `--mode auto`) and the others only connect (clients: everything goes through
+    it). The plant process forwards with a router session of the launcher certificate, its own
+    session keeps the plant's rights; the run completes and equals the in-process run."""
+    ks, _ = stores
+    port = free_port()
+    common = ["--steps", "6", "--estimator", "truth", "--no-multicast", "--namespace", "hubrole",
+              "--out", str(tmp_path), "--idle-timeout", "60", "--keys", str(ks.path)]
+    procs = [subprocess.Popen([sys.executable, "launch.py", "plant", *common, "--listen",
+                               f"tls/127.0.0.1:{port}"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)]
+    for role, extra in [("coordinator", []), *[("agent", ["--id", str(i)]) for i in range(1, 7)]]:
+        procs.append(subprocess.Popen([sys.executable, "launch.py", role, *common, *extra,
+                                       "--connect", f"tls/127.0.0.1:{port}"], cwd=ROOT,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+    try:
+        assert procs[0].wait(timeout=240) == 0, procs[0].stderr.read().decode()[-2000:]
+        for p in procs[1:]:
+            assert p.wait(timeout=60) == 0, p.stderr.read().decode()[-2000:]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+    _, _, ref = execute(RunConfig(steps=6, estimator="truth"))
+    np.testing.assert_allclose(np.load(tmp_path / "plant.npz")["rms_m"], ref["rms_m"], rtol=0,
+                               atol=1e-9)
