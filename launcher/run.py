@@ -288,7 +288,13 @@ def run(args) -> int:
             _discard_if_empty(out_dir)
         return error(e)
     except RunFailed as e:
-        print(f"launch.py run: the run failed: {e}", file=sys.stderr)
+        result = getattr(e, "result", None)
+        if result is not None:                # nothing lost: the steps done are written
+            out = write_run(out_dir, *result)
+            print_summary(result[0], out)
+        print(f"launch.py run: the run failed: {e}"
+              + (f"; the steps done are in {out_dir}" if result is not None else ""),
+              file=sys.stderr)
         return 1
     except Interrupted as e:
         summary, records, traj = e.result

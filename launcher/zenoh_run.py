@@ -260,6 +260,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     t_start = time.monotonic()
     last_k = -1
     interrupted = False
+    failed = None
     try:
         children.spawn("coordinator", _role_argv("coordinator", run_dir, endpoint, bus,
                                                  keystore=keystore))
@@ -316,9 +317,23 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     except KeyboardInterrupt:
         interrupted = True
         signal.signal(signal.SIGINT, signal.SIG_IGN)       # a second Ctrl-C: let them finish
+    except RunFailed as e:
+        failed = e
     finally:
         children.stop_all()
         session.close()
+    if failed is not None:
+        # nothing lost: the steps done, from the roles' files or what the bus showed, go with
+        # the failure (launch.py run writes them into the run directory and exits 1)
+        try:
+            failed.result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
+                                    rejects, build_s, seen=seen, role_kills=role_kills,
+                                    exit_codes={n: p.returncode for n, p in children.procs.items()})
+            failed.result[0]["security"] = security_summary(security)
+            failed.result[0]["failed"] = str(failed)
+        except (RunFailed, OSError, KeyError, ValueError, IndexError):
+            failed.result = None                 # nothing of the steps to summarize
+        raise failed
     if interrupted:
         from launcher.run import Interrupted
 

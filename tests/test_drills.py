@@ -116,3 +116,19 @@ def test_a_hung_agent_costs_one_deadline_and_is_reported(tmp_path):
     log = (out / "logs" / "coordinator.log").read_text()
     assert "WARNING" in log and "agent 3 missed the iteration deadline" in log
     assert "late / hung agents" in p.stdout
+
+
+@pytest.mark.slow
+def test_a_run_out_of_time_still_keeps_the_steps_done(tmp_path):
+    """The launcher's time budget ends the run: RunFailed carries the summary of the steps
+    done (launch.py run writes it into the run directory and exits 1)."""
+    from bus_schemas.zenoh_transport import BusOptions
+    from launcher.config import RunConfig
+    from launcher.zenoh_run import RunFailed, run_zenoh
+
+    with pytest.raises(RunFailed, match="did not finish") as ei:
+        run_zenoh(RunConfig(steps=100000, transport="zenoh"), tmp_path,
+                  BusOptions(namespace="budget", multicast_scouting=False), timeout_s=45.0)
+    summary, records, traj = ei.value.result
+    assert summary["steps"] > 5 and len(traj["rms_m"]) == summary["steps"] + 1
+    assert "did not finish" in summary["failed"] and summary["security"]["tls"]
