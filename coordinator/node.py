@@ -42,7 +42,8 @@ log = logging.getLogger(__name__)
 
 # the adaptive iteration deadline of --clock sim (CoordinatorNode._follow_iteration_time)
 DEADLINE_FACTOR = 20.0
-DEADLINE_FLOOR_S = 0.25
+DEADLINE_FLOOR_S = 1.0      # never tighter than the old fixed deadline: under load (2 cores,
+                            # load average 13) single iterations of the paper case took 0.8 s
 DEADLINE_WINDOW = 101
 DEADLINE_MIN_SAMPLES = 20
 

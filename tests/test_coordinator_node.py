@@ -1,5 +1,7 @@
 """The coordinator's readiness (coordinator/node.py) on the in-process bus: it declares its
 token only when every agent is live, or after the ready timeout, and then names the absent."""
+import pytest
+
 from bus_schemas import keys
 from bus_schemas.transport import InProcBus
 from coordinator.node import CoordinatorNode
@@ -162,23 +164,35 @@ def test_a_reappearing_token_makes_a_candidate_again():
 
 
 def test_the_sim_deadline_follows_the_measured_iteration_time():
-    """Iterations of 2 ms: after the warm-up the deadline is max(floor, 20 × median), so a
-    hung agent costs 0.25 s, not the 1 s of the start."""
+    """--clock sim: DEADLINE_FACTOR x the running median of on-time iterations, at least the
+    floor, the configured value until DEADLINE_MIN_SAMPLES are in; a late iteration (one that
+    ended at a deadline) is not a sample."""
     from coordinator import node as node_mod
 
+    system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(),
+                           system.limits(), deadline_s=3.0, adaptive_deadline=True)
+    for _ in range(node_mod.DEADLINE_MIN_SAMPLES - 1):
+        node._follow_iteration_time(0.2)
+    assert node.deadline_s == 3.0                          # not enough samples yet
+    node._follow_iteration_time(0.2)
+    assert node.deadline_s == pytest.approx(node_mod.DEADLINE_FACTOR * 0.2)   # 4 s: a slow run
+    node._late_this_iteration = True
+    node._follow_iteration_time(50.0)                      # a deadline wait: not a sample
+    assert node.deadline_s == pytest.approx(node_mod.DEADLINE_FACTOR * 0.2)
+    for _ in range(node_mod.DEADLINE_WINDOW):
+        node._follow_iteration_time(0.002)                 # a fast run: the floor
+    assert node.deadline_s == node_mod.DEADLINE_FLOOR_S
+    fixed = CoordinatorNode(InProcBus().endpoint("c2"), system.make_iteration(),
+                            system.limits(), deadline_s=3.0)
+    for _ in range(50):
+        fixed._follow_iteration_time(0.2)
+    assert fixed.deadline_s == 3.0                         # --iteration-deadline: fixed
+
+
+def test_a_hung_agent_late_in_the_run_costs_one_deadline():
     system = build_system(RunConfig(steps=30, estimator="truth", noise=0.0))
-
-    class SlowClock(FakeClock):                 # every read is 0.1 ms later: iterations cost time
-        def __call__(self):
-            self.t += 1e-4
-            return self.t
-
-    clock = SlowClock()
-    coord, plant, waited = _loop(system, clock, 30, hung=(), adaptive=True)
-    assert plant.finished and not waited
-    assert coord.deadline_s == node_mod.DEADLINE_FLOOR_S       # 20 × a fraction of a ms < floor
-    coord2, _, waited2 = _loop(system, SlowClock(), 30, hung={5}, adaptive=True, deadline=1.0,
-                               hang_from=20)
-    assert len(waited2) == 1                                   # one deadline in all ...
-    assert waited2[0][1] <= node_mod.DEADLINE_FLOOR_S + 1e-3   # ... of the adaptive length
-    assert [e["k"] for e in coord2.events if e["event"] == "agent-late"] == [20]
+    coord, plant, waited = _loop(system, FakeClock(), 30, hung={5}, adaptive=True, deadline=1.0,
+                                 hang_from=20)
+    assert plant.finished and len(waited) == 1              # one deadline in all
+    assert [e["k"] for e in coord.events if e["event"] == "agent-late"] == [20]
