@@ -338,6 +338,14 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
         progress(f"TLS cost failed: {tls['error']}")
     res["sections"]["tls"] = tls
 
+    progress("across hosts: the distributed step with the roles in two network namespaces")
+    try:                                  # benchmarks/bench_hosts.py (issue 13)
+        from benchmarks import bench_hosts
+
+        res["sections"]["hosts"] = bench_hosts.run(20 if quick else 200, out / "hosts-runs")
+    except Exception as e:  # noqa: BLE001
+        res["sections"]["hosts"] = _error(e)
+
     progress("solver: box QP vs DAQP / OSQP")
     try:
         sol = section_solver(quick)
@@ -506,6 +514,20 @@ def format_markdown(res: dict) -> str:
               f"{_f(tls['tls_step_ms']['p99'])} / {_f(tls['insecure_step_ms']['p99'])} ms "
               f"({_f(tls['cost_pct_median'], '{:+.1f}')} % at the median"
               + ("; over 10 % of the step" if tls.get("over_10_pct") else "") + ").", ""]
+
+    hosts = s.get("hosts", {})
+    if hosts.get("available"):
+        one, two = hosts["one_host"], hosts["two_hosts"]
+        L += ["## Across hosts", "",
+              f"Paper case, {hosts['agents']} agents, clock sim, every role started by hand in "
+              f"network namespaces ({hosts['transport']}; benchmarks/bench_hosts.py): step "
+              f"median / p99 {_f(one['step_ms']['median'])} / {_f(one['step_ms']['p99'])} ms "
+              f"all in one namespace, {_f(two['step_ms']['median'])} / "
+              f"{_f(two['step_ms']['p99'])} ms with the plant in one and the rest in another "
+              f"(×{_f(hosts['two_over_one_median'])} at the median; one machine, launch.py run: "
+              f"{_f(dist.get('step_ms', {}).get('median'))} ms).", ""]
+    elif hosts:
+        L += ["## Across hosts", "", f"Not measured: {hosts.get('note') or hosts.get('error')}.", ""]
 
     bus = s.get("bus", {})
     if "exchanges" in bus:

@@ -99,6 +99,31 @@ def test_plant_host_as_hub_for_hosts_that_reach_only_it(lab, tmp_path):
     np.testing.assert_allclose(traj["rms_m"], _reference_rms(), rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
+def test_several_routers_a_site_behind_the_coordinators_router(lab, tmp_path):
+    """H (plant, router) - B (coordinator, a router too: --mode router, listens and connects)
+    - C (agents, reach only B): agent → B's router → H's router; same RMS as one machine."""
+    cache = _cache(tmp_path, RunConfig(steps=8, estimator="truth"))
+    for h in "hbc":
+        lab.host(h)
+    hb, _ = lab.link("h", "b")
+    bc, c = lab.link("b", "c")
+    assert lab.run("c", ["ping", "-c", "1", "-W", "1", hb]).returncode != 0
+    common = _common(tmp_path, SIM, "routers", cache)
+    procs = {"plant": lab.start("h", "plant", ["plant", *common, "--out", tmp_path / "h",
+                                               "--listen", f"tcp/{hb}:{PORT}"])}
+    procs["coordinator"] = lab.start("b", "coordinator", [
+        "coordinator", *common, "--out", tmp_path / "b", "--mode", "router",
+        "--listen", f"tcp/{bc}:{PORT}", "--connect", f"tcp/{hb}:{PORT}"])
+    for i in range(1, 7):
+        procs[f"agent-{i}"] = lab.start("c", f"agent-{i}", [
+            "agent", "--id", i, *common, "--out", tmp_path / "c", "--connect", f"tcp/{bc}:{PORT}"])
+    codes = _ended(lab, procs, 240)
+    assert codes == dict.fromkeys(procs, 0), codes
+    traj = np.load(tmp_path / "h" / "plant.npz")
+    np.testing.assert_allclose(traj["rms_m"], _reference_rms(), rtol=0, atol=1e-9)
+
+
 def test_a_role_pointed_at_an_unreachable_endpoint_says_so_and_exits_2(lab, tmp_path):
     lab.host("a"), lab.host("b")
     a, _ = lab.link("a", "b")                       # nothing listens on a
