@@ -502,9 +502,11 @@ class Measurement(_MessageBase):
 class Proposal(_MessageBase):
     """Agent i -> coordinator: U_i^{p*} (m_i, Nu) [V] for iteration p (1..) of step k, with the
     data of the subspace combination (docs/design.md section 6): ``grad`` (m_i, Nu) the own-block
-    gradient ∇_i Φ_i at the accepted U^{p−1}, ``gd`` (m, Nu) G_{:,i} d_i on the global rows, and
+    gradient ∇_i Φ_i at the accepted U^{p−1}, ``gd`` (m_i, m, Nu) the products G_{:,j} d_j of its
+    direction d_i = U_i* − U_i^{p−1} restricted to each own actuator j (global rows), and
     ``cost_accepted`` Φ_i(U^{p−1}); ``grad`` and ``gd`` None: no such data (the coordinator
-    then combines that iteration by eq. 34)."""
+    then combines that iteration by eq. 34). ``gshift`` (m, Nu), at p = 1 only: G_{:,i} δ_i for
+    δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift."""
 
     agent_id: int
     k: int
@@ -517,11 +519,12 @@ class Proposal(_MessageBase):
     grad: np.ndarray | None = None
     gd: np.ndarray | None = None
     cost_accepted: float = 0.0
+    gshift: np.ndarray | None = None
 
     SCHEMA: ClassVar[str] = "proposal"
     FIELDS: ClassVar[tuple[str, ...]] = ("agent_id", "k", "p", "U", "cost", "status",
                                          "pivots", "solve_time_s", "grad", "gd",
-                                         "cost_accepted")
+                                         "cost_accepted", "gshift")
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -543,10 +546,14 @@ class Proposal(_MessageBase):
             s(self, "grad", _freeze_float_array("grad", self.grad, 2))
             if self.grad.shape != self.U.shape:
                 raise MessageError("shape", f"grad has shape {self.grad.shape}, U {self.U.shape}")
-            s(self, "gd", _freeze_float_array("gd", self.gd, 2))
-            if self.gd.shape[1] != self.U.shape[1]:
-                raise MessageError("shape", f"gd has {self.gd.shape[1]} moves, U {self.U.shape[1]}")
+            s(self, "gd", _freeze_float_array("gd", self.gd, 3))
+            if self.gd.shape[0] != self.U.shape[0] or self.gd.shape[2] != self.U.shape[1]:
+                raise MessageError("shape", f"gd has shape {self.gd.shape}, U {self.U.shape}")
         s(self, "cost_accepted", _check_float("cost_accepted", self.cost_accepted))
+        if self.gshift is not None:
+            s(self, "gshift", _freeze_float_array("gshift", self.gshift, 2))
+            if self.gd is None or self.gshift.shape != self.gd.shape[1:]:
+                raise MessageError("shape", "gshift needs gd and its shape")
 
     def _wire_fields(self) -> dict[str, Any]:
         return {"agent_id": self.agent_id, "k": self.k, "p": self.p,
@@ -554,7 +561,8 @@ class Proposal(_MessageBase):
                 "pivots": self.pivots, "solve_time_s": self.solve_time_s,
                 "grad": None if self.grad is None else _array_to_wire(self.grad),
                 "gd": None if self.gd is None else _array_to_wire(self.gd),
-                "cost_accepted": self.cost_accepted}
+                "cost_accepted": self.cost_accepted,
+                "gshift": None if self.gshift is None else _array_to_wire(self.gshift)}
 
     @classmethod
     def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Proposal":
@@ -572,12 +580,18 @@ class Proposal(_MessageBase):
             raise MessageError("value", "grad and gd come together or not at all")
         if grad is not None:
             grad = _array_from_wire("grad", grad, F8, own)
-            gd = _array_from_wire("gd", gd, F8, (limits.n_inputs, limits.n_moves))
+            gd = _array_from_wire("gd", gd, F8, (limits.agent_inputs(agent_id), limits.n_inputs,
+                                                 limits.n_moves))
         cost_accepted = _check_float("cost_accepted", m["cost_accepted"])
+        gshift = m["gshift"]
+        if gshift is not None:
+            if gd is None:
+                raise MessageError("value", "gshift needs gd")
+            gshift = _array_from_wire("gshift", gshift, F8, (limits.n_inputs, limits.n_moves))
         if not 0 <= pivots <= MAX_PIVOTS:
             raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_PIVOTS}")
         return cls._validated(agent_id, k, p, U, cost, status, pivots, solve_time_s, grad, gd,
-                              cost_accepted)
+                              cost_accepted, gshift)
 
 
 @dataclass(frozen=True, eq=False)

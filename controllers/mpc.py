@@ -102,8 +102,9 @@ class Proposal:
     iterations: int        # pivots (Lemke) or active-set iterations
     solve_time_s: float
     grad: np.ndarray       # (m_i, n_moves) ∇_i Φ_i at the accepted U (before the solve)
-    gd: np.ndarray         # (m, n_moves) G_{:,i} d_i, d_i = U_i* − U_i, on the global rows
+    gd: np.ndarray         # (m_i, m, n_moves) G_{:,j} d_j per own actuator j, d = U_i* − U_i
     cost_accepted: float   # Φ_i at the accepted U
+    gshift: np.ndarray | None = None   # (m, n_moves) G_{:,i} (U_i^alt − U_i), or None
 
 
 def output_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int) -> np.ndarray:
@@ -229,12 +230,14 @@ class LocalMPC:
         """Φ_i = ½ Uᵀ G U + fᵀ U + c(z) for the predicted moves (m_pred·nm,) (eq. 43)."""
         return 0.5 * float(U_pred @ (self.G @ U_pred)) + float(self._f @ U_pred) + self._cz
 
-    def solve(self, U_global: np.ndarray) -> Proposal:
+    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None) -> Proposal:
         """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50.
 
         Also the data of the coordinator's subspace combination (docs/design.md section 6): the
-        own-block gradient g_i = G_ii U_i + q at the accepted moves, w_i = G_{:,i} d_i for
-        d_i = U_i* − U_i on the global (m, nm) rows, and Φ_i at the accepted moves.
+        own-block gradient g_i = G_ii U_i + q at the accepted moves, for d_i = U_i* − U_i the
+        products G_{:,j} d_j of its part on each own actuator j (m_i, m, nm; global rows), and
+        Φ_i at the accepted moves; with
+        ``U_alt`` (m, nm) (the previous step's unshifted trajectory) also G_{:,i} (U_i^alt − U_i).
         """
         t0 = time.perf_counter()
         U_pred = self.predicted_vector(U_global)
@@ -246,10 +249,18 @@ class LocalMPC:
         own = U_pred[self.own_cols]
         grad = self.G_own @ own + q
         cost_accepted = self.cost(U_pred)
-        gd = np.zeros((self.n_inputs, nm))
-        gd[self.model.input_ids] = (self.G_cols_own @ (res.u - own)).reshape(-1, nm)
+        d = (res.u - own).reshape(-1, nm)
+        gd = np.zeros((d.shape[0], self.n_inputs, nm))
+        for j in range(d.shape[0]):            # one direction per own actuator
+            gd[j, self.model.input_ids] = (self.G_cols_own[:, j * nm:(j + 1) * nm]
+                                           @ d[j]).reshape(-1, nm)
+        gshift = None
+        if U_alt is not None:
+            gshift = np.zeros((self.n_inputs, nm))
+            alt = self.predicted_vector(U_alt)[self.own_cols]
+            gshift[self.model.input_ids] = (self.G_cols_own @ (alt - own)).reshape(-1, nm)
         U_pred[self.own_cols] = res.u
         return Proposal(U=res.u.reshape(-1, nm), cost=self.cost(U_pred),
                         status=res.status.name, iterations=int(res.iterations),
                         solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=gd,
-                        cost_accepted=cost_accepted)
+                        cost_accepted=cost_accepted, gshift=gshift)

@@ -53,6 +53,7 @@ class AgentNode:
         self.fresh = StaleFilter()
         self.k = -1                  # step of the last measurement used
         self._pending: Accepted | None = None
+        self._final = (-2, None)     # (k, U) of the last finished step's accepted trajectory
         self.proposals_sent = 0
         self.failed_solves = 0
         self._token = None
@@ -93,18 +94,22 @@ class AgentNode:
             self._on_accepted(pending)
 
     def _on_accepted(self, acc: Accepted) -> None:
+        if acc.done:                     # U(t_k): the next step's unshifted alternative
+            self._final = (acc.k, acc.U)
+            return
         if acc.k > self.k:
             self._pending = acc          # its measurement has not arrived yet
             return
         if acc.k < self.k or acc.done or not acc.live[self.id - 1]:
             return
-        prop = self.mpc.solve(acc.U)
+        alt = self._final[1] if acc.p == 0 and self._final[0] == acc.k - 1 else None
+        prop = self.mpc.solve(acc.U, alt)
         if prop.status != "SOLVED":
             self.failed_solves += 1
         msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
                        status=prop.status, pivots=prop.iterations,
                        solve_time_s=prop.solve_time_s, grad=prop.grad, gd=prop.gd,
-                       cost_accepted=prop.cost_accepted)
+                       cost_accepted=prop.cost_accepted, gshift=prop.gshift)
         self.bus.publish(self._key_prop, msg.encode())
         self.proposals_sent += 1
 

@@ -69,6 +69,7 @@ class Combiner:
         self.u_min, self.u_max = float(u_min), float(u_max)
         self.n_moves, self.shift_moves = int(n_moves), int(shift_moves)
         self.U = np.zeros((n_inputs, self.n_moves))           # accepted U^p
+        self.previous = self.U                                # U(t_{k−1}), unshifted
         self.last_command = np.zeros(n_inputs)
         self.live = {i: True for i in self.agents}
         self.k = -1
@@ -82,7 +83,7 @@ class Combiner:
         self.k, self.p = int(k), 0
         self.converged, self.residual = False, 0.0
         self.live = {i: bool(live.get(i, False)) for i in self.agents}
-        U = self.U
+        U = self.previous = self.U                            # U(t_{k−1}), before the shift
         if self.shift_moves >= self.n_moves:
             U = np.repeat(U[:, -1:], self.n_moves, axis=1)
         elif self.shift_moves > 0:
@@ -200,52 +201,52 @@ def shift_moves_for(settings) -> int:
 
 
 class SubspaceCombiner(Combiner):
-    """Exact minimisation of the cooperative cost over the agents' directions and the previous
-    step (docs/design.md section 6).
+    """Exact minimisation of the cooperative cost over the agents' directions, the warm start's
+    alternative and the previous step (docs/design.md section 6).
 
     With a shared cost Φ(U) = ½ Uᵀ G U + fᵀ U + c (every agent's Φ_i is the same function: the
     top level with interaction ``all`` and the cooperative cost, where Φ_i = Φ_CMPC / S), agent i
-    answers the accepted U^{p−1} with its best response U_i* and, in the same message, its
-    direction's data: the own-block gradient g_i = ∇_i Φ(U^{p−1}), the column-block product
-    w_i = G_{:,i} d_i of its direction d_i = U_i* − U_i^{p−1}, and Φ(U^{p−1}). The coordinator
-    then knows Φ exactly on U^{p−1} + span{d_1 … d_S, s} (s = the previous step U^{p−1} − U^{p−2},
-    with G s kept from the w of the iteration before), and takes
+    answers the accepted U^{p−1} with its best response U_i* and, in the same message, the data
+    that make Φ known on a subspace: its own-block gradient g_i = ∇_i Φ(U^{p−1}), for its
+    direction d_i = U_i* − U_i^{p−1} split by actuator j the products w_ij = G_{:,j} d_ij, and
+    Φ(U^{p−1}) (``cost_accepted``). The directions are
 
-        α* = argmin_{α ∈ B}  bᵀα + ½ αᵀ H α,   H_ab = d_aᵀ w_b,  b_a = g_aᵀ d_a
-        B  = {α : U_a^{p−1} + α_a d_a in the box for every a}      (a box in α: the box of U
-                                                                    is separable by agent)
+        d_ij            one per live actuator (its agent's best response, that row only);
+        δ_i  (p = 1)    U_i(t_{k−1}) − U_i^0 with G δ_i from the agent (``gshift``): the shift
+                        of the warm start is right in a transient and wrong in steady state
+                        (the finite horizon's end effect moves a block earlier);
+        s    (p > 1)    the previous step U^{p−1} − U^{p−2}, G s kept from the last products.
 
-    (an S-dimensional box QP, solved exactly by `box_qp`), then adds the previous step: the
-    unconstrained minimiser x over (d_1 … d_S, s) of the same quadratic, taken only as far
-    along the segment from α* towards x as the box allows. Φ is convex, so every iterate is in
-    the box and Φ never increases (the property the cooperative-MPC stability argument needs,
-    Stewart et al. 2010). The agents' block Jacobi directions make the exact line search along
-    them a preconditioned descent; the previous step adds the momentum that the strongly
-    coupled sectors need (block-Jacobi-preconditioned Hessian eigenvalues 0.0022–4.66 at the
-    paper's settings: a fixed ω would need ~100 iterations).
+    With D the stacked directions and W their G-products, Φ(U^{p−1} + Dᵀx) − Φ(U^{p−1}) =
+    bᵀx + ½ xᵀHx, H = D Wᵀ, b = D g: the coordinator minimises it exactly, first over the d_ij
+    alone (a box QP in x, `box_qp`: each d_ij moves one row, so U^{p−1} + x_ij d_ij in the box
+    is a bound on x_ij), then over all directions subject to the box of U (`coefficient_qp`,
+    from that point). Φ is convex, so every iterate is in the box and Φ never increases (what the
+    cooperative-MPC stability argument needs, Stewart et al. 2010); the directions span the
+    block Jacobi step of eq. 34 for every ω, so the iterate is at least as good as Jacobi's.
 
-    Stop: the residual of agent i is max |U_i* − U_i^{p−1}| [V], the largest change its best
-    response asks for; all residuals ≤ ``tol`` V means U^{p−1} is, to that many volts, the
-    fixed point of the agents' best responses — the CMPC optimum for a shared convex cost with
-    a separable box. The combination is still applied: U^p is better than U^{p−1}.
+    Stop: the iteration's predicted decrease Φ(U^{p−1}) − Φ(U^p) ≤ ``tol`` · Φ(U^{p−1}), i.e. it
+    improved the predicted mean-square shape error over the horizon by less than that fraction
+    (default 1e-3: 0.1 %, 0.05 % of the RMS). One agent: its best response is the CMPC optimum,
+    taken at once (the first iteration stops).
 
     Where the agents' costs differ (levels 1 and 2, ``--cost local``, interaction other than
     ``all``, or a restarted agent whose estimate has not yet met the others'), no single merit
     function is known to the coordinator: an iteration whose proposals report different
-    Φ(U^{p−1}) (relative spread > ``shared_rtol``) is a Jacobi step with ω = 1/S (eq. 34) and
-    is counted in ``fallbacks``; the launcher picks ``jacobi`` outright where the costs differ
-    by construction (launcher/system.py).
+    Φ(U^{p−1}) (relative spread > ``shared_rtol``), or that lack the data, is a Jacobi step
+    with ω = 1/S (eq. 34) counted in ``fallbacks``; the launcher picks ``jacobi`` outright
+    where the costs differ by construction (launcher/system.py).
     """
 
     name = "subspace"
 
-    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 0.5,
+    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 1e-3,
                  shared_rtol: float = 1e-6, memory: int = 1, **kw):
         super().__init__(agent_inputs, n_inputs, n_moves, **kw)
         if not (np.isfinite(tol) and tol >= 0):
-            raise ValueError(f"tol must be a finite number ≥ 0 [V], not {tol}")
+            raise ValueError(f"tol must be a finite number ≥ 0, not {tol}")
         self.tol, self.shared_rtol = float(tol), float(shared_rtol)
-        self.memory = int(memory)       # previous steps kept as directions
+        self.memory = int(memory)       # how many previous steps are directions (p > 1)
         self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
         self._step = None               # (s, G s) of the previous iteration, flattened
@@ -264,51 +265,72 @@ class SubspaceCombiner(Combiner):
         rho = {i: 0.0 for i in self.live_agents()}
         if not ids:
             return rho, False
+        if len(self.agents) == 1:                # the CMPC: its best response is the optimum
+            rows = self.agent_inputs[ids[0]]
+            new = self._clipped(ids[0], proposals[ids[0]])
+            rho[ids[0]] = float(np.abs(new - self.U[rows]).max())
+            self.U[rows] = new
+            return rho, True
         if any(getattr(proposals[i], "gd", None) is None for i in ids):
             return self._jacobi_step(ids, proposals, rho)      # a proposal without the data
         costs = np.array([float(proposals[i].cost_accepted) for i in ids])
         if np.ptp(costs) > self.shared_rtol * max(np.abs(costs).max(), 1e-300):
             return self._jacobi_step(ids, proposals, rho)      # the agents' costs differ
-        shape = self.U.shape
+        shape, nm = self.U.shape, self.n_moves
         U = self.U.ravel()
-        D = np.zeros((len(ids), U.size))         # directions, global and flattened
-        Wd = np.empty((len(ids), U.size))        # G d_a
+        D, Wd = [], []                           # the d_ij and G d_ij, flattened
         g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
-        for a, i in enumerate(ids):
+        for i in ids:
             rows = self.agent_inputs[i]
             d = self._clipped(i, proposals[i]) - self.U[rows]
             rho[i] = float(np.abs(d).max())
-            flat = (rows[:, None] * self.n_moves + np.arange(self.n_moves)).ravel()
-            D[a, flat] = d.ravel()
-            g[flat] = np.asarray(proposals[i].grad, dtype=float).ravel()
-            Wd[a] = np.asarray(proposals[i].gd, dtype=float).ravel()
-        phi = float(np.mean(costs))
-        moving = np.flatnonzero(np.abs(D).max(axis=1) > 0)
-        if moving.size == 0:
-            self._step = None
+            g[(rows[:, None] * nm + np.arange(nm)).ravel()] = np.asarray(
+                proposals[i].grad, dtype=float).ravel()
+            gd = np.asarray(proposals[i].gd, dtype=float).reshape(rows.size, -1)
+            for j in np.flatnonzero(np.abs(d).max(axis=1) > 0):
+                full = np.zeros(shape)
+                full[rows[j]] = d[j]
+                D.append(full.ravel())
+                Wd.append(gd[j])
+        extra = self._unshift(ids, proposals) if self.p == 1 else list(self._step or [])
+        if not D and not extra:
             self.predicted_decrease = 0.0
+            self._step = None
             return rho, True
-        D, Wd = D[moving], Wd[moving]
-        H = D @ Wd.T
-        H = 0.5 * (H + H.T)
-        b = D @ g
+        D = np.array(D).reshape(len(D), U.size)
+        Wd = np.array(Wd).reshape(len(D), U.size)
         lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
-        alpha = box_qp(H, b, lo, hi)
-        x, dirs, Gdirs, Hx, bx = alpha, D, Wd, H, b
-        if self._step:                           # the previous steps as more directions
-            Sm = np.array([s for s, _ in self._step])
-            GSm = np.array([Gs for _, Gs in self._step])
-            dirs, Gdirs = np.vstack([D, Sm]), np.vstack([Wd, GSm])
-            Hx = dirs @ Gdirs.T
-            Hx = 0.5 * (Hx + Hx.T)
-            bx = dirs @ g
-            x = coefficient_qp(Hx, bx, dirs, U, self.u_min, self.u_max,
-                               np.append(alpha, np.zeros(len(Sm))))
+        H = D @ Wd.T
+        x = box_qp(0.5 * (H + H.T), D @ g, lo, hi)
+        dirs, Gdirs = D, Wd
+        if extra:
+            dirs = np.vstack([D, [s for s, _ in extra]])
+            Gdirs = np.vstack([Wd, [Gs for _, Gs in extra]])
+            H = dirs @ Gdirs.T
+            x = coefficient_qp(0.5 * (H + H.T), dirs @ g, dirs, U, self.u_min, self.u_max,
+                               np.append(x, np.zeros(len(extra))))
+        else:
+            H = 0.5 * (H + H.T)
         step = x @ dirs
         self.U = np.clip(U + step, self.u_min, self.u_max).reshape(shape)
-        self.predicted_decrease = -_quad(Hx, bx, x)
+        self.predicted_decrease = -_quad(0.5 * (H + H.T), dirs @ g, x)
         self._step = ([(step, x @ Gdirs)] + (self._step or []))[:self.memory]
-        return rho, self.predicted_decrease <= self.tol * abs(phi)
+        return rho, self.predicted_decrease <= self.tol * abs(float(np.mean(costs)))
+
+    def _unshift(self, ids, proposals) -> list:
+        """[(δ_i, G δ_i)] for every agent that sent ``gshift`` = G_{:,i} δ_i, δ_i = U_i(t_{k−1})
+        − U_i^0 (flattened, global rows)."""
+        out = []
+        for i in ids:
+            gshift = getattr(proposals[i], "gshift", None)
+            if gshift is None:
+                continue
+            rows = self.agent_inputs[i]
+            delta = np.zeros_like(self.U)
+            delta[rows] = self.previous[rows] - self.U[rows]
+            if np.abs(delta).max() > 0:
+                out.append((delta.ravel(), np.asarray(gshift, dtype=float).ravel()))
+        return out
 
     def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
@@ -332,7 +354,7 @@ def _quad(H: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
 def _segment_bounds(U: np.ndarray, D: np.ndarray, lo: float, hi: float):
     """Per direction a, the interval [t_lo, t_hi] ∋ 0 of t with U + t D_a in [lo, hi] (each
     direction moves one agent's rows; t_hi ≥ 1 when U + D_a is in the box)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(all="ignore"):
         up = np.where(D > 0, (hi - U) / D, np.where(D < 0, (lo - U) / D, np.inf))
         down = np.where(D > 0, (U - lo) / D, np.where(D < 0, (U - hi) / D, np.inf))
     return -np.maximum(down.min(axis=1), 0.0), np.maximum(up.min(axis=1), 0.0)
@@ -340,7 +362,7 @@ def _segment_bounds(U: np.ndarray, D: np.ndarray, lo: float, hi: float):
 
 def _box_fraction(U: np.ndarray, step: np.ndarray, lo: float, hi: float) -> float:
     """The largest τ in [0, 1] with U + τ step in [lo, hi] (U in the box)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(all="ignore"):
         t = np.where(step > 0, (hi - U) / step, np.where(step < 0, (lo - U) / step, np.inf))
     return float(np.clip(t.min(initial=1.0), 0.0, 1.0))
 
@@ -381,7 +403,7 @@ def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, l
             work.pop(j)
             continue
         v, dv = U + A.T @ x, A.T @ p
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(all="ignore"):
             t = np.where(dv > slack_tol, (hi - v) / dv,
                          np.where(dv < -slack_tol, (lo - v) / dv, np.inf))
         active = {c for c, _ in work}
@@ -418,7 +440,7 @@ def box_qp(H: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
             rhs = -(b[F] + H[np.ix_(F, fixed)] @ x[fixed])
             target[F] = np.linalg.solve(H[np.ix_(F, F)], rhs)
         p = target - x
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(all="ignore"):
             t = np.where(p > 0, (hi - x) / p, np.where(p < 0, (lo - x) / p, np.inf))
         t_min = float(t.min(initial=np.inf))
         if t_min >= 1.0:

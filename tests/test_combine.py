@@ -46,9 +46,11 @@ class Agents:
                 continue
             q = grad[c] - self.G[np.ix_(c, c)] @ u[c]
             ui = self.qp[i].solve(q).u
-            gd = (self.G[:, c] @ (ui - u[c])).reshape(U.shape)
+            d = (ui - u[c]).reshape(-1, self.nm)
+            gd = np.array([(self.G[:, c[j * self.nm:(j + 1) * self.nm]] @ d[j]).reshape(U.shape)
+                           for j in range(d.shape[0])])
             out[i] = SimpleNamespace(U=ui.reshape(-1, self.nm), grad=grad[c].reshape(-1, self.nm),
-                                     gd=gd, cost_accepted=self.cost(U))
+                                     gd=gd, cost_accepted=self.cost(U), gshift=None)
         return out
 
 

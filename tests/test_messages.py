@@ -49,7 +49,8 @@ def sample_messages(seed: int = 0) -> list:
                                    "agents": {"1": 2.5e-4, "live": [1, 0, 1], "who": "x"}}),
         Telemetry("event", 9, {}),
         Proposal(2, 5, 3, rng.uniform(0, 150, (3, 2)), -12.5, "solved", 17, 2.5e-4,
-                 rng.normal(size=(3, 2)), rng.normal(size=(6, 2)), -11.0),
+                 rng.normal(size=(3, 2)), rng.normal(size=(3, 6, 2)), -11.0,
+                 rng.normal(size=(6, 2))),
     ]
 
 
@@ -107,7 +108,8 @@ def test_wire_format_is_the_documented_one():
     assert wire(MEAS)["x_true"]["shape"] == [7]
     assert wire(sample_messages()[1])["x_true"] is None
     full = wire(sample_messages()[-1])
-    assert full["grad"]["shape"] == [3, 2] and full["gd"]["shape"] == [6, 2]
+    assert full["grad"]["shape"] == [3, 2] and full["gd"]["shape"] == [3, 6, 2]
+    assert full["gshift"]["shape"] == [6, 2] and wire(PROP)["gshift"] is None
     assert full["cost_accepted"] == -11.0
 
 
