@@ -340,6 +340,31 @@ def _cert_of(args: argparse.Namespace) -> str:
 
 # ---------------------------------------------------------------------------- transport
 
+def is_link_local_endpoint(endpoint: str) -> bool:
+    """True for an ip endpoint on a link-local address (169.254/16, fe80::/10)."""
+    m = _ENDPOINT_RE.match(endpoint)
+    hp = _HOST_PORT_RE.match(m["addr"]) if m and m["proto"] in _HOST_PORT_PROTOS else None
+    if not hp:
+        return False
+    if hp["v6"] is not None:
+        return hp["v6"].lower().startswith("fe8")
+    return hp["host"].startswith("169.254.")
+
+
+def _warn_link_local(options: "BusOptions") -> None:
+    """Zenoh does not advertise link-local addresses (issue 13: peers on 169.254/16 never
+    linked, and nothing said why): say so once per session that uses one."""
+    bad = [ep for ep in (*options.connect, *options.listen) if is_link_local_endpoint(ep)]
+    if bad:
+        import logging
+
+        logging.getLogger("reflector-dmpc").warning(
+            "link-local endpoint %s: Zenoh does not advertise link-local addresses, so peers "
+            "never learn them by gossip; connect clients to the router's address explicitly "
+            "(--mode auto does) or give the hosts ordinary private addresses (docs/hosts.md)",
+            ", ".join(bad))
+
+
 def publisher_qos(key: str, realtime: bool) -> dict:
     """Congestion control and priority of the publisher of ``key`` (issue 13).
 
@@ -407,6 +432,7 @@ class ZenohTransport:
         self.liveliness_fixes = 0              # events the reconciler had to supply
         if not os.environ.get(ZENOH_RUNTIME_ENV, "").strip():   # unset or blank
             os.environ[ZENOH_RUNTIME_ENV] = DEFAULT_ZENOH_RUNTIME
+        _warn_link_local(self.options)
         conf = self.options.to_zenoh_config()
         try:
             self.session = zenoh.open(conf)

@@ -88,26 +88,29 @@ class Lab:
         _ip("link", "set", "lo", "up", ns=ns)
         return ns
 
-    def link(self, a: str, b: str) -> tuple[str, str]:
+    def link(self, a: str, b: str, net: str | None = None) -> tuple[str, str]:
+        """Join hosts a and b; their addresses are ``net``.1 and ``net``.2 /24 (default
+        10.77.<n>, n = the link's number; e.g. net="169.254.77" for link-local ones)."""
         n = len(self.links) + 1
         ia, ib = f"v{n}{a}"[:15], f"v{n}{b}"[:15]
         _ip("link", "add", ia, "netns", self.hosts[a], "type", "veth", "peer", "name", ib,
             "netns", self.hosts[b])
-        addr = (f"10.77.{n}.1", f"10.77.{n}.2")
+        net = net or f"10.77.{n}"
+        addr = (f"{net}.1", f"{net}.2")
         for host, ifname, ip in ((a, ia, addr[0]), (b, ib, addr[1])):
             _ip("addr", "add", f"{ip}/24", "dev", ifname, ns=self.hosts[host])
             _ip("link", "set", ifname, "up", ns=self.hosts[host])
-        self.links.append((a, b, ia, ib))
+        self.links.append((a, b, ia, ib, addr))
         return addr
 
     def addresses(self, host: str) -> dict[str, str]:
         """{neighbour: this host's address on the link to it}."""
         out = {}
-        for n, (a, b, _, _) in enumerate(self.links, start=1):
+        for a, b, _, _, addr in self.links:
             if host == a:
-                out[b] = f"10.77.{n}.1"
+                out[b] = addr[0]
             elif host == b:
-                out[a] = f"10.77.{n}.2"
+                out[a] = addr[1]
         return out
 
     def run(self, host: str, argv: list, timeout: float = 20) -> subprocess.CompletedProcess:
@@ -116,7 +119,7 @@ class Lab:
                               capture_output=True, text=True, timeout=timeout)
 
     def _link(self, a: str, b: str) -> tuple:
-        for la, lb, ia, ib in self.links:
+        for la, lb, ia, ib, _ in self.links:
             if {la, lb} == {a, b}:
                 return (la, ia)
         raise KeyError(f"no link {a}-{b}")

@@ -124,6 +124,31 @@ def test_several_routers_a_site_behind_the_coordinators_router(lab, tmp_path):
     np.testing.assert_allclose(traj["rms_m"], _reference_rms(), rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
+def test_link_local_addresses_work_for_clients_of_the_router_and_are_warned_of(lab, tmp_path):
+    """Issue 13: on 169.254/16 peers never linked (Zenoh does not advertise link-local
+    addresses) and nothing said why. Clients connect to the router's address explicitly, so
+    the run works; every role warns about the link-local endpoint."""
+    cache = _cache(tmp_path, RunConfig(steps=8, estimator="truth"))
+    lab.host("a"), lab.host("b")
+    a, _ = lab.link("a", "b", net="169.254.77")
+    common = _common(tmp_path, SIM, "linklocal", cache)
+    ep = f"tcp/{a}:{PORT}"
+    procs = {"plant": lab.start("a", "plant", ["plant", *common, "--out", tmp_path / "a",
+                                               "--listen", ep])}
+    procs["coordinator"] = lab.start("b", "coordinator", ["coordinator", *common, "--out",
+                                                          tmp_path / "b", "--connect", ep])
+    for i in range(1, 7):
+        procs[f"agent-{i}"] = lab.start("b", f"agent-{i}", ["agent", "--id", i, *common, "--out",
+                                                            tmp_path / "b", "--connect", ep])
+    codes = _ended(lab, procs, 240)
+    assert codes == dict.fromkeys(procs, 0), codes
+    np.testing.assert_allclose(np.load(tmp_path / "a" / "plant.npz")["rms_m"], _reference_rms(),
+                               rtol=0, atol=1e-9)
+    for name in procs:
+        assert "Zenoh does not advertise link-local addresses" in lab.log(name), name
+
+
 def test_a_role_pointed_at_an_unreachable_endpoint_says_so_and_exits_2(lab, tmp_path):
     lab.host("a"), lab.host("b")
     a, _ = lab.link("a", "b")                       # nothing listens on a
