@@ -6,10 +6,12 @@ Zenoh delivers samples on its own threads; the callbacks here only wrap the samp
 ``Message`` / ``LivelinessEvent`` and put it on a ``queue.SimpleQueue``. All work happens
 in the node's thread, which takes items with ``receive(timeout)``. Publishers are declared
 once per key and reused; publications are sent ``express`` (no batching: lower latency for
-the small control messages of the loop) with congestion control BLOCK, so that a burst is
-never dropped (measured: with Zenoh's default DROP, a burst of 300 1-KiB messages lost
-214 of them in 1 run out of 15). Telemetry keys (``.../telemetry``) use DROP instead: a
-slow monitor must never hold up the loop.
+the small control messages of the loop). Congestion control and priority per key
+(`publisher_qos`, issue 13): control keys BLOCK with ``--clock sim``, so that a burst is never
+dropped (measured: with Zenoh's default DROP, a burst of 300 1-KiB messages lost 214 of them in
+1 run out of 15), and DROP in real time, so that a cut-off peer never holds back the others;
+telemetry (``.../telemetry``) DROP at low priority: a slow monitor never holds up the loop.
+Timeouts, reconnection, lease and queue sizes: `bus_schemas.zenoh_config.link_settings`.
 
 Ordering: Zenoh keeps the order of the messages *of one subscription*; messages matching
 different subscriptions of one session may be interleaved differently from the order they
