@@ -218,10 +218,10 @@ class SubspaceCombiner(Combiner):
         s    (p > 1)    the previous step U^{p−1} − U^{p−2}, G s kept from the last products.
 
     With D the stacked directions and W their G-products, Φ(U^{p−1} + Dᵀx) − Φ(U^{p−1}) =
-    bᵀx + ½ xᵀHx, H = D Wᵀ, b = D g: the coordinator minimises it exactly, first over the d_ij
-    alone (a box QP in x, `box_qp`: each d_ij moves one row, so U^{p−1} + x_ij d_ij in the box
-    is a bound on x_ij), then over all directions subject to the box of U (`coefficient_qp`,
-    from that point). Φ is convex, so every iterate is in the box and Φ never increases (what the
+    bᵀx + ½ xᵀHx, H = D Wᵀ, b = D g: the coordinator minimises it exactly subject to the box of
+    U (`coefficient_qp`, from x = 0, i.e. U^{p−1}); with the d_ij alone the constraint is a box
+    in x (each d_ij moves one row: `box_qp`). Φ is convex, so every iterate is in the box and
+    Φ never increases (what the
     cooperative-MPC stability argument needs, Stewart et al. 2010); the directions span the
     block Jacobi step of eq. 34 for every ω, so the iterate is at least as good as Jacobi's.
 
@@ -299,21 +299,21 @@ class SubspaceCombiner(Combiner):
             return rho, True
         D = np.array(D).reshape(len(D), U.size)
         Wd = np.array(Wd).reshape(len(D), U.size)
-        lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
-        H = D @ Wd.T
-        x = box_qp(0.5 * (H + H.T), D @ g, lo, hi)
         dirs, Gdirs = D, Wd
-        if extra:
+        if extra:                                # the box of U, from x = 0 (U^{p−1})
             dirs = np.vstack([D, [s for s, _ in extra]])
             Gdirs = np.vstack([Wd, [Gs for _, Gs in extra]])
             H = dirs @ Gdirs.T
-            x = coefficient_qp(0.5 * (H + H.T), dirs @ g, dirs, U, self.u_min, self.u_max,
-                               np.append(x, np.zeros(len(extra))))
-        else:
             H = 0.5 * (H + H.T)
+            x = coefficient_qp(H, dirs @ g, dirs, U, self.u_min, self.u_max, np.zeros(len(dirs)))
+        else:                                    # the d_ij alone: a box in x
+            lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
+            H = D @ Wd.T
+            H = 0.5 * (H + H.T)
+            x = box_qp(H, D @ g, lo, hi)
         step = x @ dirs
         self.U = np.clip(U + step, self.u_min, self.u_max).reshape(shape)
-        self.predicted_decrease = -_quad(0.5 * (H + H.T), dirs @ g, x)
+        self.predicted_decrease = -_quad(H, dirs @ g, x)
         self._step = ([(step, x @ Gdirs)] + (self._step or []))[:self.memory]
         return rho, self.predicted_decrease <= self.tol * abs(float(np.mean(costs)))
 
@@ -371,49 +371,54 @@ def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, l
                    hi: float, x0: np.ndarray, max_iter: int = 60) -> np.ndarray:
     """min_x bᵀx + ½ xᵀHx subject to lo ≤ U + Aᵀx ≤ hi, from a feasible x0 (n small, A (n, N)).
 
-    The primal active-set method on the coordinates of U that the directions move: solve on
-    the null space of the active constraints, step to the first blocking one, drop the active
-    constraint with the most negative multiplier. Each step keeps x feasible and does not
-    raise the objective; ``max_iter`` bounds degenerate cycling (the last iterate is kept).
+    The primal active-set method on the coordinates of U that the directions move: solve the
+    KKT system of the active constraints for the step and their multipliers, step to the first
+    blocking constraint, drop the active constraint with the most negative multiplier. Each step
+    keeps x feasible and does not raise the objective; ``max_iter`` bounds degenerate cycling
+    (the last iterate is kept).
     """
     n = b.size
     cols = np.flatnonzero(np.abs(A).max(axis=0) > 0)
     A, U = A[:, cols], U[cols]
     H = H + 1e-12 * max(float(np.trace(H)) / n, 1e-300) * np.eye(n)
     x = x0.copy()
-    work: list = []                          # (column, +1 upper | −1 lower)
+    work: list = []                          # active columns of A
+    sign: list = []                          # +1: at the upper bound, −1: at the lower
     slack_tol = 1e-9 * max(hi - lo, 1.0)
     for _ in range(max_iter):
         grad = H @ x + b
-        if work:
-            Aw = np.array([sgn * A[:, c] for c, sgn in work])
-            Z = sla.null_space(Aw)
-        else:
-            Aw, Z = np.zeros((0, n)), np.eye(n)
-        p = np.zeros(n)
-        if Z.shape[1]:
-            p = -Z @ np.linalg.lstsq(Z.T @ H @ Z, Z.T @ grad, rcond=1e-12)[0]
-        if np.abs(A.T @ p).max(initial=0.0) <= slack_tol:
-            if not work:
+        k = len(work)
+        Aw = A[:, work].T * np.array(sign)[:, None] if k else np.zeros((0, n))
+        K = np.zeros((n + k, n + k))
+        K[:n, :n], K[:n, n:], K[n:, :n] = H, Aw.T, Aw
+        rhs = np.concatenate([-grad, np.zeros(k)])
+        try:
+            sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:        # dependent directions: the least-norm step
+            sol = np.linalg.lstsq(K, rhs, rcond=1e-13)[0]
+        p, lam = sol[:n], sol[n:]
+        dv = A.T @ p
+        if np.abs(dv).max(initial=0.0) <= slack_tol:
+            if not k:
                 return x
-            lam = np.linalg.lstsq(Aw.T, -grad, rcond=1e-12)[0]
-            j = int(np.argmin(lam))
+            j = int(np.argmin(lam))          # λ_j < 0: leaving bound j lowers the objective
             if lam[j] >= -1e-12 * max(np.abs(grad).max(), 1e-300):
                 return x
             work.pop(j)
+            sign.pop(j)
             continue
-        v, dv = U + A.T @ x, A.T @ p
+        v = U + A.T @ x
         with np.errstate(all="ignore"):
             t = np.where(dv > slack_tol, (hi - v) / dv,
                          np.where(dv < -slack_tol, (lo - v) / dv, np.inf))
-        active = {c for c, _ in work}
-        t[[i for i in range(t.size) if i in active]] = np.inf
+        t[work] = np.inf
         j = int(np.argmin(t))
         if t[j] >= 1.0:
             x = x + p
             continue
         x = x + max(t[j], 0.0) * p
-        work.append((j, 1 if dv[j] > 0 else -1))
+        work.append(j)
+        sign.append(1 if dv[j] > 0 else -1)
     return x
 
 

@@ -33,11 +33,15 @@ import numpy as np
 
 from launcher.results import role_cpu  # the role logs' CPU per step (bench_scaling uses it too)
 
-REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "overhead_ratio", "solver",
+REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "converged_fraction",
+                 "settle_steps", "overhead_ratio", "solver",
                  "solver_speed_ratio_vs_library", "scaling_agents", "scaling_dofs", "realtime")
 
-GOALS = {  # issue 6
-    "step_ms_median": 4.0,          # ms, ≤
+GOALS = {  # issue 6; the step median and the iteration figures: issue 14
+    "step_ms_median": 8.2,          # ms, ≤ (the paper's DMPC step, MATLAB in one process)
+    "iterations_mean": 3.0,         # ≤
+    "converged_fraction": 0.95,     # ≥ (stopped by the tolerance, not p_max)
+    "settle_steps": 10,             # ≤
     "step_ms_p99": 20.0,            # ms, <
     "overhead_ratio": 1.5,          # ≤
     "solver_speed_ratio": 1.0,      # ≥ (library time / default solver time)
@@ -127,18 +131,19 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: P
     """Paper case, 6 agents, clock sim: over Zenoh if available, else in-process; the Zenoh
     run's role logs and files go to ``run_dir``."""
     from launcher.config import ConfigError, RunConfig
+    from launcher.dynamics import settling_step
     from launcher.run import execute
 
     steps = 20 if quick else 200
     note = None
     try:
         cfg = RunConfig(steps=steps, transport="zenoh", clock="sim")
-        summary, records, _ = execute(cfg, model=model, run_dir=run_dir)
+        summary, records, traj = execute(cfg, model=model, run_dir=run_dir)
     except ConfigError as e:
         note = f"Zenoh run not available ({e}); measured in-process instead"
         _progress("distributed: " + note)
         cfg = RunConfig(steps=steps, transport="inproc", clock="sim")
-        summary, records, _ = execute(cfg, model=model)
+        summary, records, traj = execute(cfg, model=model)
     transport = summary.get("transport", cfg.transport)
     over_bus = transport == "zenoh"
     rtt_ms = bus_rtt_us / 1e3 if (over_bus and bus_rtt_us is not None) else None
@@ -162,6 +167,9 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: P
             "iterations_mean": summary["iterations"]["mean"],
             "iterations_max": summary["iterations"]["max"],
             "converged_steps": summary.get("converged_steps"),
+            "converged_fraction": summary.get("converged_steps", 0) / max(summary["steps"], 1),
+            "settle_steps": settling_step(np.asarray(traj["rms_m"])),
+            "combine": cfg.combine,
             "build_s": summary.get("build_s"),
             "rms_final_um": 1e6 * summary["rms_final_m"],
             "reduction_pct": summary["reduction_pct"],
@@ -323,6 +331,8 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["step_ms"] = {"median": dist.get("step_ms", {}).get("median"),
                       "p99": dist.get("step_ms", {}).get("p99")}
     res["iterations_mean"] = dist.get("iterations_mean")
+    res["converged_fraction"] = dist.get("converged_fraction")
+    res["settle_steps"] = dist.get("settle_steps")
     res["overhead_ratio"] = dist.get("overhead_ratio")
     res["distributed_transport"] = dist.get("transport")
 
@@ -457,7 +467,12 @@ def format_markdown(res: dict) -> str:
          f"{_met(None if sm is None else sm <= GOALS['step_ms_median'])} |",
          f"| step time p99 ({transport}) | {_f(sp)} ms | < {GOALS['step_ms_p99']:g} ms | "
          f"{_met(None if sp is None else sp < GOALS['step_ms_p99'])} |",
-         f"| iterations per step, mean | {_f(res['iterations_mean'])} | – | – |",
+         f"| iterations per step, mean | {_f(res['iterations_mean'])} | ≤ {GOALS['iterations_mean']:g} | "
+         f"{_met(None if res['iterations_mean'] is None else res['iterations_mean'] <= GOALS['iterations_mean'])} |",
+         f"| steps stopped by the tolerance | {_f(res.get('converged_fraction'), '{:.3f}')} | "
+         f"≥ {GOALS['converged_fraction']:g} | {_met(None if res.get('converged_fraction') is None else res['converged_fraction'] >= GOALS['converged_fraction'])} |",
+         f"| settling step (5 % band) | {_f(res.get('settle_steps'), '{:d}')} | ≤ {GOALS['settle_steps']} | "
+         f"{_met(None if res.get('settle_steps') is None else res['settle_steps'] <= GOALS['settle_steps'])} |",
          f"| overhead ratio step / (iter × RTT + critical solve) | {_f(ratio)} | ≤ {GOALS['overhead_ratio']:g} | "
          f"{_met(None if ratio is None else ratio <= GOALS['overhead_ratio'])} |",
          f"| solver: library time / default time, paper size | {_f(sratio)} | ≥ 1 | "

@@ -36,13 +36,18 @@ def bus(ns, listen=()):
 
 
 def test_zenoh_run_equals_inproc_run(tmp_path):
+    """The default DMPC (subspace combination, 16 blocks) over Zenoh, clock sim: the same
+    trajectory and iterations as in one process."""
     cfg = RunConfig(steps=15, seed=3)
-    s_in, _, t_in = execute(cfg)
+    assert cfg.combine == "subspace" and cfg.blocks == 16
+    s_in, r_in, t_in = execute(cfg)
     s_z, rec, t_z = execute(RunConfig(**{**cfg.__dict__, "transport": "zenoh"}),
                             run_dir=tmp_path, bus=bus("eq"))
     assert s_z["transport"] == "zenoh" and s_z["steps"] == 15
     np.testing.assert_allclose(t_z["rms_m"], t_in["rms_m"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(t_z["u"], t_in["u"], rtol=0, atol=1e-9)
+    iters = lambda records: [r["iterations"] for r in records if r.get("kind") == "step"]
+    assert iters(rec) == iters(r_in)
     assert s_z["rejected_messages_total"] == 0
     assert s_z["absent_agent_steps"] == {}              # every agent took part in every step
     assert (tmp_path / "logs" / "plant.log").exists()
