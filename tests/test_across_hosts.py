@@ -223,8 +223,8 @@ def _gaps(traj) -> np.ndarray:
 
 @pytest.mark.slow
 def test_an_agent_host_cut_off_for_3_s_is_dropped_and_rejoins(lab, tmp_path):
-    """Real time: plant, coordinator, agents 1-3 on A; agents 4-6 on B; the A-B link down for
-    3 s. The plant publishes every period (no gap over 0.25 s), the coordinator keeps stepping
+    """Real time: plant, coordinator, agents 1-3 on A; agents 4-6 and a monitor on B; the A-B
+    link down for 3 s. The plant publishes every period (no gap over 0.25 s), the coordinator keeps stepping
     (never stalls), drops cut agents whose link Zenoh closes (lease 1 s) and takes every one
     back within a few steps of the link's return; no role is restarted and every one ends
     normally. (Measured: Zenoh closes some of the three cut links at the lease, others only
@@ -235,6 +235,11 @@ def test_an_agent_host_cut_off_for_3_s_is_dropped_and_rejoins(lab, tmp_path):
                                                    for i in range(1, 7)}}
     procs, probe = _realtime_roles(lab, tmp_path, hosts, "cut")
     probe.wait_step(100, 240)
+    # a monitor on the cut host too: its telemetry (DROP, low priority) must not hold anybody
+    monitor = lab.start("b", "monitor", ["monitor", "--once", "--duration", "12", "--insecure",
+                                         "--no-multicast", "--namespace", "cut", "--connect",
+                                         f"tcp/{lab.addresses('a')['b']}:{PORT}"])
+    __import__("time").sleep(1.0)
     lab.down("a", "b")
     t_cut = __import__("time").perf_counter()
     __import__("time").sleep(3.0)
@@ -242,6 +247,7 @@ def test_an_agent_host_cut_off_for_3_s_is_dropped_and_rejoins(lab, tmp_path):
     t_heal = __import__("time").perf_counter()
     codes = _ended(lab, procs, 120)
     assert codes == dict.fromkeys(procs, 0), codes
+    assert lab.wait(monitor, 60) == 0, lab.log("monitor")[-2000:]
     traj = np.load(tmp_path / "a" / "plant.npz")
     assert len(traj["rms_m"]) == RT_STEPS + 1
     assert _gaps(traj).max() <= 0.25, _gaps(traj).max()
