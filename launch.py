@@ -61,8 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
         add_role_arguments(p, role)
 
     p = sub.add_parser("experiment", help="reproduce one of the paper's studies (tables, figures)")
-    p.add_argument("name", choices=("table3", "table4", "table5", "table6", "fig7", "fig8", "fig9",
-                                    "fig10", "moves", "cooperative", "all"), help="study to run (all = every one + REPORT.md)")
+    from launcher.experiments import NAMES as EXPERIMENT_NAMES
+
+    p.add_argument("name", choices=EXPERIMENT_NAMES,
+                   help="study to run (all = every one + REPORT.md)")
     p.add_argument("--out", default=None, help="output directory (default runs/experiments-<time>)")
     p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default 200)")
     p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")

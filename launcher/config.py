@@ -320,6 +320,28 @@ class RunConfig:
                                       f"0..{self.steps - 1}")
 
     @property
+    def shared_cost(self) -> bool:
+        """Every agent minimises the same function (the CMPC's, scaled by 1/S): the top level
+        with interaction ``all`` and the cooperative cost, or one agent (docs/design.md
+        section 6)."""
+        return self.n_agents == 1 or (
+            self.level == "top" and self.interaction == "all" and self.cost == "cooperative")
+
+    @property
+    def combine_rule(self) -> str:
+        """The combination rule the run uses: ``combine``, except that ``subspace`` needs a
+        shared cost and falls back to ``jacobi`` without one (`combine_note` says so)."""
+        return "jacobi" if self.combine == "subspace" and not self.shared_cost else self.combine
+
+    @property
+    def combine_note(self) -> str | None:
+        if self.combine_rule == self.combine:
+            return None
+        return (f"--combine subspace needs one cost shared by all agents (level top, interaction "
+                f"all, cost cooperative); level {self.level}, interaction {self.interaction}, "
+                f"cost {self.cost} give each agent its own: combining by jacobi (eq. 34)")
+
+    @property
     def n_agents(self) -> int:
         return 1 if self.controller == "cmpc" else self.agents
 

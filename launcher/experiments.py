@@ -630,6 +630,13 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
                                     "Cooperative iterations per step (DMPC, ω = 1/6)",
                                     rho=rho, eps=cfg.eps)
     tail = its[-min(50, its.size):]
+    from launcher.dynamics import dynamics_cases
+    sub = run_case(model, opt, "DMPC, default", dynamics_cases(opt)[1][1], tag="fig9")
+    sits = np.array([s["iterations"] for s in sub.steps()])
+    sconv = np.array([bool(s["converged"]) for s in sub.steps()])
+    fig_sub = figures.iterations_figure(
+        np.array([s["k"] for s in sub.steps()]), sits, sub.cfg.pmax, opt.out / "fig9_subspace.png",
+        "Cooperative iterations per step (default DMPC: subspace combination)")
     rows = [
         {"statistic": "mean iterations per step", "ours": float(its.mean()), "paper": None},
         {"statistic": "max iterations", "ours": int(its.max()), "paper": None},
@@ -640,12 +647,19 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
          "paper": None},
         {"statistic": "median max_i ρ_i at the stop [V]", "ours": float(np.nanmedian(rho)),
          "paper": None},
+        {"statistic": "default DMPC (subspace, 16 blocks): mean iterations per step",
+         "ours": float(sits.mean()), "paper": None},
+        {"statistic": "default DMPC: steps stopped by the tolerance", "ours": int(sconv.sum()),
+         "paper": None},
+        {"statistic": "default DMPC: max iterations", "ours": int(sits.max()), "paper": None},
     ]
     return ExperimentResult(
         "fig9", "Iterations per step", "Fig. 9", ["statistic", "ours", "paper"], rows,
-        notes=["From the coordinator's step records of the default DMPC run. The paper shows the "
-               "counts as a figure without numbers."],
-        figures=[fig],
+        notes=["From the coordinator's step records of the paper's DMPC (eq. 34, ω = 1/6, "
+               "Nu = 1) and of the default DMPC (the subspace combination with 16 one-period "
+               "blocks, docs/design.md section 6). The paper shows the counts as a figure "
+               "without numbers."],
+        figures=[fig, fig_sub],
         findings=[f"Mean {its.mean():.1f} iterations per step, {int(np.sum(its >= cfg.pmax))} of "
                   f"{its.size} steps stop at p_max = {cfg.pmax} instead of ε = {cfg.eps:g}. With "
                   "ω = 1/6 (a safe convex weight, docs/design.md section 11) each iteration moves "
@@ -654,7 +668,10 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
                   f"{np.nanmedian(rho):.3g} V (the paper's Fig. 9 has no numbers in its "
                   "text to compare with). Stopping at p_max costs little here: every iterate is "
                   "feasible, the warm start carries the progress over to the next step, and the "
-                  "run still ends at the static limit (fig7)."])
+                  "run still ends at the static limit (fig7).",
+                  f"The default DMPC's subspace combination needs {sits.mean():.2f} iterations "
+                  f"per step (max {int(sits.max())}), {int(sconv.sum())} of {sits.size} steps "
+                  "stopped by its tolerance (predicted decrease below 0.1 % of the cost)."])
 
 
 def exp_fig10(model, opt: Options) -> ExperimentResult:
@@ -815,13 +832,15 @@ def _moves_voltage_figure(volt, path):
     return figures._save(fig, path)
 
 
-def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None) -> dict:
+def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None,
+                                rule: str = "jacobi") -> dict:
     """Iterate Algorithm 1 (docs/design.md section 6) offline from rest (x = ẋ = 0, U⁰ = 0; the first
     step of every run, the largest move) for ``P`` iterations with ``cfg``'s agents and each ω of
     ``omegas``; returns {ω: gaps (P,)}, the relative gap (Φ(Uᵖ) − Φ*) / Φ* of the centralized
     cost of each accepted Uᵖ, Φ* the CMPC optimum (the box QP of the whole problem).
-    ``cent``: a CMPC `System` of the same settings, built if not given."""
-    from coordinator.iteration import CooperativeIteration, shift_moves_for
+    ``cent``: a CMPC `System` of the same settings, built if not given. ``rule="subspace"``:
+    the subspace combination instead ({"subspace": gaps}; a shared cost only)."""
+    from coordinator.iteration import CooperativeIteration, make_combiner, shift_moves_for
     from launcher.system import build_system
 
     dist = build_system(cfg, model)
@@ -832,6 +851,19 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     nm = dist.settings.n_moves
     phi_star = cmpc.cost(cmpc.solve(np.zeros((model.n_inputs, nm))).U.ravel())
     out = {}
+    if rule == "subspace":
+        mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
+        for m in mpcs.values():
+            m.set_state(np.zeros(2 * m.model.n_retained))
+        it = make_combiner("subspace", dist.agent_inputs, model.n_inputs, nm, tol=0.0, pmax=P,
+                           u_min=model.u_min, u_max=model.u_max,
+                           shift_moves=shift_moves_for(dist.settings))
+        U = it.start_step(0, {i: True for i in mpcs})
+        gaps = np.empty(P)
+        for p in range(P):
+            U, _, _ = it.combine({i: m.solve(U) for i, m in mpcs.items()})
+            gaps[p] = (cmpc.cost(U.ravel()) - phi_star) / abs(phi_star)
+        return {"subspace": gaps}
     for om in omegas:
         mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
         for m in mpcs.values():
@@ -878,11 +910,25 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
                 opt.say(f"  [cooperative] level {level}, {cost}, ω = {om_txt}: "
                         + (f"0.1 % after {hit[0] + 1} iterations" if hit.size else
                            f"gap {100 * gaps[-1]:.3g} % after {P}"))
+            if level == "top" and cost == "cooperative":
+                gaps = cooperative_iteration_study(model, cfg, (), P, cent, rule="subspace")["subspace"]
+                hit = np.flatnonzero(gaps <= COST_GAP)
+                rows.append({"level": level, "cost": cost, "omega": "subspace",
+                             "iterations_to_0.1pct": int(hit[0]) + 1 if hit.size else None,
+                             "gap_after_15_pct": 100 * float(gaps[min(14, P - 1)]),
+                             f"gap_after_{P}_pct": 100 * float(gaps[-1]),
+                             "closed_loop_rms_um": None, "paper": None})
+                curves.append(("cooperative, subspace", gaps))
+                opt.say(f"  [cooperative] level top, subspace: "
+                        + (f"0.1 % after {hit[0] + 1} iterations" if hit.size else
+                           f"gap {100 * gaps[-1]:.3g} % after {P}"))
             opt.say(f"  [cooperative] offline study, level {level}, {cost}: "
                     f"{time.perf_counter() - t0:.1f} s")
         panels.append((f"level {level}", curves))
     fig = _coop_figure(panels, opt.out / "cooperative.png", P)
-    top = [r for r in rows if r["level"] == "top" and r["cost"] == "cooperative"]
+    top = [r for r in rows if r["level"] == "top" and r["cost"] == "cooperative"
+           and r["omega"] != "subspace"]
+    sub = next(r for r in rows if r["omega"] == "subspace")
     reached = [r for r in top if r["iterations_to_0.1pct"] is not None]
     findings = [
         "At the top level with the cooperative cost, every agent minimizes the same centralized "
@@ -892,6 +938,11 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
         + " iterations from rest (Stewart et al. 2010). "
         + ("" if len(reached) == len(top) else "Larger ω can fail: the Jacobi-type iteration "
            "overshoots when several agents move the same coupled surface at once."),
+        "The subspace combination (the default, docs/design.md section 6) reaches 0.1 % after "
+        + (f"{sub['iterations_to_0.1pct']} iterations" if sub["iterations_to_0.1pct"] else
+           f"more than {P} iterations (gap {sub[f'gap_after_{P}_pct']:.3g} % after {P})")
+        + " from rest: it minimises the cost exactly over the agents' directions, split by "
+        "actuator, and the previous step, from what the agents send with their proposals.",
         "At level 1 the cooperative and the local cost give the same iterates: an agent's model "
         "then holds only its own sector's observation points, and the cooperative weights 1/S "
         "only scale its cost. "

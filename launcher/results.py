@@ -94,6 +94,8 @@ def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transpor
         "voltage_min_v": float(np.min(u)),
         "voltage_max_v": float(np.max(u)),
         "rejected_messages": dict(rejected or {}),
+        "combine": getattr(cfg, "combine_rule", None),
+        "combine_note": getattr(cfg, "combine_note", None),
     }
     summary["rejected_messages_total"] = int(sum(summary["rejected_messages"].values()))
     if extra:

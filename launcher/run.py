@@ -263,6 +263,8 @@ def run(args) -> int:
         out_dir = claim_run_dir(args.out, replace=args.force)
     except (ValueError, BusConfigError) as e:       # ConfigError, ScenarioError, --out
         return error(e)
+    if cfg.combine_note:
+        print(f"launch.py run: note: {cfg.combine_note}", file=sys.stderr)
     live = show = record = None
     progress = None if args.quiet else _progress_printer()
     on_item = None

@@ -146,35 +146,11 @@ class System:
         c = self.cfg
         common = dict(pmax=c.pmax, policy=c.policy, u_min=self.model.u_min,
                       u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings))
-        if self.combine_rule == "subspace":
+        if c.combine_rule == "subspace":
             return make_combiner("subspace", self.agent_inputs, self.model.n_inputs,
                                  self.settings.n_moves, tol=c.tol, **common)
         return make_combiner("jacobi", self.agent_inputs, self.model.n_inputs,
                              self.settings.n_moves, omega=c.omega, eps=c.eps, **common)
-
-    @property
-    def shared_cost(self) -> bool:
-        """Every agent minimises the same function (the CMPC's, scaled by 1/S): the top level
-        with interaction ``all`` and the cooperative cost, or one agent."""
-        c = self.cfg
-        return len(self.agent_inputs) == 1 or (
-            c.level == "top" and c.interaction == "all" and c.cost == "cooperative")
-
-    @property
-    def combine_rule(self) -> str:
-        """The rule the run uses: ``--combine``, except that ``subspace`` needs a shared cost
-        and falls back to ``jacobi`` without one (`combine_note` says so)."""
-        return "jacobi" if self.cfg.combine == "subspace" and not self.shared_cost \
-            else self.cfg.combine
-
-    @property
-    def combine_note(self) -> str | None:
-        if self.combine_rule == self.cfg.combine:
-            return None
-        return (f"--combine subspace needs one cost shared by all agents (level top, "
-                f"interaction all, cost cooperative); level {self.cfg.level}, interaction "
-                f"{self.cfg.interaction}, cost {self.cfg.cost} give each agent its own: "
-                f"combining by jacobi (eq. 34, ω = {self.cfg.omega or '1/S'})")
 
     def make_plant(self) -> Plant:
         """The plant simulator. ``--clock realtime``: the modal plant (plant/modal.py: a period

@@ -191,3 +191,36 @@ def test_registry_names_every_rule():
     assert list(COMBINERS) == ["subspace", "jacobi"]
     with pytest.raises(ValueError, match="combination rule"):
         make_combiner("gauss-seidel", {1: [0]}, 1, 1)
+
+
+def test_first_iteration_can_undo_the_warm_start_shift():
+    """With G δ_i from the agents (gshift), U^1 is at least as good as the unshifted U(t_{k−1}):
+    in steady state the shift is the wrong warm start, and one iteration takes it back."""
+    rng = np.random.default_rng(10)
+    G, f, inputs = random_problem(rng, (3, 3, 3), 4, 3.0)
+    agents = Agents(G, f, inputs, 4)
+    it = SubspaceCombiner(inputs, 9, 4, tol=0.0, pmax=500, shift_moves=1)
+    U = it.start_step(0, {i: True for i in inputs})
+    for _ in range(300):
+        U, rho, _ = it.combine(agents.proposals(U))
+    u_star = U.copy()                                  # converged: the optimum
+    U0 = it.start_step(1, {i: True for i in inputs})   # shifted by one block
+    assert not np.allclose(U0, u_star)
+    props = agents.proposals(U0)
+    for i, rows in inputs.items():                     # what the agents add at p = 1
+        c = agents.cols[i]
+        delta = (u_star[rows] - U0[rows]).ravel()
+        props[i].gshift = (G[:, c] @ delta).reshape(U0.shape)
+    U1, _, _ = it.combine(props)
+    assert agents.cost(U1) <= agents.cost(u_star) + 1e-9 * abs(agents.cost(u_star))
+
+
+def test_subspace_needs_a_shared_cost():
+    from launcher.config import RunConfig
+
+    assert RunConfig().combine_rule == "subspace" and RunConfig().combine_note is None
+    for kw in ({"level": "1"}, {"cost": "local"}, {"interaction": "neighbors"}):
+        cfg = RunConfig(**kw)
+        assert cfg.combine_rule == "jacobi" and "combining by jacobi" in cfg.combine_note
+    assert RunConfig(controller="cmpc", cost="local").combine_rule == "subspace"
+    assert RunConfig(combine="jacobi", level="1").combine_note is None
