@@ -27,8 +27,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
-import scipy.linalg as sla
 
 FAILURE_POLICIES = ("zero", "hold")
 
@@ -278,27 +278,27 @@ class SubspaceCombiner(Combiner):
             return self._jacobi_step(ids, proposals, rho)      # the agents' costs differ
         shape, nm = self.U.shape, self.n_moves
         U = self.U.ravel()
-        D, Wd = [], []                           # the d_ij and G d_ij, flattened
         g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
+        rows, d, Wd = [], [], []                 # per live actuator: row, d_ij, G d_ij
         for i in ids:
-            rows = self.agent_inputs[i]
-            d = self._clipped(i, proposals[i]) - self.U[rows]
-            rho[i] = float(np.abs(d).max())
-            g[(rows[:, None] * nm + np.arange(nm)).ravel()] = np.asarray(
+            r = self.agent_inputs[i]
+            di = self._clipped(i, proposals[i]) - self.U[r]
+            rho[i] = float(np.abs(di).max())
+            g[(r[:, None] * nm + np.arange(nm)).ravel()] = np.asarray(
                 proposals[i].grad, dtype=float).ravel()
-            gd = np.asarray(proposals[i].gd, dtype=float).reshape(rows.size, -1)
-            for j in np.flatnonzero(np.abs(d).max(axis=1) > 0):
-                full = np.zeros(shape)
-                full[rows[j]] = d[j]
-                D.append(full.ravel())
-                Wd.append(gd[j])
+            rows.append(r)
+            d.append(di)
+            Wd.append(np.asarray(proposals[i].gd, dtype=float).reshape(r.size, -1))
+        rows, d, Wd = np.concatenate(rows), np.vstack(d), np.vstack(Wd)
+        keep = np.abs(d).max(axis=1) > 0
+        rows, d, Wd = rows[keep], d[keep], Wd[keep]
+        D = np.zeros((rows.size, U.size))        # the d_ij, flattened on the global moves
+        D[np.arange(rows.size)[:, None], rows[:, None] * nm + np.arange(nm)] = d
         extra = self._unshift(ids, proposals) if self.p == 1 else list(self._step or [])
-        if not D and not extra:
+        if not rows.size and not extra:
             self.predicted_decrease = 0.0
             self._step = None
             return rho, True
-        D = np.array(D).reshape(len(D), U.size)
-        Wd = np.array(Wd).reshape(len(D), U.size)
         dirs, Gdirs = D, Wd
         if extra:                                # the box of U, from x = 0 (U^{p−1})
             dirs = np.vstack([D, [s for s, _ in extra]])
@@ -375,50 +375,71 @@ def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, l
     KKT system of the active constraints for the step and their multipliers, step to the first
     blocking constraint, drop the active constraint with the most negative multiplier. Each step
     keeps x feasible and does not raise the objective; ``max_iter`` bounds degenerate cycling
-    (the last iterate is kept).
+    (the last iterate is kept). Compiled by numba (`_coefficient_qp_kernel`): the coordinator
+    runs it once per iteration on its critical path.
     """
     n = b.size
     cols = np.flatnonzero(np.abs(A).max(axis=0) > 0)
-    A, U = A[:, cols], U[cols]
-    H = H + 1e-12 * max(float(np.trace(H)) / n, 1e-300) * np.eye(n)
-    x = x0.copy()
-    work: list = []                          # active columns of A
-    sign: list = []                          # +1: at the upper bound, −1: at the lower
+    A_t = np.ascontiguousarray(A[:, cols].T)
+    Hr = np.ascontiguousarray(H + 1e-12 * max(float(np.trace(H)) / n, 1e-300) * np.eye(n))
+    return _coefficient_qp_kernel(Hr, np.ascontiguousarray(b, dtype=float), A_t,
+                                  np.ascontiguousarray(U[cols], dtype=float), float(lo), float(hi),
+                                  np.array(x0, dtype=float), int(max_iter))
+
+
+@numba.njit(cache=True)
+def _coefficient_qp_kernel(H, b, A_t, U, lo, hi, x, max_iter):
+    """`coefficient_qp` on A_t = Aᵀ restricted to the moved coordinates (N', n)."""
+    n, N = b.size, U.size
+    work = np.empty(n + N, dtype=np.int64)       # active coordinates
+    sign = np.empty(n + N)                       # +1 at the upper bound, −1 at the lower
+    k = 0
     slack_tol = 1e-9 * max(hi - lo, 1.0)
     for _ in range(max_iter):
         grad = H @ x + b
-        k = len(work)
-        Aw = A[:, work].T * np.array(sign)[:, None] if k else np.zeros((0, n))
         K = np.zeros((n + k, n + k))
-        K[:n, :n], K[:n, n:], K[n:, :n] = H, Aw.T, Aw
-        rhs = np.concatenate([-grad, np.zeros(k)])
-        try:
-            sol = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:        # dependent directions: the least-norm step
-            sol = np.linalg.lstsq(K, rhs, rcond=1e-13)[0]
+        K[:n, :n] = H
+        for r in range(k):
+            for c in range(n):
+                K[n + r, c] = sign[r] * A_t[work[r], c]
+                K[c, n + r] = K[n + r, c]
+        rhs = np.zeros(n + k)
+        rhs[:n] = -grad
+        sol = np.linalg.solve(K, rhs)   # nonsingular: H > 0, active rows independent
         p, lam = sol[:n], sol[n:]
-        dv = A.T @ p
-        if np.abs(dv).max(initial=0.0) <= slack_tol:
-            if not k:
+        dv = A_t @ p
+        if np.abs(dv).max() <= slack_tol:
+            if k == 0:
                 return x
-            j = int(np.argmin(lam))          # λ_j < 0: leaving bound j lowers the objective
+            j = int(np.argmin(lam))              # λ_j < 0: leaving bound j lowers the objective
             if lam[j] >= -1e-12 * max(np.abs(grad).max(), 1e-300):
                 return x
-            work.pop(j)
-            sign.pop(j)
+            for r in range(j, k - 1):
+                work[r], sign[r] = work[r + 1], sign[r + 1]
+            k -= 1
             continue
-        v = U + A.T @ x
-        with np.errstate(all="ignore"):
-            t = np.where(dv > slack_tol, (hi - v) / dv,
-                         np.where(dv < -slack_tol, (lo - v) / dv, np.inf))
-        t[work] = np.inf
-        j = int(np.argmin(t))
-        if t[j] >= 1.0:
+        v = U + A_t @ x
+        t_min, j = np.inf, -1
+        for c in range(N):
+            if dv[c] > slack_tol:
+                t = (hi - v[c]) / dv[c]
+            elif dv[c] < -slack_tol:
+                t = (lo - v[c]) / dv[c]
+            else:
+                continue
+            active = False
+            for r in range(k):
+                if work[r] == c:
+                    active = True
+                    break
+            if not active and t < t_min:
+                t_min, j = t, c
+        if t_min >= 1.0:
             x = x + p
             continue
-        x = x + max(t[j], 0.0) * p
-        work.append(j)
-        sign.append(1 if dv[j] > 0 else -1)
+        x = x + max(t_min, 0.0) * p
+        work[k], sign[k] = j, (1.0 if dv[j] > 0 else -1.0)
+        k += 1
     return x
 
 
