@@ -415,7 +415,13 @@ def plant_main(args) -> int:
 def _step_budget(cfg) -> float | None:
     if cfg.clock != "realtime":
         return None
-    return cfg.step_budget if cfg.step_budget is not None else 0.25 * cfg.ts
+    return cfg.step_budget if cfg.step_budget is not None else REALTIME_STEP_BUDGET * cfg.ts
+
+
+#: The default step budget in real time, a fraction of Ts (docs/runtime.md): the subspace
+#: combination needs ~3 iterations of ~4.5 ms over Zenoh on 2 cores; 0.6·Ts leaves 8 ms for
+#: the command to reach the plant before its next tick (0.25·Ts left ~1 iteration).
+REALTIME_STEP_BUDGET = 0.6
 
 
 @_role_entry
