@@ -277,7 +277,9 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
             if on_item is not None:
                 on_item(item)
             if isinstance(item, LivelinessEvent):
-                if last_k < 0 and item.alive and _is_agent_token(item.key):
+                # each agent's first token (its token may reach this session after the
+                # plant, which saw them all, has published step 0: cross-key order)
+                if item.alive and _is_agent_token(item.key) and item.key not in joined:
                     joined.add(item.key)
                     say(f"agents joined {len(joined)} of {len(system.agent_ids)}")
                 continue
