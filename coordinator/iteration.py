@@ -227,7 +227,7 @@ class SubspaceCombiner(Combiner):
 
     Stop: the iteration's predicted decrease Φ(U^{p−1}) − Φ(U^p) ≤ ``tol`` · Φ(U^{p−1}), i.e. it
     improved the predicted mean-square shape error over the horizon by less than that fraction
-    (default 1e-3: 0.1 %, 0.05 % of the RMS). One agent: its best response is the CMPC optimum,
+    (default 1.2e-3: 0.12 %, 0.06 % of the RMS). One agent: its best response is the CMPC optimum,
     taken at once (the first iteration stops).
 
     Where the agents' costs differ (levels 1 and 2, ``--cost local``, interaction other than
@@ -240,7 +240,7 @@ class SubspaceCombiner(Combiner):
 
     name = "subspace"
 
-    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 1e-3,
+    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 1.2e-3,
                  shared_rtol: float = 1e-6, memory: int = 1, **kw):
         super().__init__(agent_inputs, n_inputs, n_moves, **kw)
         if not (np.isfinite(tol) and tol >= 0):

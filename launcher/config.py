@@ -241,9 +241,9 @@ class RunConfig:
                           "(exact minimisation over the agents' directions and the previous "
                           "step) or jacobi (the paper's eq. 34 with ω)",
                           choices=("subspace", "jacobi"), roles=("coordinator",))
-    tol: float = option(1e-3, "subspace's stop: the iteration lowered the predicted cost by "
-                        "less than TOL times the cost (1e-3: the predicted mean-square shape "
-                        "error over the horizon by 0.1 percent)", lo=0.0, roles=("coordinator",),
+    tol: float = option(1.2e-3, "subspace's stop: the iteration lowered the predicted cost by "
+                        "less than TOL times the cost (1.2e-3: the predicted mean-square shape "
+                        "error over the horizon by 0.12 percent)", lo=0.0, roles=("coordinator",),
                         metavar="TOL")
     policy: str = option("zero", "what a failed agent's actuators do (zero: 0 V; hold: last "
                          "command)", choices=("zero", "hold"), roles=("coordinator",))

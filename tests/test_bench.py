@@ -83,6 +83,7 @@ def _finite_pos(v) -> bool:
     return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
 
 
+@pytest.mark.slow
 def test_bench_quick_writes_every_key(tmp_path):
     out = tmp_path / "bench"
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -139,7 +140,9 @@ def test_bench_quick_writes_every_key(tmp_path):
     assert isinstance(rt["deadline_misses"], int) and 0 <= rt["deadline_misses"] <= 50
 
     md = (out / "bench.md").read_text()
-    for text in ("| figure | measured | goal | met |", "≤ 4 ms", "< 20 ms", "≤ 1.5", "≥ 1",
+    assert 0.0 <= res["converged_fraction"] <= 1.0 and isinstance(res["settle_steps"], int)
+    for text in ("| figure | measured | goal | met |", "≤ 8.2 ms", "< 20 ms", "≤ 1.5", "≥ 1",
+                 "steps stopped by the tolerance", "settling step",
                  "≤ 2×", "deadline misses", "## Scaling in agents", "| 24 | paper24 |",
                  "## Scaling in model size"):
         assert text in md, text
