@@ -312,8 +312,9 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
             print(f"launch.py run: warning: the plant process exited with {plant_rc} after "
                   f"writing its results; see {run_dir / 'logs' / 'plant.log'}", file=sys.stderr)
         children.wait("coordinator", 15.0)
-        while seen.fold(session.receive(0.05)):   # the last telemetry still on its way
-            pass
+        drain_until = time.monotonic() + 2.0      # the last telemetry still on its way (bounded:
+        while seen.fold(session.receive(0.05)) and time.monotonic() < drain_until:
+            pass                                  # an outside peer may publish forever)
         for i in list(agent_pids):
             children.wait(f"agent-{i}", 5.0)
     except KeyboardInterrupt:
