@@ -52,7 +52,8 @@ def dynamics_row(label: str, traj: dict, steps: list, limit_m: float) -> dict:
             "final_rms_um": final, "above_limit_pct": 100.0 * (final / (limit_m * UM) - 1.0),
             "largest_step_v": largest_step_v(traj["u"]),
             "iterations_mean": float(iters.mean()) if iters.size else 0.0,
-            "converged_fraction": float(conv.mean()) if conv.size else 0.0}
+            "converged_fraction": float(conv.mean()) if conv.size else 0.0,
+            "paper": None}                        # the paper reports no transient figures
 
 
 def dynamics_cases(opt):

@@ -1010,7 +1010,7 @@ def exp_dynamics(model, opt: Options) -> ExperimentResult:
         "dynamics", "From the initial condition to the static limit: settling and iterations",
         "beyond the paper", ["case", "settle_step", "first_second_mean_um", "final_rms_um",
                              "above_limit_pct", "largest_step_v", "iterations_mean",
-                             "converged_fraction"], rows,
+                             "converged_fraction", "paper"], rows,
         notes=[f"{opt.n_steps}-step closed loops from the paper's initial condition, seed "
                f"{opt.seed}. Settling: the first step from which the RMS stays within 5 % of its "
                "final value (the mean of the last 20 steps); first-second mean over t ≤ 1 s; "

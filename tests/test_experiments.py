@@ -38,8 +38,8 @@ def short(model, tmp_path_factory):
     return out, {r.name: r for r in results}
 
 
-ROWS = {"table3": 3, "table4": 5, "table5": 6, "table6": 5, "fig7": 5, "fig8": 30, "fig9": 6,
-        "fig10": 4, "moves": 2, "cooperative": 24}
+ROWS = {"table3": 3, "table4": 5, "table5": 6, "table6": 5, "fig7": 5, "fig8": 30, "fig9": 9,
+        "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 4}
 
 
 @needs_matplotlib
@@ -96,16 +96,20 @@ def test_same_seed_same_numbers(model, tmp_path):
     assert [r["ours_um"] for r in rows[0]] == [r["ours_um"] for r in rows[1]]
 
 
+PAPER_MPC = dict(horizon=0.16, points=10, blocks=1, combine="jacobi")   # eq. 34, Nu = 1
+
+
 def test_top_level_cooperative_dmpc_equals_cmpc(model):
-    cfg = RunConfig(estimator="truth", noise=0.0)
+    cfg = RunConfig(estimator="truth", noise=0.0, **PAPER_MPC)
     gaps = cooperative_iteration_study(model, cfg, [1 / 6], 400)[1 / 6]
     assert np.all(gaps >= -1e-9)                 # CMPC is the optimum of the same cost
     assert gaps[-1] <= 5e-5                      # within 0.005 % of the CMPC optimum
     assert np.all(np.diff(gaps) <= 1e-9)         # a convex combination never raises the cost
     steps = 40
-    d, _, td = execute(RunConfig(steps=steps, estimator="truth", noise=0.0, pmax=60), model=model)
-    c, _, tc = execute(RunConfig(steps=steps, controller="cmpc", estimator="truth", noise=0.0),
+    d, _, td = execute(RunConfig(steps=steps, estimator="truth", noise=0.0, pmax=60, **PAPER_MPC),
                        model=model)
+    c, _, tc = execute(RunConfig(steps=steps, controller="cmpc", estimator="truth", noise=0.0,
+                                 **PAPER_MPC), model=model)
     # p_max = 60 iterations per step (not converged to ε, the warm start carries on): the same
     # closed loop to 1 µm of RMS (exact per-step equality: tests/test_closed_loop.py)
     np.testing.assert_allclose(td["rms_m"], tc["rms_m"], rtol=0, atol=1e-6)
