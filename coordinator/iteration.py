@@ -305,8 +305,13 @@ class SubspaceCombiner(Combiner):
             Gdirs = np.vstack([Wd, [Gs for _, Gs in extra]])
             H = dirs @ Gdirs.T
             H = 0.5 * (H + H.T)
-            x = coefficient_qp(H, dirs @ g, dirs, U, self.u_min, self.u_max, np.zeros(len(dirs)))
-        else:                                    # the d_ij alone: a box in x
+            try:
+                x = coefficient_qp(H, dirs @ g, dirs, U, self.u_min, self.u_max,
+                                   np.zeros(len(dirs)))
+            except np.linalg.LinAlgError:        # (nearly) dependent active constraints
+                extra = []
+        if not extra:                            # the d_ij alone: a box in x
+            dirs, Gdirs = D, Wd
             lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
             H = D @ Wd.T
             H = 0.5 * (H + H.T)

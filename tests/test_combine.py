@@ -224,3 +224,23 @@ def test_subspace_needs_a_shared_cost():
         assert cfg.combine_rule == "jacobi" and "combining by jacobi" in cfg.combine_note
     assert RunConfig(controller="cmpc", cost="local").combine_rule == "subspace"
     assert RunConfig(combine="jacobi", level="1").combine_note is None
+
+
+def test_dependent_directions_fall_back_to_the_separable_box_qp(monkeypatch):
+    """A singular KKT system (dependent active constraints) must not stop the coordinator: the
+    iteration then uses the per-actuator directions alone, still in the box, still descending."""
+    import coordinator.iteration as ci
+
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError("singular")
+
+    rng = np.random.default_rng(11)
+    G, f, inputs = random_problem(rng, (2, 2), 2, 2.0)
+    agents = Agents(G, f, inputs, 2)
+    it = SubspaceCombiner(inputs, 4, 2, tol=0.0, pmax=50)
+    U = it.start_step(0, {1: True, 2: True})
+    U, _, _ = it.combine(agents.proposals(U))          # p = 1: no extra direction yet
+    monkeypatch.setattr(ci, "coefficient_qp", singular)
+    before = agents.cost(U)
+    U, _, _ = it.combine(agents.proposals(U))          # p = 2: the previous step is extra
+    assert U.min() >= LO and U.max() <= HI and agents.cost(U) <= before
