@@ -250,6 +250,8 @@ class SubspaceCombiner(Combiner):
         self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
         self._step = None               # (s, G s) of the previous iteration, flattened
+        # compile (first run on a machine, ~10 s) or load the kernel now, not in the first step
+        coefficient_qp(np.eye(1), np.ones(1), np.ones((1, 1)), np.ones(1), 0.0, 2.0, np.zeros(1))
 
     def _start(self) -> None:
         self._step = None
