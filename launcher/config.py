@@ -249,7 +249,7 @@ class RunConfig:
                          "command)", choices=("zero", "hold"), roles=("coordinator",))
     iteration_deadline: float | None = option(
         None, "seconds the coordinator waits for an iteration's proposals (default 1.0 in "
-        "--clock sim, 0.4·Ts in --clock realtime)", kind="float", optional=True, gt=0.0,
+        "--clock sim, 0.5·Ts in --clock realtime)", kind="float", optional=True, gt=0.0,
         roles=("coordinator",), metavar="S")
     step_budget: float | None = option(
         None, "--clock realtime: the coordinator sends the command after S seconds of "

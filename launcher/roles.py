@@ -432,7 +432,7 @@ def coordinator_main(args) -> int:
     system = _system(cfg, args)
     deadline = cfg.iteration_deadline
     if deadline is None:
-        deadline = 1.0 if cfg.clock == "sim" else 0.4 * cfg.ts
+        deadline = 1.0 if cfg.clock == "sim" else 0.5 * cfg.ts   # inside the 0.6·Ts budget
     transport = _open(bus_opts, "coordinator")
     node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
