@@ -840,7 +840,7 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     cost of each accepted Uᵖ, Φ* the CMPC optimum (the box QP of the whole problem).
     ``cent``: a CMPC `System` of the same settings, built if not given. ``rule="subspace"``:
     the subspace combination instead ({"subspace": gaps}; a shared cost only)."""
-    from coordinator.iteration import CooperativeIteration, make_combiner, shift_moves_for
+    from coordinator.iteration import make_combiner, shift_moves_for
     from launcher.system import build_system
 
     dist = build_system(cfg, model)
@@ -850,33 +850,22 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     cmpc.set_state(np.zeros(2 * cmpc.model.n_retained))
     nm = dist.settings.n_moves
     phi_star = cmpc.cost(cmpc.solve(np.zeros((model.n_inputs, nm))).U.ravel())
+    runs = ([("subspace", "subspace", {"tol": 0.0})] if rule == "subspace" else
+            [(om, "jacobi", {"omega": om, "eps": 0.0}) for om in omegas])
     out = {}
-    if rule == "subspace":
+    for key, name, kw in runs:
         mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
         for m in mpcs.values():
             m.set_state(np.zeros(2 * m.model.n_retained))
-        it = make_combiner("subspace", dist.agent_inputs, model.n_inputs, nm, tol=0.0, pmax=P,
+        it = make_combiner(name, dist.agent_inputs, model.n_inputs, nm, pmax=P,
                            u_min=model.u_min, u_max=model.u_max,
-                           shift_moves=shift_moves_for(dist.settings))
+                           shift_moves=shift_moves_for(dist.settings), **kw)
         U = it.start_step(0, {i: True for i in mpcs})
         gaps = np.empty(P)
         for p in range(P):
             U, _, _ = it.combine({i: m.solve(U) for i, m in mpcs.items()})
             gaps[p] = (cmpc.cost(U.ravel()) - phi_star) / abs(phi_star)
-        return {"subspace": gaps}
-    for om in omegas:
-        mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
-        for m in mpcs.values():
-            m.set_state(np.zeros(2 * m.model.n_retained))
-        it = CooperativeIteration(dist.agent_inputs, model.n_inputs, nm, omega=om, eps=0.0,
-                                  pmax=P, u_min=model.u_min, u_max=model.u_max,
-                                  shift_moves=shift_moves_for(dist.settings))
-        U = it.start_step(0, {i: True for i in mpcs})
-        gaps = np.empty(P)
-        for p in range(P):
-            U, _, _ = it.combine({i: m.solve(U).U for i, m in mpcs.items()})
-            gaps[p] = (cmpc.cost(U.ravel()) - phi_star) / abs(phi_star)
-        out[om] = gaps
+        out[key] = gaps
     return out
 
 
