@@ -15,9 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PAPER_TABLE3_UM = {30: 57.9, 70: 135.1, 140: 270.2}
-PAPER_UNCONTROLLED_UM = 158.37
-PAPER_FIG7_FINAL_UM = 30.3  # Fig. 7: 1.58e-4 m -> 3.03e-5 m (-80.8 %)
+from launcher import paper
 
 
 @dataclass(frozen=True)
@@ -58,12 +56,12 @@ def summarize(scenario_name: str, n_modes: int = 8) -> ModelSummary:
     model = build_model(sc)
     build_s = time.perf_counter() - t0
     G = static_influence_matrix(model)
-    uniform = {v: uniform_voltage_response(model, v, G) for v in PAPER_TABLE3_UM}
+    uniform = {v: uniform_voltage_response(model, v, G) for v in paper.TABLE3}
     bvls = bounded_least_squares(model, G)
     # D scales linearly with e: the eccentricity at which 70 V gives the paper's
     # Table III RMS, and the bounded LS limit the actuators would then reach.
     e = sc.pzt.eccentricity_m
-    e3 = e * PAPER_TABLE3_UM[70] * 1e-6 / uniform[70][0]
+    e3 = e * paper.table3_rms_um(70) * 1e-6 / uniform[70][0]
     bvls3 = bounded_least_squares(model, G * (e3 / e))
     return ModelSummary(
         name=model.name, source=sc.source, n_nodes=int(model.nodes.shape[0]),
@@ -129,7 +127,7 @@ def model_info(args) -> int:
     t.add_column("model / paper", justify="right")
     t.add_column("max |w| [µm]", justify="right")
     for v, (r, mx) in s.uniform.items():
-        p = PAPER_TABLE3_UM[v]
+        p = paper.table3_rms_um(v)
         t.add_row(*_cells(f"{v} V", _um(r), f"{p:.1f}", f"{r * 1e6 / p:.2f}", _um(mx)))
     console.print(t)
 
@@ -138,10 +136,10 @@ def model_info(args) -> int:
     t.add_column("item")
     t.add_column("model", justify="right")
     t.add_column("paper", justify="right")
-    t.add_row(*_cells("uncontrolled RMS of the target [µm]", _um(s.uncontrolled_rms_m), f"{PAPER_UNCONTROLLED_UM:.2f}"))
-    t.add_row(*_cells("bounded LS limit, 0–150 V: RMS [µm]", _um(b.residual_rms_m), f"{PAPER_FIG7_FINAL_UM:.1f} (Fig. 7, DMPC)"))
+    t.add_row(*_cells("uncontrolled RMS of the target [µm]", _um(s.uncontrolled_rms_m), f"{paper.UNCONTROLLED_RMS_UM:.2f}"))
+    t.add_row(*_cells("bounded LS limit, 0–150 V: RMS [µm]", _um(b.residual_rms_m), f"{paper.FIG7.final_um:.1f} (Fig. 7, DMPC)"))
     t.add_row(*_cells("bounded LS limit: max |residual| [µm]", _um(b.max_abs_m), ""))
-    t.add_row(*_cells("bounded LS limit: reduction", f"{b.reduction * 100:.1f} %", "80.8 % (Fig. 7)"))
+    t.add_row(*_cells("bounded LS limit: reduction", f"{b.reduction * 100:.1f} %", f"{paper.FIG7.reduction_pct:.1f} % (Fig. 7)"))
     t.add_row(*_cells("bounded LS limit: inputs at a bound", f"{b.n_saturated} of {s.n_inputs}", ""))
     t.add_row(*_cells("bounded LS solver status", f"{b.status} ({'ok' if b.success else 'FAILED'})", ""))
     console.print(t)
@@ -151,7 +149,7 @@ def model_info(args) -> int:
         "(docs/design.md section 3). This model keeps the achievable reduction:",
         f"  e = {s.eccentricity_m * 1e3:.2f} mm: limit {_um(b.residual_rms_m)} µm "
         f"({b.reduction * 100:.0f} % reduction), but 70 V gives {_um(s.uniform[70][0])} µm RMS "
-        f"(paper {PAPER_TABLE3_UM[70]}).",
+        f"(paper {paper.table3_rms_um(70):.1f}).",
         f"  e = {s.table3_eccentricity_m * 1e3:.2f} mm: matches Table III at 70 V, but the limit is "
         f"{_um(s.table3_bvls_rms_m)} µm ({(1 - s.table3_bvls_rms_m / s.uncontrolled_rms_m) * 100:.0f} % reduction).",
     ]

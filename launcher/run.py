@@ -12,12 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from controllers.baselines import least_squares_command, pso_command
+from launcher import paper
 from launcher.config import ConfigError, RunConfig, config_from_args
 from launcher.results import (claim_run_dir, default_run_dir, failed_agents_report, summarize,
                               write_run)
 from plant.statics import bounded_least_squares, static_influence_matrix
-
-PAPER_FIG7_REDUCTION_PCT = 80.8
 
 
 class Interrupted(KeyboardInterrupt):
@@ -150,16 +149,20 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     table.add_column("ours", justify="right")
     table.add_column("paper", justify="right")
     um = 1e6
-    table.add_row("initial RMS residual", f"{s['rms_initial_m'] * um:.2f} µm", "158.37 µm")
-    table.add_row("final RMS residual", f"{s['rms_final_m'] * um:.2f} µm", "30.32 µm (DMPC)")
-    table.add_row("reduction", f"{s['reduction_pct']:.1f} %", f"{PAPER_FIG7_REDUCTION_PCT} %")
+    table.add_row("initial RMS residual", f"{s['rms_initial_m'] * um:.2f} µm",
+                  f"{paper.UNCONTROLLED_RMS_UM:.2f} µm")
+    table.add_row("final RMS residual", f"{s['rms_final_m'] * um:.2f} µm",
+                  f"{paper.TABLE4['DMPC'][0]:.2f} µm (DMPC)")
+    table.add_row("reduction", f"{s['reduction_pct']:.1f} %", f"{paper.FIG7.reduction_pct:.1f} %")
     table.add_row("bounded least-squares limit", f"{s['bvls_limit_rms_m'] * um:.2f} µm", "")
     table.add_row("final max |residual|", f"{s['max_abs_final_m'] * um:.2f} µm", "")
     st = s["step_time_ms"]
     if st["median"] is not None:
-        table.add_row("step time median / p99", f"{st['median']:.2f} / {st['p99']:.2f} ms", "8.20 ms")
+        table.add_row("step time median / p99", f"{st['median']:.2f} / {st['p99']:.2f} ms",
+                      f"{paper.TABLE4['DMPC'][1]:.2f} ms")
     table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
-    table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V", "0 … 150 V")
+    table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V",
+                  "{:.0f} … {:.0f} V".format(*paper.VOLTAGE_RANGE_V))
     table.add_row("failed agents", ", ".join(str(f["id"]) for f in s["failed_agents"]) or "none", "")
     absent = s.get("absent_agent_steps") or {}
     table.add_row("agents absent (steps)",
