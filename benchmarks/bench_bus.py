@@ -87,7 +87,7 @@ def sample_messages(seed: int = 0) -> tuple[Proposal, Accepted]:
     paper case, with random voltages in [0, 150] V (seeded)."""
     rng = np.random.default_rng(seed)
     prop = Proposal(agent_id=1, k=123, p=4, U=rng.uniform(0, 150, (PAPER_INPUTS_PER_AGENT, PAPER_MOVES)),
-                    cost=1.25e3, status="solved", pivots=7, solve_time_s=1.5e-4)
+                    cost=1.25e3, status="solved", solver_iterations=7, solve_time_s=1.5e-4)
     acc = Accepted(k=123, p=4, U=rng.uniform(0, 150, (PAPER_INPUTS, PAPER_MOVES)),
                    live=np.ones(PAPER_AGENTS, dtype=bool), done=False)
     return prop, acc
@@ -141,7 +141,7 @@ def echo_main(ns: str, endpoint: str, lifetime_s: float = 600.0) -> int:
             if kind == "iteration":
                 acc = decode(item.payload, limits, Accepted)
                 reply = Proposal(agent_id=1, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
-                                 status=prop.status, pivots=prop.pivots,
+                                 status=prop.status, solver_iterations=prop.solver_iterations,
                                  solve_time_s=prop.solve_time_s).encode()
                 bus.publish(pong["iteration"], reply)
             elif kind in pong:

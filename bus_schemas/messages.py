@@ -5,10 +5,11 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
 - ``Measurement(k, t, y, u, x_true)``: plant -> all. Step k, time t [s], noisy DIC
   displacements y (r,) [m], applied voltages u (m,) [V], optional true state
   x_true (n_true,) (None when the plant does not share it).
-- ``Proposal(agent_id, k, p, U, cost, status, pivots, solve_time_s, grad, gd, cost_accepted)``:
-  agent i -> coordinator.
+- ``Proposal(agent_id, k, p, U, cost, status, solver_iterations, solve_time_s, grad, gd,
+  cost_accepted, gshift)``: agent i -> coordinator.
   Agent i's proposed trajectory U_i^{p*} (m_i, Nu) [V] for iteration p of step k, its
-  objective value, the LCP status string, Lemke pivot count and solve time [s].
+  objective value, the QP status string, the solver's iterations (active-set steps, or
+  Lemke pivots; the wire key is "pivots") and solve time [s].
 - ``Accepted(k, p, U, live, done)``: coordinator -> agents. The accepted trajectories
   U^p (m, Nu) [V] of all agents stacked in agent order, the live mask (S,) and whether the
   iteration of step k has ended. **p = 0 means "start of step k"**: U^0 is the warm start
@@ -48,7 +49,7 @@ SCHEMA_VERSION = 2     # 2: Proposal carries grad, gd, cost_accepted (the subspa
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
-MAX_PIVOTS = 2**31 - 1
+MAX_SOLVER_ITERATIONS = 2**31 - 1
 DEFAULT_MAX_BYTES = 4 * 1024 * 1024  # 4 MiB
 
 # Telemetry bounds.
@@ -438,7 +439,7 @@ class _MessageBase:
         """An instance from field values that ``_from_wire`` has already checked one by one
         (every check of ``__post_init__``, in the wire order): the checks are not run twice."""
         obj = object.__new__(cls)
-        for name, v in zip(cls.FIELDS, values):
+        for name, v in zip(cls.__dataclass_fields__, values):
             object.__setattr__(obj, name, v)
         return obj
 
@@ -514,7 +515,7 @@ class Proposal(_MessageBase):
     U: np.ndarray
     cost: float
     status: str
-    pivots: int
+    solver_iterations: int
     solve_time_s: float
     grad: np.ndarray | None = None
     gd: np.ndarray | None = None
@@ -534,10 +535,11 @@ class Proposal(_MessageBase):
         s(self, "U", _freeze_float_array("U", self.U, 2))
         s(self, "cost", _check_float("cost", self.cost))
         s(self, "status", _check_status(self.status))
-        pivots = _check_int("pivots", self.pivots)
-        if not 0 <= pivots <= MAX_PIVOTS:
-            raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_PIVOTS}")
-        s(self, "pivots", pivots)
+        its = _check_int("solver_iterations", self.solver_iterations)
+        if not 0 <= its <= MAX_SOLVER_ITERATIONS:
+            raise MessageError("value", f"solver_iterations = {its} outside "
+                                        f"0..{MAX_SOLVER_ITERATIONS}")
+        s(self, "solver_iterations", its)
         s(self, "solve_time_s", _check_float("solve_time_s", self.solve_time_s,
                                              nonnegative=True))
         if (self.grad is None) != (self.gd is None):
@@ -558,7 +560,7 @@ class Proposal(_MessageBase):
     def _wire_fields(self) -> dict[str, Any]:
         return {"agent_id": self.agent_id, "k": self.k, "p": self.p,
                 "U": _array_to_wire(self.U), "cost": self.cost, "status": self.status,
-                "pivots": self.pivots, "solve_time_s": self.solve_time_s,
+                "pivots": self.solver_iterations, "solve_time_s": self.solve_time_s,
                 "grad": None if self.grad is None else _array_to_wire(self.grad),
                 "gd": None if self.gd is None else _array_to_wire(self.gd),
                 "cost_accepted": self.cost_accepted,
@@ -588,8 +590,8 @@ class Proposal(_MessageBase):
             if gd is None:
                 raise MessageError("value", "gshift needs gd")
             gshift = _array_from_wire("gshift", gshift, F8, (limits.n_inputs, limits.n_moves))
-        if not 0 <= pivots <= MAX_PIVOTS:
-            raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_PIVOTS}")
+        if not 0 <= pivots <= MAX_SOLVER_ITERATIONS:
+            raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_SOLVER_ITERATIONS}")
         return cls._validated(agent_id, k, p, U, cost, status, pivots, solve_time_s, grad, gd,
                               cost_accepted, gshift)
 

@@ -93,13 +93,14 @@ class MPCSettings:
 
 
 @dataclass(frozen=True)
-class Proposal:
-    """One agent's answer to an iteration: its own block values and how they were found."""
+class LocalProposal:
+    """One agent's answer to an iteration: its own block values and how they were found
+    (the agent node sends it as the bus message ``bus_schemas.messages.Proposal``)."""
 
     U: np.ndarray          # (m_i, n_moves) V
     cost: float            # Φ_i at (U_i*, U_others), up to nothing: includes c(z)
     status: str            # the QP status name
-    iterations: int        # pivots (Lemke) or active-set iterations
+    iterations: int        # the QP solver's: active-set steps or Lemke pivots
     solve_time_s: float
     grad: np.ndarray       # (m_i, n_moves) ∇_i Φ_i at the accepted U (before the solve)
     gd: np.ndarray         # (m_i, m, n_moves) G_{:,j} d_j per own actuator j, d = U_i* − U_i
@@ -230,7 +231,7 @@ class LocalMPC:
         """Φ_i = ½ Uᵀ G U + fᵀ U + c(z) for the predicted moves (m_pred·nm,) (eq. 43)."""
         return 0.5 * float(U_pred @ (self.G @ U_pred)) + float(self._f @ U_pred) + self._cz
 
-    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None) -> Proposal:
+    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None) -> LocalProposal:
         """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50.
 
         Also the data of the coordinator's subspace combination (docs/design.md section 6): the
@@ -260,7 +261,7 @@ class LocalMPC:
             alt = self.predicted_vector(U_alt)[self.own_cols]
             gshift[self.model.input_ids] = (self.G_cols_own @ (alt - own)).reshape(-1, nm)
         U_pred[self.own_cols] = res.u
-        return Proposal(U=res.u.reshape(-1, nm), cost=self.cost(U_pred),
-                        status=res.status.name, iterations=int(res.iterations),
-                        solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=gd,
-                        cost_accepted=cost_accepted, gshift=gshift)
+        return LocalProposal(U=res.u.reshape(-1, nm), cost=self.cost(U_pred),
+                             status=res.status.name, iterations=int(res.iterations),
+                             solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=gd,
+                             cost_accepted=cost_accepted, gshift=gshift)

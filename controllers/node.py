@@ -107,7 +107,7 @@ class AgentNode:
         if prop.status != "SOLVED":
             self.failed_solves += 1
         msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
-                       status=prop.status, pivots=prop.iterations,
+                       status=prop.status, solver_iterations=prop.iterations,
                        solve_time_s=prop.solve_time_s, grad=prop.grad, gd=prop.gd,
                        cost_accepted=prop.cost_accepted, gshift=prop.gshift)
         self.bus.publish(self._key_prop, msg.encode())

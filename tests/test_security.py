@@ -210,7 +210,7 @@ class Attacker(threading.Thread):
                         rows = lim.inputs_per_agent[2]
                         prop_pub.put(Proposal(k=a.k, p=a.p + 1, agent_id=3,
                                               U=np.full((rows, lim.n_moves), 150.0), cost=0.0,
-                                              status="optimal", pivots=0,
+                                              status="optimal", solver_iterations=0,
                                               solve_time_s=1e-4).encode())
                         self.sent["proposal"] += 1
                 except Exception as e:  # noqa: BLE001 - reported by the test

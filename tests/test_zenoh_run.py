@@ -103,7 +103,7 @@ def _garbage(ns):
                                           "live": arr((6,)), "done": False})))
         items.append((key, b"\xff" * 200_000))
     items.append((keys.proposal(ns, 2), Proposal(agent_id=5, k=1, p=1, U=np.zeros((5, 1)),
-                                                 cost=0.0, status="SOLVED", pivots=0,
+                                                 cost=0.0, status="SOLVED", solver_iterations=0,
                                                  solve_time_s=0.0).encode()))   # spoofed id
     return items
 
@@ -120,7 +120,7 @@ def _stale(ns, k_latest):
             (keys.accepted(ns), Accepted(k=k, p=1, U=np.full((30, 1), 150.0),
                                          live=np.ones(6, bool), done=False).encode()),
             (keys.proposal(ns, 1), Proposal(agent_id=1, k=k, p=1, U=np.full((5, 1), 150.0),
-                                            cost=0.0, status="SOLVED", pivots=0,
+                                            cost=0.0, status="SOLVED", solver_iterations=0,
                                             solve_time_s=0.0).encode())]
 
 
