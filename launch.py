@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    from bus_schemas.zenoh_transport import add_bus_arguments
+    from launcher.cli_args import add_bus_arguments
     from launcher.config import add_run_arguments
     from launcher.roles import ROLES, add_role_arguments
 

@@ -1,6 +1,7 @@
 """The Transport interface over Eclipse Zenoh (eclipse-zenoh 1.x), and the bus options
-every role shares (``--connect``, ``--listen``, ``--zenoh-config``, ``--namespace``,
-``--no-multicast``; docs/design.md sections 9-10).
+every role shares (``BusOptions``: endpoints, Zenoh config file, namespace, multicast
+scouting, keystore, mode; docs/design.md sections 9-10). Their command-line form is
+``launcher/cli_args.py``.
 
 Zenoh delivers samples on its own threads; the callbacks here only wrap the sample into a
 ``Message`` / ``LivelinessEvent`` and put it on a ``queue.SimpleQueue``. All work happens
@@ -29,7 +30,6 @@ Without any option, peers on one machine find each other by multicast scouting.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import queue
@@ -211,87 +211,6 @@ class BusOptions:
         return link_settings(conf, self)
 
 
-# ----------------------------------------------------------------------------- argparse
-
-def _endpoint_arg(listen: bool):
-    def parse(text: str) -> str:
-        try:
-            return validate_endpoint(text, listen=listen)
-        except BusConfigError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
-    parse.__name__ = "endpoint"
-    return parse
-
-
-def _namespace_arg(text: str) -> str:
-    try:
-        return validate_namespace(text)
-    except InvalidKey as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-_namespace_arg.__name__ = "namespace"
-
-
-def _seconds_arg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not (0 <= v < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds ≥ 0, got {text!r}")
-    return v
-
-
-_seconds_arg.__name__ = "seconds"
-
-
-def _config_file_arg(text: str) -> str:
-    if not os.path.isfile(text):
-        raise argparse.ArgumentTypeError(f"Zenoh config file {text!r} does not exist")
-    return text
-
-
-_config_file_arg.__name__ = "config file"
-
-
-def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the shared bus options to ``parser`` (validated at parse time)."""
-    g = parser.add_argument_group("bus (Zenoh)")
-    g.add_argument("--connect", metavar="EP", action="append", default=[],
-                   type=_endpoint_arg(False),
-                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--listen", metavar="EP", action="append", default=[],
-                   type=_endpoint_arg(True),
-                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    g.add_argument("--zenoh-config", metavar="FILE", default=None, type=_config_file_arg,
-                   help="Zenoh json5 configuration file, loaded before the options above "
-                        "(TLS, authentication, access control)")
-    g.add_argument("--namespace", metavar="NS", default=DEFAULT_NAMESPACE, type=_namespace_arg,
-                   help=f"key prefix of this run (default: {DEFAULT_NAMESPACE})")
-    g.add_argument("--no-multicast", action="store_true",
-                   help="disable Zenoh multicast scouting (then give --connect/--listen)")
-    g.add_argument("--keys", metavar="DIR", default=None,
-                   help="keystore from `launch.py keys`: mutual TLS on every link and the run's "
-                        "access control, with this process's role certificate (run: an "
-                        "ephemeral keystore when not given)")
-    g.add_argument("--insecure", action="store_true",
-                   help="plain TCP, no authentication, no access control: anybody who can "
-                        "reach the bus can drive the actuators")
-    g.add_argument("--connect-timeout", metavar="S", type=_seconds_arg,
-                   default=DEFAULT_CONNECT_TIMEOUT_S,
-                   help="link to at least one --connect endpoint within S seconds, else say so "
-                        f"and exit 2 (default {DEFAULT_CONNECT_TIMEOUT_S:g}; 0 = wait for ever)")
-    g.add_argument("--mode", choices=("auto", *MODES), default="auto",
-                   help="Zenoh mode of this process's session (default auto: router when it "
-                        "only listens (--listen, no --connect): the run's meeting point, which "
-                        "forwards between the roles linked to it; client when it only connects: "
-                        "all its traffic goes through that router, so it works where hosts "
-                        "reach only the router's host, and a cut-off host never stalls it; peer "
-                        "when it does both: direct links to every role it can reach)")
-    return parser
-
-
 def resolve_mode(mode: str, connect, listen, config_file=None) -> str:
     """``--mode auto`` (docs/runtime.md, Topology):
 
@@ -316,8 +235,9 @@ def resolve_mode(mode: str, connect, listen, config_file=None) -> str:
     return "peer"
 
 
-def bus_options_from_args(args: argparse.Namespace) -> BusOptions:
-    """BusOptions from arguments parsed with ``add_bus_arguments``."""
+def bus_options_from_args(args) -> BusOptions:
+    """BusOptions from parsed command-line options (an ``argparse.Namespace`` with the
+    attributes that ``launcher.cli_args.add_bus_arguments`` defines)."""
     mode = resolve_mode(getattr(args, "mode", "auto"), args.connect, args.listen,
                         args.zenoh_config)
     keystore = getattr(args, "keys", None)
@@ -330,7 +250,7 @@ def bus_options_from_args(args: argparse.Namespace) -> BusOptions:
                       keys=keystore, cert=_cert_of(args) if keystore is not None else None)
 
 
-def _cert_of(args: argparse.Namespace) -> str:
+def _cert_of(args) -> str:
     """The keystore certificate of the process these arguments start: its role's
     (``agent --id 3`` → agent-3), ``launcher`` for `launch.py run`, ``monitor`` for the
     monitor."""

@@ -30,8 +30,8 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.transport import LivelinessEvent
-from bus_schemas.zenoh_transport import (BusConfigError, ZenohTransport, add_bus_arguments,
-                                         bus_options_from_args)
+from bus_schemas.zenoh_transport import BusConfigError, ZenohTransport, bus_options_from_args
+from launcher.cli_args import add_bus_arguments
 from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
                              load_run_config, write_run_config)
 from launcher.results import jsonable

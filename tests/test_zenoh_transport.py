@@ -26,11 +26,11 @@ from bus_schemas.zenoh_transport import (
     BusConfigError,
     BusOptions,
     ZenohTransport,
-    add_bus_arguments,
     bus_options_from_args,
     is_loopback_endpoint,
     validate_endpoint,
 )
+from launcher.cli_args import add_bus_arguments
 
 REPO = Path(__file__).resolve().parents[1]
 DEADLINE_S = 10.0
