@@ -20,6 +20,12 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
   ``data`` maps str -> int | float | str | bool | list of numbers | dict of those
   (nested at most one level), bounded in size.
 
+Each message lists its fields once, as dataclass fields with a spec (`_field`, `_Spec`): the
+constructor's checks, the encoder, the decoder's checks against the ``Limits`` and ``FIELDS``
+(the wire keys) all follow from it. A check that involves several fields (a proposal's
+grad, gd and gshift come together, with U's shape) is the class's ``_check_together``, run
+by the constructor and by decode.
+
 Wire format: a msgpack map ``{"schema": name, "v": version, <fields>}``; an array is
 ``{"dtype": "<f8" | "|b1", "shape": [..], "data": bytes}`` (little-endian float64, bools one
 byte 0/1). ``decode(payload, limits, expected=None)`` validates everything and raises only
@@ -38,8 +44,10 @@ from __future__ import annotations
 import logging
 import math
 import re
-from collections.abc import Hashable, Mapping
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Hashable, Mapping
+from dataclasses import dataclass, field, fields
+from functools import partial
+from operator import attrgetter
 from typing import Any, ClassVar, Union
 
 import msgpack
@@ -194,11 +202,11 @@ def _check_iteration(name: str, v: Any, minimum: int) -> int:
     return v
 
 
-def _check_agent_id(v: Any, n_agents: int | None) -> int:
-    v = _check_int("agent_id", v)
+def _check_agent_id(name: str, v: Any, n_agents: int | None = None) -> int:
+    v = _check_int(name, v)
     top = n_agents if n_agents is not None else MAX_AGENTS
     if not 1 <= v <= top:
-        raise MessageError("id-range", f"agent_id = {v} outside 1..{top}")
+        raise MessageError("id-range", f"{name} = {v} outside 1..{top}")
     return v
 
 
@@ -222,12 +230,23 @@ def _check_bool(name: str, v: Any) -> bool:
     return bool(v)
 
 
-def _check_status(v: Any) -> str:
+def _check_status(name: str, v: Any) -> str:
     if not isinstance(v, str):
-        raise MessageError("type", f"status must be a str, got {type(v).__name__}")
+        raise MessageError("type", f"{name} must be a str, got {type(v).__name__}")
     if not _STATUS_RE.match(v):
-        raise MessageError("value", f"status {v[:40]!r} must match {_STATUS_RE.pattern}")
+        raise MessageError("value", f"{name} {v[:40]!r} must match {_STATUS_RE.pattern}")
     return v
+
+
+_sum = np.add.reduce
+_F8, _U1 = np.dtype(np.float64), np.dtype(np.uint8)
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    """Whether every entry of a float64 array is finite: its sum is (a NaN or an infinity
+    would make it NaN or infinite), or, when it is not (a non-finite entry, or finite
+    entries whose sum overflows), each entry is. Faster than ``np.isfinite(arr).all()``."""
+    return math.isfinite(_sum(arr, axis=None)) or bool(np.isfinite(arr).all())
 
 
 def _freeze_float_array(name: str, v: Any, ndim: int) -> np.ndarray:
@@ -246,7 +265,7 @@ def _freeze_float_array(name: str, v: Any, ndim: int) -> np.ndarray:
         arr.setflags(write=False)
     if arr.ndim != ndim:
         raise MessageError("shape", f"{name} must have {ndim} dimension(s), has shape {arr.shape}")
-    if not np.isfinite(arr).all():
+    if not _all_finite(arr):
         raise MessageError("non-finite", f"{name} contains NaN or inf")
     return arr
 
@@ -263,10 +282,14 @@ def _freeze_bool_array(name: str, v: Any, ndim: int) -> np.ndarray:
     return arr
 
 
-def _array_to_wire(arr: np.ndarray) -> dict[str, Any]:
+def _array_to_wire(arr: np.ndarray | None) -> dict[str, Any] | None:
+    if arr is None:                   # an optional array that is not there
+        return None
     dtype = B1 if arr.dtype == np.bool_ else F8
     return {"dtype": dtype, "shape": list(arr.shape),
             "data": np.ascontiguousarray(arr, dtype=dtype).tobytes()}
+
+
 
 
 def _array_from_wire(name: str, obj: Any, dtype: str,
@@ -289,12 +312,12 @@ def _array_from_wire(name: str, obj: Any, dtype: str,
             else:
                 if len(data) == n:
                     if dtype == B1:
-                        raw = np.frombuffer(data, dtype=np.uint8)
+                        raw = np.frombuffer(data, _U1)
                         if raw.size and raw.max() > 1:
                             raise MessageError("value", f"{name}: bool bytes must be 0 or 1")
                         return raw.view(np.bool_).reshape(shape)
-                    arr = np.frombuffer(data, dtype=np.float64).reshape(shape)
-                    if not np.isfinite(arr).all():
+                    arr = np.frombuffer(data, _F8).reshape(shape)   # (dtype objects: faster)
+                    if not _all_finite(arr):
                         raise MessageError("non-finite", f"{name} contains NaN or inf")
                     return arr
     return _array_from_wire_checked(name, obj, dtype, expected)
@@ -341,7 +364,7 @@ def _array_from_wire_checked(name: str, obj: Any, dtype: str,
             raise MessageError("value", f"{name}: bool bytes must be 0 or 1")
         return np.frombuffer(data, dtype=np.bool_).reshape(shape)
     arr = np.frombuffer(data, dtype=F8).reshape(shape)
-    if not np.isfinite(arr).all():
+    if not _all_finite(arr):
         raise MessageError("non-finite", f"{name} contains NaN or inf")
     return arr
 
@@ -419,6 +442,113 @@ def _check_telemetry_data(data: Any, depth: int = 0, prefix: str = "",
     return out
 
 
+# ------------------------------------------------------------------------ field specs
+# A message lists each field once, as a dataclass field whose metadata holds its spec
+# (`_field`): how the constructor checks a local value (`build`), how it goes on the wire
+# (`to_wire`; None: as it is) and how decode checks a wire value against the limits and the
+# fields read before it (`read`). `_codec` derives the wire keys, the encoder, the decoder and
+# the constructor's checks from those fields, in their order.
+
+class _Spec:
+    """How one message field is checked and written (see above).
+
+    ``build(name, v)``: the constructor's check, which returns the stored value; ``read(name,
+    v, limits, got)``: decode's check, or None when it is ``build``; ``to_wire(v)``: the wire
+    value, or None when it is v; ``array``: decode reads every scalar before the arrays (their
+    sizes may depend on a scalar: a proposal's U on its agent_id).
+    """
+
+    __slots__ = ("build", "read", "to_wire", "array")
+
+    def __init__(self, build: Callable[[str, Any], Any],
+                 read: Callable[[str, Any, Limits, dict], Any] | None = None,
+                 to_wire: Callable[[Any], Any] | None = None, array: bool = False):
+        self.build, self.read, self.to_wire, self.array = build, read, to_wire, array
+
+
+def _iteration(minimum: int) -> _Spec:
+    """An iteration number, ``minimum`` (0 or 1) .. 10 000."""
+    return _Spec(partial(_check_iteration, minimum=minimum))
+
+
+def _count(maximum: int) -> _Spec:
+    """An int 0..``maximum``."""
+    def build(name: str, v: Any) -> int:
+        v = _check_int(name, v)
+        if not 0 <= v <= maximum:
+            raise MessageError("value", f"{name} = {v} outside 0..{maximum}")
+        return v
+    return _Spec(build)
+
+
+def _limit_sizes(names: tuple[str, ...]) -> Callable[[Limits], tuple]:
+    """The function limits -> (the Limits attributes ``names``, as a tuple)."""
+    get = attrgetter(*names)
+    return get if len(names) > 1 else lambda limits: (get(limits),)
+
+
+def _array(*dims: str, dtype: str = F8, optional: bool = False) -> _Spec:
+    """A read-only array of ``dtype`` (float64 or bool) with one axis per entry of ``dims``:
+    the name of its size in the limits, or "own" (first axis only) for the sender's m_i (the
+    limits' inputs_per_agent at the message's agent_id). ``optional``: None is allowed."""
+    freeze = _freeze_bool_array if dtype == B1 else _freeze_float_array
+    ndim = len(dims)
+
+    def build(name: str, v: Any) -> np.ndarray | None:
+        return None if v is None and optional else freeze(name, v, ndim)
+
+    own = dims[0] == "own"
+    sizes = _limit_sizes(dims[1:] if own else dims)
+
+    def read(name: str, v: Any, limits: Limits, got: dict[str, Any]) -> np.ndarray | None:
+        if v is None and optional:
+            return None
+        shape = sizes(limits)
+        if own:
+            shape = (limits.agent_inputs(got["agent_id"]), *shape)
+        return _array_from_wire(name, v, dtype, shape)
+
+    return _Spec(build, read, _array_to_wire, True)
+
+
+def _check_telemetry_kind(name: str, v: Any) -> str:
+    if not isinstance(v, str):
+        raise MessageError("type", f"telemetry kind must be a str, got {type(v).__name__}")
+    if v not in TELEMETRY_KINDS:
+        raise MessageError("value", f"telemetry kind {v[:40]!r} not in {TELEMETRY_KINDS}")
+    return v
+
+
+_STEP = _Spec(_check_step)
+_TIME = _Spec(partial(_check_float, nonnegative=True))
+_REAL = _Spec(_check_float)
+_FLAG = _Spec(_check_bool)
+_STATUS = _Spec(_check_status)
+_AGENT_ID = _Spec(_check_agent_id,
+                  lambda name, v, limits, got: _check_agent_id(name, v, limits.n_agents))
+_TELEMETRY_KIND = _Spec(_check_telemetry_kind)
+_TELEMETRY_DATA = _Spec(lambda name, v: _check_telemetry_data(v))
+
+
+def _field(spec: _Spec, *, wire: str | None = None, **kwargs: Any) -> Any:
+    """A message field checked, written and read as ``spec`` says; ``wire``: its key on the
+    wire when that differs from the attribute name; ``kwargs`` go to ``dataclasses.field``."""
+    return field(metadata={"spec": spec, "wire": wire}, **kwargs)
+
+
+def _codec(cls: type) -> type:
+    """Derive a message dataclass's codec from its fields' specs (see above): ``FIELDS`` (the
+    wire keys, in wire order) and the tables of ``__post_init__``, ``encode`` and ``decode``."""
+    specs = [(f.name, f.metadata["wire"] or f.name, f.metadata["spec"]) for f in fields(cls)]
+    cls.FIELDS = tuple(key for _, key, _ in specs)
+    cls._KEYS = frozenset(cls.FIELDS)
+    cls._BUILD = tuple((name, spec.build) for name, _, spec in specs)
+    cls._WRITE = tuple((name, key, spec.to_wire) for name, key, spec in specs)
+    cls._READ = tuple((name, key, spec.build, spec.read)
+                      for name, key, spec in sorted(specs, key=lambda s: s[2].array))
+    return cls
+
+
 # ------------------------------------------------------------------------------ messages
 
 def _field_equal(a: Any, b: Any) -> bool:
@@ -429,18 +559,44 @@ def _field_equal(a: Any, b: Any) -> bool:
 
 
 class _MessageBase:
-    """Shared behaviour: field-wise equality (arrays compared exactly) and encode()."""
+    """Shared behaviour of the messages: the constructor's checks, encode, the decoder's
+    field checks (all from the fields' specs, `_codec`) and field-wise equality (arrays
+    compared exactly). The attributes are written through ``__dict__``: the messages are
+    frozen dataclasses, and this is ``object.__setattr__`` without its cost per field."""
 
     SCHEMA: ClassVar[str]
     FIELDS: ClassVar[tuple[str, ...]]
+    _KEYS: ClassVar[frozenset[str]]
+    _BUILD: ClassVar[tuple]
+    _WRITE: ClassVar[tuple]
+    _READ: ClassVar[tuple]
+
+    def __post_init__(self) -> None:
+        d = self.__dict__
+        for name, build in self._BUILD:
+            d[name] = build(name, d[name])
+        self._check_together()
+
+    def _check_together(self) -> None:
+        """Checks that involve several fields (after each field passed its own)."""
+
+    def encode(self) -> bytes:
+        """msgpack bytes: ``{"schema", "v", <fields>}`` with arrays as dtype/shape/data."""
+        wire = {"schema": self.SCHEMA, "v": SCHEMA_VERSION}
+        d = self.__dict__
+        for name, key, to_wire in self._WRITE:
+            wire[key] = d[name] if to_wire is None else to_wire(d[name])
+        return msgpack.packb(wire, use_bin_type=True)
 
     @classmethod
-    def _validated(cls, *values: Any) -> Any:
-        """An instance from field values that ``_from_wire`` has already checked one by one
-        (every check of ``__post_init__``, in the wire order): the checks are not run twice."""
+    def _from_wire(cls, m: dict[str, Any], limits: Limits) -> Any:
+        """The message of a wire map whose field set ``_decode`` has checked: each field
+        checked once (scalars, then arrays against the limits), the constructor not re-run."""
         obj = object.__new__(cls)
-        for name, v in zip(cls.__dataclass_fields__, values):
-            object.__setattr__(obj, name, v)
+        got = obj.__dict__                # the fields read so far (a U's size needs agent_id)
+        for name, key, build, read in cls._READ:
+            got[name] = build(key, m[key]) if read is None else read(key, m[key], limits, got)
+        obj._check_together()
         return obj
 
     def __eq__(self, other: object) -> bool:
@@ -451,57 +607,26 @@ class _MessageBase:
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
 
-    def _wire_fields(self) -> dict[str, Any]:
-        raise NotImplementedError
 
-    def encode(self) -> bytes:
-        """msgpack bytes: ``{"schema", "v", <fields>}`` with arrays as dtype/shape/data."""
-        wire = {"schema": self.SCHEMA, "v": SCHEMA_VERSION}
-        wire.update(self._wire_fields())
-        return msgpack.packb(wire, use_bin_type=True)
-
-
+@_codec
 @dataclass(frozen=True, eq=False)
 class Measurement(_MessageBase):
     """Plant -> all: k, t [s], y (r,) [m], u (m,) [V], x_true (n_true,) or None."""
 
-    k: int
-    t: float
-    y: np.ndarray
-    u: np.ndarray
-    x_true: np.ndarray | None = None
+    k: int = _field(_STEP)
+    t: float = _field(_TIME)
+    y: np.ndarray = _field(_array("n_obs"))
+    u: np.ndarray = _field(_array("n_inputs"))
+    x_true: np.ndarray | None = _field(_array("n_state", optional=True), default=None)
 
     SCHEMA: ClassVar[str] = "measurement"
-    FIELDS: ClassVar[tuple[str, ...]] = ("k", "t", "y", "u", "x_true")
-
-    def __post_init__(self) -> None:
-        s = object.__setattr__
-        s(self, "k", _check_step("k", self.k))
-        s(self, "t", _check_float("t", self.t, nonnegative=True))
-        s(self, "y", _freeze_float_array("y", self.y, 1))
-        s(self, "u", _freeze_float_array("u", self.u, 1))
-        if self.x_true is not None:
-            s(self, "x_true", _freeze_float_array("x_true", self.x_true, 1))
-
-    def _wire_fields(self) -> dict[str, Any]:
-        return {"k": self.k, "t": self.t, "y": _array_to_wire(self.y),
-                "u": _array_to_wire(self.u),
-                "x_true": None if self.x_true is None else _array_to_wire(self.x_true)}
-
-    @classmethod
-    def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Measurement":
-        k = _check_step("k", m["k"])
-        t = _check_float("t", m["t"], nonnegative=True)
-        y = _array_from_wire("y", m["y"], F8, (limits.n_obs,))
-        u = _array_from_wire("u", m["u"], F8, (limits.n_inputs,))
-        x = m["x_true"]
-        x_true = None if x is None else _array_from_wire("x_true", x, F8, (limits.n_state,))
-        return cls._validated(k, t, y, u, x_true)
 
 
+@_codec
 @dataclass(frozen=True, eq=False)
 class Proposal(_MessageBase):
-    """Agent i -> coordinator: U_i^{p*} (m_i, Nu) [V] for iteration p (1..) of step k, with the
+    """Agent i -> coordinator: U_i^{p*} (m_i, Nu) [V] for iteration p (1..) of step k, its cost,
+    the QP status and solver iterations (wire key "pivots") and the solve time [s], with the
     data of the subspace combination (docs/design.md section 6): ``grad`` (m_i, Nu) the own-block
     gradient ∇_i Φ_i at the accepted U^{p−1}, ``gd`` (m_i, m, Nu) the products G_{:,j} d_j of its
     direction d_i = U_i* − U_i^{p−1} restricted to each own actuator j (global rows), and
@@ -509,189 +634,81 @@ class Proposal(_MessageBase):
     then combines that iteration by eq. 34). ``gshift`` (m, Nu), at p = 1 only: G_{:,i} δ_i for
     δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift."""
 
-    agent_id: int
-    k: int
-    p: int
-    U: np.ndarray
-    cost: float
-    status: str
-    solver_iterations: int
-    solve_time_s: float
-    grad: np.ndarray | None = None
-    gd: np.ndarray | None = None
-    cost_accepted: float = 0.0
-    gshift: np.ndarray | None = None
+    agent_id: int = _field(_AGENT_ID)
+    k: int = _field(_STEP)
+    p: int = _field(_iteration(1))
+    U: np.ndarray = _field(_array("own", "n_moves"))
+    cost: float = _field(_REAL)
+    status: str = _field(_STATUS)
+    solver_iterations: int = _field(_count(MAX_SOLVER_ITERATIONS), wire="pivots")
+    solve_time_s: float = _field(_TIME)
+    grad: np.ndarray | None = _field(_array("own", "n_moves", optional=True), default=None)
+    gd: np.ndarray | None = _field(_array("own", "n_inputs", "n_moves", optional=True),
+                                   default=None)
+    cost_accepted: float = _field(_REAL, default=0.0)
+    gshift: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True),
+                                       default=None)
 
     SCHEMA: ClassVar[str] = "proposal"
-    FIELDS: ClassVar[tuple[str, ...]] = ("agent_id", "k", "p", "U", "cost", "status",
-                                         "pivots", "solve_time_s", "grad", "gd",
-                                         "cost_accepted", "gshift")
 
-    def __post_init__(self) -> None:
-        s = object.__setattr__
-        s(self, "agent_id", _check_agent_id(self.agent_id, None))
-        s(self, "k", _check_step("k", self.k))
-        s(self, "p", _check_iteration("p", self.p, 1))
-        s(self, "U", _freeze_float_array("U", self.U, 2))
-        s(self, "cost", _check_float("cost", self.cost))
-        s(self, "status", _check_status(self.status))
-        its = _check_int("solver_iterations", self.solver_iterations)
-        if not 0 <= its <= MAX_SOLVER_ITERATIONS:
-            raise MessageError("value", f"solver_iterations = {its} outside "
-                                        f"0..{MAX_SOLVER_ITERATIONS}")
-        s(self, "solver_iterations", its)
-        s(self, "solve_time_s", _check_float("solve_time_s", self.solve_time_s,
-                                             nonnegative=True))
-        if (self.grad is None) != (self.gd is None):
-            raise MessageError("value", "grad and gd come together or not at all")
-        if self.grad is not None:
-            s(self, "grad", _freeze_float_array("grad", self.grad, 2))
-            if self.grad.shape != self.U.shape:
-                raise MessageError("shape", f"grad has shape {self.grad.shape}, U {self.U.shape}")
-            s(self, "gd", _freeze_float_array("gd", self.gd, 3))
-            if self.gd.shape[0] != self.U.shape[0] or self.gd.shape[2] != self.U.shape[1]:
-                raise MessageError("shape", f"gd has shape {self.gd.shape}, U {self.U.shape}")
-        s(self, "cost_accepted", _check_float("cost_accepted", self.cost_accepted))
-        if self.gshift is not None:
-            s(self, "gshift", _freeze_float_array("gshift", self.gshift, 2))
-            if self.gd is None or self.gshift.shape != self.gd.shape[1:]:
-                raise MessageError("shape", "gshift needs gd and its shape")
-
-    def _wire_fields(self) -> dict[str, Any]:
-        return {"agent_id": self.agent_id, "k": self.k, "p": self.p,
-                "U": _array_to_wire(self.U), "cost": self.cost, "status": self.status,
-                "pivots": self.solver_iterations, "solve_time_s": self.solve_time_s,
-                "grad": None if self.grad is None else _array_to_wire(self.grad),
-                "gd": None if self.gd is None else _array_to_wire(self.gd),
-                "cost_accepted": self.cost_accepted,
-                "gshift": None if self.gshift is None else _array_to_wire(self.gshift)}
-
-    @classmethod
-    def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Proposal":
-        agent_id = _check_agent_id(m["agent_id"], limits.n_agents)
-        k = _check_step("k", m["k"])
-        p = _check_iteration("p", m["p"], 1)
-        cost = _check_float("cost", m["cost"])
-        status = _check_status(m["status"])
-        pivots = _check_int("pivots", m["pivots"])
-        solve_time_s = _check_float("solve_time_s", m["solve_time_s"], nonnegative=True)
-        own = (limits.agent_inputs(agent_id), limits.n_moves)
-        U = _array_from_wire("U", m["U"], F8, own)
-        grad, gd = m["grad"], m["gd"]
-        if (grad is None) != (gd is None):
-            raise MessageError("value", "grad and gd come together or not at all")
-        if grad is not None:
-            grad = _array_from_wire("grad", grad, F8, own)
-            gd = _array_from_wire("gd", gd, F8, (limits.agent_inputs(agent_id), limits.n_inputs,
-                                                 limits.n_moves))
-        cost_accepted = _check_float("cost_accepted", m["cost_accepted"])
-        gshift = m["gshift"]
-        if gshift is not None:
-            if gd is None:
+    def _check_together(self) -> None:
+        grad, gd, gshift = self.grad, self.gd, self.gshift
+        if gd is None:
+            if grad is not None:
+                raise MessageError("value", "grad and gd come together or not at all")
+            if gshift is not None:
                 raise MessageError("value", "gshift needs gd")
-            gshift = _array_from_wire("gshift", gshift, F8, (limits.n_inputs, limits.n_moves))
-        if not 0 <= pivots <= MAX_SOLVER_ITERATIONS:
-            raise MessageError("value", f"pivots = {pivots} outside 0..{MAX_SOLVER_ITERATIONS}")
-        return cls._validated(agent_id, k, p, U, cost, status, pivots, solve_time_s, grad, gd,
-                              cost_accepted, gshift)
+            return
+        if grad is None:
+            raise MessageError("value", "grad and gd come together or not at all")
+        u = self.U.shape
+        if grad.shape != u:
+            raise MessageError("shape", f"grad has shape {grad.shape}, U {u}")
+        if gd.shape[0] != u[0] or gd.shape[2] != u[1]:
+            raise MessageError("shape", f"gd has shape {gd.shape}, U {u}")
+        if gshift is not None and gshift.shape != gd.shape[1:]:
+            raise MessageError("shape", f"gshift has shape {gshift.shape}, gd {gd.shape}")
 
 
+@_codec
 @dataclass(frozen=True, eq=False)
 class Accepted(_MessageBase):
     """Coordinator -> agents: accepted U^p (m, Nu) [V], live mask (S,), done flag.
     p = 0 is the start of step k (the warm start U^0); agents answer with proposals p + 1."""
 
-    k: int
-    p: int
-    U: np.ndarray
-    live: np.ndarray
-    done: bool
+    k: int = _field(_STEP)
+    p: int = _field(_iteration(0))
+    U: np.ndarray = _field(_array("n_inputs", "n_moves"))
+    live: np.ndarray = _field(_array("n_agents", dtype=B1))
+    done: bool = _field(_FLAG)
 
     SCHEMA: ClassVar[str] = "accepted"
-    FIELDS: ClassVar[tuple[str, ...]] = ("k", "p", "U", "live", "done")
-
-    def __post_init__(self) -> None:
-        s = object.__setattr__
-        s(self, "k", _check_step("k", self.k))
-        s(self, "p", _check_iteration("p", self.p, 0))
-        s(self, "U", _freeze_float_array("U", self.U, 2))
-        s(self, "live", _freeze_bool_array("live", self.live, 1))
-        s(self, "done", _check_bool("done", self.done))
-
-    def _wire_fields(self) -> dict[str, Any]:
-        return {"k": self.k, "p": self.p, "U": _array_to_wire(self.U),
-                "live": _array_to_wire(self.live), "done": self.done}
-
-    @classmethod
-    def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Accepted":
-        k = _check_step("k", m["k"])
-        p = _check_iteration("p", m["p"], 0)
-        done = _check_bool("done", m["done"])
-        U = _array_from_wire("U", m["U"], F8, (limits.n_inputs, limits.n_moves))
-        live = _array_from_wire("live", m["live"], B1, (limits.n_agents,))
-        return cls._validated(k, p, U, live, done)
 
 
+@_codec
 @dataclass(frozen=True, eq=False)
 class Command(_MessageBase):
     """Coordinator -> plant: u (m,) [V] for step k, the iterations used (0..) and whether
     the iteration converged (all rho_i <= eps)."""
 
-    k: int
-    u: np.ndarray
-    iterations: int
-    converged: bool
+    k: int = _field(_STEP)
+    u: np.ndarray = _field(_array("n_inputs"))
+    iterations: int = _field(_iteration(0))
+    converged: bool = _field(_FLAG)
 
     SCHEMA: ClassVar[str] = "command"
-    FIELDS: ClassVar[tuple[str, ...]] = ("k", "u", "iterations", "converged")
-
-    def __post_init__(self) -> None:
-        s = object.__setattr__
-        s(self, "k", _check_step("k", self.k))
-        s(self, "u", _freeze_float_array("u", self.u, 1))
-        s(self, "iterations", _check_iteration("iterations", self.iterations, 0))
-        s(self, "converged", _check_bool("converged", self.converged))
-
-    def _wire_fields(self) -> dict[str, Any]:
-        return {"k": self.k, "u": _array_to_wire(self.u), "iterations": self.iterations,
-                "converged": self.converged}
-
-    @classmethod
-    def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Command":
-        k = _check_step("k", m["k"])
-        iterations = _check_iteration("iterations", m["iterations"], 0)
-        converged = _check_bool("converged", m["converged"])
-        u = _array_from_wire("u", m["u"], F8, (limits.n_inputs,))
-        return cls._validated(k, u, iterations, converged)
 
 
+@_codec
 @dataclass(frozen=True, eq=False)
 class Telemetry(_MessageBase):
     """All -> monitor: kind "iteration" | "step" | "event", step k, bounded data map."""
 
-    kind: str
-    k: int
-    data: dict[str, Any]
+    kind: str = _field(_TELEMETRY_KIND)
+    k: int = _field(_STEP)
+    data: dict[str, Any] = _field(_TELEMETRY_DATA)
 
     SCHEMA: ClassVar[str] = "telemetry"
-    FIELDS: ClassVar[tuple[str, ...]] = ("kind", "k", "data")
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.kind, str):
-            raise MessageError("type", f"telemetry kind must be a str, "
-                                       f"got {type(self.kind).__name__}")
-        if self.kind not in TELEMETRY_KINDS:
-            raise MessageError("value", f"telemetry kind {self.kind[:40]!r} not in "
-                                        f"{TELEMETRY_KINDS}")
-        object.__setattr__(self, "k", _check_step("k", self.k))
-        object.__setattr__(self, "data", _check_telemetry_data(self.data))
-
-    def _wire_fields(self) -> dict[str, Any]:
-        return {"kind": self.kind, "k": self.k, "data": self.data}
-
-    @classmethod
-    def _from_wire(cls, m: dict[str, Any], limits: Limits) -> "Telemetry":
-        return cls(m["kind"], m["k"], m["data"])
 
 
 AnyMessage = Union[Measurement, Proposal, Accepted, Command, Telemetry]
@@ -739,9 +756,9 @@ def _decode(payload: bytes, limits: Limits, expected: type | None) -> AnyMessage
     if isinstance(v, bool) or not isinstance(v, int) or v != SCHEMA_VERSION:
         shown = v if isinstance(v, int) else type(v).__name__
         raise MessageError("version", f"{schema} version {shown!r}, supported {SCHEMA_VERSION}")
-    for f in cls.FIELDS:
-        if f not in m:
-            raise MessageError("missing-field", f"{schema}.{f}")
+    if not m.keys() >= cls._KEYS:
+        missing = next(f for f in cls.FIELDS if f not in m)
+        raise MessageError("missing-field", f"{schema}.{missing}")
     if len(m) != len(cls.FIELDS) + 2:
         allowed = set(cls.FIELDS) | {"schema", "v"}
         extra = sorted(str(k)[:20] for k in m if k not in allowed)
