@@ -70,6 +70,14 @@ _CLOSED = object()  # inbox sentinel put by close()
 # (a bad one makes Zenoh panic; the transport reports it as a BusConfigError).
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+# A router forwards in its rx workers, and Zenoh 1.10 holds one of them while it closes a link
+# whose socket is stuck (a host cut off; eclipse-zenoh/zenoh#1876, PR #1896) or while it pushes
+# a declaration to such a link: with one worker, everything the router forwarded waited until
+# the link came back (measured in namespaces, docs/hosts.md: the coordinator and the agents on
+# the router's own host were cut off from each other for the whole partition). Its sessions
+# get four; the variable is set only while the session opens (Zenoh reads it then), so the
+# processes a router starts (`launch.py run`) choose their own.
+ROUTER_ZENOH_RUNTIME = "(rx: (worker_threads: 4))"
 
 
 # Seconds between two liveliness queries of the reconciler (`ZenohTransport.reconcile_liveliness`);
@@ -352,10 +360,12 @@ class ZenohTransport:
         self._reconciler: threading.Thread | None = None
         self._stop_reconciler = threading.Event()
         self.liveliness_fixes = 0              # events the reconciler had to supply
-        if not os.environ.get(ZENOH_RUNTIME_ENV, "").strip():   # unset or blank
-            os.environ[ZENOH_RUNTIME_ENV] = DEFAULT_ZENOH_RUNTIME
         _warn_link_local(self.options)
         conf = self.options.to_zenoh_config()
+        ours = not os.environ.get(ZENOH_RUNTIME_ENV, "").strip()     # unset or blank
+        if ours:
+            os.environ[ZENOH_RUNTIME_ENV] = (ROUTER_ZENOH_RUNTIME if self.options.mode == "router"
+                                             else DEFAULT_ZENOH_RUNTIME)
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
@@ -367,6 +377,9 @@ class ZenohTransport:
                 f"cannot open the Zenoh session (Zenoh panicked: {e}); check the "
                 f"{ZENOH_RUNTIME_ENV} environment variable "
                 f"({os.environ.get(ZENOH_RUNTIME_ENV)!r}), e.g. {DEFAULT_ZENOH_RUNTIME!r}") from None
+        finally:
+            if ours:
+                os.environ.pop(ZENOH_RUNTIME_ENV, None)
         self._await_link()
 
     def _unreachable(self) -> str:

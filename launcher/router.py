@@ -33,7 +33,8 @@ def router(args) -> int:
         opts = BusOptions(namespace=args.namespace, connect=tuple(args.connect),
                           listen=tuple(args.listen), config_file=args.zenoh_config,
                           mode="router", multicast_scouting=not args.no_multicast,
-                          keys=args.keys, cert=LAUNCHER if args.keys else None)
+                          keys=args.keys, cert=LAUNCHER if args.keys else None,
+                          connect_timeout_s=args.connect_timeout)
         transport = ZenohTransport(opts)
     except BusConfigError as e:
         print(f"launch.py router: error: {' '.join(str(e).split())}", file=sys.stderr)

@@ -190,6 +190,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                                         config_file=bus.config_file,
                                         multicast_scouting=False, keys=keystore,
                                         cert="launcher" if keystore is not None else None,
+                                        connect_timeout_s=bus.connect_timeout_s,
                                         realtime=cfg.clock == "realtime"))
     ns = bus.namespace
     session.subscribe(keys.command(ns))

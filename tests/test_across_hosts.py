@@ -160,6 +160,14 @@ def test_a_role_pointed_at_an_unreachable_endpoint_says_so_and_exits_2(lab, tmp_
         err = [line for line in lab.log(f"agent-{mode}").splitlines() if "error" in line]
         assert len(err) == 1 and "cannot reach any of the --connect endpoints" in err[0], err
         assert f"tcp/{a}:{PORT}" in err[0] and "within 3 s" in err[0]
+    # a standalone router (and `launch.py run`, whose router session is built the same way)
+    # says the timeout it was given, not the default 30 s
+    p = lab.start("b", "router", ["router", "--insecure", "--no-multicast", "--listen",
+                                  "tcp/127.0.0.1:7448", "--connect", f"tcp/{a}:{PORT}",
+                                  "--connect-timeout", "3"])
+    assert lab.wait(p, 60) == 2
+    assert "cannot reach any of the --connect endpoints" in lab.log("router")
+    assert "within 3 s" in lab.log("router"), lab.log("router")
 
 
 @pytest.mark.slow
@@ -195,7 +203,7 @@ def test_hosts_that_never_see_each_other_are_an_error_not_a_0_v_run(lab, tmp_pat
     assert agent["why"] == "not-ready" and "ERROR" in lab.log("agent-1")
 
 
-RT_STEPS = 400
+RT_STEPS = 500       # 10 s: 150 steps before the cut, 3 s cut, 200 after the heal
 
 
 def _realtime_roles(lab, tmp_path, hosts: dict, ns: str):
@@ -221,75 +229,114 @@ def _gaps(traj) -> np.ndarray:
     return np.diff(traj["t_published_s"])
 
 
+# Tolerances of the partition tests (issue 13, item 3; measured numbers in docs/hosts.md)
+MAX_GAP_S = 0.25           # the plant publishes every period: no gap over this
+OUT_WITHIN_STEPS = 3       # a cut-off agent is out of the loop (failure policy) within this
+REJOIN_STEPS = 50          # ... and live again within this many steps (1 s) of the link's return
+STALL_STEPS = 25           # agents on the healthy side are never out longer than this in a row
+RMS_FACTOR, RMS_SLACK_M = 2.0, 5e-6   # the last 50 steps against the 50 before the cut
+                                      # (4-6 left on the failure policy: ~2.8 x on a quiet host)
+
+
+def _cut_steps(traj, t_cut: float, t_heal: float) -> tuple[int, int]:
+    """The first measurement published after the link went down, and after it came back."""
+    k_cut, k_heal = np.searchsorted(traj["t_published_s"], [t_cut, t_heal])
+    return int(k_cut), int(k_heal)
+
+
+def _longest_run(flags) -> int:
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
+
+
+def _cut(lab, a: str, b: str, seconds: float) -> tuple[float, float]:
+    """Link a-b down for ``seconds``; the perf_counter times (the plant's clock) of both ends."""
+    import time
+
+    lab.down(a, b)
+    t_cut = time.perf_counter()
+    time.sleep(seconds)
+    lab.up(a, b)
+    return t_cut, time.perf_counter()
+
+
 @pytest.mark.slow
 def test_an_agent_host_cut_off_for_3_s_is_dropped_and_rejoins(lab, tmp_path):
-    """Real time: plant, coordinator, agents 1-3 on A; agents 4-6 and a monitor on B; the A-B
-    link down for 3 s. The plant publishes every period (no gap over 0.25 s), the coordinator keeps stepping
-    (never stalls), drops cut agents whose link Zenoh closes (lease 1 s) and takes every one
-    back within a few steps of the link's return; no role is restarted and every one ends
-    normally. (Measured: Zenoh closes some of the three cut links at the lease, others only
-    when the link is back; docs/hosts.md.)"""
+    """Real time: plant (the router), coordinator, agents 1-3 on A; agents 4-6 and a monitor on
+    B, all clients of the plant; the A-B link down for 3 s. The plant publishes every period
+    (no gap over 0.25 s); the coordinator takes 4-6 out of the loop within one deadline (their
+    actuators on the failure policy) and goes on with 1-3 (never out more than 25 steps in a
+    row: before the router's rx workers were raised, Zenoh held its one worker on the stuck
+    links and 1-3 were cut off from the coordinator for the whole partition); every one of
+    4-6 is live again within 50 steps of the link's return, no process restarted; the monitor
+    follows to the end; the RMS of the last 50 steps is that of the run before the cut."""
     lab.host("a"), lab.host("b")
     lab.link("a", "b")
     hosts = {"plant": "a", "coordinator": "a", **{f"agent-{i}": "a" if i <= 3 else "b"
                                                    for i in range(1, 7)}}
     procs, probe = _realtime_roles(lab, tmp_path, hosts, "cut")
-    probe.wait_step(100, 240)
+    probe.wait_step(150, 240)
     # a monitor on the cut host too: its telemetry (DROP, low priority) must not hold anybody
-    monitor = lab.start("b", "monitor", ["monitor", "--once", "--duration", "12", "--insecure",
+    monitor = lab.start("b", "monitor", ["monitor", "--once", "--duration", "14", "--insecure",
                                          "--no-multicast", "--namespace", "cut", "--connect",
                                          f"tcp/{lab.addresses('a')['b']}:{PORT}"])
     __import__("time").sleep(1.0)
-    lab.down("a", "b")
-    t_cut = __import__("time").perf_counter()
-    __import__("time").sleep(3.0)
-    lab.up("a", "b")
-    t_heal = __import__("time").perf_counter()
+    t_cut, t_heal = _cut(lab, "a", "b", 3.0)
     codes = _ended(lab, procs, 120)
     assert codes == dict.fromkeys(procs, 0), codes
     assert lab.wait(monitor, 60) == 0, lab.log("monitor")[-2000:]
     traj = np.load(tmp_path / "a" / "plant.npz")
     assert len(traj["rms_m"]) == RT_STEPS + 1
-    assert _gaps(traj).max() <= 0.25, _gaps(traj).max()
-    k_cut, k_heal = np.searchsorted(traj["t_published_s"], [t_cut, t_heal])
+    assert _gaps(traj).max() <= MAX_GAP_S, _gaps(traj).max()
+    k_cut, k_heal = _cut_steps(traj, t_cut, t_heal)
+    assert k_heal - k_cut >= 140                              # 3 s at Ts = 20 ms
     coord = _json(tmp_path / "a" / "coordinator.json")
-    ev = [(e["event"], e["agent"], e["k"]) for e in coord["events"] if e["event"] != "agent-late"]
-    dead = {i: [k for kind, a, k in ev if kind == "agent-dead" and a == i] for i in (4, 5, 6)}
-    assert any(k_cut <= k <= k_heal + 20 for ks in dead.values() for k in ks), (ev, k_cut)
-    for i in (4, 5, 6):
-        assert all(k >= k_cut for k in dead[i]), (i, ev, k_cut)               # not before
-        if dead[i]:                                                           # and back
-            back = [k for kind, a, k in ev if kind == "agent-alive" and a == i and k >= 0]
-            assert back and dead[i][-1] <= back[-1] <= k_heal + 100, (i, ev, k_heal)
+    assert coord["why"] == "done"
     steps = {r["k"]: r for r in coord["records"] if r["kind"] == "step"}
-    assert len(steps) >= 0.8 * RT_STEPS                                      # never stalled
-    assert steps[max(steps)]["live"] == [1] * 6
-    assert all(steps[k]["live"][:3] == [1, 1, 1] for k in steps)          # 1-3 never dropped
+    window = [k for k in range(k_cut, k_heal + REJOIN_STEPS) if k in steps]
+    assert len(window) >= 0.9 * (k_heal + REJOIN_STEPS - k_cut)       # the loop went on
+    for i in (4, 5, 6):
+        out = next(k for k in window if not steps[k]["live"][i - 1])
+        assert out <= k_cut + OUT_WITHIN_STEPS, (i, out, k_cut)
+        back = next((k for k in window if k > k_heal and steps[k]["live"][i - 1]), None)
+        assert back is not None and back <= k_heal + REJOIN_STEPS, (i, back, k_heal)
+    for i in (1, 2, 3):
+        out = [not steps[k]["live"][i - 1] for k in window]
+        assert _longest_run(out) <= STALL_STEPS, (i, _longest_run(out))
+    rms = traj["rms_m"]
+    assert rms[-50:].mean() <= RMS_FACTOR * rms[k_cut - 50:k_cut].mean() + RMS_SLACK_M, (
+        rms[-50:].mean(), rms[k_cut - 50:k_cut].mean())
 
 
 @pytest.mark.slow
 def test_the_plant_cut_off_from_the_coordinator_holds_then_resumes(lab, tmp_path):
     """Real time: the plant alone on A, coordinator and agents on B; the link down for 3 s.
-    The plant applies its coordinator-loss policy (hold) and publishes every period; when the
-    coordinator is back, its commands are applied again (resumes) and the run ends normally."""
+    The plant publishes every period; it applies its coordinator-loss policy (hold) once the
+    coordinator's token is gone (the lease: 1 s) and *resumes* when it is back: a
+    coordinator-back event within 50 steps of the link's return, and from then on the
+    coordinator's commands are applied again (the coordinator starts its next step from the
+    newest measurement, warm-started from its last accepted trajectory)."""
     lab.host("a"), lab.host("b")
     lab.link("a", "b")
     hosts = {"plant": "a", "coordinator": "b", **{f"agent-{i}": "b" for i in range(1, 7)}}
     procs, probe = _realtime_roles(lab, tmp_path, hosts, "plantcut")
-    probe.wait_step(100, 240)
-    lab.down("a", "b")
-    __import__("time").sleep(3.0)
-    lab.up("a", "b")
+    probe.wait_step(150, 240)
+    t_cut, t_heal = _cut(lab, "a", "b", 3.0)
     codes = _ended(lab, procs, 120)
     assert codes == dict.fromkeys(procs, 0), codes
     traj = np.load(tmp_path / "a" / "plant.npz")
-    assert len(traj["rms_m"]) == RT_STEPS + 1 and _gaps(traj).max() <= 0.25
+    assert len(traj["rms_m"]) == RT_STEPS + 1 and _gaps(traj).max() <= MAX_GAP_S
+    k_cut, k_heal = _cut_steps(traj, t_cut, t_heal)
     plant = _json(tmp_path / "a" / "plant.json")
     kinds = [e["event"] for e in plant["events"]]
     assert kinds.count("coordinator-lost") == 1 and kinds.count("coordinator-back") == 1, kinds
     k_lost = next(e["k"] for e in plant["events"] if e["event"] == "coordinator-lost")
     k_back = next(e["k"] for e in plant["events"] if e["event"] == "coordinator-back")
-    assert 100 <= k_lost < k_back <= k_lost + 250
+    assert k_cut <= k_lost <= k_cut + 75, (k_cut, k_lost)          # lease 1 s (+ 0.5 s)
+    assert k_heal <= k_back <= k_heal + REJOIN_STEPS, (k_heal, k_back)
     held = traj["u"][k_lost + 2:k_back]                      # hold: the last command, unchanged
     assert np.all(held == held[0])
     assert not np.all(traj["u"][k_back + 10:] == traj["u"][k_back])  # commands applied again
