@@ -55,8 +55,8 @@ FIG7 = Fig7(initial_um=158.0, final_um=30.3, reduction_pct=80.82)
 VOLTAGE_RANGE_V = (0.0, 150.0)
 
 #: The MPC of the paper's experiments (tables III–VI, figs. 7–10): one held input block over
-#: HORIZON_S = 0.16 s, N = 10 prediction points, the paper's convex combination (eq. 34) —
-#: the first round's defaults, kept so that every reproduced table is the paper's controller
-#: (docs/design.md section 5); the dynamics experiment compares them with today's defaults.
+#: HORIZON_S = 0.16 s, N = 10 prediction points, the paper's convex combination (eq. 34,
+#: ε = 1e-8) — the first round's defaults, kept so that every reproduced table is the paper's
+#: controller (docs/design.md section 5); the dynamics study compares them with today's.
 MPC = dict(points=10, blocks=1, combine="jacobi")
 HORIZON_S = 0.16

@@ -1,8 +1,7 @@
 """Run directory outputs (docs/design.md section 10): summary.json, telemetry.jsonl, trajectory.npz.
 
-RMS figures are the true plant displacement at the observation points, not the noisy DIC.
-The trajectory arrays have one row per published measurement k = 0..K (row 0 is the initial
-state, with u = 0 applied before it).
+The summary itself is built by launcher/summary.py. The trajectory arrays have one row per
+published measurement k = 0..K (row 0 is the initial state, with u = 0 applied before it).
 """
 from __future__ import annotations
 
@@ -55,83 +54,6 @@ def claim_run_dir(out=None, replace: bool = False) -> Path:
         shutil.rmtree(d)
     d.mkdir(parents=True, exist_ok=True)
     return d
-
-
-def _stats(values) -> dict:
-    v = np.asarray(values, dtype=float)
-    if v.size == 0:
-        return {"median": None, "p99": None, "max": None}
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
-
-
-def summarize(cfg, trajectory: dict, steps: list, bvls_rms_m: float, *, transport: str,
-              failed_agents=(), rejected: dict | None = None, deadline_misses: int = 0,
-              extra: dict | None = None) -> dict:
-    """The summary.json dictionary (docs/design.md section 10 keys, plus a few more)."""
-    rms = trajectory["rms_m"]
-    u = trajectory["u"][1:] if len(trajectory["u"]) > 1 else trajectory["u"]
-    iters = [s["iterations"] for s in steps]
-    rms0, rms_final = float(rms[0]), float(rms[-1])
-    summary = {
-        "controller": cfg.controller,
-        "agents": cfg.n_agents if cfg.controller in ("dmpc", "cmpc") else 0,
-        "steps": int(len(rms) - 1),
-        "transport": transport,
-        "config": cfg.as_dict(),
-        "rms_initial_m": rms0,
-        "rms_final_m": rms_final,
-        "max_abs_final_m": float(trajectory["max_abs_m"][-1]),
-        "reduction_pct": 100.0 * (1.0 - rms_final / rms0) if rms0 > 0 else 0.0,
-        "bvls_limit_rms_m": float(bvls_rms_m),
-        "step_time_ms": _stats([s["step_ms"] for s in steps]),
-        "iterations": {"mean": float(np.mean(iters)) if iters else 0.0,
-                       "max": int(max(iters)) if iters else 0},
-        "converged_steps": int(sum(bool(s.get("converged")) for s in steps)),
-        "deadline_misses": int(deadline_misses),
-        "failed_agents": list(failed_agents),
-        "absent_agent_steps": absent_agent_steps(steps),
-        "voltage_min_v": float(np.min(u)),
-        "voltage_max_v": float(np.max(u)),
-        "rejected_messages": dict(rejected or {}),
-        "combine": getattr(cfg, "combine_rule", None),
-        "combine_note": getattr(cfg, "combine_note", None),
-    }
-    summary["rejected_messages_total"] = int(sum(summary["rejected_messages"].values()))
-    if extra:
-        summary.update(extra)
-    return summary
-
-
-def absent_agent_steps(steps) -> dict:
-    """{agent id: steps it was not live in}, for the agents absent at least once (killed, late,
-    or never seen: a run that had to start without an agent says so here)."""
-    out: dict[str, int] = {}
-    for rec in steps:
-        for i, live in enumerate(rec.get("live") or (), start=1):
-            if not live:
-                out[str(i)] = out.get(str(i), 0) + 1
-    return out
-
-
-def failed_agents_report(kills, events, rms_m=None) -> list:
-    """Each kill with the step it happened before, the coordinator's detection of it, and what
-    happened to the true RMS residual: at the kill and just before the next kill (or the end)."""
-    out = []
-    steps = sorted({k["step"] for k in kills})
-    for kill in kills:
-        det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
-                    and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
-        out.append({"id": kill["id"], "killed_before_step": kill["step"],
-                    "detected_at_step": None if det is None else det["k"],
-                    "detection_latency_ms": None if det is None
-                    else max(0.0, 1e3 * (det["wall_s"] - kill["wall_s"]))})
-        if rms_m is not None and len(rms_m):
-            later = [k for k in steps if k > kill["step"]]
-            until = min(later[0] if later else len(rms_m) - 1, len(rms_m) - 1)
-            out[-1]["rms_at_kill_m"] = float(rms_m[min(kill["step"], len(rms_m) - 1)])
-            out[-1]["rms_before_next_event_m"] = float(rms_m[until])
-    return out
 
 
 def write_run(out_dir, summary: dict, records: list, trajectory: dict) -> Path:

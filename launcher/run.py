@@ -12,10 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from controllers.baselines import least_squares_command, pso_command
-from launcher import paper
 from launcher.config import ConfigError, RunConfig, config_from_args
-from launcher.results import (claim_run_dir, default_run_dir, failed_agents_report, summarize,
-                              write_run)
+from launcher.results import claim_run_dir, default_run_dir, write_run
+from launcher.summary import collect_summary, print_summary
 from plant.statics import bounded_least_squares, static_influence_matrix
 
 
@@ -55,14 +54,17 @@ def _progress_printer(stream=sys.stderr, every=None):
 
 
 def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, on_item=None,
-            insecure: bool = False, on_phase=None):
+            insecure: bool = False, on_phase=None, agent_levels: dict | None = None):
     """Run ``cfg`` and return (summary, records, trajectory).
 
     In-process runs touch no files; Zenoh runs keep their role logs and files in ``run_dir``
     (default: a fresh runs/<timestamp>) and use ``bus`` (a BusOptions: namespace, --listen,
     --connect, --zenoh-config) for the launcher's router session. ``on_phase(text, **info)``
     hears what the run does before its first step. Ctrl-C during the steps raises
-    `Interrupted` with the result of the steps done.
+    `Interrupted` with the result of the steps done. ``agent_levels`` {agent id: level (1, 2,
+    … or "top")}: those agents' prediction models at their own level, the others at
+    ``cfg.level`` (docs/design.md section 4; the paper's Table V case 2); an in-process DMPC
+    only, the per-agent level is not a run option.
     """
     from launcher.system import load_run_model
 
@@ -70,6 +72,8 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
     if model is None:
         say(f"building the FE model ({cfg.scenario})")
         model = load_run_model(cfg)
+    if agent_levels and (cfg.controller != "dmpc" or cfg.transport != "inproc"):
+        raise ConfigError("per-agent levels need the dmpc controller on the in-process bus")
     if cfg.controller in ("ls", "pso"):
         return _execute_static(cfg, model, bounded_least_squares(model), progress)
     if cfg.transport == "zenoh":
@@ -86,25 +90,37 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
     say(f"offline matrices for {cfg.n_agents} agents")
     t0 = time.perf_counter()
     system = build_system(cfg, model)
+    if agent_levels:
+        _set_agent_levels(system, model, cfg, agent_levels)
     build_s = time.perf_counter() - t0
     nodes = run_inproc_loop(system, progress)
     plant, coord = nodes["plant"], nodes["coordinator"]
-    steps = [r for r in coord.records if r["kind"] == "step"]
-    failed = failed_agents_report(nodes["kills"], coord.events, plant.trajectory()["rms_m"])
-    rejected = {}
-    for node in [plant, coord, *nodes["agents"].values()]:
-        for kind, n in node.rejects.counts.items():
-            rejected[kind] = rejected.get(kind, 0) + n
     traj = plant.trajectory()
-    summary = summarize(cfg, traj, steps, bvls.residual_rms_m, transport="inproc",
-                        failed_agents=failed, rejected=rejected,
-                        extra={"build_s": build_s,
-                               "plant_rejected_commands": plant.plant.rejected_commands})
+    summary = collect_summary(
+        cfg, traj, coord.records, bvls.residual_rms_m, transport="inproc", events=coord.events,
+        kills=nodes["kills"],
+        rejected=[n.rejects.counts for n in [plant, coord, *nodes["agents"].values()]],
+        build_s=build_s, plant_rejected_commands=plant.plant.rejected_commands,
+        extra={"agent_levels": {str(k): str(v) for k, v in agent_levels.items()}}
+        if agent_levels else None)
     result = summary, coord.records + [dict(e, kind="event") for e in coord.events], traj
     if nodes.get("interrupted"):
         summary["interrupted"] = True
         raise Interrupted(result)
     return result
+
+
+def _set_agent_levels(system, model, cfg: RunConfig, agent_levels: dict) -> None:
+    """Replace the prediction model of each agent in ``agent_levels`` by one at its level."""
+    from controllers.reduced_model import PredictionModelCache, build_prediction_model
+
+    cache = PredictionModelCache(model, system.tree)
+    for i, lvl in agent_levels.items():
+        if int(i) not in system.agent_ids:
+            raise ConfigError(f"agent {i} is not one of {system.agent_ids}")
+        lvl = lvl if lvl == "top" else int(lvl)
+        system.reduced[int(i)] = build_prediction_model(model, system.tree, int(i), lvl,
+                                                        cfg.exterior, cfg.interaction, cache)
 
 
 def _execute_static(cfg, model, bvls, progress):
@@ -132,58 +148,10 @@ def _execute_static(cfg, model, bvls, progress):
             "max_abs_m": np.array(mx), "u": np.array([m.u for m in hist]),
             "y": np.array([m.y for m in hist])}
     steps = [{"kind": "step", "k": 0, "iterations": 0, "converged": True, "step_ms": solve_ms}]
-    summary = summarize(cfg, traj, steps, bvls.residual_rms_m, transport="none",
-                        extra={"static_residual_rms_m": res.residual_rms_m,
-                               "online_cpu_ms": solve_ms})
+    summary = collect_summary(cfg, traj, steps, bvls.residual_rms_m, transport="none",
+                              extra={"static_residual_rms_m": res.residual_rms_m,
+                                     "online_cpu_ms": solve_ms})
     return summary, steps, traj
-
-
-def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    s = summary
-    table = Table(title=f"{s['controller'].upper()} run, {s['agents']} agents, {s['steps']} steps "
-                        f"({s['transport']})")
-    table.add_column("figure")
-    table.add_column("ours", justify="right")
-    table.add_column("paper", justify="right")
-    um = 1e6
-    table.add_row("initial RMS residual", f"{s['rms_initial_m'] * um:.2f} µm",
-                  f"{paper.UNCONTROLLED_RMS_UM:.2f} µm")
-    table.add_row("final RMS residual", f"{s['rms_final_m'] * um:.2f} µm",
-                  f"{paper.TABLE4['DMPC'][0]:.2f} µm (DMPC)")
-    table.add_row("reduction", f"{s['reduction_pct']:.1f} %", f"{paper.FIG7.reduction_pct:.1f} %")
-    table.add_row("bounded least-squares limit", f"{s['bvls_limit_rms_m'] * um:.2f} µm", "")
-    table.add_row("final max |residual|", f"{s['max_abs_final_m'] * um:.2f} µm", "")
-    st = s["step_time_ms"]
-    if st["median"] is not None:
-        table.add_row("step time median / p99", f"{st['median']:.2f} / {st['p99']:.2f} ms",
-                      f"{paper.TABLE4['DMPC'][1]:.2f} ms")
-    table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
-    table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V",
-                  "{:.0f} … {:.0f} V".format(*paper.VOLTAGE_RANGE_V))
-    table.add_row("failed agents", ", ".join(str(f["id"]) for f in s["failed_agents"]) or "none", "")
-    absent = s.get("absent_agent_steps") or {}
-    table.add_row("agents absent (steps)",
-                  ", ".join(f"{i} ({n})" for i, n in sorted(absent.items(), key=lambda x: int(x[0])))
-                  or "none", "")
-    late = s.get("late_agents") or []
-    if late:
-        table.add_row("late / hung agents (first step, deadlines missed)",
-                      ", ".join(f"{x['id']} ({x['first_step']}, {x['deadlines_missed']})"
-                                for x in late), "")
-    for x in s.get("lost_roles") or ():
-        table.add_row(f"{x['role']} lost", f"step {x['step']}"
-                      + (" (drill)" if x.get("planned") else " [bold red](unplanned)[/]"), "")
-    table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
-    sec = s.get("security")
-    if sec is not None:
-        table.add_row("security", "mutual TLS + ACL" if sec.get("tls") else
-                      "[bold red]INSECURE[/]: plain TCP, no authentication", "")
-    console = Console(file=stream)
-    console.print(table)
-    console.print(f"run directory: {out_dir}")
 
 
 def _live_monitor(namespace: str, cfg: RunConfig):

@@ -26,7 +26,7 @@ from bus_schemas import keys
 from bus_schemas.messages import Command, Measurement, RejectCounter
 from bus_schemas.transport import LivelinessEvent, Message
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
-from launcher.results import failed_agents_report, summarize
+from launcher.summary import collect_summary
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
 from launcher.system import build_system
@@ -464,18 +464,6 @@ def _read_json(path: Path, what: str) -> dict:
         raise RunFailed(f"{what} left no readable {path.name}: {e}") from None
 
 
-def late_agents_report(events) -> list:
-    """Each agent that missed an iteration deadline: the first step it did, how many
-    deadlines it missed in all (a hung agent costs one per episode, coordinator/node.py)."""
-    out: dict = {}
-    for e in events:
-        if e.get("event") == "agent-late":
-            x = out.setdefault(int(e["agent"]), {"id": int(e["agent"]), "first_step": int(e["k"]),
-                                                 "deadlines_missed": 0})
-            x["deadlines_missed"] += 1
-    return [out[i] for i in sorted(out)]
-
-
 def _read_optional(path: Path):
     """A role's JSON file, or None when the role died without (a complete) one."""
     try:
@@ -522,15 +510,9 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
                                          (max(steps_seen) + 1) if steps_seen else 0),
                      "planned": "coordinator" in planned,
                      "exit_code": exit_codes.get("coordinator")})
-    coord_events = [e for e in coord["events"] if "event" in e and "agent" in e]
-    rejected = dict(rejects.counts)
     role_files = [plant, coord] + [r for r in (_read_optional(p) for p in
                                                sorted(roles.glob("agent-*.json"))) if r]
-    for role in role_files:
-        for kind, n in role.get("rejected", {}).items():
-            rejected[kind] = rejected.get(kind, 0) + n
     records = coord["records"]
-    steps = [r for r in records if r["kind"] == "step"]
     latency = plant.get("command_latency_ms", [])
     plant_saw_loss = next((e for e in plant.get("events", [])
                            if e.get("event") == "coordinator-lost"), None)
@@ -543,22 +525,18 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
     if coordinator_lost is not None and plant_saw_loss is not None:
         coordinator_lost["plant_policy"] = plant_saw_loss.get("policy")
         coordinator_lost["plant_detected_at_step"] = plant_saw_loss.get("k")
-    summary = summarize(cfg, traj, steps, bvls_rms_m, transport="zenoh",
-                        failed_agents=failed_agents_report(kill_log, coord_events,
-                                                             traj["rms_m"]),
-                        rejected=rejected, deadline_misses=plant.get("deadline_misses", 0),
-                        extra={"build_s": build_s, "restarted_agents": restart_log,
-                               "plant_rejected_commands": plant.get("rejected_commands", 0),
-                               "coordinator_lost": coordinator_lost,
-                               "plant_lost": next((x for x in lost if x["role"] == "plant"),
-                                                  None),
-                               "lost_roles": lost,
-                               "late_agent_events": sum(e["event"] == "agent-late"
-                                                        for e in coord_events),
-                               "late_agents": late_agents_report(coord_events),
-                               "command_latency_ms": {
-                                   "median": float(np.median(latency)) if latency else None,
-                                   "p99": float(np.percentile(latency, 99)) if latency else None}})
+    summary = collect_summary(
+        cfg, traj, records, bvls_rms_m, transport="zenoh", events=coord["events"],
+        kills=kill_log, rejected=[rejects.counts] + [r.get("rejected", {}) for r in role_files],
+        deadline_misses=plant.get("deadline_misses", 0), build_s=build_s,
+        plant_rejected_commands=plant.get("rejected_commands", 0),
+        extra={"restarted_agents": restart_log,
+               "coordinator_lost": coordinator_lost,
+               "plant_lost": next((x for x in lost if x["role"] == "plant"), None),
+               "lost_roles": lost,
+               "command_latency_ms": {
+                   "median": float(np.median(latency)) if latency else None,
+                   "p99": float(np.percentile(latency, 99)) if latency else None}})
     events = [dict(e, kind="event") for e in coord["events"]]
     events += [dict(e, kind="event", event="killed") for e in kill_log]
     events += [dict(e, kind="event", event="killed") for e in role_kills]

@@ -1,8 +1,8 @@
-"""The dynamics experiment's measures (launcher/dynamics.py)."""
+"""The dynamics study's measures (launcher/experiments/dynamics.py)."""
 import numpy as np
 import pytest
 
-from launcher.dynamics import first_second_mean, largest_step_v, settling_step
+from launcher.experiments.dynamics import first_second_mean, largest_step_v, settling_step
 
 
 def test_settling_step_is_the_first_step_that_stays_in_the_band():

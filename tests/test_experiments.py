@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from launcher import paper
 from launcher.config import RunConfig
 from launcher.experiments import (EXPERIMENTS, ExperimentError, Options, cooperative_iteration_study,
                                   exp_fig7, exp_table6, run_experiments, static_limit)
@@ -96,7 +97,7 @@ def test_same_seed_same_numbers(model, tmp_path):
     assert [r["ours_um"] for r in rows[0]] == [r["ours_um"] for r in rows[1]]
 
 
-PAPER_MPC = dict(horizon=0.16, points=10, blocks=1, combine="jacobi")   # eq. 34, Nu = 1
+PAPER_MPC = dict(horizon=paper.HORIZON_S, **paper.MPC)   # eq. 34, Nu = 1
 
 
 def test_top_level_cooperative_dmpc_equals_cmpc(model):

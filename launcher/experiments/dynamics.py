@@ -1,4 +1,4 @@
-"""The dynamics experiment (`launch.py experiment dynamics`, docs/design.md sections 5–6):
+"""The dynamics study (`launch.py experiment dynamics`, docs/design.md sections 5–6):
 how fast each controller takes the reflector from the paper's initial condition to its static
 limit, and what the cooperative iteration costs per step.
 
@@ -14,7 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
-UM = 1e6
+from launcher import figures, paper
+from launcher.experiments.cache import UM, run_case
+from launcher.experiments.study import ExperimentResult, Options
+
+COLUMNS = ["case", "settle_step", "first_second_mean_um", "final_rms_um", "above_limit_pct",
+           "largest_step_v", "iterations_mean", "converged_fraction", "paper"]
 
 
 def settling_step(rms, band: float = 0.05, tail: int = 20) -> int:
@@ -58,12 +63,10 @@ def dynamics_row(label: str, traj: dict, steps: list, limit_m: float) -> dict:
 
 def dynamics_cases(opt):
     """(label, RunConfig) of the compared controllers (same steps, seed and estimator)."""
-    from launcher.experiments import PAPER_HORIZON_S
-
     new = dict(horizon=None, points=None, blocks=16, combine="subspace")
     return [
         ("DMPC, first-round default (Nu = 1, T = 0.16 s, jacobi)",
-         opt.config(horizon=PAPER_HORIZON_S, points=10, blocks=1, combine="jacobi")),
+         opt.config(horizon=paper.HORIZON_S, **paper.MPC)),
         ("DMPC, default (16 one-period blocks, T = 0.32 s, subspace)", opt.config(**new)),
         ("DMPC, paper literal (--moves free, jacobi)",
          opt.config(moves="free", horizon=None, combine="jacobi")),
@@ -73,8 +76,6 @@ def dynamics_cases(opt):
 
 def dynamics_figure(runs, path):
     """RMS residual of every case and the voltages of sector 1 for two of them."""
-    from launcher import figures
-
     plt = figures._plt()
     fig, axes = plt.subplots(3, 1, figsize=(8.0, 9.0), sharex=True)
     for run in runs:
@@ -95,3 +96,38 @@ def dynamics_figure(runs, path):
     axes[-1].set_xlim(0, 1.0)
     fig.tight_layout()
     return figures._save(fig, path)
+
+
+def exp_dynamics(model, opt: Options) -> ExperimentResult:
+    """Beyond the paper: settling, first-second mean, iterations."""
+    runs = [run_case(model, opt, label, cfg, tag="dynamics")
+            for label, cfg in dynamics_cases(opt)]
+    rows = [dynamics_row(r.label, r.traj, r.steps(), r.summary["bvls_limit_rms_m"])
+            for r in runs]
+    fig = dynamics_figure(runs, opt.out / "dynamics.png")
+    return ExperimentResult(
+        "dynamics", "From the initial condition to the static limit: settling and iterations",
+        "beyond the paper", COLUMNS, rows,
+        notes=[f"{opt.n_steps}-step closed loops from the paper's initial condition, seed "
+               f"{opt.seed}. Settling: the first step from which the RMS stays within 5 % of its "
+               "final value (the mean of the last 20 steps); first-second mean over t ≤ 1 s; "
+               "largest step: max |u(k) − u(k−1)| over actuators and periods."],
+        figures=[fig], findings=findings(rows))
+
+
+def findings(rows) -> list:
+    """``rows``: first-round default, default, paper literal, CMPC."""
+    old, new, cmpc = rows[0], rows[1], rows[3]
+    return [
+        f"The default DMPC settles at step {new['settle_step']} "
+        f"(first-round default: {old['settle_step']}), first-second mean "
+        f"{new['first_second_mean_um']:.2f} µm ({old['first_second_mean_um']:.2f}), final "
+        f"{new['final_rms_um']:.2f} µm, {new['above_limit_pct']:.2f} % above the static limit, "
+        f"with {new['iterations_mean']:.2f} iterations per step "
+        f"({100 * new['converged_fraction']:.0f} % stopped by the tolerance); the CMPC of the "
+        f"same settings settles at step {cmpc['settle_step']}.",
+        "The first samples are physics, not control: the plate starts at 150.6 µm and the "
+        "amplifiers saturate (150 V steps) in the first periods whatever the controller, so the "
+        "first-second mean has a floor near 31.9 µm (150.6 + ~104 + ~46 µm in the first three "
+        "samples, the limit after).",
+    ]

@@ -1,0 +1,174 @@
+"""The run summary (summary.json, docs/design.md section 10): built by `collect_summary` for
+every runner (in-process, Zenoh processes, the static baselines, the experiments' runs) and
+shown by `print_summary` beside the paper's numbers (launcher/paper.py).
+
+RMS figures are the true plant displacement at the observation points [m], not the noisy DIC;
+voltages in V, times in ms (``build_s`` in s).
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from launcher import paper
+
+
+def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, transport: str,
+                    events=(), kills=(), rejected=(), deadline_misses: int = 0,
+                    build_s: float | None = None, plant_rejected_commands: int | None = None,
+                    extra: dict | None = None) -> dict:
+    """The summary.json dictionary of one run.
+
+    ``trajectory``: the plant's (``t``, ``rms_m``, ``max_abs_m``, ``u``, ``y``; row 0 the
+    initial state); ``records``: the coordinator's step and iteration records; ``events``: the
+    coordinator's events (``agent-dead``, ``agent-late``, …); ``kills``: the launcher's kill
+    drills ({id, step, wall_s}); ``rejected``: the reject counts {kind: n} of each node, summed
+    here; ``build_s`` / ``plant_rejected_commands``: given by the closed-loop runners (left out
+    of a static baseline's summary); ``extra``: the runner's own keys (a Zenoh run's lost roles,
+    restarts, latency, security; a baseline's static residual), added last.
+    """
+    rms = trajectory["rms_m"]
+    u = trajectory["u"][1:] if len(trajectory["u"]) > 1 else trajectory["u"]
+    steps = [r for r in records if r.get("kind") == "step"]
+    iters = [s["iterations"] for s in steps]
+    agent_events = [e for e in events if "event" in e and "agent" in e]
+    counts: dict = {}
+    for node_counts in rejected:
+        for kind, n in node_counts.items():
+            counts[kind] = counts.get(kind, 0) + n
+    rms0, rms_final = float(rms[0]), float(rms[-1])
+    summary = {
+        "controller": cfg.controller,
+        "agents": cfg.n_agents if cfg.controller in ("dmpc", "cmpc") else 0,
+        "steps": int(len(rms) - 1),
+        "transport": transport,
+        "config": cfg.as_dict(),
+        "rms_initial_m": rms0,
+        "rms_final_m": rms_final,
+        "max_abs_final_m": float(trajectory["max_abs_m"][-1]),
+        "reduction_pct": 100.0 * (1.0 - rms_final / rms0) if rms0 > 0 else 0.0,
+        "bvls_limit_rms_m": float(bvls_rms_m),
+        "step_time_ms": _stats([s["step_ms"] for s in steps]),
+        "iterations": {"mean": float(np.mean(iters)) if iters else 0.0,
+                       "max": int(max(iters)) if iters else 0},
+        "converged_steps": int(sum(bool(s.get("converged")) for s in steps)),
+        "deadline_misses": int(deadline_misses),
+        "failed_agents": failed_agents_report(kills, agent_events, rms),
+        "absent_agent_steps": absent_agent_steps(steps),
+        "late_agents": late_agents_report(agent_events),
+        "late_agent_events": sum(e["event"] == "agent-late" for e in agent_events),
+        "voltage_min_v": float(np.min(u)),
+        "voltage_max_v": float(np.max(u)),
+        "rejected_messages": counts,
+        "rejected_messages_total": int(sum(counts.values())),
+        "combine": getattr(cfg, "combine_rule", None),
+        "combine_note": getattr(cfg, "combine_note", None),
+    }
+    if build_s is not None:
+        summary["build_s"] = build_s
+    if plant_rejected_commands is not None:
+        summary["plant_rejected_commands"] = plant_rejected_commands
+    if extra:
+        summary.update(extra)
+    return summary
+
+
+def _stats(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {"median": None, "p99": None, "max": None}
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+def absent_agent_steps(steps) -> dict:
+    """{agent id: steps it was not live in}, for the agents absent at least once (killed, late,
+    or never seen: a run that had to start without an agent says so here)."""
+    out: dict[str, int] = {}
+    for rec in steps:
+        for i, live in enumerate(rec.get("live") or (), start=1):
+            if not live:
+                out[str(i)] = out.get(str(i), 0) + 1
+    return out
+
+
+def failed_agents_report(kills, events, rms_m=None) -> list:
+    """Each kill with the step it happened before, the coordinator's detection of it, and what
+    happened to the true RMS residual: at the kill and just before the next kill (or the end)."""
+    out = []
+    steps = sorted({k["step"] for k in kills})
+    for kill in kills:
+        det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
+                    and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
+        out.append({"id": kill["id"], "killed_before_step": kill["step"],
+                    "detected_at_step": None if det is None else det["k"],
+                    "detection_latency_ms": None if det is None
+                    else max(0.0, 1e3 * (det["wall_s"] - kill["wall_s"]))})
+        if rms_m is not None and len(rms_m):
+            later = [k for k in steps if k > kill["step"]]
+            until = min(later[0] if later else len(rms_m) - 1, len(rms_m) - 1)
+            out[-1]["rms_at_kill_m"] = float(rms_m[min(kill["step"], len(rms_m) - 1)])
+            out[-1]["rms_before_next_event_m"] = float(rms_m[until])
+    return out
+
+
+def late_agents_report(events) -> list:
+    """Each agent that missed an iteration deadline: the first step it did, how many
+    deadlines it missed in all (a hung agent costs one per episode, coordinator/node.py)."""
+    out: dict = {}
+    for e in events:
+        if e.get("event") == "agent-late":
+            x = out.setdefault(int(e["agent"]), {"id": int(e["agent"]), "first_step": int(e["k"]),
+                                                 "deadlines_missed": 0})
+            x["deadlines_missed"] += 1
+    return [out[i] for i in sorted(out)]
+
+
+def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
+    """The summary as a table, each figure beside the paper's, and the run directory."""
+    from rich.console import Console
+    from rich.table import Table
+
+    s = summary
+    table = Table(title=f"{s['controller'].upper()} run, {s['agents']} agents, {s['steps']} steps "
+                        f"({s['transport']})")
+    table.add_column("figure")
+    table.add_column("ours", justify="right")
+    table.add_column("paper", justify="right")
+    um = 1e6
+    table.add_row("initial RMS residual", f"{s['rms_initial_m'] * um:.2f} µm",
+                  f"{paper.UNCONTROLLED_RMS_UM:.2f} µm")
+    table.add_row("final RMS residual", f"{s['rms_final_m'] * um:.2f} µm",
+                  f"{paper.TABLE4['DMPC'][0]:.2f} µm (DMPC)")
+    table.add_row("reduction", f"{s['reduction_pct']:.1f} %", f"{paper.FIG7.reduction_pct:.1f} %")
+    table.add_row("bounded least-squares limit", f"{s['bvls_limit_rms_m'] * um:.2f} µm", "")
+    table.add_row("final max |residual|", f"{s['max_abs_final_m'] * um:.2f} µm", "")
+    st = s["step_time_ms"]
+    if st["median"] is not None:
+        table.add_row("step time median / p99", f"{st['median']:.2f} / {st['p99']:.2f} ms",
+                      f"{paper.TABLE4['DMPC'][1]:.2f} ms")
+    table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
+    table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V",
+                  "{:.0f} … {:.0f} V".format(*paper.VOLTAGE_RANGE_V))
+    table.add_row("failed agents", ", ".join(str(f["id"]) for f in s["failed_agents"]) or "none", "")
+    absent = s.get("absent_agent_steps") or {}
+    table.add_row("agents absent (steps)",
+                  ", ".join(f"{i} ({n})" for i, n in sorted(absent.items(), key=lambda x: int(x[0])))
+                  or "none", "")
+    late = s.get("late_agents") or []
+    if late:
+        table.add_row("late / hung agents (first step, deadlines missed)",
+                      ", ".join(f"{x['id']} ({x['first_step']}, {x['deadlines_missed']})"
+                                for x in late), "")
+    for x in s.get("lost_roles") or ():
+        table.add_row(f"{x['role']} lost", f"step {x['step']}"
+                      + (" (drill)" if x.get("planned") else " [bold red](unplanned)[/]"), "")
+    table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
+    sec = s.get("security")
+    if sec is not None:
+        table.add_row("security", "mutual TLS + ACL" if sec.get("tls") else
+                      "[bold red]INSECURE[/]: plain TCP, no authentication", "")
+    console = Console(file=stream)
+    console.print(table)
+    console.print(f"run directory: {out_dir}")
