@@ -16,16 +16,19 @@ Cholesky of P, P⁻¹, the LCP matrix) and then solves for new q vectors with
   (block) steps, then, if they stall, the primal active-set method; each step
   solves the equality-constrained problem of one set by a Cholesky factor of
   the free block of P. For a set visited in two solves, the exact
-  solution and the KKT test rows are cached as affine maps of q, so a warm
-  solve whose active set did not change costs two small matrix-vector products.
-  With at most 3^6 sets (n <= 6, the paper's agents) all maps are built
-  offline and the block steps run as scalar Python (numpy call overhead
-  dominates at that size).
-  It falls back to Lemke after a bounded number of steps, so it is exact and
-  finite. When numba can be imported (and ``kernel=True``, the default), the
-  iterations run in the compiled kernel :mod:`controllers.boxqp_kernel` (the same
-  method and tests on dense arrays: the offline maps for n <= 6 free inputs,
-  else a Cholesky factor of the free block per step); otherwise in numpy/Python.
+  solution and the KKT test rows are cached as affine maps of q (`_SetMap`), so a
+  warm solve whose active set did not change costs two small matrix-vector
+  products. With at most 3^6 sets (n <= 6, the paper's agents) all maps are
+  built offline. It falls back to Lemke after a bounded number of steps, so it is
+  exact and finite. The method is written twice: the compiled kernel
+  :mod:`controllers.boxqp_kernel` (numba; the default when numba imports and
+  ``kernel=True``: the offline maps for n <= 6 free inputs, else a Cholesky factor
+  of the free block per step) and its readable numpy reference,
+  :meth:`BoxQP._iterate` (what runs without numba, and what the tests compare the
+  kernel with: same steps, same sets, U equal to round-off).
+
+``solve`` validates q (shape, finite) and the warm start once; the numerics
+behind it trust them.
 
 Both return a :class:`QPResult` whose ``u`` is always inside [lo, hi]; the status
 says whether it is a verified solution.
@@ -106,10 +109,26 @@ class QPResult:
 
 _SOLVED = QPStatus.SOLVED
 _F64 = np.dtype(np.float64)
+_I8 = np.dtype(np.int8)
 _NDARRAY = np.ndarray
 _new_object = object.__new__
 _set_u, _set_status, _set_iterations, _set_active, _set_method = (
     QPResult.__dict__[f].__set__ for f in ("u", "status", "iterations", "active", "method"))
+
+
+@dataclass(frozen=True, slots=True)
+class _SetMap:
+    """The exact KKT solution of one active set as affine maps of q (see `BoxQP._build`).
+
+    G (n, n+1): U = G @ [q; 1]; T (2n, 2n+1): the KKT test rows t = T @ [U; q; 1], all >= 0
+    exactly when the set is optimal; active (n,) int8, read-only: the set (−1 lower, 0 free,
+    +1 upper), shared by the results of that set; G_q = G[:, :n], contiguous (refinement).
+    """
+
+    G: np.ndarray
+    T: np.ndarray
+    active: np.ndarray
+    G_q: np.ndarray
 
 
 class BoxQPInputError(ValueError):
@@ -234,22 +253,21 @@ class BoxQP:
         self.n_fallbacks = 0
         self.n_cache_builds = 0
 
-        self._cache: dict = {}   # key -> solve number of the first visit, or the map entry
+        # active set (its int8 bytes) -> its _SetMap, or the number of the solve that first
+        # visited it (no map yet; see _lookup); insertion order = FIFO eviction order
+        self._cache: dict[bytes, _SetMap | int] = {}
         self._y = np.ones(2 * n + 1)       # [U; q; 1]: U = G @ y[n:], tests t = T @ y
         self._t = np.empty(2 * n)
         self._yu, self._yq, self._yqa = self._y[:n], self._y[n:2 * n], self._y[n:]
         self._shape = (n,)
         self._lemke = method == "lemke"
-        self._by_id: dict = {}   # id(cached active array) -> map entry, for QPResult warm starts
-        self._small = n <= 16               # pure-Python min is faster for short vectors
-        self._refine = not self._small      # iterative refinement of the maps' U (see _apply)
+        self._refine = n > 16               # iterative refinement of the maps' U (see _apply)
         self._R = np.hstack([P, np.eye(n), np.zeros((n, 1))])   # g = P U + q = R @ [U; q; 1]
         self._g = np.empty(n)
         self.pdas_backup = 3                # PDAS steps allowed without fewer violations
         cold = np.where(self.fixed, -1, 0).astype(np.int8)
         cold.flags.writeable = False
         self._cold = cold
-        self._cold_key = cold.tobytes()
         n_sets = 3 ** int(np.count_nonzero(~self.fixed))
         if precompute is None:
             precompute = n_sets <= _PRECOMPUTE_MAX_SETS and method == "active-set"
@@ -268,9 +286,7 @@ class BoxQP:
         for combo in itertools.product((-1, 0, 1), repeat=free_idx.size):
             active = self._cold.copy()
             active[free_idx] = combo
-            entry = self._build(active)
-            self._cache[active.tobytes()] = entry
-            self._by_id[id(entry[2])] = entry
+            self._cache[active.tobytes()] = self._build(active)
         self.n_cache_builds += 3 ** free_idx.size
 
     def _setup_kernel(self) -> None:
@@ -278,17 +294,17 @@ class BoxQP:
         precomputed, their stack G (3^m, n, n+1) indexed by the sets' base-3
         codes (see :mod:`controllers.boxqp_kernel`)."""
         n = self.n
-        self._code_of = {}                 # id(active array of a map) -> its code
+        self._code_of: dict[bytes, int] = {}    # active set (int8 bytes) of a map -> its code
         maps = None
         if self._precomputed:
-            entries = [e for e in self._cache.values() if e.__class__ is tuple]
-            codes = _bk.set_codes(np.array([e[2] for e in entries]), self.fixed)
+            entries = list(self._cache.values())        # all maps (precompute)
+            codes = _bk.set_codes(np.array([e.active for e in entries]), self.fixed)
             maps = np.empty((3 ** int(np.count_nonzero(~self.fixed)), n, n + 1))
             acts = [None] * maps.shape[0]
             for c, e in zip(codes.tolist(), entries):
-                maps[c] = e[0]
-                acts[c] = e[2]
-                self._code_of[id(e[2])] = c
+                maps[c] = e.G
+                acts[c] = e.active
+                self._code_of[e.active.tobytes()] = c
             self._act_of = acts
         B, F, _, _ = _bk.pack(self.P, self.lo, self.hi, self.fixed, self._dual_tol,
                               self._max_iter, self._pdas_backup, maps)
@@ -343,7 +359,7 @@ class BoxQP:
 
         With F the free and A the held inputs at b_A (hi or lo):
         U_F = −P_FF⁻¹ (q_F + P_FA b_A), U_A = b_A (P_FF⁻¹ from its Cholesky
-        factor), multipliers μ = −(P U + q). Returns (G, T, active, G_q):
+        factor), multipliers μ = −(P U + q). Maps:
         G (n, n+1) with U = G @ [q; 1]; T (2n, 2n+1) with t = T @ [U; q; 1] the
         KKT test rows, all >= 0 exactly when the set is optimal: for free i,
         t_i = U_i − lo_i and t_{n+i} = hi_i − U_i; for i held at hi (lo),
@@ -351,7 +367,7 @@ class BoxQP:
         (lo == hi) both are 1. μ is formed from U (not folded into one map) so
         that its round-off stays at ε·(|P||U| + |q|) on ill-conditioned P.
         active is returned as a read-only int8 copy; G_q = G[:, :n] (contiguous)
-        serves the iterative refinement of :meth:`_apply`.
+        serves the iterative refinement of :meth:`_apply`. Returned as a `_SetMap`.
         """
         n, P = self.n, self.P
         free = np.flatnonzero(active == 0)
@@ -382,9 +398,9 @@ class BoxQP:
         T[fx, c] = 1.0
         act_ro = active.astype(np.int8, copy=True)
         act_ro.flags.writeable = False
-        return G, T, act_ro, np.ascontiguousarray(G[:, :n])
+        return _SetMap(G, T, act_ro, np.ascontiguousarray(G[:, :n]))
 
-    def _apply(self, entry) -> None:
+    def _apply(self, entry: _SetMap) -> None:
         """Evaluate a set's maps: U into self._yu, the KKT test rows into self._t.
 
         For n > 16 one step of iterative refinement, U += G_q (P U + q), runs
@@ -392,36 +408,32 @@ class BoxQP:
         P_FF⁻¹ leaves U errors of ~1e-7 V that P turns into multiplier errors
         larger than the dual tolerance (wrong active sets, 0.1 V off).
         """
-        G, T = entry[0], entry[1]
         yu = self._yu
-        np.dot(G, self._yqa, out=yu)
+        np.dot(entry.G, self._yqa, out=yu)
         if self._refine:
             g = self._g
             np.dot(self._R, self._y, out=g)
-            yu += np.dot(entry[3], g)
-        np.dot(T, self._y, out=self._t)
+            yu += np.dot(entry.G_q, g)
+        np.dot(entry.T, self._y, out=self._t)
 
-    def _lookup(self, key: bytes, active: np.ndarray):
+    def _lookup(self, key: bytes, active: np.ndarray) -> _SetMap | None:
         """Cache policy: a set's map is built when the set is visited again in a
         later solve (as an iterate or as the warm start), so the one-off sets
-        of cold solves cost no O(n³) build. Returns the map entry
-        (G, T, active, G_q), or None (direct solve this time)."""
+        of cold solves cost no O(n³) build. Returns the set's map, or None
+        (direct solve this time)."""
         cache = self._cache
         entry = cache.get(key)
         if entry is None:
             if self.cache_size > 0:
                 if len(cache) >= self.cache_size:
-                    old = cache.pop(next(iter(cache)))
-                    if old.__class__ is tuple:
-                        del self._by_id[id(old[2])]
+                    del cache[next(iter(cache))]
                 cache[key] = self.n_solves          # the solve of the first visit
             return None
-        if entry.__class__ is not tuple:
+        if entry.__class__ is int:
             if entry == self.n_solves:
                 return None
             self.n_cache_builds += 1
             entry = cache[key] = self._build(active)
-            self._by_id[id(entry[2])] = entry
         return entry
 
     # ------------------------------------------------------------------ solve
@@ -431,7 +443,8 @@ class BoxQP:
         warm_start: a previous :class:`QPResult` or an active-set array (n,) of
         −1/0/+1 (used by the active-set method; Lemke ignores it). None starts
         from the unconstrained minimizer.
-        Returns a :class:`QPResult`; u is always within [lo, hi].
+        Returns a :class:`QPResult`; u is always within [lo, hi]. Raises
+        BoxQPInputError for a q of the wrong shape or not finite, or a bad warm start.
         """
         if q.__class__ is not _NDARRAY or q.dtype is not _F64:
             q = np.asarray(q, dtype=float)
@@ -439,12 +452,14 @@ class BoxQP:
             raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
         self.n_solves += 1
         kernel = self._kernel
-        if kernel is not None:
+        if kernel is not None:           # (the kernel checks that q is finite)
             if warm_start is None:
                 code = self._cold_code
             else:
                 a = warm_start.active if warm_start.__class__ is QPResult else warm_start
-                code = self._code_of.get(id(a), -1)    # an array of an offline map: its code
+                code = -1                    # (int8 and 1-D: n bytes are a shape (n,) set)
+                if a.__class__ is _NDARRAY and a.dtype is _I8 and a.ndim == 1:
+                    code = self._code_of.get(a.tobytes(), -1)   # a set with an offline map
                 if code < 0:
                     self._kact[:] = self._warm_active(warm_start)
             if not q.flags.c_contiguous:
@@ -461,39 +476,11 @@ class BoxQP:
                 _set_method(r, "active-set")
                 return r
             return self._kernel_failed(q, status, it, code)
+        if not np.isfinite(q).all():
+            raise BoxQPInputError("q must be finite")
         if self._lemke:
             return self._solve_lemke(q)
-        # Fast path: the warm-start set has a cached map and is optimal (2 mat-vecs).
-        if warm_start is None:
-            entry = self._cache.get(self._cold_key)
-        else:
-            # a result's active array (or the result) from this solver's cache
-            a = warm_start.active if warm_start.__class__ is QPResult else warm_start
-            entry = self._by_id.get(id(a))
-            if entry is not None and entry[2] is not a:
-                entry = None
-        if entry.__class__ is tuple:
-            self._yq[:] = q
-            t = self._t
-            if self._small:
-                np.dot(entry[0], self._yqa, out=self._yu)
-                np.dot(entry[1], self._y, out=t)
-            else:
-                self._apply(entry)
-            if self._small:
-                tl = t.tolist()
-                # (the sum is NaN, so the test fails, if q had a NaN)
-                if min(tl) >= 0.0 and sum(tl) >= 0.0:
-                    return QPResult(self._yu.copy(), QPStatus.SOLVED, 1, entry[2])
-                res = self._pdas_small(entry, tl)
-                if res is not None:
-                    return res
-            elif t.min() >= 0.0:
-                return QPResult(self._yu.copy(), QPStatus.SOLVED, 1, entry[2])
-        if warm_start is None:
-            active = self._cold
-        else:
-            active = self._warm_active(warm_start)
+        active = self._cold if warm_start is None else self._warm_active(warm_start)
         return self._iterate(q, active)
 
     def _kernel_active(self) -> np.ndarray:
@@ -515,46 +502,6 @@ class BoxQP:
         self.n_fallbacks += 1
         res = self._solve_lemke(q)
         return QPResult(res.u, res.status, it + res.iterations, res.active, "lemke-fallback")
-
-    def _pdas_small(self, entry, tl: list) -> QPResult | None:
-        """Phase 1 of :meth:`_iterate` in scalar Python for small n (numpy call
-        overhead dominates there), while every visited set has a cached map.
-
-        Expects U and the test rows of ``entry``'s set already evaluated in the
-        buffers (``tl`` = the rows as a list). Returns the solution, or None to
-        hand over to :meth:`_iterate` (which also rejects a non-finite q).
-        """
-        n, cache = self.n, self._cache
-        yu, yqa, y, t = self._yu, self._yqa, self._y, self._t
-        act = entry[2].tolist()
-        best, backup = n + 1, self.pdas_backup
-        for it in range(1, self.max_iter + 1):
-            if it > 1:
-                entry = cache.get(bytes([v & 0xFF for v in act]))
-                if entry.__class__ is not tuple:
-                    return None
-                np.dot(entry[0], yqa, out=yu)
-                np.dot(entry[1], y, out=t)
-                tl = t.tolist()
-            count = 0
-            new = act[:]
-            for i in range(n):
-                if not tl[i] >= 0.0:              # (NaN counts as a violation)
-                    count += 1
-                    new[i] = -1 if act[i] == 0 else 0
-                elif not tl[n + i] >= 0.0:
-                    count += 1
-                    new[i] = 1
-            if count == 0:
-                return QPResult(yu.copy(), QPStatus.SOLVED, it, entry[2])
-            if count < best:
-                best, backup = count, self.pdas_backup
-            else:
-                backup -= 1
-                if backup <= 0:
-                    return None
-            act = new
-        return None
 
     def _eqp(self, q: np.ndarray, active: np.ndarray):
         """Equality-constrained minimizer for one set (docs/design.md section 5).
@@ -601,7 +548,7 @@ class BoxQP:
         """
         entry = self._lookup(active.tobytes(), active)
         if entry is not None:
-            act_ro = entry[2]
+            act_ro = entry.active
             n, y, t = self.n, self._y, self._t
             self._yq[:] = q
             self._apply(entry)
@@ -629,10 +576,13 @@ class BoxQP:
         blocking bound or releasing the held input with the most negative
         multiplier, so it is finite. Both phases stop only when a set's exact
         minimizer passes the KKT test. After max_iter steps in all: Lemke.
+
+        The readable reference of the method (used without numba): the compiled
+        kernel (:func:`controllers.boxqp_kernel.active_set_kernel`) takes the
+        same steps on the same tests. q is finite and ``active`` a valid set
+        (``solve`` checked both).
         """
-        if not np.all(np.isfinite(q)):
-            raise BoxQPInputError("q must be finite")
-        lo, hi, fixed = self.lo, self.hi, self.fixed
+        lo, hi = self.lo, self.hi
         best = self.n + 1
         best_u, best_set, backup = None, active, self.pdas_backup
         it = 0

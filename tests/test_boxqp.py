@@ -287,6 +287,9 @@ def test_warm_start_gives_the_same_answer_and_uses_the_cache():
     r2 = qp.solve(q, warm_start=r1.active)
     assert r2.iterations == 1
     np.testing.assert_array_equal(r2.u, r1.u)
+    r3 = qp.solve(q, warm_start=r1.active.copy())      # a set is found by its value
+    assert r3.iterations == 1
+    np.testing.assert_array_equal(r3.u, r1.u)
     # warm start given as a plain int array, and a deliberately wrong warm start
     r_arr = qp.solve(q, warm_start=np.array(prev.active, dtype=int))
     r_bad = qp.solve(q, warm_start=-np.asarray(prev.active, dtype=int))
@@ -359,6 +362,13 @@ def test_input_validation():
             fixed0.solve(np.array([0.0, np.nan]), warm_start=fixed0.solve(np.zeros(2)))
     with pytest.raises(BoxQPInputError, match="-1, 0 or"):
         qp.solve(np.zeros(2), warm_start=np.array([2, 0]))
+    # the bytes of a valid set in another dtype or shape are not that set
+    with pytest.raises(BoxQPInputError, match="-1, 0 or"):
+        qp.solve(np.zeros(2), warm_start=np.array([255, 0], dtype=np.uint8))
+    with pytest.raises(BoxQPInputError, match="shape"):
+        qp.solve(np.zeros(2), warm_start=np.array([[-1], [0]], dtype=np.int8))
+    with pytest.raises(BoxQPInputError, match="finite"):
+        BoxQP(P, 0.0, 1.0, method="lemke").solve(np.array([np.inf, 0.0]))
     assert issubclass(BoxQPInputError, ValueError)
 
 
