@@ -16,8 +16,8 @@ missing at the iteration deadline (``deadline_s``; None = wait, as in the determ
 in-process run), drops the agent for the rest of the step: its actuators follow the failure
 policy and the others go on. An agent that missed a deadline is also *suspended*: it is no
 longer waited for, only probed (its bit set in the step's first Accepted, so a responsive
-process answers), until a valid proposal of the current step arrives (live again from the next
-step) or its token reappears (a new process: a candidate). So a hung agent or a stale token
+process answers), until a valid proposal of the current or the previous step arrives (live
+again from the next step) or its token reappears (a new process: a candidate). So a hung agent or a stale token
 costs at most one deadline per episode, not one per step; each miss is a WARNING in the log
 and an ``agent-late`` event. With ``adaptive_deadline`` (``--clock sim`` without an explicit
 ``--iteration-deadline``) the deadline follows the measured iteration time
@@ -246,7 +246,9 @@ class CoordinatorNode:
             self.rejects.reject(_Mismatch(), key)
             return
         if sender in self.suspended:
-            if prop.k == self.k:              # it answered this step's probe: live next step
+            # it answered this step's probe, or the previous step's (a busy host: with every
+            # agent suspended a step ends at once, before any answer can come): live next step
+            if self.k - 1 <= prop.k <= self.k:
                 self.suspended.discard(sender)
                 self._event("agent-answered", sender)
                 log.info("agent %d answers again at step %d: live from the next step",

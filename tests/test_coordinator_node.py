@@ -196,3 +196,41 @@ def test_a_hung_agent_late_in_the_run_costs_one_deadline():
                                  hang_from=20)
     assert plant.finished and len(waited) == 1              # one deadline in all
     assert [e["k"] for e in coord.events if e["event"] == "agent-late"] == [20]
+
+
+def test_an_answer_to_the_probe_that_comes_after_the_next_measurement_still_counts():
+    """Real time on a busy host: with every agent suspended a step ends at once, so the probe's
+    answer comes during the next step; it proves the agent alive all the same."""
+    import numpy as np
+
+    from bus_schemas.messages import Measurement, Proposal
+    from bus_schemas.transport import LivelinessEvent, Message
+
+    system = build_system(RunConfig(steps=8, estimator="truth", noise=0.0))
+    limits = system.limits()
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
+                           deadline_s=1.0)
+    node.start()
+    for i in system.agent_ids:
+        node.handle(LivelinessEvent(keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, i), True))
+    node.suspended = set(system.agent_ids)             # every agent missed a deadline
+
+    def measurement(k):
+        m = Measurement(k, 0.02 * k, np.zeros(limits.n_obs), np.zeros(limits.n_inputs), None)
+        node.handle(Message(keys.measurement(keys.DEFAULT_NAMESPACE), m.encode()))
+
+    measurement(0)
+    assert not node.in_step                            # nobody to wait for: done at once
+    measurement(1)
+    nm = limits.n_moves
+    m2 = limits.agent_inputs(2)
+    answer = Proposal(agent_id=2, k=0, p=1, U=np.zeros((m2, nm)), cost=1.0, status="SOLVED",
+                      solver_iterations=1, solve_time_s=1e-4)
+    node.handle(Message(keys.proposal(keys.DEFAULT_NAMESPACE, 2), answer.encode()))
+    assert 2 not in node.suspended and node.suspended == set(system.agent_ids) - {2}
+    measurement(2)
+    assert node.in_step and node.expected == {2}       # asked and waited for again
+    stale = Proposal(agent_id=3, k=0, p=1, U=np.zeros((limits.agent_inputs(3), nm)), cost=1.0,
+                     status="SOLVED", solver_iterations=1, solve_time_s=1e-4)
+    node.handle(Message(keys.proposal(keys.DEFAULT_NAMESPACE, 3), stale.encode()))
+    assert 3 in node.suspended                         # two steps old: proves nothing now
