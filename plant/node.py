@@ -28,7 +28,7 @@ import numpy as np
 from bus_schemas import keys
 from bus_schemas.messages import Command, Limits, Measurement, RejectCounter, Telemetry
 from bus_schemas.transport import LivelinessEvent, Message
-from plant.simulator import Plant
+from plant.simulator import PlantModel
 
 
 class PlantNode:
@@ -42,7 +42,7 @@ class PlantNode:
     to go on without the absent ones, and the plant follows; an event names them).
     """
 
-    def __init__(self, transport, plant: Plant, limits: Limits, *, steps: int,
+    def __init__(self, transport, plant: PlantModel, limits: Limits, *, steps: int,
                  agents=(), namespace: str = keys.DEFAULT_NAMESPACE,
                  publish_state: bool = False, clock: str = "sim",
                  on_coordinator_loss: str = "hold", ramp_s: float = 1.0, now=None,

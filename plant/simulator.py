@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -61,6 +62,32 @@ class PlantMeasurement:
     x: np.ndarray
     v: np.ndarray
     a: np.ndarray
+
+
+@runtime_checkable
+class PlantModel(Protocol):
+    """What the plant role (plant/node.py `PlantNode`) uses of a plant, and all it uses: the one
+    interface a new plant model (a reduced model, a bridge to hardware) implements. Here:
+    `Plant` (direct Newmark) and `plant.modal.ModalPlant`; `launcher.system.System.make_plant`
+    chooses between them."""
+
+    k: int            # the current step
+    ts: float         # the sampling period [s]
+
+    def measure(self) -> PlantMeasurement:
+        """The measurement of step k (the same object on every call)."""
+
+    def step(self, command) -> PlantMeasurement:
+        """Apply ``command`` (m,) [V] over one period; the measurement of step k + 1."""
+
+    def prepare_period(self) -> None:
+        """Real time: precompute the coming period with the held command (may do nothing)."""
+
+    def true_rms(self) -> float:
+        """RMS of the true shape error at step k [m] (the run's figure of merit)."""
+
+    def max_abs_residual(self) -> float:
+        """Largest |true shape error| at step k [m]."""
 
 
 class Plant:

@@ -345,3 +345,23 @@ def test_prepared_periods_equal_the_direct_integration():
         np.testing.assert_allclose(ma.v, md.v, rtol=0, atol=1e-10 * np.max(np.abs(md.v)))
         np.testing.assert_allclose(ma.y, md.y, rtol=0, atol=1e-12 * scale)   # same noise draws
     assert ahead.rejected_commands == direct.rejected_commands == 1
+
+
+def test_both_plants_are_plant_models_and_the_node_uses_nothing_else(model):
+    """The seam for a new plant model: `PlantModel` lists what `PlantNode` uses, and no more."""
+    import ast
+    import inspect
+
+    import plant.node
+    from plant.modal import ModalPlant
+    from plant.simulator import PlantModel
+
+    assert isinstance(Plant(model, noise_sigma=0.0), PlantModel)
+    assert isinstance(ModalPlant(model, noise_sigma=0.0), PlantModel)
+    used = {n.attr for n in ast.walk(ast.parse(inspect.getsource(plant.node)))
+            if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute)
+            and n.value.attr == "plant" and isinstance(n.value.value, ast.Name)
+            and n.value.value.id == "self"}
+    declared = {name for name in dir(PlantModel) if not name.startswith("_")}
+    declared |= set(PlantModel.__annotations__)
+    assert used and used <= declared, f"PlantNode uses {sorted(used - declared)} outside PlantModel"
