@@ -215,7 +215,14 @@ class SubspaceCombiner(Combiner):
         δ_i  (p = 1)    U_i(t_{k−1}) − U_i^0 with G δ_i from the agent (``gshift``): the shift
                         of the warm start is right in a transient and wrong in steady state
                         (the finite horizon's end effect moves a block earlier);
-        s    (p > 1)    the previous step U^{p−1} − U^{p−2}, G s kept from the last products.
+        s_i  (p > 1)    the previous step U^{p−1} − U^{p−2} on agent i's rows, one per agent,
+                        and the step before that as one direction, G s kept from the last
+                        products; once an iteration gained less than ``_TAIL`` · Φ, the
+                        previous step as one direction only (near the optimum the split
+                        pieces are mostly rounding). Split, the iteration remembers each
+                        sector's own progress: from rest at Nu = 1, 7 iterations to 0.1 % of
+                        the CMPC cost instead of 9 with the joint step alone (24 → 19 at
+                        Nu = 16; docs/performance.md, round 4).
 
     With D the stacked directions and W their G-products, Φ(U^{p−1} + Dᵀx) − Φ(U^{p−1}) =
     bᵀx + ½ xᵀHx, H = D Wᵀ, b = D g: the coordinator minimises it exactly subject to the box of
@@ -241,26 +248,27 @@ class SubspaceCombiner(Combiner):
     name = "subspace"
 
     def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 1.2e-3,
-                 shared_rtol: float = 1e-6, memory: int = 1, **kw):
+                 shared_rtol: float = 1e-6, **kw):
         super().__init__(agent_inputs, n_inputs, n_moves, **kw)
         if not (np.isfinite(tol) and tol >= 0):
             raise ValueError(f"tol must be a finite number ≥ 0, not {tol}")
         self.tol, self.shared_rtol = float(tol), float(shared_rtol)
-        self.memory = int(memory)       # how many previous steps are directions (p > 1)
         self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
-        self._step = None               # (s, G s) of the previous iteration, flattened
+        self._parts = {}                # i → (s_i, G s_i): the last step on agent i's rows
+        self._older = {}                # the same for the step before
+        self._phi = 0.0                 # Φ(U^{p−1}) of the last iteration
         # compile (first run on a machine, ~10 s) or load the kernel now, not in the first step
         coefficient_qp(np.eye(1), np.ones(1), np.ones((1, 1)), np.ones(1), 0.0, 2.0, np.zeros(1))
 
     def _start(self) -> None:
-        self._step = None
+        self._parts, self._older = {}, {}
 
     def stats(self) -> dict:
         return {"predicted_decrease": self.predicted_decrease, "fallbacks": self.fallbacks}
 
     def _dropped(self, i: int) -> None:
-        self._step = None               # the previous step moved rows that are now fixed
+        self._parts, self._older = {}, {}   # the previous steps moved rows now fixed
 
     def _combine(self, proposals: dict) -> tuple[dict, bool]:
         ids = [i for i in self.live_agents() if i in proposals]
@@ -281,7 +289,7 @@ class SubspaceCombiner(Combiner):
         shape, nm = self.U.shape, self.n_moves
         U = self.U.ravel()
         g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
-        rows, d, Wd = [], [], []                 # per live actuator: row, d_ij, G d_ij
+        rows, d, Wd, owner = [], [], [], []      # per live actuator: row, d_ij, G d_ij, i
         for i in ids:
             r = self.agent_inputs[i]
             di = self._clipped(i, proposals[i]) - self.U[r]
@@ -291,20 +299,22 @@ class SubspaceCombiner(Combiner):
             rows.append(r)
             d.append(di)
             Wd.append(np.asarray(proposals[i].gd, dtype=float).reshape(r.size, -1))
-        rows, d, Wd = np.concatenate(rows), np.vstack(d), np.vstack(Wd)
+            owner.append(np.full(r.size, i))
+        rows, d, Wd, owner = (np.concatenate(rows), np.vstack(d), np.vstack(Wd),
+                              np.concatenate(owner))
         keep = np.abs(d).max(axis=1) > 0
-        rows, d, Wd = rows[keep], d[keep], Wd[keep]
+        rows, d, Wd, owner = rows[keep], d[keep], Wd[keep], owner[keep]
         D = np.zeros((rows.size, U.size))        # the d_ij, flattened on the global moves
         D[np.arange(rows.size)[:, None], rows[:, None] * nm + np.arange(nm)] = d
-        extra = self._unshift(ids, proposals) if self.p == 1 else list(self._step or [])
+        extra = self._unshift(ids, proposals) if self.p == 1 else self._memory()
         if not rows.size and not extra:
             self.predicted_decrease = 0.0
-            self._step = None
+            self._parts, self._older = {}, {}
             return rho, True
         dirs, Gdirs = D, Wd
         if extra:                                # the box of U, from x = 0 (U^{p−1})
-            dirs = np.vstack([D, [s for s, _ in extra]])
-            Gdirs = np.vstack([Wd, [Gs for _, Gs in extra]])
+            dirs = np.vstack([D, [s for _, s, _ in extra]])
+            Gdirs = np.vstack([Wd, [Gs for _, _, Gs in extra]])
             H = dirs @ Gdirs.T
             H = 0.5 * (H + H.T)
             try:
@@ -318,15 +328,50 @@ class SubspaceCombiner(Combiner):
             H = D @ Wd.T
             H = 0.5 * (H + H.T)
             x = box_qp(H, D @ g, lo, hi)
-        step = x @ dirs
-        self.U = np.clip(U + step, self.u_min, self.u_max).reshape(shape)
         self.predicted_decrease = -_quad(H, dirs @ g, x)
-        self._step = ([(step, x @ Gdirs)] + (self._step or []))[:self.memory]
+        self.U = np.clip(U + x @ dirs, self.u_min, self.u_max).reshape(shape)
+        self._remember(owner, x, D, Wd, extra)
+        self._phi = abs(float(np.mean(costs)))
         return rho, self.predicted_decrease <= self.tol * abs(float(np.mean(costs)))
 
+    def _memory(self) -> list:
+        """[(parts, s, G s)] at p > 1, ``parts`` {i: (s_i, G s_i)} the direction's pieces on
+        agent i's rows: the last step split by agent and the step before as one direction;
+        once the last iteration's gain was below ``_TAIL`` of Φ, the last step as one
+        direction only (tiny split pieces carry more rounding than step)."""
+        if not self._parts:
+            return []
+        def joint(parts):
+            return (parts, sum(p[0] for p in parts.values()), sum(p[1] for p in parts.values()))
+        if self.predicted_decrease <= _TAIL * self._phi:
+            return [joint(self._parts)]
+        out = [({i: p}, p[0], p[1]) for i, p in self._parts.items()]
+        return out + ([joint(self._older)] if self._older else [])
+
+    def _remember(self, owner, x, D, Wd, extra) -> None:
+        """Split this iteration's step by agent: the d_ij by their owner, the extra directions
+        by their pieces."""
+        parts = {}
+        def add(i, s, Gs):
+            if i in parts:
+                parts[i] = (parts[i][0] + s, parts[i][1] + Gs)
+            else:
+                parts[i] = (s, Gs)
+        n = len(owner)
+        for i in set(owner.tolist()):
+            xi = np.where(owner == i, x[:n], 0.0)
+            if np.any(xi):
+                add(i, xi @ D, xi @ Wd)
+        for xm, (pieces, _, _) in zip(x[n:], extra):
+            if xm:
+                for i, (s, Gs) in pieces.items():
+                    add(i, xm * s, xm * Gs)
+        self._older = self._parts if self.p > 1 else {}
+        self._parts = {i: p for i, p in parts.items() if np.any(p[0])}
+
     def _unshift(self, ids, proposals) -> list:
-        """[(δ_i, G δ_i)] for every agent that sent ``gshift`` = G_{:,i} δ_i, δ_i = U_i(t_{k−1})
-        − U_i^0 (flattened, global rows)."""
+        """[({i: (δ_i, G δ_i)}, δ_i, G δ_i)] for every agent i that sent ``gshift`` =
+        G_{:,i} δ_i, δ_i = U_i(t_{k−1}) − U_i^0 (flattened, global rows)."""
         out = []
         for i in ids:
             gshift = getattr(proposals[i], "gshift", None)
@@ -336,13 +381,14 @@ class SubspaceCombiner(Combiner):
             delta = np.zeros_like(self.U)
             delta[rows] = self.previous[rows] - self.U[rows]
             if np.abs(delta).max() > 0:
-                out.append((delta.ravel(), np.asarray(gshift, dtype=float).ravel()))
+                Gd = np.asarray(gshift, dtype=float).ravel()
+                out.append(({i: (delta.ravel(), Gd)}, delta.ravel(), Gd))
         return out
 
     def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
         self.fallbacks += 1
-        self._step = None
+        self._parts, self._older = {}, {}
         w = 1.0 / len(self.agents)
         for i in ids:
             rows = self.agent_inputs[i]
@@ -352,6 +398,11 @@ class SubspaceCombiner(Combiner):
         self.predicted_decrease = 0.0
         return rho, max(rho.values()) == 0.0
 
+
+#: Below this gain relative to Φ the last step is offered whole, not split by agent (the
+#: split pieces of a step that small are sums that cancelled: their G-products carry more
+#: rounding than step, and the box-QP tests' tail stalled 1e-4 V from the optimum).
+_TAIL = 1e-6
 
 def _quad(H: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
     """bᵀx + ½ xᵀHx: the change of Φ along the directions with coefficients x."""
