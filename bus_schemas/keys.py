@@ -18,6 +18,10 @@ runs can share one Zenoh network); it may not contain the Zenoh wildcard or spec
 characters ``* $ # ?``, start or end with '/', or contain an empty chunk. Agent ids are
 1..S as the paper numbers its controllers; other roles use id 0 by convention
 (``alive(ns, "plant", 0)``); a monitor may use any id >= 0 (e.g. its pid).
+
+``key_kind(key)`` tells which of these keys a concrete key is (``KIND_MEASUREMENT`` ...
+``KIND_ALIVE``, ``KIND_OTHER`` for a key of no builder here): what a transport's per-key policy
+is keyed by (the delivery table of bus_schemas/zenoh_transport.py).
 """
 from __future__ import annotations
 
@@ -29,6 +33,17 @@ ROLE_PLANT = "plant"
 ROLE_COORDINATOR = "coordinator"
 ROLE_AGENT = "agent"
 ROLE_MONITOR = "monitor"
+
+# The kinds of key (one per builder below; ``key_kind`` reads them back).
+KIND_MEASUREMENT = "measurement"
+KIND_PROPOSAL = "proposal"
+KIND_ACCEPTED = "accepted"
+KIND_COMMAND = "command"
+KIND_TELEMETRY = "telemetry"
+KIND_ALIVE = "alive"
+KIND_OTHER = "other"          # a key no builder here makes (a test's, a benchmark's)
+KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ACCEPTED, KIND_COMMAND, KIND_TELEMETRY,
+         KIND_ALIVE, KIND_OTHER)
 
 _FORBIDDEN_NS_CHARS = frozenset("*$#?")
 _ROLE_RE = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
@@ -146,3 +161,22 @@ def parse_proposal(key: str) -> int:
     if not text.isdigit() or not text.isascii() or text[0] == "0":
         raise InvalidKey(f"{key!r}: agent id {text!r} is not a positive decimal integer")
     return int(text)
+
+
+def key_kind(key: str) -> str:
+    """The kind of the concrete ``key``: one of ``KINDS``, read from the chunks after the
+    namespace as the builders lay them out (the namespace, one chunk or more, is not checked:
+    this sorts keys, it does not validate them). A key of no builder here is ``KIND_OTHER``."""
+    c = key.split("/")
+    n = len(c)
+    if n >= 2 and c[-1] == "telemetry":
+        return KIND_TELEMETRY
+    if n >= 3 and c[-2] == "plant" and c[-1] in ("measurement", "command"):
+        return KIND_MEASUREMENT if c[-1] == "measurement" else KIND_COMMAND
+    if n >= 3 and c[-2] == "coordinator" and c[-1] == "accepted":
+        return KIND_ACCEPTED
+    if n >= 4 and c[-3] == "agent" and c[-1] == "proposal":
+        return KIND_PROPOSAL
+    if n >= 4 and c[-3] == "alive":
+        return KIND_ALIVE
+    return KIND_OTHER

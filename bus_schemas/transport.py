@@ -11,6 +11,12 @@ chunk, ``**`` any number of chunks (also none); ``key_matches(expr, key)`` imple
 for concrete keys. Like Zenoh, every subscription that matches a publication delivers one
 copy (subscribing twice to the *same* expression is a no-op), and an endpoint receives its
 own publications and sees its own tokens if it subscribed/watches.
+
+Choosing a transport: ``open_transport(kind, options)`` opens one of ``TRANSPORTS`` ("inproc":
+an endpoint of an ``InProcBus``, options ``InProcOptions``; "zenoh": a Zenoh session, options
+``zenoh_transport.BusOptions``). Roles, the launcher and the monitor name a kind and never a
+class; ``PROCESS_TRANSPORT`` is the kind of the bus between OS processes. A new transport (e.g.
+shared memory) is one class that implements ``Transport`` and one entry in ``TRANSPORTS``.
 """
 from __future__ import annotations
 
@@ -18,7 +24,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 
 @dataclass(frozen=True)
@@ -79,6 +85,12 @@ class Transport(Protocol):
 
     def close(self) -> None:
         """Withdraw tokens and subscriptions and release the endpoint (idempotent)."""
+
+    @property
+    def closed(self) -> bool:
+        """Whether ``close()`` was called (then every other member raises TransportClosed).
+        Part of every transport: whoever closes endpoints of others (the in-process runner's
+        kill drill) asks it before ``receive``."""
 
 
 # ------------------------------------------------------------------------ key expressions
@@ -325,3 +337,47 @@ class InProcTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# ------------------------------------------------------------------- choosing a transport
+
+@dataclass(frozen=True)
+class InProcOptions:
+    """Where an in-process endpoint goes: the shared ``bus`` and the endpoint's ``name``."""
+
+    bus: InProcBus
+    name: str
+
+
+def _open_inproc(options: InProcOptions) -> InProcTransport:
+    return options.bus.endpoint(options.name)
+
+
+def _open_zenoh(options: Any) -> Transport:
+    from .zenoh_transport import ZenohTransport   # zenoh is imported only by who uses it
+
+    return ZenohTransport(options)
+
+
+#: kind -> factory(options) -> Transport: the one place to add a transport (a class that
+#: implements ``Transport``, and its entry here; import its library inside the factory, so
+#: that only who uses it needs it).
+TRANSPORTS: dict[str, Callable[[Any], Transport]] = {
+    "inproc": _open_inproc,
+    "zenoh": _open_zenoh,
+}
+
+#: The transport between OS processes: the role processes (launcher/roles.py), the launcher's
+#: own session of a process run (launcher/zenoh_run.py) and the monitor open this kind.
+PROCESS_TRANSPORT = "zenoh"
+
+
+def open_transport(kind: str, options: Any) -> Transport:
+    """A new endpoint of the transport ``kind`` (a key of ``TRANSPORTS``) opened with
+    ``options`` (that transport's own options type); TransportError for an unknown kind."""
+    try:
+        factory = TRANSPORTS[kind]
+    except KeyError:
+        raise TransportError(f"unknown transport {kind!r}: one of "
+                             f"{', '.join(sorted(TRANSPORTS))}") from None
+    return factory(options)

@@ -7,11 +7,12 @@ Zenoh delivers samples on its own threads; the callbacks here only wrap the samp
 ``Message`` / ``LivelinessEvent`` and put it on a ``queue.SimpleQueue``. All work happens
 in the node's thread, which takes items with ``receive(timeout)``. Publishers are declared
 once per key and reused; publications are sent ``express`` (no batching: lower latency for
-the small control messages of the loop). Congestion control and priority per key
-(`publisher_qos`, issue 13): control keys BLOCK with ``--clock sim``, so that a burst is never
-dropped (measured: with Zenoh's default DROP, a burst of 300 1-KiB messages lost 214 of them in
-1 run out of 15), and DROP in real time, so that a cut-off peer never holds back the others;
-telemetry (``.../telemetry``) DROP at low priority: a slow monitor never holds up the loop.
+the small control messages of the loop). Congestion control and priority per kind of key
+(the table `DELIVERY`, keyed by the kinds of bus_schemas/keys.py; issue 13): control keys BLOCK
+with ``--clock sim``, so that a burst is never dropped (measured: with Zenoh's default DROP, a
+burst of 300 1-KiB messages lost 214 of them in 1 run out of 15), and DROP in real time, so
+that a cut-off peer never holds back the others; telemetry DROP at low priority: a slow monitor
+never holds up the loop.
 Timeouts, reconnection, lease and queue sizes: `bus_schemas.zenoh_config.link_settings`.
 
 Ordering: Zenoh keeps the order of the messages *of one subscription*; messages matching
@@ -37,10 +38,13 @@ import re
 import threading
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import zenoh
 
-from .keys import DEFAULT_NAMESPACE, InvalidKey, validate_namespace
+from .keys import (DEFAULT_NAMESPACE, KIND_ACCEPTED, KIND_ALIVE, KIND_COMMAND, KIND_MEASUREMENT,
+                   KIND_OTHER, KIND_PROPOSAL, KIND_TELEMETRY, InvalidKey, key_kind,
+                   validate_namespace)
 from .transport import (
     LivelinessEvent,
     Message,
@@ -295,28 +299,50 @@ def _warn_link_local(options: "BusOptions") -> None:
             ", ".join(bad))
 
 
+class Delivery(NamedTuple):
+    """How the publisher of one kind of key sends: congestion control under ``--clock sim`` and
+    under ``--clock realtime``, and the priority of its messages in the link queues."""
+
+    sim: zenoh.CongestionControl
+    realtime: zenoh.CongestionControl
+    priority: zenoh.Priority
+
+
+_CONTROL = Delivery(zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP,
+                    zenoh.Priority.INTERACTIVE_HIGH)
+
+#: Delivery policy per key kind (bus_schemas/keys.py ``KINDS``; issue 13). Zenoh queues each
+#: link's messages per priority; a publication that finds the queue of one link full BLOCKs the
+#: publisher (so every other link waits too) or DROPs the message for that link only. A peer
+#: whose link is cut (partition, dead host: the link lives on until its lease expires) fills
+#: its queue within a second.
+#:
+#: - telemetry: DROP at low priority (DATA_LOW): a slow or cut-off monitor never holds back the
+#:   loop, and telemetry never queues before a control message;
+#: - control messages (measurement, accepted, proposal, command) at INTERACTIVE_HIGH: BLOCK
+#:   with ``--clock sim`` (lossless: every message of the deterministic loop arrives; a burst
+#:   is never dropped), DROP with ``--clock realtime``, where a late message is worth nothing
+#:   and the plant must publish every period whoever is cut off: a message for a cut-off peer
+#:   is dropped for that peer only, and the rest of the loop goes on;
+#: - liveliness keys are tokens, never published; keys of no kind (tests, benchmarks) are sent
+#:   as control messages.
+DELIVERY: dict[str, Delivery] = {
+    KIND_MEASUREMENT: _CONTROL,
+    KIND_PROPOSAL: _CONTROL,
+    KIND_ACCEPTED: _CONTROL,
+    KIND_COMMAND: _CONTROL,
+    KIND_TELEMETRY: Delivery(zenoh.CongestionControl.DROP, zenoh.CongestionControl.DROP,
+                                  zenoh.Priority.DATA_LOW),
+    KIND_ALIVE: _CONTROL,
+    KIND_OTHER: _CONTROL,
+}
+
+
 def publisher_qos(key: str, realtime: bool) -> dict:
-    """Congestion control and priority of the publisher of ``key`` (issue 13).
-
-    Zenoh queues each link's messages per priority; a publication that finds the queue of one
-    link full BLOCKs the publisher (so every other link waits too) or DROPs the message for that
-    link only. A peer whose link is cut (partition, dead host: the link lives on until its lease
-    expires) fills its queue within a second.
-
-    - telemetry: DROP at low priority (DATA_LOW): a slow or cut-off monitor never holds back the
-      loop, and telemetry never queues before a control message;
-    - control messages (measurement, accepted, proposal, command) at INTERACTIVE_HIGH:
-      BLOCK with ``--clock sim`` (lossless: every message of the deterministic loop arrives; a
-      burst is never dropped), DROP with ``--clock realtime``, where a late message is worth
-      nothing and the plant must publish every period whoever is cut off: a message for a
-      cut-off peer is dropped for that peer only, and the rest of the loop goes on.
-    """
-    if key.endswith("/telemetry"):
-        return {"congestion_control": zenoh.CongestionControl.DROP,
-                "priority": zenoh.Priority.DATA_LOW}
-    return {"congestion_control": (zenoh.CongestionControl.DROP if realtime
-                                   else zenoh.CongestionControl.BLOCK),
-            "priority": zenoh.Priority.INTERACTIVE_HIGH}
+    """Congestion control and priority of the publisher of ``key``: its kind's ``DELIVERY``,
+    as keyword arguments of ``declare_publisher``."""
+    d = DELIVERY[key_kind(key)]
+    return {"congestion_control": d.realtime if realtime else d.sim, "priority": d.priority}
 
 
 class ZenohToken:

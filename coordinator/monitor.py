@@ -10,7 +10,7 @@
 - ``render(state, now)``: the table as a rich renderable (rich tables; no escape codes).
 - ``follow(transport, state, ...)``: feeds a transport's inbox into a state, refreshing a rich
   ``Live`` display a few times per second.
-- ``monitor(args)``: the CLI handler. It opens a ``ZenohTransport`` from the bus options,
+- ``monitor(args)``: the CLI handler. It opens the process bus from the bus options,
   subscribes, then declares its own token ``<ns>/alive/monitor/<pid>`` (so a tool or test
   knows it is listening), and shows a live table (on a terminal) until Ctrl-C / SIGTERM;
   ``--duration S`` stops after S s, ``--once`` gathers for 1 s (or S) without a live display;
@@ -829,8 +829,8 @@ def monitor(args) -> int:
     from rich.live import Live
     from rich.text import Text
 
-    from bus_schemas.zenoh_transport import (BusConfigError, BusOptions, ZenohTransport,
-                                             bus_options_from_args)
+    from bus_schemas.transport import PROCESS_TRANSPORT, open_transport
+    from bus_schemas.zenoh_transport import BusConfigError, BusOptions, bus_options_from_args
     from coordinator.local_runs import read_record
 
     console = Console()
@@ -879,7 +879,7 @@ def monitor(args) -> int:
             where = describe_bus(options)
         state = MonitorState(options.namespace, where=where)
         try:
-            transport = ZenohTransport(options)
+            transport = open_transport(PROCESS_TRANSPORT, options)
         except BusConfigError as e:
             print(f"monitor: error: {e}", file=sys.stderr)
             return 2

@@ -1,16 +1,18 @@
 """The closed loop in one process over the in-process bus (docs/design.md sections 2, 6).
 
 Plant, coordinator and agents are the very node objects the Zenoh processes run; here they
-share an `InProcBus` and are driven round-robin until every inbox is empty, which makes the
-run deterministic. ``--kill I@K`` closes agent I's endpoint before step K (its liveliness
-token disappears, exactly what a killed process looks like on the bus); ``--restart I@K``
-creates it afresh (a new estimator, as a restarted process would have).
+share an `InProcBus` (each its own endpoint, `open_transport("inproc", ...)`) and are driven
+round-robin until the bus has nothing pending, which makes the run deterministic. Of an
+endpoint the loop uses only `Transport` members (`receive`, `close`, `closed`). ``--kill I@K``
+closes agent I's endpoint before step K (its liveliness token disappears, exactly what a
+killed process looks like on the bus); ``--restart I@K`` creates it afresh (a new estimator,
+as a restarted process would have).
 """
 from __future__ import annotations
 
 import time
 
-from bus_schemas.transport import InProcBus
+from bus_schemas.transport import InProcBus, InProcOptions, open_transport
 from controllers.node import AgentNode
 from coordinator.node import CoordinatorNode
 from launcher.system import System
@@ -29,18 +31,21 @@ def run_inproc_loop(system: System, progress=None) -> dict:
     limits = system.limits()
     agents = {}
 
+    def endpoint(name):
+        return open_transport("inproc", InProcOptions(bus, name))
+
     def spawn(i):
-        node = AgentNode(bus.endpoint(f"agent-{i}"), i, system.make_mpc(i),
+        node = AgentNode(endpoint(f"agent-{i}"), i, system.make_mpc(i),
                          system.make_observer(i), limits)
         node.start()
         agents[i] = node
 
     for i in system.agent_ids:
         spawn(i)
-    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+    coord = CoordinatorNode(endpoint("coordinator"), system.make_iteration(), limits,
                             steps=cfg.steps)
     coord.start()
-    plant = PlantNode(bus.endpoint("plant"), system.make_plant(), limits, steps=cfg.steps,
+    plant = PlantNode(endpoint("plant"), system.make_plant(), limits, steps=cfg.steps,
                       agents=system.agent_ids, publish_state=cfg.estimator == "truth")
 
     kills = sorted(cfg.kill, key=lambda e: e.step)

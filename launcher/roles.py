@@ -2,9 +2,10 @@
 (docs/design.md sections 1, 6, 9).
 
 Each process builds the same offline objects as the in-process run (launcher/system.py), opens
-a `ZenohTransport`, starts its node (plant/node.py, coordinator/node.py, controllers/node.py)
-and feeds it inbox items and time until its part of the run is over. The node logic is the very
-code the in-process run uses; this module is only the loop around it:
+the bus between processes (`open_transport(PROCESS_TRANSPORT, bus options)`,
+bus_schemas/transport.py), starts its node (plant/node.py, coordinator/node.py,
+controllers/node.py) and feeds it inbox items and time until its part of the run is over. The
+node logic is the very code the in-process run uses; this module is only the loop around it:
 
 - ends: plant after its last step; coordinator after measurement K; agents when the plant or
   the coordinator leaves the bus after the start;
@@ -29,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from bus_schemas import keys
-from bus_schemas.transport import LivelinessEvent
-from bus_schemas.zenoh_transport import BusConfigError, ZenohTransport, bus_options_from_args
+from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Transport, open_transport
+from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
 from launcher.cli_args import add_bus_arguments
 from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
                              load_run_config, write_run_config)
@@ -240,16 +241,16 @@ def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
         node.tick(time.perf_counter())
 
 
-def _open(bus_opts, role: str) -> ZenohTransport:
+def _open(bus_opts, role: str) -> Transport:
     try:
         if bus_opts.keys is not None and bus_opts.mode == "router":
             return _open_behind_hub(bus_opts)
-        return ZenohTransport(bus_opts)
+        return open_transport(PROCESS_TRANSPORT, bus_opts)
     except BusConfigError as e:
         raise ConfigError(str(e)) from None
 
 
-def _open_behind_hub(opts) -> ZenohTransport:
+def _open_behind_hub(opts) -> Transport:
     """A role that is the run's meeting point (``--mode auto``: it listens and connects to
     nobody, so it is the router) under a keystore. Zenoh's access control judges a message by
     the certificate of the link it came over, so the node that forwards the others' messages
@@ -268,10 +269,10 @@ def _open_behind_hub(opts) -> ZenohTransport:
         raise BusConfigError(f"--listen {opts.listen[0]}: the run's meeting point needs a fixed "
                              "port (the others --connect to it)")
     local = f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]", "*") else opts.listen[0]
-    hub = ZenohTransport(dataclasses.replace(opts, cert=LAUNCHER))
+    hub = open_transport(PROCESS_TRANSPORT, dataclasses.replace(opts, cert=LAUNCHER))
     try:
-        own = ZenohTransport(dataclasses.replace(opts, mode="peer", connect=(local,),
-                                                 listen=(f"{proto}/127.0.0.1:0",)))
+        own = open_transport(PROCESS_TRANSPORT, dataclasses.replace(
+            opts, mode="peer", connect=(local,), listen=(f"{proto}/127.0.0.1:0",)))
     except BaseException:
         hub.close()
         raise

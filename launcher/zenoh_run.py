@@ -24,8 +24,8 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import Command, Measurement, RejectCounter
-from bus_schemas.transport import LivelinessEvent, Message
-from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
+from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Message, open_transport
+from bus_schemas.zenoh_transport import BusOptions
 from launcher.summary import collect_summary
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
@@ -185,13 +185,11 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
 
     listen = tuple(dict.fromkeys((endpoint, *bus.listen,
                                   *file_listen_endpoints(bus.config_file))))
-    session = ZenohTransport(BusOptions(namespace=bus.namespace, connect=bus.connect,
-                                        listen=listen, mode="router",
-                                        config_file=bus.config_file,
-                                        multicast_scouting=False, keys=keystore,
-                                        cert="launcher" if keystore is not None else None,
-                                        connect_timeout_s=bus.connect_timeout_s,
-                                        realtime=cfg.clock == "realtime"))
+    session = open_transport(PROCESS_TRANSPORT, BusOptions(
+        namespace=bus.namespace, connect=bus.connect, listen=listen, mode="router",
+        config_file=bus.config_file, multicast_scouting=False, keys=keystore,
+        cert="launcher" if keystore is not None else None,
+        connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime"))
     ns = bus.namespace
     session.subscribe(keys.command(ns))
     session.subscribe(keys.measurement(ns))

@@ -12,7 +12,7 @@ import zenoh
 from bus_schemas import keys
 from bus_schemas.messages import Command, Limits
 from bus_schemas.transport import InProcBus
-from bus_schemas.zenoh_transport import (BusConfigError, BusOptions, ZenohTransport,
+from bus_schemas.zenoh_transport import (DELIVERY, BusConfigError, BusOptions, ZenohTransport,
                                          is_link_local_endpoint, publisher_qos, resolve_mode)
 from coordinator.node import CoordinatorNode
 from launcher.config import RunConfig
@@ -37,6 +37,9 @@ def test_qos_per_key():
         assert publisher_qos(key, False)["congestion_control"] == zenoh.CongestionControl.BLOCK
         assert publisher_qos(key, True)["congestion_control"] == zenoh.CongestionControl.DROP
         assert publisher_qos(key, True)["priority"] == zenoh.Priority.INTERACTIVE_HIGH
+    assert set(DELIVERY) == set(keys.KINDS)          # an explicit entry for every kind of key
+    assert publisher_qos("lab/run7/telemetry", True) == tel
+    assert publisher_qos("ns/test/x", False) == publisher_qos("ns/plant/command", False)
 
 
 def _get(conf, key):

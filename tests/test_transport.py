@@ -9,7 +9,10 @@ import zenoh
 
 from bus_schemas import keys
 from bus_schemas.transport import (
+    PROCESS_TRANSPORT,
+    TRANSPORTS,
     InProcBus,
+    InProcOptions,
     InvalidKeyExpr,
     LivelinessEvent,
     Message,
@@ -17,6 +20,7 @@ from bus_schemas.transport import (
     TransportClosed,
     TransportError,
     key_matches,
+    open_transport,
 )
 
 # ----------------------------------------------------------------------------------- keys
@@ -33,6 +37,19 @@ def test_key_builders():
     assert keys.alive_all("dmpc") == "dmpc/alive/**"
     assert keys.measurement() == "dmpc/plant/measurement"  # default namespace
     assert keys.proposal("lab/run7", 12) == "lab/run7/agent/12/proposal"
+
+
+def test_key_kind_reads_back_every_builder():
+    for ns in ("dmpc", "lab/run7", "x/telemetry", "a/plant", "alive/agent"):
+        assert keys.key_kind(keys.measurement(ns)) == keys.KIND_MEASUREMENT
+        assert keys.key_kind(keys.proposal(ns, 12)) == keys.KIND_PROPOSAL
+        assert keys.key_kind(keys.accepted(ns)) == keys.KIND_ACCEPTED
+        assert keys.key_kind(keys.command(ns)) == keys.KIND_COMMAND
+        assert keys.key_kind(keys.telemetry(ns)) == keys.KIND_TELEMETRY
+        assert keys.key_kind(keys.alive(ns, "agent", 3)) == keys.KIND_ALIVE
+    for key in ("ns/test/x", "telemetry", "plant/measurement", "ns/bench/ping/pong"):
+        assert keys.key_kind(key) == keys.KIND_OTHER, key
+    assert len(set(keys.KINDS)) == len(keys.KINDS) == 7
 
 
 def test_parse_alive_and_proposal():
@@ -124,6 +141,32 @@ def test_endpoint_implements_transport():
         bus.endpoint("plant")  # names are unique among open endpoints
     ep.close()
     bus.endpoint("plant")  # a restarted role may reuse its name
+
+
+def test_transports_are_opened_by_kind():
+    """The one place to choose a transport: `open_transport(kind, options)` over `TRANSPORTS`."""
+    assert {"inproc", "zenoh"} <= set(TRANSPORTS) and PROCESS_TRANSPORT in TRANSPORTS
+    bus = InProcBus()
+    ep = open_transport("inproc", InProcOptions(bus, "agent-1"))
+    assert isinstance(ep, Transport) and bus.endpoints() == ["agent-1"] and not ep.closed
+    ep.close()
+    assert ep.closed
+    with pytest.raises(TransportError, match="unknown transport 'shm'"):
+        open_transport("shm", None)
+
+
+def test_the_inproc_loop_uses_only_transport_members():
+    """The in-process runner touches its nodes' endpoints only through `Transport`."""
+    import ast
+    import inspect
+
+    import launcher.inproc
+
+    used = {n.attr for n in ast.walk(ast.parse(inspect.getsource(launcher.inproc)))
+            if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute)
+            and n.value.attr == "bus"}
+    declared = {name for name in dir(Transport) if not name.startswith("_")}
+    assert used and used <= declared, f"uses {sorted(used - declared)} outside Transport"
 
 
 def test_delivery_order_and_fan_out():
