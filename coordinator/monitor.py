@@ -16,16 +16,11 @@
   ``--duration S`` stops after S s, ``--once`` gathers for 1 s (or S) without a live display;
   the final table is printed in every case. Exit code 0, or 2 for bad options.
 
-What the run publishes (coordinator/node.py, plant/node.py), all ``Telemetry(kind, k, data)``:
-
-| kind        | data                                                                         |
-| ----------- | ---------------------------------------------------------------------------- |
-| "step"      | plant: ``role, rms_m, finished``                                             |
-| "step"      | coordinator: ``role, iterations, converged, step_ms, rho_max, live, late,``  |
-|             | ``u_min, u_max``                                                             |
-| "iteration" | coordinator: ``role, p, rho_max, cost {"i": Φ_i}, solve_ms {"i": ms},``      |
-|             | ``iteration_ms``                                                             |
-| "event"     | ``event`` ("agent-alive" / "agent-dead" / "agent-late"), ``agent``, ``k``    |
+What the run publishes (coordinator/node.py, plant/node.py) is the records of
+bus_schemas/telemetry.py, one ``Telemetry(kind, k, data)`` each: the plant's and the
+coordinator's step records, the coordinator's iteration records, and every event kind of
+``telemetry.EVENTS`` (each shown in the events line as its ``describe()`` says; an event of
+another name by its name). ``telemetry.parse`` reads and checks them.
 
 Hostile input is expected: a payload that does not decode, or whose data lacks a field the
 table uses or holds one of the wrong type or range (agent ids outside 1..``max_agents``), is
@@ -43,13 +38,14 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from bus_schemas import keys
 from bus_schemas.messages import (Limits, MessageError, RejectCounter, StaleFilter, Telemetry)
+from bus_schemas.telemetry import (AgentAlive, AgentDead, AgentEvent, AgentLate,
+                                   CoordinatorIteration, CoordinatorStep, Event, PlantStep,
+                                   parse)
 from bus_schemas.transport import LivelinessEvent, Message
 
 AGENT_LIVE = "live"
@@ -65,102 +61,12 @@ MAX_EVENTS_SHOWN = 6
 REFRESH_S = 0.25                   # display refresh period (4 per second)
 ONCE_DEFAULT_S = 1.0               # --once without --duration: gather this long, then print
 
-_KNOWN_EVENTS = ("agent-alive", "agent-dead", "agent-late")
 NOT_CONVERGED = "not converged*"
 NOT_CONVERGED_NOTE = "* not converged: p_max reached before all ρ ≤ ε; the command sent is feasible"
 
 
 class MonitorArgumentError(ValueError):
     """An invalid monitor option (e.g. a non-positive --duration)."""
-
-
-# ------------------------------------------------------------------------- field checks
-# Each reads one field of a telemetry data map and raises MessageError(kind, detail), with
-# the kinds of bus_schemas.messages.KINDS, when it is missing or not what the table needs.
-
-def _require(data: Mapping, name: str) -> Any:
-    if name not in data:
-        raise MessageError("missing-field", f"telemetry data has no {name!r}")
-    return data[name]
-
-
-def _number(data: Mapping, name: str, *, minimum: float | None = None,
-            required: bool = True) -> float | None:
-    if not required and name not in data:
-        return None
-    v = _require(data, name)
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise MessageError("type", f"telemetry {name} must be a number, got {type(v).__name__}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise MessageError("non-finite", f"telemetry {name} = {f}")
-    if minimum is not None and f < minimum:
-        raise MessageError("value", f"telemetry {name} = {f} < {minimum}")
-    return f
-
-
-def _integer(data: Mapping, name: str, *, minimum: int, maximum: int) -> int:
-    v = _require(data, name)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise MessageError("type", f"telemetry {name} must be an int, got {type(v).__name__}")
-    if not minimum <= v <= maximum:
-        raise MessageError("value", f"telemetry {name} = {v} outside {minimum}..{maximum}")
-    return v
-
-
-def _flag(data: Mapping, name: str, *, default: bool | None = None) -> bool:
-    if default is not None and name not in data:
-        return default
-    v = _require(data, name)
-    if not isinstance(v, bool):
-        raise MessageError("type", f"telemetry {name} must be a bool, got {type(v).__name__}")
-    return v
-
-
-def _agent_id(v: Any, max_agents: int, what: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise MessageError("type", f"telemetry {what}: agent id must be an int, "
-                                   f"got {type(v).__name__}")
-    if not 1 <= v <= max_agents:
-        raise MessageError("id-range", f"telemetry {what}: agent id {v} outside 1..{max_agents}")
-    return v
-
-
-def _live_mask(data: Mapping, max_agents: int) -> list[bool]:
-    v = _require(data, "live")
-    if not isinstance(v, list):
-        raise MessageError("type", f"telemetry live must be a list, got {type(v).__name__}")
-    if len(v) > max_agents:
-        raise MessageError("id-range", f"telemetry live has {len(v)} entries "
-                                       f"(more than {max_agents} agents)")
-    if any(isinstance(x, bool) or x not in (0, 1) for x in v):
-        raise MessageError("value", "telemetry live entries must be 0 or 1")
-    return [x == 1 for x in v]
-
-
-def _id_list(data: Mapping, name: str, max_agents: int) -> list[int]:
-    if name not in data:
-        return []
-    v = data[name]
-    if not isinstance(v, list):
-        raise MessageError("type", f"telemetry {name} must be a list, got {type(v).__name__}")
-    return [_agent_id(x, max_agents, name) for x in v]
-
-
-def _per_agent(data: Mapping, name: str, max_agents: int, *,
-               minimum: float | None = None) -> dict[int, float]:
-    """A map {"i": number} of agent ids 1..max_agents (decimal keys, as the coordinator sends)."""
-    if name not in data:
-        return {}
-    v = data[name]
-    if not isinstance(v, Mapping):
-        raise MessageError("type", f"telemetry {name} must be a map, got {type(v).__name__}")
-    out: dict[int, float] = {}
-    for key in v:
-        if not key.isascii() or not key.isdigit() or len(key) > 6:
-            raise MessageError("id-range", f"telemetry {name}: key {key[:16]!r} is not an agent id")
-        out[_agent_id(int(key), max_agents, name)] = _number(v, key, minimum=minimum)
-    return out
 
 
 # ------------------------------------------------------------------------------- state
@@ -278,21 +184,18 @@ class MonitorState:
 
     def fold_telemetry(self, msg: Telemetry, now: float, key: str = "") -> bool:
         """Fold one decoded Telemetry; returns whether it changed the rows. Data that lacks
-        a field the table uses, or holds one of the wrong type or range, is counted in
-        ``rejects`` and dropped."""
+        a field its record needs, or holds one of the wrong type or range
+        (`bus_schemas.telemetry.parse`), is counted in ``rejects`` and dropped."""
         try:
-            if msg.kind == "event":
-                return self._on_event(msg.k, msg.data)
-            role = _require(msg.data, "role")
-            if role == keys.ROLE_PLANT and msg.kind == "step":
-                return self._on_plant_step(msg.k, msg.data, now)
-            if role == keys.ROLE_COORDINATOR and msg.kind == "step":
-                return self._on_coordinator_step(msg.k, msg.data)
-            if role == keys.ROLE_COORDINATOR and msg.kind == "iteration":
-                return self._on_iteration(msg.k, msg.data)
-            if not isinstance(role, str):
-                raise MessageError("type", f"telemetry role must be a str, "
-                                           f"got {type(role).__name__}")
+            rec = parse(msg, self.max_agents)   # bus_schemas/telemetry.py checks each field
+            if isinstance(rec, Event):
+                return self._on_event(msg.k, rec)
+            if isinstance(rec, PlantStep):
+                return self._on_plant_step(msg.k, rec, now)
+            if isinstance(rec, CoordinatorStep):
+                return self._on_coordinator_step(msg.k, rec)
+            if isinstance(rec, CoordinatorIteration):
+                return self._on_iteration(msg.k, rec)
             self.ignored += 1                   # another role's or kind's figures
             return False
         except MessageError as e:
@@ -342,11 +245,8 @@ class MonitorState:
             row.token = alive
             row.since_k = self.k
 
-    def _on_plant_step(self, k: int, data: Mapping, now: float) -> bool:
-        rms = _number(data, "rms_m", minimum=0.0)
-        finished = _flag(data, "finished", default=False)
-        total = (_integer(data, "steps", minimum=1, maximum=10**9) if "steps" in data
-                 else None)
+    def _on_plant_step(self, k: int, rec: PlantStep, now: float) -> bool:
+        rms, finished, total = rec.rms_m, rec.finished, rec.steps
         if not self.fresh.is_fresh("plant", k):
             if self.k is not None and k < self.k and (self.finished or self._plant_returned):
                 self._reset_run()               # a new run on the same namespace
@@ -372,15 +272,9 @@ class MonitorState:
             self._arrivals.popleft()
         return True
 
-    def _on_coordinator_step(self, k: int, data: Mapping) -> bool:
-        iterations = _integer(data, "iterations", minimum=0, maximum=10_000)
-        converged = _flag(data, "converged")
-        step_ms = _number(data, "step_ms", minimum=0.0)
-        rho = _number(data, "rho_max", minimum=0.0)
-        live = _live_mask(data, self.max_agents)
-        late = _id_list(data, "late", self.max_agents)
-        u_min = _number(data, "u_min", required=False)
-        u_max = _number(data, "u_max", required=False)
+    def _on_coordinator_step(self, k: int, rec: CoordinatorStep) -> bool:
+        iterations, converged, step_ms = rec.iterations, rec.converged, rec.step_ms
+        rho, live, late, u_min, u_max = rec.rho_max, rec.live, rec.late, rec.u_min, rec.u_max
         if not self.fresh.accept(("coordinator", "step"), k):
             self.ignored += 1
             return False
@@ -392,18 +286,16 @@ class MonitorState:
         self.u_range = None if u_min is None or u_max is None else (u_min, u_max)
         self.n_agents = len(live)
         for i, flag in enumerate(live, start=1):
-            self._agent(i).in_loop = flag
+            self._agent(i).in_loop = flag == 1
         for i in late:
             row = self._agent(i)
             row.late_k = k if row.late_k is None else max(row.late_k, k)
         return True
 
-    def _on_iteration(self, k: int, data: Mapping) -> bool:
-        p = _integer(data, "p", minimum=1, maximum=10_000)
-        rho = _number(data, "rho_max", minimum=0.0)
-        costs = _per_agent(data, "cost", self.max_agents)
-        solve = _per_agent(data, "solve_ms", self.max_agents, minimum=0.0)
-        _number(data, "iteration_ms", minimum=0.0, required=False)
+    def _on_iteration(self, k: int, rec: CoordinatorIteration) -> bool:
+        p, rho = rec.p, rec.rho_max
+        costs = {int(i): c for i, c in rec.cost.items()}
+        solve = {int(i): s for i, s in rec.solve_ms.items()}
         if not self.fresh.accept(("coordinator", "iteration"), k, p):
             self.ignored += 1
             return False
@@ -418,32 +310,27 @@ class MonitorState:
                 row.late_k = None               # answering again after a late step
         return True
 
-    def _on_event(self, k: int, data: Mapping) -> bool:
-        name = _require(data, "event")
-        if not isinstance(name, str):
-            raise MessageError("type", f"telemetry event must be a str, got {type(name).__name__}")
-        if name not in _KNOWN_EVENTS:
-            self.received += 1
-            self.events.append(f"step {k}: {name[:40]}")
-            return True
-        i = _agent_id(_require(data, "agent"), self.max_agents, "agent")
+    def _on_event(self, k: int, ev: Event) -> bool:
+        """An event of step ``k``, as ``ev.describe()`` says it in the events line; an agent
+        event also updates its row (alive / dead: the token, late: the late step)."""
         self.received += 1
-        row = self._agent(i)
-        # The coordinator's k is its last measurement; between steps (in_step false) what it
-        # saw takes effect at the next step, and a (re)joining agent always joins the next
-        # one: `--restart 1@120` reads "step 120: agent 1 back".
-        at_k = data.get("k")
-        if name == "agent-alive" and isinstance(at_k, int) and at_k < 0:
-            self._set_token(i, True)            # joining before step 0: startup, not an event
-            return True
-        step = k + 1 if name == "agent-alive" or data.get("in_step") is False else k
-        if name == "agent-late":
-            row.late_k = k if row.late_k is None else max(row.late_k, k)
-            self.events.append(f"step {step}: agent {i} late")
-        else:
-            self._set_token(i, name == "agent-alive")
-            what = "back" if name == "agent-alive" else "dead"
-            self.events.append(f"step {step}: agent {i} {what}")
+        step = k
+        if isinstance(ev, AgentEvent):
+            row = self._agent(ev.agent)
+            before_start = ev.k is not None and ev.k < 0
+            if isinstance(ev, AgentAlive) and before_start:
+                self._set_token(ev.agent, True)  # joining before step 0: startup, not an event
+                return True
+            # The coordinator's k is its last measurement (-1 before step 0); between steps
+            # (in_step false) what it saw takes effect at the next step, and a (re)joining
+            # agent always joins the next one: `--restart 1@120` reads "step 120: agent 1 back".
+            at = -1 if before_start else k
+            step = at + 1 if isinstance(ev, AgentAlive) or ev.in_step is False else at
+            if isinstance(ev, AgentLate):
+                row.late_k = k if row.late_k is None else max(row.late_k, k)
+            elif isinstance(ev, (AgentAlive, AgentDead)):
+                self._set_token(ev.agent, isinstance(ev, AgentAlive))
+        self.events.append(f"step {step}: {ev.describe()}")
         return True
 
     # -- output --------------------------------------------------------------------------------

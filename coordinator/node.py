@@ -34,7 +34,10 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Proposal, RejectCounter,
-                                  StaleFilter, Telemetry)
+                                  StaleFilter)
+from bus_schemas.telemetry import (AgentAlive, AgentAnswered, AgentDead, AgentEvent, AgentLate,
+                                   AgentMissingAtStart, CoordinatorIteration, CoordinatorStep,
+                                   StepRecord)
 from bus_schemas.transport import LivelinessEvent, Message
 from coordinator.iteration import Combiner
 
@@ -76,8 +79,8 @@ class CoordinatorNode:
         self.solve_times: dict = {}
         self.t_meas = 0.0
         self.t_iter = 0.0
-        self.records: list = []                  # telemetry dicts, step and iteration
-        self.events: list = []                   # agent deaths / late / rejoin, with timing
+        self.records: list = []                  # step and iteration records, as dicts
+        self.events: list = []                   # agent events (AgentEvent.to_record())
         self.late_agents: set = set()
         # liveliness is a claim, a proposal is proof: an agent that missed a deadline is
         # suspended (not waited for, only probed) until it answers or its token reappears
@@ -97,8 +100,8 @@ class CoordinatorNode:
         # the proposal key of every agent of the run, parsed once (hot path: 1 lookup per proposal)
         self._proposal_sender = {keys.proposal(namespace, i): i for i in self.it.agents}
         self._live_mask = np.ones(len(self.it.agents), dtype=bool)
-        self._pending_iteration = None           # the step's last iteration record, published
-                                                 # with the step record after the command
+        self._pending_iteration = None           # (k, the step's last iteration record),
+                                                 # published after the command (`_finish`)
 
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -125,7 +128,7 @@ class CoordinatorNode:
             missing = sorted(set(self.it.agents) - self.tokens)
             if missing and not self.allow_missing:
                 for i in missing:
-                    self._event("agent-missing-at-start", i)
+                    self._event(AgentMissingAtStart, i)
                 log.error("coordinator: agents %s never joined within the ready timeout "
                           "(%.0f s); not starting (--allow-missing starts without them)",
                           missing, self.ready_timeout_s)
@@ -133,7 +136,7 @@ class CoordinatorNode:
                 self.finished = True
                 return
             for i in missing:                                      # ready timeout: say who
-                self._event("agent-missing-at-start", i)
+                self._event(AgentMissingAtStart, i)
                 log.warning("coordinator: starting after %.0f s without agent %d (never seen)",
                             self.ready_timeout_s, i)
             self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_COORDINATOR, 0))
@@ -189,22 +192,20 @@ class CoordinatorNode:
             if i not in self.tokens:
                 self.tokens.add(i)
                 self.suspended.discard(i)        # a (re)appearing token: a candidate again
-                self._event("agent-alive", i)
+                self._event(AgentAlive, i)
                 self._maybe_ready()
         else:
             self.tokens.discard(i)
             self.suspended.discard(i)
-            self._event("agent-dead", i)
+            self._event(AgentDead, i)
             if self.in_step and i in self.expected:
                 self._drop(i, "dead")
                 self._maybe_combine()
 
-    def _event(self, kind: str, i: int) -> None:
-        ev = {"event": kind, "agent": int(i), "k": int(self.k), "in_step": self.in_step,
-              "wall_s": time.time()}
-        self.events.append(ev)
-        self.bus.publish(keys.telemetry(self.ns),
-                         Telemetry(kind="event", k=max(self.k, 0), data=ev).encode())
+    def _event(self, kind: type[AgentEvent], i: int) -> None:
+        ev = kind(agent=int(i), k=int(self.k), in_step=self.in_step, wall_s=time.time())
+        self.events.append(ev.to_record())
+        self.bus.publish(self._key_tel, ev.to_message(max(self.k, 0)).encode())
 
     def _drop(self, i: int, why: str) -> None:
         self.expected.discard(i)
@@ -213,7 +214,7 @@ class CoordinatorNode:
             self.late_agents.add(i)
             self.suspended.add(i)
             self._late_this_iteration = True
-            self._event("agent-late", i)
+            self._event(AgentLate, i)
             log.warning("agent %d missed the iteration deadline (%.0f ms) at step %d, "
                         "iteration %d: dropped until it answers again (its actuators follow "
                         "the failure policy)", i, 1e3 * self.deadline_s, self.k, self.it.p + 1)
@@ -250,7 +251,7 @@ class CoordinatorNode:
             # agent suspended a step ends at once, before any answer can come): live next step
             if self.k - 1 <= prop.k <= self.k:
                 self.suspended.discard(sender)
-                self._event("agent-answered", sender)
+                self._event(AgentAnswered, sender)
                 log.info("agent %d answers again at step %d: live from the next step",
                          sender, self.k)
             return
@@ -273,11 +274,11 @@ class CoordinatorNode:
         self._follow_iteration_time(now - self.t_iter)
         # every iteration is recorded; only the step's last one goes on the bus, after the
         # command (`_finish`): no telemetry encoding or publishing between two iterations
-        self._pending_iteration = self._record("iteration", {
-            "p": self.it.p, "rho_max": rho_max,
-            "cost": {str(i): float(c) for i, c in self.costs.items()},
-            "solve_ms": {str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
-            "iteration_ms": 1e3 * (now - self.t_iter), **self.it.stats()}, publish=False)
+        self._pending_iteration = self.k, self._record(CoordinatorIteration(
+            p=self.it.p, rho_max=rho_max,
+            cost={str(i): float(c) for i, c in self.costs.items()},
+            solve_ms={str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
+            iteration_ms=1e3 * (now - self.t_iter), stats=self.it.stats()), publish=False)
         self.received, self.costs, self.solve_times = {}, {}, {}
         over_budget = (self.step_budget_s is not None
                        and now - self.t_meas > self.step_budget_s)
@@ -316,28 +317,27 @@ class CoordinatorNode:
                          Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
         t_cmd = self.clock()
         if self._pending_iteration is not None:
-            rec, self._pending_iteration = self._pending_iteration, None
-            self._publish_record(rec)
+            (k, rec), self._pending_iteration = self._pending_iteration, None
+            self._publish_record(k, rec)
         step_ms = 1e3 * (t_cmd - self.t_meas)
-        self._record("step", {
-            "iterations": self.it.p, "converged": converged, "step_ms": step_ms,
-            "rho_max": self.rho_history[-1] if self.rho_history else 0.0,
-            "live": [int(self.it.live[i]) for i in self.it.agents],
-            "late": sorted(int(i) for i in self.late_agents),
-            "u_min": float(u.min()), "u_max": float(u.max()),
-            "t_measurement_s": self.t_meas, "t_command_s": t_cmd})
+        self._record(CoordinatorStep(
+            iterations=self.it.p, converged=converged, step_ms=step_ms,
+            rho_max=self.rho_history[-1] if self.rho_history else 0.0,
+            live=[int(self.it.live[i]) for i in self.it.agents],
+            late=sorted(int(i) for i in self.late_agents),
+            u_min=float(u.min()), u_max=float(u.max()),
+            t_measurement_s=self.t_meas, t_command_s=t_cmd))
 
-    def _record(self, kind: str, data: dict, publish: bool = True) -> dict:
-        rec = {"kind": kind, "k": int(self.k), **data}
-        self.records.append(rec)
+    def _record(self, rec: StepRecord, publish: bool = True) -> StepRecord:
+        """Keep ``rec`` of step k in ``records`` (as its dict) and, unless told not to,
+        publish it (the step's last iteration waits for the command: `_finish`)."""
+        self.records.append(rec.to_record(self.k))
         if publish:
-            self._publish_record(rec)
+            self._publish_record(self.k, rec)
         return rec
 
-    def _publish_record(self, rec: dict) -> None:
-        data = {k: v for k, v in rec.items() if k not in ("kind", "k")}
-        self.bus.publish(self._key_tel, Telemetry(kind=rec["kind"], k=rec["k"],
-                                                  data={"role": "coordinator", **data}).encode())
+    def _publish_record(self, k: int, rec: StepRecord) -> None:
+        self.bus.publish(self._key_tel, rec.to_message(int(k)).encode())
 
     def close(self) -> None:
         self._closed = True

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 
+from bus_schemas.telemetry import AgentDead, AgentLate
 from launcher import paper
 
 
@@ -57,7 +58,7 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
         "failed_agents": failed_agents_report(kills, agent_events, rms),
         "absent_agent_steps": absent_agent_steps(steps),
         "late_agents": late_agents_report(agent_events),
-        "late_agent_events": sum(e["event"] == "agent-late" for e in agent_events),
+        "late_agent_events": sum(e["event"] == AgentLate.name for e in agent_events),
         "voltage_min_v": float(np.min(u)),
         "voltage_max_v": float(np.max(u)),
         "rejected_messages": counts,
@@ -99,8 +100,8 @@ def failed_agents_report(kills, events, rms_m=None) -> list:
     out = []
     steps = sorted({k["step"] for k in kills})
     for kill in kills:
-        det = next((e for e in events if e["event"] == "agent-dead" and e["agent"] == kill["id"]
-                    and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
+        det = next((e for e in events if e["event"] == AgentDead.name
+                    and e["agent"] == kill["id"] and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
         out.append({"id": kill["id"], "killed_before_step": kill["step"],
                     "detected_at_step": None if det is None else det["k"],
                     "detection_latency_ms": None if det is None
@@ -118,7 +119,7 @@ def late_agents_report(events) -> list:
     deadlines it missed in all (a hung agent costs one per episode, coordinator/node.py)."""
     out: dict = {}
     for e in events:
-        if e.get("event") == "agent-late":
+        if e.get("event") == AgentLate.name:
             x = out.setdefault(int(e["agent"]), {"id": int(e["agent"]), "first_step": int(e["k"]),
                                                  "deadlines_missed": 0})
             x["deadlines_missed"] += 1

@@ -476,6 +476,8 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
     its files (a killed coordinator or plant) is replaced by what the launcher saw on the bus
     (`BusRecord`), and the summary says which was lost, at which step and whether a drill
     asked for it (``lost_roles``; ``coordinator_lost``, ``plant_lost``)."""
+    from bus_schemas.telemetry import KILLED, CoordinatorLost
+
     roles = run_dir / "roles"
     exit_codes = exit_codes or {}
     planned = {k["role"]: k["step"] for k in role_kills}
@@ -513,7 +515,7 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
     records = coord["records"]
     latency = plant.get("command_latency_ms", [])
     plant_saw_loss = next((e for e in plant.get("events", [])
-                           if e.get("event") == "coordinator-lost"), None)
+                           if e.get("event") == CoordinatorLost.name), None)
     coordinator_lost = next((x for x in lost if x["role"] == "coordinator"), None)
     if coordinator_lost is None and plant_saw_loss is not None:
         coordinator_lost = {"role": "coordinator", "step": int(plant_saw_loss.get("k", -1)),
@@ -536,6 +538,6 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
                    "median": float(np.median(latency)) if latency else None,
                    "p99": float(np.percentile(latency, 99)) if latency else None}})
     events = [dict(e, kind="event") for e in coord["events"]]
-    events += [dict(e, kind="event", event="killed") for e in kill_log]
-    events += [dict(e, kind="event", event="killed") for e in role_kills]
+    events += [dict(e, kind="event", event=KILLED) for e in kill_log]
+    events += [dict(e, kind="event", event=KILLED) for e in role_kills]
     return summary, records + events, traj

@@ -26,7 +26,9 @@ from __future__ import annotations
 import numpy as np
 
 from bus_schemas import keys
-from bus_schemas.messages import Command, Limits, Measurement, RejectCounter, Telemetry
+from bus_schemas.messages import Command, Limits, Measurement, RejectCounter
+from bus_schemas.telemetry import (CoordinatorBack, CoordinatorLost, Event, NotReady, PlantStep,
+                                   StartedWithoutAgents)
 from bus_schemas.transport import LivelinessEvent, Message
 from plant.simulator import PlantModel
 
@@ -64,7 +66,7 @@ class PlantNode:
         self.finished = False
         self.ignored_commands = 0
         self.history: list = []     # one dict per published measurement
-        self.events: list = []
+        self.events: list = []      # the plant's events (Event.to_record())
         self.clock = clock
         self.on_coordinator_loss = on_coordinator_loss
         self.ramp_s = float(ramp_s)
@@ -160,20 +162,18 @@ class PlantNode:
             # it is back (a healed partition, a restarted coordinator): its commands are
             # applied again from the first one for a step published from now on
             self.coordinator_lost = False
-            self._event({"event": "coordinator-back", "k": self.plant.k})
+            self._event(CoordinatorBack(k=self.plant.k))
         if (who == (keys.ROLE_COORDINATOR, 0) and not ev.alive and self.started
                 and not self.finished and not self.coordinator_lost):
             self.coordinator_lost = True
             self._lost_at_k = self.plant.k
             self._held_at_loss = self._held.copy()
-            self._event({"event": "coordinator-lost", "k": self.plant.k,
-                         "policy": self.on_coordinator_loss})
+            self._event(CoordinatorLost(k=self.plant.k, policy=self.on_coordinator_loss))
         self._maybe_begin()
 
-    def _event(self, data: dict) -> None:
-        self.events.append(data)
-        self.bus.publish(keys.telemetry(self.ns), Telemetry(
-            kind="event", k=max(self.plant.k, 0), data={"role": "plant", **data}).encode())
+    def _event(self, ev: Event) -> None:
+        self.events.append(ev.to_record())
+        self.bus.publish(keys.telemetry(self.ns), ev.to_message(max(self.plant.k, 0)).encode())
 
     def _maybe_begin(self) -> None:
         if self.started:
@@ -184,16 +184,16 @@ class PlantNode:
         if (not everyone and not coordinator_decided and self.start_timeout_s is not None
                 and self._now() - self._t_created > self.start_timeout_s):
             self.not_ready = sorted(self.waiting_for - self.alive)
-            self._event({"event": "not-ready", "never_joined": ", ".join(
+            self._event(NotReady(never_joined=", ".join(
                 keys.ROLE_COORDINATOR if role == keys.ROLE_COORDINATOR else f"agent-{i}"
-                for role, i in self.not_ready)})
+                for role, i in self.not_ready)))
             self.finished = True
             return
         if everyone or coordinator_decided:
             if not everyone:
                 missing = sorted(i for role, i in self.waiting_for - self.alive
                                  if role == keys.ROLE_AGENT)
-                self._event({"event": "started-without-agents", "agents": missing})
+                self._event(StartedWithoutAgents(agents=missing))
             self.started = True
             self._t_next = self._now() + self.plant.ts
             self._publish(self.plant.measure())
@@ -243,11 +243,9 @@ class PlantNode:
             self._t_published_k = {k: t for k, t in self._t_published_k.items() if k > meas.k - 5}
             self._t_published_k[meas.k] = self._now()
         self.bus.publish(keys.measurement(self.ns), msg.encode())
-        self.bus.publish(keys.telemetry(self.ns), Telemetry(
-            kind="step", k=meas.k,
-            data={"role": "plant", "rms_m": rms, "finished": self.finished,
-                  "max_abs_m": self.history[-1]["max_abs_m"],
-                  **({"steps": self.steps} if self.steps is not None else {})}).encode())
+        self.bus.publish(keys.telemetry(self.ns), PlantStep(
+            rms_m=rms, finished=self.finished, max_abs_m=self.history[-1]["max_abs_m"],
+            steps=self.steps).to_message(meas.k).encode())
 
     def trajectory(self) -> dict:
         """Arrays of docs/design.md section 10 over the published steps k = 0..K."""

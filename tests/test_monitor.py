@@ -24,6 +24,7 @@ import pytest
 from rich.console import Console
 
 from bus_schemas import keys
+from bus_schemas import telemetry as tm
 from bus_schemas.messages import SCHEMA_VERSION, Command, Telemetry
 from bus_schemas.transport import InProcBus, LivelinessEvent, Message
 from coordinator.monitor import (AGENT_DEAD, AGENT_EXITED, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
@@ -325,10 +326,42 @@ def test_ignored_items_are_not_rejections():
     assert list(s.events)[-1] == "step 1: custom-thing"
 
 
+def _example(cls):
+    """An event of kind ``cls`` as its emitter sends it (agent 2, within step 1)."""
+    if issubclass(cls, tm.AgentEvent):
+        return cls(agent=2, k=1, in_step=True, wall_s=1.0)
+    return {tm.CoordinatorLost: lambda: tm.CoordinatorLost(k=1, policy="hold"),
+            tm.CoordinatorBack: lambda: tm.CoordinatorBack(k=1),
+            tm.NotReady: lambda: tm.NotReady(never_joined="agent-2, coordinator"),
+            tm.StartedWithoutAgents: lambda: tm.StartedWithoutAgents(agents=[2])}[cls]()
+
+
+@pytest.mark.parametrize("name", list(tm.EVENTS))
+def test_every_event_kind_is_shown(name):
+    """Each kind of bus_schemas/telemetry.py, as the coordinator or the plant sends it, is
+    in the events line (an agent coming back joins the next step) and rejects nothing."""
+    s = running_state()
+    ev = _example(tm.EVENTS[name])
+    s.fold(Message(TKEY, ev.to_message(1).encode()), 1.0)
+    step = 2 if isinstance(ev, tm.AgentAlive) else 1
+    assert s.rejects.total == 0 and s.ignored == 0
+    assert list(s.events) == [f"step {step}: {ev.describe()}"]
+    assert f"events: step {step}: {ev.describe()}" in text_of(render(s, 1.0))
+    assert f"events: step {step}: {ev.describe()}" in "\n".join(screen_of(s, 1.0))
+
+
+def test_agent_events_before_step_0_read_as_step_0():
+    s = MonitorState(NS)
+    for cls in (tm.AgentMissingAtStart, tm.AgentDead):
+        s.fold(Message(TKEY, cls(agent=4, k=-1, in_step=False, wall_s=1.0).to_message(0)
+                       .encode()), 0.0)
+    assert list(s.events) == ["step 0: agent 4 missing at the start", "step 0: agent 4 dead"]
+
+
 def test_a_bug_in_folding_is_counted_not_raised(monkeypatch):
     s = running_state()
 
-    def broken(k, data, now):
+    def broken(k, rec, now):
         raise KeyError("rms")
     monkeypatch.setattr(s, "_on_plant_step", broken)
     s.fold(plant_step(2, 1e-5), 1.0)
