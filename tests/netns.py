@@ -22,6 +22,8 @@ import time
 import uuid
 from pathlib import Path
 
+from harness import stop
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -165,20 +167,9 @@ class Lab:
             return proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             name = next(n for n, p, _ in self.procs if p is proc)
-            self._stop(proc)
+            stop(proc, signal.SIGTERM, grace_s=5.0)
             raise AssertionError(f"{name} did not end within {timeout:.0f} s:\n"
                                  f"{self.log(name)[-3000:]}") from None
-
-    @staticmethod
-    def _stop(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-        if proc.poll() is not None:
-            return
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
     def close(self) -> None:
         for _, proc, _ in self.procs:

@@ -35,6 +35,22 @@ def _common(tmp_path, cfg_args: list, ns: str, cache) -> list:
             "--offline-cache", cache]
 
 
+def _start_roles(lab, tmp_path, common: list, plant: tuple, coordinator: tuple, agents: tuple,
+                 n_agents: int = 6) -> dict:
+    """{name: process} of plant, coordinator and agents 1..n_agents started in the lab; each of
+    ``plant``, ``coordinator``, ``agents`` is (host, options after ``common``); a role writes
+    its files to tmp_path/<its host>."""
+    def start(name, role, host_options):
+        host, options = host_options
+        return lab.start(host, name, [*role, *common, "--out", tmp_path / host, *options])
+
+    procs = {"plant": start("plant", ["plant"], plant),
+             "coordinator": start("coordinator", ["coordinator"], coordinator)}
+    for i in range(1, n_agents + 1):
+        procs[f"agent-{i}"] = start(f"agent-{i}", ["agent", "--id", i], agents)
+    return procs
+
+
 def _json(path):
     return json.loads(path.read_text())
 
@@ -59,13 +75,8 @@ def test_plant_on_one_host_the_rest_on_another_equals_one_machine(lab, tmp_path)
     a, _ = lab.link("a", "b")
     common = _common(tmp_path, SIM, "twohosts", cache)
     ep = f"tcp/{a}:{PORT}"
-    procs = {"plant": lab.start("a", "plant", ["plant", *common, "--out", tmp_path / "a",
-                                               "--listen", ep])}
-    procs["coordinator"] = lab.start("b", "coordinator", ["coordinator", *common, "--out",
-                                                          tmp_path / "b", "--connect", ep])
-    for i in range(1, 7):
-        procs[f"agent-{i}"] = lab.start("b", f"agent-{i}", ["agent", "--id", i, *common, "--out",
-                                                            tmp_path / "b", "--connect", ep])
+    procs = _start_roles(lab, tmp_path, common, ("a", ["--listen", ep]),
+                         ("b", ["--connect", ep]), ("b", ["--connect", ep]))
     codes = _ended(lab, procs, 240)
     assert codes == dict.fromkeys(procs, 0), (codes, lab.log("plant")[-2000:])
     traj = np.load(tmp_path / "a" / "plant.npz")
@@ -85,14 +96,10 @@ def test_plant_host_as_hub_for_hosts_that_reach_only_it(lab, tmp_path):
     hc, c = lab.link("h", "c")
     assert lab.run("b", ["ping", "-c", "1", "-W", "1", c]).returncode != 0   # really apart
     common = _common(tmp_path, SIM, "hub", cache)
-    procs = {"plant": lab.start("h", "plant", ["plant", *common, "--out", tmp_path / "h",
-                                               "--listen", f"tcp/{hb}:{PORT}",
-                                               "--listen", f"tcp/{hc}:{PORT}"])}
-    procs["coordinator"] = lab.start("b", "coordinator", [
-        "coordinator", *common, "--out", tmp_path / "b", "--connect", f"tcp/{hb}:{PORT}"])
-    for i in range(1, 7):
-        procs[f"agent-{i}"] = lab.start("c", f"agent-{i}", [
-            "agent", "--id", i, *common, "--out", tmp_path / "c", "--connect", f"tcp/{hc}:{PORT}"])
+    procs = _start_roles(lab, tmp_path, common,
+                         ("h", ["--listen", f"tcp/{hb}:{PORT}", "--listen", f"tcp/{hc}:{PORT}"]),
+                         ("b", ["--connect", f"tcp/{hb}:{PORT}"]),
+                         ("c", ["--connect", f"tcp/{hc}:{PORT}"]))
     codes = _ended(lab, procs, 240)
     assert codes == dict.fromkeys(procs, 0), (codes, lab.log("coordinator")[-2000:])
     traj = np.load(tmp_path / "h" / "plant.npz")
@@ -110,14 +117,10 @@ def test_several_routers_a_site_behind_the_coordinators_router(lab, tmp_path):
     bc, c = lab.link("b", "c")
     assert lab.run("c", ["ping", "-c", "1", "-W", "1", hb]).returncode != 0
     common = _common(tmp_path, SIM, "routers", cache)
-    procs = {"plant": lab.start("h", "plant", ["plant", *common, "--out", tmp_path / "h",
-                                               "--listen", f"tcp/{hb}:{PORT}"])}
-    procs["coordinator"] = lab.start("b", "coordinator", [
-        "coordinator", *common, "--out", tmp_path / "b", "--mode", "router",
-        "--listen", f"tcp/{bc}:{PORT}", "--connect", f"tcp/{hb}:{PORT}"])
-    for i in range(1, 7):
-        procs[f"agent-{i}"] = lab.start("c", f"agent-{i}", [
-            "agent", "--id", i, *common, "--out", tmp_path / "c", "--connect", f"tcp/{bc}:{PORT}"])
+    procs = _start_roles(lab, tmp_path, common, ("h", ["--listen", f"tcp/{hb}:{PORT}"]),
+                         ("b", ["--mode", "router", "--listen", f"tcp/{bc}:{PORT}",
+                                "--connect", f"tcp/{hb}:{PORT}"]),
+                         ("c", ["--connect", f"tcp/{bc}:{PORT}"]))
     codes = _ended(lab, procs, 240)
     assert codes == dict.fromkeys(procs, 0), codes
     traj = np.load(tmp_path / "h" / "plant.npz")
@@ -134,13 +137,8 @@ def test_link_local_addresses_work_for_clients_of_the_router_and_are_warned_of(l
     a, _ = lab.link("a", "b", net="169.254.77")
     common = _common(tmp_path, SIM, "linklocal", cache)
     ep = f"tcp/{a}:{PORT}"
-    procs = {"plant": lab.start("a", "plant", ["plant", *common, "--out", tmp_path / "a",
-                                               "--listen", ep])}
-    procs["coordinator"] = lab.start("b", "coordinator", ["coordinator", *common, "--out",
-                                                          tmp_path / "b", "--connect", ep])
-    for i in range(1, 7):
-        procs[f"agent-{i}"] = lab.start("b", f"agent-{i}", ["agent", "--id", i, *common, "--out",
-                                                            tmp_path / "b", "--connect", ep])
+    procs = _start_roles(lab, tmp_path, common, ("a", ["--listen", ep]),
+                         ("b", ["--connect", ep]), ("b", ["--connect", ep]))
     codes = _ended(lab, procs, 240)
     assert codes == dict.fromkeys(procs, 0), codes
     np.testing.assert_allclose(np.load(tmp_path / "a" / "plant.npz")["rms_m"], _reference_rms(),
@@ -181,13 +179,10 @@ def test_hosts_that_never_see_each_other_are_an_error_not_a_0_v_run(lab, tmp_pat
     hb, _ = lab.link("h", "b")
     hc, _ = lab.link("h", "c")
     common = _common(tmp_path, SIM, "apart", cache) + ["--ready-timeout", "8", "--mode", "peer"]
-    procs = {"plant": lab.start("h", "plant", ["plant", *common, "--out", tmp_path / "h",
-                                               "--listen", f"tcp/{hb}:{PORT}",
-                                               "--listen", f"tcp/{hc}:{PORT}"])}
-    procs["coordinator"] = lab.start("b", "coordinator", [
-        "coordinator", *common, "--out", tmp_path / "b", "--connect", f"tcp/{hb}:{PORT}"])
-    procs["agent-1"] = lab.start("c", "agent-1", [
-        "agent", "--id", 1, *common, "--out", tmp_path / "c", "--connect", f"tcp/{hc}:{PORT}"])
+    procs = _start_roles(lab, tmp_path, common,
+                         ("h", ["--listen", f"tcp/{hb}:{PORT}", "--listen", f"tcp/{hc}:{PORT}"]),
+                         ("b", ["--connect", f"tcp/{hb}:{PORT}"]),
+                         ("c", ["--connect", f"tcp/{hc}:{PORT}"]), n_agents=1)
     # agents 2..6 never started at all
     codes = _ended(lab, procs, 180)
     assert codes == dict.fromkeys(procs, 1), codes

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from harness import reaped, stop, unique_ns
 from launch import build_parser
 from launcher.config import (ConfigError, RunConfig, config_from_args, load_run_config, options,
                              write_run_config)
@@ -251,16 +252,12 @@ def test_ctrl_c_in_process_writes_the_summary_of_the_steps_done(tmp_path):
                              "--transport", "inproc", "--estimator", "truth", "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    try:
+    with reaped(proc):
         for line in proc.stderr:                                # progress: step 500/5000
             if "step  500/5000" in line:
                 break
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
     assert proc.returncode == 130, err
     s = json.loads((out / "summary.json").read_text())
     assert s["interrupted"] is True and 500 <= s["steps"] < 5000
@@ -318,16 +315,6 @@ class Screen:
         return "\n".join(self.lines)
 
 
-def _stop(proc, sig=signal.SIGTERM, timeout=30):
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
-
-
 def test_monitor_without_a_run_says_what_to_do(tmp_path):
     env = dict(os.environ, REFLECTOR_RUNS_DIR=str(tmp_path / "runs"))
     proc = cli("monitor", "--once", env=env, timeout=60)
@@ -351,7 +338,7 @@ def test_monitor_finds_a_local_run_with_no_options_in_80x24(tmp_path):
     out = tmp_path / "run"
     run = subprocess.Popen([sys.executable, "launch.py", "run", "--steps", "3000",
                             "--estimator", "truth", "--no-monitor", "--out", str(out),
-                            "--namespace", f"test/cli{os.getpid()}"],
+                            "--namespace", unique_ns("test/cli")],
                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT,
                                                                        signal.SIG_DFL))
@@ -389,7 +376,7 @@ def test_monitor_finds_a_local_run_with_no_options_in_80x24(tmp_path):
         assert "agents joined 6 of 6" in err                      # piped startup progress
         assert not list(registry.glob("run-*.json"))              # the record is gone
     finally:
-        _stop(run, signal.SIGKILL)
+        stop(run, signal.SIGKILL, grace_s=30)
         if mon is not None and mon.isalive():
             mon.kill(signal.SIGTERM)
             mon.close(force=True)
@@ -427,7 +414,7 @@ def test_run_live_view_in_80x24_shows_the_startup_then_every_agent(tmp_path):
     env.pop("LINES", None)
     proc = pexpect.spawn(sys.executable, ["launch.py", "run", "--steps", "60", "--estimator",
                                           "truth", "--out", str(tmp_path / "run"),
-                                          "--namespace", f"test/live{os.getpid()}"],
+                                          "--namespace", unique_ns("test/live")],
                          cwd=str(ROOT), env=env, dimensions=(24, 80), encoding="utf-8",
                          codec_errors="replace")
     screen = Screen(24, 80)

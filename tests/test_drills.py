@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harness import reaped
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -21,6 +23,13 @@ def _run(out, *extra, timeout=400):
     return subprocess.run([sys.executable, "launch.py", "run", "--out", str(out), "--no-monitor",
                            "--no-multicast", "--quiet", "--namespace", out.name, *extra],
                           cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def _drill(out, *extra):
+    """A drill run that must end with exit code 0: (process, summary, trajectory, records)."""
+    p = _run(out, *extra)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return (p, *_complete(out))
 
 
 def _complete(out):
@@ -32,10 +41,7 @@ def _complete(out):
 
 
 def test_kill_coordinator_drill_leaves_a_complete_run_dir(tmp_path):
-    out = tmp_path / "killcoord"
-    p = _run(out, "--steps", "10", "--kill", "coordinator@5")
-    assert p.returncode == 0, p.stderr[-2000:]
-    s, traj, records = _complete(out)
+    p, s, traj, records = _drill(tmp_path / "killcoord", "--steps", "10", "--kill", "coordinator@5")
     lost = s["coordinator_lost"]
     assert lost["planned"] and lost["step"] == 5 and lost["plant_policy"] == "hold"
     assert s["lost_roles"] == [lost]
@@ -50,10 +56,7 @@ def test_kill_coordinator_drill_leaves_a_complete_run_dir(tmp_path):
 
 @pytest.mark.slow
 def test_kill_plant_drill_leaves_a_complete_run_dir(tmp_path):
-    out = tmp_path / "killplant"
-    p = _run(out, "--steps", "12", "--kill", "plant@6")
-    assert p.returncode == 0, p.stderr[-2000:]
-    s, traj, records = _complete(out)
+    p, s, traj, records = _drill(tmp_path / "killplant", "--steps", "12", "--kill", "plant@6")
     lost = s["plant_lost"]
     assert lost["planned"] and 4 <= lost["step"] <= 6
     assert len(traj["rms_m"]) == lost["step"] + 1 and np.all(np.isfinite(traj["rms_m"]))
@@ -68,7 +71,7 @@ def test_an_unplanned_coordinator_death_is_a_complete_run_dir_and_exit_1(tmp_pat
                              "--no-monitor", "--no-multicast", "--quiet", "--namespace", "crash",
                              "--steps", "2000"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
+    with reaped(proc):
         coord = None
         t_end = time.monotonic() + 300
         while time.monotonic() < t_end and coord is None:
@@ -87,10 +90,6 @@ def test_an_unplanned_coordinator_death_is_a_complete_run_dir_and_exit_1(tmp_pat
         time.sleep(4.0)                                # some steps under the coordinator
         os.kill(coord, signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
     assert proc.returncode == 1, stderr[-2000:]
     assert "the coordinator was lost at step" in stderr and "no drill asked for it" in stderr
     s, traj, _ = _complete(out)
@@ -100,9 +99,7 @@ def test_an_unplanned_coordinator_death_is_a_complete_run_dir_and_exit_1(tmp_pat
 @pytest.mark.slow
 def test_a_hung_agent_costs_one_deadline_and_is_reported(tmp_path):
     out = tmp_path / "hang"
-    p = _run(out, "--steps", "40", "--hang", "3@10")
-    assert p.returncode == 0, p.stderr[-2000:]
-    s, traj, records = _complete(out)
+    p, s, traj, records = _drill(out, "--steps", "40", "--hang", "3@10")
     assert s["hung_agents"][0]["id"] == 3 and s["hung_agents"][0]["step"] == 10
     late = {x["id"]: x for x in s["late_agents"]}
     # one deadline for the hung agent in the whole run, not one per step (on a loaded machine

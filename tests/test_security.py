@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -22,16 +23,11 @@ from bus_schemas.keystore import Keystore, KeystoreError, create_keystore
 from bus_schemas.messages import Accepted, Command, Limits, Measurement, Proposal, decode
 from bus_schemas.zenoh_config import acl
 from bus_schemas.zenoh_transport import BusConfigError, BusOptions, ZenohTransport
+from harness import children_of, free_port, reaped, start_roles, stop, wait_roles
 from launcher.config import RunConfig
 from launcher.run import execute
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -233,18 +229,6 @@ def _listening_ports(pids) -> list:
     return found
 
 
-def _children(pid) -> set:
-    kids = set()
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    kids.add(int(d.name))
-            except (OSError, IndexError, ValueError):
-                pass
-    return kids
-
-
 def test_tls_run_keeps_out_every_impostor(stores, tmp_path, monkeypatch):
     """One short run over mutual TLS + ACL (real processes), attacked all along by: a peer
     with no certificate, a peer with a *coordinator* certificate of another CA, a plain-TCP
@@ -284,7 +268,7 @@ def test_tls_run_keeps_out_every_impostor(stores, tmp_path, monkeypatch):
             return
         m = decode(item.payload, limits, Measurement)
         if m.k >= 3:
-            pids = {os.getpid()} | _children(os.getpid())
+            pids = {os.getpid()} | children_of(os.getpid())
             sockets["listen"] = [x for x in _listening_ports(pids)]
             sockets["pids"] = pids
             probes = []
@@ -347,23 +331,11 @@ def test_hand_started_roles_meet_at_the_secure_router(stores, tmp_path):
                                "--listen", ep, "--no-multicast", "--namespace", "hub"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     procs = []
-    try:
+    with reaped([router]), reaped(procs, signal.SIGTERM):
         assert "listening" in router.stdout.readline()
-        procs = [subprocess.Popen([sys.executable, "launch.py", role, *common, *extra], cwd=ROOT,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-                 for role, extra in [("plant", []), ("coordinator", []),
-                                     *[("agent", ["--id", str(i)]) for i in range(1, 7)]]]
-        assert procs[0].wait(timeout=240) == 0, procs[0].stderr.read().decode()[-2000:]
-        for p in procs[1:]:
-            assert p.wait(timeout=60) == 0
-    finally:
-        for p in [*procs, router]:
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        procs += start_roles(common, tmp_path / "logs")
+        wait_roles(procs, 240, 60)
+        stop(router, signal.SIGTERM)
     assert router.returncode == 0
     assert json.loads((tmp_path / "coordinator.json").read_text())["why"] == "done"
     assert len(np.load(tmp_path / "plant.npz")["rms_m"]) == 7
@@ -410,7 +382,7 @@ def test_a_users_zenoh_config_with_a_listen_endpoint_is_the_launchers_only(store
                              "userconf", "--out", str(out), "--zenoh-config", str(user)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     reachable = False
-    try:
+    with reaped(proc):
         while proc.poll() is None and not reachable:      # the launcher listens there
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
@@ -418,10 +390,6 @@ def test_a_users_zenoh_config_with_a_listen_endpoint_is_the_launchers_only(store
             except OSError:
                 time.sleep(0.2)
         _, stderr = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
     assert proc.returncode == 0, stderr[-2000:]
     assert reachable
     logs = "".join(f.read_text(errors="replace") for f in (out / "logs").glob("*.log"))
@@ -439,22 +407,10 @@ def test_a_listening_role_is_a_secure_meeting_point_for_clients(stores, tmp_path
     port = free_port()
     common = ["--steps", "6", "--estimator", "truth", "--no-multicast", "--namespace", "hubrole",
               "--out", str(tmp_path), "--idle-timeout", "60", "--keys", str(ks.path)]
-    procs = [subprocess.Popen([sys.executable, "launch.py", "plant", *common, "--listen",
-                               f"tls/127.0.0.1:{port}"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE)]
-    for role, extra in [("coordinator", []), *[("agent", ["--id", str(i)]) for i in range(1, 7)]]:
-        procs.append(subprocess.Popen([sys.executable, "launch.py", role, *common, *extra,
-                                       "--connect", f"tls/127.0.0.1:{port}"], cwd=ROOT,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
-    try:
-        assert procs[0].wait(timeout=240) == 0, procs[0].stderr.read().decode()[-2000:]
-        for p in procs[1:]:
-            assert p.wait(timeout=60) == 0, p.stderr.read().decode()[-2000:]
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(timeout=10)
+    procs = start_roles(common, tmp_path / "logs", plant=["--listen", f"tls/127.0.0.1:{port}"],
+                        others=["--connect", f"tls/127.0.0.1:{port}"])
+    with reaped(procs):
+        wait_roles(procs, 240, 60)
     _, _, ref = execute(RunConfig(steps=6, estimator="truth"))
     np.testing.assert_allclose(np.load(tmp_path / "plant.npz")["rms_m"], ref["rms_m"], rtol=0,
                                atol=1e-9)

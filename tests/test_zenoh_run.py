@@ -4,7 +4,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -19,16 +18,11 @@ from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, DecodeError, Limits, Measurement, Proposal,
                                   decode)
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
+from harness import alive, children_of, free_port, reaped, start_roles, wait_roles
 from launcher.config import AgentEvent, RunConfig
 from launcher.run import execute
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bus(ns, listen=()):
@@ -193,16 +187,6 @@ def test_realtime_clock_reports_deadline_misses(tmp_path):
     np.testing.assert_allclose(np.diff(traj["t"]), 0.02)
 
 
-def _children_of(pid):
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
-    return [int(x) for x in out.stdout.split()]
-
-
-def _alive(pids):
-    return [p for p in pids if os.path.exists(f"/proc/{p}") and
-            "Z" not in open(f"/proc/{p}/stat").read().split()[2]]
-
-
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
     def ctrl_c_raises():  # a child of a background job (no job control) inherits SIGINT ignored
@@ -217,7 +201,7 @@ def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
         deadline = time.monotonic() + 120
         kids = []
         while time.monotonic() < deadline:     # wait for the run to be stepping
-            kids = _children_of(proc.pid)
+            kids = children_of(proc.pid)
             if (tmp_path / "logs" / "plant.log").exists() and len(kids) >= 8 and \
                     "step" in (tmp_path / "logs" / "plant.log").read_text() + "step":
                 line = proc.stderr.readline()
@@ -228,15 +212,15 @@ def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
         proc.send_signal(sig)
         proc.wait(timeout=30)
         t_end = time.monotonic() + 20
-        while _alive(kids) and time.monotonic() < t_end:
+        while alive(kids) and time.monotonic() < t_end:
             time.sleep(0.2)
-        assert not _alive(kids), f"orphans left after {sig!r}: {_alive(kids)}"
+        assert not alive(kids), f"orphans left after {sig!r}: {alive(kids)}"
         if sig == signal.SIGINT:
             assert proc.returncode in (130, 1, 0)
     finally:
         if proc.poll() is None:
             proc.kill()
-        for p in _alive(_children_of(proc.pid)):
+        for p in alive(children_of(proc.pid)):
             os.kill(p, signal.SIGKILL)
 
 
@@ -302,25 +286,11 @@ def test_roles_started_by_hand_find_each_other(tmp_path):
     port = free_port()
     common = ["--steps", "8", "--estimator", "truth", "--no-multicast", "--namespace", "byhand",
               "--out", str(tmp_path), "--idle-timeout", "60", "--keys", str(tmp_path / "keys")]
-    joiner = ["--connect", f"tls/127.0.0.1:{port}", "--listen", "tls/127.0.0.1:0"]
-    procs = [subprocess.Popen([sys.executable, "launch.py", "plant", *common, "--listen",
-                               f"tls/127.0.0.1:{port}"], cwd=ROOT,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)]
-    procs.append(subprocess.Popen([sys.executable, "launch.py", "coordinator", *common, *joiner],
-                                  cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    for i in range(1, 7):
-        procs.append(subprocess.Popen([sys.executable, "launch.py", "agent", "--id", str(i),
-                                       *common, *joiner], cwd=ROOT,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    try:
-        assert procs[0].wait(timeout=180) == 0, procs[0].stderr.read().decode()[-2000:]
-        for p in procs[1:]:
-            assert p.wait(timeout=30) == 0
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(timeout=10)
+    procs = start_roles(common, tmp_path / "logs", plant=["--listen", f"tls/127.0.0.1:{port}"],
+                        others=["--connect", f"tls/127.0.0.1:{port}", "--listen",
+                                "tls/127.0.0.1:0"])
+    with reaped(procs):
+        wait_roles(procs, 180, 30)
     _, _, ref = execute(RunConfig(steps=8, estimator="truth"))
     traj = np.load(tmp_path / "plant.npz")
     np.testing.assert_allclose(traj["rms_m"], ref["rms_m"], rtol=0, atol=1e-9)

@@ -8,19 +8,18 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import pytest
 
 from bus_schemas import keys, zenoh_transport
-from bus_schemas.transport import LivelinessEvent, Message, Transport, TransportClosed
+from bus_schemas.transport import (PROCESS_TRANSPORT, LivelinessEvent, Message, Transport,
+                                   TransportClosed, open_transport)
 from bus_schemas.zenoh_transport import (
     LOOPBACK_LISTEN,
     BusConfigError,
@@ -30,20 +29,11 @@ from bus_schemas.zenoh_transport import (
     is_loopback_endpoint,
     validate_endpoint,
 )
+from harness import free_port, unique_ns
 from launcher.cli_args import add_bus_arguments
 
 REPO = Path(__file__).resolve().parents[1]
 DEADLINE_S = 10.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def unique_ns() -> str:
-    return f"test/{uuid.uuid4().hex[:12]}"
 
 
 def wait_for(transport, predicate, timeout: float = DEADLINE_S) -> list:
@@ -69,11 +59,15 @@ def assert_quiet(transport, seconds: float = 0.3) -> None:
 
 @pytest.fixture
 def pair():
-    """Two sessions: ``a`` listens on a free loopback port, ``b`` connects to it."""
+    """Two sessions: ``a`` listens on a free loopback port, ``b`` connects to it (opened by
+    kind, as the roles open theirs)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     ns = unique_ns()
-    a = ZenohTransport(BusOptions(namespace=ns, listen=(ep,), multicast_scouting=False))
-    b = ZenohTransport(BusOptions(namespace=ns, connect=(ep,), multicast_scouting=False))
+    a = open_transport(PROCESS_TRANSPORT, BusOptions(namespace=ns, listen=(ep,),
+                                                     multicast_scouting=False))
+    b = open_transport(PROCESS_TRANSPORT, BusOptions(namespace=ns, connect=(ep,),
+                                                     multicast_scouting=False))
+    assert isinstance(a, ZenohTransport) and isinstance(b, ZenohTransport)
     try:
         yield a, b, ns
     finally:
