@@ -56,7 +56,7 @@ class CoordinatorNode:
 
     def __init__(self, transport, iteration: Combiner, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
-                 clock=time.perf_counter, steps: int | None = None,
+                 now=time.perf_counter, steps: int | None = None,
                  step_budget_s: float | None = None, ready_timeout_s: float = 60.0,
                  adaptive_deadline: bool = False):
         self.bus = transport
@@ -64,7 +64,7 @@ class CoordinatorNode:
         self.limits = limits
         self.ns = namespace
         self.deadline_s = deadline_s
-        self.clock = clock
+        self._now = now                         # the time function (plant/node.py: the same)
         self.steps = steps                       # measurement `steps` ends the run: no step
         self.step_budget_s = step_budget_s       # realtime: stop iterating after this long
         self.finished = False
@@ -77,6 +77,7 @@ class CoordinatorNode:
         self.received: dict = {}
         self.costs: dict = {}
         self.solve_times: dict = {}
+        self.rho_history: list = []              # max ρ_i of each iteration of the step
         self.t_meas = 0.0
         self.t_iter = 0.0
         self.records: list = []                  # step and iteration records, as dicts
@@ -109,7 +110,7 @@ class CoordinatorNode:
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(keys.proposals(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))
-        self._t_start = self.clock()
+        self._t_start = self._now()
         self._maybe_ready()
 
     allow_missing = True    # launcher/roles.py: only with --allow-missing (issue 13)
@@ -124,7 +125,7 @@ class CoordinatorNode:
         its loop (a run is never silently uncontrolled)."""
         if self._token is None and not self._closed and self.not_ready is None and (
                 set(self.it.agents) <= self.tokens
-                or self.clock() - self._t_start > self.ready_timeout_s):
+                or self._now() - self._t_start > self.ready_timeout_s):
             missing = sorted(set(self.it.agents) - self.tokens)
             if missing and not self.allow_missing:
                 for i in missing:
@@ -224,7 +225,7 @@ class CoordinatorNode:
             self.finished = True
             return
         self.k = meas.k
-        self.t_meas = self.clock()
+        self.t_meas = self._now()
         live = {i: (i in self.tokens and i not in self.suspended) for i in self.it.agents}
         self._probe = self.tokens & self.suspended    # asked in U^0, never waited for
         U0 = self.it.start_step(meas.k, live)
@@ -270,7 +271,7 @@ class CoordinatorNode:
         U, rho, done = self.it.combine(self.received)
         rho_max = max(rho.values(), default=0.0)
         self.rho_history.append(rho_max)
-        now = self.clock()
+        now = self._now()
         self._follow_iteration_time(now - self.t_iter)
         # every iteration is recorded; only the step's last one goes on the bus, after the
         # command (`_finish`): no telemetry encoding or publishing between two iterations
@@ -305,7 +306,7 @@ class CoordinatorNode:
         for j, i in enumerate(self.it.agents):
             live[j] = self.it.live[i] or (i in self._probe and not done)
         self._probe = set()                      # only the step's first Accepted asks them
-        self.t_iter = self.clock()
+        self.t_iter = self._now()
         self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
 
@@ -315,7 +316,7 @@ class CoordinatorNode:
         self._broadcast(self.it.U, done=True)
         self.bus.publish(self._key_cmd,
                          Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
-        t_cmd = self.clock()
+        t_cmd = self._now()
         if self._pending_iteration is not None:
             (k, rec), self._pending_iteration = self._pending_iteration, None
             self._publish_record(k, rec)

@@ -20,7 +20,7 @@ class FakeClock:
 def _coordinator(bus, clock, timeout_s):
     system = build_system(RunConfig())
     node = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), system.limits(),
-                           clock=clock, ready_timeout_s=timeout_s)
+                           now=clock, ready_timeout_s=timeout_s)
     node.start()
     return node
 
@@ -86,7 +86,7 @@ def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=
     bus = InProcBus()
     limits = system.limits()
     coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
-                            clock=clock, steps=steps, deadline_s=deadline,
+                            now=clock, steps=steps, deadline_s=deadline,
                             adaptive_deadline=adaptive)
     coord.start()
     agents, silent = {}, {}

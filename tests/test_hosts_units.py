@@ -104,7 +104,7 @@ def test_a_coordinator_without_its_agents_does_not_start_unless_allowed():
     for allow in (False, True):
         bus, clock = InProcBus(), FakeClock()
         node = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(),
-                               system.limits(), clock=clock, ready_timeout_s=5.0)
+                               system.limits(), now=clock, ready_timeout_s=5.0)
         node.allow_missing = allow
         node.start()
         bus.endpoint("agent").declare_token(keys.alive(keys.DEFAULT_NAMESPACE, "agent", 2))
