@@ -30,7 +30,8 @@ class FiguresUnavailable(ConfigError):
     """matplotlib, an optional dependency (the extra ``plot``), is not installed."""
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, or FiguresUnavailable (one line) without it."""
     try:
         import matplotlib
     except ImportError:
@@ -44,11 +45,12 @@ def _plt():
     return plt
 
 
-def _save(fig, path) -> Path:
+def save(fig, path) -> Path:
+    """Write ``fig`` to ``path`` (parents made, 130 dpi), close it, return the path."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=130)
-    _plt().close(fig)
+    pyplot().close(fig)
     return out
 
 
@@ -83,7 +85,7 @@ def field_figure(model, panels, path, suptitle: str | None = None, *, symmetric=
     outside the controlled region and are drawn with the colour bar's extensions); with
     ``symmetric`` the limits are ±max|v|; ``shared_scale`` uses one range for all panels.
     """
-    plt = _plt()
+    plt = pyplot()
     nodes, tri = np.asarray(model.nodes), np.asarray(model.triangles)
     rc = _circle_radius(model)
     inside = np.hypot(nodes[:, 0], nodes[:, 1]) <= rc + 1e-9
@@ -133,7 +135,7 @@ def field_figure(model, panels, path, suptitle: str | None = None, *, symmetric=
     if suptitle:
         fig.suptitle(suptitle, fontsize=11)
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def rms_curves_figure(curves, path, title: str, *, hlines=(), logy=False,
@@ -141,7 +143,7 @@ def rms_curves_figure(curves, path, title: str, *, hlines=(), logy=False,
     """RMS residual over time: ``curves`` list of (label, t (K+1,) [s], rms (K+1,) [m]);
     ``hlines`` list of (label, value [m]) drawn dotted (e.g. static limits); the curve labelled
     ``reference`` is drawn thin, black and dashed on top, so a curve equal to it stays visible."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.0, 4.6))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for j, (label, t, rms) in enumerate(curves):
@@ -162,13 +164,13 @@ def rms_curves_figure(curves, path, title: str, *, hlines=(), logy=False,
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def rms_with_fields_figure(model, t, rms, w_initial, w_final, path, title: str) -> Path:
     """Paper Fig. 7: RMS residual over time (µm) above the initial and final residual fields
     w − z_d on the mesh (n_nodes,) [m], each with its own colour bar in µm."""
-    plt = _plt()
+    plt = pyplot()
     nodes, tri = np.asarray(model.nodes), np.asarray(model.triangles)
     rc = _circle_radius(model)
     inside = np.hypot(nodes[:, 0], nodes[:, 1]) <= rc + 1e-9
@@ -203,14 +205,14 @@ def rms_with_fields_figure(model, t, rms, w_initial, w_final, path, title: str) 
         a.set_ylabel("y [m]")
         a.set_title(label, fontsize=9.5)
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def voltage_figure(u_final, subsystem, t, u_hist, subset: int, path, title: str) -> Path:
     """Paper Fig. 8: (a) voltages at convergence (m,) [V] as bars coloured by subset
     (``subsystem`` (m,) ids 1..S, letters A.. as in the paper); (b) the voltage history
     u_hist (K+1, m) [V] of the actuators of ``subset`` over t (K+1,) [s]."""
-    plt = _plt()
+    plt = pyplot()
     u_final = np.asarray(u_final, dtype=float)
     subsystem = np.asarray(subsystem)
     fig, (a, b) = plt.subplots(2, 1, figsize=(9.0, 7.2))
@@ -241,14 +243,14 @@ def voltage_figure(u_final, subsystem, t, u_hist, subset: int, path, title: str)
     b.grid(alpha=0.3)
     b.legend(fontsize=8, ncol=len(mem), loc="lower right")
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def iterations_figure(k, iterations, pmax: int, path, title: str, rho=None, eps=None) -> Path:
     """Paper Fig. 9: cooperative iterations per sampling step (k (K,), iterations (K,)); with
     ``rho`` (K,) [V] a second panel shows max_i ρ_i at the last iteration of each step against
     the convergence threshold ``eps`` (how far from converged a step stopped)."""
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
     n = 2 if rho is not None else 1
@@ -273,14 +275,14 @@ def iterations_figure(k, iterations, pmax: int, path, title: str, rho=None, eps=
         b.legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("sampling step k")
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def sampled_rms_figure(cases, path, title: str, *, hline=None) -> Path:
     """RMS between and at the samples: ``cases`` list of (label, t_fine [s], rms_fine [m],
     t_samples [s], rms_samples [m]); the fine curve is a line, the samples dots of the same
     colour. ``hline`` (label, value [m]) is drawn dashed."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.5, 4.6))
     for j, (label, tf, rf, ts, rs) in enumerate(cases):
         c = f"C{j}"
@@ -296,4 +298,4 @@ def sampled_rms_figure(cases, path, title: str, *, hline=None) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7.5, loc="upper right")
     fig.tight_layout()
-    return _save(fig, path)
+    return save(fig, path)

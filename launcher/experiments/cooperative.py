@@ -151,7 +151,7 @@ def findings(rows, P: int) -> list:
 
 
 def figure(panels, path, P):
-    plt = figures._plt()
+    plt = figures.pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 4.4), sharey=True)
     for ax, (title, curves) in zip(np.atleast_1d(axes), panels):
         for label, gap in curves:
@@ -166,4 +166,4 @@ def figure(panels, path, P):
     np.atleast_1d(axes)[-1].legend(fontsize=7, loc="upper right")
     fig.suptitle(f"Convergence to the centralized cost from rest ({P} iterations)", fontsize=11)
     fig.tight_layout()
-    return figures._save(fig, path)
+    return figures.save(fig, path)

@@ -76,7 +76,7 @@ def dynamics_cases(opt):
 
 def dynamics_figure(runs, path):
     """RMS residual of every case and the voltages of sector 1 for two of them."""
-    plt = figures._plt()
+    plt = figures.pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8.0, 9.0), sharex=True)
     for run in runs:
         axes[0].plot(run.traj["t"], np.asarray(run.traj["rms_m"]) * UM, lw=1.1, label=run.label)
@@ -95,7 +95,7 @@ def dynamics_figure(runs, path):
     axes[-1].set_xlabel("time [s]")
     axes[-1].set_xlim(0, 1.0)
     fig.tight_layout()
-    return figures._save(fig, path)
+    return figures.save(fig, path)
 
 
 def exp_dynamics(model, opt: Options) -> ExperimentResult:

@@ -118,7 +118,7 @@ def findings(rows) -> list:
 
 
 def voltage_figure(volt, path):
-    plt = figures._plt()
+    plt = figures.pyplot()
     fig, axes = plt.subplots(len(volt), 1, figsize=(8.5, 3.2 * len(volt)), sharex=True)
     for ax, (label, run) in zip(np.atleast_1d(axes), volt):
         for j in range(5):
@@ -131,4 +131,4 @@ def voltage_figure(volt, path):
     np.atleast_1d(axes)[0].legend(fontsize=7, ncol=5, loc="lower right")
     np.atleast_1d(axes)[-1].set_xlabel("time [s]")
     fig.tight_layout()
-    return figures._save(fig, path)
+    return figures.save(fig, path)
