@@ -358,7 +358,7 @@ class SubspaceCombiner(Combiner):
             else:
                 parts[i] = (s, Gs)
         n = len(owner)
-        for i in set(owner.tolist()):
+        for i in np.unique(owner).tolist():      # agents in ascending order
             xi = np.where(owner == i, x[:n], 0.0)
             if np.any(xi):
                 add(i, xi @ D, xi @ Wd)
