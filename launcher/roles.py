@@ -186,12 +186,14 @@ def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     # the collector only ever scans what the loop allocates.
     gc.collect()
     gc.freeze()
-    t_cpu, t_wall = time.process_time(), time.perf_counter()
+    t_cpu, t_own, t_wall = time.process_time(), time.thread_time(), time.perf_counter()
     try:
         return _serve_profiled(transport, node, stop, args, done, on_item)
     finally:
-        # CPU of the whole process (every thread: Zenoh's too) while it served the loop
-        LOOP_STATS.update(cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
+        # CPU of the whole process (every thread: Zenoh's too) and of the loop's own thread
+        # (the node's work; the rest is Zenoh's threads) while it served
+        LOOP_STATS.update(cpu_s=time.process_time() - t_cpu, loop_cpu_s=time.thread_time() - t_own,
+                          wall_s=time.perf_counter() - t_wall)
 
 
 LOOP_STATS: dict = {}          # cpu_s, wall_s of the last `_serve` (into the role's JSON)
