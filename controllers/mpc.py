@@ -12,7 +12,8 @@ and minimises over its own block values U_i (eqs. 33, 38, 43)
 
 subject to u_min ≤ U_i ≤ u_max, with the others' U_j fixed at their accepted values.
 Offline: G, Wᵀ Q̂ H, Wᵀ Q̂ Y_d, the box QP of P_i = G_ii (Cholesky, LCP matrix).
-Online: one (m_i Nu × 2nr) product per step and an (m_i Nu × m_pred Nu) product per iteration.
+Online: per step f = F z + F_d d (mu × 2nr); per iteration one product with G (mu × mu) and one
+with its own column block G_{:,i} (mu × m_i Nu), mu = m_pred·Nu.
 
 Cost ``cooperative`` (the paper's Section IV.B, eq. 33): Φ_i sums w_j φ_j, w_j = 1/S, over every
 subsystem whose observation points the model holds; ``local`` (eq. 38): only agent i's own.
@@ -197,9 +198,7 @@ class LocalMPC:
         self.G, self.F, self.c = cm.G, cm.F, cm.c
         own_pos = np.asarray(np.arange(rm.input_ids.size)[rm.own_inputs])
         self.own_cols = (own_pos[:, None] * nm + np.arange(nm)).ravel()
-        self.other_cols = np.setdiff1d(np.arange(rm.input_ids.size * nm), self.own_cols)
         self.own_ids = rm.input_ids[own_pos]                       # global actuator ids
-        self.G_own_other = self.G[np.ix_(self.own_cols, self.other_cols)]
         self.G_own = np.ascontiguousarray(self.G[np.ix_(self.own_cols, self.own_cols)])
         self.G_cols_own = np.ascontiguousarray(self.G[:, self.own_cols])
         self.n_inputs = int(np.asarray(input_subsystem).size)
@@ -242,26 +241,30 @@ class LocalMPC:
         """
         t0 = time.perf_counter()
         U_pred = self.predicted_vector(U_global)
-        q = self._f_own + self.G_own_other @ U_pred[self.other_cols]
+        own = U_pred[self.own_cols]
+        GU = self.G @ U_pred                   # the one product with the whole G per proposal
+        grad = GU[self.own_cols] + self._f_own     # g_i = ∇_i Φ_i at the accepted moves
+        q = grad - self.G_own @ own                # = f_i + G_{i,others} U_others
         res = self.qp.solve(q, warm_start=self._warm)
         self._warm = res.active
         elapsed = time.perf_counter() - t0
         nm = self.settings.n_moves
-        own = U_pred[self.own_cols]
-        grad = self.G_own @ own + q
-        cost_accepted = self.cost(U_pred)
-        d = (res.u - own).reshape(-1, nm)
-        gd = np.zeros((d.shape[0], self.n_inputs, nm))
-        for j in range(d.shape[0]):            # one direction per own actuator
-            gd[j, self.model.input_ids] = (self.G_cols_own[:, j * nm:(j + 1) * nm]
-                                           @ d[j]).reshape(-1, nm)
+        cost_accepted = 0.5 * float(U_pred @ GU) + float(self._f @ U_pred) + self._cz
+        d = res.u - own
+        # Φ_i(U_i*, U_others) = Φ_i(U) + g_iᵀd + ½ dᵀ G_ii d: exact for the quadratic (eq. 43)
+        cost = cost_accepted + float(grad @ d) + 0.5 * float(d @ (self.G_own @ d))
+        d = d.reshape(-1, nm)
+        m_own = d.shape[0]
+        blocks = np.zeros((m_own * nm, m_own))    # column j: d_j on own actuator j's moves
+        blocks[np.arange(m_own * nm), np.repeat(np.arange(m_own), nm)] = d.ravel()
+        gd = np.zeros((m_own, self.n_inputs, nm))     # G_{:,j} d_j, one per own actuator j
+        gd[:, self.model.input_ids] = (self.G_cols_own @ blocks).T.reshape(m_own, -1, nm)
         gshift = None
         if U_alt is not None:
             gshift = np.zeros((self.n_inputs, nm))
             alt = self.predicted_vector(U_alt)[self.own_cols]
             gshift[self.model.input_ids] = (self.G_cols_own @ (alt - own)).reshape(-1, nm)
-        U_pred[self.own_cols] = res.u
-        return LocalProposal(U=res.u.reshape(-1, nm), cost=self.cost(U_pred),
+        return LocalProposal(U=res.u.reshape(-1, nm), cost=cost,
                              status=res.status.name, iterations=int(res.iterations),
                              solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=gd,
                              cost_accepted=cost_accepted, gshift=gshift)

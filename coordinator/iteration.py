@@ -255,20 +255,23 @@ class SubspaceCombiner(Combiner):
         self.tol, self.shared_rtol = float(tol), float(shared_rtol)
         self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
-        self._parts = {}                # i → (s_i, G s_i): the last step on agent i's rows
-        self._older = {}                # the same for the step before
+        self._parts = None              # (slots, S, G S): the last step's pieces by agent
+        self._older = None              # the same for the step before
+        self._slot = {i: a for a, i in enumerate(self.agents)}
+        self._cols = {i: (r[:, None] * n_moves + np.arange(n_moves)).ravel()
+                      for i, r in self.agent_inputs.items()}   # agent i's flattened moves
         self._phi = 0.0                 # Φ(U^{p−1}) of the last iteration
         # compile (first run on a machine, ~10 s) or load the kernel now, not in the first step
         coefficient_qp(np.eye(1), np.ones(1), np.ones((1, 1)), np.ones(1), 0.0, 2.0, np.zeros(1))
 
     def _start(self) -> None:
-        self._parts, self._older = {}, {}
+        self._parts = self._older = None
 
     def stats(self) -> dict:
         return {"predicted_decrease": self.predicted_decrease, "fallbacks": self.fallbacks}
 
     def _dropped(self, i: int) -> None:
-        self._parts, self._older = {}, {}   # the previous steps moved rows now fixed
+        self._parts = self._older = None    # the previous steps moved rows now fixed
 
     def _combine(self, proposals: dict) -> tuple[dict, bool]:
         ids = [i for i in self.live_agents() if i in proposals]
@@ -294,12 +297,11 @@ class SubspaceCombiner(Combiner):
             r = self.agent_inputs[i]
             di = self._clipped(i, proposals[i]) - self.U[r]
             rho[i] = float(np.abs(di).max())
-            g[(r[:, None] * nm + np.arange(nm)).ravel()] = np.asarray(
-                proposals[i].grad, dtype=float).ravel()
+            g[self._cols[i]] = np.asarray(proposals[i].grad, dtype=float).ravel()
             rows.append(r)
             d.append(di)
             Wd.append(np.asarray(proposals[i].gd, dtype=float).reshape(r.size, -1))
-            owner.append(np.full(r.size, i))
+            owner.append(np.full(r.size, self._slot[i]))
         rows, d, Wd, owner = (np.concatenate(rows), np.vstack(d), np.vstack(Wd),
                               np.concatenate(owner))
         keep = np.abs(d).max(axis=1) > 0
@@ -309,12 +311,12 @@ class SubspaceCombiner(Combiner):
         extra = self._unshift(ids, proposals) if self.p == 1 else self._memory()
         if not rows.size and not extra:
             self.predicted_decrease = 0.0
-            self._parts, self._older = {}, {}
+            self._parts = self._older = None
             return rho, True
         dirs, Gdirs = D, Wd
         if extra:                                # the box of U, from x = 0 (U^{p−1})
-            dirs = np.vstack([D, [s for _, s, _ in extra]])
-            Gdirs = np.vstack([Wd, [Gs for _, _, Gs in extra]])
+            dirs = np.vstack([D, [e[0] for e in extra]])
+            Gdirs = np.vstack([Wd, [e[1] for e in extra]])
             H = dirs @ Gdirs.T
             H = 0.5 * (H + H.T)
             try:
@@ -335,43 +337,37 @@ class SubspaceCombiner(Combiner):
         return rho, self.predicted_decrease <= self.tol * abs(float(np.mean(costs)))
 
     def _memory(self) -> list:
-        """[(parts, s, G s)] at p > 1, ``parts`` {i: (s_i, G s_i)} the direction's pieces on
-        agent i's rows: the last step split by agent and the step before as one direction;
-        once the last iteration's gain was below ``_TAIL`` of Φ, the last step as one
-        direction only (tiny split pieces carry more rounding than step)."""
-        if not self._parts:
+        """[(s, G s, pieces)] at p > 1, ``pieces`` (slots, S, G S) the direction's parts on the
+        rows of the agents ``self.agents[slots]``: the last step split by agent and the step
+        before as one direction; once the last iteration's gain was below ``_TAIL`` of Φ, the
+        last step as one direction only (tiny split pieces carry more rounding than step)."""
+        if self._parts is None:
             return []
-        def joint(parts):
-            return (parts, sum(p[0] for p in parts.values()), sum(p[1] for p in parts.values()))
         if self.predicted_decrease <= _TAIL * self._phi:
-            return [joint(self._parts)]
-        out = [({i: p}, p[0], p[1]) for i, p in self._parts.items()]
-        return out + ([joint(self._older)] if self._older else [])
+            return [_joint(self._parts)]
+        slots, S, GS = self._parts
+        out = [(S[j], GS[j], (slots[j:j + 1], S[j:j + 1], GS[j:j + 1]))
+               for j in range(slots.size)]
+        return out + ([_joint(self._older)] if self._older is not None else [])
 
     def _remember(self, owner, x, D, Wd, extra) -> None:
-        """Split this iteration's step by agent: the d_ij by their owner, the extra directions
-        by their pieces."""
-        parts = {}
-        def add(i, s, Gs):
-            if i in parts:
-                parts[i] = (parts[i][0] + s, parts[i][1] + Gs)
-            else:
-                parts[i] = (s, Gs)
-        n = len(owner)
-        for i in np.unique(owner).tolist():      # agents in ascending order
-            xi = np.where(owner == i, x[:n], 0.0)
-            if np.any(xi):
-                add(i, xi @ D, xi @ Wd)
-        for xm, (pieces, _, _) in zip(x[n:], extra):
+        """Split this iteration's step by agent: the d_ij by their owner's slot, the extra
+        directions by their pieces."""
+        n = owner.size
+        P = np.zeros((len(self.agents), n))       # P[a, j] = x_j where d_j is agent a's
+        P[owner, np.arange(n)] = x[:n]
+        S, GS = P @ D, P @ Wd
+        for xm, (_, _, (slots, Sm, GSm)) in zip(x[n:], extra):
             if xm:
-                for i, (s, Gs) in pieces.items():
-                    add(i, xm * s, xm * Gs)
-        self._older = self._parts if self.p > 1 else {}
-        self._parts = {i: p for i, p in parts.items() if np.any(p[0])}
+                S[slots] += xm * Sm
+                GS[slots] += xm * GSm
+        moved = np.flatnonzero(np.abs(S).max(axis=1) > 0)
+        self._older = self._parts if self.p > 1 else None
+        self._parts = (moved, S[moved], GS[moved]) if moved.size else None
 
     def _unshift(self, ids, proposals) -> list:
-        """[({i: (δ_i, G δ_i)}, δ_i, G δ_i)] for every agent i that sent ``gshift`` =
-        G_{:,i} δ_i, δ_i = U_i(t_{k−1}) − U_i^0 (flattened, global rows)."""
+        """[(δ_i, G δ_i, pieces)] for every agent i that sent ``gshift`` = G_{:,i} δ_i,
+        δ_i = U_i(t_{k−1}) − U_i^0 (flattened, global rows)."""
         out = []
         for i in ids:
             gshift = getattr(proposals[i], "gshift", None)
@@ -381,14 +377,14 @@ class SubspaceCombiner(Combiner):
             delta = np.zeros_like(self.U)
             delta[rows] = self.previous[rows] - self.U[rows]
             if np.abs(delta).max() > 0:
-                Gd = np.asarray(gshift, dtype=float).ravel()
-                out.append(({i: (delta.ravel(), Gd)}, delta.ravel(), Gd))
+                s, Gs = delta.ravel(), np.asarray(gshift, dtype=float).ravel()
+                out.append((s, Gs, (np.array([self._slot[i]]), s[None], Gs[None])))
         return out
 
     def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
         self.fallbacks += 1
-        self._parts, self._older = {}, {}
+        self._parts = self._older = None
         w = 1.0 / len(self.agents)
         for i in ids:
             rows = self.agent_inputs[i]
@@ -403,6 +399,11 @@ class SubspaceCombiner(Combiner):
 #: split pieces of a step that small are sums that cancelled: their G-products carry more
 #: rounding than step, and the box-QP tests' tail stalled 1e-4 V from the optimum).
 _TAIL = 1e-6
+
+def _joint(pieces) -> tuple:
+    """(s, G s, pieces): the direction that is the sum of its pieces (slots, S, G S)."""
+    return pieces[1].sum(axis=0), pieces[2].sum(axis=0), pieces
+
 
 def _quad(H: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
     """bᵀx + ½ xᵀHx: the change of Φ along the directions with coefficients x."""
