@@ -328,6 +328,7 @@ class OffsetFreeKalman:
         self._z = np.zeros(nz) if z0 is None else self._vector("z0", z0, nz)
         self._d = np.zeros(r) if d0 is None else self._vector("d0", d0, r)
         self._u_prev = np.zeros(m)
+        self._free = None            # A z + B_prev u_prev, once `prepare` computed it
 
     @staticmethod
     def _vector(name: str, v, n: int) -> np.ndarray:
@@ -347,13 +348,24 @@ class OffsetFreeKalman:
         corr = self.gain @ innovation
         self._z += corr[: self.n_state]
         self._d += corr[self.n_state :]
+        self._free = None
         return self.estimate
+
+    def prepare(self) -> None:
+        """The part of the next time update that does not depend on the next input,
+        A z + B_prev u_prev, computed now (an agent calls it when its step is over, while the
+        plant runs: the product with A is then off the measurement's critical path)."""
+        self._free = self.A @ self._z + self.B_prev @ self._u_prev
 
     def predict(self, u) -> None:
         """Time update with the input u (m,) [V] applied over the next period:
-        z ← A z + B u + B_prev u_prev, d unchanged; u becomes u_prev."""
+        z ← (A z + B_prev u_prev) + B u, d unchanged; u becomes u_prev. The bracket is the one
+        `prepare` computed, if it was called since the last update (the same numbers)."""
         u = self._vector("u", u, self.n_inputs)
-        self._z = self.A @ self._z + self.B @ u + self.B_prev @ self._u_prev
+        if self._free is None:
+            self.prepare()
+        self._z = self._free + self.B @ u
+        self._free = None
         self._u_prev = u
 
     @property
@@ -474,6 +486,9 @@ class TruthEstimator:
 
     def predict(self, u) -> None:
         """Nothing to do: the next update brings the exact state."""
+
+    def prepare(self) -> None:
+        """Nothing to prepare."""
 
     @property
     def estimate(self) -> StateEstimate:

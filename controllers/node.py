@@ -37,6 +37,10 @@ class Observer:
         est = self.estimator.update(meas.y[self.obs_rows], meas.x_true)
         return est.z, est.d
 
+    def prepare(self) -> None:
+        """Between steps: the input-free part of the next time update (`predict`)."""
+        self.estimator.prepare()
+
 
 class AgentNode:
     """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
@@ -96,6 +100,8 @@ class AgentNode:
     def _on_accepted(self, acc: Accepted) -> None:
         if acc.done:                     # U(t_k): the next step's unshifted alternative
             self._final = (acc.k, acc.U)
+            if acc.k == self.k:          # the step is over: prepare the next time update
+                self.observer.prepare()
             return
         if acc.k > self.k:
             self._pending = acc          # its measurement has not arrived yet

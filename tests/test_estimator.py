@@ -166,6 +166,30 @@ def test_kalman_converges_to_truth_without_noise(small, setting, threshold):
     np.testing.assert_array_equal(kf.disturbance, est.d)
 
 
+def test_prepared_time_update_is_the_same_update(small):
+    """An agent prepares A z + B_prev u_prev between steps (controllers/node.py); the estimate
+    must be bit for bit the one of an unprepared filter, and an update in between must not
+    leave a stale prepared part behind."""
+    M, C, K, D, obs = small
+    n, m = D.shape
+    rng = np.random.default_rng(5)
+    plain, prepared = (make_filter(M, C, K, D, obs, PAPER, 5, 0.0) for _ in range(2))
+    for k in range(30):
+        y = rng.standard_normal(obs.size) * 1e-4
+        u = rng.uniform(0.0, 150.0, m)
+        for kf in (plain, prepared):
+            kf.update(y)
+        if k % 3:
+            prepared.prepare()
+        if k % 5 == 0:                   # prepared, then a new measurement: recomputed
+            prepared.update(y)
+            plain.update(y)
+        for kf in (plain, prepared):
+            kf.predict(u)
+        np.testing.assert_array_equal(prepared.state, plain.state)
+        np.testing.assert_array_equal(prepared.disturbance, plain.disturbance)
+
+
 def test_kalman_offset_free_with_constant_output_offset(small):
     M, C, K, D, obs = small
     n, m = D.shape
