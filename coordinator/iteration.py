@@ -286,9 +286,10 @@ class SubspaceCombiner(Combiner):
             return rho, True
         if any(getattr(proposals[i], "gd", None) is None for i in ids):
             return self._jacobi_step(ids, proposals, rho)      # a proposal without the data
-        costs = np.array([float(proposals[i].cost_accepted) for i in ids])
-        if np.ptp(costs) > self.shared_rtol * max(np.abs(costs).max(), 1e-300):
+        costs = [float(proposals[i].cost_accepted) for i in ids]
+        if max(costs) - min(costs) > self.shared_rtol * max(max(map(abs, costs)), 1e-300):
             return self._jacobi_step(ids, proposals, rho)      # the agents' costs differ
+        phi = abs(sum(costs) / len(costs))       # Φ(U^{p−1}), the agents' mean
         shape, nm = self.U.shape, self.n_moves
         U = self.U.ravel()
         g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
@@ -333,8 +334,8 @@ class SubspaceCombiner(Combiner):
         self.predicted_decrease = -_quad(H, dirs @ g, x)
         self.U = np.clip(U + x @ dirs, self.u_min, self.u_max).reshape(shape)
         self._remember(owner, x, D, Wd, extra)
-        self._phi = abs(float(np.mean(costs)))
-        return rho, self.predicted_decrease <= self.tol * abs(float(np.mean(costs)))
+        self._phi = phi
+        return rho, self.predicted_decrease <= self.tol * phi
 
     def _memory(self) -> list:
         """[(s, G s, pieces)] at p > 1, ``pieces`` (slots, S, G S) the direction's parts on the
