@@ -98,12 +98,37 @@ def dynamics_figure(runs, path):
     return figures.save(fig, path)
 
 
+FLOOR_CASE = "floor: best open-loop inputs, perfect knowledge (no controller does better)"
+
+
+def floor_row(model, cfg, window_s: float = 1.0) -> dict:
+    """The table row of the first-second floor (launcher/experiments/floor.py): the least
+    first-second mean RMS of any input sequence in the box on the plant ``cfg`` drives, over
+    the samples t ≤ ``window_s``; ``first_second_mean_um`` is the optimum f(û), certified to
+    within ``floor_gap_um`` (eq. F4 there); ``largest_step_v`` of û from the 0 V start."""
+    from launcher.experiments.floor import run_floor
+
+    resp, fl = run_floor(model, cfg, window_s)
+    u = np.vstack([np.zeros(resp.shape[1]), fl.u])
+    return {"case": FLOOR_CASE, "settle_step": None, "first_second_mean_um": fl.value * UM,
+            "final_rms_um": None, "above_limit_pct": None, "largest_step_v": largest_step_v(u),
+            "iterations_mean": None, "converged_fraction": None, "paper": None,
+            "floor_gap_um": fl.gap * UM, "squared_um": fl.squared["value"] * UM,
+            "rms_um": fl.rms * UM, "window_s": float(resp.t[-1])}
+
+
 def exp_dynamics(model, opt: Options) -> ExperimentResult:
-    """Beyond the paper: settling, first-second mean, iterations."""
-    runs = [run_case(model, opt, label, cfg, tag="dynamics")
-            for label, cfg in dynamics_cases(opt)]
+    """Beyond the paper: settling, first-second mean, iterations, and the floor of the
+    first-second mean (the optimal open-loop inputs: ~25 s idle, 60 s loaded, mostly the 30
+    pulse responses of the plant)."""
+    cases = dynamics_cases(opt)
+    runs = [run_case(model, opt, label, cfg, tag="dynamics") for label, cfg in cases]
     rows = [dynamics_row(r.label, r.traj, r.steps(), r.summary["bvls_limit_rms_m"])
             for r in runs]
+    default_cfg = cases[1][1]
+    window = min(1.0, opt.n_steps * default_cfg.ts)       # the samples the runs have
+    rows.append(floor_row(model, default_cfg, window))
+    opt.say(f"  [dynamics] floor: {rows[-1]['first_second_mean_um']:.3f} µm")
     fig = dynamics_figure(runs, opt.out / "dynamics.png")
     return ExperimentResult(
         "dynamics", "From the initial condition to the static limit: settling and iterations",
@@ -111,13 +136,18 @@ def exp_dynamics(model, opt: Options) -> ExperimentResult:
         notes=[f"{opt.n_steps}-step closed loops from the paper's initial condition, seed "
                f"{opt.seed}. Settling: the first step from which the RMS stays within 5 % of its "
                "final value (the mean of the last 20 steps); first-second mean over t ≤ 1 s; "
-               "largest step: max |u(k) − u(k−1)| over actuators and periods."],
+               "largest step: max |u(k) − u(k−1)| over actuators and periods. The floor row: "
+               "the least first-second mean of any input sequence in the 0–150 V box on the same "
+               "plant from the same rest state (its 30 pulse responses, a convex sum of norms "
+               "minimised by L-BFGS-B and certified by its Frank–Wolfe gap; "
+               "launcher/experiments/floor.py): a lower bound for every controller."],
         figures=[fig], findings=findings(rows))
 
 
 def findings(rows) -> list:
-    """``rows``: first-round default, default, paper literal, CMPC."""
-    old, new, cmpc = rows[0], rows[1], rows[3]
+    """``rows``: first-round default, default, paper literal, CMPC, floor."""
+    old, new, cmpc, fl = rows[0], rows[1], rows[3], rows[4]
+    rms = fl["rms_um"]
     return [
         f"The default DMPC settles at step {new['settle_step']} "
         f"(first-round default: {old['settle_step']}), first-second mean "
@@ -126,8 +156,11 @@ def findings(rows) -> list:
         f"with {new['iterations_mean']:.2f} iterations per step "
         f"({100 * new['converged_fraction']:.0f} % stopped by the tolerance); the CMPC of the "
         f"same settings settles at step {cmpc['settle_step']}.",
-        "The first samples are physics, not control: the plate starts at 150.6 µm and the "
-        "amplifiers saturate (150 V steps) in the first periods whatever the controller, so the "
-        "first-second mean has a floor near 31.9 µm (150.6 + ~104 + ~46 µm in the first three "
-        "samples, the limit after).",
+        f"No controller can do better than {fl['first_second_mean_um']:.3f} µm mean RMS over "
+        f"t ≤ {fl['window_s']:g} s: the optimal open-loop input sequence with perfect knowledge (a convex problem, "
+        f"certified to {fl['floor_gap_um']:.1e} µm; launcher/experiments/floor.py) starts at "
+        f"{rms[0]:.2f} µm and passes {', '.join(f'{v:.2f}' for v in rms[1:4])} µm in samples "
+        f"1–3; the default DMPC is {new['first_second_mean_um'] - fl['first_second_mean_um']:.2f}"
+        f" µm above it, and the minimiser of the squared RMS reaches "
+        f"{fl['squared_um']:.2f} µm.",
     ]
