@@ -232,10 +232,27 @@ class SubspaceCombiner(Combiner):
     cooperative-MPC stability argument needs, Stewart et al. 2010); the directions span the
     block Jacobi step of eq. 34 for every ω, so the iterate is at least as good as Jacobi's.
 
-    Stop: the iteration's predicted decrease Φ(U^{p−1}) − Φ(U^p) ≤ ``tol`` · Φ(U^{p−1}), i.e. it
-    improved the predicted mean-square shape error over the horizon by less than that fraction
-    (default 1.2e-3: 0.12 %, 0.06 % of the RMS). One agent: its best response is the CMPC optimum,
-    taken at once (the first iteration stops).
+    Stop (``stop``, both relative to Φ = Φ(U^{p−1}); ``tol`` None: the stop's default in
+    `DEFAULT_TOL`):
+
+    - ``gap`` (the default): the estimated distance to the optimum, Φ(U^p) − Φ* ≈ Δ_p r/(1 − r)
+      with Δ_p = Φ(U^{p−1}) − Φ(U^p) the iteration's predicted decrease and r = Δ_p/Δ_{p−1}
+      (at most ``_RATIO_MAX``) its contraction, the geometric tail of the decreases (Aitken's
+      extrapolation), ≤ ``tol`` · Φ: the accepted trajectories' predicted mean-square shape error
+      over the horizon is within that fraction of the CMPC optimum's (default 1e-4: 0.01 %).
+      Needs two iterations (p ≥ 2; p = 1 stops only if Δ_1 = 0). A relative decrease is loose
+      exactly where the tail is slow (the saturated transient: r ≈ 0.8, the gap 4 Δ_p) and strict
+      where it is fast; the estimate spends the iterations where the gap is (closed loop, 200
+      steps, seeds 0–2: 2.47–2.56 iterations per step, 97.5–98 % of the steps stopped by the
+      tolerance (the saturated first steps reach p_max), the RMS within 0.91–1.00 % of the
+      CMPC's from step 10; the decrease at 1.2e-3: 2.64–2.91, 100 %, 1.07–1.59 %).
+    - ``decrease``: Δ_p ≤ ``tol`` · Φ, i.e. the iteration improved the predicted mean-square shape
+      error over the horizon by less than that fraction (default 1.2e-3: 0.12 %, 0.06 % of the
+      RMS): the rule before the gap estimate.
+
+    ``tol`` = 1e-8 with either stop is an ε-style tolerance for a run to the paper's precision
+    (the paper's ε on ρ_i itself is ``--combine jacobi --eps``). One agent: its best response is
+    the CMPC optimum, taken at once (the first iteration stops).
 
     Where the agents' costs differ (levels 1 and 2, ``--cost local``, interaction other than
     ``all``, or a restarted agent whose estimate has not yet met the others'), no single merit
@@ -247,14 +264,20 @@ class SubspaceCombiner(Combiner):
 
     name = "subspace"
 
-    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, tol: float = 1.2e-3,
-                 shared_rtol: float = 1e-6, **kw):
+    def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *,
+                 tol: float | None = None, stop: str = "gap", shared_rtol: float = 1e-6, **kw):
         super().__init__(agent_inputs, n_inputs, n_moves, **kw)
+        if stop not in STOP_RULES:
+            raise ValueError(f"stop must be one of {STOP_RULES}, not {stop!r}")
+        tol = DEFAULT_TOL[stop] if tol is None else tol
         if not (np.isfinite(tol) and tol >= 0):
             raise ValueError(f"tol must be a finite number ≥ 0, not {tol}")
+        self.stop = stop
         self.tol, self.shared_rtol = float(tol), float(shared_rtol)
         self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
+        self.gap_estimate = np.inf      # Φ(U^p) − Φ* estimated (``gap``; inf before p = 2)
+        self._last_decrease = None      # Δ_{p−1} of this step (None: no earlier iteration)
         self._parts = None              # (slots, S, G S): the last step's pieces by agent
         self._older = None              # the same for the step before
         self._slot = {i: a for a, i in enumerate(self.agents)}
@@ -266,12 +289,16 @@ class SubspaceCombiner(Combiner):
 
     def _start(self) -> None:
         self._parts = self._older = None
+        self._last_decrease, self.gap_estimate = None, np.inf
 
     def stats(self) -> dict:
-        return {"predicted_decrease": self.predicted_decrease, "fallbacks": self.fallbacks}
+        gap = self.gap_estimate if np.isfinite(self.gap_estimate) else -1.0
+        return {"predicted_decrease": self.predicted_decrease, "gap_estimate": gap,
+                "fallbacks": self.fallbacks}
 
     def _dropped(self, i: int) -> None:
         self._parts = self._older = None    # the previous steps moved rows now fixed
+        self._last_decrease = None          # and the decreases before do not extrapolate
 
     def _combine(self, proposals: dict) -> tuple[dict, bool]:
         ids = [i for i in self.live_agents() if i in proposals]
@@ -335,7 +362,23 @@ class SubspaceCombiner(Combiner):
         self.U = np.clip(U + x @ dirs, self.u_min, self.u_max).reshape(shape)
         self._remember(owner, x, D, Wd, extra)
         self._phi = phi
-        return rho, self.predicted_decrease <= self.tol * phi
+        return rho, self._stopped(self.predicted_decrease, phi)
+
+    def _stopped(self, decrease: float, phi: float) -> bool:
+        """The stop test of ``stop`` for this iteration's predicted decrease Δ_p and Φ(U^{p−1})
+        (class docstring)."""
+        if self.stop == "decrease":
+            return decrease <= self.tol * phi
+        last, self._last_decrease = self._last_decrease, decrease
+        if decrease <= 0.0:                      # nothing left along the directions
+            self.gap_estimate = 0.0
+            return True
+        if last is None or last <= 0.0:
+            self.gap_estimate = np.inf
+            return False
+        r = min(decrease / last, _RATIO_MAX)
+        self.gap_estimate = decrease * r / (1.0 - r)
+        return self.gap_estimate <= self.tol * phi
 
     def _memory(self) -> list:
         """[(s, G s, pieces)] at p > 1, ``pieces`` (slots, S, G S) the direction's parts on the
@@ -386,6 +429,7 @@ class SubspaceCombiner(Combiner):
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
         self.fallbacks += 1
         self._parts = self._older = None
+        self._last_decrease, self.gap_estimate = None, np.inf
         w = 1.0 / len(self.agents)
         for i in ids:
             rows = self.agent_inputs[i]
@@ -400,6 +444,15 @@ class SubspaceCombiner(Combiner):
 #: split pieces of a step that small are sums that cancelled: their G-products carry more
 #: rounding than step, and the box-QP tests' tail stalled 1e-4 V from the optimum).
 _TAIL = 1e-6
+
+#: The subspace rule's stops (``--stop``) and their default ``tol`` (`SubspaceCombiner`).
+STOP_RULES = ("gap", "decrease")
+DEFAULT_TOL = {"gap": 1e-4, "decrease": 1.2e-3}
+
+#: The largest contraction r the ``gap`` stop extrapolates with (a decrease that did not shrink
+#: counts as r = 0.95: the remaining gap is taken as 19 Δ_p, not infinite).
+_RATIO_MAX = 0.95
+
 
 def _joint(pieces) -> tuple:
     """(s, G s, pieces): the direction that is the sum of its pieces (slots, S, G S)."""

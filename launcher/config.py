@@ -241,10 +241,17 @@ class RunConfig:
                           "(exact minimisation over the agents' directions and the previous "
                           "step) or jacobi (the paper's eq. 34 with ω)",
                           choices=("subspace", "jacobi"), roles=("coordinator",))
-    tol: float = option(1.2e-3, "subspace's stop: the iteration lowered the predicted cost by "
-                        "less than TOL times the cost (1.2e-3: the predicted mean-square shape "
-                        "error over the horizon by 0.12 percent)", lo=0.0, roles=("coordinator",),
-                        metavar="TOL")
+    stop: str = option("gap", "subspace's stop test: gap (the estimated distance of the "
+                       "predicted cost to the CMPC optimum, extrapolated from the decreases of "
+                       "the last two iterations, at most TOL times the cost) or decrease (the "
+                       "iteration lowered the predicted cost by less than TOL times the cost)",
+                       choices=("gap", "decrease"), roles=("coordinator",))
+    tol: float | None = option(None, "subspace's stop tolerance, relative to the predicted cost "
+                               "(the predicted mean-square shape error over the horizon); "
+                               "default 1e-4 for --stop gap (within 0.01 percent of the "
+                               "optimum), 1.2e-3 for --stop decrease; 1e-8 runs to the paper's "
+                               "precision", kind="float", optional=True, lo=0.0,
+                               roles=("coordinator",), metavar="TOL")
     policy: str = option("zero", "what a failed agent's actuators do (zero: 0 V; hold: last "
                          "command)", choices=("zero", "hold"), roles=("coordinator",))
     iteration_deadline: float | None = option(

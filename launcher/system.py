@@ -148,7 +148,8 @@ class System:
                       u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings))
         if c.combine_rule == "subspace":
             return make_combiner("subspace", self.agent_inputs, self.model.n_inputs,
-                                 self.settings.n_moves, tol=c.tol, **common)
+                                 self.settings.n_moves, tol=c.tol, stop=c.stop,
+                                 **common)
         return make_combiner("jacobi", self.agent_inputs, self.model.n_inputs,
                              self.settings.n_moves, omega=c.omega, eps=c.eps, **common)
 

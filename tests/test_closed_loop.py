@@ -166,3 +166,18 @@ def test_kalman_estimate_converges_to_truth_without_noise(model):
                                rtol=0, atol=1e-6 * scale)
     np.testing.assert_allclose(z[:n], x_true, rtol=0, atol=1e-5 * scale)
     np.testing.assert_allclose(d, 0.0, atol=1e-6 * scale)
+
+
+def test_default_dmpc_follows_the_cmpc_in_the_transient(model):
+    """Issue 14's match on a short run: the default DMPC (subspace rule, ``--stop gap``) keeps
+    its RMS history within 1 % of the CMPC's (same settings and seed) at every step from step
+    10, and stops by the tolerance in most steps (seed 1: the relative decrease at 1.2e-3
+    deviated 1.6 % at step 14; the gap stop 0.7 %)."""
+    steps = 30
+    dmpc, drec, dtraj = execute(RunConfig(steps=steps, seed=1), model)
+    _, _, ctraj = execute(RunConfig(steps=steps, seed=1, controller="cmpc"), model)
+    dev = np.abs(np.asarray(dtraj["rms_m"]) / np.asarray(ctraj["rms_m"]) - 1.0)
+    assert dev[10:].max() <= 0.01, f"step {10 + int(np.argmax(dev[10:]))}: {dev[10:].max():.2%}"
+    iters = [r["iterations"] for r in drec if r.get("kind") == "step"]
+    assert np.mean(iters) <= 15
+    assert dmpc["converged_steps"] >= steps - 5    # the saturated first steps may reach p_max

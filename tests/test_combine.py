@@ -98,7 +98,7 @@ def test_subspace_stop_is_the_relative_predicted_decrease():
     rng = np.random.default_rng(3)
     G, f, inputs = random_problem(rng, (3, 3), 1, 1.0)
     agents = Agents(G, f, inputs, 1)
-    it = SubspaceCombiner(inputs, 6, 1, tol=1e-3, pmax=100)
+    it = SubspaceCombiner(inputs, 6, 1, tol=1e-3, stop="decrease", pmax=100)
     U = it.start_step(0, {1: True, 2: True})
     done = False
     while not done:
@@ -107,6 +107,44 @@ def test_subspace_stop_is_the_relative_predicted_decrease():
         assert it.predicted_decrease == pytest.approx(before - agents.cost(U), rel=1e-6, abs=1e-9)
     assert it.converged and it.p < 100
     assert it.predicted_decrease <= 1e-3 * abs(before)
+
+
+@pytest.mark.parametrize("sizes,nm,coupling,seed", [
+    ((5, 5, 5, 5, 5, 5), 1, 4.0, 0), ((5, 5, 5, 5, 5, 5), 3, 2.0, 1), ((2, 3, 1), 2, 8.0, 2),
+    ((4, 4, 4, 4), 4, 1.0, 3), ((1,) * 12, 1, 3.0, 4)])
+def test_subspace_gap_stop_ends_near_the_centralized_optimum(sizes, nm, coupling, seed):
+    """The default stop (``gap``): Φ(U^p) − Φ* extrapolated from the last two predicted
+    decreases ≤ tol · Φ. On random SPD box QPs from rest it stops by the tolerance at p ≥ 2,
+    its estimate is what it tested, and the true distance to the optimum is of the order of
+    tol · Φ."""
+    rng = np.random.default_rng(seed)
+    G, f, inputs = random_problem(rng, sizes, nm, coupling)
+    agents = Agents(G, f, inputs, nm)
+    phi_star = agents.cost(centralized(G, f).reshape(-1, nm))
+    tol = 1e-4
+    it = SubspaceCombiner(inputs, sum(sizes), nm, tol=tol, pmax=500)
+    U = it.start_step(0, {i: True for i in inputs})
+    done = False
+    while not done:
+        before = agents.cost(U)
+        U, _, done = it.combine(agents.proposals(U))
+    assert it.converged and 2 <= it.p < 500
+    assert it.gap_estimate <= tol * abs(before)
+    assert it.stats()["gap_estimate"] == it.gap_estimate
+    assert U.min() >= LO and U.max() <= HI
+    assert -1e-9 * abs(phi_star) <= agents.cost(U) - phi_star <= 10 * tol * abs(phi_star)
+
+
+def test_subspace_stop_options():
+    inputs = {1: np.arange(2), 2: np.arange(2, 4)}
+    assert SubspaceCombiner(inputs, 4, 1).stop == "gap"
+    assert SubspaceCombiner(inputs, 4, 1).tol == 1e-4
+    assert SubspaceCombiner(inputs, 4, 1, stop="decrease").tol == 1.2e-3
+    assert SubspaceCombiner(inputs, 4, 1, tol=1e-8).tol == 1e-8
+    with pytest.raises(ValueError, match="stop must be one of"):
+        SubspaceCombiner(inputs, 4, 1, stop="volts")
+    with pytest.raises(ValueError, match="tol must be"):
+        SubspaceCombiner(inputs, 4, 1, tol=-1.0)
 
 
 def test_subspace_falls_back_to_jacobi_when_costs_differ_or_data_is_missing():
