@@ -473,13 +473,6 @@ def _segment_bounds(U: np.ndarray, D: np.ndarray, lo: float, hi: float):
     return -np.maximum(down.min(axis=1), 0.0), np.maximum(up.min(axis=1), 0.0)
 
 
-def _box_fraction(U: np.ndarray, step: np.ndarray, lo: float, hi: float) -> float:
-    """The largest τ in [0, 1] with U + τ step in [lo, hi] (U in the box)."""
-    with np.errstate(all="ignore"):
-        t = np.where(step > 0, (hi - U) / step, np.where(step < 0, (lo - U) / step, np.inf))
-    return float(np.clip(t.min(initial=1.0), 0.0, 1.0))
-
-
 def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, lo: float,
                    hi: float, x0: np.ndarray, max_iter: int = 60) -> np.ndarray:
     """min_x bᵀx + ½ xᵀHx subject to lo ≤ U + Aᵀx ≤ hi, from a feasible x0 (n small, A (n, N)).
