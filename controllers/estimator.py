@@ -23,6 +23,7 @@ the period that ended at t_k): ``predict(u_applied)`` for k ≥ 1, then
 """
 from __future__ import annotations
 
+import copy
 import math
 import numbers
 from dataclasses import dataclass
@@ -329,6 +330,15 @@ class OffsetFreeKalman:
         self._d = np.zeros(r) if d0 is None else self._vector("d0", d0, r)
         self._u_prev = np.zeros(m)
         self._free = None            # A z + B_prev u_prev, once `prepare` computed it
+
+    def fresh(self) -> "OffsetFreeKalman":
+        """A filter with these (shared, read-only) matrices and a state of its own: every agent
+        of a run starts from the one computed filter (launcher/system.py) without copying its
+        matrices (they may be mapped read-only from the offline cache)."""
+        new = copy.copy(self)
+        new._z, new._d, new._u_prev = self._z.copy(), self._d.copy(), self._u_prev.copy()
+        new._free = None
+        return new
 
     @staticmethod
     def _vector(name: str, v, n: int) -> np.ndarray:

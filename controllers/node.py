@@ -57,6 +57,7 @@ class AgentNode:
         self.fresh = StaleFilter()
         self.k = -1                  # step of the last measurement used
         self._pending: Accepted | None = None
+        self._todo: Accepted | None = None   # the iteration to answer (`_flush`)
         self._final = (-2, None)     # (k, U) of the last finished step's accepted trajectory
         self.proposals_sent = 0
         self.failed_solves = 0
@@ -71,6 +72,18 @@ class AgentNode:
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
 
     def handle(self, item) -> None:
+        self._handle(item)
+        self._flush()
+
+    def handle_batch(self, items) -> None:
+        """The items a busy host delivered at once, in order, answering only the newest live
+        iteration among them: an older one's proposal would be stale before it is sent (the
+        coordinator has moved on), and solving it only delays the current one."""
+        for item in items:
+            self._handle(item)
+        self._flush()
+
+    def _handle(self, item) -> None:
         if not isinstance(item, Message):
             return
         if item.key == self._key_meas:
@@ -100,13 +113,22 @@ class AgentNode:
     def _on_accepted(self, acc: Accepted) -> None:
         if acc.done:                     # U(t_k): the next step's unshifted alternative
             self._final = (acc.k, acc.U)
+            if self._todo is not None and self._todo.k <= acc.k:
+                self._todo = None        # that step is over: nothing to answer
             if acc.k == self.k:          # the step is over: prepare the next time update
                 self.observer.prepare()
             return
         if acc.k > self.k:
             self._pending = acc          # its measurement has not arrived yet
             return
-        if acc.k < self.k or acc.done or not acc.live[self.id - 1]:
+        if acc.k < self.k or not acc.live[self.id - 1]:
+            return
+        self._todo = acc
+
+    def _flush(self) -> None:
+        """Answer the iteration of ``_todo`` (if it is still this step's) with a proposal."""
+        acc, self._todo = self._todo, None
+        if acc is None or acc.k != self.k:
             return
         alt = self._final[1] if acc.p == 0 and self._final[0] == acc.k - 1 else None
         prop = self.mpc.solve(acc.U, alt)

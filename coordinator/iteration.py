@@ -20,8 +20,10 @@ only the public members below. Two rules exist:
   gradient and Hessian-direction products each agent sends with its proposal (section 6).
 
 A dead agent's rows follow the failure policy (``zero``: 0 V, the paper's failed controller of
-Table VI; ``hold``: the last command) and stay fixed while the live agents iterate. Every rule
-keeps each U^p inside the box, so any iterate can be applied.
+Table VI; ``hold``: the last command) and stay fixed while the live agents iterate. A late one
+(alive, but its proposal missed a deadline) keeps its last accepted plan, shifted each step like
+the warm start, for at most ``plan_steps`` steps (the horizon), then the failure policy too.
+Every rule keeps each U^p inside the box, so any iterate can be applied.
 """
 from __future__ import annotations
 
@@ -47,7 +49,9 @@ class Combiner:
     ``agent_inputs``: {agent id: (m_i,) global actuator indices}; ``n_moves``: Nu;
     ``shift_moves``: how many moves one sampling period shifts the trajectory by (1 when every
     block is one period long, the whole horizon for the paper's free moves, 0 when blocks are
-    longer than a period: the blocks do not allow a shift and U^0 = U(t_{k−1})).
+    longer than a period: the blocks do not allow a shift and U^0 = U(t_{k−1})); ``plan_steps``:
+    how many steps a late agent's rows follow its last plan before the failure policy (the
+    horizon in sampling periods; 0: the policy at once).
 
     Public state the coordinator reads: ``agents`` (sorted ids), ``agent_inputs``, ``U`` (the
     accepted U^p), ``p`` (iterations of this step), ``live`` {id: bool}, ``converged`` (the last
@@ -58,7 +62,7 @@ class Combiner:
 
     def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, pmax: int = 15,
                  policy: str = "zero", u_min: float = 0.0, u_max: float = 150.0,
-                 shift_moves: int = 0):
+                 shift_moves: int = 0, plan_steps: int = 0):
         if policy not in FAILURE_POLICIES:
             raise ValueError(f"failure policy must be one of {FAILURE_POLICIES}, not {policy!r}")
         if pmax < 1:
@@ -68,6 +72,7 @@ class Combiner:
         self.pmax, self.policy = int(pmax), policy
         self.u_min, self.u_max = float(u_min), float(u_max)
         self.n_moves, self.shift_moves = int(n_moves), int(shift_moves)
+        self.plan_steps = int(plan_steps)
         self.U = np.zeros((n_inputs, self.n_moves))           # accepted U^p
         self.previous = self.U                                # U(t_{k−1}), unshifted
         self.last_command = np.zeros(n_inputs)
@@ -78,8 +83,10 @@ class Combiner:
         self.residual = 0.0
 
     # -- one step ---------------------------------------------------------------------------
-    def start_step(self, k: int, live: dict) -> np.ndarray:
-        """Warm start U^0 for step k with the given live mask; returns U^0 (m, Nu)."""
+    def start_step(self, k: int, live: dict, following=()) -> np.ndarray:
+        """Warm start U^0 for step k with the given live mask; returns U^0 (m, Nu). Agents not
+        live and in ``following`` (late ones within ``plan_steps`` of their last answer) keep
+        their rows of the shifted warm start, the others not live the failure policy."""
         self.k, self.p = int(k), 0
         self.converged, self.residual = False, 0.0
         self.live = {i: bool(live.get(i, False)) for i in self.agents}
@@ -91,7 +98,8 @@ class Combiner:
                                 np.repeat(U[:, -1:], self.shift_moves, axis=1)], axis=1)
         self.U = U.copy()
         for i in self.dead_agents():
-            self.U[self.agent_inputs[i]] = self._failed_value(i)
+            if i not in following:
+                self.U[self.agent_inputs[i]] = self._failed_value(i)
         self._start()
         return self.U.copy()
 
@@ -107,11 +115,13 @@ class Combiner:
     def live_agents(self) -> list:
         return [i for i in self.agents if self.live[i]]
 
-    def drop_agent(self, i: int) -> None:
-        """Agent i died or missed its deadline within the step: apply the failure policy now."""
+    def drop_agent(self, i: int, keep_plan: bool = False) -> None:
+        """Agent i died (the failure policy now) or, ``keep_plan``, missed its deadline within
+        the step (its rows keep U_i^{p−1}); the others iterate with those rows fixed."""
         if self.live.get(i):
             self.live[i] = False
-            self.U[self.agent_inputs[i]] = self._failed_value(i)
+            if not keep_plan:
+                self.U[self.agent_inputs[i]] = self._failed_value(i)
             self._dropped(i)
 
     def combine(self, proposals: dict) -> Combination:

@@ -86,6 +86,7 @@ class CoordinatorNode:
         # liveliness is a claim, a proposal is proof: an agent that missed a deadline is
         # suspended (not waited for, only probed) until it answers or its token reappears
         self.suspended: set = set()
+        self._late_since: dict = {}              # suspended agent id -> the step it missed
         self._probe: set = set()                 # suspended agents asked in this step's U^0
         self.adaptive_deadline = bool(adaptive_deadline) and deadline_s is not None
         self._iteration_s: deque = deque(maxlen=DEADLINE_WINDOW)
@@ -193,11 +194,13 @@ class CoordinatorNode:
             if i not in self.tokens:
                 self.tokens.add(i)
                 self.suspended.discard(i)        # a (re)appearing token: a candidate again
+                self._late_since.pop(i, None)
                 self._event(AgentAlive, i)
                 self._maybe_ready()
         else:
             self.tokens.discard(i)
             self.suspended.discard(i)
+            self._late_since.pop(i, None)
             self._event(AgentDead, i)
             if self.in_step and i in self.expected:
                 self._drop(i, "dead")
@@ -210,15 +213,23 @@ class CoordinatorNode:
 
     def _drop(self, i: int, why: str) -> None:
         self.expected.discard(i)
-        self.it.drop_agent(i)
+        self.it.drop_agent(i, keep_plan=why == "late")
         if why == "late":
             self.late_agents.add(i)
             self.suspended.add(i)
+            self._late_since.setdefault(i, self.k)
             self._late_this_iteration = True
             self._event(AgentLate, i)
             log.warning("agent %d missed the iteration deadline (%.0f ms) at step %d, "
                         "iteration %d: dropped until it answers again (its actuators follow "
-                        "the failure policy)", i, 1e3 * self.deadline_s, self.k, self.it.p + 1)
+                        "its last plan for up to %d steps, then the failure policy)", i,
+                        1e3 * self.deadline_s, self.k, self.it.p + 1, self.it.plan_steps)
+
+    def _following(self) -> set:
+        """Suspended agents whose token stays, within ``plan_steps`` of the step they missed:
+        their rows keep their last plan (docs/design.md section 6, failures)."""
+        return {i for i in self.suspended & self.tokens
+                if self.k - self._late_since.get(i, self.k) < self.it.plan_steps}
 
     def _on_measurement(self, meas: Measurement) -> None:
         if self.steps is not None and meas.k >= self.steps:
@@ -228,7 +239,7 @@ class CoordinatorNode:
         self.t_meas = self._now()
         live = {i: (i in self.tokens and i not in self.suspended) for i in self.it.agents}
         self._probe = self.tokens & self.suspended    # asked in U^0, never waited for
-        U0 = self.it.start_step(meas.k, live)
+        U0 = self.it.start_step(meas.k, live, self._following())
         self.expected = {i for i, ok in live.items() if ok}
         self.late_agents = set()
         self.in_step = True
@@ -252,6 +263,7 @@ class CoordinatorNode:
             # agent suspended a step ends at once, before any answer can come): live next step
             if self.k - 1 <= prop.k <= self.k:
                 self.suspended.discard(sender)
+                self._late_since.pop(sender, None)
                 self._event(AgentAnswered, sender)
                 log.info("agent %d answers again at step %d: live from the next step",
                          sender, self.k)

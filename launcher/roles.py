@@ -39,6 +39,7 @@ from launcher.results import jsonable
 
 ROLES = ("plant", "coordinator", "agent")
 POLL_S = 0.05
+BATCH_MAX = 64          # items a role takes from its inbox at once (AgentNode.handle_batch)
 log = logging.getLogger("reflector-dmpc")
 
 
@@ -233,10 +234,18 @@ def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
         item = transport.receive(timeout)
         if item is not None:
             last_item = time.monotonic()
+            items = [item]                # and whatever else is already here (a busy host)
+            while len(items) < BATCH_MAX and (more := transport.receive(0.0)) is not None:
+                items.append(more)
             if on_item is not None:
-                on_item(item)
+                for it in items:
+                    on_item(it)
             try:
-                node.handle(item)
+                if len(items) > 1 and hasattr(node, "handle_batch"):
+                    node.handle_batch(items)
+                else:
+                    for it in items:
+                        node.handle(it)
             except Exception:             # a logic bug must not kill the role silently
                 log.exception("error while handling %r", getattr(item, "key", item))
                 raise

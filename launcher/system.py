@@ -7,12 +7,11 @@ coincide (top-level condensed models with interaction ``all``) is done once.
 """
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import logging
 import os
-import zipfile
+import shutil
 from pathlib import Path
 from dataclasses import dataclass, fields, is_dataclass
 
@@ -48,7 +47,7 @@ class System:
     agent_inputs: dict            # {agent id: (m_i,) global actuator indices}
     reduced: dict                 # {agent id: ReducedModel}
     _shared: dict
-    cache_dir: str | None = None  # offline matrices shared between processes (npz + json)
+    cache_dir: str | None = None  # offline matrices shared between processes (CacheEntry)
 
     @property
     def agent_ids(self) -> tuple:
@@ -109,7 +108,7 @@ class System:
                                                plant_rule.alpha, plant_rule.delta)
             if self.cache_dir is not None:
                 self._store_cached(self._cache_file("kalman", rm), self._shared[key])
-        return Observer(copy.deepcopy(self._shared[key]), rm.obs_rows, rm.input_ids)
+        return Observer(self._shared[key].fresh(), rm.obs_rows, rm.input_ids)
 
     def _cache_file(self, kind: str, rm, *extra: np.ndarray) -> "CacheEntry":
         """Entry of ``kind`` ("kalman": the estimator, "mpc": the cost matrices) of ``rm`` in
@@ -145,7 +144,8 @@ class System:
         """The coordinator's combiner of ``--combine`` (docs/design.md section 6)."""
         c = self.cfg
         common = dict(pmax=c.pmax, policy=c.policy, u_min=self.model.u_min,
-                      u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings))
+                      u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings),
+                      plan_steps=int(round(self.settings.horizon / self.settings.ts)))
         if c.combine_rule == "subspace":
             return make_combiner("subspace", self.agent_inputs, self.model.n_inputs,
                                  self.settings.n_moves, tol=c.tol, stop=c.stop,
@@ -173,7 +173,7 @@ class System:
 
 log = logging.getLogger(__name__)
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2      # 1: the arrays in one npz (read into each process's own memory)
 
 
 def _cacheable_classes() -> dict:
@@ -195,12 +195,17 @@ def _arrays_digest(arrays: dict) -> str:
 
 @dataclass(frozen=True)
 class CacheEntry:
-    """One entry of the offline cache: ``<kind>-<key[:20]>.npz`` (the arrays, read with
-    ``allow_pickle=False``) and ``.json`` (format, class, the full SHA-256 of the inputs it was
-    computed from, the scalars, the SHA-256 of the arrays), written npz first, json last, each
-    atomically. Nothing read from disk can run code: the class comes from a fixed list of two,
-    the arrays are plain numbers. A missing entry is None; a corrupt, truncated, foreign or
-    mismatched one is None with a warning (the caller recomputes and rewrites it)."""
+    """One entry of the offline cache: the directory ``<kind>-<key[:20]>/`` with one ``.npy``
+    per array and ``<kind>-<key[:20]>.json`` (format, class, the full SHA-256 of the inputs it
+    was computed from, the scalars, the SHA-256 of the arrays), written arrays first, json last,
+    each atomically. The arrays are mapped read-only (``mmap_mode="r"``, ``allow_pickle=False``):
+    the agents of one host whose models coincide (the top level: every agent's matrices are the
+    same) then read one physical copy, which the shared cache of the processor holds once
+    instead of once per agent (docs/design.md section 5; docs/performance.md, round 6).
+    Nothing read from disk can run code: the class comes from a fixed list of two, the arrays
+    are plain numbers (an object array cannot be mapped). A missing entry is None; a corrupt,
+    truncated, foreign or mismatched one is None with a warning (the caller recomputes and
+    rewrites it)."""
 
     directory: Path
     kind: str
@@ -211,15 +216,15 @@ class CacheEntry:
         return self.directory / f"{self.kind}-{self.key[:20]}"
 
     @property
-    def npz(self) -> Path:
-        return self.base.with_suffix(".npz")
+    def arrays_dir(self) -> Path:
+        return self.base
 
     @property
     def meta(self) -> Path:
         return self.base.with_suffix(".json")
 
     def load(self):
-        if not self.meta.exists() and not self.npz.exists():
+        if not self.meta.exists() and not self.arrays_dir.exists():
             return None
         try:
             meta = json.loads(self.meta.read_text())
@@ -230,8 +235,8 @@ class CacheEntry:
             cls = _cacheable_classes().get(meta.get("class"))
             if cls is None:
                 raise ValueError(f"class {meta.get('class')!r} is not cacheable")
-            with np.load(self.npz, allow_pickle=False) as f:
-                arrays = {name: f[name] for name in f.files}
+            arrays = {f.stem: np.load(f, mmap_mode="r", allow_pickle=False).view(np.ndarray)
+                      for f in sorted(self.arrays_dir.glob("*.npy"))}
             if _arrays_digest(arrays) != meta.get("arrays_sha256"):
                 raise ValueError("arrays differ from their recorded hash")
             scalars = meta.get("scalars")
@@ -246,7 +251,7 @@ class CacheEntry:
             for name, value in values.items():
                 object.__setattr__(obj, name, value)
             return obj
-        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+        except (OSError, ValueError, KeyError, TypeError, EOFError) as e:
             log.warning("offline cache: %s is unusable (%s: %s); recomputing it",
                         self.base.name, type(e).__name__, e)
             return None
@@ -269,9 +274,18 @@ class CacheEntry:
             scalars[k] = v
         self.directory.mkdir(parents=True, exist_ok=True)
         tag = f".{os.getpid()}.tmp"
-        tmp_npz = self.base.with_name(self.base.name + tag + ".npz")
-        np.savez(tmp_npz, **arrays)
-        tmp_npz.replace(self.npz)
+        tmp_dir = self.base.with_name(self.base.name + tag)
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+        tmp_dir.mkdir()
+        for k, a in arrays.items():
+            np.save(tmp_dir / f"{k}.npy", a, allow_pickle=False)   # its memory order kept:
+        # (a product with a Fortran-order matrix rounds otherwise than with its C-order copy)
+        shutil.rmtree(self.arrays_dir, ignore_errors=True)   # a damaged entry (mapped files
+        try:                                                  # stay valid for their readers)
+            os.replace(tmp_dir, self.arrays_dir)
+        except OSError:                       # another process stored it meanwhile: keep that
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            return
         meta = {"format": CACHE_FORMAT, "kind": self.kind, "class": name,
                 "inputs_sha256": self.key, "arrays_sha256": _arrays_digest(arrays),
                 "scalars": scalars, "fields": sorted(state)}

@@ -1,5 +1,6 @@
 """The coordinator's readiness (coordinator/node.py) on the in-process bus: it declares its
 token only when every agent is live, or after the ready timeout, and then names the absent."""
+import numpy as np
 import pytest
 
 from bus_schemas import keys
@@ -234,3 +235,59 @@ def test_an_answer_to_the_probe_that_comes_after_the_next_measurement_still_coun
                      status="SOLVED", solver_iterations=1, solve_time_s=1e-4)
     node.handle(Message(keys.proposal(keys.DEFAULT_NAMESPACE, 3), stale.encode()))
     assert 3 in node.suspended                         # two steps old: proves nothing now
+
+
+def test_a_late_agents_actuators_follow_its_last_plan_for_one_horizon_then_the_policy():
+    """A hung agent (token kept, no answers) from step 5: its actuators are not dropped to 0 V
+    at once (a late agent on a busy host is not a dead one) but follow the plan of its last
+    answered step, shifted, for plan_steps = the horizon in periods; then the failure policy."""
+    system = build_system(RunConfig(steps=30, estimator="truth", noise=0.0))
+    it = system.make_iteration()
+    assert it.plan_steps == round(system.settings.horizon / system.settings.ts) == 16
+    coord, plant, _ = _loop(system, FakeClock(), 30, hung={2}, hang_from=5)
+    late = [(e["agent"], e["k"]) for e in coord.events if e["event"] == "agent-late"]
+    assert late == [(2, 5)]
+    u = np.array([h["u"] for h in plant.history])        # history[j]["u"] = command j − 1
+    rows = system.agent_inputs[2]
+    cmd = u[1:, rows]                                     # cmd[k]: the command of step k
+    assert np.abs(cmd[5:21]).min(axis=1).max() > 1.0     # the plan: steps 5 .. 5 + 16 − 1
+    assert np.abs(np.diff(cmd[6:21], axis=0)).max() > 0.0  # its blocks, one per step
+    assert np.all(cmd[21:] == 0.0)                        # then --policy zero
+    others = np.setdiff1d(np.arange(u.shape[1]), rows)
+    assert np.abs(u[22:, others]).max() > 1.0              # the live agents go on
+
+
+def test_an_agent_handed_several_iterations_at_once_answers_only_the_newest():
+    """A busy host delivers an agent its measurement and two iterations' accepted trajectories
+    together (the coordinator went on without it): it answers only the newest, and after the
+    step's done message nothing."""
+    from bus_schemas.messages import Accepted, Measurement, Proposal, decode
+    from bus_schemas.transport import Message
+    from controllers.node import AgentNode
+
+    system = build_system(RunConfig(steps=2, estimator="truth", noise=0.0))
+    bus = InProcBus()
+    limits = system.limits()
+    node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1), system.make_observer(1),
+                     limits)
+    node.start()
+    coord = bus.endpoint("coordinator")
+    coord.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
+    plant = system.make_plant()
+    m = plant.measure()
+    meas = Measurement(k=0, t=m.t, y=m.y, u=m.u, x_true=np.concatenate([m.x, m.v]))
+    U = np.full((system.model.n_inputs, system.settings.n_moves), 20.0)
+    live = np.ones(len(system.agent_ids), dtype=bool)
+    key_meas = keys.measurement(keys.DEFAULT_NAMESPACE)
+    key_acc = keys.accepted(keys.DEFAULT_NAMESPACE)
+
+    def acc(p, done=False):
+        return Message(key_acc, Accepted(k=0, p=p, U=U + p, live=live, done=done).encode())
+
+    node.handle_batch([Message(key_meas, meas.encode()), acc(0), acc(1)])
+    sent = [decode(item.payload, limits, Proposal) for item in iter(lambda: coord.receive(0), None)]
+    assert [(p.k, p.p) for p in sent] == [(0, 2)]
+    node.handle_batch([acc(2), acc(3, done=True)])
+    assert coord.receive(0) is None                       # the step is over: nothing to answer
+    node.handle(acc(3))                                   # a duplicate of an older (k, p): stale
+    assert coord.receive(0) is None

@@ -1,6 +1,7 @@
 """The offline cache of a Zenoh run (launcher/system.py): the launcher computes every agent's
-estimator and MPC matrices once; the agent processes load them instead of recomputing. Entries
-are npz + json keyed by a content hash of their inputs; nothing read can run code (issue 12)."""
+estimator and MPC matrices once; the agent processes map them read-only instead of recomputing.
+Entries are a directory of .npy + json keyed by a content hash of their inputs; nothing read can
+run code (issue 12)."""
 from __future__ import annotations
 
 import json
@@ -24,7 +25,7 @@ def test_agents_load_the_launchers_matrices_instead_of_recomputing(model, tmp_pa
     cfg = RunConfig(steps=5)
     launcher_side = build_system(cfg, model, cache_dir=tmp_path)
     launcher_side.warm_cache()
-    files = sorted(p.name.split("-")[0] for p in tmp_path.glob("*.npz"))
+    files = sorted(p.name.split("-")[0] for p in tmp_path.glob("*.json"))
     assert files.count("mpc") >= 1 and files.count("kalman") >= 1
 
     def must_not_run(*a, **k):
@@ -47,15 +48,11 @@ def test_agents_load_the_launchers_matrices_instead_of_recomputing(model, tmp_pa
 def test_the_cache_is_keyed_by_what_the_matrices_depend_on(model, tmp_path):
     """Another cost weight (or any setting) must not reuse a stale file."""
     build_system(RunConfig(steps=5), model, cache_dir=tmp_path).warm_cache()
-    before = {p.name for p in tmp_path.glob("mpc-*.npz")}
+    before = {p.name for p in tmp_path.glob("mpc-*.json")}
     other = build_system(RunConfig(steps=5, r=0.02), model, cache_dir=tmp_path)
     other.make_mpc(1)
-    after = {p.name for p in tmp_path.glob("mpc-*.npz")}
+    after = {p.name for p in tmp_path.glob("mpc-*.json")}
     assert after > before
-
-
-def _entries(d, kind):
-    return sorted(d.glob(f"{kind}-*.npz")), sorted(d.glob(f"{kind}-*.json"))
 
 
 def _first_mpc(system):
@@ -63,16 +60,18 @@ def _first_mpc(system):
     return m.G.copy(), m.F.copy()
 
 
-@pytest.mark.parametrize("damage", ["truncate-npz", "garbage-json", "other-inputs",
-                                    "altered-array", "pickle-in-npz"])
+@pytest.mark.parametrize("damage", ["truncate-array", "garbage-json", "other-inputs",
+                                    "altered-array", "pickle-in-array", "missing-array"])
 def test_a_damaged_entry_is_recomputed_with_a_warning(model, tmp_path, damage, caplog):
     cfg = RunConfig(steps=5)
     build_system(cfg, model, cache_dir=tmp_path).warm_cache()
     want = _first_mpc(build_system(cfg, model))                  # no cache: the truth
-    for npz in tmp_path.glob("*.npz"):
-        meta = npz.with_suffix(".json")
-        if damage == "truncate-npz":
-            npz.write_bytes(npz.read_bytes()[:100])
+    for meta in tmp_path.glob("*.json"):
+        arrays = sorted(meta.with_suffix("").glob("*.npy"))
+        assert arrays, meta
+        first = arrays[0]
+        if damage == "truncate-array":
+            first.write_bytes(first.read_bytes()[:100])
         elif damage == "garbage-json":
             meta.write_text("{not json")
         elif damage == "other-inputs":
@@ -80,13 +79,11 @@ def test_a_damaged_entry_is_recomputed_with_a_warning(model, tmp_path, damage, c
             d["inputs_sha256"] = "0" * 64
             meta.write_text(json.dumps(d))
         elif damage == "altered-array":
-            with np.load(npz) as f:
-                arrays = {k: f[k] for k in f.files}
-            name = sorted(arrays)[0]
-            arrays[name] = arrays[name] + 1.0
-            np.savez(npz, **arrays)
-        else:                                                    # an object array: a pickle
-            np.savez(npz, G=np.array([{"x": 1}], dtype=object))
+            np.save(first, np.load(first) + 1.0)
+        elif damage == "pickle-in-array":                        # an object array: a pickle
+            np.save(first, np.array([{"x": 1}], dtype=object), allow_pickle=True)
+        else:
+            first.unlink()
     with caplog.at_level(logging.WARNING, logger="launcher.system"):
         got = _first_mpc(build_system(cfg, model, cache_dir=tmp_path))
     np.testing.assert_array_equal(got[0], want[0])
@@ -97,6 +94,24 @@ def test_a_damaged_entry_is_recomputed_with_a_warning(model, tmp_path, damage, c
     with caplog.at_level(logging.WARNING, logger="launcher.system"):
         _first_mpc(build_system(cfg, model, cache_dir=tmp_path))
     assert not [r for r in caplog.records if "recomputing" in r.getMessage()]
+
+
+def test_the_agents_of_one_host_map_one_copy_of_their_shared_matrices(model, tmp_path):
+    """Top level: every agent's matrices are the same, so one entry serves them all, and what
+    an agent holds is a read-only map of the file (no private copy), while its filter's state is
+    its own: two agents' estimates evolve apart."""
+    cfg = RunConfig(steps=5)
+    build_system(cfg, model, cache_dir=tmp_path).warm_cache()
+    assert len(list(tmp_path.glob("mpc-*.json"))) == 1 and len(list(tmp_path.glob("kalman-*.json"))) == 1
+    agent_side = build_system(cfg, model, cache_dir=tmp_path)
+    m1, m2 = agent_side.make_mpc(1), agent_side.make_mpc(2)
+    o1, o2 = agent_side.make_observer(1), agent_side.make_observer(2)
+    for a in (m1.G, m1.F, m1.cost_terms.HQH, o1.estimator.A, o1.estimator.gain):
+        assert isinstance(a.base, np.memmap) and not a.flags.writeable
+    assert np.shares_memory(m1.F, m2.F) and np.shares_memory(o1.estimator.A, o2.estimator.A)
+    y = np.full(o1.obs_rows.size, 1e-5)
+    o1.estimator.update(y)
+    assert np.abs(o1.estimator.state).max() > 0 and np.abs(o2.estimator.state).max() == 0
 
 
 class _Boom:
@@ -116,8 +131,9 @@ def test_nothing_read_from_the_cache_runs_code(model, tmp_path):
     cfg = RunConfig(steps=5)
     build_system(cfg, model, cache_dir=tmp_path).warm_cache()
     payload = pickle.dumps(_Boom())
-    for npz in list(tmp_path.glob("*.npz")):
-        npz.write_bytes(payload)
-        npz.with_suffix(".pkl").write_bytes(payload)
+    for npy in list(tmp_path.glob("*/*.npy")):
+        npy.write_bytes(payload)
+        npy.with_suffix(".pkl").write_bytes(payload)
+        npy.parent.with_suffix(".npz").write_bytes(payload)    # the old format's name
     build_system(cfg, model, cache_dir=tmp_path).warm_cache()
     assert not BOOM_DIR.exists()
