@@ -201,7 +201,11 @@ class LocalMPC:
         self.own_ids = rm.input_ids[own_pos]                       # global actuator ids
         self.G_own = np.ascontiguousarray(self.G[np.ix_(self.own_cols, self.own_cols)])
         self.G_cols_own = np.ascontiguousarray(self.G[:, self.own_cols])
+        # the same columns by own actuator j (m_i, mu, nm): G_{:,j} d_j in one batched product
+        self._G_by_own = np.ascontiguousarray(
+            self.G_cols_own.reshape(self.G.shape[0], -1, nm).transpose(1, 0, 2))
         self.n_inputs = int(np.asarray(input_subsystem).size)
+        self._predicts_all = np.array_equal(rm.input_ids, np.arange(self.n_inputs))
         self.qp = BoxQP(self.G_own, settings.u_min, settings.u_max, method=settings.solver)
         self._f = np.zeros(self.G.shape[0])
         self._f_own = self._f[self.own_cols]
@@ -255,10 +259,12 @@ class LocalMPC:
         cost = cost_accepted + float(grad @ d) + 0.5 * float(d @ (self.G_own @ d))
         d = d.reshape(-1, nm)
         m_own = d.shape[0]
-        blocks = np.zeros((m_own * nm, m_own))    # column j: d_j on own actuator j's moves
-        blocks[np.arange(m_own * nm), np.repeat(np.arange(m_own), nm)] = d.ravel()
-        gd = np.zeros((m_own, self.n_inputs, nm))     # G_{:,j} d_j, one per own actuator j
-        gd[:, self.model.input_ids] = (self.G_cols_own @ blocks).T.reshape(m_own, -1, nm)
+        Gd = np.matmul(self._G_by_own, d[:, :, None])[:, :, 0]   # row j: G_{:,j} d_j (mu,)
+        if self._predicts_all:                    # the top level: the rows are the inputs
+            gd = Gd.reshape(m_own, self.n_inputs, nm)
+        else:
+            gd = np.zeros((m_own, self.n_inputs, nm))
+            gd[:, self.model.input_ids] = Gd.reshape(m_own, -1, nm)
         gshift = None
         if U_alt is not None:
             gshift = np.zeros((self.n_inputs, nm))

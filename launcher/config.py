@@ -260,7 +260,7 @@ class RunConfig:
         roles=("coordinator",), metavar="S")
     step_budget: float | None = option(
         None, "--clock realtime: the coordinator sends the command after S seconds of "
-        "iterating (default 0.6·Ts)", kind="float", optional=True, gt=0.0, roles=("coordinator",),
+        "iterating (default 0.5·Ts)", kind="float", optional=True, gt=0.0, roles=("coordinator",),
         metavar="S")
     ready_timeout: float | None = option(
         None, "seconds the coordinator waits for every agent (default max(60, 10·S)); the "

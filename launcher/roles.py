@@ -430,10 +430,12 @@ def _step_budget(cfg) -> float | None:
     return cfg.step_budget if cfg.step_budget is not None else REALTIME_STEP_BUDGET * cfg.ts
 
 
-#: The default step budget in real time, a fraction of Ts (docs/runtime.md): the subspace
-#: combination needs ~3 iterations of ~4.5 ms over Zenoh on 2 cores; 0.6·Ts leaves 8 ms for
-#: the command to reach the plant before its next tick (0.25·Ts left ~1 iteration).
-REALTIME_STEP_BUDGET = 0.6
+#: The default step budget in real time, a fraction of Ts (docs/runtime.md): the command must
+#: reach the plant before its next tick, and the measurement reaches the coordinator some ms
+#: after the plant published it. 1000 steps on this 2-core host (docs/performance.md round 6):
+#: 0.6·Ts 338 deadline misses and 1.06 iterations per step, 0.5·Ts 26 and 0.94, 0.4·Ts 13 and
+#: 0.38 (0.25·Ts, the first round's, left < 1 iteration).
+REALTIME_STEP_BUDGET = 0.5
 
 
 @_role_entry
@@ -444,7 +446,7 @@ def coordinator_main(args) -> int:
     system = _system(cfg, args)
     deadline = cfg.iteration_deadline
     if deadline is None:
-        deadline = 1.0 if cfg.clock == "sim" else 0.5 * cfg.ts   # inside the 0.6·Ts budget
+        deadline = 1.0 if cfg.clock == "sim" else 0.5 * cfg.ts   # the whole 0.5·Ts budget
     transport = _open(bus_opts, "coordinator")
     node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
