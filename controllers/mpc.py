@@ -42,14 +42,16 @@ class MPCSettings:
     """Horizon, weights and bounds of every local MPC (docs/design.md section 5 defaults).
 
     ``horizon`` T [s] with ``points`` N prediction points at η = T/N; ``blocks`` Nu input
-    blocks of whole sampling periods ``ts`` [s] (``moves="free"``: the paper's N + 1 free moves
-    at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V].
+    blocks of whole sampling periods ``ts`` [s], of equal length or, ``block_periods`` (Nu
+    whole numbers summing to T/ts), of those lengths (``moves="free"``: the paper's N + 1 free
+    moves at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V].
     """
 
     ts: float = 0.02
     horizon: float = 0.16
     points: int = 10
     blocks: int = 1
+    block_periods: tuple = ()
     moves: str = "blocks"
     qu: float = 9e13
     qv: float = 1e8
@@ -75,6 +77,10 @@ class MPCSettings:
             raise SettingsError(f"points must be an integer ≥ 1, not {self.points!r}")
         if int(self.blocks) != self.blocks or self.blocks < 1:
             raise SettingsError(f"blocks must be an integer ≥ 1, not {self.blocks!r}")
+        if self.block_periods and (len(self.block_periods) != self.blocks
+                                   or any(int(p) != p or p < 1 for p in self.block_periods)):
+            raise SettingsError(f"block_periods must be {self.blocks} whole numbers ≥ 1, "
+                                f"not {self.block_periods!r}")
         if not self.u_min < self.u_max:
             raise SettingsError(f"u_min {self.u_min} must be below u_max {self.u_max}")
 
@@ -90,7 +96,8 @@ class MPCSettings:
 
     def schedule(self) -> np.ndarray:
         """(N+1, n_moves) 0/1 map from moves to the input at each prediction point."""
-        return input_schedule(self.points, self.eta, self.ts, self.blocks, self.moves)
+        return input_schedule(self.points, self.eta, self.ts, self.blocks, self.moves,
+                              self.block_periods or None)
 
 
 @dataclass(frozen=True)

@@ -233,7 +233,7 @@ def consistent_step_map(M, C, K, D, dt, alpha=0.25, delta=0.5) -> tuple[np.ndarr
 # --------------------------------------------------------------------------- input schedule
 
 
-def input_schedule(n_points, eta, ts, n_blocks, moves="blocks") -> np.ndarray:
+def input_schedule(n_points, eta, ts, n_blocks, moves="blocks", block_periods=None) -> np.ndarray:
     """0/1 matrix E ((N+1), n_moves): u_q = U E[q]ᵀ maps the decision moves
     U (m, n_moves) [V] to the input u_q at prediction points q = 0..N
     (docs/design.md section 5).
@@ -250,6 +250,11 @@ def input_schedule(n_points, eta, ts, n_blocks, moves="blocks") -> np.ndarray:
     straddles a block boundary the block covering most of the step wins.
     Every block must drive at least one u_q, otherwise its value would not
     enter the prediction.
+
+    ``block_periods`` (a sequence of n_blocks whole numbers of sampling periods summing to T/ts):
+    uneven blocks, block b held over its own periods (short blocks first and long ones later
+    put the decisions where the transient is); step q ≥ 1 takes the block of the period that
+    contains its midpoint, by the same rule.
 
     ``moves="free"``: the paper's literal parametrisation, N + 1 free moves
     u_0..u_N, E = I (ts and n_blocks are not used).
@@ -275,6 +280,8 @@ def input_schedule(n_points, eta, ts, n_blocks, moves="blocks") -> np.ndarray:
         raise PredictionError(
             f"n_blocks = {n_blocks} exceeds the {n_per} sampling periods of the horizon"
         )
+    if block_periods is not None:
+        return _uneven_schedule(n_points, eta, ts, n_per, n_blocks, block_periods)
     L = -(-n_per // n_blocks)
     if (n_blocks - 1) * L >= n_per:
         raise PredictionError(
@@ -295,6 +302,27 @@ def input_schedule(n_points, eta, ts, n_blocks, moves="blocks") -> np.ndarray:
             f"blocks of {L}·ts = {L * ts:.6g} s their values would not enter the prediction; "
             "use fewer blocks or more prediction points"
         )
+    return E
+
+
+def _uneven_schedule(n_points, eta, ts, n_per, n_blocks, periods) -> np.ndarray:
+    """`input_schedule` for blocks of ``periods`` sampling periods each."""
+    periods = [int(p) for p in periods]
+    if len(periods) != n_blocks or min(periods) < 1 or sum(periods) != n_per:
+        raise PredictionError(
+            f"block periods {periods} must be {n_blocks} whole numbers ≥ 1 summing to the "
+            f"{n_per} sampling periods of the horizon")
+    owner = np.repeat(np.arange(n_blocks), periods)            # period -> its block
+    mid = (np.arange(1, n_points + 1) - 0.5) * eta / ts         # midpoints in periods
+    period = np.ceil(mid - _GRID_RTOL * np.maximum(1.0, mid)).astype(np.int64) - 1
+    E = np.zeros((n_points + 1, n_blocks))
+    E[0, 0] = 1.0
+    E[np.arange(1, n_points + 1), owner[np.clip(period, 0, n_per - 1)]] = 1.0
+    unused = np.flatnonzero(E.sum(axis=0) == 0)
+    if unused.size:
+        raise PredictionError(
+            f"blocks {unused.tolist()} drive no prediction point (η = {eta} s against their "
+            f"{[periods[b] for b in unused]} periods of {ts} s); use more prediction points")
     return E
 
 

@@ -49,7 +49,8 @@ class Combiner:
     ``agent_inputs``: {agent id: (m_i,) global actuator indices}; ``n_moves``: Nu;
     ``shift_moves``: how many moves one sampling period shifts the trajectory by (1 when every
     block is one period long, the whole horizon for the paper's free moves, 0 when blocks are
-    longer than a period: the blocks do not allow a shift and U^0 = U(t_{k−1})); ``plan_steps``:
+    longer than a period: the blocks do not allow a shift and U^0 = U(t_{k−1})); ``shift_map``
+    (uneven blocks, `shift_map_for`): the shift as a matrix instead; ``plan_steps``:
     how many steps a late agent's rows follow its last plan before the failure policy (the
     horizon in sampling periods; 0: the policy at once).
 
@@ -62,7 +63,8 @@ class Combiner:
 
     def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *, pmax: int = 15,
                  policy: str = "zero", u_min: float = 0.0, u_max: float = 150.0,
-                 shift_moves: int = 0, plan_steps: int = 0):
+                 shift_moves: int = 0, plan_steps: int = 0,
+                 shift_map: np.ndarray | None = None):
         if policy not in FAILURE_POLICIES:
             raise ValueError(f"failure policy must be one of {FAILURE_POLICIES}, not {policy!r}")
         if pmax < 1:
@@ -73,6 +75,7 @@ class Combiner:
         self.u_min, self.u_max = float(u_min), float(u_max)
         self.n_moves, self.shift_moves = int(n_moves), int(shift_moves)
         self.plan_steps = int(plan_steps)
+        self.shift_map = None if shift_map is None else np.asarray(shift_map, dtype=float)
         self.U = np.zeros((n_inputs, self.n_moves))           # accepted U^p
         self.previous = self.U                                # U(t_{k−1}), unshifted
         self.last_command = np.zeros(n_inputs)
@@ -91,7 +94,9 @@ class Combiner:
         self.converged, self.residual = False, 0.0
         self.live = {i: bool(live.get(i, False)) for i in self.agents}
         U = self.previous = self.U                            # U(t_{k−1}), before the shift
-        if self.shift_moves >= self.n_moves:
+        if self.shift_map is not None:
+            U = U @ self.shift_map.T
+        elif self.shift_moves >= self.n_moves:
             U = np.repeat(U[:, -1:], self.n_moves, axis=1)
         elif self.shift_moves > 0:
             U = np.concatenate([U[:, self.shift_moves:],
@@ -204,10 +209,30 @@ def shift_moves_for(settings) -> int:
     """Moves one sampling period shifts by, for MPCSettings-like ``settings`` (section 6, step 2)."""
     if settings.moves == "free":
         return settings.n_moves
+    if shift_map_for(settings) is not None:
+        return 0                                  # uneven blocks: the map shifts them
     periods = int(round(settings.horizon / settings.ts))
     block_periods = -(-periods // settings.blocks)
     return 1 if block_periods == 1 else 0
 
+
+
+def shift_map_for(settings) -> np.ndarray | None:
+    """The warm start's shift of uneven blocks (``settings.block_periods``, section 6, step 2)
+    as the (Nu, Nu) matrix S of U^0 = U(t_{k−1}) Sᵀ: block b of U^0 is the mean of U(t_{k−1})
+    over block b's periods one period later (past the horizon, its last period again). None
+    for even blocks (`shift_moves_for`)."""
+    periods = tuple(int(p) for p in getattr(settings, "block_periods", ()) or ())
+    if settings.moves == "free" or len(set(periods)) <= 1:
+        return None
+    n, n_per = len(periods), sum(periods)
+    owner = np.repeat(np.arange(n), periods)                 # period -> its block
+    first = np.concatenate([[0], np.cumsum(periods)[:-1]])
+    S = np.zeros((n, n))
+    for b in range(n):
+        for q in range(first[b] + 1, first[b] + periods[b] + 1):
+            S[b, owner[min(q, n_per - 1)]] += 1.0 / periods[b]
+    return S
 
 
 class SubspaceCombiner(Combiner):

@@ -184,6 +184,27 @@ def option(default, help: str, **kw):
     return field(default=default, metadata={"option": kw | {"help": help}})
 
 
+def _periods_check(value: str):
+    parts = value.split(",")
+    if not all(p.strip().isdigit() and int(p) >= 1 for p in parts):
+        return f"expected whole numbers ≥ 1 separated by commas, e.g. 1,1,2,4; got {value!r}"
+    return None
+
+
+def default_block_periods(n_periods: int) -> tuple:
+    """The default uneven input blocks over a horizon of ``n_periods`` sampling periods: four of
+    one period, then pairs of doubling length (2, 2, 4, 4, 8, 8, …), the last cut to fit —
+    1,1,1,1,2,2,4,4 over the default 16 (docs/design.md section 5)."""
+    out, length, left = [], 1, int(n_periods)
+    while left > 0:
+        for _ in range(4 if length == 1 else 2):
+            if left > 0:
+                out.append(min(length, left))
+                left -= out[-1]
+        length *= 2
+    return tuple(out)
+
+
 def _level_check(value: str):
     if value != "top" and not (value.isdigit() and int(value) >= 1):
         return f"must be 1, 2, ... or top, got {value!r}"
@@ -219,9 +240,17 @@ class RunConfig:
     points: int | None = option(None, "prediction points N (default 32: η = 10 ms resolves the "
                                 "modes up to 10 Hz; 10 with --moves free)", kind="int",
                                 optional=True, lo=1, metavar="N")
-    blocks: int = option(16, "input blocks Nu (default 16: one sampling period each over the "
-                         "default horizon; 1 = one held input, the first round's default)",
-                         lo=1, metavar="NU")
+    blocks: int | None = option(None, "NU input blocks of equal length (16 over the default "
+                                "horizon: one sampling period each, rounds 4-5's default; 1 = "
+                                "one held input, the first round's); default: the uneven blocks "
+                                "of --block-periods", kind="int", optional=True, lo=1,
+                                metavar="NU")
+    block_periods: str | None = option(None, "input blocks of uneven length, their sampling "
+                                       "periods from the first, e.g. 1,1,1,1,2,2,4,4 (the "
+                                       "default over the default horizon: four one-period "
+                                       "blocks, then pairs of doubling length, the last cut to "
+                                       "fit the horizon)", kind="str", optional=True,
+                                       check=_periods_check, metavar="P,P,...")
     moves: str = option("blocks", "input parametrization (free = the paper's literal moves)",
                         choices=("blocks", "free"))
     qu: float = option(9e13, "MPC weight Qu on the displacement outputs", lo=0.0,
@@ -304,6 +333,9 @@ class RunConfig:
         for opt in options():
             value = opt.validate(getattr(self, opt.name), opt.flags[0])
             object.__setattr__(self, opt.name, value)
+        if self.blocks is not None and self.block_periods is not None:
+            raise ConfigError("--blocks and --block-periods: give one of them (even blocks, or "
+                              "the periods of each block)")
         if self.agents is None:
             object.__setattr__(self, "agents", scenario_subsystems(self.scenario))
         elif self.controller == "dmpc":
@@ -364,6 +396,25 @@ class RunConfig:
             return self.points
         return 10 if self.moves == "free" else 32
 
+    @property
+    def resolved_block_periods(self) -> tuple:
+        """The periods of each input block, or () for even blocks (``--blocks``), the paper's
+        free moves, or a horizon that is not a whole number of periods (the MPC says so)."""
+        if self.moves == "free" or self.blocks is not None:
+            return ()
+        if self.block_periods is not None:
+            return tuple(int(p) for p in self.block_periods.split(","))
+        periods = self.resolved_horizon / self.ts
+        if abs(periods - round(periods)) > 1e-9 * max(1.0, periods) or round(periods) < 1:
+            return ()
+        return default_block_periods(round(periods))
+
+    @property
+    def resolved_blocks(self) -> int:
+        """Nu: the number of input blocks (moves ``blocks``)."""
+        periods = self.resolved_block_periods
+        return len(periods) if periods else (self.blocks if self.blocks is not None else 16)
+
     def to_json(self) -> dict:
         """The options as JSON values (None: the default that depends on other options)."""
         return {opt.name: ([str(e) for e in getattr(self, opt.name)] if opt.kind == "events"
@@ -384,6 +435,8 @@ class RunConfig:
         d = self.to_json()
         d["horizon"] = self.resolved_horizon
         d["points"] = self.resolved_points
+        d["blocks"] = self.resolved_blocks
+        d["block_periods"] = ",".join(map(str, self.resolved_block_periods)) or None
         return d
 
 

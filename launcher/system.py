@@ -26,7 +26,7 @@ from controllers.prediction import prediction_matrices
 from controllers.reduced_model import (PredictionModelCache, build_centralized_model,
                                        build_prediction_model)
 from controllers.substructuring import DecompositionTree
-from coordinator.iteration import Combiner, make_combiner, shift_moves_for
+from coordinator.iteration import Combiner, make_combiner, shift_map_for, shift_moves_for
 from launcher.config import ConfigError, RunConfig
 from plant.modal import MODAL_MAX_DOFS, ModalPlant
 from plant.model import ReflectorModel
@@ -145,6 +145,7 @@ class System:
         c = self.cfg
         common = dict(pmax=c.pmax, policy=c.policy, u_min=self.model.u_min,
                       u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings),
+                      shift_map=shift_map_for(self.settings),
                       plan_steps=int(round(self.settings.horizon / self.settings.ts)))
         if c.combine_rule == "subspace":
             return make_combiner("subspace", self.agent_inputs, self.model.n_inputs,
@@ -310,8 +311,10 @@ class LazyModels(dict):
 
 
 def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
+    periods = cfg.resolved_block_periods
     return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.resolved_points,
-                       blocks=cfg.blocks, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
+                       blocks=cfg.resolved_blocks,
+                       block_periods=periods, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
                        cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver)
 
 

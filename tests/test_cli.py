@@ -446,3 +446,30 @@ def test_run_live_view_in_80x24_shows_the_startup_then_every_agent(tmp_path):
     assert seen_agents, screen.text()
     assert screen.max_width <= 80
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["steps"] == 60
+
+
+def test_input_blocks_even_or_uneven():
+    """The default is 8 uneven blocks over the default 16-period horizon; --blocks N gives N
+    even ones; the two together, or periods that are not whole numbers, are one-line errors;
+    periods that do not fill the horizon are named by the MPC."""
+    from launcher.config import default_block_periods
+    from launcher.system import mpc_settings, load_run_model
+
+    assert RunConfig().resolved_block_periods == (1, 1, 1, 1, 2, 2, 4, 4) == default_block_periods(16)
+    assert default_block_periods(8) == (1, 1, 1, 1, 2, 2)
+    assert default_block_periods(10) == (1, 1, 1, 1, 2, 2, 2)
+    assert default_block_periods(3) == (1, 1, 1)
+    assert RunConfig(blocks=16).resolved_block_periods == () and RunConfig(blocks=16).resolved_blocks == 16
+    assert RunConfig(horizon=0.16).resolved_block_periods == (1, 1, 1, 1, 2, 2)
+    assert RunConfig(moves="free").resolved_block_periods == ()
+    cfg = RunConfig(block_periods="2,2,4,8")
+    s = mpc_settings(cfg, load_run_model(cfg))
+    assert s.n_moves == 4 and s.block_periods == (2, 2, 4, 8)
+    assert s.schedule().sum(axis=0).tolist() == [5.0, 4.0, 8.0, 16.0]   # points per block
+    with pytest.raises(ConfigError, match="give one of them"):
+        RunConfig(blocks=4, block_periods="4,4,4,4")
+    one_line_error(cli("run", "--block-periods", "1,x", *FAST), "--block-periods", "whole numbers")
+    one_line_error(cli("run", "--blocks", "2", "--block-periods", "8,8", *FAST), "--blocks",
+                   "--block-periods")
+    proc = cli("run", "--steps", "2", "--block-periods", "1,1,2", *FAST)
+    assert proc.returncode != 0 and "summing to the 16 sampling periods" in proc.stderr

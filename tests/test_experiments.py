@@ -40,7 +40,7 @@ def short(model, tmp_path_factory):
 
 
 ROWS = {"table3": 3, "table4": 5, "table5": 6, "table6": 5, "fig7": 5, "fig8": 30, "fig9": 9,
-        "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 5}
+        "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 6}
 
 
 @needs_matplotlib

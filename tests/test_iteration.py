@@ -88,3 +88,20 @@ def test_bad_arguments():
         make(omega=1.5)
     with pytest.raises(ValueError, match="pmax"):
         make(pmax=0)
+
+
+def test_uneven_blocks_shift_by_one_period_on_average():
+    """Uneven blocks (1, 1, 2, 4 periods): block b of the warm start is the mean of the
+    previous plan over block b's periods one period later, the last period repeated; even
+    one-period blocks keep the exact shift by one move."""
+    from coordinator.iteration import shift_map_for
+
+    s = MPCSettings(horizon=0.16, points=8, blocks=4, block_periods=(1, 1, 2, 4))
+    S = shift_map_for(s)
+    assert shift_moves_for(s) == 0 and S.shape == (4, 4)
+    U = np.array([[10.0, 20.0, 30.0, 40.0]])            # per period: 10 20 30 30 40 40 40 40
+    np.testing.assert_allclose(U @ S.T, [[20.0, 30.0, 35.0, 40.0]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(S.sum(axis=1), 1.0)        # a mean: constant plans stay put
+    assert shift_map_for(MPCSettings(horizon=0.16, points=8, blocks=8)) is None
+    assert shift_map_for(MPCSettings(horizon=0.16, points=8, blocks=4,
+                                     block_periods=(2, 2, 2, 2))) is None

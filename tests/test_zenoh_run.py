@@ -30,10 +30,10 @@ def bus(ns, listen=()):
 
 
 def test_zenoh_run_equals_inproc_run(tmp_path):
-    """The default DMPC (subspace combination, 16 blocks) over Zenoh, clock sim: the same
+    """The default DMPC (subspace combination, 8 uneven blocks) over Zenoh, clock sim: the same
     trajectory and iterations as in one process."""
     cfg = RunConfig(steps=15, seed=3)
-    assert cfg.combine == "subspace" and cfg.blocks == 16
+    assert cfg.combine == "subspace" and cfg.resolved_block_periods == (1, 1, 1, 1, 2, 2, 4, 4)
     s_in, r_in, t_in = execute(cfg)
     s_z, rec, t_z = execute(RunConfig(**{**cfg.__dict__, "transport": "zenoh"}),
                             run_dir=tmp_path, bus=bus("eq"))

@@ -46,7 +46,7 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     cost of each accepted Uᵖ, Φ* the CMPC optimum (the box QP of the whole problem).
     ``cent``: a CMPC `System` of the same settings, built if not given. ``rule="subspace"``:
     the subspace combination instead ({"subspace": gaps}; a shared cost only)."""
-    from coordinator.iteration import make_combiner, shift_moves_for
+    from coordinator.iteration import make_combiner, shift_map_for, shift_moves_for
     from launcher.system import build_system
 
     dist = build_system(cfg, model)
@@ -65,7 +65,8 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
             m.set_state(np.zeros(2 * m.model.n_retained))
         it = make_combiner(name, dist.agent_inputs, model.n_inputs, nm, pmax=P,
                            u_min=model.u_min, u_max=model.u_max,
-                           shift_moves=shift_moves_for(dist.settings), **kw)
+                           shift_moves=shift_moves_for(dist.settings),
+                           shift_map=shift_map_for(dist.settings), **kw)
         U = it.start_step(0, {i: True for i in mpcs})
         gaps = np.empty(P)
         for p in range(P):

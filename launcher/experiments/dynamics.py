@@ -63,14 +63,17 @@ def dynamics_row(label: str, traj: dict, steps: list, limit_m: float) -> dict:
 
 def dynamics_cases(opt):
     """(label, RunConfig) of the compared controllers (same steps, seed and estimator)."""
-    new = dict(horizon=None, points=None, blocks=16, combine="subspace")
+    new = dict(horizon=None, points=None, blocks=None, combine="subspace")
     return [
         ("DMPC, first-round default (Nu = 1, T = 0.16 s, jacobi)",
          opt.config(horizon=paper.HORIZON_S, **paper.MPC)),
-        ("DMPC, default (16 one-period blocks, T = 0.32 s, subspace)", opt.config(**new)),
+        ("DMPC, default (8 blocks of 1,1,1,1,2,2,4,4 periods, T = 0.32 s, subspace)",
+         opt.config(**new)),
         ("DMPC, paper literal (--moves free, jacobi)",
          opt.config(moves="free", horizon=None, combine="jacobi")),
         ("CMPC, default settings", opt.config(controller="cmpc", **new)),
+        ("DMPC, rounds 4–5 default (16 one-period blocks, --blocks 16)",
+         opt.config(**{**new, "blocks": 16})),
     ]
 
 
@@ -145,8 +148,8 @@ def exp_dynamics(model, opt: Options) -> ExperimentResult:
 
 
 def findings(rows) -> list:
-    """``rows``: first-round default, default, paper literal, CMPC, floor."""
-    old, new, cmpc, fl = rows[0], rows[1], rows[3], rows[4]
+    """``rows``: first-round default, default, paper literal, CMPC, 16 even blocks, floor."""
+    old, new, cmpc, even, fl = rows[0], rows[1], rows[3], rows[4], rows[5]
     rms = fl["rms_um"]
     return [
         f"The default DMPC settles at step {new['settle_step']} "
@@ -156,6 +159,11 @@ def findings(rows) -> list:
         f"with {new['iterations_mean']:.2f} iterations per step "
         f"({100 * new['converged_fraction']:.0f} % stopped by the tolerance); the CMPC of the "
         f"same settings settles at step {cmpc['settle_step']}.",
+        f"Before this default (rounds 4–5: 16 one-period blocks, `--blocks 16`): settling step "
+        f"{even['settle_step']}, first-second mean {even['first_second_mean_um']:.2f} µm, final "
+        f"{even['final_rms_um']:.2f} µm, {even['iterations_mean']:.2f} iterations per step "
+        f"({100 * even['converged_fraction']:.0f} % stopped by the tolerance); the 8 uneven "
+        "blocks halve the decision variables an agent and the coordinator handle per step.",
         f"No controller can do better than {fl['first_second_mean_um']:.3f} µm mean RMS over "
         f"t ≤ {fl['window_s']:g} s: the optimal open-loop input sequence with perfect knowledge (a convex problem, "
         f"certified to {fl['floor_gap_um']:.1e} µm; launcher/experiments/floor.py) starts at "

@@ -41,7 +41,7 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
          "paper": None},
         {"statistic": "median max_i ρ_i at the stop [V]", "ours": float(np.nanmedian(rho)),
          "paper": None},
-        {"statistic": "default DMPC (subspace, 16 blocks): mean iterations per step",
+        {"statistic": "default DMPC (subspace, 8 uneven blocks): mean iterations per step",
          "ours": float(sits.mean()), "paper": None},
         {"statistic": "default DMPC: steps stopped by the tolerance", "ours": int(sconv.sum()),
          "paper": None},
@@ -50,8 +50,8 @@ def exp_fig9(model, opt: Options) -> ExperimentResult:
     return ExperimentResult(
         "fig9", "Iterations per step", "Fig. 9", COLUMNS, rows,
         notes=["From the coordinator's step records of the paper's DMPC (eq. 34, ω = 1/6, "
-               "Nu = 1) and of the default DMPC (the subspace combination with 16 one-period "
-               "blocks, docs/design.md section 6). The paper shows the counts as a figure "
+               "Nu = 1) and of the default DMPC (the subspace combination with 8 uneven blocks "
+               "of 1,1,1,1,2,2,4,4 periods, docs/design.md sections 5–6). The paper shows the counts as a figure "
                "without numbers."],
         figures=[fig, fig_sub],
         findings=findings(its, rho, sits, sconv, cfg.pmax, cfg.eps))
