@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import pickle
+import shutil
 
 import numpy as np
 import pytest
@@ -19,6 +20,15 @@ from launcher.system import build_system, load_run_model
 @pytest.fixture(scope="module")
 def model():
     return load_run_model(RunConfig(steps=5))
+
+
+@pytest.fixture(scope="module")
+def warm(model, tmp_path_factory):
+    """(a cache directory the launcher filled for RunConfig(steps=5), the first agent's G and F
+    computed without a cache): built once, copied by the tests that damage it."""
+    d = tmp_path_factory.mktemp("warm")
+    build_system(RunConfig(steps=5), model, cache_dir=d).warm_cache()
+    return d, _first_mpc(build_system(RunConfig(steps=5), model))
 
 
 def test_agents_load_the_launchers_matrices_instead_of_recomputing(model, tmp_path, monkeypatch):
@@ -62,10 +72,10 @@ def _first_mpc(system):
 
 @pytest.mark.parametrize("damage", ["truncate-array", "garbage-json", "other-inputs",
                                     "altered-array", "pickle-in-array", "missing-array"])
-def test_a_damaged_entry_is_recomputed_with_a_warning(model, tmp_path, damage, caplog):
+def test_a_damaged_entry_is_recomputed_with_a_warning(model, warm, tmp_path, damage, caplog):
     cfg = RunConfig(steps=5)
-    build_system(cfg, model, cache_dir=tmp_path).warm_cache()
-    want = _first_mpc(build_system(cfg, model))                  # no cache: the truth
+    shutil.copytree(warm[0], tmp_path, dirs_exist_ok=True)      # the launcher's cache
+    want = warm[1]                                               # no cache: the truth
     for meta in tmp_path.glob("*.json"):
         arrays = sorted(meta.with_suffix("").glob("*.npy"))
         assert arrays, meta
@@ -123,13 +133,13 @@ class _Boom:
 BOOM_DIR = None
 
 
-def test_nothing_read_from_the_cache_runs_code(model, tmp_path):
+def test_nothing_read_from_the_cache_runs_code(model, warm, tmp_path):
     """A crafted pickle in the cache directory (the old format's files, or under the new
     names) is never unpickled: the marker directory its __reduce__ would create stays absent."""
     global BOOM_DIR
     BOOM_DIR = tmp_path / "pwned"
     cfg = RunConfig(steps=5)
-    build_system(cfg, model, cache_dir=tmp_path).warm_cache()
+    shutil.copytree(warm[0], tmp_path, dirs_exist_ok=True)
     payload = pickle.dumps(_Boom())
     for npy in list(tmp_path.glob("*/*.npy")):
         npy.write_bytes(payload)
