@@ -310,6 +310,7 @@ class SubspaceCombiner(Combiner):
         self.stop = stop
         self.tol, self.shared_rtol = float(tol), float(shared_rtol)
         self.fallbacks = 0              # iterations that were Jacobi steps (costs differ)
+        self.stalls = 0                 # coefficient QPs that did worse than the Jacobi step
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
         self.gap_estimate = np.inf      # Φ(U^p) − Φ* estimated (``gap``; inf before p = 2)
         self._last_decrease = None      # Δ_{p−1} of this step (None: no earlier iteration)
@@ -393,7 +394,13 @@ class SubspaceCombiner(Combiner):
             H = D @ Wd.T
             H = 0.5 * (H + H.T)
             x = box_qp(H, D @ g, lo, hi)
-        self.predicted_decrease = -_quad(H, dirs @ g, x)
+        b = dirs @ g
+        jacobi = np.zeros(len(dirs))              # eq. 34 with ω = 1/S: in the span and the box
+        jacobi[:rows.size] = 1.0 / len(self.agents)
+        if _quad(H, b, jacobi) < _quad(H, b, x):  # the QP stalled (degenerate bounds): never
+            x = jacobi                            # take less than the Jacobi step's decrease
+            self.stalls += 1
+        self.predicted_decrease = -_quad(H, b, x)
         self.U = np.clip(U + x @ dirs, self.u_min, self.u_max).reshape(shape)
         self._remember(owner, x, D, Wd, extra)
         self._phi = phi

@@ -282,3 +282,30 @@ def test_dependent_directions_fall_back_to_the_separable_box_qp(monkeypatch):
     before = agents.cost(U)
     U, _, _ = it.combine(agents.proposals(U))          # p = 2: the previous step is extra
     assert U.min() >= LO and U.max() <= HI and agents.cost(U) <= before
+
+
+def test_a_stalled_coefficient_qp_still_takes_the_jacobi_step(monkeypatch):
+    """Where the coefficient QP returns less than the Jacobi step (it stalled on degenerate
+    bounds: seen with 24 agents and 16 blocks, where it returned x = 0 while the agents
+    proposed moves of 150 V, and the gap stop took the zero decrease for convergence), the
+    iteration takes the Jacobi step instead: the cost falls by at least as much, the iterate
+    stays in the box, the stop does not fire, and the stall is counted."""
+    import coordinator.iteration as iteration
+
+    rng = np.random.default_rng(7)
+    sizes, nm = (3, 3, 3), 2
+    G, f, inputs = random_problem(rng, sizes, nm, 4.0)
+    agents = Agents(G, f, inputs, nm)
+    monkeypatch.setattr(iteration, "coefficient_qp", lambda H, b, A, U, lo, hi, x0: x0)
+    monkeypatch.setattr(iteration, "box_qp", lambda H, b, lo, hi: np.zeros(b.size))
+    it = SubspaceCombiner(inputs, sum(sizes), nm)
+    U = it.start_step(0, {i: True for i in inputs})
+    props = agents.proposals(U)
+    w = 1.0 / len(inputs)
+    jacobi = U.copy()
+    for i, r in inputs.items():
+        jacobi[r] += w * (props[i].U - U[r])
+    U1, _, done = it.combine(props)
+    assert agents.cost(U1) <= agents.cost(jacobi) + 1e-9 * abs(agents.cost(jacobi))
+    assert agents.cost(U1) < agents.cost(U) and LO <= U1.min() and U1.max() <= HI
+    assert not done and it.stalls == 1 and it.predicted_decrease > 0
