@@ -384,7 +384,8 @@ class SubspaceCombiner(Combiner):
             H = dirs @ Gdirs.T
             H = 0.5 * (H + H.T)
             try:
-                x = coefficient_qp(H, dirs @ g, dirs, U, self.u_min, self.u_max,
+                b = dirs @ g
+                x = coefficient_qp(H, b, dirs, U, self.u_min, self.u_max,
                                    np.zeros(len(dirs)))
             except np.linalg.LinAlgError:        # (nearly) dependent active constraints
                 extra = []
@@ -393,8 +394,8 @@ class SubspaceCombiner(Combiner):
             lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
             H = D @ Wd.T
             H = 0.5 * (H + H.T)
-            x = box_qp(H, D @ g, lo, hi)
-        b = dirs @ g
+            b = D @ g
+            x = box_qp(H, b, lo, hi)
         jacobi = np.zeros(len(dirs))              # eq. 34 with ω = 1/S: in the span and the box
         jacobi[:rows.size] = 1.0 / len(self.agents)
         if _quad(H, b, jacobi) < _quad(H, b, x):  # the QP stalled (degenerate bounds): never
