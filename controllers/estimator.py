@@ -147,6 +147,18 @@ class StateEstimate:
     d: np.ndarray
 
 
+@dataclass(frozen=True)
+class Prior:
+    """`OffsetFreeKalman.prior`: the filter's prediction of step k before measurement k,
+    ξ⁻ = (z⁻, d⁻), for the input ``u`` (m,) [V] applied over the period (None: no time update,
+    step 0), and its predicted measurement ŷ⁻ = Cy z⁻ + d⁻ (r,) [m]."""
+
+    u: np.ndarray | None
+    z: np.ndarray
+    d: np.ndarray
+    y: np.ndarray
+
+
 def _as_matrix(name: str, A, shape: tuple | None = None) -> np.ndarray:
     A = np.asarray(A, dtype=float)
     if A.ndim != 2:
@@ -360,6 +372,34 @@ class OffsetFreeKalman:
         self._d += corr[self.n_state :]
         self._free = None
         return self.estimate
+
+    def prior(self, u=None) -> Prior:
+        """The prediction ξ⁻ for the input u (m,) [V] over the next period (None: none, the
+        state as it is) and ŷ⁻, without changing the filter: ξ⁻ depends on the input only, so an
+        agent computes it when its step ends for the command it expects (docs/design.md
+        section 7); `commit` then applies it with the measurement's innovation."""
+        if u is None:
+            z = self._z.copy()
+        else:
+            u = self._vector("u", u, self.n_inputs)
+            if self._free is None:
+                self.prepare()
+            z = self._free + self.B @ u
+        return Prior(u=u, z=z, d=self._d.copy(), y=self.Cy @ z + self._d)
+
+    def innovation(self, prior: Prior, y) -> np.ndarray:
+        """ν = y − ŷ⁻ (r,) [m] of measurement y (r,) against ``prior``."""
+        return self._vector("y", y, self.n_obs) - prior.y
+
+    def commit(self, prior: Prior, nu: np.ndarray) -> None:
+        """ξ ← ξ⁻ + L ν: ``prior``'s time update and the measurement update with innovation ν
+        (the same filter as `predict` then `update`, its sums in another order)."""
+        corr = self.gain @ nu
+        self._z = prior.z + corr[: self.n_state]
+        self._d = prior.d + corr[self.n_state :]
+        if prior.u is not None:
+            self._u_prev = prior.u
+        self._free = None
 
     def prepare(self) -> None:
         """The part of the next time update that does not depend on the next input,

@@ -218,6 +218,7 @@ class LocalMPC:
         self._f_own = self._f[self.own_cols]
         self._cz = 0.0
         self._warm = None
+        self._innovation = None       # `use_innovation_form`
 
     def set_state(self, z: np.ndarray, d: np.ndarray | None = None) -> None:
         """Once per step: f = Wᵀ Q̂ (H z + S d − Y_d) and the constant c(z, d) (eq. 43).
@@ -225,13 +226,54 @@ class LocalMPC:
         z (2nr,) the state estimate; d (r_i,) the output-disturbance estimate [m] (offset-free
         prediction, docs/design.md section 7), None for none.
         """
+        self._set_linear(*self.linear_term(z, d))
+
+    def linear_term(self, z: np.ndarray, d: np.ndarray | None = None) -> tuple:
+        """(f, c(z, d)) of eq. 43 at the estimate (z, d), without setting them."""
         cm = self.cost_terms
-        self._f = self.F @ z - self.c
-        self._cz = 0.5 * float(z @ (cm.HQH @ z)) - float(cm.HQy @ z) + 0.5 * cm.yQy
+        f = self.F @ z - self.c
+        cz = 0.5 * float(z @ (cm.HQH @ z)) - float(cm.HQy @ z) + 0.5 * cm.yQy
         if d is not None:
-            self._f += cm.Fd @ d
-            self._cz += float(z @ (cm.HQS @ d)) + 0.5 * float(d @ (cm.SQS * d)) - float(cm.SQy @ d)
+            f += cm.Fd @ d
+            cz += float(z @ (cm.HQS @ d)) + 0.5 * float(d @ (cm.SQS * d)) - float(cm.SQy @ d)
+        return f, cz
+
+    def _set_linear(self, f: np.ndarray, cz: float) -> None:
+        self._f, self._cz = f, cz
         self._f_own = self._f[self.own_cols]      # the own rows of f: once per step, not per solve
+
+    def use_innovation_form(self, gain: np.ndarray) -> None:
+        """Precompute what gives f and c(z, d) after a Kalman measurement update ξ = ξ⁻ + L ν
+        (ξ = (z, d), L = ``gain`` (2nr + r_i, r_i), docs/design.md section 7) from their values
+        at the prior ξ⁻, which is known before the measurement: f and c(ξ) = ½ ξᵀPξ − qᵀξ + ½ Y_dᵀQ̂Y_d
+        are linear and quadratic in ξ, so
+
+            f(ξ⁻ + Lν) = f(ξ⁻) + [F Fd] L ν,
+            c(ξ⁻ + Lν) = c(ξ⁻) + (Pξ⁻ − q)ᵀ L ν + ½ νᵀ (LᵀPL) ν,
+
+        P = [[HᵀQ̂H, HᵀQ̂S], [SᵀQ̂H, SᵀQ̂S]], q = (HᵀQ̂Y_d, SᵀQ̂Y_d): after the measurement only
+        products with the r_i-vector ν remain (`anticipate`, `set_innovation`)."""
+        cm, n = self.cost_terms, self.F.shape[1]
+        Lz, Ld = gain[:n], gain[n:]
+        PL = np.vstack([cm.HQH @ Lz + cm.HQS @ Ld, cm.HQS.T @ Lz + cm.SQS[:, None] * Ld])
+        M = gain.T @ PL
+        self._innovation = (self.F @ Lz + cm.Fd @ Ld, np.ascontiguousarray(PL.T),
+                            0.5 * (M + M.T), Lz.T @ cm.HQy + Ld.T @ cm.SQy)
+
+    def anticipate(self, z: np.ndarray, d: np.ndarray) -> tuple:
+        """(f, c, Lᵀ(Pξ − q)) at the prior ξ⁻ = (z, d): the part of `set_innovation` that does
+        not need the measurement (`use_innovation_form` first)."""
+        f, cz = self.linear_term(z, d)
+        _, PLt, _, Lq = self._innovation
+        return f, cz, PLt[:, :z.size] @ z + PLt[:, z.size:] @ d - Lq
+
+    def set_innovation(self, anticipated: tuple, nu: np.ndarray) -> None:
+        """Set f and c(z, d) at ξ⁻ + L ν from ``anticipated`` (`anticipate` at ξ⁻) and the
+        innovation ν (r_i,) [m]: the same numbers as `set_state` at the updated estimate, to
+        rounding, in O(r_i (mu + r_i)) instead of O(2nr (mu + 2nr))."""
+        K, _, M, _ = self._innovation
+        f, cz, g = anticipated
+        self._set_linear(f + K @ nu, cz + float(g @ nu) + 0.5 * float(nu @ (M @ nu)))
 
     def predicted_vector(self, U_global: np.ndarray) -> np.ndarray:
         """The predicted inputs' moves (m_pred·nm,) taken from a global (m, nm) trajectory."""

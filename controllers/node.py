@@ -41,6 +41,24 @@ class Observer:
         """Between steps: the input-free part of the next time update (`predict`)."""
         self.estimator.prepare()
 
+    @property
+    def innovation_form(self) -> bool:
+        """Whether the estimator gives its prior before the measurement (`OffsetFreeKalman`:
+        the agent then anticipates its MPC's linear term, `AgentNode`)."""
+        return hasattr(self.estimator, "prior")
+
+    def prior(self, u: np.ndarray | None):
+        """The estimator's `Prior` for the applied voltages u (m,) of every actuator (None:
+        step 0, no time update)."""
+        return self.estimator.prior(None if u is None else u[self.input_ids])
+
+    def innovation(self, prior, meas: Measurement) -> np.ndarray:
+        """ν = y − ŷ⁻ of the observation points this model holds."""
+        return self.estimator.innovation(prior, meas.y[self.obs_rows])
+
+    def commit(self, prior, nu: np.ndarray) -> None:
+        self.estimator.commit(prior, nu)
+
 
 class AgentNode:
     """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
@@ -59,6 +77,14 @@ class AgentNode:
         self._pending: Accepted | None = None
         self._todo: Accepted | None = None   # the iteration to answer (`_flush`)
         self._final = (-2, None)     # (k, U) of the last finished step's accepted trajectory
+        # the measurement update in innovation form (docs/design.md section 7): the prior and
+        # the MPC's linear term at it are computed when a step ends, for the expected command;
+        # after the measurement only products with the innovation ν remain on the path
+        self._innovation = observer.innovation_form
+        if self._innovation:
+            mpc.use_innovation_form(observer.estimator.gain)
+        self._ahead = None           # (prior, anticipated linear term) for the next measurement
+        self._uncommitted = None     # (prior, ν) of the last measurement, committed later
         self.proposals_sent = 0
         self.failed_solves = 0
         self._token = None
@@ -100,15 +126,40 @@ class AgentNode:
 
     def _on_measurement(self, meas: Measurement) -> None:
         try:
-            z, d = self.observer.observe(meas)
+            if self._innovation:
+                self._measure(meas)
+            else:
+                z, d = self.observer.observe(meas)
+                self.mpc.set_state(z, d)
         except EstimatorError as e:           # e.g. truth mode without the plant's state
             self.rejects.reject(_EstimatorRejection(str(e)), self._key_meas)
             return
-        self.mpc.set_state(z, d)
         self.k = meas.k
         if self._pending is not None and self._pending.k == self.k:
             pending, self._pending = self._pending, None
             self._on_accepted(pending)
+
+    def _measure(self, meas: Measurement) -> None:
+        """The Kalman update of measurement k and the MPC's linear term at it, from the prior
+        anticipated for the input the plant applied (computed now if it applied another)."""
+        self._commit()
+        u = meas.u if meas.k > 0 else None
+        ahead, self._ahead = self._ahead, None
+        if ahead is None or not _same_input(ahead[0].u, u, self.observer.input_ids):
+            ahead = self._anticipate(u)
+        prior, anticipated = ahead
+        nu = self.observer.innovation(prior, meas)
+        self.mpc.set_innovation(anticipated, nu)
+        self._uncommitted = (prior, nu)       # the filter's own update waits (off the path)
+
+    def _anticipate(self, u: np.ndarray | None) -> tuple:
+        prior = self.observer.prior(u)
+        return prior, self.mpc.anticipate(prior.z, prior.d)
+
+    def _commit(self) -> None:
+        if self._uncommitted is not None:
+            self.observer.commit(*self._uncommitted)
+            self._uncommitted = None
 
     def _on_accepted(self, acc: Accepted) -> None:
         if acc.done:                     # U(t_k): the next step's unshifted alternative
@@ -116,7 +167,12 @@ class AgentNode:
             if self._todo is not None and self._todo.k <= acc.k:
                 self._todo = None        # that step is over: nothing to answer
             if acc.k == self.k:          # the step is over: prepare the next time update
-                self.observer.prepare()
+                if self._innovation:     # for the command the coordinator sends now
+                    self._commit()
+                    s = self.mpc.settings
+                    self._ahead = self._anticipate(np.clip(acc.U[:, 0], s.u_min, s.u_max))
+                else:
+                    self.observer.prepare()
             return
         if acc.k > self.k:
             self._pending = acc          # its measurement has not arrived yet
@@ -145,6 +201,13 @@ class AgentNode:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+
+
+def _same_input(expected: np.ndarray | None, applied: np.ndarray | None, ids) -> bool:
+    """Whether the input a prior was anticipated for is the one the plant applied."""
+    if expected is None or applied is None:
+        return expected is None and applied is None
+    return np.array_equal(expected, applied[ids])
 
 
 class _EstimatorRejection(Exception):

@@ -325,10 +325,10 @@ class CoordinatorNode:
     def _finish(self, converged: bool) -> None:
         u = self.it.command()
         self.in_step = False
-        self._broadcast(self.it.U, done=True)
         self.bus.publish(self._key_cmd,
                          Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
         t_cmd = self._now()
+        self._broadcast(self.it.U, done=True)     # after the command: off the plant's path
         if self._pending_iteration is not None:
             (k, rec), self._pending_iteration = self._pending_iteration, None
             self._publish_record(k, rec)

@@ -291,3 +291,61 @@ def test_an_agent_handed_several_iterations_at_once_answers_only_the_newest():
     assert coord.receive(0) is None                       # the step is over: nothing to answer
     node.handle(acc(3))                                   # a duplicate of an older (k, p): stale
     assert coord.receive(0) is None
+
+
+def test_an_agent_anticipating_its_kalman_update_proposes_what_the_direct_update_gives():
+    """The agent computes its prior and its MPC's linear term when a step ends, for the command
+    it expects (docs/design.md section 7); its proposals equal those of the direct update
+    (`Observer.observe`, `LocalMPC.set_state`) to rounding, also in a step where the plant
+    applied other voltages than the command (then the prior is recomputed)."""
+    from bus_schemas.messages import Accepted, Measurement, Proposal, decode
+    from bus_schemas.transport import Message
+    from controllers.node import AgentNode, Observer
+
+    class Direct(Observer):
+        innovation_form = False
+
+    system = build_system(RunConfig(steps=8))
+    limits = system.limits()
+    nodes, inbox = [], []
+    for kind in (Observer, Direct):
+        bus = InProcBus()
+        obs = system.make_observer(1)
+        node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1),
+                         kind(obs.estimator, obs.obs_rows, obs.input_ids), limits)
+        node.start()
+        ep = bus.endpoint("coordinator")
+        ep.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
+        nodes.append(node)
+        inbox.append(ep)
+    assert nodes[0]._innovation and not nodes[1]._innovation
+    plant = system.make_plant()
+    live = np.ones(len(system.agent_ids), dtype=bool)
+    key_meas, key_acc = keys.measurement(keys.DEFAULT_NAMESPACE), keys.accepted(keys.DEFAULT_NAMESPACE)
+    rng = np.random.default_rng(3)
+    m = plant.measure()
+    n_in, nm = system.model.n_inputs, system.settings.n_moves
+    for k in range(8):
+        meas = Measurement(k=k, t=m.t, y=m.y, u=m.u)
+        U0 = rng.uniform(0.0, 150.0, (n_in, nm))
+        items = [Message(key_meas, meas.encode()),
+                 Message(key_acc, Accepted(k=k, p=0, U=U0, live=live, done=False).encode())]
+        got = []
+        for node, ep in zip(nodes, inbox):
+            node.handle_batch(items)
+            got.append(decode(ep.receive(0).payload, limits, Proposal))
+        fast, direct = got
+        scale = np.abs(direct.cost_accepted)
+        assert abs(fast.cost_accepted - direct.cost_accepted) <= 1e-10 * scale
+        assert abs(fast.cost - direct.cost) <= 1e-10 * scale
+        np.testing.assert_allclose(fast.grad, direct.grad, rtol=0,
+                                   atol=1e-9 * np.abs(direct.grad).max())
+        np.testing.assert_allclose(fast.U, direct.U, rtol=0, atol=1e-6)     # V of 150
+        U = rng.uniform(0.0, 150.0, (n_in, nm))
+        done = Message(key_acc, Accepted(k=k, p=1, U=U, live=live, done=True).encode())
+        for node in nodes:
+            node.handle(done)
+        applied = U[:, 0] if k != 4 else 0.5 * U[:, 0]     # step 4: not the command
+        m = plant.step(applied)
+    assert np.abs(nodes[0].observer.estimator.state - nodes[1].observer.estimator.state).max() \
+        <= 1e-10 * np.abs(nodes[1].observer.estimator.state).max()

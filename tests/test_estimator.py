@@ -190,6 +190,33 @@ def test_prepared_time_update_is_the_same_update(small):
         np.testing.assert_array_equal(prepared.disturbance, plain.disturbance)
 
 
+def test_prior_then_commit_is_the_predict_update_filter(small):
+    """The agent's innovation form (controllers/node.py): the prior for an input, computed
+    before the measurement, then `commit` with ν = y − ŷ⁻, is the filter of `predict` then
+    `update` (to rounding: the sums run in another order); a prior alone changes nothing."""
+    M, C, K, D, obs = small
+    n, m = D.shape
+    rng = np.random.default_rng(11)
+    classic, split = (make_filter(M, C, K, D, obs, PAPER, 5, 0.0) for _ in range(2))
+    for k in range(40):
+        y = rng.standard_normal(obs.size) * 1e-4
+        u = rng.uniform(0.0, 150.0, m) if k else None
+        if u is not None:
+            classic.predict(u)
+            split.prior(rng.uniform(0.0, 150.0, m))      # anticipated another input: unused
+        classic.update(y)
+        prior = split.prior(u)
+        nu = split.innovation(prior, y)
+        np.testing.assert_allclose(nu, y - split.Cy @ prior.z - prior.d, rtol=0, atol=1e-18)
+        split.commit(prior, nu)
+        scale = np.abs(classic.state).max()
+        np.testing.assert_allclose(split.state, classic.state, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(split.disturbance, classic.disturbance, rtol=0,
+                                   atol=1e-12 * np.abs(classic.disturbance).max())
+    with pytest.raises(EstimatorError, match="y"):
+        split.innovation(split.prior(None), np.full(obs.size, np.nan))
+
+
 def test_kalman_offset_free_with_constant_output_offset(small):
     M, C, K, D, obs = small
     n, m = D.shape
