@@ -118,7 +118,9 @@ class AgentNode:
                 self._on_measurement(meas)
         elif item.key == self._key_acc:
             acc = self.rejects.decode(item.payload, self.limits, Accepted, key=item.key)
-            if acc is not None and self.fresh.accept("coordinator", acc.k, acc.p):
+            # (k, p, done) in order: the done message of a step the coordinator ended on its
+            # budget repeats the (k, p) of the iteration it had already broadcast
+            if acc is not None and self.fresh.accept("coordinator", acc.k, 2 * acc.p + acc.done):
                 self._on_accepted(acc)
 
     def tick(self, now: float) -> None:

@@ -349,3 +349,45 @@ def test_an_agent_anticipating_its_kalman_update_proposes_what_the_direct_update
         m = plant.step(applied)
     assert np.abs(nodes[0].observer.estimator.state - nodes[1].observer.estimator.state).max() \
         <= 1e-10 * np.abs(nodes[1].observer.estimator.state).max()
+
+
+def test_an_agent_takes_the_done_message_of_a_step_ended_on_its_budget():
+    """In real time the coordinator ends a step on its budget with the iteration p it already
+    broadcast, so its done message repeats (k, p): the agent must still take it (the step's
+    final trajectory, the unshifted alternative of the next step's first proposal)."""
+    from bus_schemas.messages import Accepted, Measurement, Proposal, decode
+    from bus_schemas.transport import Message
+    from controllers.node import AgentNode
+
+    system = build_system(RunConfig(steps=3))
+    limits = system.limits()
+    bus = InProcBus()
+    node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1), system.make_observer(1),
+                     limits)
+    node.start()
+    coord = bus.endpoint("coordinator")
+    coord.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
+    plant = system.make_plant()
+    live = np.ones(len(system.agent_ids), dtype=bool)
+    key_meas, key_acc = keys.measurement(keys.DEFAULT_NAMESPACE), keys.accepted(keys.DEFAULT_NAMESPACE)
+    shape = (system.model.n_inputs, system.settings.n_moves)
+    m = plant.measure()
+
+    def acc(k, p, U, done=False):
+        return Message(key_acc, Accepted(k=k, p=p, U=U, live=live, done=done).encode())
+
+    node.handle(Message(key_meas, Measurement(k=0, t=m.t, y=m.y, u=m.u).encode()))
+    node.handle(acc(0, 0, np.full(shape, 10.0)))
+    node.handle(acc(0, 1, np.full(shape, 20.0)))
+    final = np.full(shape, 30.0)
+    node.handle(acc(0, 1, final, done=True))              # the budget ended step 0 at p = 1
+    assert node._final[0] == 0 and np.array_equal(node._final[1], final)
+    while coord.receive(0) is not None:
+        pass
+    m = plant.step(final[:, 0])
+    node.handle(Message(key_meas, Measurement(k=1, t=m.t, y=m.y, u=m.u).encode()))
+    node.handle(acc(1, 0, np.full(shape, 40.0)))
+    prop = decode(coord.receive(0).payload, limits, Proposal)
+    assert prop.k == 1 and prop.p == 1 and prop.gshift is not None   # G δ for δ = final − U^0
+    node.handle(acc(0, 1, final, done=True))               # a duplicate is still stale
+    assert coord.receive(0) is None
