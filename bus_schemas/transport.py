@@ -69,6 +69,10 @@ class Transport(Protocol):
     def publish(self, key: str, payload: bytes) -> None:
         """Put ``payload`` on the concrete ``key``."""
 
+    def advertise(self, key: str) -> None:
+        """Declare now that this endpoint will publish on the concrete ``key``, so that its first
+        message does not pay for the declaration (Zenoh: the publisher; idempotent)."""
+
     def subscribe(self, key_expr: str) -> None:
         """Messages on keys matching ``key_expr`` go to this endpoint's inbox."""
 
@@ -295,6 +299,10 @@ class InProcTransport:
         if not isinstance(payload, (bytes, bytearray, memoryview)):
             raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
         self._bus._publish(key, bytes(payload))
+
+    def advertise(self, key: str) -> None:
+        self._check_open()
+        validate_key(key)                 # nothing to declare on the in-process bus
 
     def subscribe(self, key_expr: str) -> None:
         self._check_open()

@@ -504,17 +504,23 @@ class ZenohTransport:
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            with self._lock:
-                self._check_open()
-                pub = self._publishers.get(key)
-                if pub is None:
-                    pub = self.session.declare_publisher(
-                        validate_key(key), express=True,
-                        **publisher_qos(key, self.options.realtime))
-                    self._publishers[key] = pub
+            pub = self._publisher(key)
         if self._closed:
             raise TransportClosed("Zenoh transport is closed")
         pub.put(bytes(payload))
+
+    def advertise(self, key: str) -> None:
+        self._publisher(key)
+
+    def _publisher(self, key: str):
+        with self._lock:
+            self._check_open()
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    validate_key(key), express=True, **publisher_qos(key, self.options.realtime))
+                self._publishers[key] = pub
+            return pub
 
     def subscribe(self, key_expr: str) -> None:
         with self._lock:

@@ -382,9 +382,8 @@ class OffsetFreeKalman:
             z = self._z.copy()
         else:
             u = self._vector("u", u, self.n_inputs)
-            if self._free is None:
-                self.prepare()
-            z = self._free + self.B @ u
+            free = self._free if self._free is not None else self.A @ self._z + self.B_prev @ self._u_prev
+            z = free + self.B @ u
         return Prior(u=u, z=z, d=self._d.copy(), y=self.Cy @ z + self._d)
 
     def innovation(self, prior: Prior, y) -> np.ndarray:

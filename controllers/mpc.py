@@ -275,6 +275,20 @@ class LocalMPC:
         f, cz, g = anticipated
         self._set_linear(f + K @ nu, cz + float(g @ nu) + 0.5 * float(nu @ (M @ nu)))
 
+    def warm_up(self) -> None:
+        """A throwaway proposal at U = u_min that leaves the MPC as it was: a role's first step
+        then finds its matrices in memory (the offline cache maps them on first touch) and
+        every code path run once (docs/design.md section 9, readiness)."""
+        saved = self._f, self._f_own, self._cz, self._warm
+        z, d = np.zeros(self.F.shape[1]), np.zeros(self.cost_terms.Fd.shape[1])
+        if self._innovation is not None:
+            self.set_innovation(self.anticipate(z, d), np.zeros(self._innovation[0].shape[1]))
+        else:
+            self.set_state(z, d)
+        U = np.full((self.n_inputs, self.settings.n_moves), self.settings.u_min)
+        self.solve(U, U)
+        self._f, self._f_own, self._cz, self._warm = saved
+
     def predicted_vector(self, U_global: np.ndarray) -> np.ndarray:
         """The predicted inputs' moves (m_pred·nm,) taken from a global (m, nm) trajectory."""
         return U_global[self.model.input_ids].ravel()

@@ -59,6 +59,12 @@ class Observer:
     def commit(self, prior, nu: np.ndarray) -> None:
         self.estimator.commit(prior, nu)
 
+    def warm_up(self, n_inputs: int) -> None:
+        """Touch the estimator's matrices once (`LocalMPC.warm_up`); its state is unchanged."""
+        if self.innovation_form:
+            self.prior(np.zeros(n_inputs))
+            self.estimator.gain @ np.zeros(self.estimator.n_obs)
+
 
 class AgentNode:
     """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
@@ -93,6 +99,11 @@ class AgentNode:
         self._key_prop = keys.proposal(namespace, self.id)
 
     def start(self) -> None:
+        """Ready before the token: the proposal key declared and one throwaway proposal
+        computed (the first step of a run costs no declaration, page faults or first calls)."""
+        self.bus.advertise(self._key_prop)
+        self.mpc.warm_up()
+        self.observer.warm_up(self.mpc.n_inputs)
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(self._key_acc)
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))

@@ -108,6 +108,8 @@ class CoordinatorNode:
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
         """Subscribe; the liveliness token follows once every agent is seen (readiness)."""
+        for key in (self._key_acc, self._key_cmd, self._key_tel):
+            self.bus.advertise(key)
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(keys.proposals(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))

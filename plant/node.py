@@ -92,6 +92,7 @@ class PlantNode:
 
     # -- wiring ------------------------------------------------------------------------------
     def start(self) -> None:
+        self.bus.advertise(keys.measurement(self.ns))
         self.bus.subscribe(keys.command(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_PLANT, 0))
