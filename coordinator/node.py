@@ -49,9 +49,6 @@ DEADLINE_FLOOR_S = 1.0      # never tighter than the old fixed deadline: under l
                             # load average 13) single iterations of the paper case took 0.8 s
 DEADLINE_WINDOW = 101
 DEADLINE_MIN_SAMPLES = 20
-#: The step budget's forecast of the next iteration (`CoordinatorNode._next_iteration_s`).
-BUDGET_WINDOW = 21
-BUDGET_MIN_SAMPLES = 5
 
 
 class CoordinatorNode:
@@ -93,7 +90,6 @@ class CoordinatorNode:
         self._probe: set = set()                 # suspended agents asked in this step's U^0
         self.adaptive_deadline = bool(adaptive_deadline) and deadline_s is not None
         self._iteration_s: deque = deque(maxlen=DEADLINE_WINDOW)
-        self._later_iterations_s: deque = deque(maxlen=BUDGET_WINDOW)   # `_next_iteration_s`
         self._late_this_iteration = False
         self.ready_timeout_s = float(ready_timeout_s)
         self._t_start = 0.0
@@ -299,23 +295,12 @@ class CoordinatorNode:
             solve_ms={str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
             iteration_ms=1e3 * (now - self.t_iter), stats=self.it.stats()), publish=False)
         self.received, self.costs, self.solve_times = {}, {}, {}
-        if self.it.p >= 2:
-            self._later_iterations_s.append(now - self.t_iter)
         over_budget = (self.step_budget_s is not None
-                       and now - self.t_meas + self._next_iteration_s() > self.step_budget_s)
+                       and now - self.t_meas > self.step_budget_s)
         if done or over_budget or not self.expected:
             self._finish(converged=self.it.converged)
         else:
             self._broadcast(U, done=False)
-
-    def _next_iteration_s(self) -> float:
-        """``--clock realtime``: how long the next iteration is expected to take, the median of
-        the last BUDGET_WINDOW iterations after a step's first (0 until BUDGET_MIN_SAMPLES are
-        in). The step ends when that would cross the budget: an iteration cut off by the budget
-        only takes CPU from the next step, and the command goes out that much earlier."""
-        if len(self._later_iterations_s) < BUDGET_MIN_SAMPLES:
-            return 0.0
-        return float(np.median(self._later_iterations_s))
 
     def _follow_iteration_time(self, seconds: float) -> None:
         """``--clock sim`` without an explicit deadline: the iteration deadline follows the

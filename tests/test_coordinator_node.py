@@ -76,7 +76,7 @@ def test_token_at_once_when_every_agent_is_live():
 
 # ------------------------------------------- liveliness is a claim, a proposal is proof (issue 12)
 def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=1.0,
-          hang_from=0, budget=None):
+          hang_from=0):
     """Plant, coordinator and agents on the in-process bus with a fake clock; agents in
     ``hung`` hold a token but never answer (a SIGSTOPped process, or a stale token) until step
     ``wake_at`` (from step ``hang_from``). Time advances only when nothing is left to deliver
@@ -88,7 +88,7 @@ def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=
     limits = system.limits()
     coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
                             now=clock, steps=steps, deadline_s=deadline,
-                            adaptive_deadline=adaptive, step_budget_s=budget)
+                            adaptive_deadline=adaptive)
     coord.start()
     agents, silent = {}, {}
     for i in system.agent_ids:
@@ -391,30 +391,3 @@ def test_an_agent_takes_the_done_message_of_a_step_ended_on_its_budget():
     assert prop.k == 1 and prop.p == 1 and prop.gshift is not None   # G δ for δ = final − U^0
     node.handle(acc(0, 1, final, done=True))               # a duplicate is still stale
     assert coord.receive(0) is None
-
-
-def test_the_budget_ends_a_step_rather_than_start_an_iteration_it_would_cut_off(monkeypatch):
-    """Real time: each proposal takes 0.7 ms (4.2 ms an iteration of six agents), the step
-    budget is 10 ms. Once the iterations are timed, a step whose next iteration would end after
-    the budget sends its command at once: no step runs past the budget and the agents are never
-    asked for an iteration that is then dropped."""
-    from controllers.node import AgentNode
-
-    clock = FakeClock()
-    flush = AgentNode._flush
-
-    def slow_flush(self):
-        if self._todo is not None and self._todo.k == self.k:
-            clock.t += 0.0007
-        flush(self)
-
-    monkeypatch.setattr(AgentNode, "_flush", slow_flush)
-    system = build_system(RunConfig(steps=30, estimator="truth", noise=0.0, tol=1e-9))
-    coord, plant, _ = _loop(system, clock, 30, deadline=0.01, budget=0.010)
-    assert plant.finished
-    steps = [r for r in coord.records if r["kind"] == "step"]
-    iterations = [r for r in coord.records if r["kind"] == "iteration"]
-    late = [r for r in steps[10:] if r["step_ms"] > 10.0]
-    assert not late, late
-    assert all(r["iterations"] == 2 for r in steps[10:])   # 8.4 ms; a third would end at 12.6
-    assert max(r["iteration_ms"] for r in iterations if r["k"] >= 10) < 5.0
