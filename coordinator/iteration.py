@@ -162,8 +162,8 @@ class Combiner:
         """Agent i's proposed U_i* (m_i, Nu), clipped to the box (it already is, to round-off)."""
         U = getattr(proposal, "U", proposal)
         rows = self.agent_inputs[i]
-        return np.clip(np.asarray(U, dtype=float).reshape(rows.size, self.n_moves),
-                       self.u_min, self.u_max)
+        U = np.asarray(U, dtype=float).reshape(rows.size, self.n_moves)
+        return np.minimum(np.maximum(U, self.u_min), self.u_max)   # np.clip's numbers, cheaper
 
 
 class JacobiCombiner(Combiner):
@@ -445,7 +445,12 @@ class SubspaceCombiner(Combiner):
         P[owner, np.arange(n)] = x[:n]
         S, GS = P @ D, P @ Wd
         for xm, (_, _, (slots, Sm, GSm)) in zip(x[n:], extra):
-            if xm:
+            if not xm:
+                continue
+            if slots.size == 1:                   # a split piece: one row, in place
+                S[slots[0]] += xm * Sm[0]
+                GS[slots[0]] += xm * GSm[0]
+            else:
                 S[slots] += xm * Sm
                 GS[slots] += xm * GSm
         moved = np.flatnonzero(np.abs(S).max(axis=1) > 0)
@@ -528,9 +533,10 @@ def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, l
     runs it once per iteration on its critical path.
     """
     n = b.size
-    cols = np.flatnonzero(np.abs(A).max(axis=0) > 0)
+    cols = np.flatnonzero((A != 0).any(axis=0))
     A_t = np.ascontiguousarray(A[:, cols].T)
-    Hr = np.ascontiguousarray(H + 1e-12 * max(float(np.trace(H)) / n, 1e-300) * np.eye(n))
+    Hr = np.array(H, dtype=float, order="C")          # H + 1e-12 (tr H / n) I
+    Hr.flat[::n + 1] += 1e-12 * max(float(np.trace(H)) / n, 1e-300)
     return _coefficient_qp_kernel(Hr, np.ascontiguousarray(b, dtype=float), A_t,
                                   np.ascontiguousarray(U[cols], dtype=float), float(lo), float(hi),
                                   np.array(x0, dtype=float), int(max_iter))

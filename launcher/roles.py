@@ -177,16 +177,22 @@ def _out_path(args, name: str) -> Path | None:
 PROFILE_ENV = "REFLECTOR_PROFILE_DIR"
 
 
+def _settle_memory() -> None:
+    """Collect once and freeze what the offline build left (~50 000 long-lived objects: a full
+    collection over them takes 13–17 ms, measured in an agent, most of a sampling period), so
+    the collector only ever scans what the loop allocates. Called before a role declares its
+    token: a role that says it is ready has done it (`_serve` repeats it for what start-up
+    allocated since, which is cheap)."""
+    gc.collect()
+    gc.freeze()
+
+
 def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     """Feed ``node`` until ``done()``; returns why it stopped.
 
     With the environment variable ``REFLECTOR_PROFILE_DIR`` set (profiling, issue 6), the loop
     runs under cProfile and leaves ``<dir>/<role>[-<id>].prof`` (pstats format)."""
-    # The offline build leaves ~50 000 long-lived objects; a full collection over them takes
-    # 13-17 ms (measured in an agent), most of a sampling period. Freeze them first so that
-    # the collector only ever scans what the loop allocates.
-    gc.collect()
-    gc.freeze()
+    _settle_memory()
     t_cpu, t_own, t_wall = time.process_time(), time.thread_time(), time.perf_counter()
     try:
         return _serve_profiled(transport, node, stop, args, done, on_item)
@@ -395,6 +401,7 @@ def plant_main(args) -> int:
                      publish_state=cfg.estimator == "truth", clock=cfg.clock,
                      on_coordinator_loss=cfg.on_coordinator_loss,
                      start_timeout_s=_start_timeout(cfg))
+    _settle_memory()
     node.start()
     log.info("plant ready, waiting for the coordinator and agents %s", list(system.agent_ids))
     why = _serve(transport, node, stop, args, lambda: node.finished)
@@ -454,6 +461,7 @@ def coordinator_main(args) -> int:
                            ready_timeout_s=ready_timeout(cfg),
                            adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None)
     node.allow_missing = cfg.allow_missing
+    _settle_memory()
     node.start()
     plant = _Presence("coordinator", {keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant"})
     why = _serve(transport, node, stop, args,
@@ -486,6 +494,7 @@ def agent_main(args) -> int:
     transport.watch_liveliness(keys.alive_all(bus_opts.namespace))
     node = AgentNode(transport, args.id, mpc, observer, system.limits(),
                      namespace=bus_opts.namespace)
+    _settle_memory()
     node.start()
     others = _Presence(f"agent {args.id}", {
         keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant",
