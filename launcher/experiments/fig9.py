@@ -72,5 +72,6 @@ def findings(its, rho, sits, sconv, pmax: int, eps: float) -> list:
             f"The default DMPC's subspace combination needs {sits.mean():.2f} iterations "
             f"per step (max {int(sits.max())}), {int(sconv.sum())} of {sits.size} steps "
             "stopped by its tolerance (the estimated distance to the optimum below "
-            "0.01 % of the cost, `--stop gap`; the others are the saturated first steps, at "
-            "p_max)."]
+            "0.01 % of the cost, `--stop gap`"
+            + ("; the others are the saturated first steps, at p_max)."
+               if sconv.sum() < sits.size else ").")]
