@@ -257,23 +257,30 @@ def test_a_late_agents_actuators_follow_its_last_plan_for_one_horizon_then_the_p
     assert np.abs(u[22:, others]).max() > 1.0              # the live agents go on
 
 
+def _lone_agent(system):
+    """Agent 1 of ``system`` alone on an in-process bus, the endpoint that hears its proposals
+    (the coordinator's), and the plant."""
+    from controllers.node import AgentNode
+
+    bus = InProcBus()
+    node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1), system.make_observer(1),
+                     system.limits())
+    node.start()
+    coord = bus.endpoint("coordinator")
+    coord.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
+    return node, coord, system.make_plant()
+
+
 def test_an_agent_handed_several_iterations_at_once_answers_only_the_newest():
     """A busy host delivers an agent its measurement and two iterations' accepted trajectories
     together (the coordinator went on without it): it answers only the newest, and after the
     step's done message nothing."""
     from bus_schemas.messages import Accepted, Measurement, Proposal, decode
     from bus_schemas.transport import Message
-    from controllers.node import AgentNode
 
     system = build_system(RunConfig(steps=2, estimator="truth", noise=0.0))
-    bus = InProcBus()
     limits = system.limits()
-    node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1), system.make_observer(1),
-                     limits)
-    node.start()
-    coord = bus.endpoint("coordinator")
-    coord.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
-    plant = system.make_plant()
+    node, coord, plant = _lone_agent(system)
     m = plant.measure()
     meas = Measurement(k=0, t=m.t, y=m.y, u=m.u, x_true=np.concatenate([m.x, m.v]))
     U = np.full((system.model.n_inputs, system.settings.n_moves), 20.0)
@@ -357,17 +364,10 @@ def test_an_agent_takes_the_done_message_of_a_step_ended_on_its_budget():
     final trajectory, the unshifted alternative of the next step's first proposal)."""
     from bus_schemas.messages import Accepted, Measurement, Proposal, decode
     from bus_schemas.transport import Message
-    from controllers.node import AgentNode
 
     system = build_system(RunConfig(steps=3))
     limits = system.limits()
-    bus = InProcBus()
-    node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1), system.make_observer(1),
-                     limits)
-    node.start()
-    coord = bus.endpoint("coordinator")
-    coord.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
-    plant = system.make_plant()
+    node, coord, plant = _lone_agent(system)
     live = np.ones(len(system.agent_ids), dtype=bool)
     key_meas, key_acc = keys.measurement(keys.DEFAULT_NAMESPACE), keys.accepted(keys.DEFAULT_NAMESPACE)
     shape = (system.model.n_inputs, system.settings.n_moves)
