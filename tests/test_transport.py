@@ -217,8 +217,14 @@ def test_publish_rejects_wildcards_and_non_bytes():
         ep.publish("dmpc/*/x", b"")
     with pytest.raises(InvalidKeyExpr):
         ep.declare_token("dmpc/alive/**")
+    with pytest.raises(InvalidKeyExpr):
+        ep.advertise("dmpc/*/x")           # a publisher is declared on a concrete key only
     with pytest.raises(TypeError):
         ep.publish("dmpc/x", "text")  # type: ignore[arg-type]
+    ep.advertise("dmpc/x")
+    ep.close()
+    with pytest.raises(TransportClosed):
+        ep.advertise("dmpc/x")
 
 
 def test_liveliness_declare_undeclare_close():

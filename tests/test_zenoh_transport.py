@@ -202,6 +202,7 @@ def test_publish_subscribe_exact_counts(pair):
     b.subscribe(keys.measurement(ns))
     a.subscribe(keys.command(ns))
     handshake(a, b, ns)  # b's subscriptions are known to a once a sees b's token
+    a.advertise(keys.measurement(ns))     # declared ahead (a role's readiness): then used
     sent = []
     for i in range(150):
         key = keys.proposal(ns, 1 + i % 3) if i % 5 else keys.measurement(ns)
