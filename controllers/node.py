@@ -180,8 +180,8 @@ class AgentNode:
             if self._todo is not None and self._todo.k <= acc.k:
                 self._todo = None        # that step is over: nothing to answer
             if acc.k == self.k:          # the step is over: prepare the next time update
-                if self._innovation:     # for the command the coordinator sends now
-                    self._commit()
+                if self._innovation:     # for the command the coordinator sends now,
+                    self._commit()       # clip(U_{:,0}) (`Combiner.command`)
                     s = self.mpc.settings
                     self._ahead = self._anticipate(np.clip(acc.U[:, 0], s.u_min, s.u_max))
                 else:
