@@ -402,8 +402,9 @@ class OffsetFreeKalman:
 
     def prepare(self) -> None:
         """The part of the next time update that does not depend on the next input,
-        A z + B_prev u_prev, computed now (an agent calls it when its step is over, while the
-        plant runs: the product with A is then off the measurement's critical path)."""
+        A z + B_prev u_prev, computed now for `predict` (off the measurement's critical path
+        when called while the plant runs; an agent's innovation form computes the whole prior
+        then instead, `prior`)."""
         self._free = self.A @ self._z + self.B_prev @ self._u_prev
 
     def predict(self, u) -> None:
