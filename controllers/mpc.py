@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -98,6 +99,16 @@ class MPCSettings:
         """(N+1, n_moves) 0/1 map from moves to the input at each prediction point."""
         return input_schedule(self.points, self.eta, self.ts, self.blocks, self.moves,
                               self.block_periods or None)
+
+
+class InnovationTerms(NamedTuple):
+    """`LocalMPC.use_innovation_form`'s products: K = [F F_d] L (mu, r_i), PLt = (P L)ᵀ
+    (r_i, 2nr + r_i), M = LᵀPL (r_i, r_i), Lq = Lᵀq (r_i,)."""
+
+    K: np.ndarray
+    PLt: np.ndarray
+    M: np.ndarray
+    Lq: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -257,23 +268,24 @@ class LocalMPC:
         Lz, Ld = gain[:n], gain[n:]
         PL = np.vstack([cm.HQH @ Lz + cm.HQS @ Ld, cm.HQS.T @ Lz + cm.SQS[:, None] * Ld])
         M = gain.T @ PL
-        self._innovation = (self.F @ Lz + cm.Fd @ Ld, np.ascontiguousarray(PL.T),
-                            0.5 * (M + M.T), Lz.T @ cm.HQy + Ld.T @ cm.SQy)
+        self._innovation = InnovationTerms(K=self.F @ Lz + cm.Fd @ Ld,
+                                           PLt=np.ascontiguousarray(PL.T), M=0.5 * (M + M.T),
+                                           Lq=Lz.T @ cm.HQy + Ld.T @ cm.SQy)
 
     def anticipate(self, z: np.ndarray, d: np.ndarray) -> tuple:
         """(f, c, Lᵀ(Pξ − q)) at the prior ξ⁻ = (z, d): the part of `set_innovation` that does
         not need the measurement (`use_innovation_form` first)."""
         f, cz = self.linear_term(z, d)
-        _, PLt, _, Lq = self._innovation
-        return f, cz, PLt[:, :z.size] @ z + PLt[:, z.size:] @ d - Lq
+        t = self._innovation
+        return f, cz, t.PLt[:, :z.size] @ z + t.PLt[:, z.size:] @ d - t.Lq
 
     def set_innovation(self, anticipated: tuple, nu: np.ndarray) -> None:
         """Set f and c(z, d) at ξ⁻ + L ν from ``anticipated`` (`anticipate` at ξ⁻) and the
         innovation ν (r_i,) [m]: the same numbers as `set_state` at the updated estimate, to
         rounding, in O(r_i (mu + r_i)) instead of O(2nr (mu + 2nr))."""
-        K, _, M, _ = self._innovation
+        t = self._innovation
         f, cz, g = anticipated
-        self._set_linear(f + K @ nu, cz + float(g @ nu) + 0.5 * float(nu @ (M @ nu)))
+        self._set_linear(f + t.K @ nu, cz + float(g @ nu) + 0.5 * float(nu @ (t.M @ nu)))
 
     def warm_up(self) -> None:
         """A throwaway proposal at U = u_min that leaves the MPC as it was: a role's first step
@@ -282,7 +294,7 @@ class LocalMPC:
         saved = self._f, self._f_own, self._cz, self._warm
         z, d = np.zeros(self.F.shape[1]), np.zeros(self.cost_terms.Fd.shape[1])
         if self._innovation is not None:
-            self.set_innovation(self.anticipate(z, d), np.zeros(self._innovation[0].shape[1]))
+            self.set_innovation(self.anticipate(z, d), np.zeros(self._innovation.M.shape[0]))
         else:
             self.set_state(z, d)
         U = np.full((self.n_inputs, self.settings.n_moves), self.settings.u_min)

@@ -59,6 +59,11 @@ class Observer:
     def commit(self, prior, nu: np.ndarray) -> None:
         self.estimator.commit(prior, nu)
 
+    @property
+    def gain(self) -> np.ndarray:
+        """The filter's gain L (2nr + r_i, r_i) (`innovation_form` estimators)."""
+        return self.estimator.gain
+
     def warm_up(self, n_inputs: int) -> None:
         """Touch the estimator's matrices once (`LocalMPC.warm_up`); its state is unchanged."""
         if self.innovation_form:
@@ -88,7 +93,7 @@ class AgentNode:
         # after the measurement only products with the innovation ν remain on the path
         self._innovation = observer.innovation_form
         if self._innovation:
-            mpc.use_innovation_form(observer.estimator.gain)
+            mpc.use_innovation_form(observer.gain)
         self._ahead = None           # (prior, anticipated linear term) for the next measurement
         self._uncommitted = None     # (prior, ν) of the last measurement, committed later
         self.proposals_sent = 0
