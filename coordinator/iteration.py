@@ -317,6 +317,7 @@ class SubspaceCombiner(Combiner):
         self._parts = None              # (slots, S, G S): the last step's pieces by agent
         self._older = None              # the same for the step before
         self._slot = {i: a for a, i in enumerate(self.agents)}
+        self._layouts = {}              # {live ids: `_layout`}
         self._cols = {i: (r[:, None] * n_moves + np.arange(n_moves)).ravel()
                       for i, r in self.agent_inputs.items()}   # agent i's flattened moves
         self._phi = 0.0                 # Φ(U^{p−1}) of the last iteration
@@ -355,32 +356,30 @@ class SubspaceCombiner(Combiner):
         phi = abs(sum(costs) / len(costs))       # Φ(U^{p−1}), the agents' mean
         shape, nm = self.U.shape, self.n_moves
         U = self.U.ravel()
+        rows, cols, owner, starts = self._layout(tuple(ids))
+        # per live actuator (rows of these stacks): its d_ij, its G d_ij and its agent's slot
+        d = np.minimum(np.maximum(np.concatenate([np.ravel(proposals[i].U) for i in ids]),
+                                  self.u_min), self.u_max).reshape(rows.size, nm) - self.U[rows]
+        row_max = np.abs(d).max(axis=1)
+        for i, r in zip(ids, np.maximum.reduceat(row_max, starts)):
+            rho[i] = float(r)
         g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
-        rows, d, Wd, owner = [], [], [], []      # per live actuator: row, d_ij, G d_ij, i
-        for i in ids:
-            r = self.agent_inputs[i]
-            di = self._clipped(i, proposals[i]) - self.U[r]
-            rho[i] = float(np.abs(di).max())
-            g[self._cols[i]] = np.asarray(proposals[i].grad, dtype=float).ravel()
-            rows.append(r)
-            d.append(di)
-            Wd.append(np.asarray(proposals[i].gd, dtype=float).reshape(r.size, -1))
-            owner.append(np.full(r.size, self._slot[i]))
-        rows, d, Wd, owner = (np.concatenate(rows), np.vstack(d), np.vstack(Wd),
-                              np.concatenate(owner))
-        keep = np.abs(d).max(axis=1) > 0
-        rows, d, Wd, owner = rows[keep], d[keep], Wd[keep], owner[keep]
+        g[cols] = np.concatenate([np.ravel(proposals[i].grad) for i in ids])
+        Wd = np.vstack([np.reshape(proposals[i].gd, (-1, U.size)) for i in ids])
+        keep = row_max > 0
+        if not keep.all():
+            rows, d, Wd, owner = rows[keep], d[keep], Wd[keep], owner[keep]
         D = np.zeros((rows.size, U.size))        # the d_ij, flattened on the global moves
         D[np.arange(rows.size)[:, None], rows[:, None] * nm + np.arange(nm)] = d
         extra = self._unshift(ids, proposals) if self.p == 1 else self._memory()
-        if not rows.size and not extra:
+        if not rows.size and extra is None:
             self.predicted_decrease = 0.0
             self._parts = self._older = None
             return rho, True
         dirs, Gdirs = D, Wd
-        if extra:                                # the box of U, from x = 0 (U^{p−1})
-            dirs = np.vstack([D, [e[0] for e in extra]])
-            Gdirs = np.vstack([Wd, [e[1] for e in extra]])
+        if extra is not None:                    # the box of U, from x = 0 (U^{p−1})
+            dirs = np.vstack([D, extra.E])
+            Gdirs = np.vstack([Wd, extra.GE])
             H = dirs @ Gdirs.T
             H = 0.5 * (H + H.T)
             try:
@@ -388,8 +387,8 @@ class SubspaceCombiner(Combiner):
                 x = coefficient_qp(H, b, dirs, U, self.u_min, self.u_max,
                                    np.zeros(len(dirs)))
             except np.linalg.LinAlgError:        # (nearly) dependent active constraints
-                extra = []
-        if not extra:                            # the d_ij alone: a box in x
+                extra = None
+        if extra is None:                        # the d_ij alone: a box in x
             dirs, Gdirs = D, Wd
             lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
             H = D @ Wd.T
@@ -423,55 +422,68 @@ class SubspaceCombiner(Combiner):
         self.gap_estimate = decrease * r / (1.0 - r)
         return self.gap_estimate <= self.tol * phi
 
-    def _memory(self) -> list:
-        """[(s, G s, pieces)] at p > 1, ``pieces`` (slots, S, G S) the direction's parts on the
-        rows of the agents ``self.agents[slots]``: the last step split by agent and the step
-        before as one direction; once the last iteration's gain was below ``_TAIL`` of Φ, the
-        last step as one direction only (tiny split pieces carry more rounding than step)."""
-        if self._parts is None:
-            return []
-        if self.predicted_decrease <= _TAIL * self._phi:
-            return [_joint(self._parts)]
-        slots, S, GS = self._parts
-        out = [(S[j], GS[j], (slots[j:j + 1], S[j:j + 1], GS[j:j + 1]))
-               for j in range(slots.size)]
-        return out + ([_joint(self._older)] if self._older is not None else [])
+    def _layout(self, ids: tuple) -> tuple:
+        """(rows, cols, owner, starts) of the live agents ``ids``: their actuators' global rows,
+        their flattened moves, each row's agent slot, and where each agent's rows start."""
+        lay = self._layouts.get(ids)
+        if lay is None:
+            sizes = [self.agent_inputs[i].size for i in ids]
+            lay = self._layouts[ids] = (
+                np.concatenate([self.agent_inputs[i] for i in ids]),
+                np.concatenate([self._cols[i] for i in ids]),
+                np.repeat([self._slot[i] for i in ids], sizes),
+                np.cumsum([0] + sizes[:-1]))
+        return lay
 
-    def _remember(self, owner, x, D, Wd, extra) -> None:
+    def _memory(self) -> "_Extra | None":
+        """The extra directions at p > 1: the last step split by agent and the step before as
+        one direction; once the last iteration's gain was below ``_TAIL`` of Φ, the last step
+        as one direction only (tiny split pieces carry more rounding than step)."""
+        if self._parts is None:
+            return None
+        if self.predicted_decrease <= _TAIL * self._phi:
+            return _Extra.joint(self._parts)
+        slots, S, GS = self._parts
+        split = _Extra(S, GS, slots, None)
+        return split if self._older is None else split.then(_Extra.joint(self._older))
+
+    def _remember(self, owner, x, D, Wd, extra: "_Extra | None") -> None:
         """Split this iteration's step by agent: the d_ij by their owner's slot, the extra
         directions by their pieces."""
         n = owner.size
         P = np.zeros((len(self.agents), n))       # P[a, j] = x_j where d_j is agent a's
         P[owner, np.arange(n)] = x[:n]
         S, GS = P @ D, P @ Wd
-        for xm, (_, _, (slots, Sm, GSm)) in zip(x[n:], extra):
-            if not xm:
-                continue
-            if slots.size == 1:                   # a split piece: one row, in place
-                S[slots[0]] += xm * Sm[0]
-                GS[slots[0]] += xm * GSm[0]
-            else:
-                S[slots] += xm * Sm
-                GS[slots] += xm * GSm
+        if extra is not None:
+            n_split = extra.slots.size            # one row per slot: no slot twice
+            if n_split:
+                xs = x[n:n + n_split, None]
+                S[extra.slots] += xs * extra.E[:n_split]
+                GS[extra.slots] += xs * extra.GE[:n_split]
+            if extra.pieces is not None and x[-1]:
+                slots, Sm, GSm = extra.pieces
+                S[slots] += x[-1] * Sm
+                GS[slots] += x[-1] * GSm
         moved = np.flatnonzero(np.abs(S).max(axis=1) > 0)
         self._older = self._parts if self.p > 1 else None
         self._parts = (moved, S[moved], GS[moved]) if moved.size else None
 
-    def _unshift(self, ids, proposals) -> list:
-        """[(δ_i, G δ_i, pieces)] for every agent i that sent ``gshift`` = G_{:,i} δ_i,
-        δ_i = U_i(t_{k−1}) − U_i^0 (flattened, global rows)."""
-        out = []
+    def _unshift(self, ids, proposals) -> "_Extra | None":
+        """δ_i and G δ_i for every agent i that sent ``gshift`` = G_{:,i} δ_i, δ_i = U_i(t_{k−1})
+        − U_i^0 (flattened, global rows), one split direction per agent."""
+        delta = (self.previous - self.U).ravel()
+        E, GE, slots = [], [], []
         for i in ids:
             gshift = getattr(proposals[i], "gshift", None)
-            if gshift is None:
+            cols = self._cols[i]
+            if gshift is None or not np.abs(delta[cols]).max() > 0:
                 continue
-            rows = self.agent_inputs[i]
-            delta = np.zeros_like(self.U)
-            delta[rows] = self.previous[rows] - self.U[rows]
-            if np.abs(delta).max() > 0:
-                s, Gs = delta.ravel(), np.asarray(gshift, dtype=float).ravel()
-                out.append((s, Gs, (np.array([self._slot[i]]), s[None], Gs[None])))
-        return out
+            s = np.zeros(delta.size)
+            s[cols] = delta[cols]
+            E.append(s)
+            GE.append(np.ravel(gshift))
+            slots.append(self._slot[i])
+        return _Extra(np.array(E), np.array(GE), np.array(slots, dtype=int), None) if E else None
 
     def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
@@ -502,9 +514,26 @@ DEFAULT_TOL = {"gap": 1e-4, "decrease": 1.2e-3}
 _RATIO_MAX = 0.95
 
 
-def _joint(pieces) -> tuple:
-    """(s, G s, pieces): the direction that is the sum of its pieces (slots, S, G S)."""
-    return pieces[1].sum(axis=0), pieces[2].sum(axis=0), pieces
+class _Extra(NamedTuple):
+    """The subspace rule's directions beyond the d_ij: E (n, N) and their G-products GE; the
+    first ``slots.size`` rows are split pieces, row a on the rows of agent slot ``slots[a]``;
+    ``pieces`` (slots, S, G S): the last row is the sum of these pieces (a joint direction)."""
+
+    E: np.ndarray
+    GE: np.ndarray
+    slots: np.ndarray
+    pieces: tuple | None
+
+    @classmethod
+    def joint(cls, pieces) -> "_Extra":
+        """The one direction that is the sum of its pieces (slots, S, G S)."""
+        return cls(pieces[1].sum(axis=0)[None], pieces[2].sum(axis=0)[None],
+                   np.zeros(0, dtype=int), pieces)
+
+    def then(self, joint: "_Extra") -> "_Extra":
+        """These split pieces followed by one joint direction."""
+        return _Extra(np.vstack([self.E, joint.E]), np.vstack([self.GE, joint.GE]), self.slots,
+                      joint.pieces)
 
 
 def _quad(H: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:

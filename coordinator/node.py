@@ -283,24 +283,28 @@ class CoordinatorNode:
                 or not self.expected <= self.received.keys():
             return
         U, rho, done = self.it.combine(self.received)
+        now = self._now()
         rho_max = max(rho.values(), default=0.0)
         self.rho_history.append(rho_max)
-        now = self._now()
-        self._follow_iteration_time(now - self.t_iter)
-        # every iteration is recorded; only the step's last one goes on the bus, after the
-        # command (`_finish`): no telemetry encoding or publishing between two iterations
-        self._pending_iteration = self.k, self._record(CoordinatorIteration(
-            p=self.it.p, rho_max=rho_max,
-            cost={str(i): float(c) for i, c in self.costs.items()},
-            solve_ms={str(i): 1e3 * float(s) for i, s in self.solve_times.items()},
-            iteration_ms=1e3 * (now - self.t_iter), stats=self.it.stats()), publish=False)
+        iteration = (self.it.p, rho_max, self.costs, self.solve_times, now - self.t_iter)
         self.received, self.costs, self.solve_times = {}, {}, {}
         over_budget = (self.step_budget_s is not None
                        and now - self.t_meas > self.step_budget_s)
         if done or over_budget or not self.expected:
-            self._finish(converged=self.it.converged)
+            self._finish(converged=self.it.converged, iteration=iteration)
         else:
             self._broadcast(U, done=False)
+            self._keep_iteration(*iteration)     # the bookkeeping: after the broadcast
+
+    def _keep_iteration(self, p, rho_max, costs, solve_times, seconds) -> None:
+        """Record an iteration (every one is; only the step's last goes on the bus, after the
+        command, `_finish`: no telemetry encoding or publishing between two iterations)."""
+        self._follow_iteration_time(seconds)
+        self._pending_iteration = self.k, self._record(CoordinatorIteration(
+            p=p, rho_max=rho_max,
+            cost={str(i): float(c) for i, c in costs.items()},
+            solve_ms={str(i): 1e3 * float(s) for i, s in solve_times.items()},
+            iteration_ms=1e3 * seconds, stats=self.it.stats()), publish=False)
 
     def _follow_iteration_time(self, seconds: float) -> None:
         """``--clock sim`` without an explicit deadline: the iteration deadline follows the
@@ -312,8 +316,11 @@ class CoordinatorNode:
             return
         self._iteration_s.append(seconds)
         if len(self._iteration_s) >= DEADLINE_MIN_SAMPLES:
-            self.deadline_s = max(DEADLINE_FLOOR_S,
-                                  DEADLINE_FACTOR * float(np.median(self._iteration_s)))
+            if DEADLINE_FACTOR * max(self._iteration_s) <= DEADLINE_FLOOR_S:
+                self.deadline_s = DEADLINE_FLOOR_S      # (the median's value; cheaper)
+            else:
+                self.deadline_s = max(DEADLINE_FLOOR_S,
+                                      DEADLINE_FACTOR * float(np.median(self._iteration_s)))
 
     def _broadcast(self, U: np.ndarray, done: bool) -> None:
         live = self._live_mask
@@ -324,13 +331,17 @@ class CoordinatorNode:
         self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
 
-    def _finish(self, converged: bool) -> None:
+    def _finish(self, converged: bool, iteration: tuple | None = None) -> None:
+        """Send the command, then the done message, then the bookkeeping (``iteration``: the
+        step's last iteration, `_keep_iteration`'s arguments, when it ends the step)."""
         u = self.it.command()
         self.in_step = False
         self.bus.publish(self._key_cmd,
                          Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
         t_cmd = self._now()
         self._broadcast(self.it.U, done=True)     # after the command: off the plant's path
+        if iteration is not None:
+            self._keep_iteration(*iteration)
         if self._pending_iteration is not None:
             (k, rec), self._pending_iteration = self._pending_iteration, None
             self._publish_record(k, rec)
