@@ -475,3 +475,80 @@ def test_the_coordinator_takes_early_answers_to_its_warm_start_and_only_to_it():
     assert node.in_step and set(node.received) == set(first)
     answer(last, 1, trajectory_digest(U1))
     assert not node.in_step and node.records[-1]["kind"] == "step" and node.records[-1]["k"] == 1
+
+
+def test_the_warm_start_is_broadcast_only_to_agents_that_cannot_compute_it():
+    """U^0 goes on the bus only when some agent asked did not answer the last step (it may
+    lack U(t_{k−1})), a suspended agent is probed, U^0 is not the plain warm start, or an
+    answer came for another U^0 (then at once)."""
+    from bus_schemas.messages import Accepted, Measurement, Proposal, decode
+    from bus_schemas.transport import LivelinessEvent, Message
+
+    system = build_system(RunConfig(steps=8, estimator="truth", noise=0.0))
+    limits = system.limits()
+    bus, clock = InProcBus(), FakeClock()
+    node = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+                           now=clock, deadline_s=1.0)
+    node.start()
+    watch = bus.endpoint("agents")
+    watch.subscribe(keys.accepted(keys.DEFAULT_NAMESPACE))
+    for i in system.agent_ids:
+        node.handle(LivelinessEvent(keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, i), True))
+    nm, ids = limits.n_moves, list(system.agent_ids)
+
+    def step(k, answering, base=None):
+        """Measurement k, answers to U^0 of ``answering``; the U^0 broadcasts seen."""
+        m = Measurement(k, 0.02 * k, np.zeros(limits.n_obs), np.zeros(limits.n_inputs), None)
+        node.handle(Message(keys.measurement(keys.DEFAULT_NAMESPACE), m.encode()))
+        U0 = node.it.U.copy()
+        for i in answering:
+            prop = Proposal(agent_id=i, k=k, p=1, U=U0[node.it.agent_inputs[i]], cost=1.0,
+                            status="SOLVED", solver_iterations=1, solve_time_s=1e-4,
+                            base=trajectory_digest(U0) if base is None else base)
+            node.handle(Message(keys.proposal(keys.DEFAULT_NAMESPACE, i), prop.encode()))
+        seen = []
+        while (item := watch.receive(0)) is not None:
+            acc = decode(item.payload, limits, Accepted)
+            if acc.p == 0 and not acc.done:
+                seen.append(acc.k)
+        return seen
+
+    assert step(0, ids) == [0]                   # the first step: nobody holds U(t_{−1})
+    assert not node.in_step
+    assert step(1, ids) == []                    # all answered step 0: they compute U^0
+    assert step(2, ids[:-1]) == []               # the last one hangs ...
+    clock.t += 1.5
+    node.tick(clock())                           # ... misses the deadline: suspended
+    assert not node.in_step and ids[-1] in node.suspended
+    assert step(3, ids) == [3]                   # probed: U^0 on the bus
+    assert step(4, ids) == [4]                   # it answered the probe only: told again
+    assert step(5, ids) == []
+    assert step(6, ids[:1], base=12345) == [6]   # an answer for another U^0: told at once
+    assert node.in_step and not node.received
+
+
+def test_an_agent_whose_done_message_comes_after_the_measurement_answers_then():
+    """Measurement k (the plant) and the done message of step k − 1 (the coordinator) come from
+    different publishers and may cross: the agent answers U^0 when the done message is in."""
+    from bus_schemas.messages import Accepted, Measurement, Proposal, decode
+    from bus_schemas.transport import Message
+
+    system = build_system(RunConfig(steps=3))
+    limits = system.limits()
+    node, coord, plant = _lone_agent(system)
+    live = np.ones(len(system.agent_ids), dtype=bool)
+    key_meas, key_acc = keys.measurement(keys.DEFAULT_NAMESPACE), keys.accepted(keys.DEFAULT_NAMESPACE)
+    shape = (system.model.n_inputs, system.settings.n_moves)
+    m = plant.measure()
+    node.handle(Message(key_meas, Measurement(k=0, t=m.t, y=m.y, u=m.u).encode()))
+    node.handle(Message(key_acc, Accepted(k=0, p=0, U=np.zeros(shape), live=live,
+                                          done=False).encode()))
+    assert decode(coord.receive(0).payload, limits, Proposal).k == 0
+    final = np.full(shape, 60.0)
+    m = plant.step(final[:, 0])
+    node.handle(Message(key_meas, Measurement(k=1, t=m.t, y=m.y, u=m.u).encode()))
+    assert coord.receive(0) is None                        # no U(t_0) yet: nothing to answer
+    node.handle(Message(key_acc, Accepted(k=0, p=1, U=final, live=live, done=True).encode()))
+    U0 = warm_start(final, shift_moves_for(system.settings), shift_map_for(system.settings))
+    prop = decode(coord.receive(0).payload, limits, Proposal)
+    assert (prop.k, prop.p, prop.base) == (1, 1, trajectory_digest(U0))
