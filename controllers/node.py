@@ -194,10 +194,6 @@ class AgentNode:
             self._final = (acc.k, acc.U)
             if self._todo is not None and self._todo[0] <= acc.k:
                 self._todo = None        # that step is over: nothing to answer
-            if (acc.k == self.k - 1 and self._todo is None
-                    and (self._answered is None or self._answered[0] < self.k)):
-                # it came after measurement k (another publisher): answer U^0 now
-                self._todo = (self.k, 0, warm_start(acc.U, *self._shift))
             if acc.k == self.k:          # the step is over: prepare the next time update
                 if self._innovation:     # for the command the coordinator sends now,
                     self._commit()       # clip(U_{:,0}) (`Combiner.command`)

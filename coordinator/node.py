@@ -39,7 +39,7 @@ from bus_schemas.telemetry import (AgentAlive, AgentAnswered, AgentDead, AgentEv
                                    AgentMissingAtStart, CoordinatorIteration, CoordinatorStep,
                                    StepRecord)
 from bus_schemas.transport import LivelinessEvent, Message
-from coordinator.iteration import Combiner, warm_start
+from coordinator.iteration import Combiner
 
 log = logging.getLogger(__name__)
 
@@ -103,9 +103,6 @@ class CoordinatorNode:
         self._proposal_sender = {keys.proposal(namespace, i): i for i in self.it.agents}
         self._live_mask = np.ones(len(self.it.agents), dtype=bool)
         self._base = 0                           # digest of the U^{p−1} broadcast last
-        self._told = False                       # this step's U^0 was broadcast
-        self._answered: set = set()              # agents whose proposal was taken this step
-        self._synced: set = set()                # those of the last step (they hold its U)
         self._early: dict = {}                   # {agent id: proposal} for the next step's U^0
         self._pending_iteration = None           # (k, the step's last iteration record),
                                                  # published after the command (`_finish`)
@@ -251,15 +248,7 @@ class CoordinatorNode:
         self.late_agents = set()
         self.in_step = True
         self.rho_history = []
-        synced, self._answered = self._synced, set()
-        if (self.expected and self.expected <= synced and not self._probe
-                and np.array_equal(U0, warm_start(self.it.previous, self.it.shift_moves,
-                                                  self.it.shift_map))):
-            # every agent asked answered step k−1, so holds U(t_{k−1}) from its done message
-            # and answers this U^0 on the measurement: it is not broadcast (section 6)
-            self.t_iter, self._base, self._told = self._now(), trajectory_digest(U0), False
-        else:
-            self._broadcast(U0, done=False)
+        self._broadcast(U0, done=False)
         if not self.expected:                # nobody to ask: the failure policy decides
             self._finish(converged=False)
         early, self._early = self._early, {}
@@ -298,13 +287,9 @@ class CoordinatorNode:
     def _take(self, prop: Proposal) -> None:
         """A proposal for this iteration, from an agent asked, for the U^{p−1} accepted."""
         if (not self.in_step or prop.k != self.k or prop.p != self.it.p + 1
-                or prop.agent_id not in self.expected or prop.agent_id in self.received):
-            return                            # stale, duplicate, or from a dropped agent
-        if prop.base and prop.base != self._base:
-            if self.it.p == 0 and not self._told:  # it computed another U^0: tell them all
-                self._broadcast(self.it.U, done=False)
-            return                            # for another U^{p−1}
-        self._answered.add(prop.agent_id)
+                or prop.agent_id not in self.expected or prop.agent_id in self.received
+                or (prop.base and prop.base != self._base)):
+            return            # stale, duplicate, from a dropped agent, or for another U^{p−1}
         self.received[prop.agent_id] = prop
         self.costs[prop.agent_id] = prop.cost
         self.solve_times[prop.agent_id] = prop.solve_time_s
@@ -362,7 +347,6 @@ class CoordinatorNode:
         self.t_iter = self._now()
         if not done:
             self._base = trajectory_digest(U)    # what the proposals must answer (`_take`)
-            self._told = True
         self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
 
@@ -375,7 +359,6 @@ class CoordinatorNode:
                          Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
         t_cmd = self._now()
         self._broadcast(self.it.U, done=True)     # after the command: off the plant's path
-        self._synced = self._answered             # they hold U(t_k) now
         if iteration is not None:
             self._keep_iteration(*iteration)
         if self._pending_iteration is not None:
