@@ -6,11 +6,10 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
   displacements y (r,) [m], applied voltages u (m,) [V], optional true state
   x_true (n_true,) (None when the plant does not share it).
 - ``Proposal(agent_id, k, p, U, cost, status, solver_iterations, solve_time_s, grad, gd,
-  cost_accepted, gshift, base)``: agent i -> coordinator.
+  cost_accepted, gshift)``: agent i -> coordinator.
   Agent i's proposed trajectory U_i^{p*} (m_i, Nu) [V] for iteration p of step k, its
   objective value, the QP status string, the solver's iterations (active-set steps, or
-  Lemke pivots; the wire key is "pivots") and solve time [s]; ``base`` the
-  `trajectory_digest` of the U^{p−1} it answers.
+  Lemke pivots; the wire key is "pivots") and solve time [s].
 - ``Accepted(k, p, U, live, done)``: coordinator -> agents. The accepted trajectories
   U^p (m, Nu) [V] of all agents stacked in agent order, the live mask (S,) and whether the
   iteration of step k has ended. **p = 0 means "start of step k"**: U^0 is the warm start
@@ -45,7 +44,6 @@ from __future__ import annotations
 import logging
 import math
 import re
-import zlib
 from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field, fields
 from functools import partial
@@ -55,13 +53,11 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 3     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination)
-                       # 3: and base, the digest of the U^{p−1} it answers
+SCHEMA_VERSION = 2     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination)
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
 MAX_SOLVER_ITERATIONS = 2**31 - 1
-DIGEST_MAX = 2**32 - 1  # `trajectory_digest` values: 0 .. 2**32 − 1
 DEFAULT_MAX_BYTES = 4 * 1024 * 1024  # 4 MiB
 
 # Telemetry bounds.
@@ -553,12 +549,6 @@ def _codec(cls: type) -> type:
     return cls
 
 
-def trajectory_digest(U: np.ndarray) -> int:
-    """A 32-bit digest (CRC-32) of a trajectory's float64 bytes: equal trajectories, bit for
-    bit, have equal digests (Proposal.base). Not a security check (the ACL is, section 9)."""
-    return zlib.crc32(np.ascontiguousarray(U, dtype=np.float64).data)
-
-
 # ------------------------------------------------------------------------------ messages
 
 def _field_equal(a: Any, b: Any) -> bool:
@@ -642,10 +632,7 @@ class Proposal(_MessageBase):
     direction d_i = U_i* − U_i^{p−1} restricted to each own actuator j (global rows), and
     ``cost_accepted`` Φ_i(U^{p−1}); ``grad`` and ``gd`` None: no such data (the coordinator
     then combines that iteration by eq. 34). ``gshift`` (m, Nu), at p = 1 only: G_{:,i} δ_i for
-    δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift.
-    ``base``: `trajectory_digest` of the U^{p−1} the proposal answers (0: not given), so
-    that the coordinator takes it only for the U^{p−1} it accepted (an agent may answer a
-    step's warm start before the coordinator broadcasts it, docs/design.md section 6)."""
+    δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift."""
 
     agent_id: int = _field(_AGENT_ID)
     k: int = _field(_STEP)
@@ -661,8 +648,6 @@ class Proposal(_MessageBase):
     cost_accepted: float = _field(_REAL, default=0.0)
     gshift: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True),
                                        default=None)
-    base: int = _field(_count(DIGEST_MAX), default=0)
-
 
     SCHEMA: ClassVar[str] = "proposal"
 

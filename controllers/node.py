@@ -6,22 +6,17 @@ its state estimate (driven by the voltages the plant applied, measured by the DI
 observation points its model holds) and sets its MPC's state; on accepted trajectories
 (k, p, not done) with itself live it solves its LCP and publishes proposal p + 1. Accepted
 messages that arrive before their measurement wait for it (the two come from different
-publishers and may cross on the bus). With the last step's final trajectory in hand, an agent
-answers the step's warm start U^0 on the measurement itself, computed as the coordinator
-computes it (`warm_start`): the proposal's ``base`` digest tells the coordinator which U^0 it
-answers, and the agent answers the broadcast U^0 only if it is another (section 6).
+publishers and may cross on the bus).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from bus_schemas import keys
-from bus_schemas.messages import (Accepted, Limits, Measurement, Proposal, RejectCounter,
-                                  StaleFilter, trajectory_digest)
+from bus_schemas.messages import Accepted, Limits, Measurement, Proposal, RejectCounter, StaleFilter
 from bus_schemas.transport import Message
 from controllers.estimator import EstimatorError
 from controllers.mpc import LocalMPC
-from coordinator.iteration import shift_map_for, shift_moves_for, warm_start
 
 
 class Observer:
@@ -91,11 +86,8 @@ class AgentNode:
         self.fresh = StaleFilter()
         self.k = -1                  # step of the last measurement used
         self._pending: Accepted | None = None
-        self._todo = None            # (k, p, U^p): the iteration to answer (`_flush`)
-        self._answered = None        # (k, p, digest of U^p) of the last proposal sent
+        self._todo: Accepted | None = None   # the iteration to answer (`_flush`)
         self._final = (-2, None)     # (k, U) of the last finished step's accepted trajectory
-        s = mpc.settings             # the coordinator's warm start (coordinator/iteration.py)
-        self._shift = (shift_moves_for(s), shift_map_for(s))
         # the measurement update in innovation form (docs/design.md section 7): the prior and
         # the MPC's linear term at it are computed when a step ends, for the expected command;
         # after the measurement only products with the innovation ν remain on the path
@@ -164,8 +156,6 @@ class AgentNode:
         if self._pending is not None and self._pending.k == self.k:
             pending, self._pending = self._pending, None
             self._on_accepted(pending)
-        elif self._final[0] == self.k - 1:   # answer the warm start before it is broadcast
-            self._todo = (self.k, 0, warm_start(self._final[1], *self._shift))
 
     def _measure(self, meas: Measurement) -> None:
         """The Kalman update of measurement k and the MPC's linear term at it, from the prior
@@ -192,7 +182,7 @@ class AgentNode:
     def _on_accepted(self, acc: Accepted) -> None:
         if acc.done:                     # U(t_k): the next step's unshifted alternative
             self._final = (acc.k, acc.U)
-            if self._todo is not None and self._todo[0] <= acc.k:
+            if self._todo is not None and self._todo.k <= acc.k:
                 self._todo = None        # that step is over: nothing to answer
             if acc.k == self.k:          # the step is over: prepare the next time update
                 if self._innovation:     # for the command the coordinator sends now,
@@ -207,28 +197,22 @@ class AgentNode:
             return
         if acc.k < self.k or not acc.live[self.id - 1]:
             return
-        done = self._answered
-        if done is not None and done[:2] == (acc.k, acc.p) and done[2] == trajectory_digest(acc.U):
-            return                       # answered already: the warm start it computed itself
-        self._todo = (acc.k, acc.p, acc.U)
+        self._todo = acc
 
     def _flush(self) -> None:
         """Answer the iteration of ``_todo`` (if it is still this step's) with a proposal."""
-        todo, self._todo = self._todo, None
-        if todo is None or todo[0] != self.k:
+        acc, self._todo = self._todo, None
+        if acc is None or acc.k != self.k:
             return
-        k, p, U = todo
-        alt = self._final[1] if p == 0 and self._final[0] == k - 1 else None
-        prop = self.mpc.solve(U, alt)
+        alt = self._final[1] if acc.p == 0 and self._final[0] == acc.k - 1 else None
+        prop = self.mpc.solve(acc.U, alt)
         if prop.status != "SOLVED":
             self.failed_solves += 1
-        base = trajectory_digest(U)
-        msg = Proposal(agent_id=self.id, k=k, p=p + 1, U=prop.U, cost=prop.cost,
+        msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
                        status=prop.status, solver_iterations=prop.iterations,
                        solve_time_s=prop.solve_time_s, grad=prop.grad, gd=prop.gd,
-                       cost_accepted=prop.cost_accepted, gshift=prop.gshift, base=base)
+                       cost_accepted=prop.cost_accepted, gshift=prop.gshift)
         self.bus.publish(self._key_prop, msg.encode())
-        self._answered = (k, p, base)
         self.proposals_sent += 1
 
     def close(self) -> None:

@@ -93,8 +93,15 @@ class Combiner:
         self.k, self.p = int(k), 0
         self.converged, self.residual = False, 0.0
         self.live = {i: bool(live.get(i, False)) for i in self.agents}
-        self.previous = self.U                                # U(t_{k−1}), before the shift
-        self.U = warm_start(self.U, self.shift_moves, self.shift_map)
+        U = self.previous = self.U                            # U(t_{k−1}), before the shift
+        if self.shift_map is not None:
+            U = U @ self.shift_map.T
+        elif self.shift_moves >= self.n_moves:
+            U = np.repeat(U[:, -1:], self.n_moves, axis=1)
+        elif self.shift_moves > 0:
+            U = np.concatenate([U[:, self.shift_moves:],
+                                np.repeat(U[:, -1:], self.shift_moves, axis=1)], axis=1)
+        self.U = U.copy()
         for i in self.dead_agents():
             if i not in following:
                 self.U[self.agent_inputs[i]] = self._failed_value(i)
@@ -157,22 +164,6 @@ class Combiner:
         rows = self.agent_inputs[i]
         U = np.asarray(U, dtype=float).reshape(rows.size, self.n_moves)
         return np.minimum(np.maximum(U, self.u_min), self.u_max)   # np.clip's numbers, cheaper
-
-
-def warm_start(U: np.ndarray, shift_moves: int, shift_map: np.ndarray | None = None) -> np.ndarray:
-    """U^0 of a step from the previous step's accepted U(t_{k−1}) (m, Nu), before any failure
-    policy (section 6, step 2): shifted by ``shift_moves`` moves (the last move repeated; ≥ Nu:
-    the last move everywhere; 0: unshifted) or, uneven blocks, by ``shift_map`` (`shift_map_for`).
-    A new array. The agents compute it too, to start a step on its measurement (section 6)."""
-    n_moves = U.shape[1]
-    if shift_map is not None:
-        return U @ shift_map.T
-    if shift_moves >= n_moves:
-        return np.repeat(U[:, -1:], n_moves, axis=1)
-    if shift_moves > 0:
-        return np.concatenate([U[:, shift_moves:], np.repeat(U[:, -1:], shift_moves, axis=1)],
-                              axis=1)
-    return U.copy()
 
 
 class JacobiCombiner(Combiner):

@@ -34,7 +34,7 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Proposal, RejectCounter,
-                                  StaleFilter, trajectory_digest)
+                                  StaleFilter)
 from bus_schemas.telemetry import (AgentAlive, AgentAnswered, AgentDead, AgentEvent, AgentLate,
                                    AgentMissingAtStart, CoordinatorIteration, CoordinatorStep,
                                    StepRecord)
@@ -102,8 +102,6 @@ class CoordinatorNode:
         # the proposal key of every agent of the run, parsed once (hot path: 1 lookup per proposal)
         self._proposal_sender = {keys.proposal(namespace, i): i for i in self.it.agents}
         self._live_mask = np.ones(len(self.it.agents), dtype=bool)
-        self._base = 0                           # digest of the U^{p−1} broadcast last
-        self._early: dict = {}                   # {agent id: proposal} for the next step's U^0
         self._pending_iteration = None           # (k, the step's last iteration record),
                                                  # published after the command (`_finish`)
 
@@ -251,10 +249,6 @@ class CoordinatorNode:
         self._broadcast(U0, done=False)
         if not self.expected:                # nobody to ask: the failure policy decides
             self._finish(converged=False)
-        early, self._early = self._early, {}
-        for prop in early.values():          # answers to U^0 that came before the measurement
-            if prop.k == self.k:
-                self._take(prop)
 
     def _on_proposal(self, key: str, prop: Proposal) -> None:
         sender = self._proposal_sender.get(key)
@@ -266,30 +260,19 @@ class CoordinatorNode:
         if sender != prop.agent_id:
             self.rejects.reject(_Mismatch(), key)
             return
-        early = prop.k == self.k + 1 and prop.p == 1   # the next step's warm start, answered
-        if sender in self.suspended:                  # on its measurement (section 6)
+        if sender in self.suspended:
             # it answered this step's probe, or the previous step's (a busy host: with every
-            # agent suspended a step ends at once, before any answer can come), or the next
-            # step's warm start: live next step
-            if self.k - 1 <= prop.k <= self.k + 1:
+            # agent suspended a step ends at once, before any answer can come): live next step
+            if self.k - 1 <= prop.k <= self.k:
                 self.suspended.discard(sender)
                 self._late_since.pop(sender, None)
                 self._event(AgentAnswered, sender)
                 log.info("agent %d answers again at step %d: live from the next step",
                          sender, self.k)
-            if not early:
-                return
-        if early:                                     # its measurement has not reached us
-            self._early[sender] = prop
             return
-        self._take(prop)
-
-    def _take(self, prop: Proposal) -> None:
-        """A proposal for this iteration, from an agent asked, for the U^{p−1} accepted."""
         if (not self.in_step or prop.k != self.k or prop.p != self.it.p + 1
-                or prop.agent_id not in self.expected or prop.agent_id in self.received
-                or (prop.base and prop.base != self._base)):
-            return            # stale, duplicate, from a dropped agent, or for another U^{p−1}
+                or prop.agent_id not in self.expected or prop.agent_id in self.received):
+            return                            # stale, duplicate, or from a dropped agent
         self.received[prop.agent_id] = prop
         self.costs[prop.agent_id] = prop.cost
         self.solve_times[prop.agent_id] = prop.solve_time_s
@@ -345,8 +328,6 @@ class CoordinatorNode:
             live[j] = self.it.live[i] or (i in self._probe and not done)
         self._probe = set()                      # only the step's first Accepted asks them
         self.t_iter = self._now()
-        if not done:
-            self._base = trajectory_digest(U)    # what the proposals must answer (`_take`)
         self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
 

@@ -4,9 +4,7 @@ import numpy as np
 import pytest
 
 from bus_schemas import keys
-from bus_schemas.messages import trajectory_digest
 from bus_schemas.transport import InProcBus
-from coordinator.iteration import shift_map_for, shift_moves_for, warm_start
 from coordinator.node import CoordinatorNode
 from launcher.config import RunConfig
 from launcher.system import build_system
@@ -388,90 +386,8 @@ def test_an_agent_takes_the_done_message_of_a_step_ended_on_its_budget():
         pass
     m = plant.step(final[:, 0])
     node.handle(Message(key_meas, Measurement(k=1, t=m.t, y=m.y, u=m.u).encode()))
-    early = decode(coord.receive(0).payload, limits, Proposal)   # the warm start from final
-    node.handle(acc(1, 0, np.full(shape, 40.0)))                 # another U^0: answered too
+    node.handle(acc(1, 0, np.full(shape, 40.0)))
     prop = decode(coord.receive(0).payload, limits, Proposal)
-    for p, U0 in ((early, warm_start(final, shift_moves_for(system.settings),
-                                     shift_map_for(system.settings))),
-                  (prop, np.full(shape, 40.0))):
-        assert p.k == 1 and p.p == 1 and p.gshift is not None     # G δ for δ = final − U^0
-        assert p.base == trajectory_digest(U0)
+    assert prop.k == 1 and prop.p == 1 and prop.gshift is not None   # G δ for δ = final − U^0
     node.handle(acc(0, 1, final, done=True))               # a duplicate is still stale
     assert coord.receive(0) is None
-
-
-def test_an_agent_answers_the_warm_start_on_its_measurement_and_not_again():
-    """With the last step's final trajectory in hand, an agent answers step k's warm start U^0
-    on measurement k, computed as the coordinator computes it; the broadcast U^0, when it is
-    that one bit for bit, gets no second answer; the next iteration does."""
-    from bus_schemas.messages import Accepted, Measurement, Proposal, decode
-    from bus_schemas.transport import Message
-
-    system = build_system(RunConfig(steps=3))
-    limits = system.limits()
-    node, coord, plant = _lone_agent(system)
-    live = np.ones(len(system.agent_ids), dtype=bool)
-    key_meas, key_acc = keys.measurement(keys.DEFAULT_NAMESPACE), keys.accepted(keys.DEFAULT_NAMESPACE)
-    shape = (system.model.n_inputs, system.settings.n_moves)
-
-    def acc(k, p, U, done=False):
-        return Message(key_acc, Accepted(k=k, p=p, U=U, live=live, done=done).encode())
-
-    m = plant.measure()
-    node.handle(Message(key_meas, Measurement(k=0, t=m.t, y=m.y, u=m.u).encode()))
-    assert coord.receive(0) is None                        # step 0: no final trajectory yet
-    node.handle(acc(0, 0, np.zeros(shape)))
-    assert decode(coord.receive(0).payload, limits, Proposal).k == 0
-    final = np.random.default_rng(3).uniform(0.0, 150.0, shape)
-    node.handle(acc(0, 1, final, done=True))
-    m = plant.step(final[:, 0])
-    node.handle(Message(key_meas, Measurement(k=1, t=m.t, y=m.y, u=m.u).encode()))
-    U0 = warm_start(final, shift_moves_for(system.settings), shift_map_for(system.settings))
-    early = decode(coord.receive(0).payload, limits, Proposal)
-    assert (early.k, early.p, early.base) == (1, 1, trajectory_digest(U0))
-    node.handle(acc(1, 0, U0))
-    assert coord.receive(0) is None                        # the same U^0: answered already
-    node.handle(acc(1, 1, np.full(shape, 75.0)))
-    nxt = decode(coord.receive(0).payload, limits, Proposal)
-    assert (nxt.k, nxt.p, nxt.base) == (1, 2, trajectory_digest(np.full(shape, 75.0)))
-
-
-def test_the_coordinator_takes_early_answers_to_its_warm_start_and_only_to_it():
-    """Answers to step k's U^0 may come before measurement k reaches the coordinator: it keeps
-    them for the step, and takes a proposal only if its base is the U^{p−1} it broadcast."""
-    from bus_schemas.messages import Measurement, Proposal
-    from bus_schemas.transport import LivelinessEvent, Message
-
-    system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
-    limits = system.limits()
-    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
-                           deadline_s=1.0)
-    node.start()
-    for i in system.agent_ids:
-        node.handle(LivelinessEvent(keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, i), True))
-    nm = limits.n_moves
-
-    def measurement(k):
-        m = Measurement(k, 0.02 * k, np.zeros(limits.n_obs), np.zeros(limits.n_inputs), None)
-        node.handle(Message(keys.measurement(keys.DEFAULT_NAMESPACE), m.encode()))
-
-    def answer(i, k, base):
-        prop = Proposal(agent_id=i, k=k, p=1, U=np.zeros((limits.agent_inputs(i), nm)), cost=1.0,
-                        status="SOLVED", solver_iterations=1, solve_time_s=1e-4, base=base)
-        node.handle(Message(keys.proposal(keys.DEFAULT_NAMESPACE, i), prop.encode()))
-
-    measurement(0)
-    U0 = node.it.U.copy()
-    for i in system.agent_ids:
-        answer(i, 0, trajectory_digest(U0))
-    assert not node.in_step                                # every answer at U: converged
-    U1 = warm_start(node.it.U, node.it.shift_moves, node.it.shift_map)
-    *first, last = system.agent_ids
-    for i in first:
-        answer(i, 1, trajectory_digest(U1))                # before measurement 1
-    answer(last, 1, trajectory_digest(U1) ^ 1)             # for another U^0
-    assert not node.in_step and node.k == 0
-    measurement(1)
-    assert node.in_step and set(node.received) == set(first)
-    answer(last, 1, trajectory_digest(U1))
-    assert not node.in_step and node.records[-1]["kind"] == "step" and node.records[-1]["k"] == 1
