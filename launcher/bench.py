@@ -164,6 +164,9 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: P
     return {"transport": transport, "clock": "sim", "steps": summary["steps"], "note": note,
             "inproc_reference": reference,
             "step_ms": {"median": st["median"], "p99": st["p99"], "max": st["max"]},
+            # the loop's latency: measurement published → command at the plant (the step above
+            # starts when the coordinator has the measurement)
+            "loop_latency_ms": summary.get("command_latency_ms"),
             "iterations_mean": summary["iterations"]["mean"],
             "iterations_max": summary["iterations"]["max"],
             "converged_steps": summary.get("converged_steps"),
@@ -495,6 +498,9 @@ def format_markdown(res: dict) -> str:
               f"{_f(dist['rms_final_um'])} µm; build {_f(dist.get('build_s'))} s.", "",
               "| part | median | p99 |", "|---|---:|---:|",
               f"| step (measurement → command) | {_f(dist['step_ms']['median'])} ms | {_f(dist['step_ms']['p99'])} ms |",
+              *([f"| loop latency (measurement published → command at the plant) | "
+                 f"{_f(dist['loop_latency_ms']['median'])} ms | {_f(dist['loop_latency_ms']['p99'])} ms |"]
+                if (dist.get("loop_latency_ms") or {}).get("median") is not None else []),
               f"| per iteration: critical-path solve | {_f(sp_['solve_critical_ms']['median'], '{:.3f}')} ms | "
               f"{_f(sp_['solve_critical_ms']['p99'], '{:.3f}')} ms |",
               f"| per iteration: bus + agents' other work | {_f(sp_['bus_and_agent_ms']['median'], '{:.3f}')} ms | "

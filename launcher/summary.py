@@ -149,6 +149,10 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     if st["median"] is not None:
         table.add_row("step time median / p99", f"{st['median']:.2f} / {st['p99']:.2f} ms",
                       f"{paper.TABLE4['DMPC'][1]:.2f} ms")
+    lat = s.get("command_latency_ms") or {}
+    if lat.get("median") is not None:
+        table.add_row("loop latency median / p99 (measurement published → command at the plant)",
+                      f"{lat['median']:.2f} / {lat['p99']:.2f} ms", "")
     table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
     table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V",
                   "{:.0f} … {:.0f} V".format(*paper.VOLTAGE_RANGE_V))

@@ -72,7 +72,7 @@ class PlantNode:
         self.ramp_s = float(ramp_s)
         self.coordinator_lost = False
         self.deadline_misses = 0
-        self.command_latency_s: list = []    # realtime: measurement publish → command arrival
+        self.command_latency_s: list = []    # measurement publish → command arrival
         self._latest_command = np.zeros(plant.n_inputs)   # realtime: newest valid command
         self._latest_k = -1
         self._pub_k = -1                     # step of the last published measurement
@@ -201,8 +201,9 @@ class PlantNode:
             self._prepare()
 
     def _on_command(self, cmd: Command) -> None:
-        if self.clock == "realtime" and cmd.k in self._t_published_k:
-            # latency of every command of a known step, also of those that came too late
+        if cmd.k in self._t_published_k:
+            # latency of every command of a known step, also of those that came too late (both
+            # clocks: the loop's latency, measurement published → command here)
             self.command_latency_s.append(self._now() - self._t_published_k.pop(cmd.k))
         on_time = cmd.k == self._pub_k
         late = self.clock == "realtime" and self._pub_k - 2 < cmd.k < self._pub_k
@@ -240,9 +241,8 @@ class PlantNode:
         self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms, "t_pub_s": self._now(),
                              "max_abs_m": self.plant.max_abs_residual(),
                              "u": meas.u, "y": meas.y})
-        if self.clock == "realtime":
-            self._t_published_k = {k: t for k, t in self._t_published_k.items() if k > meas.k - 5}
-            self._t_published_k[meas.k] = self._now()
+        self._t_published_k = {k: t for k, t in self._t_published_k.items() if k > meas.k - 5}
+        self._t_published_k[meas.k] = self._now()
         self.bus.publish(keys.measurement(self.ns), msg.encode())
         self.bus.publish(keys.telemetry(self.ns), PlantStep(
             rms_m=rms, finished=self.finished, max_abs_m=self.history[-1]["max_abs_m"],

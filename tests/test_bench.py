@@ -100,6 +100,8 @@ def test_bench_quick_writes_every_key(tmp_path):
     assert _finite_pos(rtt["median"]) and rtt["p99"] >= rtt["median"]
     assert "error" not in res["sections"]["distributed"], res["sections"]["distributed"]
     assert _finite_pos(res["step_ms"]["median"]) and res["step_ms"]["p99"] >= res["step_ms"]["median"]
+    loop = res["sections"]["distributed"]["loop_latency_ms"]      # published → at the plant
+    assert _finite_pos(loop["median"]) and loop["median"] >= res["step_ms"]["median"]
     assert 1.0 <= res["iterations_mean"] <= 15.0              # p_max = 15
     assert _finite_pos(res["overhead_ratio"])
 

@@ -44,6 +44,8 @@ def test_zenoh_run_equals_inproc_run(tmp_path):
     assert iters(rec) == iters(r_in)
     assert s_z["rejected_messages_total"] == 0
     assert s_z["absent_agent_steps"] == {}              # every agent took part in every step
+    # the loop's latency (measurement published → command at the plant) holds the step
+    assert s_z["command_latency_ms"]["median"] >= s_z["step_time_ms"]["median"] > 0
     assert (tmp_path / "logs" / "plant.log").exists()
     assert len(list((tmp_path / "logs").glob("agent-*.log"))) == 6
 
