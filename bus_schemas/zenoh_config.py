@@ -177,6 +177,14 @@ def _unset(conf, key) -> bool:
     return json.loads(conf.get_json(key)) is None
 
 
+def _shared_memory_unconfigured(options) -> bool:
+    """Whether the user's Zenoh file (if any) leaves shared memory to Zenoh's default."""
+    if options.config_file is None:
+        return True
+    with open(options.config_file, encoding="utf-8") as f:
+        return "shared_memory" not in f.read()
+
+
 def link_settings(conf, options):
     """How a role's links come, go and come back (issue 13); a user's file wins where it says.
 
@@ -192,7 +200,14 @@ def link_settings(conf, options):
       whose restart drill pauses the plant (SIGSTOP) for as long as an agent takes to start;
     - the control keys' queue (priority interactive_high) holds 16 batches per link instead
       of 2, so that a burst of the loop's messages to one peer is never dropped while the
-      link is healthy (real time drops messages only for a link that is really stuck).
+      link is healthy (real time drops messages only for a link that is really stuck);
+    - Zenoh's shared-memory transport off (``transport/shared_memory/enabled = false``, unless
+      the user's file sets ``shared_memory``): by default Zenoh copies every put over 3 kB (a
+      proposal is 12 kB) into a 16 MiB pool that each process allocates and locks (mlock) at its
+      first large put — the six agents did so in step 0, whose first iterations took 40–60 ms
+      instead of 5–15 and in real time ended on the step budget with no iteration (about five
+      deadline misses per run, docs/performance.md round 8); and off, every message goes over
+      the role's TLS links, where the ACL checks it.
     """
     if options.connect:
         if _unset(conf, "connect/timeout_ms"):
@@ -205,6 +220,8 @@ def link_settings(conf, options):
         conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if options.realtime and json.loads(conf.get_json("transport/link/tx/lease")) == DEFAULT_LEASE_MS:
         conf.insert_json5("transport/link/tx/lease", json.dumps(REALTIME_LEASE_MS))
+    if _shared_memory_unconfigured(options):
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     size_key = f"transport/link/tx/queue/size/{CONTROL_QUEUE}"
     if json.loads(conf.get_json(size_key)) == 2:
         conf.insert_json5(size_key, json.dumps(CONTROL_QUEUE_BATCHES))

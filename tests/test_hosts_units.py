@@ -67,6 +67,23 @@ def test_link_settings(tmp_path):
         BusOptions(connect_timeout_s=-1)
 
 
+def test_shared_memory_is_off_unless_the_users_file_says(tmp_path):
+    """Zenoh's shared-memory transport (a 16 MiB pool each process locks at its first large
+    put: step 0's first iterations took 40–60 ms) is off; every message goes over the links."""
+    ep = ("tcp/10.0.0.1:7447",)
+    assert _get(zenoh.Config(), "transport/shared_memory/enabled")       # Zenoh's default
+    for opts in (BusOptions(connect=ep), BusOptions(connect=ep, realtime=True),
+                 BusOptions(listen=ep, mode="router")):
+        assert _get(opts.to_zenoh_config(), "transport/shared_memory/enabled") is False
+    f = tmp_path / "z.json5"
+    f.write_text("{transport: {link: {tx: {lease: 3000}}}}")
+    other = BusOptions(connect=ep, config_file=str(f)).to_zenoh_config()
+    assert _get(other, "transport/shared_memory/enabled") is False
+    f.write_text("{transport: {shared_memory: {enabled: true}}}")
+    mine = BusOptions(connect=ep, config_file=str(f)).to_zenoh_config()
+    assert _get(mine, "transport/shared_memory/enabled") is True         # a user's file wins
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
