@@ -181,7 +181,7 @@ def _shared_memory_unconfigured(options) -> bool:
     """Whether the user's Zenoh file (if any) leaves shared memory to Zenoh's default."""
     if options.config_file is None:
         return True
-    with open(options.config_file, encoding="utf-8") as f:
+    with open(options.config_file, encoding="utf-8", errors="replace") as f:
         return "shared_memory" not in f.read()
 
 
