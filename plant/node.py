@@ -79,7 +79,7 @@ class PlantNode:
         self._ready = None                   # realtime: the next measurement, integrated ahead
         self._held = np.zeros(plant.n_inputs)
         self._t_next = None
-        self._t_published_k: dict = {}       # realtime: step -> publish time of its measurement
+        self._t_published_k: dict = {}       # step -> publish time of its measurement (latency)
         self._now = now or __import__("time").perf_counter
         self._token = None
         self.agent_grace_s = float(agent_grace_s)
@@ -238,11 +238,12 @@ class PlantNode:
         state = np.concatenate([meas.x, meas.v]) if self.publish_state else None
         msg = Measurement(k=meas.k, t=meas.t, y=meas.y, u=meas.u, x_true=state)
         rms = self.plant.true_rms()
-        self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms, "t_pub_s": self._now(),
+        t_pub = self._now()
+        self.history.append({"k": meas.k, "t": meas.t, "rms_m": rms, "t_pub_s": t_pub,
                              "max_abs_m": self.plant.max_abs_residual(),
                              "u": meas.u, "y": meas.y})
         self._t_published_k = {k: t for k, t in self._t_published_k.items() if k > meas.k - 5}
-        self._t_published_k[meas.k] = self._now()
+        self._t_published_k[meas.k] = t_pub
         self.bus.publish(keys.measurement(self.ns), msg.encode())
         self.bus.publish(keys.telemetry(self.ns), PlantStep(
             rms_m=rms, finished=self.finished, max_abs_m=self.history[-1]["max_abs_m"],
