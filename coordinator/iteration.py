@@ -321,8 +321,7 @@ class SubspaceCombiner(Combiner):
         self._cols = {i: (r[:, None] * n_moves + np.arange(n_moves)).ravel()
                       for i, r in self.agent_inputs.items()}   # agent i's flattened moves
         self._phi = 0.0                 # Φ(U^{p−1}) of the last iteration
-        # compile (first run on a machine, ~10 s) or load the kernel now, not in the first step
-        coefficient_qp(np.eye(1), np.ones(1), np.ones((1, 1)), np.ones(1), 0.0, 2.0, np.zeros(1))
+        _load_kernels()     # compiled on a machine's first run (~10 s), loaded: not in step 0
 
     def _start(self) -> None:
         self._parts = self._older = None
@@ -354,36 +353,27 @@ class SubspaceCombiner(Combiner):
         if max(costs) - min(costs) > self.shared_rtol * max(max(map(abs, costs)), 1e-300):
             return self._jacobi_step(ids, proposals, rho)      # the agents' costs differ
         phi = abs(sum(costs) / len(costs))       # Φ(U^{p−1}), the agents' mean
-        shape, nm = self.U.shape, self.n_moves
+        shape = self.U.shape
         U = self.U.ravel()
-        rows, cols, owner, starts = self._layout(tuple(ids))
-        # per live actuator (rows of these stacks): its d_ij, its G d_ij and its agent's slot
-        d = np.minimum(np.maximum(np.concatenate([np.ravel(proposals[i].U) for i in ids]),
-                                  self.u_min), self.u_max).reshape(rows.size, nm) - self.U[rows]
-        row_max = np.abs(d).max(axis=1)
+        _, cols, owner, starts = self._layout(tuple(ids))
+        # per live actuator (rows of these stacks): its proposed moves, its G d_ij, its slot
+        row_max, keep, D, Wd, g = _directions(
+            U, np.concatenate([proposals[i].U.ravel() for i in ids]), cols,
+            np.concatenate([proposals[i].grad.ravel() for i in ids]),
+            np.concatenate([proposals[i].gd.reshape(-1, U.size) for i in ids]),
+            self.u_min, self.u_max)
         for i, r in zip(ids, np.maximum.reduceat(row_max, starts)):
             rho[i] = float(r)
-        g = np.zeros(U.size)                     # ∇Φ(U^{p−1}) on the live rows
-        g[cols] = np.concatenate([np.ravel(proposals[i].grad) for i in ids])
-        Wd = np.vstack([np.reshape(proposals[i].gd, (-1, U.size)) for i in ids])
-        keep = row_max > 0
-        if not keep.all():
-            rows, d, Wd, owner = rows[keep], d[keep], Wd[keep], owner[keep]
-        D = np.zeros((rows.size, U.size))        # the d_ij, flattened on the global moves
-        D[np.arange(rows.size)[:, None], rows[:, None] * nm + np.arange(nm)] = d
+        owner = owner[keep]
         extra = self._unshift(ids, proposals) if self.p == 1 else self._memory()
-        if not rows.size and extra is None:
+        if not owner.size and extra is None:
             self.predicted_decrease = 0.0
             self._parts = self._older = None
             return rho, True
-        dirs, Gdirs = D, Wd
         if extra is not None:                    # the box of U, from x = 0 (U^{p−1})
-            dirs = np.vstack([D, extra.E])
-            Gdirs = np.vstack([Wd, extra.GE])
-            H = dirs @ Gdirs.T
-            H = 0.5 * (H + H.T)
+            dirs, Gdirs = np.concatenate([D, extra.E]), np.concatenate([Wd, extra.GE])
+            H, b = _span_terms(dirs, Gdirs, g)
             try:
-                b = dirs @ g
                 x = coefficient_qp(H, b, dirs, U, self.u_min, self.u_max,
                                    np.zeros(len(dirs)))
             except np.linalg.LinAlgError:        # (nearly) dependent active constraints
@@ -391,16 +381,15 @@ class SubspaceCombiner(Combiner):
         if extra is None:                        # the d_ij alone: a box in x
             dirs, Gdirs = D, Wd
             lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
-            H = D @ Wd.T
-            H = 0.5 * (H + H.T)
-            b = D @ g
+            H, b = _span_terms(D, Wd, g)
             x = box_qp(H, b, lo, hi)
         jacobi = np.zeros(len(dirs))              # eq. 34 with ω = 1/S: in the span and the box
-        jacobi[:rows.size] = 1.0 / len(self.agents)
-        if _quad(H, b, jacobi) < _quad(H, b, x):  # the QP stalled (degenerate bounds): never
-            x = jacobi                            # take less than the Jacobi step's decrease
+        jacobi[:owner.size] = 1.0 / len(self.agents)
+        decrease, x_decrease = -_quad(H, b, jacobi), -_quad(H, b, x)
+        if x_decrease < decrease:                 # the QP stalled (degenerate bounds): never
+            x, x_decrease = jacobi, decrease      # take less than the Jacobi step's decrease
             self.stalls += 1
-        self.predicted_decrease = -_quad(H, b, x)
+        self.predicted_decrease = x_decrease
         self.U = np.clip(U + x @ dirs, self.u_min, self.u_max).reshape(shape)
         self._remember(owner, x, D, Wd, extra)
         self._phi = phi
@@ -449,41 +438,32 @@ class SubspaceCombiner(Combiner):
 
     def _remember(self, owner, x, D, Wd, extra: "_Extra | None") -> None:
         """Split this iteration's step by agent: the d_ij by their owner's slot, the extra
-        directions by their pieces."""
-        n = owner.size
-        P = np.zeros((len(self.agents), n))       # P[a, j] = x_j where d_j is agent a's
-        P[owner, np.arange(n)] = x[:n]
-        S, GS = P @ D, P @ Wd
-        if extra is not None:
-            n_split = extra.slots.size            # one row per slot: no slot twice
-            if n_split:
-                xs = x[n:n + n_split, None]
-                S[extra.slots] += xs * extra.E[:n_split]
-                GS[extra.slots] += xs * extra.GE[:n_split]
-            if extra.pieces is not None and x[-1]:
-                slots, Sm, GSm = extra.pieces
-                S[slots] += x[-1] * Sm
-                GS[slots] += x[-1] * GSm
-        moved = np.flatnonzero(np.abs(S).max(axis=1) > 0)
+        directions by their pieces (`_split_by_agent`)."""
+        n, N = owner.size, D.shape[1]
+        E, GE, slots, pieces = _NO_EXTRA if extra is None else extra
+        n_split = slots.size                  # one row per slot: no slot twice
+        joint = float(x[-1]) if pieces is not None else 0.0
+        p_slots, Sm, GSm = pieces if pieces is not None else (_NO_EXTRA.slots, _NO_EXTRA.E,
+                                                               _NO_EXTRA.E)
+        moved, S, GS = _split_by_agent(owner, x, D, Wd, len(self.agents), slots,
+                                       E[:n_split].reshape(n_split, N),
+                                       GE[:n_split].reshape(n_split, N), x[n:n + n_split],
+                                       p_slots, Sm.reshape(-1, N), GSm.reshape(-1, N), joint)
         self._older = self._parts if self.p > 1 else None
-        self._parts = (moved, S[moved], GS[moved]) if moved.size else None
+        self._parts = (moved, S, GS) if moved.size else None
 
     def _unshift(self, ids, proposals) -> "_Extra | None":
         """δ_i and G δ_i for every agent i that sent ``gshift`` = G_{:,i} δ_i, δ_i = U_i(t_{k−1})
-        − U_i^0 (flattened, global rows), one split direction per agent."""
-        delta = (self.previous - self.U).ravel()
-        E, GE, slots = [], [], []
-        for i in ids:
-            gshift = getattr(proposals[i], "gshift", None)
-            cols = self._cols[i]
-            if gshift is None or not np.abs(delta[cols]).max() > 0:
-                continue
-            s = np.zeros(delta.size)
-            s[cols] = delta[cols]
-            E.append(s)
-            GE.append(np.ravel(gshift))
-            slots.append(self._slot[i])
-        return _Extra(np.array(E), np.array(GE), np.array(slots, dtype=int), None) if E else None
+        − U_i^0 (flattened, global rows), one split direction per agent whose δ_i ≠ 0."""
+        ids = tuple(i for i in ids if getattr(proposals[i], "gshift", None) is not None)
+        if not ids:
+            return None
+        _, cols, _, starts = self._layout(ids)
+        E, moved = _agent_pieces((self.previous - self.U).ravel(), cols, starts, self.n_moves)
+        if not moved.size:
+            return None
+        return _Extra(E, np.concatenate([proposals[ids[a]].gshift.reshape(1, -1) for a in moved]),
+                      np.array([self._slot[ids[a]] for a in moved], dtype=np.int64), None)
 
     def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""
@@ -536,6 +516,71 @@ class _Extra(NamedTuple):
                       joint.pieces)
 
 
+@numba.njit(cache=True)
+def _agent_pieces(delta, cols, starts, nm):
+    """The pieces of ``delta`` (N,) on each agent's moves (``cols``, ``nm`` per actuator, agent
+    a's actuators from ``starts[a]`` on): (E (n_moved, N), the agents a whose piece is not 0)."""
+    n = starts.size
+    ends = np.append(starts[1:], cols.size // nm) * nm
+    starts = starts * nm
+    moved = np.zeros(n, dtype=np.bool_)
+    for a in range(n):
+        for t in range(starts[a], ends[a]):
+            if delta[cols[t]] != 0.0:
+                moved[a] = True
+                break
+    idx = np.flatnonzero(moved)
+    E = np.zeros((idx.size, delta.size))
+    for r in range(idx.size):
+        for t in range(starts[idx[r]], ends[idx[r]]):
+            E[r, cols[t]] = delta[cols[t]]
+    return E, idx
+
+
+def _load_kernels() -> None:
+    """Call each numba kernel of the subspace rule once with the argument types it gets in a
+    run: each is compiled (a machine's first run) or loaded from numba's cache now."""
+    one, ones, cols = np.ones((1, 1)), np.ones(1), np.zeros(1, dtype=np.int64)
+    coefficient_qp(np.eye(1), ones, one, ones, 0.0, 2.0, np.zeros(1))
+    _directions(ones, ones, cols, ones, one, 0.0, 2.0)
+    _span_terms(one, one, ones)
+    _agent_pieces(ones, cols, cols, 1)
+    _split_by_agent(cols, ones, one, one, 1, cols, one, one, ones, cols, one, one, 1.0)
+
+
+#: `_remember`'s stand-in for no extra directions.
+_NO_EXTRA = _Extra(np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0, dtype=np.int64), None)
+
+
+@numba.njit(cache=True)
+def _split_by_agent(owner, x, D, Wd, n_slots, slots, E, GE, x_split, p_slots, Sm, GSm, joint):
+    """This iteration's step U^p − U^{p−1} = xᵀ dirs and its G-product, split by agent slot:
+    S[a] = Σ_{j: owner j = a} x_j D_j + x_split[s] E[s] where slots[s] = a, + ``joint`` Sm[t]
+    where p_slots[t] = a (the joint direction's pieces); GS the same with Wd, GE, GSm.
+    Returns (moved slots, S, GS) of the slots that moved."""
+    N = D.shape[1]
+    S, GS = np.zeros((n_slots, N)), np.zeros((n_slots, N))
+    for j in range(owner.size):
+        if x[j] != 0.0:
+            S[owner[j]] += x[j] * D[j]
+            GS[owner[j]] += x[j] * Wd[j]
+    for s in range(slots.size):
+        S[slots[s]] += x_split[s] * E[s]
+        GS[slots[s]] += x_split[s] * GE[s]
+    if joint != 0.0:
+        for t in range(p_slots.size):
+            S[p_slots[t]] += joint * Sm[t]
+            GS[p_slots[t]] += joint * GSm[t]
+    moved = np.zeros(n_slots, dtype=np.bool_)
+    for a in range(n_slots):
+        for c in range(N):
+            if S[a, c] != 0.0:
+                moved[a] = True
+                break
+    idx = np.flatnonzero(moved)
+    return idx, S[idx], GS[idx]
+
+
 def _quad(H: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
     """bᵀx + ½ xᵀHx: the change of Φ along the directions with coefficients x."""
     return float(b @ x + 0.5 * x @ (H @ x))
@@ -550,6 +595,53 @@ def _segment_bounds(U: np.ndarray, D: np.ndarray, lo: float, hi: float):
     return -np.maximum(down.min(axis=1), 0.0), np.maximum(up.min(axis=1), 0.0)
 
 
+@numba.njit(cache=True)
+def _directions(U, proposed, cols, grads, Wd_all, lo, hi):
+    """The live agents' proposals as subspace directions (`SubspaceCombiner._combine`).
+
+    U (N,) is U^{p−1} flattened; per live actuator a (the rows of ``Wd_all``, its G d_a
+    (n_rows, N)), ``cols[a nm:(a+1) nm]`` are its moves in U, ``proposed`` the same slice its
+    proposed moves and ``grads`` ∇Φ(U^{p−1}) there. Returns (row_max (n_rows,) = max |d_a|,
+    keep = row_max > 0, D (n_keep, N) the kept d_a = clip(proposed) − U on their moves, their
+    G d_a (n_keep, N), g (N,) the gradient on the live moves, 0 elsewhere)."""
+    n_rows, N = Wd_all.shape[0], U.size
+    nm = cols.size // n_rows
+    d = np.empty((n_rows, nm))
+    row_max = np.zeros(n_rows)
+    for a in range(n_rows):
+        for m in range(nm):
+            t = a * nm + m
+            v = min(max(proposed[t], lo), hi) - U[cols[t]]
+            d[a, m] = v
+            row_max[a] = max(row_max[a], abs(v))
+    keep = row_max > 0
+    D = np.zeros((int(keep.sum()), N))
+    Wd = np.empty((D.shape[0], N))
+    j = 0
+    for a in range(n_rows):
+        if keep[a]:
+            for m in range(nm):
+                D[j, cols[a * nm + m]] = d[a, m]
+            Wd[j] = Wd_all[a]
+            j += 1
+    g = np.zeros(N)
+    for t in range(cols.size):
+        g[cols[t]] = grads[t]
+    return row_max, keep, D, Wd, g
+
+
+@numba.njit(cache=True)
+def _span_terms(dirs, Gdirs, g):
+    """(H, b) of Φ(U + dirsᵀx) − Φ(U) = bᵀx + ½ xᵀHx: H = ½ (dirs Gdirsᵀ + its transpose)
+    (n, n), b = dirs g (n,), from the directions (n, N), their G-products and ∇Φ(U) (N,)."""
+    H = dirs @ Gdirs.T
+    n = H.shape[0]
+    for i in range(n):
+        for j in range(i):
+            H[i, j] = H[j, i] = 0.5 * (H[i, j] + H[j, i])
+    return H, dirs @ g
+
+
 def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, lo: float,
                    hi: float, x0: np.ndarray, max_iter: int = 60) -> np.ndarray:
     """min_x bᵀx + ½ xᵀHx subject to lo ≤ U + Aᵀx ≤ hi, from a feasible x0 (n small, A (n, N)).
@@ -561,19 +653,29 @@ def coefficient_qp(H: np.ndarray, b: np.ndarray, A: np.ndarray, U: np.ndarray, l
     (the last iterate is kept). Compiled by numba (`_coefficient_qp_kernel`): the coordinator
     runs it once per iteration on its critical path.
     """
-    n = b.size
-    cols = np.flatnonzero((A != 0).any(axis=0))
-    A_t = np.ascontiguousarray(A[:, cols].T)
-    Hr = np.array(H, dtype=float, order="C")          # H + 1e-12 (tr H / n) I
-    Hr.flat[::n + 1] += 1e-12 * max(float(np.trace(H)) / n, 1e-300)
-    return _coefficient_qp_kernel(Hr, np.ascontiguousarray(b, dtype=float), A_t,
-                                  np.ascontiguousarray(U[cols], dtype=float), float(lo), float(hi),
+    return _coefficient_qp_kernel(np.ascontiguousarray(H, dtype=float),
+                                  np.ascontiguousarray(b, dtype=float),
+                                  np.ascontiguousarray(A, dtype=float),
+                                  np.ascontiguousarray(U, dtype=float), float(lo), float(hi),
                                   np.array(x0, dtype=float), int(max_iter))
 
 
 @numba.njit(cache=True)
-def _coefficient_qp_kernel(H, b, A_t, U, lo, hi, x, max_iter):
-    """`coefficient_qp` on A_t = Aᵀ restricted to the moved coordinates (N', n)."""
+def _coefficient_qp_kernel(H, b, A, U_all, lo, hi, x, max_iter):
+    """`coefficient_qp` on the coordinates of U that A moves, with H + 1e-12 (tr H / n) I."""
+    n = b.size
+    moved = np.zeros(U_all.size, dtype=np.bool_)
+    for r in range(n):
+        for c in range(U_all.size):
+            if A[r, c] != 0.0:
+                moved[c] = True
+    cols = np.flatnonzero(moved)
+    A_t = np.ascontiguousarray(A[:, cols].T)
+    U = U_all[cols]
+    H = H.copy()
+    ridge = 1e-12 * max(np.trace(H) / n, 1e-300)
+    for i in range(n):
+        H[i, i] += ridge
     n, N = b.size, U.size
     work = np.empty(n + N, dtype=np.int64)       # active coordinates
     sign = np.empty(n + N)                       # +1 at the upper bound, −1 at the lower
