@@ -6,7 +6,7 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
   displacements y (r,) [m], applied voltages u (m,) [V], optional true state
   x_true (n_true,) (None when the plant does not share it).
 - ``Proposal(agent_id, k, p, U, cost, status, solver_iterations, solve_time_s, grad, gd,
-  cost_accepted, gshift)``: agent i -> coordinator.
+  cost_accepted, gshift, ext, gext)``: agent i -> coordinator.
   Agent i's proposed trajectory U_i^{p*} (m_i, Nu) [V] for iteration p of step k, its
   objective value, the QP status string, the solver's iterations (active-set steps, or
   Lemke pivots; the wire key is "pivots") and solve time [s].
@@ -23,7 +23,7 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
 Each message lists its fields once, as dataclass fields with a spec (`_field`, `_Spec`): the
 constructor's checks, the encoder, the decoder's checks against the ``Limits`` and ``FIELDS``
 (the wire keys) all follow from it. A check that involves several fields (a proposal's
-grad, gd and gshift come together, with U's shape) is the class's ``_check_together``, run
+grad, gd, gshift, ext and gext come together, with U's shape) is the class's ``_check_together``, run
 by the constructor and by decode.
 
 Wire format: a msgpack map ``{"schema": name, "v": version, <fields>}``; an array is
@@ -53,7 +53,8 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination)
+SCHEMA_VERSION = 3     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+#                        3: and ext, gext (the extended block's direction)
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -632,7 +633,10 @@ class Proposal(_MessageBase):
     direction d_i = U_i* − U_i^{p−1} restricted to each own actuator j (global rows), and
     ``cost_accepted`` Φ_i(U^{p−1}); ``grad`` and ``gd`` None: no such data (the coordinator
     then combines that iteration by eq. 34). ``gshift`` (m, Nu), at p = 1 only: G_{:,i} δ_i for
-    δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift."""
+    δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift.
+    ``ext`` (m, Nu): the best response of agent i's extended block (its own actuators and the
+    others most coupled to them) minus U^{p−1} on its rows, zero elsewhere, ``gext`` = G ext;
+    None: no extended block."""
 
     agent_id: int = _field(_AGENT_ID)
     k: int = _field(_STEP)
@@ -648,16 +652,21 @@ class Proposal(_MessageBase):
     cost_accepted: float = _field(_REAL, default=0.0)
     gshift: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True),
                                        default=None)
+    ext: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True), default=None)
+    gext: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True),
+                                     default=None)
 
     SCHEMA: ClassVar[str] = "proposal"
 
     def _check_together(self) -> None:
         grad, gd, gshift = self.grad, self.gd, self.gshift
+        if (self.ext is None) != (self.gext is None):
+            raise MessageError("value", "ext and gext come together or not at all")
         if gd is None:
             if grad is not None:
                 raise MessageError("value", "grad and gd come together or not at all")
-            if gshift is not None:
-                raise MessageError("value", "gshift needs gd")
+            if gshift is not None or self.ext is not None:
+                raise MessageError("value", "gshift and ext need gd")
             return
         if grad is None:
             raise MessageError("value", "grad and gd come together or not at all")
@@ -666,8 +675,9 @@ class Proposal(_MessageBase):
             raise MessageError("shape", f"grad has shape {grad.shape}, U {u}")
         if gd.shape[0] != u[0] or gd.shape[2] != u[1]:
             raise MessageError("shape", f"gd has shape {gd.shape}, U {u}")
-        if gshift is not None and gshift.shape != gd.shape[1:]:
-            raise MessageError("shape", f"gshift has shape {gshift.shape}, gd {gd.shape}")
+        for name, a in (("gshift", gshift), ("ext", self.ext), ("gext", self.gext)):
+            if a is not None and a.shape != gd.shape[1:]:
+                raise MessageError("shape", f"{name} has shape {a.shape}, gd {gd.shape}")
 
 
 @_codec

@@ -45,7 +45,9 @@ class MPCSettings:
     ``horizon`` T [s] with ``points`` N prediction points at η = T/N; ``blocks`` Nu input
     blocks of whole sampling periods ``ts`` [s], of equal length or, ``block_periods`` (Nu
     whole numbers summing to T/ts), of those lengths (``moves="free"``: the paper's N + 1 free
-    moves at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V].
+    moves at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V];
+    ``overlap`` K: the actuators of other agents, most coupled to its own, in each agent's
+    extended block (`LocalMPC.solve`; 0: none).
     """
 
     ts: float = 0.02
@@ -61,6 +63,7 @@ class MPCSettings:
     u_min: float = 0.0
     u_max: float = 150.0
     solver: str = "active-set"
+    overlap: int = 15
     alpha: float = 0.25
     delta: float = 0.5
 
@@ -76,6 +79,8 @@ class MPCSettings:
             raise SettingsError(f"qv must be a finite number ≥ 0, not {self.qv!r}")
         if int(self.points) != self.points or self.points < 1:
             raise SettingsError(f"points must be an integer ≥ 1, not {self.points!r}")
+        if int(self.overlap) != self.overlap or self.overlap < 0:
+            raise SettingsError(f"overlap must be an integer ≥ 0, not {self.overlap!r}")
         if int(self.blocks) != self.blocks or self.blocks < 1:
             raise SettingsError(f"blocks must be an integer ≥ 1, not {self.blocks!r}")
         if self.block_periods and (len(self.block_periods) != self.blocks
@@ -125,6 +130,8 @@ class LocalProposal:
     gd: np.ndarray         # (m_i, m, n_moves) G_{:,j} d_j per own actuator j, d = U_i* − U_i
     cost_accepted: float   # Φ_i at the accepted U
     gshift: np.ndarray | None = None   # (m, n_moves) G_{:,i} (U_i^alt − U_i), or None
+    ext: np.ndarray | None = None      # (m, n_moves) the extended block's best response − U
+    gext: np.ndarray | None = None     # (m, n_moves) G ext (both None: no extended block)
 
 
 def output_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int) -> np.ndarray:
@@ -176,6 +183,22 @@ def cost_weights(rm: ReducedModel, settings: MPCSettings, n_agents: int,
             input_weights(rm, settings, n_agents, np.asarray(input_subsystem)), y_d)
 
 
+def extended_block(G: np.ndarray, own_cols: np.ndarray, input_ids: np.ndarray, n_moves: int,
+                   overlap: int) -> np.ndarray:
+    """Agent i's extended block: its own actuators and the ``overlap`` predicted actuators of
+    other agents most coupled to them, by ‖G_{own,j}‖ (Frobenius over the moves), sorted global
+    ids (docs/design.md section 6). G (mu, mu) over the predicted inputs ``input_ids``
+    (n_moves columns each), ``own_cols`` its own moves."""
+    own = np.zeros(input_ids.size, dtype=bool)
+    own[np.unique(own_cols // n_moves)] = True
+    coupling = np.sqrt((G[own_cols].reshape(own_cols.size, input_ids.size, n_moves) ** 2)
+                       .sum(axis=(0, 2)))
+    coupling[own] = -np.inf
+    k = min(int(overlap), int((~own).sum()))
+    foreign = np.argsort(-coupling, kind="stable")[:k]
+    return np.sort(input_ids[np.concatenate([np.flatnonzero(own), foreign])])
+
+
 def cost_matrices(pred, q_diag: np.ndarray, r_diag: np.ndarray, y_d: np.ndarray) -> CostMatrices:
     """Quadratic form of the MPC cost in the moves U from Y = H z + W U + S d (eqs. 41, 43).
 
@@ -225,6 +248,15 @@ class LocalMPC:
         self.n_inputs = int(np.asarray(input_subsystem).size)
         self._predicts_all = np.array_equal(rm.input_ids, np.arange(self.n_inputs))
         self.qp = BoxQP(self.G_own, settings.u_min, settings.u_max, method=settings.solver)
+        self.ext_ids = extended_block(self.G, self.own_cols, rm.input_ids, nm, settings.overlap)
+        self._ext = None                  # (its moves in U_pred, G_ext, G_{:,ext}, its box QP)
+        if self.ext_ids.size > self.own_ids.size:
+            pos = np.searchsorted(rm.input_ids, self.ext_ids)
+            cols = (pos[:, None] * nm + np.arange(nm)).ravel()
+            G_ext = np.ascontiguousarray(self.G[np.ix_(cols, cols)])
+            self._ext = (cols, G_ext, np.ascontiguousarray(self.G[:, cols]),
+                         BoxQP(G_ext, settings.u_min, settings.u_max, method=settings.solver))
+        self._ext_warm = None
         self._f = np.zeros(self.G.shape[0])
         self._f_own = self._f[self.own_cols]
         self._cz = 0.0
@@ -345,7 +377,27 @@ class LocalMPC:
             gshift = np.zeros((self.n_inputs, nm))
             alt = self.predicted_vector(U_alt)[self.own_cols]
             gshift[self.model.input_ids] = (self.G_cols_own @ (alt - own)).reshape(-1, nm)
+        ext = gext = None
+        if self._ext is not None:
+            ext, gext = self._extended(GU, U_pred)
         return LocalProposal(U=res.u.reshape(-1, nm), cost=cost,
                              status=res.status.name, iterations=int(res.iterations),
                              solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=gd,
-                             cost_accepted=cost_accepted, gshift=gshift)
+                             cost_accepted=cost_accepted, gshift=gshift, ext=ext, gext=gext)
+
+    def _extended(self, GU: np.ndarray, U_pred: np.ndarray) -> tuple:
+        """The extended block's best response (its moves free, the others fixed at the accepted
+        ones): (ext, G ext), both (m, nm) on the global rows, ext = its moves − the accepted
+        (zero outside the block); (None, None) if its QP did not solve."""
+        cols, G_ext, G_cols, qp = self._ext
+        x = U_pred[cols]
+        res = qp.solve(GU[cols] + self._f[cols] - G_ext @ x, warm_start=self._ext_warm)
+        if res.status.name != "SOLVED":
+            return None, None
+        self._ext_warm = res.active
+        d = res.u - x
+        nm, rows = self.settings.n_moves, self.model.input_ids
+        ext, gext = np.zeros((self.n_inputs, nm)), np.zeros((self.n_inputs, nm))
+        ext.reshape(-1)[(rows[:, None] * nm + np.arange(nm)).ravel()[cols]] = d
+        gext[rows] = (G_cols @ d).reshape(-1, nm)
+        return ext, gext

@@ -211,7 +211,8 @@ class AgentNode:
         msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
                        status=prop.status, solver_iterations=prop.iterations,
                        solve_time_s=prop.solve_time_s, grad=prop.grad, gd=prop.gd,
-                       cost_accepted=prop.cost_accepted, gshift=prop.gshift)
+                       cost_accepted=prop.cost_accepted, gshift=prop.gshift,
+                       ext=prop.ext, gext=prop.gext)
         self.bus.publish(self._key_prop, msg.encode())
         self.proposals_sent += 1
 

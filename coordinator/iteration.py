@@ -314,6 +314,8 @@ class SubspaceCombiner(Combiner):
         self.predicted_decrease = 0.0   # Φ(U^{p−1}) − Φ(U^p) of the last iteration (agent units)
         self.gap_estimate = np.inf      # Φ(U^p) − Φ* estimated (``gap``; inf before p = 2)
         self._last_decrease = None      # Δ_{p−1} of this step (None: no earlier iteration)
+        self._first_ratio = None        # Δ_2/Δ_1 of the last step with a second iteration
+        self._ratio_age = 0             # steps since (`_stopped`)
         self._parts = None              # (slots, S, G S): the last step's pieces by agent
         self._older = None              # the same for the step before
         self._slot = {i: a for a, i in enumerate(self.agents)}
@@ -335,6 +337,7 @@ class SubspaceCombiner(Combiner):
     def _dropped(self, i: int) -> None:
         self._parts = self._older = None    # the previous steps moved rows now fixed
         self._last_decrease = None          # and the decreases before do not extrapolate
+        self._first_ratio = None
 
     def _combine(self, proposals: dict) -> tuple[dict, bool]:
         ids = [i for i in self.live_agents() if i in proposals]
@@ -365,26 +368,33 @@ class SubspaceCombiner(Combiner):
         for i, r in zip(ids, np.maximum.reduceat(row_max, starts)):
             rho[i] = float(r)
         owner = owner[keep]
+        n_d = owner.size                         # the d_ij; then the extended blocks' directions
+        D, Wd, owner = self._with_extended(ids, proposals, D, Wd, owner)
         extra = self._unshift(ids, proposals) if self.p == 1 else self._memory()
         if not owner.size and extra is None:
             self.predicted_decrease = 0.0
             self._parts = self._older = None
             return rho, True
-        if extra is not None:                    # the box of U, from x = 0 (U^{p−1})
-            dirs, Gdirs = np.concatenate([D, extra.E]), np.concatenate([Wd, extra.GE])
+        if extra is not None or owner.size > n_d:     # the box of U, from x = 0 (U^{p−1})
+            dirs, Gdirs = D, Wd
+            if extra is not None:
+                dirs, Gdirs = np.concatenate([D, extra.E]), np.concatenate([Wd, extra.GE])
             H, b = _span_terms(dirs, Gdirs, g)
             try:
                 x = coefficient_qp(H, b, dirs, U, self.u_min, self.u_max,
                                    np.zeros(len(dirs)))
             except np.linalg.LinAlgError:        # (nearly) dependent active constraints
-                extra = None
-        if extra is None:                        # the d_ij alone: a box in x
+                extra, dirs = None, None
+        else:
+            dirs = None
+        if dirs is None:                         # the d_ij alone: a box in x
+            D, Wd, owner = D[:n_d], Wd[:n_d], owner[:n_d]
             dirs, Gdirs = D, Wd
             lo, hi = _segment_bounds(U, D, self.u_min, self.u_max)
             H, b = _span_terms(D, Wd, g)
             x = box_qp(H, b, lo, hi)
         jacobi = np.zeros(len(dirs))              # eq. 34 with ω = 1/S: in the span and the box
-        jacobi[:owner.size] = 1.0 / len(self.agents)
+        jacobi[:n_d] = 1.0 / len(self.agents)
         decrease, x_decrease = -_quad(H, b, jacobi), -_quad(H, b, x)
         if x_decrease < decrease:                 # the QP stalled (degenerate bounds): never
             x, x_decrease = jacobi, decrease      # take less than the Jacobi step's decrease
@@ -404,10 +414,19 @@ class SubspaceCombiner(Combiner):
         if decrease <= 0.0:                      # nothing left along the directions
             self.gap_estimate = 0.0
             return True
-        if last is None or last <= 0.0:
+        if last is None:                         # p = 1: the last measured first contraction
+            r, self._ratio_age = self._first_ratio, self._ratio_age + 1
+            if r is None or self.p != 1 or self._ratio_age > _RATIO_REFRESH:
+                self.gap_estimate = np.inf       # (re)measure it: a second iteration
+                return False
+            r = max(r, _RATIO_FLOOR)
+        elif last <= 0.0:
             self.gap_estimate = np.inf
             return False
-        r = min(decrease / last, _RATIO_MAX)
+        else:
+            r = min(decrease / last, _RATIO_MAX)
+            if self.p == 2:
+                self._first_ratio, self._ratio_age = r, 0
         self.gap_estimate = decrease * r / (1.0 - r)
         return self.gap_estimate <= self.tol * phi
 
@@ -452,6 +471,27 @@ class SubspaceCombiner(Combiner):
         self._older = self._parts if self.p > 1 else None
         self._parts = (moved, S, GS) if moved.size else None
 
+    def _with_extended(self, ids, proposals, D, Wd, owner) -> tuple:
+        """D, Wd, owner with the agents' extended-block directions (``ext``, ``gext``) appended,
+        each scaled to a largest move of 1 V, owned by its agent's slot; a direction that moves
+        a row of an agent outside ``ids`` (dead, late, or silent this iteration: its rows are
+        fixed) is left out."""
+        have = [i for i in ids if getattr(proposals[i], "ext", None) is not None]
+        if not have:
+            return D, Wd, owner
+        E = np.concatenate([proposals[i].ext.reshape(1, -1) for i in have])
+        fixed = np.ones(E.shape[1], dtype=bool)   # the rows of agents not in this iteration
+        fixed[self._layout(tuple(ids))[1]] = False
+        scale = np.abs(E).max(axis=1)
+        moved = (scale > 0) & ~(E[:, fixed] != 0).any(axis=1)   # on the free rows only
+        if not moved.any():
+            return D, Wd, owner
+        scale = scale[moved, None]
+        GE = np.concatenate([proposals[i].gext.reshape(1, -1) for i in have])[moved] / scale
+        slots = np.array([self._slot[i] for i in have], dtype=np.int64)[moved]
+        return (np.concatenate([D, E[moved] / scale]), np.concatenate([Wd, GE]),
+                np.concatenate([owner, slots]))
+
     def _unshift(self, ids, proposals) -> "_Extra | None":
         """δ_i and G δ_i for every agent i that sent ``gshift`` = G_{:,i} δ_i, δ_i = U_i(t_{k−1})
         − U_i^0 (flattened, global rows), one split direction per agent whose δ_i ≠ 0."""
@@ -492,6 +532,14 @@ DEFAULT_TOL = {"gap": 1e-4, "decrease": 1.2e-3}
 #: The largest contraction r the ``gap`` stop extrapolates with (a decrease that did not shrink
 #: counts as r = 0.95: the remaining gap is taken as 19 Δ_p, not infinite).
 _RATIO_MAX = 0.95
+
+#: The gap stop at p = 1 extrapolates with Δ_2/Δ_1 of the last step that took a second
+#: iteration, for at most this many steps; the next step then takes one to measure it again.
+_RATIO_REFRESH = 10
+
+#: ... and with at least this contraction (a step whose first iteration was exact, r = 0, says
+#: little about the next one's).
+_RATIO_FLOOR = 0.01
 
 
 class _Extra(NamedTuple):

@@ -259,6 +259,11 @@ class RunConfig:
     r: float = option(0.01, "MPC weight R on the inputs", gt=0.0, roles=("agent",))
     solver: str = option("active-set", "box-QP method (lemke = the paper's LCP)",
                          choices=("active-set", "lemke"), roles=("agent",))
+    overlap: int = option(15, "K: each agent also solves for the K actuators of other agents "
+                          "most coupled to its own (its extended block) and sends that best "
+                          "response as one more direction for the subspace combination; 0 = "
+                          "its own block only (the paper's proposals)", lo=0,
+                          roles=("agent",), metavar="K")
     # -- the cooperative iteration (coordinator) ---------------------------------------------------
     omega: float | None = option(None, "convex weight ω (default 1/S)", kind="float", optional=True, gt=0.0,
                                  hi=1.0, roles=("coordinator",), metavar="W")

@@ -315,7 +315,8 @@ def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
     return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.resolved_points,
                        blocks=cfg.resolved_blocks,
                        block_periods=periods, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
-                       cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver)
+                       cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver,
+                       overlap=cfg.overlap)
 
 
 def load_run_model(cfg: RunConfig) -> ReflectorModel:

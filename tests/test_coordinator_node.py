@@ -196,7 +196,9 @@ def test_a_hung_agent_late_in_the_run_costs_one_deadline():
     coord, plant, waited = _loop(system, FakeClock(), 30, hung={5}, adaptive=True, deadline=1.0,
                                  hang_from=20)
     assert plant.finished and len(waited) == 1              # one deadline in all
-    assert [e["k"] for e in coord.events if e["event"] == "agent-late"] == [20]
+    late = [e["k"] for e in coord.events if e["event"] == "agent-late"]
+    # it stops answering during step 20: late there if that step asks it again, else at 21
+    assert len(late) == 1 and late[0] in (20, 21)
 
 
 def test_an_answer_to_the_probe_that_comes_after_the_next_measurement_still_counts():
