@@ -247,6 +247,12 @@ class SubspaceCombiner(Combiner):
     Φ(U^{p−1}) (``cost_accepted``). The directions are
 
         d_ij            one per live actuator (its agent's best response, that row only);
+        e_i             the best response of agent i's extended block (its actuators and the
+                        ``--overlap`` K of others most coupled to them) with G e_i (``ext``,
+                        ``gext``), scaled to a largest move of 1 V; left out if it moves a row
+                        that is fixed this iteration (a dead, late or silent agent's). The
+                        overlap carries the sectors' coupling: one iteration per step nearly
+                        always (docs/design.md sections 5–6);
         δ_i  (p = 1)    U_i(t_{k−1}) − U_i^0 with G δ_i from the agent (``gshift``): the shift
                         of the warm start is right in a transient and wrong in steady state
                         (the finite horizon's end effect moves a block earlier);
@@ -275,12 +281,15 @@ class SubspaceCombiner(Combiner):
       (at most ``_RATIO_MAX``) its contraction, the geometric tail of the decreases (Aitken's
       extrapolation), ≤ ``tol`` · Φ: the accepted trajectories' predicted mean-square shape error
       over the horizon is within that fraction of the CMPC optimum's (default 1e-4: 0.01 %).
-      Needs two iterations (p ≥ 2; p = 1 stops only if Δ_1 = 0). A relative decrease is loose
+      At p = 1 this step has no Δ_0: r is then the first contraction Δ_2/Δ_1 of the last step
+      that took a second iteration, at least ``_RATIO_FLOOR``, for ``_RATIO_REFRESH`` steps,
+      after which a step takes a second iteration to measure it again (none measured yet: p = 1
+      stops only if Δ_1 = 0). A relative decrease is loose
       exactly where the tail is slow (the saturated transient: r ≈ 0.8, the gap 4 Δ_p) and strict
       where it is fast; the estimate spends the iterations where the gap is (closed loop, 200
-      steps, seeds 0–2: 2.47–2.56 iterations per step, 97.5–98 % of the steps stopped by the
-      tolerance (the saturated first steps reach p_max), the RMS within 0.91–1.00 % of the
-      CMPC's from step 10; the decrease at 1.2e-3: 2.64–2.91, 100 %, 1.07–1.59 %).
+      steps, seeds 0–4, the default: 1.14–1.175 iterations per step, every step stopped by the
+      tolerance, the RMS within 0.05–0.20 % of the CMPC's from step 10; docs/design.md
+      section 6 has the other settings).
     - ``decrease``: Δ_p ≤ ``tol`` · Φ, i.e. the iteration improved the predicted mean-square shape
       error over the horizon by less than that fraction (default 1.2e-3: 0.12 %, 0.06 % of the
       RMS): the rule before the gap estimate.
