@@ -311,12 +311,14 @@ class LazyModels(dict):
 
 
 def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
+    """The agents' MPC settings of a run; the extended block (``--overlap``) only where the
+    subspace rule combines (jacobi does not use its direction: no second QP for nothing)."""
     periods = cfg.resolved_block_periods
     return MPCSettings(ts=cfg.ts, horizon=cfg.resolved_horizon, points=cfg.resolved_points,
                        blocks=cfg.resolved_blocks,
                        block_periods=periods, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
                        cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver,
-                       overlap=cfg.overlap)
+                       overlap=cfg.overlap if cfg.combine_rule == "subspace" else 0)
 
 
 def load_run_model(cfg: RunConfig) -> ReflectorModel:

@@ -49,7 +49,7 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     from coordinator.iteration import make_combiner, shift_map_for, shift_moves_for
     from launcher.system import build_system
 
-    dist = build_system(cfg, model)
+    dist = build_system(replace(cfg, combine=rule), model)   # (subspace: extended blocks)
     if cent is None:
         cent = build_system(replace(cfg, controller="cmpc", kill=(), restart=()), model)
     cmpc = cent.make_mpc(1)
@@ -135,11 +135,12 @@ def findings(rows, P: int) -> list:
         + ("" if len(reached) == len(top) else "Larger ω can fail: the Jacobi-type iteration "
            "overshoots when several agents move the same coupled surface at once."),
         "The subspace combination (the default, docs/design.md section 6) reaches 0.1 % after "
-        + (f"{sub['iterations_to_0.1pct']} iterations" if sub["iterations_to_0.1pct"] else
+        + (f"{sub['iterations_to_0.1pct']} iteration{'s' * (sub['iterations_to_0.1pct'] > 1)}"
+           if sub["iterations_to_0.1pct"] else
            f"more than {P} iterations (gap {sub[f'gap_after_{P}_pct']:.3g} % after {P})")
-        + " from rest: it minimises the cost exactly over the agents' directions, split by "
-        "actuator, and the previous steps split by agent, from what the agents send with their "
-        "proposals.",
+        + " from rest: it minimises the cost exactly over the agents' directions (split by "
+        "actuator, each agent's extended block of --overlap K coupled actuators, and the "
+        "previous steps split by agent), from what the agents send with their proposals.",
         "At level 1 the cooperative and the local cost give the same iterates: an agent's model "
         "then holds only its own sector's observation points, and the cooperative weights 1/S "
         "only scale its cost. "
