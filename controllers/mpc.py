@@ -249,12 +249,13 @@ class LocalMPC:
         self._predicts_all = np.array_equal(rm.input_ids, np.arange(self.n_inputs))
         self.qp = BoxQP(self.G_own, settings.u_min, settings.u_max, method=settings.solver)
         self.ext_ids = extended_block(self.G, self.own_cols, rm.input_ids, nm, settings.overlap)
-        self._ext = None                  # (its moves in U_pred, G_ext, G_{:,ext}, its box QP)
+        self._ext = None     # (its moves in U_pred, and in the global moves, G_ext, G_{:,ext}, QP)
         if self.ext_ids.size > self.own_ids.size:
             pos = np.searchsorted(rm.input_ids, self.ext_ids)
             cols = (pos[:, None] * nm + np.arange(nm)).ravel()
             G_ext = np.ascontiguousarray(self.G[np.ix_(cols, cols)])
-            self._ext = (cols, G_ext, np.ascontiguousarray(self.G[:, cols]),
+            flat = (rm.input_ids[:, None] * nm + np.arange(nm)).ravel()[cols]   # in (m·nm,)
+            self._ext = (cols, flat, G_ext, np.ascontiguousarray(self.G[:, cols]),
                          BoxQP(G_ext, settings.u_min, settings.u_max, method=settings.solver))
         self._ext_warm = None
         self._f = np.zeros(self.G.shape[0])
@@ -389,15 +390,15 @@ class LocalMPC:
         """The extended block's best response (its moves free, the others fixed at the accepted
         ones): (ext, G ext), both (m, nm) on the global rows, ext = its moves − the accepted
         (zero outside the block); (None, None) if its QP did not solve."""
-        cols, G_ext, G_cols, qp = self._ext
+        cols, flat, G_ext, G_cols, qp = self._ext
         x = U_pred[cols]
         res = qp.solve(GU[cols] + self._f[cols] - G_ext @ x, warm_start=self._ext_warm)
         if res.status.name != "SOLVED":
             return None, None
         self._ext_warm = res.active
         d = res.u - x
-        nm, rows = self.settings.n_moves, self.model.input_ids
+        nm = self.settings.n_moves
         ext, gext = np.zeros((self.n_inputs, nm)), np.zeros((self.n_inputs, nm))
-        ext.reshape(-1)[(rows[:, None] * nm + np.arange(nm)).ravel()[cols]] = d
-        gext[rows] = (G_cols @ d).reshape(-1, nm)
+        ext.reshape(-1)[flat] = d
+        gext[self.model.input_ids] = (G_cols @ d).reshape(-1, nm)
         return ext, gext
