@@ -378,7 +378,7 @@ class SubspaceCombiner(Combiner):
             rho[i] = float(r)
         owner = owner[keep]
         n_d = owner.size                         # the d_ij; then the extended blocks' directions
-        D, Wd, owner = self._with_extended(ids, proposals, D, Wd, owner)
+        D, Wd, owner = self._with_extended(ids, proposals, D, Wd, owner, cols)
         extra = self._unshift(ids, proposals) if self.p == 1 else self._memory()
         if not owner.size and extra is None:
             self.predicted_decrease = 0.0
@@ -480,7 +480,7 @@ class SubspaceCombiner(Combiner):
         self._older = self._parts if self.p > 1 else None
         self._parts = (moved, S, GS) if moved.size else None
 
-    def _with_extended(self, ids, proposals, D, Wd, owner) -> tuple:
+    def _with_extended(self, ids, proposals, D, Wd, owner, cols) -> tuple:
         """D, Wd, owner with the agents' extended-block directions (``ext``, ``gext``) appended,
         each scaled to a largest move of 1 V, owned by its agent's slot; a direction that moves
         a row of an agent outside ``ids`` (dead, late, or silent this iteration: its rows are
@@ -490,7 +490,7 @@ class SubspaceCombiner(Combiner):
             return D, Wd, owner
         E = np.concatenate([proposals[i].ext.reshape(1, -1) for i in have])
         fixed = np.ones(E.shape[1], dtype=bool)   # the rows of agents not in this iteration
-        fixed[self._layout(tuple(ids))[1]] = False
+        fixed[cols] = False                      # (cols: the moves of ``ids``, `_layout`)
         scale = np.abs(E).max(axis=1)
         moved = (scale > 0) & ~(E[:, fixed] != 0).any(axis=1)   # on the free rows only
         if not moved.any():
