@@ -17,7 +17,10 @@ A at their bounds b_A), U_F = −P_FF⁻¹ (q_F + P_FA b_A), U_A = b_A, is forme
   agents have 5), so that every step online costs O(n²) with vectors only;
 - otherwise by a Cholesky factor of P_FF formed in the work rows of ``F``; the
   final U is then refined once with a double-double residual (exact to rounding,
-  where a plain Cholesky solve is off by up to cond(P_FF)·ε·|U|).
+  where a plain Cholesky solve is off by up to cond(P_FF)·ε·|U|). The factor stays
+  in the work rows between calls, with its free set in I[6]: a set with the same
+  free inputs as the last one factored (a warm start whose set did not change, the
+  usual case from one step to the next) reuses it, O(n·m) instead of O(m³).
 
 All data live in one int64 buffer ``B`` built by :func:`pack` and owned by a
 BoxQP (three arguments per call keep numba's dispatch cheap; no allocation per
@@ -31,7 +34,8 @@ offset of F, offset of I, offset of G, 0]; then the sections, viewed as
 ``I`` int64 (7, n):  row 0 base-3 place value of each input (0 for fixed inputs,
     lo == hi, and without maps); 1 fixed flag; 2 the set (in: warm start when
     code = −1; out: the final set, −1 lower / 0 free / +1 upper); 3 best set;
-    4 free list; 5 next set.
+    4 free list; 5 next set; 6 the free set of the factor in the work rows (1 free, 0
+    held; −1 in every entry: none).
 ``G`` float64 (3^m, n, n + 1): the offline maps (no rows without maps).
 """
 from __future__ import annotations
@@ -53,7 +57,7 @@ STATUS_NOT_PD = 3       # a free block of P failed its Cholesky factorization
 
 # rows of F and I (see the module docstring)
 _R_LO, _R_HI, _R_TOL, _R_L = 0, 1, 2, 3          # offsets from n
-_I_PW, _I_FIXED, _I_ACT, _I_BEST, _I_FREE, _I_NEW = 0, 1, 2, 3, 4, 5
+_I_PW, _I_FIXED, _I_ACT, _I_BEST, _I_FREE, _I_NEW, _I_FACTOR = 0, 1, 2, 3, 4, 5, 6
 _HEADER = 8
 
 
@@ -84,6 +88,7 @@ def pack(P: np.ndarray, lo: np.ndarray, hi: np.ndarray, fixed: np.ndarray,
         free_idx = np.flatnonzero(~fixed)
         I[_I_PW, free_idx] = 3 ** np.arange(free_idx.size, dtype=np.int64)
     I[_I_FIXED] = fixed
+    I[_I_FACTOR] = -1
     if nmaps:
         G[:] = maps
     return B, F, I, G
@@ -132,15 +137,18 @@ def _minimizer(q, F, I, G, maps, code):
             F[ru, i] = s
     else:
         m = 0
+        factored = True                            # the factor in the work rows is P_FF's
         for i in range(n):
             a = I[_I_ACT, i]
             if a == 0:
                 I[_I_FREE, m] = i
                 m += 1
-            elif a > 0:
-                F[ru, i] = F[rhi, i]
+                if I[_I_FACTOR, i] != 1:
+                    factored = False
             else:
-                F[ru, i] = F[rlo, i]
+                if I[_I_FACTOR, i] != 0:
+                    factored = False
+                F[ru, i] = F[rhi, i] if a > 0 else F[rlo, i]
         rl = n + _R_L                              # L (m, m) in rows rl.., lower
         rr = 2 * n + 7                             # rhs, then U_F
         # rhs = −(q_F + P_FA b_A); Cholesky P_FF = L Lᵀ in place
@@ -151,20 +159,24 @@ def _minimizer(q, F, I, G, maps, code):
                 if I[_I_ACT, j] != 0:
                     s -= F[i, j] * F[ru, j]
             F[rr, ii] = s
-        for jj in range(m):
-            j = I[_I_FREE, jj]
-            s = F[j, j]
-            for kk in range(jj):
-                s -= F[rl + jj, kk] * F[rl + jj, kk]
-            if not s > 0.0:
-                return False
-            d = np.sqrt(s)
-            F[rl + jj, jj] = d
-            for ii in range(jj + 1, m):
-                t = F[I[_I_FREE, ii], j]
+        if not factored:
+            I[_I_FACTOR, 0] = -1                   # (no valid factor while it is formed)
+            for jj in range(m):
+                j = I[_I_FREE, jj]
+                s = F[j, j]
                 for kk in range(jj):
-                    t -= F[rl + ii, kk] * F[rl + jj, kk]
-                F[rl + ii, jj] = t / d
+                    s -= F[rl + jj, kk] * F[rl + jj, kk]
+                if not s > 0.0:
+                    return False
+                d = np.sqrt(s)
+                F[rl + jj, jj] = d
+                for ii in range(jj + 1, m):
+                    t = F[I[_I_FREE, ii], j]
+                    for kk in range(jj):
+                        t -= F[rl + ii, kk] * F[rl + jj, kk]
+                    F[rl + ii, jj] = t / d
+            for i in range(n):
+                I[_I_FACTOR, i] = 1 if I[_I_ACT, i] == 0 else 0
         _cholesky_solve(F, rl, rr, m)            # U_F = L⁻ᵀ L⁻¹ rhs, in row rr
         for ii in range(m):
             F[ru, I[_I_FREE, ii]] = F[rr, ii]

@@ -213,6 +213,30 @@ def test_warm_starts_right_and_wrong_give_the_same_solution(n):
     same_steps(k.solve(q, warm_start=other), npy.solve(q, warm_start=other))
 
 
+def test_a_kept_factor_gives_the_numbers_of_a_fresh_one_along_a_sequence():
+    """Without maps the kernel keeps the last Cholesky factor with its free set and reuses it
+    when the next set has the same free inputs (an MPC's warm start from one step to the next,
+    docs/design.md section 5): along a sequence of q whose sets change and return, every warm
+    solve gives bit for bit what a solver with no kept factor gives, and the numpy path's steps."""
+    rng = np.random.default_rng(7)
+    n = 40
+    P = random_spd(n, rng, cond=1e3)
+    k, npy, _ = pair(P)
+    warm = None
+    qs = sequence_qs(P, 60, rng)
+    qs = qs[:30] + qs[29::-1]                      # out and back: sets repeat, not in a row
+    kept = 0
+    for q in qs:
+        a = k.solve(q, warm_start=warm)
+        fresh = BoxQP(P, 0.0, U_MAX).solve(q, warm_start=warm)
+        same_steps(a, npy.solve(q, warm_start=warm))
+        np.testing.assert_array_equal(a.u, fresh.u)
+        np.testing.assert_array_equal(a.active, fresh.active)
+        kept += warm is not None and np.array_equal(warm.active == 0, a.active == 0)
+        warm = a
+    assert kept >= 10        # the case the kept factor is for occurs in the sequence
+
+
 # ------------------------------------------------------------------- degenerate
 def test_degenerate_problems():
     rng = np.random.default_rng(400)
