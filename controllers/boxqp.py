@@ -36,6 +36,7 @@ says whether it is a verified solution.
 from __future__ import annotations
 
 import enum
+import hashlib
 import itertools
 from dataclasses import dataclass
 
@@ -61,6 +62,10 @@ _DUAL_RTOL = 1e-12       # a wrong-sign multiplier smaller than this x |P| |U| s
 _KKT_RTOL = 1e-8         # final gradient check of the Lemke path
 _SYM_RTOL = 1e-10        # P must be symmetric to this relative accuracy
 _PRECOMPUTE_MAX_SETS = 729  # build all active-set maps offline up to 3^6 sets
+_MAPS_KEPT = 64              # problems whose precomputed maps a process keeps (~0.3 MB each at n = 5)
+
+# (P, lo, hi) digest -> the maps of all its sets, most recently used last (`BoxQP._precompute`)
+_MAPS: dict[bytes, dict[bytes, "_SetMap"]] = {}
 
 
 class QPStatus(enum.Enum):
@@ -281,13 +286,24 @@ class BoxQP:
 
     # ----------------------------------------------------------------- helpers
     def _precompute(self) -> None:
-        """Offline: the maps of every active set (3^n of them, inputs with lo == hi held)."""
-        free_idx = np.flatnonzero(~self.fixed)
-        for combo in itertools.product((-1, 0, 1), repeat=free_idx.size):
-            active = self._cold.copy()
-            active[free_idx] = combo
-            self._cache[active.tobytes()] = self._build(active)
-        self.n_cache_builds += 3 ** free_idx.size
+        """Offline: the maps of every active set (3^n of them, inputs with lo == hi held).
+        They depend only on (P, lo, hi): a problem solved before in this process (the same
+        agent's MPC built again, as the offline studies do) takes its maps from `_MAPS`."""
+        key = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
+                                      for a in (self.P, self.lo, self.hi))).digest()
+        maps = _MAPS.pop(key, None)
+        if maps is None:
+            maps = {}
+            free_idx = np.flatnonzero(~self.fixed)
+            for combo in itertools.product((-1, 0, 1), repeat=free_idx.size):
+                active = self._cold.copy()
+                active[free_idx] = combo
+                maps[active.tobytes()] = self._build(active)
+            self.n_cache_builds += 3 ** free_idx.size
+        _MAPS[key] = maps                    # (most recent last)
+        while len(_MAPS) > _MAPS_KEPT:
+            del _MAPS[next(iter(_MAPS))]
+        self._cache.update(maps)             # (its own dict: the maps are only read)
 
     def _setup_kernel(self) -> None:
         """Offline: the buffer of the compiled kernel with, when all maps are

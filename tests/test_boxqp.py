@@ -259,6 +259,24 @@ def test_active_set_equals_lemke_on_thousands_of_problems():
     assert count == 2000
 
 
+def test_a_problem_built_again_reuses_its_precomputed_maps_and_solves_the_same(monkeypatch):
+    """The n <= 6 maps depend only on (P, lo, hi): a second BoxQP of the same problem in the
+    process builds none and gives the same answers bit for bit; another bound builds its own."""
+    monkeypatch.setattr(boxqp, "_MAPS", {})          # (nothing kept from other tests)
+    rng = np.random.default_rng(43)
+    P = mpc_like_P(5, rng)
+    first = BoxQP(P, 0.0, U_MAX)
+    again = BoxQP(P.copy(), 0.0, U_MAX)
+    other = BoxQP(P, 0.0, 100.0)
+    assert first.n_cache_builds == other.n_cache_builds == 3 ** 5 and again.n_cache_builds == 0
+    for _ in range(20):
+        q = q_for_target(P, rng.uniform(-150.0, 300.0, 5))
+        a, b, c = first.solve(q), again.solve(q), other.solve(q)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.active, b.active)
+        np.testing.assert_allclose(c.u, reference(P, q, 0.0, 100.0), rtol=0, atol=1e-8 * U_MAX)
+
+
 def test_warm_start_gives_the_same_answer_and_uses_the_cache():
     rng = np.random.default_rng(41)
     n = 5

@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -163,27 +164,31 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
                         .replace("divisions = 16", "divisions = 1"))
     bad_zenoh = tmp_path / "zenoh.json5"
     bad_zenoh.write_text("{ this is not json5 ::")
-    one_line_error(cli("run", "--steps", "0"), "--steps", "≥ 1")
-    one_line_error(cli("--policy", "bogus"), "--policy", "zero, hold")
-    one_line_error(cli("run", "--agents", "7", *FAST), "--agents 7", "has 6")
-    one_line_error(cli("run", "--agents", "3", "--scenario", "paper12", *FAST),
-                   "--agents 3", "'paper12' has 12")
-    one_line_error(cli("run", "--scenario", "nope", *FAST), "no such scenario 'nope'")
-    one_line_error(cli("run", "--scenario", str(bad_toml), *FAST), "mesh.divisions", ">= 2")
-    one_line_error(cli("run", "--zenoh-config", str(bad_zenoh), "--steps", "2", "--quiet",
-                       "--insecure"), "cannot load Zenoh config")
-    one_line_error(cli("model-info", "--scenario", "nope"), "no such scenario 'nope'")
-    one_line_error(cli("export-model", "--scenario", "nope", "--out", str(tmp_path / "m")),
-                   "no such scenario 'nope'")
-    one_line_error(cli("monitor", "--duration", "-1"), "--duration")
-    one_line_error(cli("monitor", "--connect", "tcp/127.0.0.1:1", "--once"),
-                   "cannot reach", "tcp/127.0.0.1:1", "within 5 s")   # the monitor's default
-    one_line_error(cli("agent", "--id", "1", "--run-config", str(tmp_path / "none.json")),
-                   "--run-config")
-    one_line_error(cli("export-model", "--out", "/proc/no/such/dir"), "export-model",
-                   "/proc/no")
-    proc = cli("--plant-substeps", "x")
-    assert "--plant-substeps" in one_line_error(proc)
+    cases = [  # (command line, what its one line must name)
+        (("run", "--steps", "0"), ("--steps", "≥ 1")),
+        (("--policy", "bogus"), ("--policy", "zero, hold")),
+        (("run", "--agents", "7", *FAST), ("--agents 7", "has 6")),
+        (("run", "--agents", "3", "--scenario", "paper12", *FAST),
+         ("--agents 3", "'paper12' has 12")),
+        (("run", "--scenario", "nope", *FAST), ("no such scenario 'nope'",)),
+        (("run", "--scenario", str(bad_toml), *FAST), ("mesh.divisions", ">= 2")),
+        (("run", "--zenoh-config", str(bad_zenoh), "--steps", "2", "--quiet", "--insecure"),
+         ("cannot load Zenoh config",)),
+        (("model-info", "--scenario", "nope"), ("no such scenario 'nope'",)),
+        (("export-model", "--scenario", "nope", "--out", str(tmp_path / "m")),
+         ("no such scenario 'nope'",)),
+        (("monitor", "--duration", "-1"), ("--duration",)),
+        (("monitor", "--connect", "tcp/127.0.0.1:1", "--once"),
+         ("cannot reach", "tcp/127.0.0.1:1", "within 5 s")),          # the monitor's default
+        (("agent", "--id", "1", "--run-config", str(tmp_path / "none.json")), ("--run-config",)),
+        (("export-model", "--out", "/proc/no/such/dir"), ("export-model", "/proc/no")),
+        (("--plant-substeps", "x"), ("--plant-substeps",)),
+    ]
+    # independent processes, two at a time (each is mostly Python's start-up on one core)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        procs = list(pool.map(lambda case: cli(*case[0]), cases))
+    for (_, needles), proc in zip(cases, procs):
+        one_line_error(proc, *needles)
 
 
 # ------------------------------------------------------------------------- run directories
