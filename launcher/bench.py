@@ -48,6 +48,8 @@ GOALS = {  # issue 6; the step median and the iteration figures: issue 14
     "solver_agreement": 1e-6,       # max |u − u_ref| [V]
     "agent_growth": 2.0,            # step time 24 agents / 6 agents, ≤
     "deadline_misses": 0,
+    "realtime_iterations": 1.0,     # |real time − sim| iterations per step, ≤ (issue 14)
+    "realtime_rms": 0.01,           # |real time − sim| final RMS / sim, ≤ (issue 14)
 }
 # (inputs, problems per method): paper agent, 4×, the centralized controller's 30, 16×.
 # Fewer problems at 80 inputs: OSQP at eps 1e-9 takes ~0.5 s per solve there (measured), so
@@ -227,7 +229,9 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
 
     Two latency views: the plant's (measurement k published → command k received, as the
     plant records it; commands it could not use are counted as ignored) and the
-    coordinator's step time (measurement received → command sent, every step)."""
+    coordinator's step time (measurement received → command sent, every step). Beside it the
+    same steps in clock sim (in process: equal to a Zenoh run in sim to 1e-9), what real time
+    is compared with: its iterations per step and final RMS (issue 14)."""
     from launcher.config import ConfigError, RunConfig
     from launcher.run import execute
 
@@ -239,6 +243,8 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
     except ConfigError as e:
         return {"available": False, "reason": str(e), "steps": 0, "deadline_misses": None,
                 "ts_s": ts}
+    sim, _, _ = execute(RunConfig(steps=steps, transport="inproc", clock="sim", ts=ts),
+                        model=model, run_dir=Path(run_dir).with_name(Path(run_dir).name + "-sim"))
     plant = {}
     try:
         plant = json.loads((Path(run_dir) / "roles" / "plant.json").read_text())
@@ -260,6 +266,8 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
                                      "coordinator": hist(coord_lat)},
             "iterations_mean": summary["iterations"]["mean"],
             "rms_final_um": 1e6 * summary["rms_final_m"],
+            "sim_iterations_mean": sim["iterations"]["mean"],
+            "sim_rms_final_um": 1e6 * sim["rms_final_m"],
             "transport": summary.get("transport"), "run_dir": str(run_dir)}
 
 
@@ -413,7 +421,9 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["sections"]["realtime"] = rt
     res["realtime"] = {k: rt.get(k) for k in ("available", "steps", "deadline_misses", "ts_s",
                                                "late_commands", "command_latency_ms",
-                                               "coordinator_step_ms")}
+                                               "coordinator_step_ms", "iterations_mean",
+                                               "sim_iterations_mean", "rms_final_um",
+                                               "sim_rms_final_um")}
 
     res["machine"]["load_avg_end"] = list(os.getloadavg())
     res["wall_s"] = time.perf_counter() - t_start
@@ -456,6 +466,8 @@ def format_markdown(res: dict) -> str:
     if a.get(6) and a.get(24):
         growth = a[24] / a[6]
     misses = res["realtime"].get("deadline_misses")
+    it_rt, it_sim = res["realtime"].get("iterations_mean"), res["realtime"].get("sim_iterations_mean")
+    rms_rt, rms_sim = res["realtime"].get("rms_final_um"), res["realtime"].get("sim_rms_final_um")
     transport = res.get("distributed_transport")
     L = [f"# Benchmarks ({'quick' if res['quick'] else 'full'} run, {res['started']})", "",
          f"Command: `{res['command']}`. Machine: {res['cores']} cores "
@@ -485,7 +497,14 @@ def format_markdown(res: dict) -> str:
          f"| step time growth 6 → 24 agents | {_f(growth)} | ≤ {GOALS['agent_growth']:g}× | "
          f"{_met(None if growth is None else growth <= GOALS['agent_growth'])} |",
          f"| real-time deadline misses | {_f(misses, '{:d}')} of {res['realtime'].get('steps')} | 0 | "
-         f"{_met(None if misses is None else misses == 0)} |", ""]
+         f"{_met(None if misses is None else misses == 0)} |",
+         f"| real time: iterations per step, against the same run in sim | "
+         f"{_f(it_rt)} / {_f(it_sim)} | within {GOALS['realtime_iterations']:g} | "
+         f"{_met(None if None in (it_rt, it_sim) else abs(it_rt - it_sim) <= GOALS['realtime_iterations'])} |",
+         f"| real time: final RMS, against the same run in sim | "
+         f"{_f(rms_rt)} / {_f(rms_sim)} µm | within {100 * GOALS['realtime_rms']:g} % | "
+         f"{_met(None if None in (rms_rt, rms_sim) else abs(rms_rt - rms_sim) <= GOALS['realtime_rms'] * rms_sim)} |",
+         ""]
     if dist.get("note"):
         L += [f"Note: {dist['note']}.", ""]
 

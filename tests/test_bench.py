@@ -140,11 +140,15 @@ def test_bench_quick_writes_every_key(tmp_path):
     rt = res["realtime"]
     assert rt["steps"] == 50, res["sections"]["realtime"]
     assert isinstance(rt["deadline_misses"], int) and 0 <= rt["deadline_misses"] <= 50
+    # the same steps in clock sim beside it: converged, and the same controller
+    assert rt["sim_iterations_mean"] >= 1.0 and rt["iterations_mean"] >= 0.0
+    assert 0.5 * rt["sim_rms_final_um"] < rt["rms_final_um"] < 2.0 * rt["sim_rms_final_um"]
 
     md = (out / "bench.md").read_text()
     assert 0.0 <= res["converged_fraction"] <= 1.0 and isinstance(res["settle_steps"], int)
     for text in ("| figure | measured | goal | met |", "≤ 8.2 ms", "< 20 ms", "≤ 1.5", "≥ 1",
                  "steps stopped by the tolerance", "settling step",
-                 "≤ 2×", "deadline misses", "## Scaling in agents", "| 24 | paper24 |",
+                 "≤ 2×", "deadline misses", "against the same run in sim",
+                 "## Scaling in agents", "| 24 | paper24 |",
                  "## Scaling in model size"):
         assert text in md, text
