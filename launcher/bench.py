@@ -239,11 +239,11 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
     ts = 0.02
     try:
         cfg = RunConfig(steps=steps, transport="zenoh", clock="realtime", ts=ts)
-        summary, records, _ = execute(cfg, model=model, run_dir=run_dir)
+        summary, records, traj = execute(cfg, model=model, run_dir=run_dir)
     except ConfigError as e:
         return {"available": False, "reason": str(e), "steps": 0, "deadline_misses": None,
                 "ts_s": ts}
-    sim, _, _ = execute(RunConfig(steps=steps, transport="inproc", clock="sim", ts=ts),
+    sim, _, sim_traj = execute(RunConfig(steps=steps, transport="inproc", clock="sim", ts=ts),
                         model=model, run_dir=Path(run_dir).with_name(Path(run_dir).name + "-sim"))
     plant = {}
     try:
@@ -268,6 +268,10 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
             "rms_final_um": 1e6 * summary["rms_final_m"],
             "sim_iterations_mean": sim["iterations"]["mean"],
             "sim_rms_final_um": 1e6 * sim["rms_final_m"],
+            # the final RMS as issue 14 measures it: the mean of the last 50 steps (one sample
+            # moves by ±1 % with the DIC noise)
+            "rms_last50_um": 1e6 * float(np.mean(traj["rms_m"][-50:])),
+            "sim_rms_last50_um": 1e6 * float(np.mean(sim_traj["rms_m"][-50:])),
             "transport": summary.get("transport"), "run_dir": str(run_dir)}
 
 
@@ -423,7 +427,8 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                                                "late_commands", "command_latency_ms",
                                                "coordinator_step_ms", "iterations_mean",
                                                "sim_iterations_mean", "rms_final_um",
-                                               "sim_rms_final_um")}
+                                               "sim_rms_final_um", "rms_last50_um",
+                                               "sim_rms_last50_um")}
 
     res["machine"]["load_avg_end"] = list(os.getloadavg())
     res["wall_s"] = time.perf_counter() - t_start
@@ -467,7 +472,7 @@ def format_markdown(res: dict) -> str:
         growth = a[24] / a[6]
     misses = res["realtime"].get("deadline_misses")
     it_rt, it_sim = res["realtime"].get("iterations_mean"), res["realtime"].get("sim_iterations_mean")
-    rms_rt, rms_sim = res["realtime"].get("rms_final_um"), res["realtime"].get("sim_rms_final_um")
+    rms_rt, rms_sim = res["realtime"].get("rms_last50_um"), res["realtime"].get("sim_rms_last50_um")
     transport = res.get("distributed_transport")
     L = [f"# Benchmarks ({'quick' if res['quick'] else 'full'} run, {res['started']})", "",
          f"Command: `{res['command']}`. Machine: {res['cores']} cores "
@@ -501,7 +506,7 @@ def format_markdown(res: dict) -> str:
          f"| real time: iterations per step, against the same run in sim | "
          f"{_f(it_rt)} / {_f(it_sim)} | within {GOALS['realtime_iterations']:g} | "
          f"{_met(None if None in (it_rt, it_sim) else abs(it_rt - it_sim) <= GOALS['realtime_iterations'])} |",
-         f"| real time: final RMS, against the same run in sim | "
+         f"| real time: final RMS (last 50 steps), against the same run in sim | "
          f"{_f(rms_rt)} / {_f(rms_sim)} µm | within {100 * GOALS['realtime_rms']:g} % | "
          f"{_met(None if None in (rms_rt, rms_sim) else abs(rms_rt - rms_sim) <= GOALS['realtime_rms'] * rms_sim)} |",
          ""]

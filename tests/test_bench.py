@@ -143,6 +143,7 @@ def test_bench_quick_writes_every_key(tmp_path):
     # the same steps in clock sim beside it: converged, and the same controller
     assert rt["sim_iterations_mean"] >= 1.0 and rt["iterations_mean"] >= 0.0
     assert 0.5 * rt["sim_rms_final_um"] < rt["rms_final_um"] < 2.0 * rt["sim_rms_final_um"]
+    assert 0.5 * rt["sim_rms_last50_um"] < rt["rms_last50_um"] < 2.0 * rt["sim_rms_last50_um"]
 
     md = (out / "bench.md").read_text()
     assert 0.0 <= res["converged_fraction"] <= 1.0 and isinstance(res["settle_steps"], int)
