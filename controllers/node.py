@@ -105,10 +105,13 @@ class AgentNode:
 
     def start(self) -> None:
         """Ready before the token: the proposal key declared and one throwaway proposal
-        computed (the first step of a run costs no declaration, page faults or first calls)."""
+        computed (the first step of a run costs no declaration, page faults or first calls),
+        and, in innovation form, the MPC's linear term at step 0's prior."""
         self.bus.advertise(self._key_prop)
         self.mpc.warm_up()
         self.observer.warm_up(self.mpc.n_inputs)
+        if self._innovation:           # step 0's prior (no time update) is known already
+            self._ahead = self._anticipate(None)
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(self._key_acc)
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
