@@ -244,7 +244,8 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
         return {"available": False, "reason": str(e), "steps": 0, "deadline_misses": None,
                 "ts_s": ts}
     sim, _, sim_traj = execute(RunConfig(steps=steps, transport="inproc", clock="sim", ts=ts),
-                        model=model, run_dir=Path(run_dir).with_name(Path(run_dir).name + "-sim"))
+                               model=model,
+                               run_dir=Path(run_dir).with_name(Path(run_dir).name + "-sim"))
     plant = {}
     try:
         plant = json.loads((Path(run_dir) / "roles" / "plant.json").read_text())

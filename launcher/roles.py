@@ -143,27 +143,54 @@ def _zenoh_log() -> None:
         pass
 
 
+RT_RR_ENV = "REFLECTOR_RT_RR"
+DEFAULT_RT_RR = 10
 RT_NICE_ENV = "REFLECTOR_RT_NICE"
 DEFAULT_RT_NICE = -10
 
 
-def _realtime_priority(role: str) -> None:
-    """``--clock realtime``: ask for a higher CPU priority (nice ``REFLECTOR_RT_NICE``, default
-    −10; 0 keeps the default), as a control loop on a shared host should. Called before the
-    Zenoh session exists, so its threads inherit it. Without the privilege (CAP_SYS_NICE) the
-    role says so once and runs at normal priority."""
+def _env_int(name: str, default: int, lo: int, hi: int, what: str) -> int:
+    raw = os.environ.get(name)
+    if raw is None:
+        return default
     try:
-        nice = int(os.environ.get(RT_NICE_ENV, DEFAULT_RT_NICE))
+        value = int(raw)
     except ValueError:
-        raise ConfigError(f"{RT_NICE_ENV} must be an integer nice value (-20..19), got "
-                          f"{os.environ[RT_NICE_ENV]!r}") from None
+        value = None
+    if value is None or not lo <= value <= hi:
+        raise ConfigError(f"{name} must be an integer {what} ({lo}..{hi}), got {raw!r}")
+    return value
+
+
+def _realtime_priority(role: str) -> None:
+    """``--clock realtime``: the role's threads ask for the CPU as a control loop on a shared
+    host should. First the real-time round-robin policy (SCHED_RR, priority
+    ``REFLECTOR_RT_RR``, default 10; 0: not): a role that wakes for a message then preempts
+    ordinary processes at once instead of waiting for the fair scheduler's next slice (round
+    10, docs/performance.md: the plant's command latency 8.75 → 8.0 ms median, p99 16.4 →
+    14.2 ms in quiet pairs); Linux's real-time throttling keeps 5 % of every second for the
+    others, and the roles block on their inboxes between messages. Else, or without the
+    privilege for it, a higher nice (``REFLECTOR_RT_NICE``, default −10; 0 keeps the default).
+    Called before the Zenoh session exists, so its threads inherit it. Without any privilege
+    (CAP_SYS_NICE) the role says so once and runs at normal priority."""
+    rr = _env_int(RT_RR_ENV, DEFAULT_RT_RR, 0, 99, "SCHED_RR priority")
+    nice = _env_int(RT_NICE_ENV, DEFAULT_RT_NICE, -20, 19, "nice value")
+    refused = ""
+    if rr:
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(rr))
+            return
+        except (OSError, AttributeError) as e:   # (AttributeError: no SCHED_RR on this OS)
+            refused = f"SCHED_RR priority {rr} ({getattr(e, 'strerror', None) or e}), "
     if nice == 0:
+        if refused:
+            log.warning("%s: cannot take %srunning at normal priority", role, refused)
         return
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, max(-20, min(19, nice)))
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
     except OSError as e:
-        log.warning("%s: cannot raise the CPU priority to nice %d (%s); running at normal "
-                    "priority (more deadline misses on a busy machine)", role, nice, e.strerror)
+        log.warning("%s: cannot take %snice %d (%s); running at normal priority (more deadline "
+                    "misses on a busy machine)", role, refused, nice, e.strerror)
 
 
 def _out_path(args, name: str) -> Path | None:

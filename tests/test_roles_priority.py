@@ -1,5 +1,5 @@
-"""--clock realtime roles ask for a CPU priority (launcher/roles.py `_realtime_priority`); run in
-child processes, so the test process keeps its own."""
+"""--clock realtime roles ask for a CPU priority (launcher/roles.py `_realtime_priority`): the
+SCHED_RR policy, else a nice value; run in child processes, so the test process keeps its own."""
 import os
 import subprocess
 import sys
@@ -11,28 +11,47 @@ ROOT = Path(__file__).resolve().parent.parent
 PROBE = ("import os, logging; logging.basicConfig();"
          "from launcher.roles import _realtime_priority;"
          "before = os.getpriority(os.PRIO_PROCESS, 0); _realtime_priority('plant');"
-         "print(before, os.getpriority(os.PRIO_PROCESS, 0))")
+         "print(before, os.getpriority(os.PRIO_PROCESS, 0), os.sched_getscheduler(0),"
+         " os.sched_getparam(0).sched_priority)")
 
 
-def _probe(nice: str):
-    env = dict(os.environ, REFLECTOR_RT_NICE=nice, PYTHONPATH=str(ROOT))
+def _probe(nice: str, rr: str = "0"):
+    env = dict(os.environ, REFLECTOR_RT_NICE=nice, REFLECTOR_RT_RR=rr, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=60)
+
+
+def test_the_round_robin_policy_is_taken_or_refused_in_one_warning():
+    """Taken where the process may (CAP_SYS_NICE: root on this project's machines), with
+    exactly the priority asked for; else one warning line and the normal policy."""
+    out = _probe("0", rr="5")
+    assert out.returncode == 0, out.stderr
+    before, after, policy, prio = map(int, out.stdout.split())
+    assert after == before
+    if policy == os.SCHED_RR:
+        assert prio == 5 and not out.stderr.strip()
+    else:
+        assert policy == os.SCHED_OTHER
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and "cannot take SCHED_RR priority 5" in lines[0]
 
 
 def test_nice_value_is_applied():
     out = _probe("7")                       # lowering the priority needs no privilege
     assert out.returncode == 0, out.stderr
-    before, after = map(int, out.stdout.split())
-    assert after == max(before, 7)
+    before, after, policy, _ = map(int, out.stdout.split())
+    assert after == max(before, 7) and policy == os.SCHED_OTHER
 
 
 def test_zero_keeps_the_priority():
     out = _probe("0")
-    before, after = map(int, out.stdout.split())
-    assert after == before
+    before, after, policy, _ = map(int, out.stdout.split())
+    assert after == before and policy == os.SCHED_OTHER
 
 
 def test_bad_value_is_a_config_error():
     out = _probe("high")
     assert out.returncode != 0 and "REFLECTOR_RT_NICE must be an integer" in out.stderr
+    for bad in ("fast", "120", "-1"):
+        out = _probe("0", rr=bad)
+        assert out.returncode != 0 and "REFLECTOR_RT_RR must be an integer SCHED_RR" in out.stderr
