@@ -62,7 +62,8 @@ _DUAL_RTOL = 1e-12       # a wrong-sign multiplier smaller than this x |P| |U| s
 _KKT_RTOL = 1e-8         # final gradient check of the Lemke path
 _SYM_RTOL = 1e-10        # P must be symmetric to this relative accuracy
 _PRECOMPUTE_MAX_SETS = 729  # build all active-set maps offline up to 3^6 sets
-_MAPS_KEPT = 64              # problems whose precomputed maps a process keeps (~0.3 MB each at n = 5)
+_MAPS_KEPT = 64              # problems whose precomputed maps a process keeps (0.32 MB each at
+                             # 5 free inputs, the paper's agents; 1.4 MB at 6)
 
 # (P, lo, hi) digest -> the maps of all its sets, most recently used last (`BoxQP._precompute`)
 _MAPS: dict[bytes, dict[bytes, "_SetMap"]] = {}
@@ -201,7 +202,8 @@ class BoxQP:
     vectors; the active-set method also factors principal blocks of P when the
     warm-start set is not optimal (or its map is not cached yet).
 
-    Counters: n_solves, n_fallbacks (active-set → Lemke), n_cache_builds.
+    Counters: n_solves, n_fallbacks (active-set → Lemke), n_cache_builds (maps built here;
+    maps taken from an earlier build of the same problem count 0).
     ``solve`` works in buffers of the object: one BoxQP per thread.
     """
 
@@ -289,8 +291,9 @@ class BoxQP:
         """Offline: the maps of every active set (3^n of them, inputs with lo == hi held).
         They depend only on (P, lo, hi): a problem solved before in this process (the same
         agent's MPC built again, as the offline studies do) takes its maps from `_MAPS`."""
-        key = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
-                                      for a in (self.P, self.lo, self.hi))).digest()
+        key = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in
+                                      (self.P, self.lo, self.hi, np.array(self._dual_tol))
+                                      )).digest()
         maps = _MAPS.pop(key, None)
         if maps is None:
             maps = {}
@@ -413,8 +416,10 @@ class BoxQP:
         fx = np.flatnonzero(self.fixed)
         T[fx, c] = 1.0
         act_ro = active.astype(np.int8, copy=True)
-        act_ro.flags.writeable = False
-        return _SetMap(G, T, act_ro, np.ascontiguousarray(G[:, :n]))
+        G_q = np.ascontiguousarray(G[:, :n])
+        for a in (act_ro, G, T, G_q):             # (shared by the BoxQPs of one problem: _MAPS)
+            a.flags.writeable = False
+        return _SetMap(G, T, act_ro, G_q)
 
     def _apply(self, entry: _SetMap) -> None:
         """Evaluate a set's maps: U into self._yu, the KKT test rows into self._t.

@@ -35,7 +35,7 @@ offset of F, offset of I, offset of G, 0]; then the sections, viewed as
     lo == hi, and without maps); 1 fixed flag; 2 the set (in: warm start when
     code = −1; out: the final set, −1 lower / 0 free / +1 upper); 3 best set;
     4 free list; 5 next set; 6 the free set of the factor in the work rows (1 free, 0
-    held; −1 in every entry: none).
+    held; a −1 anywhere, as in entry 0 while a factor is formed: none).
 ``G`` float64 (3^m, n, n + 1): the offline maps (no rows without maps).
 """
 from __future__ import annotations

@@ -113,7 +113,7 @@ def _setup(args, role: str):
     cfg = load_run_config(args.run_config) if args.run_config else config_from_args(args)
     args.idle_timeout = cfg.idle_timeout          # the serve loop's (_serve_loop)
     if cfg.clock == "realtime":
-        _realtime_priority(role)
+        _realtime_request()                       # (its settings checked now, applied in _open)
     try:
         bus_opts = bus_options_from_args(args)
     except BusConfigError as e:
@@ -162,6 +162,13 @@ def _env_int(name: str, default: int, lo: int, hi: int, what: str) -> int:
     return value
 
 
+def _realtime_request() -> tuple[int, int]:
+    """(SCHED_RR priority, nice) asked for by the environment (`_realtime_priority`); a bad
+    value is a ConfigError."""
+    return (_env_int(RT_RR_ENV, DEFAULT_RT_RR, 0, 99, "SCHED_RR priority"),
+            _env_int(RT_NICE_ENV, DEFAULT_RT_NICE, -20, 19, "nice value"))
+
+
 def _realtime_priority(role: str) -> None:
     """``--clock realtime``: the role's threads ask for the CPU as a control loop on a shared
     host should. First the real-time round-robin policy (SCHED_RR, priority
@@ -171,14 +178,16 @@ def _realtime_priority(role: str) -> None:
     14.2 ms in quiet pairs); Linux's real-time throttling keeps 5 % of every second for the
     others, and the roles block on their inboxes between messages. Else, or without the
     privilege for it, a higher nice (``REFLECTOR_RT_NICE``, default −10; 0 keeps the default).
-    Called before the Zenoh session exists, so its threads inherit it. Without any privilege
-    (CAP_SYS_NICE) the role says so once and runs at normal priority."""
-    rr = _env_int(RT_RR_ENV, DEFAULT_RT_RR, 0, 99, "SCHED_RR priority")
-    nice = _env_int(RT_NICE_ENV, DEFAULT_RT_NICE, -20, 19, "nice value")
+    Called after the role's offline build (which stays at normal priority: a numba compile or
+    the matrices of a big model must not take the host) and before the Zenoh session exists,
+    so its threads inherit it. Without any privilege (CAP_SYS_NICE) the role says so once and
+    runs at normal priority; the policy taken is logged."""
+    rr, nice = _realtime_request()
     refused = ""
     if rr:
         try:
             os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(rr))
+            log.info("%s: real-time priority: SCHED_RR %d", role, rr)
             return
         except (OSError, AttributeError) as e:   # (AttributeError: no SCHED_RR on this OS)
             refused = f"SCHED_RR priority {rr} ({getattr(e, 'strerror', None) or e}), "
@@ -188,6 +197,8 @@ def _realtime_priority(role: str) -> None:
         return
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
+        log.info("%s: real-time priority: %snice %d", role,
+                 f"not {refused}" if refused else "", nice)
     except OSError as e:
         log.warning("%s: cannot take %snice %d (%s); running at normal priority (more deadline "
                     "misses on a busy machine)", role, refused, nice, e.strerror)
@@ -286,6 +297,8 @@ def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
 
 
 def _open(bus_opts, role: str) -> Transport:
+    if bus_opts.realtime:          # after the offline build, before Zenoh's threads exist
+        _realtime_priority(role)
     try:
         if bus_opts.keys is not None and bus_opts.mode == "router":
             return _open_behind_hub(bus_opts)

@@ -3,6 +3,7 @@ then one real `python launch.py bench --quick` run whose bench.json must hold ev
 sane values. No timing assertions: speed is what bench measures, not what tests check."""
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -13,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks.bench_solver import library_available
-from launcher.bench import REQUIRED_KEYS, solver_ratio, step_breakdown
+from launcher.bench import REQUIRED_KEYS, format_markdown, solver_ratio, step_breakdown
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -141,7 +142,7 @@ def test_bench_quick_writes_every_key(tmp_path):
     assert rt["steps"] == 50, res["sections"]["realtime"]
     assert isinstance(rt["deadline_misses"], int) and 0 <= rt["deadline_misses"] <= 50
     # the same steps in clock sim beside it: converged, and the same controller
-    assert rt["sim_iterations_mean"] >= 1.0 and rt["iterations_mean"] >= 0.0
+    assert rt["sim_iterations_mean"] >= 1.0 and 0.0 <= rt["iterations_mean"] <= 15.0
     assert 0.5 * rt["sim_rms_final_um"] < rt["rms_final_um"] < 2.0 * rt["sim_rms_final_um"]
     assert 0.5 * rt["sim_rms_last50_um"] < rt["rms_last50_um"] < 2.0 * rt["sim_rms_last50_um"]
 
@@ -153,3 +154,13 @@ def test_bench_quick_writes_every_key(tmp_path):
                  "## Scaling in agents", "| 24 | paper24 |",
                  "## Scaling in model size"):
         assert text in md, text
+    # the real-time rows judge the goals: 1.5 % off the sim's RMS, 1.5 iterations off, is "no"
+    off = copy.deepcopy(res)
+    sim_rms, sim_it = off["realtime"]["sim_rms_last50_um"], off["realtime"]["sim_iterations_mean"]
+    row = "| real time: final RMS (last 50 steps), against the same run in sim |"
+    for rms, it, met in ((sim_rms, sim_it, "yes"), (1.015 * sim_rms, sim_it + 1.5, "**no**")):
+        off["realtime"].update(rms_last50_um=rms, iterations_mean=it)
+        lines = format_markdown(off).splitlines()
+        assert next(l for l in lines if l.startswith(row)).endswith(f"| {met} |")
+        it_row = "| real time: iterations per step, against the same run in sim |"
+        assert next(l for l in lines if l.startswith(it_row)).endswith(f"| {met} |")

@@ -217,7 +217,8 @@ def test_a_kept_factor_gives_the_numbers_of_a_fresh_one_along_a_sequence():
     """Without maps the kernel keeps the last Cholesky factor with its free set and reuses it
     when the next set has the same free inputs (an MPC's warm start from one step to the next,
     docs/design.md section 5): along a sequence of q whose sets change and return, every warm
-    solve gives bit for bit what a solver with no kept factor gives, and the numpy path's steps."""
+    solve gives bit for bit what a solver with no kept factor gives, and the numpy path's steps;
+    cold and foreign warm starts in between too."""
     rng = np.random.default_rng(7)
     n = 40
     P = random_spd(n, rng, cond=1e3)
@@ -225,16 +226,20 @@ def test_a_kept_factor_gives_the_numbers_of_a_fresh_one_along_a_sequence():
     warm = None
     qs = sequence_qs(P, 60, rng)
     qs = qs[:30] + qs[29::-1]                      # out and back: sets repeat, not in a row
+    factor_set = k._B[k._B[5] + 6 * n:k._B[5] + 7 * n]       # I[6] (module docstring)
     kept = 0
-    for q in qs:
-        a = k.solve(q, warm_start=warm)
-        fresh = BoxQP(P, 0.0, U_MAX).solve(q, warm_start=warm)
-        same_steps(a, npy.solve(q, warm_start=warm))
+    for j, q in enumerate(qs):
+        start = None if j in (0, 31) else (rng.integers(-1, 2, n) if j == 45 else warm)
+        a = k.solve(q, warm_start=start)
+        fresh = BoxQP(P, 0.0, U_MAX).solve(q, warm_start=start)
+        same_steps(a, npy.solve(q, warm_start=start))
         np.testing.assert_array_equal(a.u, fresh.u)
         np.testing.assert_array_equal(a.active, fresh.active)
+        # the factor kept is the final set's, the one the next warm start begins with
+        np.testing.assert_array_equal(factor_set, (a.active == 0).astype(np.int64))
         kept += warm is not None and np.array_equal(warm.active == 0, a.active == 0)
         warm = a
-    assert kept >= 10        # the case the kept factor is for occurs in the sequence
+    assert kept >= 10        # warm solves that began on the kept factor and ended on its set
 
 
 # ------------------------------------------------------------------- degenerate
