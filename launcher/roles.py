@@ -175,8 +175,8 @@ def _realtime_priority(role: str) -> None:
     ``REFLECTOR_RT_RR``, default 10; 0: not): a role that wakes for a message then preempts
     ordinary processes at once instead of waiting for the fair scheduler's next slice (round
     10, docs/performance.md: the plant's command latency 8.75 → 8.0 ms median, p99 16.4 →
-    14.2 ms in quiet pairs); Linux's real-time throttling keeps 5 % of every second for the
-    others, and the roles block on their inboxes between messages. Else, or without the
+    14.2 ms in quiet pairs); Linux's default real-time throttling keeps 5 % of every second
+    for the others, and the roles block on their inboxes between messages. Else, or without the
     privilege for it, a higher nice (``REFLECTOR_RT_NICE``, default −10; 0 keeps the default).
     Called after the role's offline build (which stays at normal priority: a numba compile or
     the matrices of a big model must not take the host) and before the Zenoh session exists,
