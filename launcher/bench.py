@@ -21,6 +21,7 @@ Writes ``DIR/bench.json`` (every figure; keys listed in `REQUIRED_KEYS`) and ``D
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -243,7 +244,7 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
     except ConfigError as e:
         return {"available": False, "reason": str(e), "steps": 0, "deadline_misses": None,
                 "ts_s": ts}
-    sim, _, sim_traj = execute(RunConfig(steps=steps, transport="inproc", clock="sim", ts=ts),
+    sim, _, sim_traj = execute(dataclasses.replace(cfg, transport="inproc", clock="sim"),
                                model=model,
                                run_dir=Path(run_dir).with_name(Path(run_dir).name + "-sim"))
     plant = {}
