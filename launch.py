@@ -10,6 +10,7 @@
     python launch.py keys --out DIR  # CA + one certificate per role (mutual TLS, ACL)
     python launch.py router --keys DIR --listen tls/0.0.0.0:7447   # hub of hand-started roles
     python launch.py monitor [--connect EP] [--namespace NS]   # live table of a run
+    python launch.py plot RUN_DIR    # PNGs of a finished run (RUN_DIR/plots/)
     python launch.py plant|coordinator|agent --id I ...        # one role, for several hosts
 """
 from __future__ import annotations
@@ -102,6 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no live display: gather briefly (or for --duration), print one table")
     # a monitor is interactive: an endpoint where nothing answers is said within 5 s
     p.set_defaults(handler="coordinator.monitor:monitor", connect_timeout=5.0)
+
+    p = sub.add_parser("plot", help="PNGs of a finished run: RMS, voltages, surface, iterations "
+                                     "(RUN_DIR/plots/)")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (runs/<timestamp> or --out)")
+    p.set_defaults(handler="launcher.plot:plot_main")
 
     p = sub.add_parser("bench", help="speed and scaling benchmarks: DIR/bench.json + bench.md")
     p.add_argument("--quick", action="store_true", help="a short version (for tests)")

@@ -37,6 +37,8 @@ def add_launcher_arguments(p) -> None:
     g.add_argument("--force", action="store_true",
                    help="with --out: replace an older run directory there")
     g.add_argument("--quiet", action="store_true", help="no progress output")
+    g.add_argument("--plot", action="store_true",
+                   help="when the run ends, draw its PNGs into RUN_DIR/plots (launch.py plot)")
     g.add_argument("--no-monitor", action="store_true",
                    help="progress lines instead of the live monitor")
 
@@ -214,6 +216,19 @@ def _discard_if_empty(d) -> None:
         pass
 
 
+def _plot(out) -> None:
+    """`run --plot`: the run's PNGs (launcher/plot.py), their directory on stdout; a figure that
+    cannot be drawn (matplotlib missing) is one line on stderr, the run itself stands."""
+    from launcher.plot import plot_run
+
+    try:
+        paths = plot_run(out)
+    except ConfigError as e:
+        print(f"launch.py run: no plots: {e}", file=sys.stderr)
+        return
+    print(f"plots: {', '.join(str(p) for p in paths)}")
+
+
 def run(args) -> int:
     """CLI handler of `launch.py run`: errors in options, the scenario or the model are one
     line and exit code 2; Ctrl-C writes the summary of the steps done (exit code 130)."""
@@ -285,6 +300,8 @@ def run(args) -> int:
             record.remove()
     out = write_run(out_dir, summary, records, traj)
     print_summary(summary, out)
+    if getattr(args, "plot", False):
+        _plot(out)
     if interrupted:
         print(f"launch.py run: interrupted after step {summary['steps']} of {cfg.steps}; the "
               f"summary of the steps done is {out / 'summary.json'}", file=sys.stderr)
