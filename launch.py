@@ -102,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--once", action="store_true",
                    help="no live display: gather briefly (or for --duration), print one table")
     # a monitor is interactive: an endpoint where nothing answers is said within 5 s
-    p.set_defaults(handler="coordinator.monitor:monitor", connect_timeout=5.0)
+    p.set_defaults(handler="launcher.monitor:monitor", connect_timeout=5.0)
 
     p = sub.add_parser("plot", help="PNGs of a finished run: RMS, voltages, surface, iterations "
                                      "(RUN_DIR/plots/)")

@@ -33,6 +33,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from numerics.newmark import newmark_coefficients
+
 MOVES = ("blocks", "free")
 
 #: Relative tolerance for "T = N·η is a whole number of sampling periods" and for
@@ -113,19 +115,6 @@ def _check_obs(obs_local, n: int) -> np.ndarray:
     return obs.astype(np.int64)
 
 
-def _newmark_constants(dt: float, alpha: float, delta: float) -> tuple[float, ...]:
-    """c0..c7 of docs/design.md section 3 for step dt [s]."""
-    c0 = 1.0 / (alpha * dt * dt)
-    c1 = delta / (alpha * dt)
-    c2 = 1.0 / (alpha * dt)
-    c3 = 1.0 / (2.0 * alpha) - 1.0
-    c4 = delta / alpha - 1.0
-    c5 = 0.5 * dt * (delta / alpha - 2.0)
-    c6 = dt * (1.0 - delta)
-    c7 = delta * dt
-    return c0, c1, c2, c3, c4, c5, c6, c7
-
-
 def _solve(A: np.ndarray, B: np.ndarray, what: str) -> np.ndarray:
     """A⁻¹ B through one LU factorisation (A (n, n) dense, B (n, k))."""
     try:
@@ -163,7 +152,7 @@ def newmark_one_step_map(M, C, K, D, dt, alpha=0.25, delta=0.5) -> tuple[np.ndar
     dt = _check_positive("dt", dt)
     alpha, delta = _check_newmark(alpha, delta)
     n, m = D.shape
-    c0, c1, c2, c3, c4, c5, c6, c7 = _newmark_constants(dt, alpha, delta)
+    c0, c1, c2, c3, c4, c5, c6, c7 = newmark_coefficients(dt, alpha, delta)
     kbar = K + c0 * M + c1 * C
     G = np.hstack([c0 * M + c1 * C, c2 * M + c4 * C, c3 * M + c5 * C])
     sol = _solve(kbar, np.hstack([G, D]), "effective stiffness K̄ = K + c0 M + c1 C")

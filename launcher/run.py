@@ -157,7 +157,7 @@ def _execute_static(cfg, model, bvls, progress):
 
 
 def _live_monitor(namespace: str, cfg: RunConfig):
-    """A rich Live view of the run, fed with the launcher's own bus items (coordinator/monitor.py),
+    """A rich Live view of the run, fed with the launcher's own bus items (launcher/monitor.py),
     sized to the terminal; returns (live, on_item, on_phase): fold a bus item, show a start-up
     phase. Rich redraws from its own thread (so elapsed times tick while nothing arrives): a
     lock keeps it from rendering the state while it is folded."""
@@ -166,7 +166,7 @@ def _live_monitor(namespace: str, cfg: RunConfig):
     from rich.console import Console
     from rich.live import Live
 
-    from coordinator.monitor import MonitorState, render
+    from launcher.monitor import MonitorState, render
 
     console = Console(file=sys.stderr)
     state = MonitorState(namespace, where="this run")
@@ -233,7 +233,7 @@ def run(args) -> int:
     """CLI handler of `launch.py run`: errors in options, the scenario or the model are one
     line and exit code 2; Ctrl-C writes the summary of the steps done (exit code 130)."""
     from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
-    from coordinator.local_runs import RunRecord
+    from launcher.local_runs import RunRecord
     from launcher.zenoh_run import RunFailed
     from plant.model import ModelFormatError
     from plant.scenario import ScenarioError

@@ -21,6 +21,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from numerics.newmark import COEFFICIENTS, newmark_coefficients
+
 
 class NewmarkError(ValueError):
     """Invalid Newmark parameters, matrices or state vectors."""
@@ -58,11 +60,8 @@ def setting_by_name(name: str) -> NewmarkSetting:
 @dataclass(frozen=True)
 class NewmarkConstants:
     """Integration constants c0..c7 of docs/design.md section 3 (paper eqs. 13–18)
-    for parameters α, δ and step Δt [s]:
-
-    c0 = 1/(α Δt²) [1/s²], c1 = δ/(α Δt) [1/s], c2 = 1/(α Δt) [1/s],
-    c3 = 1/(2α) − 1 [-], c4 = δ/α − 1 [-], c5 = (Δt/2)(δ/α − 2) [s],
-    c6 = Δt (1 − δ) [s], c7 = δ Δt [s].
+    for parameters α, δ and step Δt [s], as `numerics.newmark.newmark_coefficients` defines
+    them.
 
     Requires Δt > 0, α > 0 and δ ≥ ½; unconditional stability further needs
     2α ≥ δ (both project settings satisfy it).
@@ -88,19 +87,8 @@ class NewmarkConstants:
             raise NewmarkError(f"Newmark alpha must be finite and > 0, got {self.alpha!r}")
         if not (math.isfinite(delta) and delta >= 0.5):
             raise NewmarkError(f"Newmark delta must be finite and >= 0.5, got {self.delta!r}")
-        values = {
-            "alpha": alpha,
-            "delta": delta,
-            "dt": dt,
-            "c0": 1.0 / (alpha * dt * dt),
-            "c1": delta / (alpha * dt),
-            "c2": 1.0 / (alpha * dt),
-            "c3": 1.0 / (2.0 * alpha) - 1.0,
-            "c4": delta / alpha - 1.0,
-            "c5": 0.5 * dt * (delta / alpha - 2.0),
-            "c6": dt * (1.0 - delta),
-            "c7": delta * dt,
-        }
+        values = {"alpha": alpha, "delta": delta, "dt": dt,
+                  **dict(zip(COEFFICIENTS, newmark_coefficients(dt, alpha, delta)))}
         for key, value in values.items():
             object.__setattr__(self, key, value)
 

@@ -388,7 +388,7 @@ def test_monitor_finds_a_local_run_with_no_options_in_80x24(tmp_path):
 
 
 def test_local_run_records(tmp_path, monkeypatch):
-    from coordinator import local_runs
+    from launcher import local_runs
 
     monkeypatch.setenv(local_runs.ENV, str(tmp_path / "reg"))
     assert local_runs.local_runs() == []

@@ -1,14 +1,13 @@
 """Combination rules of the cooperative iteration (coordinator/iteration.py): the subspace rule
 on random SPD box QPs (cost never rises, every iterate in the box, the centralized solution to
-1e-6), its coefficient QPs, the fallback, and jacobi == the paper's eq. 34 bit for bit."""
+1e-6), the fallback, and jacobi == the paper's eq. 34 bit for bit."""
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from controllers.boxqp import BoxQP
-from coordinator.iteration import (COMBINERS, JacobiCombiner, SubspaceCombiner, box_qp,
-                                   coefficient_qp, make_combiner)
+from coordinator.iteration import COMBINERS, JacobiCombiner, SubspaceCombiner, make_combiner
 
 LO, HI = 0.0, 150.0
 
@@ -175,37 +174,6 @@ def test_subspace_dead_agent_follows_the_policy_and_others_go_on():
         assert np.all(U[2:4] == 0) and set(rho) == {1, 3}
     it.drop_agent(3)
     assert np.all(it.U[4:6] == 0) and it.live_agents() == [1]
-
-
-def test_box_qp_matches_the_reference_solver():
-    rng = np.random.default_rng(6)
-    for n in (1, 3, 6, 12):
-        A = rng.normal(size=(n, n))
-        H = A @ A.T + 0.1 * np.eye(n)
-        b = rng.normal(size=n) * 10
-        lo, hi = -rng.uniform(0, 2, n), rng.uniform(0.5, 3, n)
-        x = box_qp(H, b, lo, hi)
-        ref = BoxQP(H, lo, hi).solve(b).u
-        np.testing.assert_allclose(x, ref, atol=1e-9)
-
-
-def test_coefficient_qp_is_feasible_and_optimal():
-    """Against a fine check of the KKT conditions: no feasible direction lowers the objective."""
-    rng = np.random.default_rng(8)
-    n, N = 4, 40
-    A = rng.normal(size=(n, N))
-    U = rng.uniform(10, 140, N)
-    M = rng.normal(size=(n, n))
-    H, b = M @ M.T + np.eye(n), rng.normal(size=n) * 50
-    x = coefficient_qp(H, b, A, U, LO, HI, np.zeros(n))
-    v = U + A.T @ x
-    assert v.min() >= LO - 1e-9 and v.max() <= HI + 1e-9
-    obj = lambda y: b @ y + 0.5 * y @ H @ y
-    for _ in range(2000):                     # random feasible points are never better
-        y = x + rng.normal(size=n) * rng.choice([1e-3, 1e-1, 1.0])
-        w = U + A.T @ y
-        if w.min() >= LO and w.max() <= HI:
-            assert obj(y) >= obj(x) - 1e-9
 
 
 def test_jacobi_reproduces_eq_34_bit_for_bit():

@@ -1,4 +1,4 @@
-"""The live monitor (coordinator/monitor.py): MonitorState folding of telemetry and liveliness
+"""The live monitor (launcher/monitor.py): MonitorState folding of telemetry and liveliness
 (steps, iterations, events, dead / late / rejoining agents, stale records, a new run, hostile
 payloads counted and dropped), the rich rendering (recorded console, exact cells), ``follow``
 over the in-process bus, option errors, and one end-to-end run of ``launch.py monitor`` against
@@ -27,7 +27,7 @@ from bus_schemas import keys
 from bus_schemas import telemetry as tm
 from bus_schemas.messages import SCHEMA_VERSION, Command, Telemetry
 from bus_schemas.transport import InProcBus, LivelinessEvent, Message
-from coordinator.monitor import (AGENT_DEAD, AGENT_EXITED, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
+from launcher.monitor import (AGENT_DEAD, AGENT_EXITED, AGENT_LATE, AGENT_LIVE, AGENT_UNKNOWN,
                                  RATE_WINDOW_S, TELEMETRY_MAX_BYTES, MonitorState, follow,
                                  NOT_CONVERGED_NOTE, monitor, render)
 

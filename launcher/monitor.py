@@ -674,7 +674,7 @@ def _check_duration(duration: float | None) -> float | None:
 
 
 def no_run_text(namespace: str | None) -> str:
-    from coordinator.local_runs import runs_dir
+    from launcher.local_runs import runs_dir
 
     ns = "" if namespace is None else f" on namespace {namespace!r}"
     return (f"no run{ns} on this machine (none recorded in {runs_dir()}): start one with "
@@ -683,10 +683,10 @@ def no_run_text(namespace: str | None) -> str:
 
 
 def _find_local_run(namespace, until, show) -> dict | None:
-    """The newest local run (coordinator/local_runs.py) whose bus endpoint is up, waiting
+    """The newest local run (launcher/local_runs.py) whose bus endpoint is up, waiting
     until ``until`` (monotonic; None: until Ctrl-C) and calling ``show(text)`` with what it
     waits for."""
-    from coordinator.local_runs import local_runs
+    from launcher.local_runs import local_runs
 
     shown = None
     while True:
@@ -708,7 +708,7 @@ def monitor(args) -> int:
     """``launch.py monitor``: attach to a run and show the live table until Ctrl-C (exit code
     0); with ``--duration S`` stop after S seconds, with ``--once`` show no live display; both
     print the final table. With no --connect / --listen / --zenoh-config it attaches to the
-    newest run on this machine (coordinator/local_runs.py; loopback, multicast scouting off;
+    newest run on this machine (launcher/local_runs.py; loopback, multicast scouting off;
     ``--namespace`` other than the default picks that run's), waiting for one and saying
     what to do while there is none (exit code 1 if none came within --duration / --once).
     Exit code 2 for bad options or a bus that cannot be opened."""
@@ -718,7 +718,7 @@ def monitor(args) -> int:
 
     from bus_schemas.transport import PROCESS_TRANSPORT, open_transport
     from bus_schemas.zenoh_transport import BusConfigError, BusOptions, bus_options_from_args
-    from coordinator.local_runs import read_record
+    from launcher.local_runs import read_record
 
     console = Console()
     try:
