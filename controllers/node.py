@@ -23,12 +23,23 @@ class Observer:
     """Feeds an estimator (controllers/estimator.py: `OffsetFreeKalman` or `TruthEstimator`)
     from measurements: the applied voltages of the inputs its model predicts, the DIC values
     of the observation points it holds, and (truth mode) the plant's state (docs/design.md section 7).
+
+    ``target_shift(k)`` (r_i,) [m], optional: the change of the target at step k from the one
+    the MPC was built with (a commanded step of the target). The MPC's cost
+    ‖ŷ + d − (y_d + Δ)‖ equals ‖ŷ + (d − Δ) − y_d‖, so the MPC is given d − Δ
+    (`cost_disturbance`); the estimator itself never sees Δ.
     """
 
-    def __init__(self, estimator, obs_rows: np.ndarray, input_ids: np.ndarray):
+    def __init__(self, estimator, obs_rows: np.ndarray, input_ids: np.ndarray,
+                 target_shift=None):
         self.estimator = estimator
         self.obs_rows = np.asarray(obs_rows)
         self.input_ids = np.asarray(input_ids)
+        self.target_shift = target_shift
+
+    def cost_disturbance(self, d: np.ndarray, k: int) -> np.ndarray:
+        """The output disturbance d (r_i,) as the MPC of step k takes it: d − Δ(k)."""
+        return d if self.target_shift is None else d - self.target_shift(k)
 
     def observe(self, meas: Measurement) -> tuple:
         """(z (2nr,), d (r_i,)): the estimate at step k."""
@@ -111,7 +122,7 @@ class AgentNode:
         self.mpc.warm_up()
         self.observer.warm_up(self.mpc.n_inputs)
         if self._innovation:           # step 0's prior (no time update) is known already
-            self._ahead = self._anticipate(None)
+            self._ahead = self._anticipate(None, 0)
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(self._key_acc)
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
@@ -151,7 +162,7 @@ class AgentNode:
                 self._measure(meas)
             else:
                 z, d = self.observer.observe(meas)
-                self.mpc.set_state(z, d)
+                self.mpc.set_state(z, self.observer.cost_disturbance(d, meas.k))
         except EstimatorError as e:           # e.g. truth mode without the plant's state
             self.rejects.reject(_EstimatorRejection(str(e)), self._key_meas)
             return
@@ -167,15 +178,16 @@ class AgentNode:
         u = meas.u if meas.k > 0 else None
         ahead, self._ahead = self._ahead, None
         if ahead is None or not _same_input(ahead[0].u, u, self.observer.input_ids):
-            ahead = self._anticipate(u)
+            ahead = self._anticipate(u, meas.k)
         prior, anticipated = ahead
         nu = self.observer.innovation(prior, meas)
         self.mpc.set_innovation(anticipated, nu)
         self._uncommitted = (prior, nu)       # the filter's own update waits (off the path)
 
-    def _anticipate(self, u: np.ndarray | None) -> tuple:
+    def _anticipate(self, u: np.ndarray | None, k: int) -> tuple:
+        """The prior for measurement k and the MPC's linear term at it."""
         prior = self.observer.prior(u)
-        return prior, self.mpc.anticipate(prior.z, prior.d)
+        return prior, self.mpc.anticipate(prior.z, self.observer.cost_disturbance(prior.d, k))
 
     def _commit(self) -> None:
         if self._uncommitted is not None:
@@ -191,7 +203,8 @@ class AgentNode:
                 if self._innovation:     # for the command the coordinator sends now,
                     self._commit()       # clip(U_{:,0}) (`Combiner.command`)
                     s = self.mpc.settings
-                    self._ahead = self._anticipate(np.clip(acc.U[:, 0], s.u_min, s.u_max))
+                    self._ahead = self._anticipate(np.clip(acc.U[:, 0], s.u_min, s.u_max),
+                                                   acc.k + 1)
                 else:
                     self.observer.prepare()
             return

@@ -134,7 +134,7 @@ def section_distributed(quick: bool, model, bus_rtt_us: float | None, run_dir: P
     """Paper case, 6 agents, clock sim: over Zenoh if available, else in-process; the Zenoh
     run's role logs and files go to ``run_dir``."""
     from launcher.config import ConfigError, RunConfig
-    from launcher.experiments.dynamics import settling_step
+    from launcher.summary import settling_step
     from launcher.run import execute
 
     steps = 20 if quick else 200

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from plant.mismatch import INITIAL_STATES, PlantDisturbance, PlantMismatch
 from plant.simulator import DEFAULT_SUBSTEPS
 
 CONTROLLERS = ("dmpc", "cmpc", "ls", "pso")
@@ -309,7 +310,9 @@ class RunConfig:
     ts: float = option(0.02, "sampling period Ts [s]", gt=0.0)
     estimator: str = option("kalman", "agents' state estimate (truth = the plant's state)",
                             choices=ESTIMATORS)
-    noise: float = option(1e-5, "DIC noise σ [m]", lo=0.0, metavar="SIGMA")
+    noise: float | None = option(None, "DIC noise σ [m] (default: the scenario's "
+                                 "sensors.noise_sigma_m, 1e-5 for paper)", kind="float",
+                                 optional=True, lo=0.0, metavar="SIGMA")
     seed: int = option(0, "random seed (DIC noise, PSO)", metavar="N")
     plant_integrator: str = option("dissipative", "the plant's Newmark rule",
                                    choices=("dissipative", "paper"), roles=("plant", "agent"))
@@ -318,6 +321,47 @@ class RunConfig:
     on_coordinator_loss: str = option("hold", "what the plant's amplifier does if the "
                                       "coordinator dies", choices=("hold", "ramp"),
                                       roles=("plant",))
+    # -- the plant as it differs from the controllers' model (plant/mismatch.py) -------------
+    plant_stiffness: float = option(1.0, "the plant's stiffness K as a multiple of the model's "
+                                    "(the controllers keep the model)", gt=0.0,
+                                    roles=("plant",), metavar="F")
+    plant_mass: float = option(1.0, "the plant's mass M as a multiple of the model's", gt=0.0,
+                               roles=("plant",), metavar="F")
+    plant_damping: float = option(1.0, "the plant's damping C as a multiple of the model's",
+                                  lo=0.0, roles=("plant",), metavar="F")
+    plant_authority: float = option(1.0, "the plant's load per volt D as a multiple of the "
+                                    "model's (every actuator)", gt=0.0, roles=("plant",),
+                                    metavar="F")
+    plant_authority_spread: float = option(0.0, "per-actuator spread S of the load per volt: "
+                                           "actuator j's factor 1 + S·ξ_j, ξ_j ~ U(−1, 1) drawn "
+                                           "from --plant-seed", lo=0.0, hi=0.9,
+                                           roles=("plant",), metavar="S")
+    plant_lag: float = option(0.0, "first-order lag τ [s] of the plant's amplifiers (0: none)",
+                              lo=0.0, roles=("plant",), metavar="TAU")
+    plant_seed: int = option(0, "seed of the plant's per-actuator authority spread",
+                             roles=("plant",), metavar="N")
+    initial_state: str = option("rest", "the plate at step 0: at rest, deformed by its released "
+                                "1-g sag, or vibrating in its first mode", choices=INITIAL_STATES,
+                                roles=("plant",))
+    initial_rms: float = option(20e-6, "RMS [m] at the observation points of --initial-state "
+                                "(the sag's displacement, the vibration's amplitude)", lo=0.0,
+                                roles=("plant",), metavar="M")
+    thermal_rms: float = option(0.0, "peak RMS [m] at the observation points of the thermal "
+                                "drift (a uniform change of curvature, (1 − cos 2πt/P)/2)",
+                                lo=0.0, roles=("plant",), metavar="M")
+    thermal_period: float = option(2.0, "period P [s] of the thermal cycle (an orbit compressed "
+                                   "in time)", gt=0.0, roles=("plant",), metavar="P")
+    impulse_at: int | None = option(None, "an impulse normal to the plate at the start of step "
+                                    "K's period (default: none)", kind="int", optional=True,
+                                    lo=0, roles=("plant",), metavar="K")
+    impulse: float = option(2e-3, "the impulse J [N·s] of --impulse-at, at the observation "
+                            "point nearest (0.25, 0) m", gt=0.0, roles=("plant",), metavar="J")
+    target_step_at: int | None = option(None, "from step K the target is --target-scale times "
+                                        "the scenario's (a refocus; default: none)", kind="int",
+                                        optional=True, lo=0, roles=("plant", "agent"),
+                                        metavar="K")
+    target_scale: float = option(0.9, "the target's factor from --target-step-at on", gt=0.0,
+                                 roles=("plant", "agent"), metavar="F")
     # -- drills and the runtime ----------------------------------------------------------------
     kill: tuple = option((), "kill agent I, or the coordinator or the plant "
                          "(coordinator@K, plant@K), before step K (repeatable)", kind="events",
@@ -341,6 +385,8 @@ class RunConfig:
         if self.blocks is not None and self.block_periods is not None:
             raise ConfigError("--blocks and --block-periods: give one of them (even blocks, or "
                               "the periods of each block)")
+        if self.noise is None:
+            object.__setattr__(self, "noise", scenario_noise(self.scenario))
         if self.agents is None:
             object.__setattr__(self, "agents", scenario_subsystems(self.scenario))
         elif self.controller == "dmpc":
@@ -362,6 +408,24 @@ class RunConfig:
                 if not 0 <= ev.step < self.steps:
                     raise ConfigError(f"{opt} {ev}: step {ev.step} is not within "
                                       f"0..{self.steps - 1}")
+
+    @property
+    def plant_mismatch(self) -> PlantMismatch:
+        """How the plant differs from the model (plant/mismatch.py)."""
+        return PlantMismatch(stiffness=self.plant_stiffness, mass=self.plant_mass,
+                             damping=self.plant_damping, authority=self.plant_authority,
+                             authority_spread=self.plant_authority_spread,
+                             lag_s=self.plant_lag, seed=self.plant_seed)
+
+    @property
+    def plant_disturbance(self) -> PlantDisturbance:
+        """What happens to the plant besides its commands (plant/mismatch.py)."""
+        return PlantDisturbance(initial=self.initial_state, initial_rms_m=self.initial_rms,
+                                thermal_rms_m=self.thermal_rms,
+                                thermal_period_s=self.thermal_period,
+                                impulse_step=self.impulse_at, impulse_ns=self.impulse,
+                                target_step=self.target_step_at,
+                                target_scale=self.target_scale)
 
     @property
     def shared_cost(self) -> bool:
@@ -489,8 +553,8 @@ def _stamp(name: str):
 
 
 def scenario_info(name: str) -> tuple:
-    """(number of subsystems, the scenario's ``[run]`` values) of a scenario or model
-    directory; ConfigError (naming --scenario) when it cannot be read."""
+    """(number of subsystems, the scenario's ``[run]`` values, its DIC noise σ [m]) of a
+    scenario or model directory; ConfigError (naming --scenario) when it cannot be read."""
     from plant.model import ModelFormatError
     from plant.scenario import ScenarioError
 
@@ -502,6 +566,11 @@ def scenario_info(name: str) -> tuple:
 
 def scenario_subsystems(name: str) -> int:
     return scenario_info(name)[0]
+
+
+def scenario_noise(name: str) -> float:
+    """The DIC noise σ [m] of a scenario (``sensors.noise_sigma_m``) or model directory."""
+    return scenario_info(name)[2]
 
 
 def check_agents(scenario: str, agents: int) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 from controllers.baselines import least_squares_command, pso_command
 from launcher.config import ConfigError, RunConfig, config_from_args
 from launcher.results import claim_run_dir, default_run_dir, write_run
-from launcher.summary import collect_summary, print_summary
+from launcher.summary import collect_summary, plant_report, print_summary
 from plant.statics import bounded_least_squares, static_influence_matrix
 
 
@@ -103,6 +103,7 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
         kills=nodes["kills"],
         rejected=[n.rejects.counts for n in [plant, coord, *nodes["agents"].values()]],
         build_s=build_s, plant_rejected_commands=plant.plant.rejected_commands,
+        plant=plant_report(cfg, model, system.plant_model()),
         extra={"agent_levels": {str(k): str(v) for k, v in agent_levels.items()}}
         if agent_levels else None)
     result = summary, coord.records + [dict(e, kind="event") for e in coord.events], traj
@@ -126,8 +127,9 @@ def _set_agent_levels(system, model, cfg: RunConfig, agent_levels: dict) -> None
 
 
 def _execute_static(cfg, model, bvls, progress):
-    """LS / PSO baselines: one static command computed once, applied as a step (section 8)."""
-    from plant.simulator import Plant
+    """LS / PSO baselines: one static command computed once on the model, applied as a step to
+    the run's plant (section 8; a perturbed plant takes it open loop, plant/mismatch.py)."""
+    from launcher.system import make_run_plant, run_plant_model
 
     G = static_influence_matrix(model)
     t0 = time.perf_counter()
@@ -136,8 +138,8 @@ def _execute_static(cfg, model, bvls, progress):
     else:
         res = pso_command(G, model.target, model.u_min, model.u_max, seed=cfg.seed)
     solve_ms = 1e3 * (time.perf_counter() - t0)
-    plant = Plant(model, ts=cfg.ts, substeps=cfg.plant_substeps, integrator=cfg.plant_integrator,
-                  noise_sigma=cfg.noise, seed=cfg.seed)
+    plant_model = run_plant_model(cfg, model)
+    plant = make_run_plant(cfg, plant_model)
     hist = [plant.measure()]
     rms, mx = [plant.true_rms()], [plant.max_abs_residual()]
     for k in range(cfg.steps):
@@ -151,6 +153,7 @@ def _execute_static(cfg, model, bvls, progress):
             "y": np.array([m.y for m in hist])}
     steps = [{"kind": "step", "k": 0, "iterations": 0, "converged": True, "step_ms": solve_ms}]
     summary = collect_summary(cfg, traj, steps, bvls.residual_rms_m, transport="none",
+                              plant=plant_report(cfg, model, plant_model),
                               extra={"static_residual_rms_m": res.residual_rms_m,
                                      "online_cpu_ms": solve_ms})
     return summary, steps, traj

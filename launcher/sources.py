@@ -21,9 +21,9 @@ def source_path(name: str) -> Path:
 
 
 def source_info(name: str) -> tuple:
-    """(number of subsystems S, the ``[run]`` values) of a scenario or model directory,
-    validated (ScenarioError / ModelFormatError / launcher.config.ConfigError naming the file);
-    a model directory has no ``[run]`` section."""
+    """(number of subsystems S, the ``[run]`` values, the DIC noise σ [m]) of a scenario or
+    model directory, validated (ScenarioError / ModelFormatError / launcher.config.ConfigError
+    naming the file); a model directory has no ``[run]`` section."""
     from launcher.config import validate_run_section
     from plant.model import ModelFormatError
     from plant.scenario import load_scenario
@@ -40,9 +40,13 @@ def source_info(name: str) -> tuple:
         S = doc.get("n_subsystems") if isinstance(doc, dict) else None
         if isinstance(S, bool) or not isinstance(S, int) or S < 1:
             raise ModelFormatError(f"{path}: n_subsystems: must be a positive integer, got {S!r}")
-        return S, {}
+        noise = doc.get("noise_sigma_m", 1e-5)
+        if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise >= 0:
+            raise ModelFormatError(f"{path}: noise_sigma_m: must be a number >= 0, got {noise!r}")
+        return S, {}, float(noise)
     sc = load_scenario(name)
-    return sc.n_subsystems, validate_run_section(dict(sc.run), sc.source)
+    return (sc.n_subsystems, validate_run_section(dict(sc.run), sc.source),
+            float(sc.sensors.noise_sigma_m))
 
 
 def load_source_model(name: str):

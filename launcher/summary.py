@@ -18,7 +18,7 @@ from launcher import paper
 def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, transport: str,
                     events=(), kills=(), rejected=(), deadline_misses: int = 0,
                     build_s: float | None = None, plant_rejected_commands: int | None = None,
-                    extra: dict | None = None) -> dict:
+                    plant: dict | None = None, extra: dict | None = None) -> dict:
     """The summary.json dictionary of one run.
 
     ``trajectory``: the plant's (``t``, ``rms_m``, ``max_abs_m``, ``u``, ``y``; row 0 the
@@ -26,7 +26,8 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
     coordinator's events (``agent-dead``, ``agent-late``, …); ``kills``: the launcher's kill
     drills ({id, step, wall_s}); ``rejected``: the reject counts {kind: n} of each node, summed
     here; ``build_s`` / ``plant_rejected_commands``: given by the closed-loop runners (left out
-    of a static baseline's summary); ``extra``: the runner's own keys (a Zenoh run's lost roles,
+    of a static baseline's summary); ``plant``: `plant_report` (a plant that is not the model);
+    ``extra``: the runner's own keys (a Zenoh run's lost roles,
     restarts, latency, security; a baseline's static residual), added last.
     """
     rms = trajectory["rms_m"]
@@ -50,6 +51,7 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
         "max_abs_final_m": float(trajectory["max_abs_m"][-1]),
         "reduction_pct": 100.0 * (1.0 - rms_final / rms0) if rms0 > 0 else 0.0,
         "bvls_limit_rms_m": float(bvls_rms_m),
+        "settle_step": settling_step(rms),
         "step_time_ms": _stats([s["step_ms"] for s in steps]),
         "iterations": {"mean": float(np.mean(iters)) if iters else 0.0,
                        "max": int(max(iters)) if iters else 0},
@@ -70,9 +72,66 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
         summary["build_s"] = build_s
     if plant_rejected_commands is not None:
         summary["plant_rejected_commands"] = plant_rejected_commands
+    if plant is not None:
+        summary["plant"] = plant
     if extra:
         summary.update(extra)
     return summary
+
+
+def moving_median(values, window: int = 5) -> np.ndarray:
+    """The centred moving median (K,) of ``values`` (K,) over ``window`` (odd) samples, the
+    window cut at both ends to the samples there are (a monotone sequence is its own median)."""
+    v = np.asarray(values, dtype=float)
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be an odd number >= 1, got {window}")
+    h = window // 2
+    return np.array([np.median(v[max(0, k - h):k + h + 1]) for k in range(v.size)])
+
+
+def settling_step(rms, band: float = 0.05, tail: int = 20, window: int = 5) -> int:
+    """The first step k from which the moving median (`moving_median`, ``window`` samples) of
+    the RMS stays within ``band``·final of final, the mean of the last ``tail`` values, for
+    every j ≥ k (0 if it never leaves the band). The median ignores the DIC noise's excursions
+    of fewer than window/2 samples (a lone sample outside the band does not restart the clock),
+    and equals the RMS where that is monotone (a transient's settling step is unchanged)."""
+    rms = np.asarray(rms, dtype=float)
+    if rms.size == 0:
+        raise ValueError("settling_step needs at least one value")
+    final = rms[-min(tail, rms.size):].mean()
+    med = moving_median(rms, window)
+    outside = np.flatnonzero(np.abs(med - final) > band * abs(final))
+    return 0 if outside.size == 0 else int(outside[-1] + 1)
+
+
+def recovery_steps(rms, reference, k0: int, band: float = 0.05, window: int = 5) -> int | None:
+    """Steps after ``k0`` until the moving median of the RMS (K+1,) is back within ``band`` of
+    ``reference`` (K+1,) or a scalar [same unit] for good (None: never back)."""
+    rms = np.asarray(rms, dtype=float)
+    ref = np.broadcast_to(np.asarray(reference, dtype=float), rms.shape)
+    med = moving_median(rms, window)
+    outside = np.flatnonzero(np.abs(med[k0:] - ref[k0:]) > band * np.abs(ref[k0:]))
+    if outside.size and outside[-1] == rms.size - 1 - k0:
+        return None
+    return 0 if outside.size == 0 else int(outside[-1] + 1)
+
+
+def plant_report(cfg, model, plant_model) -> dict | None:
+    """The summary's ``plant``: how the plant differed from the controllers' model (the
+    mismatch, each actuator's authority factor, the disturbance) and that plant's
+    bounded least-squares static limit [m]; None for the nominal plant without disturbance."""
+    from dataclasses import asdict
+
+    from plant.statics import bounded_least_squares
+
+    mm, dist = cfg.plant_mismatch, cfg.plant_disturbance
+    if mm.is_nominal and dist.is_none:
+        return None
+    return {"mismatch": asdict(mm),
+            "authority_factors": mm.authority_factors(model.n_inputs).tolist(),
+            "disturbance": {k: (list(v) if isinstance(v, tuple) else v)
+                            for k, v in asdict(dist).items()},
+            "bvls_limit_rms_m": float(bounded_least_squares(plant_model).residual_rms_m)}
 
 
 def _stats(values) -> dict:

@@ -48,6 +48,7 @@ class System:
     reduced: dict                 # {agent id: ReducedModel}
     _shared: dict
     cache_dir: str | None = None  # offline matrices shared between processes (CacheEntry)
+    _plant_model: ReflectorModel | None = None
 
     @property
     def agent_ids(self) -> tuple:
@@ -87,9 +88,10 @@ class System:
     def make_observer(self, agent_id: int):
         """A fresh estimator of agent ``agent_id`` (its own state; gains shared)."""
         rm = self.reduced[agent_id]
+        shift = self._target_shift(rm)
         if self.cfg.estimator == "truth":
             return Observer(TruthEstimator(rm.retained, self.model.n_dof, rm.n_obs),
-                            rm.obs_rows, rm.input_ids)
+                            rm.obs_rows, rm.input_ids, shift)
         key = ("kalman", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
         if key not in self._shared and self.cache_dir is not None:
             cached = self._load_cached(self._cache_file("kalman", rm))
@@ -108,7 +110,16 @@ class System:
                                                plant_rule.alpha, plant_rule.delta)
             if self.cache_dir is not None:
                 self._store_cached(self._cache_file("kalman", rm), self._shared[key])
-        return Observer(self._shared[key].fresh(), rm.obs_rows, rm.input_ids)
+        return Observer(self._shared[key].fresh(), rm.obs_rows, rm.input_ids, shift)
+
+    def _target_shift(self, rm):
+        """Δ(k) (r_i,) of ``--target-step-at``: the target's change at step k on the agent's
+        observation points (None without a target step)."""
+        dist = self.cfg.plant_disturbance
+        if dist.target_step is None:
+            return None
+        target = np.asarray(rm.target, dtype=float)
+        return lambda k: (dist.target_scale_at(k) - 1.0) * target
 
     def _cache_file(self, kind: str, rm, *extra: np.ndarray) -> "CacheEntry":
         """Entry of ``kind`` ("kalman": the estimator, "mpc": the cost matrices) of ``rm`` in
@@ -154,22 +165,45 @@ class System:
         return make_combiner("jacobi", self.agent_inputs, self.model.n_inputs,
                              self.settings.n_moves, omega=c.omega, eps=c.eps, **common)
 
+    def plant_model(self) -> ReflectorModel:
+        """The plant's model (`run_plant_model`); the controllers never see it: their matrices
+        come from ``model``."""
+        if self._plant_model is None:
+            self._plant_model = run_plant_model(self.cfg, self.model)
+        return self._plant_model
+
     def make_plant(self) -> Plant:
-        """The plant simulator. ``--clock realtime``: the modal plant (plant/modal.py: a period
-        in O(n), the same Newmark numbers to 1e-7 of the peak) when the model is small enough
-        for its dense eigenbasis; otherwise, and always in ``--clock sim``, the direct path."""
-        c = self.cfg
-        kw = dict(ts=c.ts, substeps=c.plant_substeps, integrator=c.plant_integrator,
-                  noise_sigma=c.noise, seed=c.seed)
-        if c.clock == "realtime" and self.model.n_dof <= MODAL_MAX_DOFS:
-            return ModalPlant(self.model, full_state=c.estimator == "truth", **kw)
-        return Plant(self.model, **kw)
+        """The plant simulator of the run (`make_run_plant` on `plant_model`)."""
+        return make_run_plant(self.cfg, self.plant_model())
 
     def _input_subsystem(self) -> np.ndarray:
         sub = np.zeros(self.model.n_inputs, dtype=int)
         for i, rows in self.agent_inputs.items():
             sub[rows] = i
         return sub
+
+
+def run_plant_model(cfg: RunConfig, model: ReflectorModel) -> ReflectorModel:
+    """The plant's model: ``model`` with ``cfg.plant_mismatch`` applied (plant/mismatch.py;
+    ``model`` itself when nominal)."""
+    from plant.mismatch import perturbed_model
+
+    return perturbed_model(model, cfg.plant_mismatch)
+
+
+def make_run_plant(cfg: RunConfig, plant_model: ReflectorModel) -> Plant:
+    """The plant simulator of ``cfg`` on ``plant_model``. ``--clock realtime``: the modal plant
+    (plant/modal.py: a period in O(n), the same Newmark numbers to 1e-7 of the peak) when the
+    model is small enough for its dense eigenbasis and the plant has no lag or disturbance;
+    otherwise, and always in ``--clock sim``, the direct path (with the lag and disturbance)."""
+    kw = dict(ts=cfg.ts, substeps=cfg.plant_substeps, integrator=cfg.plant_integrator,
+              noise_sigma=cfg.noise, seed=cfg.seed)
+    dist = cfg.plant_disturbance
+    if cfg.plant_lag == 0 and dist.is_none:
+        if cfg.clock == "realtime" and plant_model.n_dof <= MODAL_MAX_DOFS:
+            return ModalPlant(plant_model, full_state=cfg.estimator == "truth", **kw)
+        return Plant(plant_model, **kw)
+    return Plant(plant_model, lag_s=cfg.plant_lag, disturbance=dist, **kw)
 
 
 log = logging.getLogger(__name__)

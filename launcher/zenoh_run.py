@@ -26,7 +26,7 @@ from bus_schemas import keys
 from bus_schemas.messages import Command, Measurement, RejectCounter
 from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Message, open_transport
 from bus_schemas.zenoh_transport import BusOptions
-from launcher.summary import collect_summary
+from launcher.summary import collect_summary, plant_report
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
 from launcher.system import build_system
@@ -176,6 +176,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     for i in system.agent_ids:                # validate every agent's model before spawning
         system.reduced[i]
     system.warm_cache()                       # estimator + MPC matrices, once for all agents
+    plant_info = plant_report(cfg, model, system.plant_model())
     build_s = time.perf_counter() - t0
     bvls = bounded_least_squares(model)
 
@@ -330,7 +331,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         try:
             failed.result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
                                     rejects, build_s, seen=seen, role_kills=role_kills,
-                                    exit_codes={n: p.returncode for n, p in children.procs.items()})
+                                    exit_codes={n: p.returncode for n, p in children.procs.items()},
+                                    plant_info=plant_info)
             failed.result[0]["security"] = security_summary(security)
             failed.result[0]["failed"] = str(failed)
         except (RunFailed, OSError, KeyError, ValueError, IndexError):
@@ -341,7 +343,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
 
         try:
             result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
-                             rejects, build_s)
+                             rejects, build_s, plant_info=plant_info)
         except (RunFailed, OSError, KeyError, ValueError):
             raise KeyboardInterrupt from None    # nothing of the steps to summarize
         finally:
@@ -352,7 +354,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     exit_codes = {name: p.returncode for name, p in children.procs.items()}
     summary, records, traj = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
                                      rejects, build_s, seen=seen, role_kills=role_kills,
-                                     exit_codes=exit_codes)
+                                     exit_codes=exit_codes, plant_info=plant_info)
     summary["security"] = security_summary(security)
     summary["hung_agents"] = hang_log
     return summary, records, traj
@@ -471,11 +473,12 @@ def _read_optional(path: Path):
 
 
 def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, build_s,
-            seen: "BusRecord | None" = None, role_kills=(), exit_codes=None):
+            seen: "BusRecord | None" = None, role_kills=(), exit_codes=None, plant_info=None):
     """The summary, records and trajectory from the roles' files; a role that died without
     its files (a killed coordinator or plant) is replaced by what the launcher saw on the bus
     (`BusRecord`), and the summary says which was lost, at which step and whether a drill
-    asked for it (``lost_roles``; ``coordinator_lost``, ``plant_lost``)."""
+    asked for it (``lost_roles``; ``coordinator_lost``, ``plant_lost``); ``plant_info``: the
+    summary's ``plant`` (`launcher.summary.plant_report`)."""
     from bus_schemas.telemetry import KILLED, CoordinatorLost
 
     roles = run_dir / "roles"
@@ -530,6 +533,7 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
         kills=kill_log, rejected=[rejects.counts] + [r.get("rejected", {}) for r in role_files],
         deadline_misses=plant.get("deadline_misses", 0), build_s=build_s,
         plant_rejected_commands=plant.get("rejected_commands", 0),
+        plant=plant_info,
         extra={"restarted_agents": restart_log,
                "coordinator_lost": coordinator_lost,
                "plant_lost": next((x for x in lost if x["role"] == "plant"), None),

@@ -9,6 +9,10 @@ Input: amplifier command u (m,) [V], clipped to [u_min, u_max] and held
 constant over each sampling period Ts [s] (integrated with `substeps` fixed
 Newmark sub-steps of Ts/substeps).
 Output (DIC): y = Cobs x + N(0, σ² I) (r,) [m], seeded.
+
+A plant that is not the model (plant/mismatch.py): the model given may be a perturbed one
+(`perturbed_model`), the amplifiers may lag (``lag_s``), and a `PlantDisturbance` may set the
+initial state, add a thermal load, an impulse and a step of the target.
 """
 from __future__ import annotations
 
@@ -100,9 +104,15 @@ class Plant:
     ``integrator`` ``"dissipative"`` (default: δ = 0.6, α = 0.3025, damps the
     stiffest modes that the paper's rule leaves ringing after each command
     change) or ``"paper"`` (α = ¼, δ = ½); ``noise_sigma`` DIC noise standard
-    deviation [m] (≥ 0); ``seed`` for the noise generator.
+    deviation [m] (≥ 0); ``seed`` for the noise generator; ``lag_s`` τ [s] of the
+    amplifiers' first-order lag (0: the command acts at once; the load of each sub-step
+    is D u_a at its end, u_a ← u + (u_a − u)·e^(−Δt/τ)); ``disturbance`` a
+    `plant.mismatch.PlantDisturbance` (None: none): initial state, thermal load
+    s(t)·K x_T at each sub-step's end, impulse (a velocity jump M⁻¹J at the start of its
+    period, ẍ kept in equilibrium), the target's scale from its step on.
 
-    Starts at rest (x = ẋ = ẍ = 0) with u = 0 at k = 0. ``step(command)``
+    Starts at rest (x = ẋ = ẍ = 0; the disturbance's initial state otherwise, ẍ in
+    equilibrium) with u = 0 at k = 0. ``step(command)``
     applies one command over one period; invalid commands (None, wrong
     length, non-numeric, NaN/inf) hold the last valid one and are counted in
     ``rejected_commands``; valid ones are clipped to [u_min, u_max] (counted
@@ -118,6 +128,9 @@ class Plant:
         integrator: str = "dissipative",
         noise_sigma: float = 1e-5,
         seed: int = 0,
+        *,
+        lag_s: float = 0.0,
+        disturbance=None,
     ):
         if not isinstance(model, ReflectorModel):
             raise PlantError(f"model must be a ReflectorModel, got {type(model).__name__}")
@@ -156,6 +169,7 @@ class Plant:
         self.v = np.zeros(n)
         self.a = np.zeros(n)
         self.u = np.zeros(m)  # applied over the interval that ended at t_k
+        self._setup_disturbance(lag_s, disturbance)
         self._u_hold = np.zeros(m)  # last valid (clipped) command
         self.rejected_commands = 0
         self.clipped_commands = 0
@@ -163,6 +177,47 @@ class Plant:
         self._prepared = None        # real time: (k, u held, x, v, a) of `prepare_period`
         self._unit_response = None   # (X, V, A) (n, m) each: one period from rest, unit inputs
         self._measurement = self._make_measurement()
+
+    def _setup_disturbance(self, lag_s, disturbance) -> None:
+        """The amplifiers' lag and the disturbance's loads, initial state and target."""
+        from plant.mismatch import (impulse_velocity, initial_state, lag_factor,
+                                    thermal_shape)
+
+        lag_s = _as_float("lag_s", lag_s)
+        if not (math.isfinite(lag_s) and lag_s >= 0.0):
+            raise PlantError(f"lag_s must be finite and >= 0 s, got {lag_s!r}")
+        self.lag_s = lag_s
+        self._lag = lag_factor(lag_s, self.dt)
+        self._u_act = np.zeros(self.model.n_inputs)     # the amplifiers' output [V]
+        self.disturbance = disturbance
+        self._nominal_target = self._target
+        self._f_thermal = self._dv_impulse = None
+        self._time_varying = lag_s > 0.0
+        if disturbance is None or disturbance.is_none:
+            return
+        self._time_varying = True
+        if disturbance.thermal_rms_m > 0:
+            self._f_thermal = self.model.K @ thermal_shape(self.model, disturbance.thermal_rms_m)
+        if disturbance.impulse_step is not None:
+            self._dv_impulse = impulse_velocity(self.model, disturbance)
+        x0, v0 = initial_state(self.model, disturbance)
+        if np.any(x0) or np.any(v0):
+            self.x, self.v = x0, v0
+            self.a = self._equilibrium_acceleration(np.zeros(self.model.n_dof))
+        self._target = self._nominal_target * disturbance.target_scale_at(0)
+
+    def _equilibrium_acceleration(self, f: np.ndarray) -> np.ndarray:
+        from plant.newmark import consistent_acceleration
+
+        m = self.model
+        return consistent_acceleration(m.M, m.C, m.K, f, self.x, self.v)
+
+    def _load(self, u_act: np.ndarray, t: float) -> np.ndarray:
+        """The load (n,) [N] at time t [s] with the amplifiers at u_act (m,) [V]."""
+        f = self._D @ u_act
+        if self._f_thermal is not None:
+            f = f + self.disturbance.thermal_level(t) * self._f_thermal
+        return f
 
     # ------------------------------------------------------------------ state
     @property
@@ -202,6 +257,8 @@ class Plant:
         self.x, self.v, self.a = x, v, a
         self.u = u
         self.k += 1
+        if self.disturbance is not None:
+            self._target = self._nominal_target * self.disturbance.target_scale_at(self.k)
         self._measurement = self._make_measurement()
         return self._measurement
 
@@ -213,16 +270,29 @@ class Plant:
         arrival one (3n × m) product replaces `substeps` sparse solves. Equal to the direct
         integration to rounding (tested to 1e-12 relative), not bit for bit, so the
         deterministic sim clock never calls it. R comes from `unit_response` (computed once)."""
+        if self._time_varying:
+            return
         u = self._u_hold.copy()
         self._prepared = (self.k, u, *self._integrate(u))
 
     def _integrate(self, u: np.ndarray):
         """(x, v, a) at t_{k+1} from the current state with u (m,) held over the period."""
-        f = self._D @ u
         x, v, a = self.x, self.v, self.a
         integrator = self._integrator
-        for _ in range(self.substeps):
-            x, v, a = integrator.step(x, v, a, f)
+        if not self._time_varying:
+            f = self._D @ u
+            for _ in range(self.substeps):
+                x, v, a = integrator.step(x, v, a, f)
+            return x, v, a
+        dist = self.disturbance
+        if dist is not None and dist.impulse_step == self.k and self._dv_impulse is not None:
+            v = v + self._dv_impulse
+            a = a - _solve_mass(self.model.M, self.model.C @ self._dv_impulse)
+        u_act = self._u_act
+        for j in range(1, self.substeps + 1):
+            u_act = u + (u_act - u) * self._lag
+            x, v, a = integrator.step(x, v, a, self._load(u_act, (self.k + j / self.substeps) * self.ts))
+        self._u_act = u_act
         return x, v, a
 
     def _superpose(self, prepared, u: np.ndarray):
@@ -295,6 +365,13 @@ class Plant:
                 arr.setflags(write=False)
         y, u, y_true, x, v, a = arrays
         return PlantMeasurement(k=self.k, t=self.t, y=y, u=u, y_true=y_true, x=x, v=v, a=a)
+
+
+def _solve_mass(M, rhs: np.ndarray) -> np.ndarray:
+    """M⁻¹ rhs (n,) for the sparse mass matrix (lumped: diagonal, but not assumed)."""
+    import scipy.sparse.linalg as spla
+
+    return np.asarray(spla.spsolve(M.tocsc(), rhs), dtype=float)
 
 
 def _as_float(name: str, value) -> float:

@@ -9,15 +9,28 @@ def test_settling_step_is_the_first_step_that_stays_in_the_band():
     rms = np.r_[150.0, 100.0, 40.0, 29.5, 27.0, 28.8, 27.5, np.full(30, 27.6)]
     # final 27.6, band ±1.38: 29.5 (step 3) is outside, 28.8 (step 5) is inside
     assert settling_step(rms) == 4
-    assert settling_step(rms, band=0.01) == 6          # ±0.276: 27.0 and 28.8 leave it
+    # ±0.276: the 5-sample median is 28.8 at step 4, 27.6 from step 5 (27.0 and 28.8 are
+    # each outvoted by their neighbours)
+    assert settling_step(rms, band=0.01) == 5
+    assert settling_step(rms, band=0.01, window=1) == 6   # the raw RMS: 28.8 at step 5 leaves
     assert settling_step(np.full(10, 5.0)) == 0
 
 
 def test_settling_step_sees_late_ringing_and_rejects_empty():
-    rms = np.r_[np.full(50, 27.6), 35.0, np.full(30, 27.6)]
-    assert settling_step(rms) == 51
+    rms = np.r_[np.full(50, 27.6), 35.0, 36.0, 34.0, np.full(30, 27.6)]
+    assert settling_step(rms) == 53                       # three samples out: ringing
     with pytest.raises(ValueError):
         settling_step([])
+
+
+def test_settling_step_ignores_noise_excursions_the_raw_band_does_not():
+    """A transient that settles at step 5, then noise: an excursion of one or two samples
+    beyond the 5 % band (below or above the final value) leaves the median in the band."""
+    rng = np.random.default_rng(0)
+    rms = np.r_[150.0, 90.0, 50.0, 35.0, 30.0, 28.5, 27.8 + 0.3 * rng.standard_normal(180)]
+    rms[[60, 61, 120, 169]] = [26.0, 25.9, 29.6, 25.8]    # each ~6 % off the final 27.8
+    assert settling_step(rms, window=1) == 170            # the raw band: broken by noise
+    assert settling_step(rms) == 5                        # the median: the transient's end
 
 
 def test_first_second_mean_and_largest_step():

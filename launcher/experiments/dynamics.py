@@ -4,8 +4,9 @@ limit, and what the cooperative iteration costs per step.
 
 Measures (pure functions below, tested in tests/test_dynamics.py):
 
-- settling step: the first step from which the RMS residual stays within ``band`` (5 %) of its
-  final value, the mean of the last ``tail`` (20) steps;
+- settling step (`launcher.summary.settling_step`): the first step from which the RMS
+  residual's 5-sample moving median stays within ``band`` (5 %) of its final value, the mean of
+  the last ``tail`` (20) steps;
 - first-second mean: the mean RMS over the samples with t ≤ 1 s;
 - largest actuator step per period: max over k and actuators of |u(k) − u(k−1)| [V];
 - iterations per step (mean) and the fraction of steps stopped by the tolerance (not p_max).
@@ -17,20 +18,10 @@ import numpy as np
 from launcher import figures, paper
 from launcher.experiments.cache import UM, run_case
 from launcher.experiments.study import ExperimentResult, Options
+from launcher.summary import settling_step  # noqa: F401  (the measure, launcher/summary.py)
 
 COLUMNS = ["case", "settle_step", "first_second_mean_um", "final_rms_um", "above_limit_pct",
            "largest_step_v", "iterations_mean", "converged_fraction", "paper"]
-
-
-def settling_step(rms, band: float = 0.05, tail: int = 20) -> int:
-    """The first step k from which |rms[j] − final| ≤ band·final for every j ≥ k, final the mean
-    of the last ``tail`` values (0 if the run never leaves the band)."""
-    rms = np.asarray(rms, dtype=float)
-    if rms.size == 0:
-        raise ValueError("settling_step needs at least one value")
-    final = rms[-min(tail, rms.size):].mean()
-    outside = np.flatnonzero(np.abs(rms - final) > band * abs(final))
-    return 0 if outside.size == 0 else int(outside[-1] + 1)
 
 
 def first_second_mean(t, rms, window_s: float = 1.0) -> float:

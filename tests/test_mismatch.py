@@ -1,0 +1,128 @@
+"""A plant that is not the model (plant/mismatch.py, the plant options of launcher/config.py,
+`System.plant_model`): the perturbed plant differs as configured, the controllers never see it,
+and the disturbances do what their options say."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from launcher.config import ConfigError, RunConfig
+from plant.mismatch import (STANDARD_MISMATCHES, PlantDisturbance, PlantMismatch,
+                            impulse_velocity, initial_state, lag_factor, perturbed_model,
+                            thermal_shape)
+from plant.simulator import Plant
+from plant.statics import natural_frequencies, spd_factor, static_influence_matrix
+
+
+@pytest.fixture(scope="module")
+def model():
+    from launcher.system import load_run_model
+
+    return load_run_model(RunConfig(transport="inproc"))
+
+
+def test_perturbed_plant_frequencies_and_static_gains_follow_the_factors(model):
+    mm = PlantMismatch(stiffness=1.10, mass=1.05, damping=0.5, authority=0.9,
+                       authority_spread=0.1, seed=3)
+    pm = perturbed_model(model, mm)
+    f0, f1 = natural_frequencies(model, 4), natural_frequencies(pm, 4)
+    np.testing.assert_allclose(f1 / f0, np.sqrt(1.10 / 1.05), rtol=1e-8)
+    a = mm.authority_factors(model.n_inputs)
+    assert np.all(np.abs(a / 0.9 - 1.0) <= 0.1) and np.ptp(a) > 0.1 * 0.9   # spread drawn
+    np.testing.assert_array_equal(a, PlantMismatch(authority=0.9, authority_spread=0.1,
+                                                   seed=3).authority_factors(model.n_inputs))
+    G0, G1 = static_influence_matrix(model), static_influence_matrix(pm)
+    np.testing.assert_allclose(G1, G0 * a[None, :] / 1.10, rtol=1e-9, atol=1e-12 * abs(G0).max())
+    # C' = damping·C: the modal damping ratios scale by damping/√(stiffness·mass)
+    from plant.statics import modal_damping_ratios
+
+    np.testing.assert_allclose(modal_damping_ratios(pm, 3) / modal_damping_ratios(model, 3),
+                               0.5 / np.sqrt(1.10 * 1.05), rtol=1e-6)
+    assert perturbed_model(model, PlantMismatch()) is model
+    assert perturbed_model(model, PlantMismatch(lag_s=0.002)) is model     # lag: in the Plant
+
+
+def test_mismatch_options_validate_and_build_the_plant_not_the_controllers(model):
+    from launcher.system import build_system
+
+    with pytest.raises(ConfigError, match="--plant-stiffness"):
+        RunConfig(plant_stiffness=0.0)
+    with pytest.raises(ConfigError, match="--plant-authority-spread"):
+        RunConfig(plant_authority_spread=1.5)
+    cfg = RunConfig(transport="inproc", controller="cmpc", plant_stiffness=1.1,
+                    plant_authority=0.9, plant_authority_spread=0.1)
+    sys_mm = build_system(cfg, model)
+    sys_nom = build_system(dataclasses.replace(cfg, plant_stiffness=1.0, plant_authority=1.0,
+                                               plant_authority_spread=0.0), model)
+    assert sys_mm.plant_model() is not model
+    assert sys_mm.make_plant().model is sys_mm.plant_model()
+    np.testing.assert_allclose(sys_mm.plant_model().K.toarray(), 1.1 * model.K.toarray())
+    rm, rn = sys_mm.reduced[1], sys_nom.reduced[1]       # the controller's model: nominal
+    for name in ("M", "K", "D"):
+        np.testing.assert_array_equal(np.asarray(getattr(rm, name)), np.asarray(getattr(rn, name)))
+    assert sys_mm.model is model
+
+
+def test_lag_slows_the_amplifier_and_zero_lag_is_the_plain_plant(model):
+    assert lag_factor(0.0, 1e-3) == 0.0
+    assert lag_factor(2e-3, 1e-3) == pytest.approx(np.exp(-0.5))
+    u = np.full(model.n_inputs, 100.0)
+    plain = Plant(model, noise_sigma=0.0)
+    zero = Plant(model, noise_sigma=0.0, lag_s=0.0, disturbance=PlantDisturbance())
+    lag = Plant(model, noise_sigma=0.0, lag_s=0.01)
+    y0, y1, y2 = (p.step(u).y_true for p in (plain, zero, lag))
+    np.testing.assert_array_equal(y0, y1)
+    # with τ = Ts/2 the amplifiers reach 1 − e^(−2) = 86 % within the first period
+    assert np.linalg.norm(y2) < 0.9 * np.linalg.norm(y0)
+    assert lag._u_act == pytest.approx(100.0 * (1 - np.exp(-2.0)), rel=1e-12)
+
+
+def test_initial_states_thermal_shape_and_impulse(model):
+    obs = model.obs_dofs
+    x, v = initial_state(model, PlantDisturbance(initial="sag", initial_rms_m=20e-6))
+    assert np.sqrt(np.mean(x[obs] ** 2)) == pytest.approx(20e-6, rel=1e-12) and not v.any()
+    assert np.all(x[obs] * x[obs].mean() >= 0)                  # a sag: one sign everywhere
+    x, v = initial_state(model, PlantDisturbance(initial="mode1", initial_rms_m=20e-6))
+    assert not x.any() and np.abs(v).max() > 0
+    p = Plant(model, noise_sigma=0.0, disturbance=PlantDisturbance(initial="sag"))
+    assert p.true_rms() != Plant(model, noise_sigma=0.0).true_rms()
+    # the thermal load's static response is the thermal shape, RMS as given
+    xT = thermal_shape(model, 10e-6)
+    assert np.sqrt(np.mean(xT[obs] ** 2)) == pytest.approx(10e-6, rel=1e-12)
+    np.testing.assert_allclose(spd_factor(model.K).solve(model.K @ xT), xT, rtol=1e-8,
+                               atol=1e-12)
+    dist = PlantDisturbance(impulse_step=2, impulse_ns=2e-3)
+    dv = impulse_velocity(model, dist)
+    assert (model.M @ dv).sum() == pytest.approx(2e-3, rel=1e-9)
+    hit, calm = Plant(model, noise_sigma=0.0, disturbance=dist), Plant(model, noise_sigma=0.0)
+    for k in range(3):
+        a, b = hit.step(np.zeros(model.n_inputs)), calm.step(np.zeros(model.n_inputs))
+        assert (np.abs(a.y_true - b.y_true).max() > 0) == (k == 2)
+
+
+def test_target_step_moves_the_plants_target(model):
+    p = Plant(model, noise_sigma=0.0,
+              disturbance=PlantDisturbance(target_step=2, target_scale=0.9))
+    r0 = p.true_rms()
+    p.step(np.zeros(model.n_inputs))
+    assert p.true_rms() == pytest.approx(r0)
+    p.step(np.zeros(model.n_inputs))
+    assert p.true_rms() == pytest.approx(0.9 * r0, rel=1e-2)   # at rest: ~0.9 × the target
+
+
+def test_scenario_noise_is_the_default_of_the_noise_option(tmp_path):
+    from plant.scenario import SCENARIO_DIR
+
+    text = (SCENARIO_DIR / "paper.toml").read_text().replace("noise_sigma_m = 1e-5",
+                                                             "noise_sigma_m = 3e-5")
+    path = tmp_path / "noisy.toml"
+    path.write_text(text)
+    assert RunConfig(scenario=str(path)).noise == 3e-5
+    assert RunConfig(scenario=str(path), noise=1e-6).noise == 1e-6
+    assert RunConfig().noise == 1e-5
+
+
+def test_standard_set_is_named_and_valid():
+    assert "nominal" in STANDARD_MISMATCHES and STANDARD_MISMATCHES["nominal"].is_nominal
+    assert all(isinstance(m, PlantMismatch) for m in STANDARD_MISMATCHES.values())
+    assert len(STANDARD_MISMATCHES) >= 6
