@@ -25,8 +25,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 
-# the console script of an installed package (pyproject.toml [project.scripts]) or this file
-PROG = "reflector-dmpc" if os.path.basename(sys.argv[0]).startswith("reflector-dmpc") else "launch.py"
+from launcher.prog import PROG  # noqa: E402  (after the BLAS settings)
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -68,8 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="study to run (all = every one + REPORT.md)")
     p.add_argument("--out", default=None, help="output directory (default runs/experiments-<time>)")
     p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default 200)")
-    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc",
+                   help="bus of the closed loops: inproc (default, one process) or zenoh "
+                        "(every role a process, as in run)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the DIC noise and of PSO (default 0; same seed, same residuals)")
     p.set_defaults(handler="launcher.experiments:experiment")
 
     p = sub.add_parser("keys", help="make a keystore: a CA and one certificate per role "

@@ -56,7 +56,8 @@ VOLTAGE_RANGE_V = (0.0, 150.0)
 
 #: The MPC of the paper's experiments (tables III–VI, figs. 7–10): one held input block over
 #: HORIZON_S = 0.16 s, N = 10 prediction points, the paper's convex combination (eq. 34,
-#: ε = 1e-8) — the first round's defaults, kept so that every reproduced table is the paper's
-#: controller (docs/design.md section 5); the dynamics study compares them with today's.
+#: ε = 1e-8) — the experiments' rows labelled "paper's settings" (`Options.paper_config`);
+#: every row that says only "DMPC" is the default DMPC of `launch.py run` (docs/design.md
+#: section 5).
 MPC = dict(points=10, blocks=1, combine="jacobi")
 HORIZON_S = 0.16

@@ -42,7 +42,8 @@ from launcher.experiments.fig9 import exp_fig9
 from launcher.experiments.fig10 import exp_fig10
 from launcher.experiments.moves import exp_moves
 from launcher.experiments.report import result_markdown, write_report, write_result
-from launcher.experiments.study import ExperimentError, ExperimentResult, Options, static_limit
+from launcher.experiments.study import (ExperimentError, ExperimentResult, Options, command_line,
+                                        static_limit)
 from launcher.experiments.table3 import exp_table3
 from launcher.experiments.table4 import exp_table4
 from launcher.experiments.table5 import exp_table5
@@ -103,6 +104,7 @@ def experiment(args) -> int:
 
     options = Options(out=out, steps=args.steps, transport=args.transport, seed=args.seed,
                       progress=say)
+    options.command = command_line(args.name, options, out_given=args.out is not None)
     try:
         run_experiments([args.name], options)
     except (ConfigError, ExperimentError) as e:

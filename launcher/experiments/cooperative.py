@@ -87,9 +87,9 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
         curves = []
         for cost in ("cooperative", "local"):
             closed = run_case(model, opt, f"closed loop, level {level}, {cost}",
-                              opt.config(level=level, cost=cost), tag="cooperative")
+                              opt.paper_config(level=level, cost=cost), tag="cooperative")
             t0 = time.perf_counter()
-            cfg = opt.config(level=level, cost=cost, estimator="truth", noise=0.0)
+            cfg = opt.paper_config(level=level, cost=cost, estimator="truth", noise=0.0)
             if cent is None:
                 cent = build_system(replace(cfg, controller="cmpc"), model)
             study = cooperative_iteration_study(model, cfg, [om for om, _ in omegas], P, cent)
@@ -116,7 +116,8 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
                f"each setting for {P} iterations; the gap is (Φ(Uᵖ) − Φ*)/Φ* of the centralized "
                "cost Φ of the accepted trajectories, Φ* the CMPC optimum. Exterior condensed, "
                f"interaction all. `closed_loop_rms_um`: final RMS of a {opt.n_steps}-step run "
-               "with ω = 1/6 and the default estimator. Beyond the paper: no paper values."],
+               "with the paper's settings (ω = 1/6, Nu = 1 over T = 0.16 s, N = 10) and the "
+               "default estimator. Beyond the paper: no paper values."],
         figures=[fig], findings=findings(rows, P))
 
 

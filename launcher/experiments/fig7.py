@@ -19,7 +19,8 @@ def exp_fig7(model, opt: Options) -> ExperimentResult:
     w_final = static_field(model, run.u_final)
     fig = figures.rms_with_fields_figure(
         model, run.traj["t"], run.traj["rms_m"], -zt, w_final - zt, opt.out / "fig7.png",
-        "DMPC: RMS residual over time (true displacement at the observation points)")
+        "DMPC (the default of launch.py run): RMS residual over time (true displacement at the "
+        "observation points)")
     obs_static = w_final[model.obs_nodes] - model.target
     static_rms = float(np.sqrt(np.mean(obs_static ** 2)))
     s = run.summary

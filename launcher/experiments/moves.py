@@ -57,8 +57,8 @@ def free_moves_hessian_check(model, cfg: RunConfig) -> dict:
 
 def exp_moves(model, opt: Options) -> ExperimentResult:
     """The paper's literal T = Ts, N = 10 free moves against the default held block."""
-    cases = [("held blocks (T = 0.16 s, N = 10, Nu = 1)", opt.config()),
-             ("paper literal (T = 0.02 s, N = 10, free moves)", opt.config(moves="free"))]
+    cases = [("held blocks (T = 0.16 s, N = 10, Nu = 1)", opt.paper_config()),
+             ("paper literal (T = 0.02 s, N = 10, free moves)", opt.paper_config(moves="free"))]
     rows, curves, volt = [], [], []
     for label, cfg in cases:
         run = run_case(model, opt, label, cfg, tag="moves")
@@ -81,13 +81,15 @@ def exp_moves(model, opt: Options) -> ExperimentResult:
         curves.append((label, t_f, rms_f, run.traj["t"], run.traj["rms_m"]))
         volt.append((label, run))
     f1 = figures.sampled_rms_figure(curves, opt.out / "moves_rms.png",
-                                    "Held blocks vs the paper's literal free moves (DMPC)",
+                                    "Held blocks vs the paper's literal free moves (DMPC, eq. 34)",
                                     hline=("bounded LS static limit", bvls_limit_m(model)))
     f2 = voltage_figure(volt, opt.out / "moves_voltages.png")
     return ExperimentResult(
         "moves", "The paper's literal parametrization vs held blocks", "docs/design.md section 5",
         COLUMNS, rows,
-        notes=["Default DMPC with each parametrization. Between-sample RMS: the applied commands "
+        notes=["The DMPC with the paper's combination (eq. 34, ω = 1/6) and each "
+               "parametrization (the default DMPC, 8 uneven held blocks over T = 0.32 s with the "
+               "subspace combination, is the dynamics study's). Between-sample RMS: the applied commands "
                "replayed on a noise-free plant with the run's integrator, recorded at every "
                "Newmark sub-step (`replay_check_um`: the largest difference from the run's "
                "sampled RMS). Last-steps statistics over the last "

@@ -16,10 +16,14 @@ from launcher import figures, paper
 from launcher.config import RunConfig
 from launcher.experiments.cache import UM, RunCache
 
-__all__ = ["UM", "DEFAULT_STEPS", "ExperimentError", "Options", "ExperimentResult",
+__all__ = ["UM", "DEFAULT_STEPS", "PAPER_SETTINGS", "command_line", "ExperimentError", "Options", "ExperimentResult",
            "static_field", "target_nodes", "static_limit", "bvls_limit_m", "paper_values"]
 
 DEFAULT_STEPS = 200
+
+#: the label of the rows and curves run with `Options.paper_config` (a "DMPC" without it is
+#: the default DMPC of `launch.py run`)
+PAPER_SETTINGS = "paper's settings (Nu = 1 over T = 0.16 s, N = 10, eq. 34 with ω = 1/6)"
 
 
 class ExperimentError(ValueError):
@@ -30,7 +34,8 @@ class ExperimentError(ValueError):
 class Options:
     """How to run the experiments: steps per closed loop (None: 200), transport, seed, the output
     directory; ``estimator`` / ``noise`` override the run defaults (tests use truth, 0);
-    ``progress`` receives one line per case; ``runs`` the runs done so far (`RunCache`)."""
+    ``progress`` receives one line per case; ``runs`` the runs done so far (`RunCache`);
+    ``command`` the command line that asked for them (REPORT.md's first line)."""
 
     out: Path
     steps: int | None = None
@@ -40,6 +45,7 @@ class Options:
     noise: float | None = None
     progress: Callable[[str], None] | None = None
     coop_iterations: int = 300
+    command: str | None = None
     load: tuple = field(default_factory=os.getloadavg)
     runs: RunCache = field(default_factory=RunCache)
 
@@ -48,17 +54,24 @@ class Options:
         return DEFAULT_STEPS if self.steps is None else int(self.steps)
 
     def config(self, **overrides) -> RunConfig:
-        """The run configuration of one case: the paper's MPC (launcher/paper.py), this
-        invocation's options, overrides."""
-        kw = dict(steps=self.n_steps, seed=self.seed, transport=self.transport, **paper.MPC)
-        if overrides.get("moves", "blocks") == "blocks":
-            kw["horizon"] = paper.HORIZON_S
+        """The run configuration of one case: the defaults of `launch.py run` (the DMPC a
+        user runs), this invocation's options, overrides."""
+        kw = dict(steps=self.n_steps, seed=self.seed, transport=self.transport)
         if self.estimator is not None:
             kw["estimator"] = self.estimator
         if self.noise is not None:
             kw["noise"] = self.noise
         kw.update(overrides)
         return RunConfig(**kw)
+
+    def paper_config(self, **overrides) -> RunConfig:
+        """`config` with the paper's MPC settings (launcher/paper.py `MPC`: one input block
+        held over `HORIZON_S` with held blocks, N = 10, the convex combination of eq. 34):
+        the rows labelled `PAPER_SETTINGS`."""
+        kw = dict(paper.MPC)
+        if overrides.get("moves", "blocks") == "blocks":
+            kw["horizon"] = paper.HORIZON_S
+        return self.config(**{**kw, **overrides})
 
     def say(self, line: str) -> None:
         if self.progress is not None:
@@ -79,6 +92,25 @@ class ExperimentResult:
     notes: list = field(default_factory=list)
     figures: list = field(default_factory=list)
     findings: list = field(default_factory=list)
+
+
+def command_line(name: str, options: Options, out_given: bool = True) -> str:
+    """The `experiment` command line that runs ``name`` with ``options`` (``--out`` when the
+    user gave it; the other options where they differ from their defaults)."""
+    import shlex
+
+    from launcher.prog import INVOCATION
+
+    args = ["experiment", name]
+    if out_given:
+        args += ["--out", str(options.out)]
+    if options.steps is not None:
+        args += ["--steps", str(options.steps)]
+    if options.transport != "inproc":
+        args += ["--transport", options.transport]
+    if options.seed != 0:
+        args += ["--seed", str(options.seed)]
+    return f"{INVOCATION} {shlex.join(args)}"
 
 
 def static_field(model, u: np.ndarray) -> np.ndarray:

@@ -6,8 +6,11 @@ import numpy as np
 
 from launcher import figures, paper
 from launcher.experiments.cache import CaseRun, run_case
-from launcher.experiments.study import UM, ExperimentResult, Options, bvls_limit_m, paper_values
+from launcher.experiments.study import (PAPER_SETTINGS, UM, ExperimentResult, Options,
+                                        bvls_limit_m, paper_values)
 
+PAPER_DMPC = f"DMPC, {PAPER_SETTINGS}"
+PAPER_DMPC_LEVEL1 = "DMPC, paper's settings, level 1, exterior free"
 COLUMNS = ["method", "rms_um", "paper_rms_um", "max_abs_um", "cpu_ms", "paper_cpu_ms",
            "cpu_p99_ms", "parallel_path_ms", "iterations_mean", "cpu_measured_as"]
 
@@ -30,11 +33,13 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
     """Table IV: LS, PSO, CMPC, DMPC — residual and on-line CPU time per step."""
     cases = [("LS", opt.config(controller="ls")), ("PSO", opt.config(controller="pso")),
              ("CMPC", opt.config(controller="cmpc")), ("DMPC", opt.config()),
-             ("DMPC level 1, exterior free", opt.config(level="1", exterior="free"))]
+             (PAPER_DMPC, opt.paper_config()),
+             (PAPER_DMPC_LEVEL1, opt.paper_config(level="1", exterior="free"))]
     rows, curves = [], []
     for label, cfg in cases:
         run = run_case(model, opt, label, cfg, tag="table4")
-        paper_rms, paper_cpu = paper.TABLE4.get(label, (None, None))
+        paper_rms, paper_cpu = paper.TABLE4.get("DMPC" if label == PAPER_DMPC else label,
+                                                (None, None))
         if cfg.controller in ("ls", "pso"):
             cpu, p99, crit = run.summary["online_cpu_ms"], None, None
             how = "one static solve (BVLS / PSO), computed once, applied as a step"
@@ -46,10 +51,13 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
                      "max_abs_um": run.max_abs_um, "cpu_ms": cpu, "paper_cpu_ms": paper_cpu,
                      "cpu_p99_ms": p99, "parallel_path_ms": crit,
                      "iterations_mean": run.summary["iterations"]["mean"], "cpu_measured_as": how})
-        curves.append((label, run.traj["t"], run.traj["rms_m"]))
+        if label != PAPER_DMPC_LEVEL1:
+            curves.append((label if label != PAPER_DMPC else "DMPC, paper's settings",
+                           run.traj["t"], run.traj["rms_m"]))
     bvls = bvls_limit_m(model)
     fig = figures.rms_curves_figure(curves, opt.out / "table4_rms.png",
-                                    "RMS residual over time, LS / PSO / CMPC / DMPC",
+                                    "RMS residual over time, LS / PSO / CMPC / DMPC (default; and with "
+                                    "the paper's settings)",
                                     hlines=[("bounded LS static limit", bvls)], reference="CMPC")
     return ExperimentResult(
         "table4", "Controllers compared: residual and on-line CPU time", "Table IV",
@@ -59,8 +67,12 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
                "have no per-step on-line work beyond it); CMPC / DMPC — median over steps of the "
                "coordinator's measurement → command time (summary `step_time_ms`), over the "
                f"{opt.transport} transport; `parallel_path_ms` is Σ over iterations of the "
-               "slowest agent's solve time. DMPC = defaults (top level, exterior condensed, "
-               "cooperative, ω = 1/6); the paper's DMPC used level-1 models, shown as the last row."],
+               "slowest agent's solve time. CMPC and DMPC: the defaults of `launch.py run` (top "
+               "level, exterior condensed, cooperative cost, 8 uneven held blocks over T = "
+               "0.32 s, N = 32, the subspace combination stopped by its gap estimate). "
+               f"DMPC, {PAPER_SETTINGS}: the paper's controller as its text describes it; the "
+               "paper's value sits beside both DMPC rows. The paper's DMPC used level-1 models "
+               "with the exterior free: the last row (not drawn)."],
         figures=[fig], findings=findings(rows, bvls, opt.n_steps))
 
 
@@ -88,9 +100,11 @@ def findings(rows, bvls: float, n_steps: int) -> list:
         f"CPU time: CMPC median {r['CMPC']['cpu_ms']:.2f} ms vs DMPC {r['DMPC']['cpu_ms']:.2f} ms "
         f"per step (paper {paper_values(paper.TABLE4[m][1] for m in ('CMPC', 'DMPC'))} ms). "
         f"Our DMPC runs its 6 agents one after another in one "
-        f"process for up to p_max = 15 iterations, so its step time is the sum of ≈ 90 small "
-        f"solves; if the agents ran in parallel the critical path would be "
-        f"{r['DMPC']['parallel_path_ms']:.2f} ms. The CMPC here is one 30-input box QP (a "
+        f"process, {r['DMPC']['iterations_mean']:.2f} iterations per step on average (with the "
+        f"paper's settings {r[PAPER_DMPC]['iterations_mean']:.2f}, at "
+        f"{r[PAPER_DMPC]['cpu_ms']:.2f} ms per step), so its step time is the sum of "
+        f"≈ {6 * r['DMPC']['iterations_mean']:.0f} small solves; if the agents ran in parallel "
+        f"the critical path would be {r['DMPC']['parallel_path_ms']:.2f} ms. The CMPC here is one 30-input box QP (a "
         "millisecond), not the paper's MATLAB solve, so the paper's 'DMPC is 5× faster than CMPC' "
         "does not appear at this problem size.",
     ]

@@ -78,15 +78,16 @@ def exp_table5(model, opt: Options) -> ExperimentResult:
                     "max_abs_um": float(np.max(np.abs(model.target))) * UM, "iterations_mean": None,
                     "mean_last_50_um": None, "ptp_last_50_um": None, "model_error_pct": None})
     fig = figures.rms_curves_figure(curves, opt.out / "table5_rms.png",
-                                    "DMPC with exterior free: decomposition level (Table V)",
+                                    "DMPC (default settings) with exterior free: decomposition level (Table V)",
                                     hlines=[("bounded LS static limit", bvls_limit_m(model))],
                                     reference="CMPC")
     return ExperimentResult(
         "table5", "Decomposition level with exterior free", "Table V",
         COLUMNS, rows,
         notes=[f"Final RMS after {opt.n_steps} steps. DMPC with `--exterior free` (only the region's "
-               "own elements, the decoupled subsystem of eq. 12), cooperative cost, interaction "
-               "all, ω = 1/6. Case 2 builds the system with agent 1's model at level 2 "
+               "own elements, the decoupled subsystem of eq. 12), otherwise the default DMPC of "
+               "`launch.py run` (cooperative cost, interaction all, 8 uneven held blocks, the "
+               "subspace combination). Case 2 builds the system with agent 1's model at level 2 "
                "(launcher.run.execute, `agent_levels`). `model_error_pct`: mean over "
                "agents of the relative Frobenius error of the model's static response to its own "
                "inputs at its observation points, against the plant's."],
@@ -125,6 +126,6 @@ def findings(rows) -> list:
             "Not every case settles: " + ", ".join(
                 f"{c} swings by {ptp[c]:.0f} µm peak to peak over the last 50 steps" for c in osc)
             + ", so the final values of these cases are snapshots of an oscillation (compare "
-            "`mean_last_50_um`): with model errors this large the cooperative iteration, "
-            "stopped at p_max every step, does not give a stable closed loop.")
+            "`mean_last_50_um`): with model errors this large the cooperative iteration "
+            "does not give a stable closed loop.")
     return out
