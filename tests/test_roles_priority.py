@@ -37,10 +37,18 @@ def test_the_round_robin_policy_is_taken_or_refused_in_one_warning():
 
 
 def test_nice_value_is_applied():
-    out = _probe("7")                       # lowering the priority needs no privilege
+    """The nice value asked for is taken as it is (an absolute value, not an increment):
+    raising it needs no privilege; lowering it (pytest itself started under ``nice -n 10``)
+    needs CAP_SYS_NICE, and without that the role keeps its value and says so in one line."""
+    out = _probe("7")
     assert out.returncode == 0, out.stderr
     before, after, policy, _ = map(int, out.stdout.split())
-    assert after == max(before, 7) and policy == os.SCHED_OTHER
+    assert policy == os.SCHED_OTHER
+    if before <= 7 or after == 7:
+        assert after == 7 and not out.stderr.strip()
+    else:                                    # started nicer than 7, without the privilege
+        lines = out.stderr.strip().splitlines()
+        assert after == before and len(lines) == 1 and "cannot take nice 7" in lines[0]
 
 
 def test_zero_keeps_the_priority():
