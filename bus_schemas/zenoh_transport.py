@@ -392,6 +392,7 @@ class ZenohTransport:
         if ours:
             os.environ[ZENOH_RUNTIME_ENV] = (ROUTER_ZENOH_RUNTIME if self.options.mode == "router"
                                              else DEFAULT_ZENOH_RUNTIME)
+        t_open = time.monotonic()
         try:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
@@ -406,7 +407,7 @@ class ZenohTransport:
         finally:
             if ours:
                 os.environ.pop(ZENOH_RUNTIME_ENV, None)
-        self._await_link()
+        self._await_link(t_open)
 
     def _unreachable(self) -> str:
         eps = ", ".join(self.options.connect)
@@ -419,14 +420,15 @@ class ZenohTransport:
             return self._unreachable()
         return f"cannot open the Zenoh session: {e}"
 
-    def _await_link(self) -> None:
+    def _await_link(self, t_open: float) -> None:
         """A session with --connect endpoints returns once it has linked to any Zenoh node, or
-        fails after ``connect_timeout_s`` (0: no limit) with one clear line (BusConfigError).
-        Zenoh keeps retrying in the background (also after a partition: reconnection)."""
+        fails ``connect_timeout_s`` (0: no limit) after ``t_open`` (monotonic: when the session
+        began to open) with one clear line (BusConfigError). Zenoh keeps retrying in the
+        background (also after a partition: reconnection)."""
         opts = self.options
         if not opts.connect or opts.connect_timeout_s == 0 or opts.mode == "client":
             return                        # a client's zenoh.open already waited (Zenoh's timeout)
-        t_end = time.monotonic() + opts.connect_timeout_s
+        t_end = t_open + opts.connect_timeout_s
         while True:
             info = self.session.info
             if any(True for _ in info.routers_zid()) or any(True for _ in info.peers_zid()):

@@ -408,6 +408,7 @@ class RunConfig:
                 if not 0 <= ev.step < self.steps:
                     raise ConfigError(f"{opt} {ev}: step {ev.step} is not within "
                                       f"0..{self.steps - 1}")
+        check_restarts(self.kill, self.restart)
 
     @property
     def plant_mismatch(self) -> PlantMismatch:
@@ -507,6 +508,23 @@ class RunConfig:
         d["blocks"] = self.resolved_blocks
         d["block_periods"] = ",".join(map(str, self.resolved_block_periods)) or None
         return d
+
+
+def check_restarts(kills, restarts) -> None:
+    """Each ``--restart I@K`` restarts an agent that is dead by then: killed by a ``--kill I@J``
+    with J ≤ K (a kill and a restart at one step: the kill first) and not restarted since;
+    ConfigError otherwise (a restart of a running agent would start it twice)."""
+    order = sorted([(e.step, 0, e.agent) for e in kills] + [(e.step, 1, e.agent) for e in restarts],
+                   key=lambda x: (x[0], x[1]))
+    dead = set()
+    for step, is_restart, agent in order:
+        if not is_restart:
+            dead.add(agent)
+        elif agent in dead:
+            dead.discard(agent)
+        else:
+            raise ConfigError(f"--restart {agent}@{step}: agent {agent} is running then; a "
+                              f"restart needs an earlier --kill {agent}@K (K ≤ {step})")
 
 
 @functools.cache

@@ -63,9 +63,24 @@ def run_inproc_loop(system: System, progress=None) -> dict:
             if ev.agent not in agents:
                 spawn(ev.agent)
 
-    apply_events(0)
+    published = 0
+
+    def after_publish():
+        """Each new measurement K: progress, then the drills of step K (as over Zenoh, where
+        the launcher acts when it sees measurement K: the agents are all live at step 0)."""
+        nonlocal published, last_k
+        if len(plant.history) == published:
+            return
+        published = len(plant.history)
+        k = plant.history[-1]["k"]
+        if k != last_k and k > 0 and progress is not None:
+            progress(k, cfg.steps, plant.history[-1]["rms_m"])
+        last_k = k
+        if not plant.finished:
+            apply_events(k)
+
     plant.start()
-    last_k = plant.plant.k
+    after_publish()
     interrupted = False
     try:
         while True:
@@ -75,12 +90,7 @@ def run_inproc_loop(system: System, progress=None) -> dict:
                 while item is not None:
                     node.handle(item)
                     progressed = True
-                    if plant.plant.k != last_k:       # a new measurement was published
-                        last_k = plant.plant.k
-                        if progress is not None:
-                            progress(last_k, cfg.steps, plant.history[-1]["rms_m"])
-                        if not plant.finished:
-                            apply_events(last_k)
+                    after_publish()
                     item = None if node.bus.closed else node.bus.receive(0)
             if plant.finished and not bus.pending():
                 break

@@ -11,11 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.baselines import least_squares_command, pso_command
 from launcher.config import ConfigError, RunConfig, config_from_args
 from launcher.results import claim_run_dir, default_run_dir, write_run
 from launcher.summary import collect_summary, plant_report, print_summary
-from plant.statics import bounded_least_squares, static_influence_matrix
 
 
 class Interrupted(KeyboardInterrupt):
@@ -68,23 +66,25 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
     ``cfg.level`` (docs/design.md section 4; the paper's Table V case 2); an in-process DMPC
     only, the per-agent level is not a run option.
     """
-    from launcher.system import load_run_model
-
     say = on_phase or (lambda text, **info: None)
-    if model is None:
-        say(f"building the FE model ({cfg.scenario})")
-        model = load_run_model(cfg)
     if agent_levels and (cfg.controller != "dmpc" or cfg.transport != "inproc"):
         raise ConfigError("per-agent levels need the dmpc controller on the in-process bus")
-    if cfg.controller in ("ls", "pso"):
-        return _execute_static(cfg, model, bounded_least_squares(model), progress)
-    if cfg.transport == "zenoh":
+    if cfg.transport == "zenoh" and cfg.controller in ("dmpc", "cmpc"):
         from bus_schemas.zenoh_transport import BusOptions
         from launcher.zenoh_run import run_zenoh
 
+        # (it opens its bus first: an unreachable --connect fails before any work or file)
         return run_zenoh(cfg, run_dir or default_run_dir(), bus or BusOptions(), model=model,
                          progress=progress, on_item=on_item, insecure=insecure,
                          on_phase=on_phase)
+    from launcher.system import load_run_model
+    from plant.statics import bounded_least_squares
+
+    if model is None:
+        say(f"building the FE model ({cfg.scenario})")
+        model = load_run_model(cfg)
+    if cfg.controller in ("ls", "pso"):
+        return _execute_static(cfg, model, bounded_least_squares(model), progress)
     bvls = bounded_least_squares(model)
     from launcher.inproc import run_inproc_loop
     from launcher.system import build_system
@@ -129,7 +129,9 @@ def _set_agent_levels(system, model, cfg: RunConfig, agent_levels: dict) -> None
 def _execute_static(cfg, model, bvls, progress):
     """LS / PSO baselines: one static command computed once on the model, applied as a step to
     the run's plant (section 8; a perturbed plant takes it open loop, plant/mismatch.py)."""
+    from controllers.baselines import least_squares_command, pso_command
     from launcher.system import make_run_plant, run_plant_model
+    from plant.statics import static_influence_matrix
 
     G = static_influence_matrix(model)
     t0 = time.perf_counter()
@@ -181,8 +183,7 @@ def _live_monitor(namespace: str, cfg: RunConfig):
             return render(state, width=console.width, height=console.height)
 
     live = Live(view(), console=console, refresh_per_second=4, transient=False,
-                get_renderable=view)
-    live.start()
+                get_renderable=view)         # (started by the run's first phase)
 
     def on_item(item):
         with lock:
@@ -194,13 +195,22 @@ def _live_monitor(namespace: str, cfg: RunConfig):
     return live, on_item, on_phase
 
 
-def _phase_reporter(record, show, stream):
+def _phase_reporter(record, show, stream, header: str = "", live=None):
     """``on_phase(text, **info)`` of a CLI run: into the local-run record (the monitor reads
     it; ``endpoint=``: where the run's bus is), the live view (``show(text)``), and progress
-    lines on ``stream`` (None: quiet)."""
+    lines on ``stream`` (None: quiet). The first phase prints ``header`` and starts ``live``:
+    a run that fails before its first phase (an unreachable --connect) prints only its
+    error."""
     t0 = time.perf_counter()
+    first = [True]
 
     def on_phase(text, **info):
+        if first[0]:
+            first[0] = False
+            if stream is not None and header:
+                stream.write(header)
+            if live is not None:
+                live.start()
         if record is not None:
             record.update(phase=text, **{k: v for k, v in info.items()
                                          if k in ("endpoint", "keys") and v is not None})
@@ -264,11 +274,10 @@ def run(args) -> int:
             live, on_item, show = _live_monitor(bus.namespace, cfg)
             progress = None
     stream = None if (args.quiet or live is not None) else sys.stderr
-    if stream is not None:
-        agents = f"{cfg.n_agents} agents, " if cfg.controller in ("dmpc", "cmpc") else ""
-        stream.write(f"launch.py run: {cfg.controller.upper()}, {agents}{cfg.steps} steps "
-                     f"({cfg.transport}); run directory {out_dir}\n")
-    on_phase = _phase_reporter(record, show, stream)
+    agents = f"{cfg.n_agents} agents, " if cfg.controller in ("dmpc", "cmpc") else ""
+    on_phase = _phase_reporter(record, show, stream, live=live, header=(
+        f"launch.py run: {cfg.controller.upper()}, {agents}{cfg.steps} steps "
+        f"({cfg.transport}); run directory {out_dir}\n"))
     interrupted = False
     try:
         summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus,
@@ -277,6 +286,8 @@ def run(args) -> int:
     except (ConfigError, BusConfigError, ScenarioError, ModelFormatError) as e:
         if not existed:
             _discard_if_empty(out_dir)
+            if args.out is None:              # and runs/, when this run made it
+                _discard_if_empty(out_dir.parent)
         return error(e)
     except RunFailed as e:
         result = getattr(e, "result", None)

@@ -29,7 +29,6 @@ from bus_schemas.zenoh_transport import BusOptions
 from launcher.summary import collect_summary, plant_report
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
-from launcher.system import build_system
 
 LAUNCH_PY = Path(__file__).resolve().parent.parent / "launch.py"
 
@@ -162,24 +161,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     where the launcher's bus listens on loopback; ``keys``: its keystore). Ctrl-C (SIGINT)
     stops every role, which writes its files; the steps done are then gathered and raised as
     launcher.run.Interrupted."""
-    from launcher.system import load_run_model
-    from plant.statics import bounded_least_squares
-
     run_dir = Path(run_dir)
-    for sub in ("logs", "roles", "offline"):
-        (run_dir / sub).mkdir(parents=True, exist_ok=True)
-    write_run_config(cfg, run_dir / "run-config.json")
-    model = load_run_model(cfg) if model is None else model
-    say(f"offline matrices for {cfg.n_agents} agents")
-    t0 = time.perf_counter()
-    system = build_system(cfg, model, cache_dir=run_dir / "offline")
-    for i in system.agent_ids:                # validate every agent's model before spawning
-        system.reduced[i]
-    system.warm_cache()                       # estimator + MPC matrices, once for all agents
-    plant_info = plant_report(cfg, model, system.plant_model())
-    build_s = time.perf_counter() - t0
-    bvls = bounded_least_squares(model)
-
+    # the bus first: an unreachable --connect is one line, with nothing computed or written
     port = free_loopback_port()
     endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{port}"
     from bus_schemas.zenoh_config import file_listen_endpoints
@@ -191,6 +174,28 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         config_file=bus.config_file, multicast_scouting=False, keys=keystore,
         cert="launcher" if keystore is not None else None,
         connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime"))
+    try:
+        from launcher.system import build_system, load_run_model
+        from plant.statics import bounded_least_squares
+
+        for sub in ("logs", "roles", "offline"):
+            (run_dir / sub).mkdir(parents=True, exist_ok=True)
+        write_run_config(cfg, run_dir / "run-config.json")
+        if model is None:
+            say(f"building the FE model ({cfg.scenario})")
+            model = load_run_model(cfg)
+        say(f"offline matrices for {cfg.n_agents} agents")
+        t0 = time.perf_counter()
+        system = build_system(cfg, model, cache_dir=run_dir / "offline")
+        for i in system.agent_ids:            # validate every agent's model before spawning
+            system.reduced[i]
+        system.warm_cache()                   # estimator + MPC matrices, once for all agents
+        plant_info = plant_report(cfg, model, system.plant_model())
+        build_s = time.perf_counter() - t0
+        bvls = bounded_least_squares(model)
+    except BaseException:
+        session.close()
+        raise
     ns = bus.namespace
     session.subscribe(keys.command(ns))
     session.subscribe(keys.measurement(ns))

@@ -191,6 +191,17 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
         one_line_error(proc, *needles)
 
 
+def test_an_unreachable_connect_is_one_line_and_writes_nothing(tmp_path):
+    """`run --connect` to an endpoint where nothing listens: the launcher opens its bus before
+    any work, so the one line comes after --connect-timeout and no runs/<time>/ is left."""
+    proc = subprocess.run([sys.executable, str(ROOT / "launch.py"), "run", "--connect",
+                           "tcp/127.0.0.1:1", "--insecure", "--connect-timeout", "1"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    one_line_error(proc, "cannot reach", "tcp/127.0.0.1:1", "within 1 s")
+    assert not list(tmp_path.iterdir()), list(tmp_path.rglob("*"))
+
+
 # ------------------------------------------------------------------------- run directories
 
 def test_run_directories_never_collide_and_old_runs_are_not_mixed_in(tmp_path):
