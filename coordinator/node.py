@@ -203,10 +203,21 @@ class CoordinatorNode:
             self.tokens.discard(i)
             self.suspended.discard(i)
             self._late_since.pop(i, None)
+            if self._run_is_over():
+                # the agents stop at measurement K, which may reach them before it reaches
+                # this node (cross-key order): the end of the run, not a failure
+                log.info("agent %d left at the end of the run", i)
+                return
             self._event(AgentDead, i)
             if self.in_step and i in self.expected:
                 self._drop(i, "dead")
                 self._maybe_combine()
+
+    def _run_is_over(self) -> bool:
+        """The last step's command is sent (or the run finished): nothing an agent does now
+        changes the run."""
+        return self.finished or (self.steps is not None and self.k >= self.steps - 1
+                                 and not self.in_step)
 
     def _event(self, kind: type[AgentEvent], i: int) -> None:
         ev = kind(agent=int(i), k=int(self.k), in_step=self.in_step, wall_s=time.time())

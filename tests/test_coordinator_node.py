@@ -393,3 +393,57 @@ def test_an_agent_takes_the_done_message_of_a_step_ended_on_its_budget():
     assert prop.k == 1 and prop.p == 1 and prop.gshift is not None   # G δ for δ = final − U^0
     node.handle(acc(0, 1, final, done=True))               # a duplicate is still stale
     assert coord.receive(0) is None
+
+
+
+# ---------------------------------------------------------------- the end of a run is no failure
+def test_agents_leaving_at_the_end_of_the_run_are_no_failure():
+    """The agents stop at measurement K, which may reach them before the coordinator (Zenoh
+    keeps order per key only): their tokens' disappearance after the last command, seen
+    before measurement K, is the run's end: no agent-dead event, none on the telemetry."""
+    from bus_schemas.transport import Message
+    from controllers.node import AgentNode
+    from plant.node import PlantNode
+
+    steps, ns = 3, keys.DEFAULT_NAMESPACE
+    system = build_system(RunConfig(steps=steps, estimator="truth", noise=0.0))
+    bus, limits = InProcBus(), system.limits()
+    tel = bus.endpoint("monitor")
+    tel.subscribe(keys.telemetry(ns))
+    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+                            steps=steps, deadline_s=1.0)
+    coord.start()
+    agents = {i: AgentNode(bus.endpoint(f"agent-{i}"), i, system.make_mpc(i),
+                           system.make_observer(i), limits) for i in system.agent_ids}
+    for node in agents.values():
+        node.start()
+    plant = PlantNode(bus.endpoint("plant"), system.make_plant(), limits, steps=steps,
+                      agents=system.agent_ids, publish_state=True)
+    plant.start()
+    held = None
+    while held is None:                   # run until measurement K waits for the coordinator
+        for node in [plant, coord, *agents.values()]:
+            while held is None and (item := node.bus.receive(0)) is not None:
+                if node is coord and plant.finished and isinstance(item, Message) \
+                        and item.key == keys.measurement(ns):
+                    held = item
+                else:
+                    node.handle(item)
+    assert coord.k == steps - 1 and not coord.in_step and not coord.finished
+    agents[6].bus.close()                 # agent 6 saw measurement K first and ended
+    while (item := coord.bus.receive(0)) is not None:
+        coord.handle(item)
+    coord.handle(held)
+    assert coord.finished
+    assert {e["event"] for e in coord.events} == {"agent-alive"}
+    while (item := tel.receive(0)) is not None:
+        assert b"agent-dead" not in item.payload
+
+
+def test_an_agent_killed_before_the_last_step_is_still_a_failed_agent():
+    from launcher.config import AgentEvent
+    from launcher.run import execute
+
+    summary, records, _ = execute(RunConfig(steps=3, estimator="truth", noise=0.0,
+                                            kill=(AgentEvent(6, 2),)))
+    assert [(f["id"], f["detected_at_step"]) for f in summary["failed_agents"]] == [(6, 2)]

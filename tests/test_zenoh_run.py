@@ -48,6 +48,13 @@ def test_zenoh_run_equals_inproc_run(tmp_path):
     assert s_z["command_latency_ms"]["median"] >= s_z["step_time_ms"]["median"] > 0
     assert (tmp_path / "logs" / "plant.log").exists()
     assert len(list((tmp_path / "logs").glob("agent-*.log"))) == 6
+    # a clean run: no failure anywhere (the end of the run is not an agent's death)
+    assert not s_z["failed_agents"] and not s_z["lost_roles"] and not s_z["coordinator_lost"]
+    assert {r["event"] for r in rec if r.get("kind") == "event"} <= {"agent-alive"}
+    for f in (tmp_path / "roles").glob("*.json"):
+        role = json.loads(f.read_text())
+        assert role["why"] == "done", (f.name, role["why"])
+        assert {e["event"] for e in role.get("events", ())} <= {"agent-alive"}, f.name
 
 
 def test_kill_and_restart_drill(tmp_path):
