@@ -16,10 +16,13 @@ control) next to it here. What the template sets, whatever the file said:
   role has its own listen endpoint and a user's file never makes every role bind one port.
 - ``transport/link/tls``: the keystore's CA as the only root, the role's certificate and key
   for both the listening and the connecting side, ``enable_mtls = true`` (a peer without a
-  certificate of this CA cannot even finish the handshake). ``verify_name_on_connect`` is
-  false: identity is the certificate's common name checked by the ACL, not the address (roles
-  find each other by gossiped addresses); the certificates carry subjectAltNames so that a
-  deployment can turn it on in its own ``--zenoh-config``.
+  certificate of this CA cannot even finish the handshake). ``verify_name_on_connect``
+  (`verifies_server_names`) is true when the keystore names the run's hosts (`launch.py keys
+  --host NAME`, in every certificate's subjectAltNames): a connecting side then also checks
+  that the server's certificate names the address it reached. Otherwise it is false (the
+  keystore names only localhost, and roles find each other by gossiped addresses): identity
+  is the certificate's common name, checked by the ACL; a role says so once in its log
+  (launcher/roles.py), not Zenoh once per link.
 - ``access_control`` (`acl`): enabled, ``default_permission = "deny"``, both flows. Every
   node enforces it on every link (Zenoh applies the ACL per node and per transport; the remote
   side of a link is identified by its certificate's CN):
@@ -49,8 +52,8 @@ from __future__ import annotations
 import json
 
 from . import keys as _keys
-from .keystore import (COORDINATOR, LAUNCHER, MONITOR, PLANT, Keystore, KeystoreError,
-                       agent_cert)
+from .keystore import (COORDINATOR, DEFAULT_HOSTS, LAUNCHER, MONITOR, PLANT, Keystore,
+                       KeystoreError, agent_cert)
 
 SECURE_PROTOCOLS = ["tls"]
 TLS_LOOPBACK_LISTEN = "tls/127.0.0.1:0"
@@ -130,6 +133,12 @@ def _proto(ep: str) -> str:
     return ep.split("/", 1)[0]
 
 
+def verifies_server_names(store: Keystore) -> bool:
+    """Whether TLS links of a run with ``store`` check the server's name: when its
+    certificates name hosts beyond the defaults (localhost, 127.0.0.1, ::1)."""
+    return any(h not in DEFAULT_HOSTS for h in store.manifest.get("hosts", ()))
+
+
 def secure_config(conf, options):
     """Lay the template over the plain configuration ``conf`` (a zenoh.Config built from
     ``options``: a BusOptions with ``keys`` and ``cert``) and return it."""
@@ -158,7 +167,7 @@ def secure_config(conf, options):
     tls = {"root_ca_certificate": str(store.ca_file),
            "listen_certificate": str(cert_file), "listen_private_key": str(key_file),
            "connect_certificate": str(cert_file), "connect_private_key": str(key_file),
-           "enable_mtls": True, "verify_name_on_connect": False}
+           "enable_mtls": True, "verify_name_on_connect": verifies_server_names(store)}
     for k, v in tls.items():
         conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
     conf.insert_json5("access_control", json.dumps(acl(options.namespace, store.n_agents)))

@@ -124,21 +124,46 @@ def _setup(args, role: str):
                           "network can drive the actuators)")
     if bus_opts.keys is None:
         log.warning("%s: --insecure: plain TCP, no authentication, no access control", role)
+    else:
+        _say_name_verification(bus_opts.keys, role)
     _zenoh_log()
     # real time: never block on a cut-off peer, a short lease (bus_schemas/zenoh_config.py)
     bus_opts = dataclasses.replace(bus_opts, realtime=cfg.clock == "realtime")
     return cfg, bus_opts, _Stop()
 
 
+def _say_name_verification(keystore, role: str) -> None:
+    """One line on whether the role's TLS links check server names
+    (bus_schemas/zenoh_config.py `verifies_server_names`)."""
+    from bus_schemas.keystore import Keystore, KeystoreError
+    from bus_schemas.zenoh_config import verifies_server_names
+
+    try:
+        verified = verifies_server_names(Keystore(keystore))
+    except KeystoreError:
+        return                        # the session's opening says what is wrong with it
+    if verified:
+        log.info("%s: TLS: server names verified against the keystore's hosts", role)
+    else:
+        log.info("%s: TLS: server names not verified (the keystore names no hosts: `launch.py "
+                 "keys --host NAME`); every link is authenticated by its certificate, whose "
+                 "name the access control checks", role)
+
+
+#: Zenoh's log filter of a role: warnings, but not the warning of every TLS link without name
+#: verification (`_say_name_verification` says it once)
+ZENOH_LOG_FILTER = "warn,zenoh_link_tls::utils=error"
+
+
 def _zenoh_log() -> None:
-    """Zenoh's own log into the role's log (stderr): warnings by default (a TLS handshake
-    refused, e.g. "peer sent no certificates"), more with RUST_LOG (e.g.
+    """Zenoh's own log into the role's log (stderr): warnings by default (`ZENOH_LOG_FILTER`: a
+    TLS handshake refused, e.g. "peer sent no certificates"), more with RUST_LOG (e.g.
     ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`` shows every message the
     access control denies, with the sender's certificate name)."""
     import zenoh
 
     try:
-        zenoh.init_log_from_env_or("warn")
+        zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
     except Exception:                 # a second init (tests) or no logger: not worth a failure
         pass
 

@@ -414,3 +414,41 @@ def test_a_listening_role_is_a_secure_meeting_point_for_clients(stores, tmp_path
     _, _, ref = execute(RunConfig(steps=6, estimator="truth"))
     np.testing.assert_allclose(np.load(tmp_path / "plant.npz")["rms_m"], ref["rms_m"], rtol=0,
                                atol=1e-9)
+
+
+# ------------------------------------------------------------------- server-name verification
+LINK_PROBE = """
+import sys, time
+from launcher.roles import _zenoh_log
+from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
+_zenoh_log()
+ks, port = sys.argv[1], int(sys.argv[2])
+ep = f"tls/127.0.0.1:{port}"
+hub = ZenohTransport(BusOptions(namespace="names", listen=(ep,), mode="router", keys=ks,
+                                cert="launcher", multicast_scouting=False))
+peer = ZenohTransport(BusOptions(namespace="names", connect=(ep,), listen=("tls/127.0.0.1:0",),
+                                 keys=ks, cert="agent-1", multicast_scouting=False,
+                                 connect_timeout_s=20))
+print("linked", flush=True)
+peer.close(); hub.close()
+"""
+
+
+@pytest.mark.parametrize("hosts", [(), ("reflector-a.example", "10.0.0.7")])
+def test_tls_links_verify_server_names_where_the_keystore_names_hosts(tmp_path, hosts):
+    """With hosts in the keystore (`keys --host`) every link checks the server's name (the
+    loopback address is in every certificate); without, the links are made all the same and
+    Zenoh's warning of every link is not printed (the role says it once)."""
+    from bus_schemas.zenoh_config import verifies_server_names
+
+    ks = create_keystore(tmp_path / "ks", 1, hosts=hosts)
+    assert verifies_server_names(ks) == bool(hosts)
+    opts = BusOptions(namespace="names", connect=("tls/127.0.0.1:7000",), keys=str(ks.path),
+                      cert="agent-1")
+    conf = json.loads(str(opts.to_zenoh_config()))
+    assert conf["transport"]["link"]["tls"]["verify_name_on_connect"] is bool(hosts)
+    p = subprocess.run([sys.executable, "-c", LINK_PROBE, str(ks.path), str(free_port())],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert p.returncode == 0 and "linked" in p.stdout.splitlines(), p.stderr[-2000:]
+    assert "Skipping name verification" not in p.stdout + p.stderr    # (Zenoh logs on stdout)
