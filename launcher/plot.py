@@ -80,11 +80,11 @@ def _draw_marks(ax, marks, ts: float, *, labels: bool) -> None:
                         bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
 
 
-def rms_figure(t, rms_m, path, title: str, *, limit_m=None, floor_m=None, marks=(),
-               ts=None) -> Path:
+def rms_figure(t, rms_m, path, title: str, *, limit_m=None, floor_m=None, plant_limit_m=None,
+               marks=(), ts=None) -> Path:
     """RMS residual [µm] over time t (K+1,) [s] from rms_m (K+1,) [m], the static ``limit_m``
-    and the ``floor_m`` [m] as dashed lines, the initial and final values written at the
-    curve's ends."""
+    (of the model), ``plant_limit_m`` (of a plant that is not the model) and the ``floor_m``
+    [m] as dashed lines, the initial and final values written at the curve's ends."""
     plt = figures.pyplot()
     t, r = np.asarray(t, dtype=float), np.asarray(rms_m, dtype=float) * UM
     fig, ax = plt.subplots(figsize=(9.0, 4.8))
@@ -93,6 +93,9 @@ def rms_figure(t, rms_m, path, title: str, *, limit_m=None, floor_m=None, marks=
     if limit_m is not None:
         ax.axhline(limit_m * UM, color="k", ls="--", lw=1.0,
                    label=f"static limit (bounded least squares) {limit_m * UM:.2f} µm")
+    if plant_limit_m is not None:
+        ax.axhline(plant_limit_m * UM, color="C3", ls="--", lw=1.0,
+                   label=f"static limit of this run's plant {plant_limit_m * UM:.2f} µm")
     if floor_m is not None:
         ax.axhline(floor_m * UM, color="C2", ls="-.", lw=1.0,
                    label=f"first-second floor {floor_m * UM:.2f} µm")
@@ -221,18 +224,22 @@ def plot_run(run_dir, model=None) -> list[Path]:
     t, ts = traj["t"], cfg.ts
     paths = [rms_figure(t, traj["rms_m"], out / "rms.png", f"{name}: RMS residual over time",
                         limit_m=summary.get("bvls_limit_rms_m"),
-                        floor_m=summary.get("floor_first_second_mean_m"), marks=marks, ts=ts)]
+                        floor_m=summary.get("floor_first_second_mean_m"),
+                        plant_limit_m=(summary.get("plant") or {}).get("bvls_limit_rms_m"),
+                        marks=marks, ts=ts)]
     paths.append(voltages_figure(t, traj["u"], model.actuator_subsystem, out / "voltages.png",
                                  f"{name}: applied voltages (dashed: the actuators' range)",
                                  u_range=(float(model.u_min), float(model.u_max)), marks=marks,
                                  ts=ts))
     zt = target_nodes(model, cfg)
     w_end = static_field(model, traj["u"][-1])
+    nominal = "" if not summary.get("plant") else " (the nominal model's; the run's plant differs)"
     paths.append(figures.field_figure(
-        model, [("start (t = 0 s): flat plate, w − z_d = −z_d", -zt),
+        model, [("start (t = 0 s): plate at rest, w − z_d = −z_d", -zt),
                 (f"end (t = {t[-1]:.2f} s): settled under the last command, w − z_d",
                  w_end - zt)],
-        out / "surface.png", f"{name}: surface error w − z_d [µm] (dots: observation points)",
+        out / "surface.png",
+        f"{name}: surface error w − z_d [µm]{nominal} (dots: observation points)",
         symmetric=True, ncols=2))
     steps = [r for r in records if r.get("kind") == "step"]
     if steps:
