@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after S seconds and print the final table")
     p.add_argument("--once", action="store_true",
                    help="no live display: gather briefly (or for --duration), print one table")
+    p.add_argument("--run", metavar="PID|DIR", default=None,
+                   help="which run of this machine (its launcher's pid or run directory; "
+                        "default: the one started from this terminal, else the only one)")
     # a monitor is interactive: an endpoint where nothing answers is said within 5 s
     p.set_defaults(handler="launcher.monitor:monitor", connect_timeout=5.0)
 

@@ -233,7 +233,8 @@ class StepRecord(Record):
 @_record
 class PlantStep(Record):
     """The plant after step k: the true RMS residual and max |residual| at the observation
-    points [m], whether it was the run's last step, and the run's step total."""
+    points [m], whether it was the run's last step, the run's step total, and the RMS of its
+    step 0 (what a monitor that joins mid-run measures the reduction from) [m]."""
 
     kind = STEP
     role = ROLE_PLANT
@@ -242,6 +243,7 @@ class PlantStep(Record):
     max_abs_m: float | None = _wire(OPTIONAL_NONNEGATIVE, default=None)
     steps: int | None = _wire(partial(_integer, minimum=1, maximum=10**9, required=False),
                               default=None)
+    rms_initial_m: float | None = _wire(OPTIONAL_NONNEGATIVE, default=None)
 
 
 @_record

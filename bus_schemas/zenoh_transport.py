@@ -124,6 +124,25 @@ def validate_endpoint(endpoint: str, *, listen: bool = False) -> str:
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 
 
+def tcp_answers(endpoint: str, timeout_s: float = 1.0) -> bool:
+    """Whether a TCP connection to a tcp/ or tls/ ``endpoint``'s host:port is accepted within
+    ``timeout_s`` (the process is there, whatever it then makes of a Zenoh session)."""
+    import socket
+
+    m = _ENDPOINT_RE.match(endpoint)
+    if not m or m["proto"] not in ("tcp", "tls"):
+        return False
+    hp = _HOST_PORT_RE.match(m["addr"])
+    if not hp:
+        return False
+    try:
+        with socket.create_connection((hp["v6"] or hp["host"], int(hp["port"])),
+                                      timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
 def is_loopback_endpoint(endpoint: str) -> bool:
     """True for an ip endpoint on this machine's loopback (127.0.0.0/8, ::1, localhost)."""
     m = _ENDPOINT_RE.match(endpoint)
@@ -411,6 +430,20 @@ class ZenohTransport:
 
     def _unreachable(self) -> str:
         eps = ", ".join(self.options.connect)
+        answering = [ep for ep in self.options.connect if tcp_answers(ep)]
+        if answering:                    # something listens there: it refused our session
+            ep = answering[0]
+            if self.options.keys is None:
+                how = ("give --keys DIR, the run's keystore" if ep.startswith("tls/") else
+                       "connect with tls/HOST:PORT and --keys DIR, the run's keystore")
+                return (f"{ep} answers but refused this session within "
+                        f"{self.options.connect_timeout_s:g} s: the run there is most likely "
+                        f"an authenticated one (mutual TLS): {how} (`monitor` with no options "
+                        "reads both from the run's record on its own machine)")
+            return (f"{ep} answers but refused this session within "
+                    f"{self.options.connect_timeout_s:g} s: the TLS handshake or the access "
+                    f"control failed — is --keys {self.options.keys} the keystore of the run "
+                    "there, and is the endpoint tls/ (not tcp/)?")
         return (f"cannot reach any of the --connect endpoints ({eps}) within "
                 f"{self.options.connect_timeout_s:g} s: is the process that listens there "
                 "running, and is its host reachable from this one? (--connect-timeout S)")

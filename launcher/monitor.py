@@ -97,16 +97,18 @@ class MonitorState:
     """Pure fold of telemetry and liveliness into the monitor's rows (see the module docstring).
 
     ``namespace``: the run's namespace (keys outside it are ignored); ``where``: how the
-    monitor reaches the bus, shown while it waits; ``max_agents``: agent ids beyond this are
-    rejected (bounds the table whatever a hostile peer sends).
+    monitor reaches the bus, shown while it waits; ``shows``: which run this is (e.g. "pid 12,
+    runs/20261221-150000"), at the head of the status line; ``max_agents``: agent ids beyond
+    this are rejected (bounds the table whatever a hostile peer sends).
     """
 
     def __init__(self, namespace: str = keys.DEFAULT_NAMESPACE, *, where: str = "",
-                 max_agents: int = DEFAULT_MAX_AGENTS):
+                 shows: str = "", max_agents: int = DEFAULT_MAX_AGENTS):
         self.namespace = keys.validate_namespace(namespace)
         if isinstance(max_agents, bool) or not isinstance(max_agents, int) or max_agents < 1:
             raise ValueError(f"max_agents must be a positive int, got {max_agents!r}")
         self.where = where
+        self.shows = shows
         self.max_agents = max_agents
         self.limits = Limits.sizes_unknown(TELEMETRY_MAX_BYTES)
         self.rejects = RejectCounter("monitor")
@@ -143,7 +145,7 @@ class MonitorState:
         self.k: int | None = None               # plant's latest step
         self.total_steps: int | None = None     # K, from the plant's step records
         self.rms_m: float | None = None
-        self.rms_initial_m: float | None = None  # RMS of the first step seen, at step k0
+        self.rms_initial_m: float | None = None  # RMS of the run's step 0 (or the first seen, k0)
         self.rms_initial_k: int | None = None
         self.finished = False
         self.coord_k: int | None = None         # coordinator's last completed step
@@ -259,7 +261,9 @@ class MonitorState:
             self.missed_steps += k - self.k - 1  # telemetry is sent droppable
         self.fresh.accept("plant", k)
         self.received += 1
-        if self.rms_initial_m is None:
+        if rec.rms_initial_m is not None:          # the run's own step 0, whenever we joined
+            self.rms_initial_m, self.rms_initial_k = rec.rms_initial_m, 0
+        elif self.rms_initial_m is None:           # an older plant: the first step seen
             self.rms_initial_m, self.rms_initial_k = rms, k
         self.k, self.rms_m, self.finished = k, rms, finished
         if total is not None:
@@ -471,17 +475,19 @@ class MonitorState:
         return rows
 
     def status_line(self) -> str:
-        """One line: waiting for a run (and where), or the run's state."""
+        """One line: which run (``shows``, else the namespace), then waiting for it (and
+        where), or its state."""
+        head = self.shows or f"namespace {self.namespace!r}"
         if not self.has_data and self.startup:
-            return f"namespace {self.namespace!r}: run starting" + (
-                f" ({self.where})" if self.where else "")
+            return f"{head}: run starting" + (f" ({self.where})" if self.where else "")
         if not self.has_data:
-            return f"waiting for a run on namespace {self.namespace!r}" + (
+            return (f"{self.shows}: waiting for the run" if self.shows
+                    else f"waiting for a run on namespace {self.namespace!r}") + (
                 f" ({self.where})" if self.where else "")
         if self.received == 0:
-            return f"namespace {self.namespace!r}: processes present, waiting for telemetry"
+            return f"{head}: processes present, waiting for telemetry"
         state = f"finished at step {self.k}" if self.finished else "in progress"
-        return f"namespace {self.namespace!r}: run {state}"
+        return f"{head}: run {state}"
 
 
 # ------------------------------------------------------------------------------ render
@@ -682,35 +688,52 @@ def no_run_text(namespace: str | None) -> str:
             "`monitor --connect tcp/HOST:PORT` (that run started with --listen tcp/0.0.0.0:PORT)")
 
 
-def _find_local_run(namespace, until, show) -> dict | None:
-    """The newest local run (launcher/local_runs.py) whose bus endpoint is up, waiting
-    until ``until`` (monotonic; None: until Ctrl-C) and calling ``show(text)`` with what it
-    waits for."""
-    from launcher.local_runs import local_runs
+def _find_local_run(namespace, until, show, want: str | None = None):
+    """The local run to show (launcher/local_runs.py `choose_run`) once its bus endpoint is
+    up: (record, why), or (None, why) with why the reason there is none (``runs`` in it: the
+    runs to choose from with --run). A chosen run that is still starting is waited for (its
+    start-up is bounded by its launcher; the record goes when the launcher does); with no run
+    at all it waits until ``until`` (monotonic; None: until Ctrl-C), calling ``show(text)``
+    with what it waits for."""
+    from launcher.local_runs import choose_run, local_runs, this_session
 
-    shown = None
+    me, shown = this_session(), None
     while True:
         runs = local_runs(namespace)
-        ready = [r for r in runs if isinstance(r.get("endpoint"), str)]
-        if ready:
-            return dict(ready[0], _others=len(runs) - 1)
-        text = (f"waiting for run pid {runs[0]['pid']}: {runs[0].get('phase') or 'starting'}"
-                if runs else no_run_text(namespace))
+        record, why = choose_run(runs, me, want)
+        if record is not None and isinstance(record.get("endpoint"), str):
+            return dict(record, _others=len(runs) - 1), why
+        if record is None and runs:             # several, none ours; or --run names none
+            return None, dict(why=why, runs=runs)
+        text = (f"waiting for run pid {record['pid']} ({why}): "
+                f"{record.get('phase') or 'starting'}" if record is not None
+                else no_run_text(namespace))
         if text != shown:
             show(text)
             shown = text
-        if until is not None and time.monotonic() >= until:
-            return None
+        if record is None and until is not None and time.monotonic() >= until:
+            return None, dict(why=no_run_text(namespace), runs=[])
         time.sleep(0.25)
+
+
+def choose_text(why: str, runs: list) -> str:
+    """What a monitor that cannot choose says: why, each run on a line, what to give."""
+    from launcher.local_runs import describe
+
+    return "\n".join([f"monitor: {why}; choose one with --run PID or --run DIR:",
+                      *(f"  {describe(r)}" for r in runs)])
 
 
 def monitor(args) -> int:
     """``launch.py monitor``: attach to a run and show the live table until Ctrl-C (exit code
     0); with ``--duration S`` stop after S seconds, with ``--once`` show no live display; both
-    print the final table. With no --connect / --listen / --zenoh-config it attaches to the
-    newest run on this machine (launcher/local_runs.py; loopback, multicast scouting off;
-    ``--namespace`` other than the default picks that run's), waiting for one and saying
-    what to do while there is none (exit code 1 if none came within --duration / --once).
+    print the final table. With no --connect / --listen / --zenoh-config it attaches to a run
+    on this machine (launcher/local_runs.py `choose_run`: ``--run PID|DIR``, else the one
+    started from this terminal, else the only one; ``--namespace`` other than the default
+    narrows the choice; loopback, multicast scouting off, the run's keys), saying on stderr
+    which run and why; among several runs none of which is this terminal's it lists them and
+    asks for --run (exit code 1); with none it waits, saying what to do (exit code 1 if none
+    came within --duration / --once).
     Exit code 2 for bad options or a bus that cannot be opened."""
     from rich.console import Console
     from rich.live import Live
@@ -738,18 +761,26 @@ def monitor(args) -> int:
     live_display = console.is_terminal and not once
     t_end = None if duration is None else time.monotonic() + duration
     record = None
+    want = getattr(args, "run", None)
+    shows = ""
     try:
+        if want is not None and (options.connect or options.listen or options.config_file):
+            print("monitor: error: --run picks a run of this machine; it cannot be combined "
+                  "with --connect, --listen or --zenoh-config", file=sys.stderr)
+            return 2
         if not (options.connect or options.listen or options.config_file):
             namespace = None if options.namespace == keys.DEFAULT_NAMESPACE else options.namespace
             if live_display:
                 with Live(console=console, auto_refresh=False, transient=True) as live:
-                    record = _find_local_run(namespace, t_end, lambda text: live.update(
-                        Text(text), refresh=True))
+                    record, why = _find_local_run(namespace, t_end, lambda text: live.update(
+                        Text(text), refresh=True), want)
             else:
-                record = _find_local_run(namespace, t_end,
-                                         lambda text: print(f"monitor: {text}", file=sys.stderr))
+                record, why = _find_local_run(
+                    namespace, t_end, lambda text: print(f"monitor: {text}", file=sys.stderr),
+                    want)
             if record is None:
-                print(f"monitor: {no_run_text(namespace)}", file=sys.stderr)
+                print(choose_text(why["why"], why["runs"]) if why["runs"]
+                      else f"monitor: {why['why']}", file=sys.stderr)
                 return 1
             secure = {}
             if isinstance(record.get("keys"), str):       # a TLS run: its keystore's monitor
@@ -757,14 +788,20 @@ def monitor(args) -> int:
 
                 secure = dict(keys=record["keys"], cert=cert_name_for("monitor"))
             options = BusOptions(namespace=record["namespace"], connect=(record["endpoint"],),
-                                 multicast_scouting=False, **secure)
+                                 multicast_scouting=False,
+                                 connect_timeout_s=options.connect_timeout_s, **secure)
+            shows = f"pid {record['pid']}, {record.get('run_dir') or 'run'}"
             where = f"the run of pid {record['pid']} on this machine, {record['endpoint']}"
-            if record["_others"]:
-                where += (f"; the newest of {record['_others'] + 1} local runs: --namespace NS "
-                          "picks another")
+            print(f"monitor: showing the run of pid {record['pid']} ({why}): "
+                  f"{record.get('run_dir')}, namespace {record['namespace']}, "
+                  f"{record['endpoint']}"
+                  + (f"; {record['_others']} other local run(s): --run PID|DIR picks one"
+                     if record["_others"] else ""), file=sys.stderr)
         else:
             where = describe_bus(options)
-        state = MonitorState(options.namespace, where=where)
+            eps = ", ".join(options.connect or options.listen)
+            shows = f"namespace {options.namespace!r}" + (f" at {eps}" if eps else "")
+        state = MonitorState(options.namespace, where=where, shows=shows)
         try:
             transport = open_transport(PROCESS_TRANSPORT, options)
         except BusConfigError as e:

@@ -268,7 +268,7 @@ def run(args) -> int:
     progress = None if args.quiet else _progress_printer()
     on_item = None
     if cfg.transport == "zenoh" and cfg.controller in ("dmpc", "cmpc"):   # a bus to watch
-        record = RunRecord(namespace=bus.namespace, run_dir=str(out_dir), steps=cfg.steps,
+        record = RunRecord(namespace=bus.namespace, run_dir=str(out_dir.resolve()), steps=cfg.steps,
                            agents=cfg.n_agents, scenario=cfg.scenario, phase="starting")
         if not args.no_monitor and not args.quiet and sys.stderr.isatty():
             live, on_item, show = _live_monitor(bus.namespace, cfg)

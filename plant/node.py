@@ -247,7 +247,7 @@ class PlantNode:
         self.bus.publish(keys.measurement(self.ns), msg.encode())
         self.bus.publish(keys.telemetry(self.ns), PlantStep(
             rms_m=rms, finished=self.finished, max_abs_m=self.history[-1]["max_abs_m"],
-            steps=self.steps).to_message(meas.k).encode())
+            steps=self.steps, rms_initial_m=self.history[0]["rms_m"]).to_message(meas.k).encode())
 
     def trajectory(self) -> dict:
         """Arrays of docs/design.md section 10 over the published steps k = 0..K."""

@@ -528,7 +528,7 @@ def test_monitor_cli_end_to_end():
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     cells = table_cells(out)
-    assert f"namespace '{ns}': run in progress" in out
+    assert re.search(rf"namespace '{re.escape(ns)}' at tcp/\S+: run in progress", out), out
     assert ["step", "4"] in cells
     assert ["iterations", "2 (converged, step 4)"] in cells
     assert ["RMS residual", "50.00 µm (initial 150.00 µm, reduction 66.7 %)"] in cells
@@ -627,3 +627,90 @@ def test_a_restart_reads_as_the_step_it_joins():
     assert "starting: starting the processes (4 s); agents joined 3 of 6" in text
     s2.fold(plant_step(0, 150e-6), 5.0)
     assert s2.startup_text(5.0) is None              # the run has begun
+
+
+# ------------------------------------------------------- which local run a bare monitor shows
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _record(pid, sid, run_dir, started, ns="dmpc", tty=None):
+    return {"pid": pid, "sid": sid, "tty": tty, "run_dir": run_dir, "started": started,
+            "namespace": ns, "steps": 200, "endpoint": "tcp/127.0.0.1:1"}
+
+
+def test_choose_run_prefers_this_terminal_then_the_only_one_then_asks():
+    from launcher.local_runs import choose_run
+
+    me = {"sid": 10, "tty": "/dev/pts/3"}
+    theirs = _record(101, 99, "/r/b", 2.0)                     # newest, another session
+    mine = _record(100, 10, "/r/a", 1.0)
+    assert choose_run([theirs, mine], me) == (mine, "started from this terminal")
+    same_tty = _record(102, 77, "/r/c", 3.0, tty="/dev/pts/3")  # e.g. started under setsid
+    assert choose_run([same_tty, theirs], me)[0] is same_tty
+    assert choose_run([theirs], me) == (theirs, "the only run on this machine")
+    record, why = choose_run([theirs, _record(103, 98, "/r/d", 0.5)], me)
+    assert record is None and "2 runs" in why and "none started from this terminal" in why
+    assert choose_run([theirs, mine], me, want="101")[0] is theirs
+    assert choose_run([theirs, mine], me, want="/r/a/")[0] is mine      # a directory
+    assert choose_run([theirs, mine], me, want="555") == (None, "no run with pid or directory 555")
+    assert choose_run([], me) == (None, "0 runs on this machine, none started from this terminal")
+
+
+def test_bare_monitor_chooses_between_two_runs_or_lists_them(tmp_path):
+    """Two live runs recorded on this machine (their launchers stand in as `sleep` processes):
+    the monitor shows the one started from its own session and says so; when neither is, it
+    lists both (pid, start time, directory, namespace, steps) and asks for --run; --run picks."""
+    import json
+    import subprocess
+
+    reg = tmp_path / "reg"
+    reg.mkdir(mode=0o700)
+    env = dict(os.environ, REFLECTOR_RUNS_DIR=str(reg))
+    sleepers = [subprocess.Popen(["sleep", "120"]) for _ in range(2)]
+    try:
+        a, b = (p.pid for p in sleepers)
+
+        def write(pid, sid, name, started):
+            (reg / f"run-{pid}.json").write_text(json.dumps(
+                _record(pid, sid, str(tmp_path / name), started, ns=f"ns/{name}")))
+
+        def monitor(*extra):
+            return subprocess.run([sys.executable, "launch.py", "monitor", "--once",
+                                   "--connect-timeout", "1", *extra], cwd=ROOT, env=env,
+                                  capture_output=True, text=True, timeout=120)
+
+        write(a, os.getsid(0), "mine", 1.0)            # the monitor's session is this test's
+        write(b, -1, "theirs", 2.0)                    # newer, from another session
+        proc = monitor()
+        assert f"showing the run of pid {a} (started from this terminal): {tmp_path / 'mine'}" \
+            in proc.stderr, proc.stderr
+        assert "1 other local run(s)" in proc.stderr
+        assert "cannot reach" in proc.stderr and proc.returncode == 2   # its endpoint is shut
+        write(a, -2, "mine", 1.0)                      # now neither is this session's
+        proc = monitor()
+        assert proc.returncode == 1, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert "2 runs on this machine, none started from this terminal" in lines[0]
+        assert "--run PID or --run DIR" in lines[0]
+        assert lines[1].strip().startswith(f"pid {b}") and f"{tmp_path / 'theirs'}" in lines[1]
+        assert "namespace ns/theirs" in lines[1] and "200 steps" in lines[1]
+        assert lines[2].strip().startswith(f"pid {a}")
+        proc = monitor("--run", str(tmp_path / "mine"))
+        assert f"showing the run of pid {a} (--run {tmp_path / 'mine'})" in proc.stderr
+        proc = monitor("--run", "1", "--connect", "tcp/127.0.0.1:1")
+        assert proc.returncode == 2 and "--run picks a run of this machine" in proc.stderr
+    finally:
+        for p in sleepers:
+            p.kill()
+            p.wait()
+
+
+def test_a_monitor_joining_mid_run_measures_from_the_runs_own_step_0():
+    from bus_schemas.telemetry import PlantStep
+
+    state = MonitorState("dmpc")
+    state.fold(Message(keys.telemetry("dmpc"), PlantStep(
+        rms_m=30e-6, finished=False, steps=200, rms_initial_m=150e-6).to_message(57).encode()), 0.0)
+    rows = dict(state.summary_rows(0.0))
+    assert "initial 150.00 µm, reduction 80.0 %" in rows["RMS residual"]
