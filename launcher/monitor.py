@@ -792,11 +792,15 @@ def monitor(args) -> int:
                                  connect_timeout_s=options.connect_timeout_s, **secure)
             shows = f"pid {record['pid']}, {record.get('run_dir') or 'run'}"
             where = f"the run of pid {record['pid']} on this machine, {record['endpoint']}"
-            print(f"monitor: showing the run of pid {record['pid']} ({why}): "
-                  f"{record.get('run_dir')}, namespace {record['namespace']}, "
-                  f"{record['endpoint']}"
-                  + (f"; {record['_others']} other local run(s): --run PID|DIR picks one"
-                     if record["_others"] else ""), file=sys.stderr)
+            text = (f"monitor: showing the run of pid {record['pid']} ({why}): "
+                    f"{record.get('run_dir')}, namespace {record['namespace']}, "
+                    f"{record['endpoint']}"
+                    + (f"; {record['_others']} other local run(s): --run PID|DIR picks one"
+                       if record["_others"] else ""))
+            if sys.stderr.isatty():               # wrapped to the terminal's width
+                Console(stderr=True).print(text, markup=False, highlight=False)
+            else:
+                print(text, file=sys.stderr)
         else:
             where = describe_bus(options)
             eps = ", ".join(options.connect or options.listen)
