@@ -50,8 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="one closed-loop run (default: DMPC, paper scenario, 6 agents)")
     add_run_arguments(p)
-    add_bus_arguments(p)
-    from launcher.run import add_launcher_arguments
+    from launcher.run import RUN_FORCE_HELP, add_launcher_arguments
+
+    add_bus_arguments(p, force_help=RUN_FORCE_HELP)
 
     add_launcher_arguments(p)
     p.set_defaults(handler="launcher.run:run")

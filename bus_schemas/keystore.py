@@ -19,9 +19,10 @@ carry the role in the CN, serverAuth + clientAuth (every role both listens and c
 subjectAltNames localhost, 127.0.0.1, ::1 plus the ``--host`` names given, so that Zenoh's
 ``verify_name_on_connect`` can be turned on for deployments whose hosts are named.
 
-`Keystore(DIR)` loads and checks a keystore (files present, certificates issued by its CA, CN =
-role, the key matching the certificate, inside its validity); a problem is a `KeystoreError`
-with one clear line.
+`Keystore(DIR)` loads and checks a keystore as TLS would, and its keys as ssh does (files
+present, the CA certificate and each role's inside their validity, certificates issued by its
+CA, CN = role, the key matching the certificate, a private key readable by nobody but its owner
+unless ``open_keys_ok`` (``--force``)); a problem is a `KeystoreError` with one clear line.
 """
 from __future__ import annotations
 
@@ -183,8 +184,9 @@ class Keystore:
     docstring). A host may hold only the CA certificate and its own role's pair: roles are
     checked when asked for (`files`), not all at once."""
 
-    def __init__(self, path):
+    def __init__(self, path, open_keys_ok: bool = False):
         self.path = Path(path)
+        self.open_keys_ok = open_keys_ok
         if not self.path.is_dir():
             raise KeystoreError(f"keystore {self.path} does not exist (make one with "
                                 f"`python launch.py keys --out {self.path}`)")
@@ -202,6 +204,7 @@ class Keystore:
         if fingerprint(self.ca) != self.manifest.get("ca_sha256"):
             raise KeystoreError(f"{self.ca_file} is not the CA this keystore was made with "
                                 "(fingerprint differs from keystore.json)")
+        _check_validity(self.path, self.ca_file.name, self.ca)
         self._checked: dict = {}
 
     @property
@@ -241,12 +244,9 @@ class Keystore:
         if cns != [name]:
             raise KeystoreError(f"keystore {self.path}: {cert_file.name} has common name "
                                 f"{cns}, not {name!r}")
-        now = _now()
-        if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
-            raise KeystoreError(f"keystore {self.path}: {cert_file.name} is not valid now "
-                                f"({cert.not_valid_before_utc:%Y-%m-%d} … "
-                                f"{cert.not_valid_after_utc:%Y-%m-%d}); make a new keystore")
+        _check_validity(self.path, cert_file.name, cert)
         try:
+            mode = key_file.stat().st_mode & 0o777
             key = serialization.load_pem_private_key(key_file.read_bytes(), password=None)
         except OSError:
             raise KeystoreError(f"keystore {self.path}: {key_file.name} is missing (a host "
@@ -254,6 +254,10 @@ class Keystore:
         except (ValueError, TypeError) as e:
             raise KeystoreError(f"keystore {self.path}: {key_file.name} is not an unencrypted "
                                 f"PEM private key ({e})") from None
+        if mode & 0o077 and not self.open_keys_ok:
+            raise KeystoreError(f"keystore {self.path}: {key_file.name} is readable by others "
+                                f"(mode {mode:04o}); a private key must be readable by its owner "
+                                f"only: chmod 600 {key_file} (or --force to use it anyway)")
         pub = serialization.PublicFormat.SubjectPublicKeyInfo
         if (key.public_key().public_bytes(serialization.Encoding.PEM, pub)
                 != cert.public_key().public_bytes(serialization.Encoding.PEM, pub)):
@@ -261,6 +265,19 @@ class Keystore:
                                 f"{cert_file.name}")
         self._checked[name] = (cert_file, key_file)
         return cert_file, key_file
+
+
+def _check_validity(path: Path, name: str, cert: x509.Certificate) -> None:
+    """KeystoreError unless ``cert`` is valid now (as TLS checks every certificate of the
+    chain, the CA's too)."""
+    now = _now()
+    if now < cert.not_valid_before_utc:
+        raise KeystoreError(f"keystore {path}: {name} is not valid yet (from "
+                            f"{cert.not_valid_before_utc:%Y-%m-%d %H:%M} UTC; is this host's clock "
+                            "right?)")
+    if now > cert.not_valid_after_utc:
+        raise KeystoreError(f"keystore {path}: {name} expired on "
+                            f"{cert.not_valid_after_utc:%Y-%m-%d}; make a new keystore")
 
 
 def keys_main(args) -> int:

@@ -145,7 +145,7 @@ def secure_config(conf, options):
     from .zenoh_transport import LOOPBACK_LISTEN, BusConfigError, is_loopback_endpoint
 
     try:
-        store = Keystore(options.keys)
+        store = Keystore(options.keys, open_keys_ok=options.open_keys_ok)
         cert_file, key_file = store.files(options.cert)
     except KeystoreError as e:
         raise BusConfigError(str(e)) from None

@@ -177,6 +177,7 @@ class BusOptions:
     cert: str | None = None       # the keystore certificate this session presents (its role)
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S   # link to one --connect EP, or fail
     realtime: bool = False        # --clock realtime: never block on a peer (see `publisher_qos`)
+    open_keys_ok: bool = False    # --force: use keystore private keys others can read
 
     def __post_init__(self) -> None:
         try:
@@ -278,7 +279,8 @@ def bus_options_from_args(args) -> BusOptions:
                       listen=tuple(args.listen), config_file=args.zenoh_config,
                       multicast_scouting=not args.no_multicast, mode=mode,
                       connect_timeout_s=getattr(args, "connect_timeout", DEFAULT_CONNECT_TIMEOUT_S),
-                      keys=keystore, cert=_cert_of(args) if keystore is not None else None)
+                      keys=keystore, cert=_cert_of(args) if keystore is not None else None,
+                      open_keys_ok=bool(getattr(args, "force", False)))
 
 
 def _cert_of(args) -> str:

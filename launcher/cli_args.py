@@ -1,6 +1,6 @@
 """The shared bus options of every command that opens a bus (``--connect``, ``--listen``,
 ``--zenoh-config``, ``--namespace``, ``--no-multicast``, ``--keys``, ``--insecure``,
-``--connect-timeout``, ``--mode``; docs/design.md sections 9-10), validated at parse time.
+``--connect-timeout``, ``--mode``, ``--force``; docs/design.md sections 9-10), validated at parse time.
 
 `add_bus_arguments` adds them to a parser; `bus_schemas.zenoh_transport.bus_options_from_args`
 turns the parsed options into a ``BusOptions`` (it stays beside ``BusOptions`` because the
@@ -60,8 +60,14 @@ def _config_file_arg(text: str) -> str:
 _config_file_arg.__name__ = "config file"
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the shared bus options to ``parser`` (validated at parse time)."""
+FORCE_HELP = ("use keystore private keys that others can read (refused otherwise, as ssh "
+              "does)")
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser,
+                      force_help: str = FORCE_HELP) -> argparse.ArgumentParser:
+    """Add the shared bus options to ``parser`` (validated at parse time); ``force_help``: the
+    help of ``--force`` where it means more than accepting open private keys."""
     g = parser.add_argument_group("bus (Zenoh)")
     g.add_argument("--connect", metavar="EP", action="append", default=[],
                    type=_endpoint_arg(False),
@@ -80,6 +86,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
                    help="keystore from `launch.py keys`: mutual TLS on every link and the run's "
                         "access control, with this process's role certificate (run: an "
                         "ephemeral keystore when not given)")
+    g.add_argument("--force", action="store_true", help=force_help)
     g.add_argument("--insecure", action="store_true",
                    help="plain TCP, no authentication, no access control: anybody who can "
                         "reach the bus can drive the actuators")

@@ -212,6 +212,11 @@ def _level_check(value: str):
     return None
 
 
+#: The longest run: its trajectory is kept in memory (K × (inputs + observations) numbers,
+#: 1.6 GB for the paper case at this K) and sent at the end.
+MAX_STEPS = 1_000_000
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything a closed-loop run needs besides the model (defaults: docs/design.md sections 3–7).
@@ -222,7 +227,7 @@ class RunConfig:
     scenario: str = option("paper", "scenario: a built-in name, a FILE.toml or a model "
                            "directory (export-model format)", aliases=("--model",),
                            metavar="NAME|FILE|DIR")
-    steps: int = option(200, "sampling steps K", lo=1, metavar="K")
+    steps: int = option(200, "sampling steps K", lo=1, hi=MAX_STEPS, metavar="K")
     controller: str = option("dmpc", "controller", choices=CONTROLLERS)
     agents: int | None = option(None, "number of agents S (default: the scenario's number of "
                                 "subsystems)", kind="int", optional=True, lo=1, metavar="S")

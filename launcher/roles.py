@@ -12,14 +12,18 @@ node logic is the very code the in-process run uses; this module is only the loo
 - never hangs: it exits when its parent dies (``--parent-pid``, plus Linux's parent-death
   signal), on SIGTERM/SIGINT, and (``--idle-timeout``) when nothing arrives for that long;
 - leaves ``<out>/<role>[-<id>].json`` with its counters (and the plant its trajectory, the
-  coordinator its telemetry records) so the launcher loses nothing.
+  coordinator its telemetry records) so the launcher loses nothing, each file written
+  atomically (launcher/results.py ``write_files``), the small one first;
+- never lingers broken: an unhandled error in its loop ends it (``why: crashed`` and the error
+  in its files, which are still written, exit code 1), so its token goes and the others'
+  failure policies apply at once; a file it cannot write (a full disk, a read-only file
+  system) is one line naming it and exit code `EXIT_NOT_WRITTEN`, at once.
 """
 from __future__ import annotations
 
 import ctypes
 import dataclasses
 import gc
-import json
 import logging
 import os
 import signal
@@ -35,9 +39,11 @@ from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
 from launcher.cli_args import add_bus_arguments
 from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
                              load_run_config, write_run_config)
-from launcher.results import jsonable
+from launcher.results import ResultsWriteError, json_writer, write_files
 
 ROLES = ("plant", "coordinator", "agent")
+EXIT_CRASHED = 1          # an unhandled error in the role's loop (its files are still written)
+EXIT_NOT_WRITTEN = 4      # a result file could not be written (full disk, read-only, ...)
 POLL_S = 0.05
 BATCH_MAX = 64          # items a role takes from its inbox at once (AgentNode.handle_batch)
 log = logging.getLogger("reflector-dmpc")
@@ -259,6 +265,11 @@ def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     t_cpu, t_own, t_wall = time.process_time(), time.thread_time(), time.perf_counter()
     try:
         return _serve_profiled(transport, node, stop, args, done, on_item)
+    except Exception as e:           # a bug or a message the node could not take: the role
+        log.exception("%s: unhandled error in the loop; writing its files and exiting",
+                      args.role)      # ends (its token goes), its files written first
+        LOOP_STATS["error"] = f"{type(e).__name__}: {e}"
+        return CRASHED
     finally:
         # CPU of the whole process (every thread: Zenoh's too) and of the loop's own thread
         # (the node's work; the rest is Zenoh's threads) while it served
@@ -266,7 +277,8 @@ def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
                           wall_s=time.perf_counter() - t_wall)
 
 
-LOOP_STATS: dict = {}          # cpu_s, wall_s of the last `_serve` (into the role's JSON)
+LOOP_STATS: dict = {}          # cpu_s, wall_s of the last `_serve` (into the role's JSON);
+CRASHED = "crashed"            # `_serve`'s answer when the loop raised (LOOP_STATS["error"])
 
 
 def _serve_profiled(transport, node, stop: _Stop, args, done, on_item=None) -> str:
@@ -316,7 +328,7 @@ def _serve_loop(transport, node, stop: _Stop, args, done, on_item=None) -> str:
                     for it in items:
                         node.handle(it)
             except Exception:             # a logic bug must not kill the role silently
-                log.exception("error while handling %r", getattr(item, "key", item))
+                log.error("error while handling %r", getattr(item, "key", item))
                 raise
         node.tick(time.perf_counter())
 
@@ -376,12 +388,22 @@ def _system(cfg, args):
 
 
 def _role_entry(fn):
+    """The role's main: its return code, 2 for a ConfigError (one line), `EXIT_NOT_WRITTEN`
+    for a result file it could not write (one line naming it), `EXIT_CRASHED` for any other
+    error (logged with its traceback); in every case the process ends at once (`_exit_now`),
+    so its token leaves the bus."""
     def main(args) -> int:
         try:
             rc = fn(args)
         except ConfigError as e:
             print(f"launch.py {args.role}: error: {e}", file=sys.stderr)
             rc = 2
+        except ResultsWriteError as e:
+            print(f"launch.py {args.role}: error: {e}", file=sys.stderr)
+            rc = EXIT_NOT_WRITTEN
+        except Exception:
+            log.exception("%s: unhandled error", args.role)
+            rc = EXIT_CRASHED
         _exit_now(rc)
     main.__name__ = fn.__name__
     return main
@@ -483,14 +505,16 @@ def plant_main(args) -> int:
     log.info("plant stops: %s at step %d", why, node.plant.k)
     out = _out_path(args, "plant.npz")
     if out is not None:
-        np.savez(out, **node.trajectory())
-        _write_json(_out_path(args, "plant.json"), {
+        trajectory = node.trajectory()
+        write_files([(_out_path(args, "plant.json"), json_writer({
             "why": why, "k": node.plant.k, "rejected": node.rejects.counts,
             "ignored_commands": node.ignored_commands,
             "rejected_commands": node.plant.rejected_commands,
             "deadline_misses": node.deadline_misses,
             "command_latency_ms": [1e3 * s for s in node.command_latency_s],
-            "events": node.events, "never_joined": never_joined, "loop": dict(LOOP_STATS)})
+            "events": node.events, "never_joined": never_joined,
+            "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS)})),
+            (out, lambda f: np.savez(f, **trajectory))])
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -540,7 +564,7 @@ def coordinator_main(args) -> int:
     _write_json(_out_path(args, "coordinator.json"), {
         "why": why, "records": node.records, "events": node.events,
         "rejected": node.rejects.counts, "never_joined": never_joined,
-        "loop": dict(LOOP_STATS)})
+        "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -586,15 +610,13 @@ def agent_main(args) -> int:
     log.info("agent %d stops: %s after %d proposals", args.id, why, node.proposals_sent)
     _write_json(_out_path(args, f"agent-{args.id}.json"), {
         "why": why, "proposals": node.proposals_sent, "failed_solves": node.failed_solves,
-        "rejected": node.rejects.counts, "loop": dict(LOOP_STATS)})
+        "rejected": node.rejects.counts, "error": LOOP_STATS.get("error"),
+        "loop": dict(LOOP_STATS)})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
 
 
 def _write_json(path, data) -> None:
-    if path is None:
-        return
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, default=jsonable))
-    tmp.replace(path)
+    if path is not None:
+        write_files([(path, json_writer(data))])

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from launcher.config import ConfigError, RunConfig, config_from_args
-from launcher.results import claim_run_dir, default_run_dir, write_run
+from launcher.results import (ResultsWriteError, claim_run_dir, default_run_dir,
+                              discard_run_dir, write_run)
 from launcher.summary import collect_summary, plant_report, print_summary
 
 
@@ -25,15 +26,17 @@ class Interrupted(KeyboardInterrupt):
         self.result = result
 
 
+RUN_FORCE_HELP = ("with --out: replace an older run directory there; with --keys: use private "
+                  "keys that others can read (refused otherwise, as ssh does)")
+
+
 def add_launcher_arguments(p) -> None:
     """The options of `launch.py run` that are not run options: where the run directory
-    goes and how the run reports."""
+    goes and how the run reports (``--force`` is the bus options', `RUN_FORCE_HELP`)."""
     g = p.add_argument_group("output")
     g.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default: a new runs/<timestamp>); an existing one must "
                         "be empty")
-    g.add_argument("--force", action="store_true",
-                   help="with --out: replace an older run directory there")
     g.add_argument("--quiet", action="store_true", help="no progress output")
     g.add_argument("--plot", action="store_true",
                    help="when the run ends, draw its PNGs into RUN_DIR/plots (launch.py plot)")
@@ -285,14 +288,18 @@ def run(args) -> int:
                                          on_phase=on_phase)
     except (ConfigError, BusConfigError, ScenarioError, ModelFormatError) as e:
         if not existed:
-            _discard_if_empty(out_dir)
+            discard_run_dir(out_dir)
             if args.out is None:              # and runs/, when this run made it
                 _discard_if_empty(out_dir.parent)
         return error(e)
     except RunFailed as e:
         result = getattr(e, "result", None)
         if result is not None:                # nothing lost: the steps done are written
-            out = write_run(out_dir, *result)
+            try:
+                out = write_run(out_dir, *result)
+            except ResultsWriteError as w:
+                print(f"launch.py run: the run failed: {e}", file=sys.stderr)
+                return error(w)
             print_summary(result[0], out)
         print(f"launch.py run: the run failed: {e}"
               + (f"; the steps done are in {out_dir}" if result is not None else ""),
@@ -305,15 +312,22 @@ def run(args) -> int:
         print("launch.py run: interrupted before the first step; every role process was "
               "stopped, nothing to summarize", file=sys.stderr)
         if not existed:
-            _discard_if_empty(out_dir)
+            discard_run_dir(out_dir)
         return 130
     finally:
         if live is not None:
             live.stop()
         if record is not None:
             record.remove()
-    out = write_run(out_dir, summary, records, traj)
+    for line in summary.get("results_not_written") or ():     # a role that found the disk full
+        print(f"launch.py run: error: {line}", file=sys.stderr)
+    try:
+        out = write_run(out_dir, summary, records, traj)
+    except ResultsWriteError as e:       # a full disk or read-only file system: named, exit 2
+        return error(e)
     print_summary(summary, out)
+    if summary.get("results_not_written"):
+        return 2
     if getattr(args, "plot", False):
         _plot(out)
     if interrupted:

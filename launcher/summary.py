@@ -16,7 +16,7 @@ from launcher import paper
 
 
 def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, transport: str,
-                    events=(), kills=(), rejected=(), deadline_misses: int = 0,
+                    events=(), kills=(), hangs=(), rejected=(), deadline_misses: int = 0,
                     build_s: float | None = None, plant_rejected_commands: int | None = None,
                     plant: dict | None = None, extra: dict | None = None) -> dict:
     """The summary.json dictionary of one run.
@@ -24,7 +24,8 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
     ``trajectory``: the plant's (``t``, ``rms_m``, ``max_abs_m``, ``u``, ``y``; row 0 the
     initial state); ``records``: the coordinator's step and iteration records; ``events``: the
     coordinator's events (``agent-dead``, ``agent-late``, …); ``kills``: the launcher's kill
-    drills ({id, step, wall_s}); ``rejected``: the reject counts {kind: n} of each node, summed
+    drills ({id, step, wall_s}); ``hangs``: its hang drills ({id, step}); ``rejected``: the
+    reject counts {kind: n} of each node, summed
     here; ``build_s`` / ``plant_rejected_commands``: given by the closed-loop runners (left out
     of a static baseline's summary); ``plant``: `plant_report` (a plant that is not the model);
     ``extra``: the runner's own keys (a Zenoh run's lost roles,
@@ -57,7 +58,7 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
                        "max": int(max(iters)) if iters else 0},
         "converged_steps": int(sum(bool(s.get("converged")) for s in steps)),
         "deadline_misses": int(deadline_misses),
-        "failed_agents": failed_agents_report(kills, agent_events, rms),
+        "failed_agents": failed_agents_report(kills, agent_events, rms, hangs),
         "absent_agent_steps": absent_agent_steps(steps),
         "late_agents": late_agents_report(agent_events),
         "late_agent_events": sum(e["event"] == AgentLate.name for e in agent_events),
@@ -153,15 +154,26 @@ def absent_agent_steps(steps) -> dict:
     return out
 
 
-def failed_agents_report(kills, events, rms_m=None) -> list:
-    """Each kill with the step it happened before, the coordinator's detection of it, and what
-    happened to the true RMS residual: at the kill and just before the next kill (or the end)."""
+def failed_agents_report(kills, events, rms_m=None, hangs=()) -> list:
+    """Every agent death of the run, in the order they happened.
+
+    Each kill drill (``planned``: true) with the step it happened before, the coordinator's
+    detection of it, and what happened to the true RMS residual: at the kill and just before
+    the next kill (or the end). Each death no drill asked for (``planned``: false: the
+    coordinator's ``agent-dead`` event that no kill explains — a crash, a kill from outside, a
+    host lost) with the step the coordinator saw it at (``died_at_step``; -1: before step 0).
+    A hung agent (``hangs``: the ``--hang`` drills, {id, step}) whose token expired is its
+    drill's (``planned``: "hang")."""
     out = []
     steps = sorted({k["step"] for k in kills})
+    explained = set()
     for kill in kills:
-        det = next((e for e in events if e["event"] == AgentDead.name
-                    and e["agent"] == kill["id"] and e["wall_s"] >= kill["wall_s"] - 1e-3), None)
-        out.append({"id": kill["id"], "killed_before_step": kill["step"],
+        n_det = next((n for n, e in enumerate(events) if e["event"] == AgentDead.name
+                      and n not in explained and e["agent"] == kill["id"]
+                      and (e.get("wall_s") or 0.0) >= kill["wall_s"] - 1e-3), None)
+        det = None if n_det is None else events[n_det]
+        explained.add(n_det)
+        out.append({"id": kill["id"], "planned": True, "killed_before_step": kill["step"],
                     "detected_at_step": None if det is None else det["k"],
                     "detection_latency_ms": None if det is None
                     else max(0.0, 1e3 * (det["wall_s"] - kill["wall_s"]))})
@@ -170,7 +182,24 @@ def failed_agents_report(kills, events, rms_m=None) -> list:
             until = min(later[0] if later else len(rms_m) - 1, len(rms_m) - 1)
             out[-1]["rms_at_kill_m"] = float(rms_m[min(kill["step"], len(rms_m) - 1)])
             out[-1]["rms_before_next_event_m"] = float(rms_m[until])
+    hung = {int(h["id"]): int(h["step"]) for h in hangs}
+    for n, e in enumerate(events):
+        if e.get("event") != AgentDead.name or n in explained:
+            continue
+        k = int(e["k"]) if e.get("k") is not None else None
+        drill = int(e["agent"]) in hung and (k is None or k >= hung[int(e["agent"])] - 1)
+        out.append({"id": int(e["agent"]), "planned": "hang" if drill else False,
+                    "died_at_step": k, "detected_at_step": k})
     return out
+
+
+def failed_agents_text(failed) -> str:
+    """The final table's "failed agents": id (step, drill / unplanned) for each death."""
+    def one(f):
+        step = f.get("killed_before_step", f.get("died_at_step"))
+        how = {True: "drill", "hang": "hang drill"}.get(f.get("planned"), "unplanned")
+        return f"{f['id']} (step {step}, {how})"
+    return ", ".join(one(f) for f in failed) or "none"
 
 
 def late_agents_report(events) -> list:
@@ -215,7 +244,7 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     table.add_row("iterations mean / max", f"{s['iterations']['mean']:.2f} / {s['iterations']['max']}", "")
     table.add_row("voltages", f"{s['voltage_min_v']:.1f} … {s['voltage_max_v']:.1f} V",
                   "{:.0f} … {:.0f} V".format(*paper.VOLTAGE_RANGE_V))
-    table.add_row("failed agents", ", ".join(str(f["id"]) for f in s["failed_agents"]) or "none", "")
+    table.add_row("failed agents", failed_agents_text(s["failed_agents"]), "")
     absent = s.get("absent_agent_steps") or {}
     table.add_row("agents absent (steps)",
                   ", ".join(f"{i} ({n})" for i, n in sorted(absent.items(), key=lambda x: int(x[0])))
@@ -227,7 +256,12 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
                                 for x in late), "")
     for x in s.get("lost_roles") or ():
         table.add_row(f"{x['role']} lost", f"step {x['step']}"
-                      + (" (drill)" if x.get("planned") else " [bold red](unplanned)[/]"), "")
+                      + (" (drill)" if x.get("planned") else " [bold red](unplanned)[/]")
+                      + (f", back at step {x['back_at_step']}"
+                         if x.get("back_at_step") is not None else "")
+                      + (f" ({x['why']})" if x.get("why") else ""), "")
+    for line in s.get("results_not_written") or ():
+        table.add_row("[bold red]not written[/]", line, "")
     table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
     sec = s.get("security")
     if sec is not None:

@@ -219,6 +219,77 @@ def _cacheable_classes() -> dict:
     return {"CostMatrices": CostMatrices, "OffsetFreeKalman": OffsetFreeKalman}
 
 
+def _symmetric_psd(name: str, a: np.ndarray, definite: bool) -> str | None:
+    """Why ``a`` is not a symmetric positive (semi)definite matrix, or None: square, symmetric
+    to 1e-9 of its largest entry, and a Cholesky factor exists (of ``a`` itself when
+    ``definite``; of ``a`` + 1e-9·max|a|·I, PSD up to rounding, otherwise)."""
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        return f"{name} is not square ({a.shape})"
+    scale = float(np.max(np.abs(a))) if a.size else 0.0
+    if scale == 0.0:
+        return f"{name} is zero" if definite else None
+    if np.max(np.abs(a - a.T)) > 1e-9 * scale:
+        return f"{name} is not symmetric"
+    shifted = a if definite else a + 1e-9 * scale * np.eye(a.shape[0])
+    try:
+        np.linalg.cholesky(shifted)
+    except np.linalg.LinAlgError:
+        return f"{name} is not positive {'definite' if definite else 'semidefinite'}"
+    return None
+
+
+def _check_cost_matrices(v: dict) -> str | None:
+    """What eq. 43 says of the MPC's cost terms: G = WᵀQ̂W + R̂ (R̂ > 0), the QP's Hessian,
+    symmetric positive definite; HQH = HᵀQ̂H symmetric with a non-negative diagonal (it enters
+    only the cost's constant c(z); a Cholesky factor of it costs as much as the rest of an
+    agent's start-up), SQS = diag SᵀQ̂S ≥ 0, yQy = Y_dᵀQ̂Y_d ≥ 0; G (mu, mu), F and c with mu
+    rows."""
+    G, HQH = v["G"], v["HQH"]
+    if G.ndim != 2 or v["F"].shape[:1] != G.shape[:1] or v["c"].shape != G.shape[:1]:
+        return "shapes of G, F, c disagree"
+    problem = _symmetric_psd("G", G, True)
+    if problem:
+        return problem
+    if HQH.ndim != 2 or HQH.shape[0] != HQH.shape[1] or np.any(np.diag(HQH) < 0) \
+            or np.max(np.abs(HQH - HQH.T)) > 1e-9 * max(float(np.max(np.abs(HQH))), 1e-300):
+        return "HQH is not symmetric with a non-negative diagonal"
+    if np.any(v["SQS"] < 0) or not v["yQy"] >= 0:
+        return "a quadratic weight (SQS, yQy) is negative"
+    return None
+
+
+def _check_kalman(v: dict) -> str | None:
+    """What the steady-state filter is (controllers/estimator.py): A (n, n), B (n, m),
+    Cy (r, n), the prior covariance P symmetric PSD, the error map's spectral radius in [0, 1)
+    (a stabilising gain)."""
+    n, m, r = v["n_state"], v["n_inputs"], v["n_obs"]
+    if v["A"].shape != (n, n) or v["B"].shape != (n, m) or v["Cy"].shape != (r, n):
+        return "shapes of A, B, Cy disagree with n_state, n_inputs, n_obs"
+    if not 0.0 <= v["spectral_radius"] < 1.0:
+        return f"the error map's spectral radius {v['spectral_radius']!r} is not in [0, 1)"
+    return _symmetric_psd("prior_cov", v["prior_cov"], False)
+
+
+#: The check of each cacheable class's values (arrays mapped from disk, scalars from json):
+#: what the math says of them, beyond being finite (`CacheEntry.load` checks that of all).
+_VALUE_CHECKS = {"CostMatrices": _check_cost_matrices, "OffsetFreeKalman": _check_kalman}
+
+
+def check_cached_values(name: str, values: dict) -> str | None:
+    """Why the values of a cached ``name`` object are not usable, or None: every array and
+    every number finite, and its class's `_VALUE_CHECKS`."""
+    for k, a in values.items():
+        if isinstance(a, np.ndarray):
+            if a.dtype.kind not in "fiub" or not np.all(np.isfinite(a)):
+                return f"{k} holds non-finite or non-numeric values"
+        elif isinstance(a, float) and not np.isfinite(a):
+            return f"{k} is not finite"
+    try:
+        return _VALUE_CHECKS[name](values)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        return f"its values do not fit {name} ({type(e).__name__}: {e})"
+
+
 def _arrays_digest(arrays: dict) -> str:
     h = hashlib.sha256()
     for name in sorted(arrays):
@@ -238,9 +309,13 @@ class CacheEntry:
     same) then read one physical copy, which the shared cache of the processor holds once
     instead of once per agent (docs/design.md section 5; docs/performance.md, round 6).
     Nothing read from disk can run code: the class comes from a fixed list of two, the arrays
-    are plain numbers (an object array cannot be mapped). A missing entry is None; a corrupt,
-    truncated, foreign or mismatched one is None with a warning (the caller recomputes and
-    rewrites it)."""
+    are plain numbers (an object array cannot be mapped). What is loaded is checked as the math
+    says it must be (`check_cached_values`: every value finite; the MPC's G symmetric positive
+    definite, HQH symmetric; the filter's covariance PSD and its error map stable), since a hash
+    recomputed over altered arrays passes the digest. A missing entry is None; a corrupt,
+    truncated, foreign, mismatched or implausible one is None with a warning (the caller
+    recomputes and rewrites it). A disk that cannot take a new entry (full, read-only) leaves
+    nothing of it and raises `launcher.results.ResultsWriteError` naming it."""
 
     directory: Path
     kind: str
@@ -280,6 +355,9 @@ class CacheEntry:
             values = {**scalars, **arrays}
             if sorted(values) != sorted(meta.get("fields", ())):
                 raise ValueError("fields differ from the recorded ones")
+            problem = check_cached_values(cls.__name__, values)
+            if problem:
+                raise ValueError(problem)
             obj = cls.__new__(cls)
             if is_dataclass(cls) and sorted(values) != sorted(f.name for f in fields(cls)):
                 raise ValueError(f"fields do not match {cls.__name__}")
@@ -307,14 +385,20 @@ class CacheEntry:
             if not isinstance(v, (bool, int, float, str)) and v is not None:
                 raise TypeError(f"{name}.{k} ({type(v).__name__}) cannot be cached")
             scalars[k] = v
+        from launcher.results import ResultsWriteError, write_text_atomic
+
         self.directory.mkdir(parents=True, exist_ok=True)
         tag = f".{os.getpid()}.tmp"
         tmp_dir = self.base.with_name(self.base.name + tag)
         shutil.rmtree(tmp_dir, ignore_errors=True)
-        tmp_dir.mkdir()
-        for k, a in arrays.items():
-            np.save(tmp_dir / f"{k}.npy", a, allow_pickle=False)   # its memory order kept:
-        # (a product with a Fortran-order matrix rounds otherwise than with its C-order copy)
+        try:
+            tmp_dir.mkdir()
+            for k, a in arrays.items():
+                np.save(tmp_dir / f"{k}.npy", a, allow_pickle=False)   # its memory order kept:
+            # (a product with a Fortran-order matrix rounds otherwise than with its C-order copy)
+        except OSError as e:                  # a full disk: nothing half-written is left
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            raise ResultsWriteError.of(self.arrays_dir, e) from None
         shutil.rmtree(self.arrays_dir, ignore_errors=True)   # a damaged entry (mapped files
         try:                                                  # stay valid for their readers)
             os.replace(tmp_dir, self.arrays_dir)
@@ -324,9 +408,7 @@ class CacheEntry:
         meta = {"format": CACHE_FORMAT, "kind": self.kind, "class": name,
                 "inputs_sha256": self.key, "arrays_sha256": _arrays_digest(arrays),
                 "scalars": scalars, "fields": sorted(state)}
-        tmp_meta = self.base.with_name(self.base.name + tag + ".json")
-        tmp_meta.write_text(json.dumps(meta, indent=1) + "\n")
-        tmp_meta.replace(self.meta)
+        write_text_atomic(self.meta, json.dumps(meta, indent=1) + "\n")
 
 
 class LazyModels(dict):

@@ -26,6 +26,7 @@ from bus_schemas import keys
 from bus_schemas.messages import Command, Measurement, RejectCounter
 from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Message, open_transport
 from bus_schemas.zenoh_transport import BusOptions
+from launcher.results import write_text_atomic
 from launcher.summary import collect_summary, plant_report
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
@@ -101,6 +102,8 @@ def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
             "--listen", f"{proto}/127.0.0.1:0",
             "--namespace", bus.namespace, "--no-multicast"]
     argv += ["--keys", str(keystore)] if keystore is not None else ["--insecure"]
+    if keystore is not None and bus.open_keys_ok:
+        argv += ["--force"]                   # the launcher was told to accept open keys
     if bus.config_file:
         argv += ["--zenoh-config", bus.config_file]
     if agent_id is not None:
@@ -126,7 +129,7 @@ def run_keystore(cfg, bus: BusOptions, insecure: bool):
         return None, "insecure", None
     if bus.keys is not None:
         try:
-            ks = Keystore(bus.keys)
+            ks = Keystore(bus.keys, open_keys_ok=bus.open_keys_ok)
             for name in role_names(cfg.n_agents):
                 if name != cert_name_for("monitor"):
                     ks.files(name)
@@ -173,7 +176,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         namespace=bus.namespace, connect=bus.connect, listen=listen, mode="router",
         config_file=bus.config_file, multicast_scouting=False, keys=keystore,
         cert="launcher" if keystore is not None else None,
-        connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime"))
+        connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime",
+        open_keys_ok=bus.open_keys_ok))
     try:
         from launcher.system import build_system, load_run_model
         from plant.statics import bounded_least_squares
@@ -337,7 +341,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
             failed.result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
                                     rejects, build_s, seen=seen, role_kills=role_kills,
                                     exit_codes={n: p.returncode for n, p in children.procs.items()},
-                                    plant_info=plant_info)
+                                    plant_info=plant_info, hang_log=hang_log)
             failed.result[0]["security"] = security_summary(security)
             failed.result[0]["failed"] = str(failed)
         except (RunFailed, OSError, KeyError, ValueError, IndexError):
@@ -359,7 +363,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     exit_codes = {name: p.returncode for name, p in children.procs.items()}
     summary, records, traj = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
                                      rejects, build_s, seen=seen, role_kills=role_kills,
-                                     exit_codes=exit_codes, plant_info=plant_info)
+                                     exit_codes=exit_codes, plant_info=plant_info,
+                                     hang_log=hang_log)
     summary["security"] = security_summary(security)
     summary["hung_agents"] = hang_log
     return summary, records, traj
@@ -447,7 +452,7 @@ def _fail_if_never_joined(run_dir: Path, children) -> None:
     never = sorted(set(plant["never_joined"]) | set(coord.get("never_joined") or ()))
     msg = (f"roles never joined: {', '.join(never)}; the plant did not start (see "
            f"{run_dir / 'logs'}; --allow-missing to go on without them)")
-    (run_dir / "summary.json").write_text(json.dumps(
+    write_text_atomic(run_dir / "summary.json", json.dumps(
         {"status": "not-started", "never_joined": never, "steps": 0, "error": msg},
         indent=2) + "\n")
     raise RunFailed(msg)
@@ -477,8 +482,68 @@ def _read_optional(path: Path):
         return None
 
 
+#: The result files of each role process (launcher/roles.py), small before large.
+def role_files(name: str) -> tuple:
+    return ("plant.json", "plant.npz") if name == "plant" else (f"{name}.json",)
+
+
+def _results_not_written(roles: Path, exit_codes: dict) -> list:
+    """One line for each role that could not write its result files (its exit code
+    `EXIT_NOT_WRITTEN`: a full disk, a read-only file system; its log has the errno), naming
+    the files that are missing."""
+    from launcher.roles import EXIT_NOT_WRITTEN
+
+    out = []
+    for name, rc in sorted(exit_codes.items()):
+        if rc == EXIT_NOT_WRITTEN:
+            missing = [str(roles / f) for f in role_files(name) if not (roles / f).exists()]
+            out.append(f"the {name} could not write its results (full disk or read-only file "
+                       f"system; exit code {rc}): not written: "
+                       f"{', '.join(missing) or 'a newer copy of its files'}")
+    return out
+
+
+def _crashed_roles(roles: Path, exit_codes: dict) -> list:
+    """Each role whose loop ended in an unhandled error (``why: crashed`` in its file): its
+    name, the error and its exit code."""
+    out = []
+    for f in sorted(roles.glob("*.json")):
+        data = _read_optional(f) or {}
+        if data.get("why") == "crashed":
+            out.append({"role": f.stem, "error": data.get("error"),
+                        "exit_code": exit_codes.get(f.stem)})
+    return out
+
+
+def _rejects_by_role(roles: Path, rejects) -> dict:
+    """{role: its rejected-message counts} of every role file and the launcher."""
+    out = {"launcher": dict(rejects.counts)}
+    for f in sorted(roles.glob("*.json")):
+        data = _read_optional(f) or {}
+        if isinstance(data.get("rejected"), dict):
+            out[f.stem] = data["rejected"]
+    return out
+
+
+def _coordinator_episodes(plant_events) -> dict:
+    """The plant's coordinator-lost / coordinator-back events as episodes [{lost_at_step,
+    back_at_step (None: not back)}], and the first one's ``back_at_step``."""
+    from bus_schemas.telemetry import CoordinatorBack, CoordinatorLost
+
+    episodes = []
+    for e in plant_events:
+        if e.get("event") == CoordinatorLost.name:
+            episodes.append({"lost_at_step": e.get("k"), "back_at_step": None})
+        elif e.get("event") == CoordinatorBack.name and episodes \
+                and episodes[-1]["back_at_step"] is None:
+            episodes[-1]["back_at_step"] = e.get("k")
+    return {"back_at_step": episodes[0]["back_at_step"] if episodes else None,
+            "episodes": episodes}
+
+
 def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, build_s,
-            seen: "BusRecord | None" = None, role_kills=(), exit_codes=None, plant_info=None):
+            seen: "BusRecord | None" = None, role_kills=(), exit_codes=None, plant_info=None,
+            hang_log=()):
     """The summary, records and trajectory from the roles' files; a role that died without
     its files (a killed coordinator or plant) is replaced by what the launcher saw on the bus
     (`BusRecord`), and the summary says which was lost, at which step and whether a drill
@@ -501,8 +566,9 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
     if traj is None or plant is None:
         if seen is None or not seen.steps:
             raise RunFailed(f"the plant left no readable results in {roles}")
-        traj, plant = seen.trajectory(), {"events": [e for e in seen.events
-                                                     if e.get("role") == "plant"]}
+        traj = seen.trajectory()
+    if plant is None:
+        plant = {"events": [e for e in seen.events if e.get("role") == "plant"]}
         lost.append({"role": "plant", "step": int(len(traj["rms_m"]) - 1),
                      "planned": "plant" in planned, "exit_code": exit_codes.get("plant")})
     coord = _read_optional(roles / "coordinator.json")
@@ -533,9 +599,17 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
     if coordinator_lost is not None and plant_saw_loss is not None:
         coordinator_lost["plant_policy"] = plant_saw_loss.get("policy")
         coordinator_lost["plant_detected_at_step"] = plant_saw_loss.get("k")
+        coordinator_lost.update(_coordinator_episodes(plant.get("events", [])))
+    for x in lost:            # what the role's own file says of its end (a crash: its error)
+        own = coord if x["role"] == "coordinator" else plant
+        if own.get("why") not in (None, "done"):
+            x["why"] = own["why"]
+        if own.get("error"):
+            x["error"] = own["error"]
     summary = collect_summary(
         cfg, traj, records, bvls_rms_m, transport="zenoh", events=coord["events"],
-        kills=kill_log, rejected=[rejects.counts] + [r.get("rejected", {}) for r in role_files],
+        kills=kill_log, hangs=hang_log,
+        rejected=[rejects.counts] + [r.get("rejected", {}) for r in role_files],
         deadline_misses=plant.get("deadline_misses", 0), build_s=build_s,
         plant_rejected_commands=plant.get("rejected_commands", 0),
         plant=plant_info,
@@ -543,6 +617,11 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
                "coordinator_lost": coordinator_lost,
                "plant_lost": next((x for x in lost if x["role"] == "plant"), None),
                "lost_roles": lost,
+               "crashed_roles": _crashed_roles(roles, exit_codes),
+               "rejected_messages_by_role": {
+                   name: counts for name, counts in _rejects_by_role(roles, rejects).items()
+                   if counts},
+               "results_not_written": _results_not_written(roles, exit_codes),
                "command_latency_ms": {
                    "median": float(np.median(latency)) if latency else None,
                    "p99": float(np.percentile(latency, 99)) if latency else None}})

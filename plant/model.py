@@ -224,6 +224,24 @@ def observation_nodes(mesh, sensors, clamped: np.ndarray) -> np.ndarray:
 
 
 def build_model(scenario) -> ReflectorModel:
+    """Assemble the reflector FE model of a scenario (`assemble_model`); a scenario whose
+    numbers pass their ranges (plant/scenario.py) and still break the geometry or the modal
+    analysis (degenerate elements, a singular or indefinite matrix) is a `ScenarioError`
+    naming it, never a traceback."""
+    from scipy.sparse.linalg import ArpackError
+
+    from plant.dkt import ElementGeometryError
+    from plant.scenario import Scenario, ScenarioError, load_scenario
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    try:
+        return assemble_model(sc)
+    except (ElementGeometryError, np.linalg.LinAlgError, ArpackError) as e:
+        raise ScenarioError(f"{sc.source}: the FE model cannot be built from this scenario "
+                            f"({type(e).__name__}: {e})") from None
+
+
+def assemble_model(scenario) -> ReflectorModel:
     """Assemble the reflector FE model of a scenario (docs/design.md section 3).
 
     ``scenario``: a `plant.scenario.Scenario` or a name/path for

@@ -13,8 +13,9 @@ holds the regions and the numbering), for larger reflectors with 6·s agents of
 
 `load_scenario(name_or_path)` parses and validates a file into frozen
 dataclasses. Unknown keys, missing keys, wrong types and out-of-range values
-raise `ScenarioError` naming the file, the key and the problem. Nothing is
-cached.
+raise `ScenarioError` naming the file, the key and the problem; every number has a range
+(`RANGES`, and relations such as a laminate thinner than a tenth of the apothem), so that no
+value reaches the mesh or the element matrices that could break them. Nothing is cached.
 """
 from __future__ import annotations
 
@@ -285,6 +286,22 @@ def _table(ctx, doc: dict, section: str, required: set, optional: set = frozense
     return tab
 
 
+#: The range of each kind of scenario number: wide enough for any reflector one would model,
+#: narrow enough that the mesh, the element matrices (areas ~ length², stiffness ~ E·t³) and
+#: the modal analysis stay inside double precision. A value outside is a one-line
+#: ScenarioError, never a failure deep inside the model build.
+RANGES = {
+    "length": {"positive": True, "lo": 1e-6, "hi": 1e3},     # m: diameters, thickness, radii
+    "area": {"positive": True, "lo": 1e-12, "hi": 1.0},      # m²
+    "modulus": {"positive": True, "lo": 1e3, "hi": 1e13},    # Pa (soft foam … diamond)
+    "density": {"positive": True, "lo": 1e-3, "hi": 1e5},    # kg/m³
+    "d33": {"positive": True, "lo": 1e-15, "hi": 1e-6},      # m/V
+    "voltage": {"lo": -1e5, "hi": 1e5},        # V
+}
+_LAMINATE_KINDS = {"ply_thickness_m": "length", "density_kg_m3": "density",
+                   **{k: "modulus" for k in ("E1_pa", "E2_pa", "E3_pa", "G12_pa", "G13_pa", "G23_pa")}}
+MAX_PLIES = 1000
+
 _SECTIONS = ("geometry", "mesh", "laminate", "pzt", "actuators", "support", "damping", "sensors", "target", "decomposition")
 
 
@@ -304,7 +321,7 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
     description = _string(ctx, "description", doc.get("description", ""))
 
     t = _table(ctx, doc, "geometry", {"inscribed_diameter_m"})
-    geometry = Geometry(_number(ctx, "geometry.inscribed_diameter_m", t["inscribed_diameter_m"], positive=True))
+    geometry = Geometry(_number(ctx, "geometry.inscribed_diameter_m", t["inscribed_diameter_m"], **RANGES["length"]))
 
     t = _table(ctx, doc, "mesh", {"divisions"})
     mesh = MeshSpec(_integer(ctx, "mesh.divisions", t["divisions"], lo=2, hi=200))
@@ -316,13 +333,20 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
     angles = t["angles_deg"]
     if not (isinstance(angles, list) and angles and all(_is_number(a) for a in angles)):
         raise ctx.error("laminate.angles_deg", f"must be a non-empty list of ply angles in degrees, got {angles!r}")
-    lam_vals = {k: _number(ctx, f"laminate.{k}", t[k], positive=True) for k in
+    if len(angles) > MAX_PLIES:
+        raise ctx.error("laminate.angles_deg", f"at most {MAX_PLIES} plies, got {len(angles)}")
+    for a in angles:
+        _number(ctx, "laminate.angles_deg", a, lo=-360.0, hi=360.0)
+    lam_vals = {k: _number(ctx, f"laminate.{k}", t[k], **RANGES[_LAMINATE_KINDS[k]]) for k in
                 ("ply_thickness_m", "E1_pa", "E2_pa", "E3_pa", "G12_pa", "G13_pa", "G23_pa", "density_kg_m3")}
     laminate = Laminate(
         angles_deg=tuple(float(a) for a in angles),
-        nu12=_number(ctx, "laminate.nu12", t["nu12"], lo=-1.0),
+        nu12=_number(ctx, "laminate.nu12", t["nu12"], lo=-1.0, hi=10.0),
         **lam_vals,
     )
+    if laminate.thickness_m > 0.1 * geometry.apothem_m:
+        raise ctx.error("laminate.ply_thickness_m", f"the laminate ({laminate.thickness_m:g} m) must be thinner than a tenth of "
+                        f"the apothem {geometry.apothem_m:g} m (a Kirchhoff plate)")
     if laminate.nu12 ** 2 * laminate.E2_pa / laminate.E1_pa >= 1.0:
         raise ctx.error("laminate.nu12", "ply is not positive definite (nu12² E2/E1 >= 1)")
 
@@ -332,14 +356,14 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
          "voltage_max_v", "eccentricity_m", "lumped_mass"},
     )
     pzt = Pzt(
-        youngs_modulus_pa=_number(ctx, "pzt.youngs_modulus_pa", t["youngs_modulus_pa"], positive=True),
-        area_m2=_number(ctx, "pzt.area_m2", t["area_m2"], positive=True),
-        length_m=_number(ctx, "pzt.length_m", t["length_m"], positive=True),
-        d33_m_per_v=_number(ctx, "pzt.d33_m_per_v", t["d33_m_per_v"], positive=True),
-        density_kg_m3=_number(ctx, "pzt.density_kg_m3", t["density_kg_m3"], nonneg=True),
-        voltage_min_v=_number(ctx, "pzt.voltage_min_v", t["voltage_min_v"]),
-        voltage_max_v=_number(ctx, "pzt.voltage_max_v", t["voltage_max_v"]),
-        eccentricity_m=_number(ctx, "pzt.eccentricity_m", t["eccentricity_m"], positive=True),
+        youngs_modulus_pa=_number(ctx, "pzt.youngs_modulus_pa", t["youngs_modulus_pa"], **RANGES["modulus"]),
+        area_m2=_number(ctx, "pzt.area_m2", t["area_m2"], **RANGES["area"]),
+        length_m=_number(ctx, "pzt.length_m", t["length_m"], **RANGES["length"]),
+        d33_m_per_v=_number(ctx, "pzt.d33_m_per_v", t["d33_m_per_v"], **RANGES["d33"]),
+        density_kg_m3=_number(ctx, "pzt.density_kg_m3", t["density_kg_m3"], nonneg=True, hi=RANGES["density"]["hi"]),
+        voltage_min_v=_number(ctx, "pzt.voltage_min_v", t["voltage_min_v"], **RANGES["voltage"]),
+        voltage_max_v=_number(ctx, "pzt.voltage_max_v", t["voltage_max_v"], **RANGES["voltage"]),
+        eccentricity_m=_number(ctx, "pzt.eccentricity_m", t["eccentricity_m"], **RANGES["length"]),
         lumped_mass=_boolean(ctx, "pzt.lumped_mass", t["lumped_mass"]),
     )
     if not pzt.voltage_max_v > pzt.voltage_min_v:
@@ -362,6 +386,10 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
             if k not in item:
                 raise ctx.error(f"{key}.{k}", "missing key")
         start, end = _point(ctx, f"{key}.start", item["start"]), _point(ctx, f"{key}.end", item["end"])
+        for k, pt in (("start", start), ("end", end)):
+            if math.hypot(*pt) > 2.0 * geometry.apothem_m:
+                raise ctx.error(f"{key}.{k}", f"{pt} lies outside the reflector (more than twice its "
+                                f"apothem {geometry.apothem_m:g} m from the centre)")
         if math.dist(start, end) <= 0:
             raise ctx.error(key, "start and end coincide")
         layout.append(ActuatorSpec(start, end))
@@ -370,7 +398,7 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
     t = _table(ctx, doc, "support", {"hub_radius_m", "min_rings"})
     support = Support(
         hub_radius_m=_number(ctx, "support.hub_radius_m", t["hub_radius_m"], nonneg=True),
-        min_rings=_integer(ctx, "support.min_rings", t["min_rings"], lo=0),
+        min_rings=_integer(ctx, "support.min_rings", t["min_rings"], lo=0, hi=mesh.divisions - 1),
     )
     if support.hub_radius_m >= geometry.apothem_m:
         raise ctx.error("support.hub_radius_m", f"must be below the apothem {geometry.apothem_m} m")
@@ -384,25 +412,27 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
         damping = Damping(zeta=_number(ctx, "damping.zeta", t["zeta"], positive=True, hi=1.0), fit_modes=tuple(fm))
     elif set(t) == {"gamma", "beta"}:
         damping = Damping(
-            gamma=_number(ctx, "damping.gamma", t["gamma"], nonneg=True),
-            beta=_number(ctx, "damping.beta", t["beta"], nonneg=True),
+            gamma=_number(ctx, "damping.gamma", t["gamma"], nonneg=True, hi=1e6),
+            beta=_number(ctx, "damping.beta", t["beta"], nonneg=True, hi=1.0),
         )
     else:
         raise ctx.error("[damping]", f"give either zeta and fit_modes, or gamma and beta; got keys {sorted(t)}")
 
     t = _table(ctx, doc, "sensors", {"grid_spacing_m", "max_radius_m", "noise_sigma_m"})
     sensors = Sensors(
-        grid_spacing_m=_number(ctx, "sensors.grid_spacing_m", t["grid_spacing_m"], positive=True),
-        max_radius_m=_number(ctx, "sensors.max_radius_m", t["max_radius_m"], positive=True),
-        noise_sigma_m=_number(ctx, "sensors.noise_sigma_m", t["noise_sigma_m"], nonneg=True),
+        grid_spacing_m=_number(ctx, "sensors.grid_spacing_m", t["grid_spacing_m"], **RANGES["length"]),
+        max_radius_m=_number(ctx, "sensors.max_radius_m", t["max_radius_m"], **RANGES["length"]),
+        noise_sigma_m=_number(ctx, "sensors.noise_sigma_m", t["noise_sigma_m"], nonneg=True, hi=1.0),
     )
+    if sensors.grid_spacing_m > geometry.apothem_m:
+        raise ctx.error("sensors.grid_spacing_m", f"must not exceed the apothem {geometry.apothem_m:g} m")
     if sensors.max_radius_m > geometry.apothem_m * (1 + 1e-12):
         raise ctx.error("sensors.max_radius_m", f"must lie inside the inscribed circle (<= {geometry.apothem_m} m)")
 
     t = _table(ctx, doc, "target", {"kind", "focal_length_m"})
     target = Target(
         kind=_string(ctx, "target.kind", t["kind"], choices={"paraboloid"}),
-        focal_length_m=_number(ctx, "target.focal_length_m", t["focal_length_m"], positive=True),
+        focal_length_m=_number(ctx, "target.focal_length_m", t["focal_length_m"], lo=1e-3, hi=1e9),
     )
 
     t = _table(ctx, doc, "decomposition", {"levels"}, {"subsystems_per_sector"})
