@@ -9,6 +9,7 @@ import errno
 import fcntl
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -37,10 +38,22 @@ class ResultsWriteError(OSError):
 
     @classmethod
     def of(cls, path, e: OSError) -> "ResultsWriteError":
-        return cls(path, e.errno, DISK_ERRNOS.get(e.errno) or e.strerror or str(e))
+        code = disk_errno(e)
+        return cls(path, code, DISK_ERRNOS.get(code) or e.strerror or str(e))
 
     def __str__(self) -> str:
         return self.strerror
+
+
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+
+
+def disk_errno(e: OSError) -> int | None:
+    """The errno of a failed write, with numpy's short write ("N requested and M written", no
+    errno: ``ndarray.tofile`` on a regular file, which only the disk cuts short) as ENOSPC."""
+    if e.errno is None and _SHORT_WRITE.search(str(e)):
+        return errno.ENOSPC
+    return e.errno
 
 
 def write_atomic(path, write) -> None:
@@ -65,7 +78,7 @@ def write_atomic(path, write) -> None:
     except ResultsWriteError:
         raise
     except OSError as e:
-        if e.errno in DISK_ERRNOS:
+        if disk_errno(e) in DISK_ERRNOS:
             raise ResultsWriteError.of(path, e) from None
         raise
 

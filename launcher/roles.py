@@ -396,10 +396,10 @@ def _role_entry(fn):
         try:
             rc = fn(args)
         except ConfigError as e:
-            print(f"launch.py {args.role}: error: {e}", file=sys.stderr)
+            _say(f"launch.py {args.role}: error: {e}")
             rc = 2
         except ResultsWriteError as e:
-            print(f"launch.py {args.role}: error: {e}", file=sys.stderr)
+            _say(f"launch.py {args.role}: error: {e}")
             rc = EXIT_NOT_WRITTEN
         except Exception:
             log.exception("%s: unhandled error", args.role)
@@ -407,6 +407,14 @@ def _role_entry(fn):
         _exit_now(rc)
     main.__name__ = fn.__name__
     return main
+
+
+def _say(line: str) -> None:
+    """One line on stderr, the role's log, which may be on the disk that is full."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 def _exit_now(rc: int) -> None:

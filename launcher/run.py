@@ -339,4 +339,9 @@ def run(args) -> int:
         print(f"launch.py run: the {x['role']} was lost at step {x['step']} (exit code "
               f"{x.get('exit_code')}), no drill asked for it; see {out / 'logs'}",
               file=sys.stderr)
-    return 1 if unplanned else 0
+    lost_names = {x["role"] for x in unplanned}
+    crashed = [c for c in summary.get("crashed_roles") or () if c["role"] not in lost_names]
+    for c in crashed:          # its loop raised: it wrote its files and exited (the others went on)
+        print(f"launch.py run: the {c['role']} crashed ({c.get('error')}); see "
+              f"{out / 'logs' / (c['role'] + '.log')}", file=sys.stderr)
+    return 1 if unplanned or crashed else 0

@@ -600,7 +600,11 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
         coordinator_lost["plant_policy"] = plant_saw_loss.get("policy")
         coordinator_lost["plant_detected_at_step"] = plant_saw_loss.get("k")
         coordinator_lost.update(_coordinator_episodes(plant.get("events", [])))
+    from launcher.roles import EXIT_NOT_WRITTEN
+
     for x in lost:            # what the role's own file says of its end (a crash: its error)
+        if x.get("exit_code") == EXIT_NOT_WRITTEN:
+            x["why"] = "could not write its results"
         own = coord if x["role"] == "coordinator" else plant
         if own.get("why") not in (None, "done"):
             x["why"] = own["why"]
@@ -618,9 +622,7 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
                "plant_lost": next((x for x in lost if x["role"] == "plant"), None),
                "lost_roles": lost,
                "crashed_roles": _crashed_roles(roles, exit_codes),
-               "rejected_messages_by_role": {
-                   name: counts for name, counts in _rejects_by_role(roles, rejects).items()
-                   if counts},
+               "rejected_messages_by_role": _rejects_by_role(roles, rejects),
                "results_not_written": _results_not_written(roles, exit_codes),
                "command_latency_ms": {
                    "median": float(np.median(latency)) if latency else None,
