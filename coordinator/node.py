@@ -69,6 +69,7 @@ class CoordinatorNode:
         self.step_budget_s = step_budget_s       # realtime: stop iterating after this long
         self.finished = False
         self.rejects = RejectCounter("coordinator")
+        self.superseded = 0                      # proposals not decoded: a newer one came
         self.fresh = StaleFilter()
         self.tokens: set = set()                 # agent ids with a live token
         self.k = -1
@@ -164,12 +165,39 @@ class CoordinatorNode:
             self._maybe_ready()
         if (self.in_step and self.step_budget_s is not None
                 and now - self.t_meas > self.step_budget_s):
+            for i in self._late_at_budget():
+                self._drop(i, "late")
             self._finish(converged=False)     # U^p is box-feasible: apply what we have
             return
         if self.in_step and self.deadline_s is not None and now - self.t_iter > self.deadline_s:
             for i in sorted(self.expected - set(self.received)):
                 self._drop(i, "late")
             self._maybe_combine()
+
+    def _late_at_budget(self) -> list:
+        """At the step budget, the agents late for it: those still missing from an iteration
+        that the others have answered (the budget is the step's deadline, shorter than the
+        iteration deadline in real time). An iteration nobody has answered yet is the budget's
+        cut, not anyone's lateness."""
+        if not self.received:
+            return []
+        return sorted(self.expected - set(self.received))
+
+    def handle_batch(self, items) -> None:
+        """The items a busy host delivered at once, in order, of each agent's proposal key only
+        the newest decoded (an agent sends one proposal per iteration, so an older one in the
+        same batch is stale: a flood of copies costs one decode per batch, not one per copy;
+        ``superseded`` counts the others)."""
+        newest = {}
+        for n, item in enumerate(items):
+            if isinstance(item, Message) and item.key != self._key_meas:
+                newest[item.key] = n
+        for n, item in enumerate(items):
+            if isinstance(item, Message) and item.key != self._key_meas \
+                    and newest[item.key] != n:
+                self.superseded += 1
+                continue
+            self.handle(item)
 
     def next_timeout(self, now: float) -> float | None:
         """Seconds until the current deadline (for a blocking receive), or None."""
@@ -233,10 +261,11 @@ class CoordinatorNode:
             self._late_since.setdefault(i, self.k)
             self._late_this_iteration = True
             self._event(AgentLate, i)
-            log.warning("agent %d missed the iteration deadline (%.0f ms) at step %d, "
-                        "iteration %d: dropped until it answers again (its actuators follow "
-                        "its last plan for up to %d steps, then the failure policy)", i,
-                        1e3 * self.deadline_s, self.k, self.it.p + 1, self.it.plan_steps)
+            log.warning("agent %d missed the iteration deadline (%.0f ms) or the step budget "
+                        "at step %d, iteration %d: dropped until it answers again (its "
+                        "actuators follow its last plan for up to %d steps, then the failure "
+                        "policy)", i, 1e3 * (self.deadline_s or self.step_budget_s or 0.0),
+                        self.k, self.it.p + 1, self.it.plan_steps)
 
     def _following(self) -> set:
         """Suspended agents whose token stays, within ``plan_steps`` of the step they missed:
@@ -254,6 +283,8 @@ class CoordinatorNode:
         self._probe = self.tokens & self.suspended    # asked in U^0, never waited for
         U0 = self.it.start_step(meas.k, live, self._following())
         self.expected = {i for i, ok in live.items() if ok}
+        # a step the budget ended mid-iteration leaves that iteration's proposals: not this one's
+        self.received, self.costs, self.solve_times = {}, {}, {}
         self.late_agents = set()
         self.in_step = True
         self.rho_history = []

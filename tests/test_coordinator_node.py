@@ -76,7 +76,7 @@ def test_token_at_once_when_every_agent_is_live():
 
 # ------------------------------------------- liveliness is a claim, a proposal is proof (issue 12)
 def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=1.0,
-          hang_from=0):
+          hang_from=0, step_budget=None):
     """Plant, coordinator and agents on the in-process bus with a fake clock; agents in
     ``hung`` hold a token but never answer (a SIGSTOPped process, or a stale token) until step
     ``wake_at`` (from step ``hang_from``). Time advances only when nothing is left to deliver
@@ -88,7 +88,7 @@ def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=
     limits = system.limits()
     coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
                             now=clock, steps=steps, deadline_s=deadline,
-                            adaptive_deadline=adaptive)
+                            adaptive_deadline=adaptive, step_budget_s=step_budget)
     coord.start()
     agents, silent = {}, {}
     for i in system.agent_ids:
@@ -199,6 +199,76 @@ def test_a_hung_agent_late_in_the_run_costs_one_deadline():
     late = [e["k"] for e in coord.events if e["event"] == "agent-late"]
     # it stops answering during step 20: late there if that step asks it again, else at 21
     assert len(late) == 1 and late[0] in (20, 21)
+
+
+def test_in_real_time_a_hung_agent_is_late_at_the_step_budget_and_costs_one_budget():
+    """Real time: the step budget (0.5 Ts) ends the step before the iteration deadline (0.5 Ts
+    after the iteration's broadcast) can, so the budget itself marks the agents the others
+    answered without late: one budget without an iteration, then it is only probed."""
+    system = build_system(RunConfig(steps=12, estimator="truth", noise=0.0))
+    coord, plant, waited = _loop(system, FakeClock(), 12, hung={2}, deadline=0.01,
+                                 step_budget=0.01)
+    assert plant.finished
+    late = [(e["agent"], e["k"]) for e in coord.events if e["event"] == "agent-late"]
+    assert late == [(2, 0)]
+    assert len(waited) == 1                                 # one budget in all, not 12
+    steps = [r for r in coord.records if r["kind"] == "step"]
+    assert [r["iterations"] for r in steps].count(0) == 1 and steps[0]["late"] == [2]
+    assert 2 in coord.suspended
+
+
+def test_an_iteration_nobody_answered_at_the_budget_marks_nobody_late():
+    """The budget cuts an iteration in flight (no proposal of it yet): that is the budget's
+    doing, not any agent's, and nobody is suspended."""
+    from bus_schemas.transport import LivelinessEvent
+
+    system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
+    limits = system.limits()
+    clock = FakeClock()
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
+                           now=clock, deadline_s=0.01, step_budget_s=0.01)
+    node.start()
+    for i in system.agent_ids:
+        node.handle(LivelinessEvent(keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, i), True))
+    from bus_schemas.messages import Measurement
+    from bus_schemas.transport import Message
+
+    m = Measurement(0, 0.0, np.zeros(limits.n_obs), np.zeros(limits.n_inputs), None)
+    node.handle(Message(keys.measurement(keys.DEFAULT_NAMESPACE), m.encode()))
+    clock.t = 0.02
+    node.tick(clock())
+    assert not node.in_step and not node.suspended
+    assert not [e for e in node.events if e["event"] == "agent-late"]
+
+
+def test_a_flood_of_copies_of_a_proposal_costs_one_decode_per_batch():
+    """An insider (agent 2's key) sends 10 000 valid copies of its own proposal: the coordinator
+    decodes only the newest per proposal key of each batch the role loop takes (BATCH_MAX), so
+    the flood costs ~1/BATCH_MAX of its decodes; the proposal itself is taken as usual."""
+    from bus_schemas.messages import Measurement, Proposal
+    from bus_schemas.transport import LivelinessEvent, Message
+    from launcher.roles import BATCH_MAX
+
+    system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
+    limits = system.limits()
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
+                           deadline_s=1.0)
+    node.start()
+    for i in system.agent_ids:
+        node.handle(LivelinessEvent(keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, i), True))
+    m = Measurement(0, 0.0, np.zeros(limits.n_obs), np.zeros(limits.n_inputs), None)
+    node.handle(Message(keys.measurement(keys.DEFAULT_NAMESPACE), m.encode()))
+    prop = Proposal(agent_id=2, k=0, p=1, U=np.zeros((limits.agent_inputs(2), limits.n_moves)),
+                    cost=1.0, status="SOLVED", solver_iterations=1, solve_time_s=1e-4)
+    flood = [Message(keys.proposal(keys.DEFAULT_NAMESPACE, 2), prop.encode())] * 10000
+    decodes = []
+    decode = node.rejects.decode
+    node.rejects.decode = lambda *a, **kw: decodes.append(1) or decode(*a, **kw)
+    for start in range(0, len(flood), BATCH_MAX):
+        node.handle_batch(flood[start:start + BATCH_MAX])
+    assert len(decodes) == -(-len(flood) // BATCH_MAX)
+    assert node.superseded == len(flood) - len(decodes)
+    assert set(node.received) == {2} and node.in_step     # taken once, the step goes on
 
 
 def test_an_answer_to_the_probe_that_comes_after_the_next_measurement_still_counts():
