@@ -356,6 +356,18 @@ class AgentAnswered(AgentEvent):
 
 
 @_record
+class AgentRefused(AgentEvent):
+    """Its proposal held numbers its model cannot produce or claims that do not check out
+    (coordinator/admission.py, ``why``): failed for the rest of the run, like a dead agent."""
+    name = "agent-refused"
+    what = "refused: failed"
+    why: str | None = _wire(_text, default=None)
+
+    def describe(self) -> str:
+        return f"agent {self.agent} {self.what}" + (f" ({self.why})" if self.why else "")
+
+
+@_record
 class AgentMissingAtStart(AgentEvent):
     """The ready timeout passed without its token: the run starts without it (or not)."""
     name = "agent-missing-at-start"
@@ -432,7 +444,7 @@ class UnknownEvent(Event):
 
 
 EVENTS: dict[str, type[Event]] = {cls.name: cls for cls in (
-    AgentAlive, AgentDead, AgentLate, AgentAnswered, AgentMissingAtStart,
+    AgentAlive, AgentDead, AgentLate, AgentAnswered, AgentRefused, AgentMissingAtStart,
     CoordinatorLost, CoordinatorBack, NotReady, StartedWithoutAgents)}
 RECORDS: dict[tuple[str, str], type[Record]] = {
     (cls.role, cls.kind): cls for cls in (PlantStep, CoordinatorStep, CoordinatorIteration)}

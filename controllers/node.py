@@ -86,7 +86,7 @@ class AgentNode:
     """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
 
     def __init__(self, transport, agent_id: int, mpc: LocalMPC, observer, limits: Limits,
-                 *, namespace: str = keys.DEFAULT_NAMESPACE):
+                 *, namespace: str = keys.DEFAULT_NAMESPACE, lie_from: int | None = None):
         self.bus = transport
         self.id = int(agent_id)
         self.mpc = mpc
@@ -109,6 +109,7 @@ class AgentNode:
         self._uncommitted = None     # (prior, ν) of the last measurement, committed later
         self.proposals_sent = 0
         self.failed_solves = 0
+        self.lie_from = lie_from     # the --lie drill: crafted proposals from this step on
         self._token = None
         self._key_meas = keys.measurement(namespace)
         self._key_acc = keys.accepted(namespace)
@@ -229,6 +230,9 @@ class AgentNode:
                        solve_time_s=prop.solve_time_s, grad=prop.grad, gd=prop.gd,
                        cost_accepted=prop.cost_accepted, gshift=prop.gshift,
                        ext=prop.ext, gext=prop.gext)
+        if self.lie_from is not None and acc.k >= self.lie_from:
+            s = self.mpc.settings
+            msg = crafted_proposal(msg, acc.U, self.mpc.own_ids, s.u_min, s.u_max)
         self.bus.publish(self._key_prop, msg.encode())
         self.proposals_sent += 1
 
@@ -236,6 +240,26 @@ class AgentNode:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+
+
+def crafted_proposal(honest: Proposal, U: np.ndarray, own_ids: np.ndarray, u_min: float,
+                     u_max: float) -> Proposal:
+    """The ``--lie`` drill's insider: agent i's key answering the accepted U (m, Nu) with its
+    own actuators and an extended-block direction ``ext`` over every actuator at the bound
+    farthest from U, ``gext`` = 0 (a move that looks free), and a finite huge own gradient
+    pointing there (1e300: the combination's products overflow); ``cost_accepted`` is the
+    honest one, so the subspace rule takes the proposal (docs/runtime.md, threat model)."""
+    far = np.where(U >= 0.5 * (u_min + u_max), u_min, u_max)
+    own = far[own_ids]
+    grad = -1e300 * np.sign(own - U[own_ids])
+    return Proposal(agent_id=honest.agent_id, k=honest.k, p=honest.p, U=own, cost=honest.cost,
+                    status="SOLVED", solver_iterations=honest.solver_iterations,
+                    solve_time_s=honest.solve_time_s, grad=grad,
+                    gd=None if honest.gd is None else np.zeros_like(honest.gd),
+                    cost_accepted=honest.cost_accepted,
+                    gshift=None if honest.gd is None else np.zeros((U.shape[0], U.shape[1])),
+                    ext=None if honest.gd is None else far - U,
+                    gext=None if honest.gd is None else np.zeros_like(U))
 
 
 def _same_input(expected: np.ndarray | None, applied: np.ndarray | None, ids) -> bool:

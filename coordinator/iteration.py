@@ -136,7 +136,11 @@ class Combiner:
         is the agent's message, bus_schemas.messages.Proposal, or for rules that need only the
         trajectory an (m_i, Nu) array). Agents without a proposal keep U_i^{p−1}."""
         self.p += 1
+        before = self.U.copy()
         rho, self.converged = self._combine(proposals)
+        if not np.isfinite(self.U).all():         # never a non-finite or out-of-box iterate,
+            self.U, self.converged = before, False   # whatever a proposal held
+        np.clip(self.U, self.u_min, self.u_max, out=self.U)
         self.residual = max(rho.values(), default=0.0)
         return Combination(self.U.copy(), rho, self.p >= self.pmax or self.converged)
 

@@ -36,9 +36,10 @@ from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Proposal, RejectCounter,
                                   StaleFilter)
 from bus_schemas.telemetry import (AgentAlive, AgentAnswered, AgentDead, AgentEvent, AgentLate,
-                                   AgentMissingAtStart, CoordinatorIteration, CoordinatorStep,
-                                   StepRecord)
+                                   AgentMissingAtStart, AgentRefused, CoordinatorIteration,
+                                   CoordinatorStep, StepRecord)
 from bus_schemas.transport import LivelinessEvent, Message
+from coordinator.admission import Admission
 from coordinator.iteration import Combiner
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,7 @@ class CoordinatorNode:
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
                  now=time.perf_counter, steps: int | None = None,
                  step_budget_s: float | None = None, ready_timeout_s: float = 60.0,
-                 adaptive_deadline: bool = False):
+                 adaptive_deadline: bool = False, admission: Admission | None = None):
         self.bus = transport
         self.it = iteration
         self.limits = limits
@@ -70,6 +71,12 @@ class CoordinatorNode:
         self.finished = False
         self.rejects = RejectCounter("coordinator")
         self.superseded = 0                      # proposals not decoded: a newer one came
+        # an authenticated proposal is checked before the combiner sees it (the box only
+        # unless the launcher hands the shared model's bounds); a refused agent has failed
+        self.admission = admission if admission is not None else Admission(
+            iteration.agent_inputs, iteration.n_moves, iteration.u_min, iteration.u_max)
+        self.failed: set = set()                 # agents refused: out for the rest of the run
+        self.refusals: dict = {}                 # {agent id: why}
         self.fresh = StaleFilter()
         self.tokens: set = set()                 # agent ids with a live token
         self.k = -1
@@ -103,6 +110,7 @@ class CoordinatorNode:
         # the proposal key of every agent of the run, parsed once (hot path: 1 lookup per proposal)
         self._proposal_sender = {keys.proposal(namespace, i): i for i in self.it.agents}
         self._live_mask = np.ones(len(self.it.agents), dtype=bool)
+        self._asked = None                       # the U^{p−1} last broadcast
         self._pending_iteration = None           # (k, the step's last iteration record),
                                                  # published after the command (`_finish`)
 
@@ -267,10 +275,27 @@ class CoordinatorNode:
                         "policy)", i, 1e3 * (self.deadline_s or self.step_budget_s or 0.0),
                         self.k, self.it.p + 1, self.it.plan_steps)
 
+    def _refuse(self, i: int, why) -> None:
+        """Agent i sent what its model cannot produce (coordinator/admission.py): failed for the
+        rest of the run, its actuators at the failure policy at once, like a dead agent's."""
+        self.expected.discard(i)
+        for kept in (self.received, self.costs, self.solve_times):
+            kept.pop(i, None)
+        self.failed.add(i)
+        self.suspended.discard(i)
+        self.refusals[i] = str(why)
+        self.it.drop_agent(i)
+        ev = AgentRefused(agent=int(i), k=int(self.k), in_step=self.in_step, wall_s=time.time(),
+                          why=str(why)[:200])
+        self.events.append(ev.to_record())
+        self.bus.publish(self._key_tel, ev.to_message(max(self.k, 0)).encode())
+        log.error("agent %d refused at step %d, iteration %d: %s; failed for the rest of the run "
+                  "(its actuators follow the failure policy)", i, self.k, self.it.p + 1, why)
+
     def _following(self) -> set:
         """Suspended agents whose token stays, within ``plan_steps`` of the step they missed:
         their rows keep their last plan (docs/design.md section 6, failures)."""
-        return {i for i in self.suspended & self.tokens
+        return {i for i in (self.suspended & self.tokens) - self.failed
                 if self.k - self._late_since.get(i, self.k) < self.it.plan_steps}
 
     def _on_measurement(self, meas: Measurement) -> None:
@@ -279,8 +304,10 @@ class CoordinatorNode:
             return
         self.k = meas.k
         self.t_meas = self._now()
-        live = {i: (i in self.tokens and i not in self.suspended) for i in self.it.agents}
-        self._probe = self.tokens & self.suspended    # asked in U^0, never waited for
+        live = {i: (i in self.tokens and i not in self.suspended and i not in self.failed)
+                for i in self.it.agents}
+        self._probe = (self.tokens & self.suspended) - self.failed   # asked, never waited for
+        self.admission.new_step()
         U0 = self.it.start_step(meas.k, live, self._following())
         self.expected = {i for i, ok in live.items() if ok}
         # a step the budget ended mid-iteration leaves that iteration's proposals: not this one's
@@ -302,6 +329,8 @@ class CoordinatorNode:
         if sender != prop.agent_id:
             self.rejects.reject(_Mismatch(), key)
             return
+        if sender in self.failed:
+            return                            # refused once: not heard again in this run
         if sender in self.suspended:
             # it answered this step's probe, or the previous step's (a busy host: with every
             # agent suspended a step ends at once, before any answer can come): live next step
@@ -324,6 +353,10 @@ class CoordinatorNode:
         if not self.in_step or len(self.received) < len(self.expected) \
                 or not self.expected <= self.received.keys():
             return
+        for i in sorted(self.received):       # against the U^{p−1} the agents were sent
+            why = self.admission.refusal(i, self.received[i], self._asked, self.it.previous)
+            if why is not None:
+                self._refuse(i, why)
         U, rho, done = self.it.combine(self.received)
         now = self._now()
         rho_max = max(rho.values(), default=0.0)
@@ -369,6 +402,7 @@ class CoordinatorNode:
         for j, i in enumerate(self.it.agents):
             live[j] = self.it.live[i] or (i in self._probe and not done)
         self._probe = set()                      # only the step's first Accepted asks them
+        self._asked = U                          # U^{p−1} of the next proposals (admission)
         self.t_iter = self._now()
         self.bus.publish(self._key_acc,
                          Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())

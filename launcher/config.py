@@ -376,6 +376,11 @@ class RunConfig:
     hang: tuple = option((), "freeze agent I (SIGSTOP) before step K until the run ends: a hung "
                          "agent whose token stays (repeatable)", kind="events", roles=(),
                          metavar="I@K")
+    lie: tuple = option((), "agent I turns insider from step K: its proposals are crafted "
+                        "(a huge finite gradient, the far bound for its own actuators and an "
+                        "extended-block direction that moves every actuator there with a zero "
+                        "product), its key and token its own; the coordinator must refuse it "
+                        "(repeatable)", kind="events", roles=("agent",), metavar="I@K")
     transport: str = option("inproc", "zenoh: one OS process per role; inproc: one process",
                             choices=TRANSPORTS, cli_default="zenoh", roles=())
     clock: str = option("sim", "sim: as fast as the computation allows; realtime: every Ts",
@@ -398,7 +403,7 @@ class RunConfig:
             check_agents(self.scenario, self.agents)
         n_agents = self.n_agents
         for opt, events in (("--kill", self.kill), ("--restart", self.restart),
-                            ("--hang", self.hang)):
+                            ("--hang", self.hang), ("--lie", self.lie)):
             if events and self.controller not in ("dmpc", "cmpc"):
                 raise ConfigError(f"{opt}: needs an MPC controller, not {self.controller}")
             for ev in events:
@@ -432,6 +437,11 @@ class RunConfig:
                                 impulse_step=self.impulse_at, impulse_ns=self.impulse,
                                 target_step=self.target_step_at,
                                 target_scale=self.target_scale)
+
+    def lie_from(self, agent: int) -> int | None:
+        """The step from which agent ``agent`` sends crafted proposals (``--lie I@K``), or None."""
+        steps = [ev.step for ev in self.lie if ev.agent == agent]
+        return min(steps) if steps else None
 
     @property
     def shared_cost(self) -> bool:

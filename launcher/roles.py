@@ -556,7 +556,8 @@ def coordinator_main(args) -> int:
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
                            step_budget_s=_step_budget(cfg),
                            ready_timeout_s=ready_timeout(cfg),
-                           adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None)
+                           adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None,
+                           admission=system.make_admission())
     node.allow_missing = cfg.allow_missing
     _settle_memory()
     node.start()
@@ -590,7 +591,7 @@ def agent_main(args) -> int:
     transport = _open(bus_opts, "agent")
     transport.watch_liveliness(keys.alive_all(bus_opts.namespace))
     node = AgentNode(transport, args.id, mpc, observer, system.limits(),
-                     namespace=bus_opts.namespace)
+                     namespace=bus_opts.namespace, lie_from=cfg.lie_from(args.id))
     _settle_memory()
     node.start()
     others = _Presence(f"agent {args.id}", {

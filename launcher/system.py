@@ -19,13 +19,14 @@ import numpy as np
 
 from bus_schemas.messages import Limits
 
-from controllers.mpc import LocalMPC, MPCSettings, cost_matrices, cost_weights
+from controllers.mpc import LocalMPC, MPCSettings, cost_matrices, cost_weights, extended_block
 from controllers.estimator import TruthEstimator
 from controllers.node import Observer
 from controllers.prediction import prediction_matrices
 from controllers.reduced_model import (PredictionModelCache, build_centralized_model,
                                        build_prediction_model)
 from controllers.substructuring import DecompositionTree
+from coordinator.admission import Admission, model_bounds
 from coordinator.iteration import Combiner, make_combiner, shift_map_for, shift_moves_for
 from launcher.config import ConfigError, RunConfig
 from plant.modal import MODAL_MAX_DOFS, ModalPlant
@@ -171,6 +172,22 @@ class System:
         if self._plant_model is None:
             self._plant_model = run_plant_model(self.cfg, self.model)
         return self._plant_model
+
+    def make_admission(self, seed: int | None = None) -> Admission:
+        """The coordinator's admission of proposals (coordinator/admission.py): with the shared
+        cost of the subspace rule, the bounds of its Hessian G (every agent's model is the
+        centralized one) and each agent's extended block; otherwise U_i*'s box only."""
+        nm = self.settings.n_moves
+        kw = dict(agent_inputs=self.agent_inputs, n_moves=nm, u_min=self.model.u_min,
+                  u_max=self.model.u_max, seed=seed)
+        if self.cfg.combine_rule != "subspace":
+            return Admission(**kw)
+        G = self.make_mpc(self.agent_ids[0]).G
+        every = np.arange(self.model.n_inputs)
+        blocks = {i: extended_block(G, (rows[:, None] * nm + np.arange(nm)).ravel(), every, nm,
+                                    self.settings.overlap)
+                  for i, rows in self.agent_inputs.items()}
+        return Admission(**kw, bounds=model_bounds(G, blocks, self.model.n_inputs))
 
     def make_plant(self) -> Plant:
         """The plant simulator of the run (`make_run_plant` on `plant_model`)."""
