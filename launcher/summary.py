@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from bus_schemas.telemetry import AgentDead, AgentLate
+from bus_schemas.telemetry import AgentDead, AgentLate, AgentRefused
 from launcher import paper
 
 
@@ -62,6 +62,8 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
         "absent_agent_steps": absent_agent_steps(steps),
         "late_agents": late_agents_report(agent_events),
         "late_agent_events": sum(e["event"] == AgentLate.name for e in agent_events),
+        "refused_agents": [{"id": int(e["agent"]), "step": int(e["k"]), "why": e.get("why")}
+                           for e in agent_events if e["event"] == AgentRefused.name],
         "voltage_min_v": float(np.min(u)),
         "voltage_max_v": float(np.max(u)),
         "rejected_messages": counts,
