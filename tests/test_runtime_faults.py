@@ -174,6 +174,56 @@ elif argv[:1] == ["agent"] and argv[argv.index("--id") + 1] == os.environ.get("C
 '''
 
 
+class _OneItem:
+    """A transport that delivers one item, then nothing."""
+
+    def __init__(self):
+        self.items = ["an item"]
+
+    def receive(self, timeout):
+        return self.items.pop() if self.items else None
+
+
+class _Raises:
+    def handle(self, item):
+        raise RuntimeError("the node cannot take it")
+
+    def tick(self, now):
+        pass
+
+
+def test_the_loop_of_a_role_that_raises_returns_crashed_with_the_error():
+    import argparse
+
+    from launcher import roles
+
+    args = argparse.Namespace(parent_pid=None, idle_timeout=30.0, role="coordinator")
+    stop = argparse.Namespace(requested=False)
+    why = roles._serve(_OneItem(), _Raises(), stop, args, lambda: False)
+    assert why == roles.CRASHED
+    assert roles.LOOP_STATS["error"] == "RuntimeError: the node cannot take it"
+
+
+@pytest.mark.parametrize("error, code, words", [
+    ("RuntimeError('a bug')", 1, "RuntimeError: a bug"),
+    ("ResultsWriteError('/x/plant.npz', 28, 'no space left on the device')", 4,
+     "launch.py plant: error: cannot write /x/plant.npz: no space left on the device (ENOSPC)")])
+def test_a_role_ends_at_once_whatever_its_main_raises(error, code, words):
+    """`_role_entry`: the process ends (os._exit, so no thread of Zenoh's can keep it) with
+    exit code 1 for an unhandled error, 4 for a file it could not write (one line)."""
+    prog = ("import argparse, threading, time\n"
+            "from launcher.roles import _role_entry\n"
+            "from launcher.results import ResultsWriteError\n"
+            "threading.Thread(target=time.sleep, args=(600,)).start()   # a non-daemon thread\n"
+            f"def main(args):\n    raise {error}\n"
+            "_role_entry(main)(argparse.Namespace(role='plant'))\n")
+    p = subprocess.run([sys.executable, "-c", prog], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == code, p.stderr
+    assert words in p.stderr, p.stderr
+
+
+@pytest.mark.slow
 def test_a_crashed_role_exits_with_its_files_and_the_others_go_on(tmp_path):
     """Agent 2's loop raises at step 3, the coordinator's at step 6 (an error injected through
     sitecustomize in those processes only): each writes its files and exits at once, so the
