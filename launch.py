@@ -39,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=PROG,
         description="Physics-guided distributed MPC of a smart antenna reflector. "
-                    f"With no COMMAND the command is run; options without a command are "
-                    f"options of run ({PROG} --steps 50 = {PROG} run --steps 50).",
+                    f"With no COMMAND, {PROG} runs `run` (the main job: DMPC on the paper "
+                    f"scenario, 6 agents); options given without a command are options of run "
+                    f"({PROG} --steps 50 = {PROG} run --steps 50).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -135,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["run", *argv]                 # the main job, and its options
     args = parser.parse_args(argv)
+    args.prog = PROG                          # the handlers' messages name the program
     from bus_schemas.zenoh_transport import BusConfigError
     from launcher.config import ConfigError
     from plant.model import ModelFormatError

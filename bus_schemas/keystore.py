@@ -287,7 +287,7 @@ def keys_main(args) -> int:
     try:
         ks = create_keystore(args.out, args.agents, hosts=tuple(args.host), days=args.days)
     except (KeystoreError, OSError) as e:
-        print(f"launch.py keys: error: {e}", file=sys.stderr)
+        print(f"{getattr(args, 'prog', 'launch.py')} keys: error: {e}", file=sys.stderr)
         return 2
     print(f"keystore {ks.path}: CA and {len(ks.roles)} role certificates "
           f"({', '.join(ks.roles)}), valid {args.days} days")

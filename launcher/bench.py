@@ -16,6 +16,10 @@ Sections, in this order (each one's failure is recorded in the output, not raise
   realtime      clock realtime, Ts = 0.02 s, 1000 steps (quick: 50) over Zenoh: deadline
                 misses and the measurement → command latency distribution
 
+`bench --quick`, a user's measure of their own machine (about a minute on a quiet 2-core one):
+bus, distributed (20 steps), solver and realtime (50 steps); the TLS cost, across-hosts and
+scaling sections are recorded as skipped. The headline table is printed at the end.
+
 Writes ``DIR/bench.json`` (every figure; keys listed in `REQUIRED_KEYS`) and ``DIR/bench.md``
 (a table with the goals beside). Progress lines go to stderr.
 """
@@ -32,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from launcher.prog import INVOCATION
 from launcher.results import role_cpu  # the role logs' CPU per step (bench_scaling uses it too)
 
 REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "converged_fraction",
@@ -302,7 +307,6 @@ def section_tls(quick: bool, model, run_dir: Path, secure: dict) -> dict:
 
 def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     """Run every section, write DIR/bench.json and DIR/bench.md, return the result dict."""
-    from benchmarks import bench_scaling
     from launcher.config import RunConfig
     from launcher.system import load_run_model
 
@@ -316,7 +320,7 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res: dict = {"quick": quick, "cores": os.cpu_count(), "cores_usable": affinity,
                  "machine": {"platform": platform.platform(), "python": platform.python_version(),
                              "load_avg_start": list(os.getloadavg())},
-                 "command": "python launch.py bench" + (" --quick" if quick else ""),
+                 "command": f"{INVOCATION} bench" + (" --quick" if quick else ""),
                  "started": time.strftime("%Y-%m-%d %H:%M:%S"), "sections": {}}
 
     progress("bus floor: Zenoh ping-pong between two processes")
@@ -353,25 +357,10 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["overhead_ratio"] = dist.get("overhead_ratio")
     res["distributed_transport"] = dist.get("transport")
 
-    progress("TLS cost: the same run with --insecure (plain TCP, no ACL)")
-    try:
-        tls = section_tls(quick, model, out / "insecure-run", dist)
-        if tls.get("available"):
-            progress(f"TLS cost: step median {tls['tls_step_ms']['median']:.2f} ms with TLS, "
-                     f"{tls['insecure_step_ms']['median']:.2f} ms without "
-                     f"({tls['cost_pct_median']:+.1f} %)")
-    except Exception as e:  # noqa: BLE001
-        tls = _error(e)
-        progress(f"TLS cost failed: {tls['error']}")
-    res["sections"]["tls"] = tls
-
-    progress("across hosts: the distributed step with the roles in two network namespaces")
-    try:                                  # benchmarks/bench_hosts.py (issue 13)
-        from benchmarks import bench_hosts
-
-        res["sections"]["hosts"] = bench_hosts.run(20 if quick else 200, out / "hosts-runs")
-    except Exception as e:  # noqa: BLE001
-        res["sections"]["hosts"] = _error(e)
+    if quick:            # a user's measure of their machine: the headline figures only
+        _skip_for_quick(res, progress)
+    else:
+        _run_wider_sections(res, model, dist, out, progress)
 
     progress("solver: box QP vs DAQP / OSQP")
     try:
@@ -387,31 +376,6 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                                               "time_us_p99", "max_abs_diff")}
                      for row in sol["rows"]]
     res["solver_speed_ratio_vs_library"] = sol["ratio"].get("ratio")
-
-    progress("scaling in agents: 6, 12, 24 agents (one child process each)")
-    try:
-        agents = bench_scaling.run_agents(quick, progress=progress, run_root=out)
-    except Exception as e:  # noqa: BLE001
-        agents = {**_error(e), "available": False, "rows": []}
-    res["sections"]["scaling_agents"] = agents
-    res["scaling_agents"] = [
-        {k: r.get(k) for k in ("agents", "scenario", "step_ms_median", "step_ms_p99",
-                               "iterations_mean", "steps", "transport", "dofs", "n_inputs",
-                               "n_obs", "error") if k in r}
-        | {"inproc_step_ms_median": r.get("inproc", {}).get("step_ms_median")}
-        for r in agents["rows"]]
-    res["scaling_agents_available"] = agents["available"]
-
-    progress("scaling in model size (one child process per mesh)")
-    try:
-        rows_d = bench_scaling.run_dofs(quick, progress=progress)
-    except Exception as e:  # noqa: BLE001
-        rows_d = [_error(e)]
-    res["sections"]["scaling_dofs"] = rows_d
-    res["scaling_dofs"] = [{k: r.get(k) for k in ("divisions", "dofs", "build_s", "peak_mib",
-                                                  "plant_step_ms", "step_ms_median",
-                                                  "retained_dofs_per_agent", "iterations_mean",
-                                                  "error") if k in r} for r in rows_d]
 
     progress(f"real time: clock realtime, Ts = 0.02 s, {50 if quick else 1000} steps")
     try:
@@ -438,6 +402,69 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     (out / "bench.md").write_text(format_markdown(res))
     progress(f"wrote {out / 'bench.json'} and {out / 'bench.md'} ({res['wall_s']:.0f} s)")
     return res
+
+
+
+#: the sections `bench --quick` leaves out (a few minutes of Zenoh runs each)
+WIDER_SECTIONS = ("tls", "hosts", "scaling_agents", "scaling_dofs")
+
+
+def _skip_for_quick(res: dict, progress) -> None:
+    """`bench --quick`: the wider sections recorded as skipped (their keys empty)."""
+    for name in WIDER_SECTIONS:
+        res["sections"][name] = {"skipped": True, "note": "not in --quick (`bench` runs it)"}
+    res["scaling_agents"], res["scaling_dofs"], res["scaling_agents_available"] = [], [], False
+    progress("--quick: the TLS cost, across hosts and scaling are left out (`bench` runs them)")
+
+
+def _run_wider_sections(res: dict, model, dist: dict, out: Path, progress) -> None:
+    """The full bench's TLS cost, across-hosts and scaling sections, into ``res``."""
+    from benchmarks import bench_scaling
+
+    progress("TLS cost: the same run with --insecure (plain TCP, no ACL)")
+    try:
+        tls = section_tls(False, model, out / "insecure-run", dist)
+        if tls.get("available"):
+            progress(f"TLS cost: step median {tls['tls_step_ms']['median']:.2f} ms with TLS, "
+                     f"{tls['insecure_step_ms']['median']:.2f} ms without "
+                     f"({tls['cost_pct_median']:+.1f} %)")
+    except Exception as e:  # noqa: BLE001
+        tls = _error(e)
+        progress(f"TLS cost failed: {tls['error']}")
+    res["sections"]["tls"] = tls
+
+    progress("across hosts: the distributed step with the roles in two network namespaces")
+    try:                                  # benchmarks/bench_hosts.py (issue 13)
+        from benchmarks import bench_hosts
+
+        res["sections"]["hosts"] = bench_hosts.run(200, out / "hosts-runs")
+    except Exception as e:  # noqa: BLE001
+        res["sections"]["hosts"] = _error(e)
+
+    progress("scaling in agents: 6, 12, 24 agents (one child process each)")
+    try:
+        agents = bench_scaling.run_agents(False, progress=progress, run_root=out)
+    except Exception as e:  # noqa: BLE001
+        agents = {**_error(e), "available": False, "rows": []}
+    res["sections"]["scaling_agents"] = agents
+    res["scaling_agents"] = [
+        {k: r.get(k) for k in ("agents", "scenario", "step_ms_median", "step_ms_p99",
+                               "iterations_mean", "steps", "transport", "dofs", "n_inputs",
+                               "n_obs", "error") if k in r}
+        | {"inproc_step_ms_median": r.get("inproc", {}).get("step_ms_median")}
+        for r in agents["rows"]]
+    res["scaling_agents_available"] = agents["available"]
+
+    progress("scaling in model size (one child process per mesh)")
+    try:
+        rows_d = bench_scaling.run_dofs(False, progress=progress)
+    except Exception as e:  # noqa: BLE001
+        rows_d = [_error(e)]
+    res["sections"]["scaling_dofs"] = rows_d
+    res["scaling_dofs"] = [{k: r.get(k) for k in ("divisions", "dofs", "build_s", "peak_mib",
+                                                  "plant_step_ms", "step_ms_median",
+                                                  "retained_dofs_per_agent", "iterations_mean",
+                                                  "error") if k in r} for r in rows_d]
 
 
 def _jsonable(o):
@@ -602,8 +629,35 @@ def format_markdown(res: dict) -> str:
                          f"= {rr[p]['ratio']:.2f}.")
         L.append("")
 
-    L += ["## Scaling in agents", ""]
     agents = s.get("scaling_agents", {})
+    if agents.get("skipped"):
+        L += ["## Scaling", "", f"Not measured: {agents['note']}.", ""]
+    else:
+        L += _scaling_markdown(res, agents)
+    L += ["## Real time", ""]
+    if rt.get("available"):
+        lat, cl = rt["command_latency_ms"], rt["coordinator_step_ms"]
+        h = rt["latency_histogram_ms"]
+        L += [f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
+              f"{rt['deadline_misses']} deadline misses (steps whose own command was not there "
+              f"at the tick), {rt.get('late_commands')} commands ignored by the plant (stale). "
+              f"Plant-side latency (measurement published → command of that step received, "
+              f"n = {lat['n']}): median {_f(lat['median'])} ms, "
+              f"p99 {_f(lat['p99'])} ms. Coordinator step (measurement received → command sent, "
+              f"every step): median {_f(cl['median'])} ms, p99 {_f(cl['p99'])} ms, "
+              f"max {_f(cl['max'])} ms.", "",
+              "| latency ms | " + " | ".join(f"≥ {e:g}" for e in h["edges"]) + " |",
+              "|---|" + "---:|" * len(h["edges"]),
+              "| plant | " + " | ".join(str(c) for c in h["plant"]) + " |",
+              "| coordinator | " + " | ".join(str(c) for c in h["coordinator"]) + " |", ""]
+    else:
+        L += [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
+    return "\n".join(L) + "\n"
+
+
+def _scaling_markdown(res: dict, agents: dict) -> list:
+    """bench.md's scaling sections (agents, model size)."""
+    L = ["## Scaling in agents", ""]
     if agents.get("error"):
         L += [f"Failed: {agents['error']}.", ""]
     L += ["Scenarios paper, paper12, paper24 (each sector split into 1, 2, 4 subsystems of 5 "
@@ -633,25 +687,7 @@ def format_markdown(res: dict) -> str:
             L.append(f"| {r['divisions']} | {r['dofs']} | {r['retained_dofs_per_agent']} | "
                      f"{r['build_s']:.2f} | {r['peak_mib']:.0f} | {r['plant_step_ms']:.2f} | "
                      f"{r['step_ms_median']:.2f} |")
-    L += ["", "## Real time", ""]
-    if rt.get("available"):
-        lat, cl = rt["command_latency_ms"], rt["coordinator_step_ms"]
-        h = rt["latency_histogram_ms"]
-        L += [f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
-              f"{rt['deadline_misses']} deadline misses (steps whose own command was not there "
-              f"at the tick), {rt.get('late_commands')} commands ignored by the plant (stale). "
-              f"Plant-side latency (measurement published → command of that step received, "
-              f"n = {lat['n']}): median {_f(lat['median'])} ms, "
-              f"p99 {_f(lat['p99'])} ms. Coordinator step (measurement received → command sent, "
-              f"every step): median {_f(cl['median'])} ms, p99 {_f(cl['p99'])} ms, "
-              f"max {_f(cl['max'])} ms.", "",
-              "| latency ms | " + " | ".join(f"≥ {e:g}" for e in h["edges"]) + " |",
-              "|---|" + "---:|" * len(h["edges"]),
-              "| plant | " + " | ".join(str(c) for c in h["plant"]) + " |",
-              "| coordinator | " + " | ".join(str(c) for c in h["coordinator"]) + " |", ""]
-    else:
-        L += [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
-    return "\n".join(L) + "\n"
+    return L + [""]
 
 
 def default_bench_dir() -> Path:
@@ -662,9 +698,20 @@ def bench(args) -> int:
     """CLI handler of `launch.py bench [--quick] [--out DIR]`."""
     out = Path(args.out) if args.out else default_bench_dir()
     res = run_bench(bool(args.quick), out)
+    from launcher.prog import PROG
+
     missing = [k for k in REQUIRED_KEYS if k not in res]
     if missing:
-        print(f"launch.py bench: missing keys {missing}", file=sys.stderr)
+        print(f"{PROG} bench: missing keys {missing}", file=sys.stderr)
         return 1
-    print(f"bench results: {out / 'bench.json'}, {out / 'bench.md'}")
+    print(headline_table(format_markdown(res)))
+    print(f"\nbench results: {out / 'bench.json'}, {out / 'bench.md'} (every section)")
     return 0
+
+
+def headline_table(markdown: str) -> str:
+    """bench.md's first lines: the title, the machine, and the table of figures with goals."""
+    lines = markdown.splitlines()
+    end = next((i for i, line in enumerate(lines) if i > 4 and line.startswith("|")
+                and not (lines[i + 1:i + 2] or [""])[0].startswith("|")), len(lines) - 1)
+    return "\n".join(lines[:end + 1])

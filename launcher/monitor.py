@@ -681,10 +681,11 @@ def _check_duration(duration: float | None) -> float | None:
 
 def no_run_text(namespace: str | None) -> str:
     from launcher.local_runs import runs_dir
+    from launcher.prog import INVOCATION
 
     ns = "" if namespace is None else f" on namespace {namespace!r}"
     return (f"no run{ns} on this machine (none recorded in {runs_dir()}): start one with "
-            "`python launch.py run` (in another terminal), or attach to a run elsewhere with "
+            f"`{INVOCATION} run` (in another terminal), or attach to a run elsewhere with "
             "`monitor --connect tcp/HOST:PORT` (that run started with --listen tcp/0.0.0.0:PORT)")
 
 

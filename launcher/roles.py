@@ -40,6 +40,7 @@ from launcher.cli_args import add_bus_arguments
 from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
                              load_run_config, write_run_config)
 from launcher.results import ResultsWriteError, json_writer, write_files
+from launcher.prog import PROG
 
 ROLES = ("plant", "coordinator", "agent")
 EXIT_CRASHED = 1          # an unhandled error in the role's loop (its files are still written)
@@ -396,10 +397,10 @@ def _role_entry(fn):
         try:
             rc = fn(args)
         except ConfigError as e:
-            _say(f"launch.py {args.role}: error: {e}")
+            _say(f"{PROG} {args.role}: error: {e}")
             rc = 2
         except ResultsWriteError as e:
-            _say(f"launch.py {args.role}: error: {e}")
+            _say(f"{PROG} {args.role}: error: {e}")
             rc = EXIT_NOT_WRITTEN
         except Exception:
             log.exception("%s: unhandled error", args.role)

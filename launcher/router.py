@@ -16,17 +16,19 @@ import signal
 import sys
 import threading
 
+from launcher.prog import PROG
+
 
 def router(args) -> int:
     from bus_schemas.keystore import LAUNCHER
     from bus_schemas.zenoh_transport import BusConfigError, BusOptions, ZenohTransport
 
     if not args.listen:
-        print("launch.py router: error: give --listen EP (where the roles connect)",
+        print(f"{PROG} router: error: give --listen EP (where the roles connect)",
               file=sys.stderr)
         return 2
     if args.keys is None and not args.insecure:
-        print("launch.py router: error: give --keys DIR (the run's keystore) or --insecure",
+        print(f"{PROG} router: error: give --keys DIR (the run's keystore) or --insecure",
               file=sys.stderr)
         return 2
     try:
@@ -37,12 +39,12 @@ def router(args) -> int:
                           connect_timeout_s=args.connect_timeout)
         transport = ZenohTransport(opts)
     except BusConfigError as e:
-        print(f"launch.py router: error: {' '.join(str(e).split())}", file=sys.stderr)
+        print(f"{PROG} router: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"launch.py router: listening on {', '.join(args.listen)} "
+    print(f"{PROG} router: listening on {', '.join(args.listen)} "
           f"({'mutual TLS + ACL' if args.keys else 'INSECURE plain TCP'})", flush=True)
     try:
         while not stop.wait(0.5):

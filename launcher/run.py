@@ -15,6 +15,7 @@ from launcher.config import ConfigError, RunConfig, config_from_args
 from launcher.results import (ResultsWriteError, claim_run_dir, default_run_dir,
                               discard_run_dir, write_run)
 from launcher.summary import collect_summary, plant_report, print_summary
+from launcher.prog import PROG
 
 
 class Interrupted(KeyboardInterrupt):
@@ -240,7 +241,7 @@ def _plot(out) -> None:
     try:
         paths = plot_run(out)
     except ConfigError as e:
-        print(f"launch.py run: no plots: {e}", file=sys.stderr)
+        print(f"{PROG} run: no plots: {e}", file=sys.stderr)
         return
     print(f"plots: {', '.join(str(p) for p in paths)}")
 
@@ -255,7 +256,7 @@ def run(args) -> int:
     from plant.scenario import ScenarioError
 
     def error(e) -> int:
-        print(f"launch.py run: error: {' '.join(str(e).split())}", file=sys.stderr)
+        print(f"{PROG} run: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
     try:
@@ -266,7 +267,7 @@ def run(args) -> int:
     except (ValueError, BusConfigError) as e:       # ConfigError, ScenarioError, --out
         return error(e)
     if cfg.combine_note:
-        print(f"launch.py run: note: {cfg.combine_note}", file=sys.stderr)
+        print(f"{PROG} run: note: {cfg.combine_note}", file=sys.stderr)
     live = show = record = None
     progress = None if args.quiet else _progress_printer()
     on_item = None
@@ -279,7 +280,7 @@ def run(args) -> int:
     stream = None if (args.quiet or live is not None) else sys.stderr
     agents = f"{cfg.n_agents} agents, " if cfg.controller in ("dmpc", "cmpc") else ""
     on_phase = _phase_reporter(record, show, stream, live=live, header=(
-        f"launch.py run: {cfg.controller.upper()}, {agents}{cfg.steps} steps "
+        f"{PROG} run: {cfg.controller.upper()}, {agents}{cfg.steps} steps "
         f"({cfg.transport}); run directory {out_dir}\n"))
     interrupted = False
     try:
@@ -301,7 +302,7 @@ def run(args) -> int:
                 print(f"launch.py run: the run failed: {e}", file=sys.stderr)
                 return error(w)
             print_summary(result[0], out)
-        print(f"launch.py run: the run failed: {e}"
+        print(f"{PROG} run: the run failed: {e}"
               + (f"; the steps done are in {out_dir}" if result is not None else ""),
               file=sys.stderr)
         return 1
@@ -309,7 +310,7 @@ def run(args) -> int:
         summary, records, traj = e.result
         interrupted = True
     except KeyboardInterrupt:
-        print("launch.py run: interrupted before the first step; every role process was "
+        print(f"{PROG} run: interrupted before the first step; every role process was "
               "stopped, nothing to summarize", file=sys.stderr)
         if not existed:
             discard_run_dir(out_dir)
@@ -331,12 +332,12 @@ def run(args) -> int:
     if getattr(args, "plot", False):
         _plot(out)
     if interrupted:
-        print(f"launch.py run: interrupted after step {summary['steps']} of {cfg.steps}; the "
+        print(f"{PROG} run: interrupted after step {summary['steps']} of {cfg.steps}; the "
               f"summary of the steps done is {out / 'summary.json'}", file=sys.stderr)
         return 130
     unplanned = [x for x in summary.get("lost_roles") or () if not x.get("planned")]
     for x in unplanned:        # a role died that no drill asked for: the run dir is complete
-        print(f"launch.py run: the {x['role']} was lost at step {x['step']} (exit code "
+        print(f"{PROG} run: the {x['role']} was lost at step {x['step']} (exit code "
               f"{x.get('exit_code')}), no drill asked for it; see {out / 'logs'}",
               file=sys.stderr)
     lost_names = {x["role"] for x in unplanned}

@@ -30,6 +30,7 @@ from launcher.results import write_text_atomic
 from launcher.summary import collect_summary, plant_report
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
+from launcher.prog import PROG
 
 LAUNCH_PY = Path(__file__).resolve().parent.parent / "launch.py"
 
@@ -318,7 +319,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                 raise RunFailed(f"the plant process exited with {plant_rc} before its first "
                                 f"step; see {run_dir / 'logs' / 'plant.log'}")
         elif plant_rc != 0:
-            print(f"launch.py run: warning: the plant process exited with {plant_rc} after "
+            print(f"{PROG} run: warning: the plant process exited with {plant_rc} after "
                   f"writing its results; see {run_dir / 'logs' / 'plant.log'}", file=sys.stderr)
         children.wait("coordinator", 15.0)
         drain_until = time.monotonic() + 2.0      # the last telemetry still on its way (bounded:

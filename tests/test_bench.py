@@ -116,27 +116,12 @@ def test_bench_quick_writes_every_key(tmp_path):
     if libs:
         assert _finite_pos(res["solver_speed_ratio_vs_library"])
 
-    agents = {r["agents"]: r for r in res["scaling_agents"]}
-    assert set(agents) == {6, 12, 24}
-    assert res["scaling_agents_available"], res["sections"]["scaling_agents"]
-    scen = {6: ("paper", 30), 12: ("paper12", 60), 24: ("paper24", 120)}   # 5 actuators each
-    for a, r in agents.items():
-        assert "error" not in r, r
-        assert (r["scenario"], r["n_inputs"]) == scen[a]
-        assert r["transport"] == "zenoh" and r["steps"] == 5
-        assert _finite_pos(r["step_ms_median"]) and r["step_ms_p99"] >= r["step_ms_median"]
-        assert _finite_pos(r["inproc_step_ms_median"])
-        assert 1.0 <= r["iterations_mean"] <= 15.0
-    assert agents[12]["dofs"] == agents[24]["dofs"] > agents[6]["dofs"]   # the finer mesh
-    rows_a = {r["agents"]: r for r in res["sections"]["scaling_agents"]["rows"]}
-    assert rows_a[24]["actuators_per_agent"] == [5] and rows_a[24]["role_processes"] == 26
-
-    rows = res["scaling_dofs"]
-    assert len(rows) >= 2 and all("error" not in r for r in rows)
-    assert [r["dofs"] for r in rows] == sorted(r["dofs"] for r in rows)
-    for r in rows:
-        for k in ("build_s", "peak_mib", "plant_step_ms", "step_ms_median"):
-            assert _finite_pos(r[k]), (k, r)
+    # --quick leaves the wider sections out, and says so (`bench` runs them)
+    assert res["scaling_agents"] == [] and res["scaling_dofs"] == []
+    for name in ("tls", "hosts", "scaling_agents", "scaling_dofs"):
+        assert res["sections"][name]["skipped"] is True, name
+    assert "| figure | measured | goal | met |" in proc.stdout          # the table, printed
+    assert "step time median" in proc.stdout and str(out / "bench.md") in proc.stdout
 
     rt = res["realtime"]
     assert rt["steps"] == 50, res["sections"]["realtime"]
@@ -151,8 +136,7 @@ def test_bench_quick_writes_every_key(tmp_path):
     for text in ("| figure | measured | goal | met |", "≤ 8.2 ms", "< 20 ms", "≤ 1.5", "≥ 1",
                  "steps stopped by the tolerance", "settling step",
                  "≤ 2×", "deadline misses", "against the same run in sim",
-                 "## Scaling in agents", "| 24 | paper24 |",
-                 "## Scaling in model size"):
+                 "## Scaling", "Not measured: not in --quick"):
         assert text in md, text
     # the real-time rows judge the goals: 1.5 % off the sim's RMS, 1.5 iterations off, is "no"
     off = copy.deepcopy(res)
@@ -164,3 +148,33 @@ def test_bench_quick_writes_every_key(tmp_path):
         assert next(l for l in lines if l.startswith(row)).endswith(f"| {met} |")
         it_row = "| real time: iterations per step, against the same run in sim |"
         assert next(l for l in lines if l.startswith(it_row)).endswith(f"| {met} |")
+
+
+@pytest.mark.slow
+def test_scaling_sections_in_agents_and_model_size(tmp_path):
+    """The full bench's scaling sections in their short form (benchmarks/bench_scaling.py):
+    6, 12 and 24 agents over Zenoh, 5 steps each, and two small meshes."""
+    from benchmarks import bench_scaling
+
+    res = bench_scaling.run_agents(True, progress=lambda line: None, run_root=tmp_path)
+    assert res["available"], res
+    agents = {r["agents"]: r for r in res["rows"]}
+    assert set(agents) == {6, 12, 24}
+    scen = {6: ("paper", 30), 12: ("paper12", 60), 24: ("paper24", 120)}   # 5 actuators each
+    for a, r in agents.items():
+        assert "error" not in r, r
+        assert (r["scenario"], r["n_inputs"]) == scen[a]
+        assert r["transport"] == "zenoh" and r["steps"] == 5
+        assert _finite_pos(r["step_ms_median"]) and r["step_ms_p99"] >= r["step_ms_median"]
+        assert _finite_pos(r["inproc"]["step_ms_median"])
+        assert 1.0 <= r["iterations_mean"] <= 15.0
+    assert agents[12]["dofs"] == agents[24]["dofs"] > agents[6]["dofs"]   # the finer mesh
+    assert agents[24]["actuators_per_agent"] == [5] and agents[24]["role_processes"] == 26
+
+    rows = bench_scaling.run_dofs(True, progress=lambda line: None)
+    assert len(rows) >= 2 and all("error" not in r for r in rows)
+    assert [r["dofs"] for r in rows] == sorted(r["dofs"] for r in rows)
+    for r in rows:
+        for k in ("build_s", "peak_mib", "plant_step_ms", "step_ms_median"):
+            assert _finite_pos(r[k]), (k, r)
+

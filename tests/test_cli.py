@@ -141,12 +141,27 @@ def test_scenario_run_section_sets_defaults_below_the_command_line(tmp_path):
 def test_bare_options_mean_run_and_help_says_so(tmp_path):
     proc = cli("--help")
     assert proc.returncode == 0
-    assert "With no COMMAND the command is run" in " ".join(proc.stdout.split())
+    assert "With no COMMAND, launch.py runs `run` (the main job" in " ".join(proc.stdout.split())
     out = tmp_path / "r"
     proc = cli("--steps", "2", *FAST, "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["steps"] == 2 and s["agents"] == 6 and s["config"]["steps"] == 2
+
+
+def test_the_installed_program_says_its_own_name(tmp_path):
+    """The console script `reflector-dmpc` (sys.argv[0]) names itself in help and messages."""
+    code = ("import sys; sys.argv[0] = '/usr/local/bin/reflector-dmpc'; import launch; "
+            "sys.exit(launch.main(sys.argv[1:]))")
+    for args, needle in ((("run", "--agents", "7", "--transport", "inproc", "--quiet"),
+                          "reflector-dmpc run: error: --agents 7"),
+                         (("experiment", "table3", "--steps", "0", "--out", str(tmp_path)),
+                          "reflector-dmpc experiment: error"),
+                         (("--help",), "With no COMMAND, reflector-dmpc runs `run`")):
+        proc = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True,
+                              text=True, timeout=120)
+        text = " ".join((proc.stdout + proc.stderr).split())
+        assert needle in text and "launch.py" not in text.replace("launch.py run --help", ""), text
 
 
 def test_progress_lines_show_the_startup_when_piped(tmp_path):

@@ -48,6 +48,7 @@ from launcher.experiments.table3 import exp_table3
 from launcher.experiments.table4 import exp_table4
 from launcher.experiments.table5 import exp_table5
 from launcher.experiments.table6 import exp_table6
+from launcher.prog import PROG
 
 __all__ = ["EXPERIMENTS", "NAMES", "ExperimentError", "ExperimentResult", "Options",
            "cooperative_iteration_study", "experiment", "result_markdown", "run_experiments",
@@ -108,7 +109,7 @@ def experiment(args) -> int:
     try:
         run_experiments([args.name], options)
     except (ConfigError, ExperimentError) as e:
-        print(f"launch.py experiment: error: {e}", file=sys.stderr)
+        print(f"{PROG} experiment: error: {e}", file=sys.stderr)
         return 2
     print(f"results in {out}")
     return 0
