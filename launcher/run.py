@@ -299,7 +299,7 @@ def run(args) -> int:
             try:
                 out = write_run(out_dir, *result)
             except ResultsWriteError as w:
-                print(f"launch.py run: the run failed: {e}", file=sys.stderr)
+                print(f"{PROG} run: the run failed: {e}", file=sys.stderr)
                 return error(w)
             print_summary(result[0], out)
         print(f"{PROG} run: the run failed: {e}"
@@ -321,7 +321,7 @@ def run(args) -> int:
         if record is not None:
             record.remove()
     for line in summary.get("results_not_written") or ():     # a role that found the disk full
-        print(f"launch.py run: error: {line}", file=sys.stderr)
+        print(f"{PROG} run: error: {line}", file=sys.stderr)
     try:
         out = write_run(out_dir, summary, records, traj)
     except ResultsWriteError as e:       # a full disk or read-only file system: named, exit 2
@@ -343,6 +343,6 @@ def run(args) -> int:
     lost_names = {x["role"] for x in unplanned}
     crashed = [c for c in summary.get("crashed_roles") or () if c["role"] not in lost_names]
     for c in crashed:          # its loop raised: it wrote its files and exited (the others went on)
-        print(f"launch.py run: the {c['role']} crashed ({c.get('error')}); see "
+        print(f"{PROG} run: the {c['role']} crashed ({c.get('error')}); see "
               f"{out / 'logs' / (c['role'] + '.log')}", file=sys.stderr)
     return 1 if unplanned or crashed else 0
