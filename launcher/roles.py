@@ -511,19 +511,27 @@ def plant_main(args) -> int:
         t_end = time.monotonic() + 0.5
         while time.monotonic() < t_end and transport.receive(0.05) is not None:
             pass
-    log.info("plant stops: %s at step %d", why, node.plant.k)
+    traj = node.trajectory()
+    rms = [float(traj["rms_m"][0]), float(traj["rms_m"][-1])] if len(traj["rms_m"]) else [None] * 2
+    if args.parent_pid is None and why != "not-ready":     # started by hand: its own directory
+        from launcher.hand_run import run_directory
+
+        args.out = str(run_directory(args.out))
+    log.info("plant stops: %s at step %d%s%s", why, node.plant.k,
+             "" if rms[0] is None else f"; RMS {1e6 * rms[0]:.2f} → {1e6 * rms[1]:.2f} µm",
+             f"; trajectory in {args.out}" if args.out else "")
     out = _out_path(args, "plant.npz")
     if out is not None:
-        trajectory = node.trajectory()
         write_files([(_out_path(args, "plant.json"), json_writer({
-            "why": why, "k": node.plant.k, "rejected": node.rejects.counts,
+            "why": why, "k": node.plant.k, "rms_initial_m": rms[0], "rms_final_m": rms[1],
+            "rejected": node.rejects.counts,
             "ignored_commands": node.ignored_commands,
             "rejected_commands": node.plant.rejected_commands,
             "deadline_misses": node.deadline_misses,
             "command_latency_ms": [1e3 * s for s in node.command_latency_s],
             "events": node.events, "never_joined": never_joined,
             "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS)})),
-            (out, lambda f: np.savez(f, **trajectory))])
+            (out, lambda f: np.savez(f, **traj))])
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -560,10 +568,19 @@ def coordinator_main(args) -> int:
                            adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None,
                            admission=system.make_admission())
     node.allow_missing = cfg.allow_missing
+    served, record = node, None
+    if args.parent_pid is None:           # started by hand: it writes the run's directory
+        from bus_schemas.messages import RejectCounter
+        from launcher.hand_run import Watched
+        from launcher.zenoh_run import BusRecord
+
+        record = BusRecord(bus_opts.namespace, system.limits(), RejectCounter("coordinator"))
+        transport.subscribe(keys.telemetry(bus_opts.namespace))
+        served = Watched(node, bus_opts.namespace, record.fold)
     _settle_memory()
     node.start()
     plant = _Presence("coordinator", {keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant"})
-    why = _serve(transport, node, stop, args,
+    why = _serve(transport, served, stop, args,
                  lambda: node.finished or plant.gone_for_good(), plant.watch)
     if why == "done" and not node.finished:
         why = "plant-gone"
@@ -571,6 +588,14 @@ def coordinator_main(args) -> int:
     if never_joined:
         why = "not-ready"
     log.info("coordinator stops: %s at step %d", why, node.k)
+    if record is not None and why != "not-ready":
+        from launcher.hand_run import await_tail, write_coordinator_run
+
+        await_tail(transport, record, node.k + 1)
+        run_dir = write_coordinator_run(cfg, system, node, record, bus_opts, args.out)
+        if run_dir is not None:
+            args.out = str(run_dir)
+            log.info("coordinator: the run's summary is in %s", run_dir)
     _write_json(_out_path(args, "coordinator.json"), {
         "why": why, "records": node.records, "events": node.events,
         "rejected": node.rejects.counts, "never_joined": never_joined,

@@ -202,23 +202,25 @@ def _live_monitor(namespace: str, cfg: RunConfig):
 def _phase_reporter(record, show, stream, header: str = "", live=None):
     """``on_phase(text, **info)`` of a CLI run: into the local-run record (the monitor reads
     it; ``endpoint=``: where the run's bus is), the live view (``show(text)``), and progress
-    lines on ``stream`` (None: quiet). The first phase prints ``header`` and starts ``live``:
+    lines on ``stream`` (None: quiet); a phase ``counted`` (agents joined k of S) is a line
+    only, the live view and the monitor count the agents themselves. The first phase prints
+    ``header`` and starts ``live``:
     a run that fails before its first phase (an unreachable --connect) prints only its
     error."""
     t0 = time.perf_counter()
     first = [True]
 
-    def on_phase(text, **info):
+    def on_phase(text, counted=False, **info):
         if first[0]:
             first[0] = False
             if stream is not None and header:
                 stream.write(header)
             if live is not None:
                 live.start()
-        if record is not None:
+        if record is not None and not counted:
             record.update(phase=text, **{k: v for k, v in info.items()
                                          if k in ("endpoint", "keys") and v is not None})
-        if show is not None:
+        if show is not None and not counted:    # (the live view counts the agents itself)
             show(text)
         if stream is not None:
             stream.write(f"  {text}  ({time.perf_counter() - t0:5.1f} s)\n")

@@ -265,6 +265,9 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
     for line in s.get("results_not_written") or ():
         table.add_row("[bold red]not written[/]", line, "")
     table.add_row("rejected messages", str(s["rejected_messages_total"]), "")
+    first = (s.get("startup") or {}).get("first_step_s")
+    if first is not None:
+        table.add_row("start-up (launch to step 0)", f"{first:.1f} s", "")
     sec = s.get("security")
     if sec is not None:
         table.add_row("security", "mutual TLS + ACL" if sec.get("tls") else

@@ -7,6 +7,7 @@ coincide (top-level condensed models with interaction ``all``) is done once.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -66,6 +67,12 @@ class System:
     def make_mpc(self, agent_id: int) -> LocalMPC:
         """Agent ``agent_id``'s MPC; its offline matrices are shared by identical models in
         this process and, with ``cache_dir``, between processes (`warm_cache`)."""
+        return LocalMPC(self.reduced[agent_id], self.settings, len(self.agent_inputs),
+                        self._input_subsystem(), cost=self._cost(agent_id))
+
+    def _cost(self, agent_id: int):
+        """Agent ``agent_id``'s offline cost matrices (controllers/mpc.py `cost_matrices`):
+        from this process's share, the cache, or computed (and stored in the cache)."""
         rm = self.reduced[agent_id]
         key = ("pred", id(rm.M), tuple(rm.input_ids), tuple(rm.obs_rows))
         weights = cost_weights(rm, self.settings, len(self.agent_inputs), self._input_subsystem())
@@ -83,8 +90,7 @@ class System:
             self._shared[ckey] = cost_matrices(self._shared[key], *weights)
             if self.cache_dir is not None:
                 self._store_cached(self._cache_file("mpc", rm, *weights), self._shared[ckey])
-        return LocalMPC(rm, self.settings, len(self.agent_inputs), self._input_subsystem(),
-                        cost=self._shared[ckey])
+        return self._shared[ckey]
 
     def make_observer(self, agent_id: int):
         """A fresh estimator of agent ``agent_id`` (its own state; gains shared)."""
@@ -125,8 +131,10 @@ class System:
     def _cache_file(self, kind: str, rm, *extra: np.ndarray) -> "CacheEntry":
         """Entry of ``kind`` ("kalman": the estimator, "mpc": the cost matrices) of ``rm`` in
         the cache, keyed by the SHA-256 of everything it depends on (``extra``: the cost
-        weights): every array's dtype, shape and bytes and the settings."""
-        h = hashlib.sha256()
+        weights): every array's dtype, shape and bytes, the settings and the code that
+        computes the entries (`code_digest`: a cache that outlives the run never serves
+        matrices of other code)."""
+        h = hashlib.sha256(code_digest().encode())
         for a in (rm.M, rm.C, rm.K, rm.D, rm.obs_local, rm.obs_rows, rm.input_ids, *extra):
             a = np.ascontiguousarray(a)
             h.update(f"{a.dtype.str}{a.shape}".encode())
@@ -146,11 +154,14 @@ class System:
     def warm_cache(self) -> None:
         """Compute every agent's estimator and MPC matrices once into ``cache_dir`` (before
         spawning the agents, which then load them: 3.6 s of prediction and cost matrices per
-        agent at 24 agents, measured, would otherwise run 24 times side by side)."""
+        agent at 24 agents, measured, would otherwise run 24 times side by side), and one
+        agent's MPC, whose box-QP kernel numba then compiles once (a machine's first run)
+        instead of in every agent at once."""
         for i in self.agent_ids:
-            self.make_mpc(i)
+            self._cost(i)
             if self.cfg.estimator == "kalman":
                 self.make_observer(i)
+        self.make_mpc(self.agent_ids[0])
 
     def make_iteration(self) -> Combiner:
         """The coordinator's combiner of ``--combine`` (docs/design.md section 6)."""
@@ -224,6 +235,34 @@ def make_run_plant(cfg: RunConfig, plant_model: ReflectorModel) -> Plant:
 
 
 log = logging.getLogger(__name__)
+
+CACHE_ENV = "REFLECTOR_CACHE_DIR"
+#: the packages whose code computes the cached matrices (`code_digest`)
+CACHED_CODE = ("controllers", "numerics", "plant")
+
+
+def default_cache_dir() -> Path:
+    """The offline cache that `launch.py run` keeps between runs: ``$REFLECTOR_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/reflector-dmpc/offline``, else ``~/.cache/reflector-dmpc/offline``
+    (entries are keyed by everything they depend on, `System._cache_file`)."""
+    if os.environ.get(CACHE_ENV, "").strip():
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join(
+        os.path.expanduser("~"), ".cache")
+    return Path(base) / "reflector-dmpc" / "offline"
+
+
+@functools.cache
+def code_digest() -> str:
+    """SHA-256 of the source of `CACHED_CODE` (every .py file, by name and bytes)."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for pkg in CACHED_CODE:
+        for f in sorted((root / pkg).glob("*.py")):
+            h.update(f"{pkg}/{f.name}\0".encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
 
 CACHE_FORMAT = 2      # 1: the arrays in one npz (read into each process's own memory)
 

@@ -90,6 +90,22 @@ class Children:
             log.close()
 
 
+def offline_cache_dir(run_dir: Path) -> Path:
+    """Where a run keeps its offline matrices: the cache kept between runs
+    (`launcher.system.default_cache_dir`), or ``run_dir/offline`` when that cannot be made."""
+    from launcher.system import default_cache_dir
+
+    d = default_cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if os.access(d, os.W_OK | os.X_OK):
+            return d
+    except OSError:
+        pass
+    (run_dir / "offline").mkdir(parents=True, exist_ok=True)
+    return run_dir / "offline"
+
+
 def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
                agent_id: int | None = None, keystore: str | None = None) -> list:
     """A role's command line: it connects to the launcher's router and listens on its own
@@ -99,7 +115,7 @@ def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
     proto = endpoint.split("/", 1)[0]
     argv = [sys.executable, str(LAUNCH_PY), role, "--run-config", str(run_dir / "run-config.json"),
             "--out", str(run_dir / "roles"), "--parent-pid", str(os.getpid()),
-            "--offline-cache", str(run_dir / "offline"), "--connect", endpoint,
+            "--offline-cache", str(offline_cache_dir(run_dir)), "--connect", endpoint,
             "--listen", f"{proto}/127.0.0.1:0",
             "--namespace", bus.namespace, "--no-multicast"]
     argv += ["--keys", str(keystore)] if keystore is not None else ["--insecure"]
@@ -166,6 +182,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     stops every role, which writes its files; the steps done are then gathered and raised as
     launcher.run.Interrupted."""
     run_dir = Path(run_dir)
+    startup = StartupClock(say)
+    say = startup.say
     # the bus first: an unreachable --connect is one line, with nothing computed or written
     port = free_loopback_port()
     endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{port}"
@@ -183,7 +201,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         from launcher.system import build_system, load_run_model
         from plant.statics import bounded_least_squares
 
-        for sub in ("logs", "roles", "offline"):
+        for sub in ("logs", "roles"):
             (run_dir / sub).mkdir(parents=True, exist_ok=True)
         write_run_config(cfg, run_dir / "run-config.json")
         if model is None:
@@ -191,7 +209,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
             model = load_run_model(cfg)
         say(f"offline matrices for {cfg.n_agents} agents")
         t0 = time.perf_counter()
-        system = build_system(cfg, model, cache_dir=run_dir / "offline")
+        system = build_system(cfg, model, cache_dir=offline_cache_dir(run_dir))
         for i in system.agent_ids:            # validate every agent's model before spawning
             system.reduced[i]
         system.warm_cache()                   # estimator + MPC matrices, once for all agents
@@ -282,6 +300,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                 raise RunFailed(f"the run did not finish within {budget:.0f} s "
                                 f"(last step {last_k}); see {run_dir / 'logs'}")
             item = session.receive(0.05)
+            if last_k < 0:
+                startup.heartbeat(len(joined), len(system.agent_ids))
             if item is None:
                 continue
             if on_item is not None:
@@ -291,7 +311,10 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                 # plant, which saw them all, has published step 0: cross-key order)
                 if item.alive and _is_agent_token(item.key) and item.key not in joined:
                     joined.add(item.key)
-                    say(f"agents joined {len(joined)} of {len(system.agent_ids)}")
+                    say(f"agents joined {len(joined)} of {len(system.agent_ids)}",
+                        counted=True)
+                elif item.alive and last_k < 0:
+                    startup.token(item.key, ns)
                 continue
             if not isinstance(item, Message):
                 continue
@@ -305,6 +328,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                 if meas is not None and meas.k > last_k:
                     last_k = meas.k
                     if meas.k == 0:
+                        startup.first_step()
                         events_before(0)
                     if progress is not None:
                         progress(meas.k, cfg.steps, None)
@@ -368,7 +392,72 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                                      hang_log=hang_log)
     summary["security"] = security_summary(security)
     summary["hung_agents"] = hang_log
+    summary["startup"] = startup.report()
     return summary, records, traj
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux: /proc), None where that is not known."""
+    try:
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class StartupClock:
+    """The start-up of a run as the launcher sees it: each phase said (``say(text, **info)``,
+    passed on to the caller's), a line at least every `HEARTBEAT_S` while nothing else is
+    said (what the run waits for), and the time of the first step: ``report()`` (the
+    summary's ``startup``: seconds since the launcher's process started, the start of Python
+    included)."""
+
+    HEARTBEAT_S = 2.0
+
+    def __init__(self, say):
+        self._say = say
+        self.t0 = time.monotonic()
+        self.age0 = process_age_s()
+        self.phases: dict = {}
+        self.last_said = self.t0
+        self.first_step_s = None
+        self.coordinator = self.plant = False
+
+    def _since_start(self) -> float:
+        return (self.age0 or 0.0) + time.monotonic() - self.t0
+
+    def say(self, text: str, **info) -> None:
+        self.phases.setdefault(text.split(" (")[0], round(self._since_start(), 3))
+        self.last_said = time.monotonic()
+        self._say(text, **info)
+
+    def token(self, key: str, ns: str) -> None:
+        """The coordinator's or the plant's token before step 0."""
+        if key == keys.alive(ns, keys.ROLE_COORDINATOR, 0) and not self.coordinator:
+            self.coordinator = True
+            self.say("the coordinator is live (it saw every agent)")
+        elif key == keys.alive(ns, keys.ROLE_PLANT, 0):
+            self.plant = True
+
+    def heartbeat(self, joined: int, agents: int) -> None:
+        if time.monotonic() - self.last_said < self.HEARTBEAT_S:
+            return
+        if joined < agents:
+            what = f"the agents ({joined} of {agents} joined)"
+        elif not self.coordinator:
+            what = "the coordinator (it goes live once it sees every agent)"
+        else:
+            what = "the plant's first measurement"
+        self.say(f"waiting for {what}", counted=joined < agents)
+
+    def first_step(self) -> None:
+        if self.first_step_s is None:
+            self.first_step_s = round(self._since_start(), 3)
+
+    def report(self) -> dict:
+        return {"first_step_s": self.first_step_s, "process_start_known": self.age0 is not None,
+                "phases_s": dict(self.phases)}
 
 
 class BusRecord:

@@ -18,7 +18,7 @@ from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, DecodeError, Limits, Measurement, Proposal,
                                   decode)
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
-from harness import alive, children_of, free_port, reaped, start_roles, wait_roles
+from harness import alive, children_of, free_port, log_tail, reaped, start_roles, wait_roles
 from launcher.config import AgentEvent, RunConfig
 from launcher.run import execute
 
@@ -303,6 +303,21 @@ def test_roles_started_by_hand_find_each_other(tmp_path):
     _, _, ref = execute(RunConfig(steps=8, estimator="truth"))
     traj = np.load(tmp_path / "plant.npz")
     np.testing.assert_allclose(traj["rms_m"], ref["rms_m"], rtol=0, atol=1e-9)
+    # the plant's RMS, and the coordinator's run directory as `launch.py run` writes it
+    plant = json.loads((tmp_path / "plant.json").read_text())
+    assert plant["rms_final_m"] == pytest.approx(ref["rms_m"][-1], rel=0, abs=1e-9)
+    assert "RMS" in log_tail(procs[0]) and str(tmp_path) in log_tail(procs[0])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["steps"] == 8 and summary["started_by"] == "hand"
+    assert summary["rms_final_m"] == pytest.approx(ref["rms_m"][-1], rel=0, abs=1e-9)
+    assert summary["security"]["tls"] and not summary["failed_agents"]
+    bus_traj = np.load(tmp_path / "trajectory.npz")
+    np.testing.assert_allclose(bus_traj["u"], ref["u"], rtol=0, atol=1e-9)
+    assert (tmp_path / "telemetry.jsonl").stat().st_size > 0
+    for proc in procs:                    # the links' name check said once, not per link
+        text = proc.log_path.read_text(errors="replace")
+        assert "Skipping name verification" not in text
+        assert text.count("server names not verified") == 1, log_tail(proc)
     assert json.loads((tmp_path / "coordinator.json").read_text())["why"] == "done"
 
 
