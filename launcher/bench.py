@@ -56,6 +56,8 @@ GOALS = {  # issue 6; the step median and the iteration figures: issue 14
     "deadline_misses": 0,
     "realtime_iterations": 1.0,     # |real time − sim| iterations per step, ≤ (issue 14)
     "realtime_rms": 0.01,           # |real time − sim| final RMS / sim, ≤ (issue 14)
+    "startup_warm": 5.0,            # s, launch to step 0 with warm caches, ≤ (quiet machine)
+    "startup_cold": 30.0,           # s, the same on a fresh clone, ≤
 }
 # (inputs, problems per method): paper agent, 4×, the centralized controller's 30, 16×.
 # Fewer problems at 80 inputs: OSQP at eps 1e-9 takes ~0.5 s per solve there (measured), so
@@ -216,6 +218,42 @@ def solver_ratio(rows: list) -> dict:
     return out
 
 
+def startup_run(run_dir: Path, env: dict) -> dict:
+    """`launch.py run --steps 1` in a child process: its wall time and the summary's start-up
+    (seconds from the process start to step 0, each phase)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, str(root / "launch.py"), "run", "--steps", "1",
+                           "--quiet", "--out", str(run_dir)], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=900)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"launch.py run exited {proc.returncode}: {proc.stderr[-500:]}")
+    startup = json.loads((run_dir / "summary.json").read_text()).get("startup") or {}
+    return {"wall_s": wall, "first_step_s": startup.get("first_step_s"),
+            "phases_s": startup.get("phases_s")}
+
+
+def section_startup(quick: bool, run_dir: Path) -> dict:
+    """Seconds from `python launch.py run` to step 0 (6 agents over Zenoh, TLS), ``cold``: no
+    offline matrices and no compiled kernels (a fresh clone: both caches empty directories,
+    ``REFLECTOR_CACHE_DIR`` and ``NUMBA_CACHE_DIR``), then ``warm``: the same caches again;
+    quick: warm only, with this machine's caches."""
+    import tempfile
+
+    out: dict = {}
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory(prefix="reflector-startup-") as tmp:
+        if not quick:
+            env.update(REFLECTOR_CACHE_DIR=str(Path(tmp) / "offline"),
+                       NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
+            out["cold"] = startup_run(run_dir / "cold", env)
+        out["warm"] = startup_run(run_dir / "warm", env)
+    return out
+
+
 def section_solver(quick: bool) -> dict:
     from benchmarks import bench_solver
 
@@ -356,6 +394,16 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["settle_steps"] = dist.get("settle_steps")
     res["overhead_ratio"] = dist.get("overhead_ratio")
     res["distributed_transport"] = dist.get("transport")
+
+    progress("start-up: launch.py run to step 0" + ("" if quick else ", cold and warm"))
+    try:
+        res["sections"]["startup"] = st = section_startup(quick, out / "startup-runs")
+        progress("start-up: " + ", ".join(f"{k} {v['first_step_s']:.1f} s" for k, v in st.items()))
+    except Exception as e:  # noqa: BLE001
+        res["sections"]["startup"] = _error(e)
+        progress(f"start-up failed: {res['sections']['startup']['error']}")
+    res["startup_s"] = {k: v.get("first_step_s") for k, v in res["sections"]["startup"].items()
+                        if isinstance(v, dict)}
 
     if quick:            # a user's measure of their machine: the headline figures only
         _skip_for_quick(res, progress)
@@ -512,6 +560,9 @@ def format_markdown(res: dict) -> str:
          "| figure | measured | goal | met |", "|---|---:|---:|:---:|",
          f"| bus round trip (Accepted → Proposal), median / p99 | "
          f"{_f(res['bus_rtt_us']['median'], '{:.0f}')} / {_f(res['bus_rtt_us']['p99'], '{:.0f}')} µs | floor | – |",
+         *[f"| start-up, launch to step 0 ({k}) | {_f(v, '{:.1f}')} s | ≤ {GOALS['startup_' + k]:g} s | "
+           f"{_met(None if v is None else v <= GOALS['startup_' + k])} |"
+           for k, v in (res.get("startup_s") or {}).items()],
          f"| step time median ({transport}) | {_f(sm)} ms | ≤ {GOALS['step_ms_median']:g} ms | "
          f"{_met(None if sm is None else sm <= GOALS['step_ms_median'])} |",
          f"| step time p99 ({transport}) | {_f(sp)} ms | < {GOALS['step_ms_p99']:g} ms | "

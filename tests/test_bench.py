@@ -105,6 +105,9 @@ def test_bench_quick_writes_every_key(tmp_path):
     assert _finite_pos(loop["median"]) and loop["median"] >= res["step_ms"]["median"]
     assert 1.0 <= res["iterations_mean"] <= 15.0              # p_max = 15
     assert _finite_pos(res["overhead_ratio"])
+    assert _finite_pos(res["startup_s"]["warm"])              # launch → step 0 (quick: warm)
+    warm = res["sections"]["startup"]["warm"]
+    assert warm["wall_s"] > warm["first_step_s"] > warm["phases_s"]["starting the processes"]
 
     methods = {r["method"] for r in res["solver"]}
     assert {"lemke", "active-set cold", "active-set warm"} <= methods, res["sections"]["solver"]

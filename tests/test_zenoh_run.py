@@ -48,6 +48,11 @@ def test_zenoh_run_equals_inproc_run(tmp_path):
     assert s_z["command_latency_ms"]["median"] >= s_z["step_time_ms"]["median"] > 0
     assert (tmp_path / "logs" / "plant.log").exists()
     assert len(list((tmp_path / "logs").glob("agent-*.log"))) == 6
+    # the start-up, from the launcher's process start: each phase in order, then step 0
+    st = s_z["startup"]
+    phases = [st["phases_s"][p] for p in ("building the FE model", "offline matrices for 6 agents",
+                                          "starting the processes", "agents joined 6 of 6")]
+    assert phases == sorted(phases) and 0 < phases[0] and phases[-1] <= st["first_step_s"]
     # a clean run: no failure anywhere (the end of the run is not an agent's death)
     assert not s_z["failed_agents"] and not s_z["lost_roles"] and not s_z["coordinator_lost"]
     assert {r["event"] for r in rec if r.get("kind") == "event"} <= {"agent-alive"}
@@ -355,3 +360,29 @@ def test_the_launcher_gives_many_agents_time_to_start(tmp_path):
     for bad in ("0", "-3", "nan"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(["coordinator", "--ready-timeout", bad])
+
+
+def test_the_startup_says_what_it_waits_for_at_least_every_two_seconds(monkeypatch):
+    """Before step 0 the launcher says something at least every `HEARTBEAT_S`: what it waits
+    for (the agents, counted; then the coordinator; then the plant's first measurement)."""
+    from launcher import zenoh_run
+
+    now = [100.0]
+    monkeypatch.setattr(zenoh_run.time, "monotonic", lambda: now[0])
+    said = []
+    clock = zenoh_run.StartupClock(lambda text, **info: said.append((text, info)))
+    clock.say("starting the processes")
+    for t, joined in ((101.0, 0), (102.1, 2), (103.0, 2), (104.2, 6)):
+        now[0] = t
+        clock.heartbeat(joined, 6)
+    assert [s for s, _ in said] == ["starting the processes",
+                                    "waiting for the agents (2 of 6 joined)",
+                                    "waiting for the coordinator (it goes live once it sees "
+                                    "every agent)"]
+    assert said[1][1] == {"counted": True} and said[2][1] == {"counted": False}
+    clock.token(keys.alive("ns", keys.ROLE_COORDINATOR, 0), "ns")
+    now[0] = 106.5
+    clock.heartbeat(6, 6)
+    assert said[-1][0] == "waiting for the plant's first measurement"
+    clock.first_step()
+    assert clock.report()["first_step_s"] >= 6.5
