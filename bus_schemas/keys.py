@@ -7,6 +7,8 @@ Every key the processes use is built here and nowhere else:
 | ``measurement(ns)``         | ``<ns>/plant/measurement``        | plant -> all             |
 | ``proposal(ns, i)``         | ``<ns>/agent/<i>/proposal``       | agent i -> coordinator   |
 | ``proposals(ns)``           | ``<ns>/agent/*/proposal``         | (subscription of all i)  |
+| ``estimate(ns, i)``         | ``<ns>/agent/<i>/estimate``       | agent i -> agents        |
+| ``estimates(ns)``           | ``<ns>/agent/*/estimate``         | (subscription of all i)  |
 | ``accepted(ns)``            | ``<ns>/coordinator/accepted``     | coordinator -> agents    |
 | ``command(ns)``             | ``<ns>/plant/command``            | coordinator -> plant     |
 | ``telemetry(ns)``           | ``<ns>/telemetry``                | all -> monitor           |
@@ -37,12 +39,13 @@ ROLE_MONITOR = "monitor"
 # The kinds of key (one per builder below; ``key_kind`` reads them back).
 KIND_MEASUREMENT = "measurement"
 KIND_PROPOSAL = "proposal"
+KIND_ESTIMATE = "estimate"
 KIND_ACCEPTED = "accepted"
 KIND_COMMAND = "command"
 KIND_TELEMETRY = "telemetry"
 KIND_ALIVE = "alive"
 KIND_OTHER = "other"          # a key no builder here makes (a test's, a benchmark's)
-KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ACCEPTED, KIND_COMMAND, KIND_TELEMETRY,
+KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ESTIMATE, KIND_ACCEPTED, KIND_COMMAND, KIND_TELEMETRY,
          KIND_ALIVE, KIND_OTHER)
 
 _FORBIDDEN_NS_CHARS = frozenset("*$#?")
@@ -103,6 +106,16 @@ def proposal(ns: str, i: int) -> str:
 def proposals(ns: str = DEFAULT_NAMESPACE) -> str:
     """Key expression matching every agent's proposal key."""
     return f"{validate_namespace(ns)}/agent/*/proposal"
+
+
+def estimate(ns: str, i: int) -> str:
+    """Key on which agent ``i`` hands its state estimate to an agent that (re)joined."""
+    return f"{validate_namespace(ns)}/agent/{_validate_id(i, minimum=1)}/estimate"
+
+
+def estimates(ns: str = DEFAULT_NAMESPACE) -> str:
+    """Key expression matching every agent's estimate key."""
+    return f"{validate_namespace(ns)}/agent/*/estimate"
 
 
 def accepted(ns: str = DEFAULT_NAMESPACE) -> str:
@@ -177,6 +190,8 @@ def key_kind(key: str) -> str:
         return KIND_ACCEPTED
     if n >= 4 and c[-3] == "agent" and c[-1] == "proposal":
         return KIND_PROPOSAL
+    if n >= 4 and c[-3] == "agent" and c[-1] == "estimate":
+        return KIND_ESTIMATE
     if n >= 4 and c[-3] == "alive":
         return KIND_ALIVE
     return KIND_OTHER

@@ -120,7 +120,8 @@ class Limits:
     n_obs: r, observation points in Measurement.y; n_inputs: m, actuators;
     n_agents: S; inputs_per_agent: (m_1, ..., m_S), sum m; n_moves: Nu blocks;
     max_bytes: payloads longer than this are rejected unread; n_state: the length n_true of
-    Measurement.x_true. Any size may be None = not checked (a monitor that only reads
+    Measurement.x_true; n_estimate: the length of Estimate.xi (None: the receiving agent
+    checks it against its own filter). Any size may be None = not checked (a monitor that only reads
     telemetry does not know them); the array's own shape/byte consistency, the finite
     check and max_bytes still apply.
     """
@@ -132,9 +133,10 @@ class Limits:
     n_moves: int | None
     max_bytes: int = DEFAULT_MAX_BYTES
     n_state: int | None = None
+    n_estimate: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_state"):
+        for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_state", "n_estimate"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise LimitsError(f"Limits.{name} must be a positive int or None, got {v!r}")
@@ -682,6 +684,20 @@ class Proposal(_MessageBase):
 
 @_codec
 @dataclass(frozen=True, eq=False)
+class Estimate(_MessageBase):
+    """Agent i -> agents: its filter's state after step k's measurement, ``xi`` = (z, d,
+    u_prev) flattened (docs/design.md section 7), for an agent that (re)joined after step 0
+    (with the same model its filter then continues with the same numbers)."""
+
+    agent_id: int = _field(_AGENT_ID)
+    k: int = _field(_STEP)
+    xi: np.ndarray = _field(_array("n_estimate"))
+
+    SCHEMA: ClassVar[str] = "estimate"
+
+
+@_codec
+@dataclass(frozen=True, eq=False)
 class Accepted(_MessageBase):
     """Coordinator -> agents: accepted U^p (m, Nu) [V], live mask (S,), done flag.
     p = 0 is the start of step k (the warm start U^0); agents answer with proposals p + 1."""
@@ -722,7 +738,7 @@ class Telemetry(_MessageBase):
 
 
 AnyMessage = Union[Measurement, Proposal, Accepted, Command, Telemetry]
-MESSAGE_TYPES: tuple[type, ...] = (Measurement, Proposal, Accepted, Command, Telemetry)
+MESSAGE_TYPES: tuple[type, ...] = (Measurement, Proposal, Estimate, Accepted, Command, Telemetry)
 _BY_SCHEMA: dict[str, type] = {cls.SCHEMA: cls for cls in MESSAGE_TYPES}
 
 

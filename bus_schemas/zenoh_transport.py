@@ -43,7 +43,7 @@ from typing import NamedTuple
 import zenoh
 
 from .keys import (DEFAULT_NAMESPACE, KIND_ACCEPTED, KIND_ALIVE, KIND_COMMAND, KIND_MEASUREMENT,
-                   KIND_OTHER, KIND_PROPOSAL, KIND_TELEMETRY, InvalidKey, key_kind,
+                   KIND_OTHER, KIND_PROPOSAL, KIND_ESTIMATE, KIND_TELEMETRY, InvalidKey, key_kind,
                    validate_namespace)
 from .transport import (
     LivelinessEvent,
@@ -350,6 +350,7 @@ _CONTROL = Delivery(zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP,
 DELIVERY: dict[str, Delivery] = {
     KIND_MEASUREMENT: _CONTROL,
     KIND_PROPOSAL: _CONTROL,
+    KIND_ESTIMATE: _CONTROL,
     KIND_ACCEPTED: _CONTROL,
     KIND_COMMAND: _CONTROL,
     KIND_TELEMETRY: Delivery(zenoh.CongestionControl.DROP, zenoh.CongestionControl.DROP,

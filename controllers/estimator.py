@@ -423,6 +423,19 @@ class OffsetFreeKalman:
         """The current estimate (copies)."""
         return StateEstimate(z=self._z.copy(), d=self._d.copy())
 
+    def snapshot(self) -> np.ndarray:
+        """Everything the filter carries between steps, (z, d, u_prev) (nz + r + m,): what
+        an agent hands to one that (re)joined (`load`)."""
+        return np.concatenate([self._z, self._d, self._u_prev])
+
+    def load(self, state: np.ndarray) -> None:
+        """Continue from another filter's `snapshot` (of these very matrices): the same numbers
+        from then on."""
+        nz, r = self._z.size, self._d.size
+        state = self._vector("state", state, nz + r + self._u_prev.size)
+        self._z, self._d, self._u_prev = state[:nz].copy(), state[nz:nz + r].copy(), state[nz + r:].copy()
+        self._free = None
+
     @property
     def state(self) -> np.ndarray:
         """Plant-state estimate z = (x, ẋ) (2n,) (a copy)."""

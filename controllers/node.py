@@ -7,14 +7,22 @@ observation points its model holds) and sets its MPC's state; on accepted trajec
 (k, p, not done) with itself live it solves its LCP and publishes proposal p + 1. Accepted
 messages that arrive before their measurement wait for it (the two come from different
 publishers and may cross on the bus).
+
+An agent that (re)joins after step 0 takes the others' state estimate (docs/design.md
+section 7): when an agent's token appears mid-run the others publish their filter's state
+(`Estimate`) after each of the next ``HANDOVER_STEPS`` steps, and the newcomer continues from
+the state that ``HANDOVER_QUORUM`` of them sent bit for bit; with the same model and the same
+measurements its filter, and so its cost, is then the others' to the last bit and the
+subspace rule takes its proposals (a cost of its own would make every iteration a Jacobi step).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from bus_schemas import keys
-from bus_schemas.messages import Accepted, Limits, Measurement, Proposal, RejectCounter, StaleFilter
-from bus_schemas.transport import Message
+from bus_schemas.messages import (Accepted, Estimate, Limits, Measurement, Proposal,
+                                  RejectCounter, StaleFilter)
+from bus_schemas.transport import LivelinessEvent, Message
 from controllers.estimator import EstimatorError
 from controllers.mpc import LocalMPC
 
@@ -82,6 +90,12 @@ class Observer:
             self.estimator.gain @ np.zeros(self.estimator.n_obs)
 
 
+#: Steps after an agent's token appeared mid-run during which the others hand it their estimate.
+HANDOVER_STEPS = 3
+#: Identical estimates a newcomer waits for (fewer only when the run has fewer other agents).
+HANDOVER_QUORUM = 2
+
+
 class AgentNode:
     """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
 
@@ -114,18 +128,33 @@ class AgentNode:
         self._key_meas = keys.measurement(namespace)
         self._key_acc = keys.accepted(namespace)
         self._key_prop = keys.proposal(namespace, self.id)
+        self._key_est = keys.estimate(namespace, self.id)
+        # the estimate's handover to an agent that (re)joined (module docstring)
+        self._hands_over = self._innovation and hasattr(observer.estimator, "load")
+        self._agents_seen: set = set()   # other agents with a token
+        self._hand_steps = 0             # estimates still to publish (one a step)
+        self._needs_estimate = False     # joined after step 0, no estimate taken yet
+        self._offers: dict = {}          # {sender: (k, xi)} while it needs one
+        self._last_meas = None           # its last measurement (re-run with a taken estimate)
+        self._expected_u = None          # the command its `_ahead` was anticipated for
+        self.estimates_taken = 0
 
     def start(self) -> None:
         """Ready before the token: the proposal key declared and one throwaway proposal
         computed (the first step of a run costs no declaration, page faults or first calls),
         and, in innovation form, the MPC's linear term at step 0's prior."""
         self.bus.advertise(self._key_prop)
+        if self._hands_over:
+            self.bus.advertise(self._key_est)
         self.mpc.warm_up()
         self.observer.warm_up(self.mpc.n_inputs)
         if self._innovation:           # step 0's prior (no time update) is known already
             self._ahead = self._anticipate(None, 0)
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(self._key_acc)
+        if self._hands_over:
+            self.bus.subscribe(keys.estimates(self.ns))
+        self.bus.watch_liveliness(keys.alive_all(self.ns))
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
 
     def handle(self, item) -> None:
@@ -141,9 +170,14 @@ class AgentNode:
         self._flush()
 
     def _handle(self, item) -> None:
+        if isinstance(item, LivelinessEvent):
+            self._on_liveliness(item)
+            return
         if not isinstance(item, Message):
             return
-        if item.key == self._key_meas:
+        if keys.key_kind(item.key) == keys.KIND_ESTIMATE:
+            self._on_estimate(item)
+        elif item.key == self._key_meas:
             meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
             if meas is not None and self.fresh.accept("plant", meas.k):
                 self._on_measurement(meas)
@@ -157,7 +191,75 @@ class AgentNode:
     def tick(self, now: float) -> None:
         """Agents are purely reactive."""
 
+    # -- the estimate's handover (module docstring) --------------------------------------------
+    def _on_liveliness(self, ev: LivelinessEvent) -> None:
+        try:
+            role, j = keys.parse_alive(ev.key)
+        except ValueError:
+            return
+        if role != keys.ROLE_AGENT or j == self.id:
+            return
+        if not ev.alive:
+            self._agents_seen.discard(j)
+        elif j not in self._agents_seen:
+            self._agents_seen.add(j)
+            if self.k >= 0 and self._hands_over:       # a newcomer in a running loop
+                self._hand_steps = HANDOVER_STEPS
+
+    def _publish_estimate(self) -> None:
+        """After step k's measurement is committed: the filter's state for a newcomer."""
+        if self._hand_steps > 0 and not self._needs_estimate:
+            self._hand_steps -= 1
+            msg = Estimate(agent_id=self.id, k=self.k, xi=self.observer.estimator.snapshot())
+            self.bus.publish(self._key_est, msg.encode())
+
+    def _on_estimate(self, item: Message) -> None:
+        if not self._needs_estimate or item.key == self._key_est:
+            return
+        est = self.rejects.decode(item.payload, self.limits, Estimate, key=item.key)
+        if est is None:
+            return
+        if keys.estimate(self.ns, est.agent_id) != item.key:
+            self.rejects.reject(_HandoverRejection("id-mismatch", "estimate agent_id does not "
+                                                   "match its key"), item.key)
+            return
+        if est.xi.size != self.observer.estimator.snapshot().size:
+            self.rejects.reject(_HandoverRejection("shape", f"estimate of {est.xi.size} values, "
+                                                   "another model's"), item.key)
+            return
+        self._offers[est.agent_id] = (est.k, est.xi)
+        self._take_estimate()
+
+    def _take_estimate(self) -> None:
+        """Continue from the estimate of step k that ``HANDOVER_QUORUM`` others sent bit for
+        bit, if k is its own step (the rest of this step with it) or the one before (its last
+        measurement again, from that estimate)."""
+        quorum = min(HANDOVER_QUORUM, max(1, (self.limits.n_agents or 2) - 1))
+        groups: dict = {}
+        for k, xi in self._offers.values():
+            groups.setdefault((k, xi.tobytes()), []).append(xi)
+        for (k, _), same in groups.items():
+            if len(same) >= quorum and k in (self.k, self.k - 1) and self.k >= 0:
+                break
+        else:
+            return
+        est = self.observer.estimator
+        self._uncommitted = None
+        est.load(same[0])
+        if k == self.k - 1:                  # its last measurement, from the taken estimate
+            self._ahead = None
+            self._measure(self._last_meas)
+        elif self._final[0] == k:            # step k is over: the prior of the next one
+            self._ahead = self._anticipate(self._expected_u, k + 1)
+        else:                                # the rest of step k at the taken estimate
+            e = est.estimate
+            self.mpc.set_state(e.z, self.observer.cost_disturbance(e.d, k))
+        self._needs_estimate, self._offers = False, {}
+        self.estimates_taken += 1
+
     def _on_measurement(self, meas: Measurement) -> None:
+        if self.k < 0 and meas.k > 0 and self._hands_over:
+            self._needs_estimate = True         # (re)joined a running loop: take the others'
         try:
             if self._innovation:
                 self._measure(meas)
@@ -168,6 +270,9 @@ class AgentNode:
             self.rejects.reject(_EstimatorRejection(str(e)), self._key_meas)
             return
         self.k = meas.k
+        if self._needs_estimate:
+            self._last_meas = meas
+            self._take_estimate()
         if self._pending is not None and self._pending.k == self.k:
             pending, self._pending = self._pending, None
             self._on_accepted(pending)
@@ -203,9 +308,10 @@ class AgentNode:
             if acc.k == self.k:          # the step is over: prepare the next time update
                 if self._innovation:     # for the command the coordinator sends now,
                     self._commit()       # clip(U_{:,0}) (`Combiner.command`)
+                    self._publish_estimate()
                     s = self.mpc.settings
-                    self._ahead = self._anticipate(np.clip(acc.U[:, 0], s.u_min, s.u_max),
-                                                   acc.k + 1)
+                    self._expected_u = np.clip(acc.U[:, 0], s.u_min, s.u_max)
+                    self._ahead = self._anticipate(self._expected_u, acc.k + 1)
                 else:
                     self.observer.prepare()
             return
@@ -267,6 +373,14 @@ def _same_input(expected: np.ndarray | None, applied: np.ndarray | None, ids) ->
     if expected is None or applied is None:
         return expected is None and applied is None
     return np.array_equal(expected, applied[ids])
+
+
+class _HandoverRejection(Exception):
+    """An estimate handed over that this agent cannot take (counted like a rejected message)."""
+
+    def __init__(self, kind: str, detail: str):
+        super().__init__(detail)
+        self.kind, self.detail = kind, detail
 
 
 class _EstimatorRejection(Exception):

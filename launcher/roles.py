@@ -615,7 +615,6 @@ def agent_main(args) -> int:
         raise ConfigError(f"--id {args.id}: agents of this run are {list(system.agent_ids)}")
     mpc, observer = system.make_mpc(args.id), system.make_observer(args.id)
     transport = _open(bus_opts, "agent")
-    transport.watch_liveliness(keys.alive_all(bus_opts.namespace))
     node = AgentNode(transport, args.id, mpc, observer, system.limits(),
                      namespace=bus_opts.namespace, lie_from=cfg.lie_from(args.id))
     _settle_memory()
