@@ -35,7 +35,8 @@ control) next to it here. What the template sets, whatever the file said:
   |                | ``<ns>/alive/plant/0``                                                   |
   | ``coordinator``| put ``<ns>/coordinator/accepted``, ``<ns>/plant/command``,                |
   |                | ``<ns>/telemetry``; token ``<ns>/alive/coordinator/0``                   |
-  | ``agent-i``    | put ``<ns>/agent/i/proposal``; token ``<ns>/alive/agent/i``              |
+  | ``agent-i``    | put ``<ns>/agent/i/proposal``, ``<ns>/agent/i/estimate``; token          |
+  |                | ``<ns>/alive/agent/i``                                                   |
   | ``monitor``    | only reading, plus its own presence token ``<ns>/alive/monitor/*``       |
   | ``launcher``   | everything on ``<ns>/**``: it is the run's router and forwards the       |
   |                | others' messages, each already checked on the router's own ingress       |

@@ -71,6 +71,7 @@ class CoordinatorNode:
         self.finished = False
         self.rejects = RejectCounter("coordinator")
         self.superseded = 0                      # proposals not decoded: a newer one came
+        self._last_payload: dict = {}            # {proposal key: its last payload decoded}
         # an authenticated proposal is checked before the combiner sees it (the box only
         # unless the launcher hands the shared model's bounds); a refused agent has failed
         self.admission = admission if admission is not None else Admission(
@@ -163,6 +164,10 @@ class CoordinatorNode:
                 if meas is not None and self.fresh.accept("plant", meas.k):
                     self._on_measurement(meas)
             else:
+                if self._last_payload.get(item.key) == item.payload:
+                    self.superseded += 1          # a copy of the last one: never new
+                    return
+                self._last_payload[item.key] = item.payload
                 prop = self.rejects.decode(item.payload, self.limits, Proposal, key=item.key)
                 if prop is not None:
                     self._on_proposal(item.key, prop)
@@ -194,8 +199,9 @@ class CoordinatorNode:
     def handle_batch(self, items) -> None:
         """The items a busy host delivered at once, in order, of each agent's proposal key only
         the newest decoded (an agent sends one proposal per iteration, so an older one in the
-        same batch is stale: a flood of copies costs one decode per batch, not one per copy;
-        ``superseded`` counts the others)."""
+        same batch is stale; ``superseded`` counts the others). With `handle`, which decodes no
+        payload equal to the last one of its key, a flood of copies costs a byte comparison
+        per copy, and one of varied payloads one decode per batch."""
         newest = {}
         for n, item in enumerate(items):
             if isinstance(item, Message) and item.key != self._key_meas:

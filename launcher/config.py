@@ -379,8 +379,8 @@ class RunConfig:
     lie: tuple = option((), "agent I turns insider from step K: its proposals are crafted "
                         "(a huge finite gradient, the far bound for its own actuators and an "
                         "extended-block direction that moves every actuator there with a zero "
-                        "product), its key and token its own; the coordinator must refuse it "
-                        "(repeatable)", kind="events", roles=("agent",), metavar="I@K")
+                        "product), its key and token its own; with the subspace rule's shared "
+                        "cost the coordinator refuses it (repeatable)", kind="events", roles=("agent",), metavar="I@K")
     transport: str = option("inproc", "zenoh: one OS process per role; inproc: one process",
                             choices=TRANSPORTS, cli_default="zenoh", roles=())
     clock: str = option("sim", "sim: as fast as the computation allows; realtime: every Ts",

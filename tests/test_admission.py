@@ -169,14 +169,14 @@ def test_the_combination_stays_finite_and_in_the_box_whatever_a_rule_computes():
     assert np.array_equal(U, [[150.0, 0.0], [30.0, 40.0]])
 
 
-def _run(tmp_path, name, **kw):
+def _run(tmp_path, name, transport="inproc", steps="60", **kw):
     import subprocess
     import sys
     from pathlib import Path
 
     out = tmp_path / name
-    args = [sys.executable, "launch.py", "run", "--transport", "inproc", "--steps", "60",
-            "--quiet", "--no-monitor", "--out", str(out)]
+    args = [sys.executable, "launch.py", "run", "--transport", transport, "--steps", steps,
+            "--quiet", "--no-monitor", "--no-multicast", "--namespace", name, "--out", str(out)]
     for opt, value in kw.items():
         args += [f"--{opt}", value]
     p = subprocess.run(args, cwd=Path(__file__).resolve().parent.parent, capture_output=True,
@@ -199,3 +199,15 @@ def test_a_lying_agent_is_refused_at_once_and_the_run_ends_as_with_it_killed(tmp
     assert lie["refused_agents"] == [{"id": 2, "step": refused[0]["k"],
                                       "why": refused[0]["why"]}]
     assert abs(lie["rms_final_m"] / kill["rms_final_m"] - 1.0) < 0.05
+
+
+@pytest.mark.slow
+def test_a_lying_agent_over_zenoh_is_refused_and_no_role_crashes(tmp_path):
+    """--lie 2@20 with real processes: refused within 5 steps, the run completes (exit 0), every
+    role stops because the run ended."""
+    s, records = _run(tmp_path, "zlie", transport="zenoh", steps="40", lie="2@20")
+    refused = [e for e in records if e.get("event") == "agent-refused"]
+    assert [e["agent"] for e in refused] == [2] and 20 <= refused[0]["k"] < 25
+    for role in ("plant", "coordinator", *(f"agent-{i}" for i in range(1, 7))):
+        why = json.loads((tmp_path / "zlie" / "roles" / f"{role}.json").read_text())["why"]
+        assert why == "done", (role, why)

@@ -242,9 +242,10 @@ def test_an_iteration_nobody_answered_at_the_budget_marks_nobody_late():
 
 
 def test_a_flood_of_copies_of_a_proposal_costs_one_decode_per_batch():
-    """An insider (agent 2's key) sends 10 000 valid copies of its own proposal: the coordinator
-    decodes only the newest per proposal key of each batch the role loop takes (BATCH_MAX), so
-    the flood costs ~1/BATCH_MAX of its decodes; the proposal itself is taken as usual."""
+    """An insider (agent 2's key) sends 10 000 valid copies of its own proposal: a payload equal
+    to the last of its key is not decoded again, and of a batch the role loop takes (BATCH_MAX)
+    only the newest per proposal key is; the proposal itself is taken as usual."""
+    import dataclasses
     from bus_schemas.messages import Measurement, Proposal
     from bus_schemas.transport import LivelinessEvent, Message
     from launcher.roles import BATCH_MAX
@@ -266,8 +267,13 @@ def test_a_flood_of_copies_of_a_proposal_costs_one_decode_per_batch():
     node.rejects.decode = lambda *a, **kw: decodes.append(1) or decode(*a, **kw)
     for start in range(0, len(flood), BATCH_MAX):
         node.handle_batch(flood[start:start + BATCH_MAX])
-    assert len(decodes) == -(-len(flood) // BATCH_MAX)
+    assert len(decodes) == 1                              # copies of the last: not decoded
     assert node.superseded == len(flood) - len(decodes)
+    varied = [Message(keys.proposal(keys.DEFAULT_NAMESPACE, 2), dataclasses.replace(
+        prop, solve_time_s=1e-4 * (1 + n)).encode()) for n in range(1000)]
+    for start in range(0, len(varied), BATCH_MAX):
+        node.handle_batch(varied[start:start + BATCH_MAX])
+    assert len(decodes) == 1 + -(-len(varied) // BATCH_MAX)   # one per batch
     assert set(node.received) == {2} and node.in_step     # taken once, the step goes on
 
 
