@@ -493,17 +493,50 @@ def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
                        overlap=cfg.overlap if cfg.combine_rule == "subspace" else 0)
 
 
-def load_run_model(cfg: RunConfig) -> ReflectorModel:
-    """The run's model: ``--scenario`` built, or a model directory loaded (launcher/sources.py)."""
-    from launcher.sources import load_source_model
+def load_run_model(cfg: RunConfig, cache_dir=None) -> ReflectorModel:
+    """The run's model: ``--scenario`` built, or a model directory loaded (launcher/sources.py).
+    With ``cache_dir`` a built scenario's model is kept there as a model directory
+    (`model_cache_dir`: keyed by the scenario file and the code) and loaded from it the next
+    time: its modal analysis alone is most of a build, repeated by every role process
+    otherwise; a damaged entry is rebuilt with a warning."""
+    from launcher.sources import is_model_dir, load_source_model
 
-    return load_source_model(cfg.scenario)
+    if cache_dir is None or is_model_dir(cfg.scenario):
+        return load_source_model(cfg.scenario)
+    from plant.model import ModelFormatError, load_model, save_model
+
+    d = model_cache_dir(cfg.scenario, cache_dir)
+    if (d / "model.json").is_file():
+        try:
+            return load_model(d)
+        except (ModelFormatError, OSError, ValueError) as e:
+            log.warning("offline cache: %s is unusable (%s); rebuilding it", d.name, e)
+    model = load_source_model(cfg.scenario)
+    tmp = d.with_name(f"{d.name}.{os.getpid()}.tmp")
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        save_model(model, tmp)
+        shutil.rmtree(d, ignore_errors=True)
+        os.replace(tmp, d)
+    except OSError:                       # (another process stored it meanwhile: keep that)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return model
+
+
+def model_cache_dir(scenario: str, cache_dir) -> Path:
+    """The cache's model directory of a scenario: ``model-<SHA-256 of the code
+    (`code_digest`) and the scenario file's bytes>``."""
+    from launcher.sources import source_path
+
+    h = hashlib.sha256(code_digest().encode())
+    h.update(source_path(scenario).read_bytes())
+    return Path(cache_dir) / f"model-{h.hexdigest()[:20]}"
 
 
 def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
                  cache_dir=None) -> System:
     """Build the run's offline objects for an MPC controller (dmpc or cmpc)."""
-    model = load_run_model(cfg) if model is None else model
+    model = load_run_model(cfg, cache_dir) if model is None else model
     tree = DecompositionTree.from_model(model)
     settings = mpc_settings(cfg, model)
     cache = PredictionModelCache(model, tree)

@@ -206,7 +206,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         write_run_config(cfg, run_dir / "run-config.json")
         if model is None:
             say(f"building the FE model ({cfg.scenario})")
-            model = load_run_model(cfg)
+            model = load_run_model(cfg, offline_cache_dir(run_dir))
         say(f"offline matrices for {cfg.n_agents} agents")
         t0 = time.perf_counter()
         system = build_system(cfg, model, cache_dir=offline_cache_dir(run_dir))

@@ -147,3 +147,41 @@ def test_nothing_read_from_the_cache_runs_code(model, warm, tmp_path):
         npy.parent.with_suffix(".npz").write_bytes(payload)    # the old format's name
     build_system(cfg, model, cache_dir=tmp_path).warm_cache()
     assert not BOOM_DIR.exists()
+
+
+# ------------------------------------------------------------------ the model, kept as well
+def test_the_model_is_kept_in_the_cache_and_loaded_bit_for_bit(model, tmp_path, monkeypatch,
+                                                               caplog):
+    """A scenario's model is stored once as a model directory keyed by the scenario file and
+    the code, then loaded (no build, no modal analysis) with every array bit for bit; a
+    damaged entry is rebuilt with a warning; another code gives another entry."""
+    import dataclasses
+
+    import scipy.sparse as sp
+
+    cfg = RunConfig(steps=5)
+    first = load_run_model(cfg, tmp_path)
+    entry = system_mod.model_cache_dir(cfg.scenario, tmp_path)
+    assert (entry / "model.json").is_file()
+    import launcher.sources as sources
+
+    def no_build(name):
+        raise AssertionError("built again")
+    monkeypatch.setattr(sources, "load_source_model", no_build)
+    again = load_run_model(cfg, tmp_path)
+    for f in dataclasses.fields(model):
+        a, b = getattr(model, f.name), getattr(again, f.name)
+        for x, y in zip(a, b) if isinstance(a, tuple) and a and sp.issparse(a[0]) else [(a, b)]:
+            if sp.issparse(x):
+                assert x.shape == y.shape and (x != y).nnz == 0, f.name
+            elif isinstance(x, np.ndarray):
+                assert np.array_equal(x, y), f.name
+            else:
+                assert x == y, f.name
+    monkeypatch.undo()
+    (entry / "K.mtx").write_text("%%MatrixMarket matrix coordinate real general\n1 1 1\n")
+    with caplog.at_level(logging.WARNING):
+        rebuilt = load_run_model(cfg, tmp_path)
+    assert "unusable" in caplog.text and (rebuilt.K != first.K).nnz == 0
+    monkeypatch.setattr(system_mod, "code_digest", lambda: "other code")
+    assert system_mod.model_cache_dir(cfg.scenario, tmp_path) != entry
