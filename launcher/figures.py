@@ -259,10 +259,10 @@ def iterations_figure(k, iterations, pmax: int, path, title: str, rho=None, eps=
     ax.bar(np.asarray(k), np.asarray(iterations), width=1.0, color="C0")
     ax.axhline(pmax, color="C3", ls="--", lw=1.0, label=f"p_max = {pmax}")
     ax.set_ylabel("iterations")
-    ax.set_ylim(0, pmax * 1.15 + 1)
+    ax.set_ylim(0, pmax * 1.4 + 1)                 # the legend above p_max, over no bar
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(title, fontsize=10.5)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3, axis="y")
     if rho is not None:
         b = axes[1, 0]
