@@ -80,6 +80,10 @@ def write_report(results: list, out: Path, options: Options, model, seconds: flo
         "The actuator eccentricity "
         "was chosen to match that achievable reduction; the uniform-voltage check (Table III) "
         "then comes out 30 % stronger than the paper's.",
+        "- **Which DMPC.** Every row and figure that says only \"DMPC\" (or \"CMPC\") is the "
+        "default of `launch.py run` (8 uneven held blocks over T = 0.32 s, N = 32, the subspace "
+        "combination stopped by its gap estimate); the paper's controller as its text describes "
+        "it has its own rows, labelled \"paper's settings\" (docs/experiments.md).",
         "- **Simulation vs experiment.** The paper's numbers are measurements on a real "
         "reflector with DIC; ours are simulations in which the controllers' models are exact "
         "condensations of the plant. What carries over is the comparisons (which setting is "
