@@ -138,6 +138,7 @@ class AgentNode:
         self._last_meas = None           # its last measurement (re-run with a taken estimate)
         self._expected_u = None          # the command its `_ahead` was anticipated for
         self.estimates_taken = 0
+        self._answered = -1              # the last step it sent a proposal in
 
     def start(self) -> None:
         """Ready before the token: the proposal key declared and one throwaway proposal
@@ -246,12 +247,19 @@ class AgentNode:
         est = self.observer.estimator
         self._uncommitted = None
         est.load(same[0])
+        # a step it has answered keeps its cost to the end (the coordinator checks that a
+        # gradient moves within a step as G says); only its filter continues from the estimate
+        answered = self._answered == self.k
         if k == self.k - 1:                  # its last measurement, from the taken estimate
             self._ahead = None
-            self._measure(self._last_meas)
+            if answered:
+                prior = self.observer.prior(self._last_meas.u)
+                self._uncommitted = (prior, self.observer.innovation(prior, self._last_meas))
+            else:
+                self._measure(self._last_meas)
         elif self._final[0] == k:            # step k is over: the prior of the next one
             self._ahead = self._anticipate(self._expected_u, k + 1)
-        else:                                # the rest of step k at the taken estimate
+        elif not answered:                   # the rest of step k at the taken estimate
             e = est.estimate
             self.mpc.set_state(e.z, self.observer.cost_disturbance(e.d, k))
         self._needs_estimate, self._offers = False, {}
@@ -340,6 +348,7 @@ class AgentNode:
             s = self.mpc.settings
             msg = crafted_proposal(msg, acc.U, self.mpc.own_ids, s.u_min, s.u_max)
         self.bus.publish(self._key_prop, msg.encode())
+        self._answered = acc.k
         self.proposals_sent += 1
 
     def close(self) -> None:

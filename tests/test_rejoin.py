@@ -48,3 +48,77 @@ def test_a_restarted_agent_rejoins_a_converging_iteration_in_process(tmp_path):
 @pytest.mark.slow
 def test_a_restarted_agent_rejoins_a_converging_iteration_over_zenoh(tmp_path):
     _check(tmp_path, "--transport", "zenoh")
+
+
+def _newcomer(system):
+    """Agent 1 of ``system`` on an in-process bus, joining at step 5, and a plant."""
+    from bus_schemas import keys
+    from bus_schemas.transport import InProcBus
+    from controllers.node import AgentNode
+
+    bus = InProcBus()
+    node = AgentNode(bus.endpoint("agent-1"), 1, system.make_mpc(1), system.make_observer(1),
+                     system.limits())
+    node.start()
+    coord = bus.endpoint("coordinator")
+    coord.subscribe(keys.proposals(keys.DEFAULT_NAMESPACE))
+    return node, coord
+
+
+def _messages(system, k):
+    import numpy as np
+
+    from bus_schemas import keys
+    from bus_schemas.messages import Accepted, Measurement
+    from bus_schemas.transport import Message
+
+    limits = system.limits()
+    ns = keys.DEFAULT_NAMESPACE
+    meas = Message(keys.measurement(ns), Measurement(
+        k=k, t=0.02 * k, y=np.full(limits.n_obs, 1e-5), u=np.full(limits.n_inputs, 30.0)).encode())
+    U = np.full((limits.n_inputs, limits.n_moves), 30.0)
+    acc = Message(keys.accepted(ns), Accepted(k=k, p=0, U=U, live=np.ones(limits.n_agents,
+                                                                           dtype=bool),
+                                              done=False).encode())
+    return meas, acc
+
+
+def _estimate(node, sender, k, xi):
+    from bus_schemas import keys
+    from bus_schemas.messages import Estimate
+    from bus_schemas.transport import Message
+
+    key = keys.estimate(keys.DEFAULT_NAMESPACE, sender)
+    return Message(key, Estimate(agent_id=sender, k=k, xi=xi).encode())
+
+
+@pytest.mark.parametrize("answered_first", [False, True])
+def test_a_newcomer_takes_an_estimate_two_agents_sent_and_keeps_an_answered_steps_cost(
+        answered_first):
+    """Its first measurement is step 5: it waits for estimates; one agent's alone is not
+    taken, two identical ones are. The estimate of step 4 comes after measurement 5: its
+    filter takes it either way, its cost of step 5 changes only if it has not yet answered
+    in step 5 (the coordinator checks that a gradient moves within a step as G says)."""
+    import numpy as np
+
+    from launcher.config import RunConfig
+    from launcher.system import build_system
+
+    system = build_system(RunConfig(steps=8))
+    node, coord = _newcomer(system)
+    meas, acc = _messages(system, 5)
+    node.handle(meas)
+    assert node._needs_estimate
+    if answered_first:
+        node.handle(acc)
+        assert coord.receive(0) is not None
+    f_before = node.mpc._f.copy()
+    xi = node.observer.estimator.snapshot() + 1e-7
+    node.handle(_estimate(node, 2, 4, xi))
+    assert node._needs_estimate                           # one agent's word is not enough
+    node.handle(_estimate(node, 3, 4, xi + 1e-9))
+    assert node._needs_estimate                           # nor two that differ
+    node.handle(_estimate(node, 4, 4, xi))
+    assert not node._needs_estimate and node.estimates_taken == 1
+    assert np.array_equal(node.mpc._f, f_before) == answered_first
+    assert node._uncommitted is not None                  # step 5's update from the estimate
