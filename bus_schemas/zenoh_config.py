@@ -181,9 +181,6 @@ REALTIME_LEASE_MS = 1000          # zenoh's default is 10 000
 DEFAULT_LEASE_MS = 10000
 CONTROL_QUEUE = "interactive_high"  # the priority of the control keys (zenoh_transport.publisher_qos)
 CONTROL_QUEUE_BATCHES = 16        # zenoh's default is 2 (its maximum 16)
-BLOCK_WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
-ZENOH_BLOCK_WAIT_US = 5_000_000   # zenoh's default: a BLOCKed put waits 5 s before the link closes
-BLOCK_WAIT_US = 500_000           # ours: below the sim clock's 1 s iteration-deadline floor
 
 
 def _unset(conf, key) -> bool:
@@ -211,13 +208,6 @@ def link_settings(conf, options):
       and the coordinator drops its agents by the failure policy (and the plant applies its
       coordinator-loss policy) instead of waiting on them every step. Not with ``--clock sim``,
       whose restart drill pauses the plant (SIGSTOP) for as long as an agent takes to start;
-    - a put that finds a link's queue full waits at most 0.5 s (Zenoh: 5 s) before that link
-      is closed: under ``--clock sim`` the control keys BLOCK, so a hung subscriber (SIGSTOP,
-      ``--hang``) whose socket and queue filled (about 60 steps of messages) stalled every
-      publisher for 5 s a message and all the healthy agents missed the iteration deadline
-      (1 s at least); now its link closes within one stall shorter than that deadline, its
-      token goes and the failure policy applies (a live process in the lock-step sim loop is
-      never 16 batches behind);
     - the control keys' queue (priority interactive_high) holds 16 batches per link instead
       of 2, so that a burst of the loop's messages to one peer is never dropped while the
       link is healthy (real time drops messages only for a link that is really stuck);
@@ -242,8 +232,6 @@ def link_settings(conf, options):
         conf.insert_json5("transport/link/tx/lease", json.dumps(REALTIME_LEASE_MS))
     if _shared_memory_unconfigured(options):
         conf.insert_json5("transport/shared_memory/enabled", "false")
-    if json.loads(conf.get_json(BLOCK_WAIT_KEY)) == ZENOH_BLOCK_WAIT_US:
-        conf.insert_json5(BLOCK_WAIT_KEY, json.dumps(BLOCK_WAIT_US))
     size_key = f"transport/link/tx/queue/size/{CONTROL_QUEUE}"
     if json.loads(conf.get_json(size_key)) == 2:
         conf.insert_json5(size_key, json.dumps(CONTROL_QUEUE_BATCHES))

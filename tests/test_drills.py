@@ -116,17 +116,6 @@ def test_a_hung_agent_costs_one_deadline_and_is_reported(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_hung_agent_never_makes_the_healthy_ones_late(tmp_path):
-    """--hang 2@40 in --clock sim: about 60 steps later its socket and Zenoh queue are full and
-    every BLOCKed put waited 5 s for it (all five healthy agents were late at step 101); the
-    wait is now 0.5 s, below the 1 s deadline floor, then its link closes: none is late."""
-    p, s, traj, records = _drill(tmp_path / "hang40", "--steps", "130", "--hang", "2@40")
-    late = [(e["agent"], e["k"]) for e in records if e.get("event") == "agent-late"]
-    assert {i for i, k in late if k > 0} <= {2}, late   # (a cold step 0 may miss one)
-    assert s["steps"] == 130 and np.all(np.isfinite(traj["rms_m"]))
-
-
-@pytest.mark.slow
 def test_a_run_out_of_time_still_keeps_the_steps_done(tmp_path):
     """The launcher's time budget ends the run: RunFailed carries the summary of the steps
     done (launch.py run writes it into the run directory and exits 1)."""

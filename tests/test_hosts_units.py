@@ -55,8 +55,6 @@ def test_link_settings(tmp_path):
     assert _get(peer, "connect/retry")["period_max_ms"] == 1000
     assert _get(peer, "transport/link/tx/lease") == 10000                # sim: Zenoh's lease
     assert _get(peer, "transport/link/tx/queue/size/interactive_high") == 16
-    assert _get(peer, "transport/link/tx/queue/congestion_control/block/wait_before_close") \
-        == 500_000                                # a hung subscriber stalls puts 0.5 s, not 5
     rt = BusOptions(connect=ep, realtime=True).to_zenoh_config()
     assert _get(rt, "transport/link/tx/lease") == 1000
     f = tmp_path / "z.json5"
