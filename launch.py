@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     from launcher.cli_args import add_bus_arguments
-    from launcher.config import add_run_arguments
+    from launcher.config import add_run_arguments, option_by_name
     from launcher.roles import ROLES, add_role_arguments
 
     p = sub.add_parser("run", help="one closed-loop run (default: DMPC, paper scenario, 6 agents)")
@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="study to run (all = every one + REPORT.md)")
     p.add_argument("--out", default=None, help="output directory (default runs/experiments-<time>)")
     p.add_argument("--steps", type=int, default=None, help="steps per closed loop (default 200)")
-    p.add_argument("--transport", choices=("inproc", "zenoh"), default="inproc",
+    p.add_argument("--transport", choices=option_by_name("transport").choices, default="inproc",
                    help="bus of the closed loops: inproc (default, one process) or zenoh "
                         "(every role a process, as in run)")
     p.add_argument("--seed", type=int, default=0,

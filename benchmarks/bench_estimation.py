@@ -30,7 +30,7 @@ from controllers.prediction import input_schedule, prediction_matrices  # noqa: 
 from controllers.reduced_model import PredictionModelCache, build_centralized_model  # noqa: E402
 from controllers.substructuring import DecompositionTree  # noqa: E402
 from plant.model import build_model  # noqa: E402
-from plant.newmark import setting_by_name  # noqa: E402
+from plant.newmark import SETTINGS, setting_by_name  # noqa: E402
 from plant.scenario import load_scenario  # noqa: E402
 from plant.simulator import Plant  # noqa: E402
 
@@ -73,7 +73,7 @@ def main(integrator: str, substeps: int, threshold: float, blocks: int, steps: i
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--integrator", choices=("dissipative", "paper"), default="dissipative")
+    p.add_argument("--integrator", choices=tuple(SETTINGS), default="dissipative")
     p.add_argument("--substeps", type=int, default=10)
     p.add_argument("--threshold", type=float, default=0.05)
     p.add_argument("--blocks", type=int, default=1)

@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from plant.model import build_model  # noqa: E402
 from plant.newmark import (  # noqa: E402
     PAPER,
+    SETTINGS,
     SUPERLU_OPTIONS,
     NewmarkConstants,
     NewmarkIntegrator,
@@ -135,7 +136,7 @@ def accuracy_rows(model, ts: float, substep_list) -> list[dict]:
     scale = np.max(np.abs(ref))
 
     rows = []
-    for name in ("dissipative", "paper"):
+    for name in sorted(SETTINGS):                  # dissipative, paper
         for s in substep_list:
             plant = Plant(model, ts=ts, substeps=s, integrator=name, noise_sigma=0.0)
             t0 = time.perf_counter()

@@ -255,7 +255,7 @@ class BoxQP:
         self.uscale = max(1.0, float(np.abs(lo).max()), float(np.abs(hi).max()))
         self.gscale = pscale * self.uscale          # scale of P U, the gradient
         self._dual_tol = _DUAL_RTOL * self.gscale
-        # Counters (STYLE.md 5: failures are counted, not hidden).
+        # Counters: a failed or inexact solve is counted, never hidden.
         self.n_solves = 0
         self.n_fallbacks = 0
         self.n_cache_builds = 0

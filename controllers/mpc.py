@@ -27,34 +27,57 @@ from typing import NamedTuple
 import numpy as np
 
 from controllers.boxqp import BoxQP
-from controllers.prediction import input_schedule, prediction_matrices
+from controllers.prediction import MOVES, input_schedule, prediction_matrices
 from controllers.reduced_model import ReducedModel
 
 COST_MODES = ("cooperative", "local")
-MOVE_MODES = ("blocks", "free")
+MOVE_MODES = MOVES
 
 
 class SettingsError(ValueError):
     """An MPC setting is out of range or inconsistent."""
 
 
+def default_block_periods(n_periods: int) -> tuple:
+    """The default uneven input blocks over a horizon of ``n_periods`` sampling periods: four of
+    one period, then pairs of doubling length (2, 2, 4, 4, 8, 8, …), the last cut to fit —
+    1,1,1,1,2,2,4,4 over the default 16 (docs/design.md section 5)."""
+    out, length, left = [], 1, int(n_periods)
+    while left > 0:
+        for _ in range(4 if length == 1 else 2):
+            if left > 0:
+                out.append(min(length, left))
+                left -= out[-1]
+        length *= 2
+    return tuple(out)
+
+
+#: Prediction points N with the paper's free moves (``moves="free"``, horizon T = ts).
+FREE_MOVES_POINTS = 10
+_TS, _HORIZON = 0.02, 0.32
+
+
 @dataclass(frozen=True)
 class MPCSettings:
-    """Horizon, weights and bounds of every local MPC (docs/design.md section 5 defaults).
+    """Horizon, weights and bounds of every local MPC; the defaults are the run's
+    (docs/design.md section 5; `launcher.config.RunConfig` reads them from here).
 
     ``horizon`` T [s] with ``points`` N prediction points at η = T/N; ``blocks`` Nu input
     blocks of whole sampling periods ``ts`` [s], of equal length or, ``block_periods`` (Nu
     whole numbers summing to T/ts), of those lengths (``moves="free"``: the paper's N + 1 free
     moves at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V];
     ``overlap`` K: the actuators of other agents, most coupled to its own, in each agent's
-    extended block (`LocalMPC.solve`; 0: none).
+    extended block (`LocalMPC.solve`; 0: none). A horizon other than the default takes
+    ``block_periods`` too (``()`` for even blocks). Defaults: T = 0.32 s (above one period of the
+    first mode) over N = 32 points (η = 10 ms), Nu = 8 blocks of 1,1,1,1,2,2,4,4 periods of
+    Ts = 20 ms.
     """
 
-    ts: float = 0.02
-    horizon: float = 0.16
-    points: int = 10
-    blocks: int = 1
-    block_periods: tuple = ()
+    ts: float = _TS
+    horizon: float = _HORIZON
+    points: int = 32
+    blocks: int = len(default_block_periods(round(_HORIZON / _TS)))
+    block_periods: tuple = default_block_periods(round(_HORIZON / _TS))
     moves: str = "blocks"
     qu: float = 9e13
     qv: float = 1e8
@@ -62,7 +85,7 @@ class MPCSettings:
     cost: str = "cooperative"
     u_min: float = 0.0
     u_max: float = 150.0
-    solver: str = "active-set"
+    solver: str = BoxQP.METHODS[0]
     overlap: int = 15
     alpha: float = 0.25
     delta: float = 0.5

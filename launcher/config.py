@@ -43,14 +43,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from bus_schemas.transport import PROCESS_TRANSPORT, TRANSPORTS
+from controllers.boxqp import BoxQP
+from controllers.mpc import (COST_MODES, FREE_MOVES_POINTS, MOVE_MODES, MPCSettings,
+                             default_block_periods)
+from controllers.reduced_model import EXTERIOR_MODES, INTERACTION_MODES
+from coordinator.iteration import COMBINERS, DEFAULT_TOL, FAILURE_POLICIES, STOP_RULES
 from plant.mismatch import INITIAL_STATES, PlantDisturbance, PlantMismatch
+from plant.newmark import SETTINGS as NEWMARK_SETTINGS
+from plant.node import CLOCKS, COORDINATOR_LOSS
 from plant.simulator import DEFAULT_SUBSTEPS
 
 CONTROLLERS = ("dmpc", "cmpc", "ls", "pso")
 ESTIMATORS = ("kalman", "truth")
-TRANSPORTS = ("zenoh", "inproc")
-CLOCKS = ("sim", "realtime")
+#: The role processes of a process run (launcher/roles.py starts them).
 ROLES = ("plant", "coordinator", "agent")
+#: The MPC's defaults, which are the run's (controllers/mpc.py).
+_MPC = MPCSettings()
 
 
 class ConfigError(ValueError):
@@ -192,20 +201,6 @@ def _periods_check(value: str):
     return None
 
 
-def default_block_periods(n_periods: int) -> tuple:
-    """The default uneven input blocks over a horizon of ``n_periods`` sampling periods: four of
-    one period, then pairs of doubling length (2, 2, 4, 4, 8, 8, …), the last cut to fit —
-    1,1,1,1,2,2,4,4 over the default 16 (docs/design.md section 5)."""
-    out, length, left = [], 1, int(n_periods)
-    while left > 0:
-        for _ in range(4 if length == 1 else 2):
-            if left > 0:
-                out.append(min(length, left))
-                left -= out[-1]
-        length *= 2
-    return tuple(out)
-
-
 def _level_check(value: str):
     if value != "top" and not (value.isdigit() and int(value) >= 1):
         return f"must be 1, 2, ... or top, got {value!r}"
@@ -234,22 +229,23 @@ class RunConfig:
     # -- the agents' models and MPC ------------------------------------------------------------
     level: str = option("top", "decomposition level of the agents' models: 1, 2, ... or top",
                         check=_level_check, roles=("agent",))
-    interaction: str = option("all", "whose inputs an agent predicts with",
-                              choices=("all", "neighbors", "none"), roles=("agent",))
-    cost: str = option("cooperative", "agent cost: cooperative (Σ of all) or local",
-                       choices=("cooperative", "local"), roles=("agent",))
-    exterior: str = option("condensed", "the rest of the structure in an agent's model",
-                           choices=("condensed", "free"), roles=("agent",))
-    horizon: float | None = option(None, "prediction horizon T [s] (default 0.32, above one "
-                                   "period of the first mode; Ts with --moves free)",
+    interaction: str = option(INTERACTION_MODES[0], "whose inputs an agent predicts with",
+                              choices=INTERACTION_MODES, roles=("agent",))
+    cost: str = option(_MPC.cost, "agent cost: cooperative (Σ of all) or local",
+                       choices=COST_MODES, roles=("agent",))
+    exterior: str = option(EXTERIOR_MODES[0], "the rest of the structure in an agent's model",
+                           choices=EXTERIOR_MODES, roles=("agent",))
+    horizon: float | None = option(None, f"prediction horizon T [s] (default {_MPC.horizon:g}, "
+                                   "above one period of the first mode; Ts with --moves free)",
                                    kind="float", optional=True, gt=0.0, metavar="T")
-    points: int | None = option(None, "prediction points N (default 32: η = 10 ms resolves the "
-                                "modes up to 10 Hz; 10 with --moves free)", kind="int",
+    points: int | None = option(None, f"prediction points N (default {_MPC.points}: η = "
+                                f"{1e3 * _MPC.eta:g} ms resolves the modes up to 10 Hz; "
+                                f"{FREE_MOVES_POINTS} with --moves free)", kind="int",
                                 optional=True, lo=1, metavar="N")
-    blocks: int | None = option(None, "NU input blocks of equal length (16 over the default "
-                                "horizon: one sampling period each, rounds 4-5's default; 1 = "
-                                "one held input, the first round's); default: the uneven blocks "
-                                "of --block-periods", kind="int", optional=True, lo=1,
+    blocks: int | None = option(None, "NU input blocks of equal length (e.g. "
+                                f"{round(_MPC.horizon / _MPC.ts)} over the default horizon: one "
+                                "sampling period each; 1 = one held input); default: the uneven "
+                                "blocks of --block-periods", kind="int", optional=True, lo=1,
                                 metavar="NU")
     block_periods: str | None = option(None, "input blocks of uneven length, their sampling "
                                        "periods from the first, e.g. 1,1,1,1,2,2,4,4 (the "
@@ -257,15 +253,16 @@ class RunConfig:
                                        "blocks, then pairs of doubling length, the last cut to "
                                        "fit the horizon)", kind="str", optional=True,
                                        check=_periods_check, metavar="P,P,...")
-    moves: str = option("blocks", "input parametrization (free = the paper's literal moves)",
-                        choices=("blocks", "free"))
-    qu: float = option(9e13, "MPC weight Qu on the displacement outputs", lo=0.0,
+    moves: str = option(_MPC.moves, "input parametrization (free = the paper's literal moves)",
+                        choices=MOVE_MODES)
+    qu: float = option(_MPC.qu, "MPC weight Qu on the displacement outputs", lo=0.0,
                        roles=("agent",))
-    qv: float = option(1e8, "MPC weight Qv on the velocity outputs", lo=0.0, roles=("agent",))
-    r: float = option(0.01, "MPC weight R on the inputs", gt=0.0, roles=("agent",))
-    solver: str = option("active-set", "box-QP method (lemke = the paper's LCP)",
-                         choices=("active-set", "lemke"), roles=("agent",))
-    overlap: int = option(15, "K: each agent also solves for the K actuators of other agents "
+    qv: float = option(_MPC.qv, "MPC weight Qv on the velocity outputs", lo=0.0,
+                       roles=("agent",))
+    r: float = option(_MPC.r, "MPC weight R on the inputs", gt=0.0, roles=("agent",))
+    solver: str = option(_MPC.solver, "box-QP method (lemke = the paper's LCP)",
+                         choices=BoxQP.METHODS, roles=("agent",))
+    overlap: int = option(_MPC.overlap, "K: each agent also solves for the K actuators of other agents "
                           "most coupled to its own (its extended block) and sends that best "
                           "response as one more direction for the subspace combination; 0 = "
                           "its own block only (the paper's proposals)", lo=0,
@@ -277,23 +274,24 @@ class RunConfig:
                        metavar="P")
     eps: float = option(1e-8, "jacobi's convergence threshold ε on ρ_i = ‖U_i^p − U_i^{p−1}‖",
                         lo=0.0, roles=("coordinator",), metavar="E")
-    combine: str = option("subspace", "combination rule of the cooperative iteration: subspace "
+    combine: str = option(tuple(COMBINERS)[0], "combination rule of the cooperative iteration: subspace "
                           "(exact minimisation over the agents' directions and the previous "
                           "step) or jacobi (the paper's eq. 34 with ω)",
-                          choices=("subspace", "jacobi"), roles=("coordinator",))
-    stop: str = option("gap", "subspace's stop test: gap (the estimated distance of the "
+                          choices=tuple(COMBINERS), roles=("coordinator",))
+    stop: str = option(STOP_RULES[0], "subspace's stop test: gap (the estimated distance of the "
                        "predicted cost to the CMPC optimum, extrapolated from the decreases of "
                        "the last two iterations, at most TOL times the cost) or decrease (the "
                        "iteration lowered the predicted cost by less than TOL times the cost)",
-                       choices=("gap", "decrease"), roles=("coordinator",))
+                       choices=STOP_RULES, roles=("coordinator",))
     tol: float | None = option(None, "subspace's stop tolerance, relative to the predicted cost "
                                "(the predicted mean-square shape error over the horizon); "
-                               "default 1e-4 for --stop gap (within 0.01 percent of the "
-                               "optimum), 1.2e-3 for --stop decrease; 1e-8 runs to the paper's "
-                               "precision", kind="float", optional=True, lo=0.0,
+                               f"default {DEFAULT_TOL['gap']:g} for --stop gap (within "
+                               f"{100 * DEFAULT_TOL['gap']:g} percent of the optimum), "
+                               f"{DEFAULT_TOL['decrease']:g} for --stop decrease; 1e-8 runs to "
+                               "the paper's precision", kind="float", optional=True, lo=0.0,
                                roles=("coordinator",), metavar="TOL")
-    policy: str = option("zero", "what a failed agent's actuators do (zero: 0 V; hold: last "
-                         "command)", choices=("zero", "hold"), roles=("coordinator",))
+    policy: str = option(FAILURE_POLICIES[0], "what a failed agent's actuators do (zero: 0 V; "
+                         "hold: last command)", choices=FAILURE_POLICIES, roles=("coordinator",))
     iteration_deadline: float | None = option(
         None, "seconds the coordinator waits for an iteration's proposals (default 1.0 in "
         "--clock sim, 0.5·Ts in --clock realtime)", kind="float", optional=True, gt=0.0,
@@ -305,14 +303,14 @@ class RunConfig:
     ready_timeout: float | None = option(
         None, "seconds the coordinator waits for every agent (default max(60, 10·S)); the "
         "plant and the agents wait that long plus 30 s for the coordinator", kind="float",
-        optional=True, gt=0.0, roles=("coordinator", "plant", "agent"), metavar="S")
+        optional=True, gt=0.0, roles=ROLES, metavar="S")
     allow_missing: bool = option(
         False, "go on without roles that never joined: the coordinator starts without the "
         "agents it has not seen by --ready-timeout (the plant follows; agents keep waiting for "
         "the coordinator); without it that is an error (exit 1, the summary names them)",
-        roles=("coordinator", "plant", "agent"))
+        roles=ROLES)
     # -- the plant ---------------------------------------------------------------------------
-    ts: float = option(0.02, "sampling period Ts [s]", gt=0.0)
+    ts: float = option(_MPC.ts, "sampling period Ts [s]", gt=0.0)
     estimator: str = option("kalman", "agents' state estimate (truth = the plant's state)",
                             choices=ESTIMATORS)
     noise: float | None = option(None, "DIC noise σ [m] (default: the scenario's "
@@ -320,11 +318,11 @@ class RunConfig:
                                  optional=True, lo=0.0, metavar="SIGMA")
     seed: int = option(0, "random seed (DIC noise, PSO)", metavar="N")
     plant_integrator: str = option("dissipative", "the plant's Newmark rule",
-                                   choices=("dissipative", "paper"), roles=("plant", "agent"))
+                                   choices=tuple(NEWMARK_SETTINGS), roles=("plant", "agent"))
     plant_substeps: int = option(DEFAULT_SUBSTEPS, "plant integration steps per Ts", lo=1,
                                  roles=("plant", "agent"), metavar="N")
-    on_coordinator_loss: str = option("hold", "what the plant's amplifier does if the "
-                                      "coordinator dies", choices=("hold", "ramp"),
+    on_coordinator_loss: str = option(COORDINATOR_LOSS[0], "what the plant's amplifier does "
+                                      "if the coordinator dies", choices=COORDINATOR_LOSS,
                                       roles=("plant",))
     # -- the plant as it differs from the controllers' model (plant/mismatch.py) -------------
     plant_stiffness: float = option(1.0, "the plant's stiffness K as a multiple of the model's "
@@ -382,8 +380,9 @@ class RunConfig:
                         "product), its key and token its own; with the subspace rule's shared "
                         "cost the coordinator refuses it (repeatable)", kind="events", roles=("agent",), metavar="I@K")
     transport: str = option("inproc", "zenoh: one OS process per role; inproc: one process",
-                            choices=TRANSPORTS, cli_default="zenoh", roles=())
-    clock: str = option("sim", "sim: as fast as the computation allows; realtime: every Ts",
+                            choices=tuple(TRANSPORTS), cli_default=PROCESS_TRANSPORT,
+                            roles=())
+    clock: str = option(CLOCKS[0], "sim: as fast as the computation allows; realtime: every Ts",
                         choices=CLOCKS)
     idle_timeout: float = option(120.0, "a role process exits when no message arrived for S "
                                  "seconds", gt=0.0, metavar="S")
@@ -473,13 +472,13 @@ class RunConfig:
     def resolved_horizon(self) -> float:
         if self.horizon is not None:
             return self.horizon
-        return self.ts if self.moves == "free" else 0.32
+        return self.ts if self.moves == "free" else _MPC.horizon
 
     @property
     def resolved_points(self) -> int:
         if self.points is not None:
             return self.points
-        return 10 if self.moves == "free" else 32
+        return FREE_MOVES_POINTS if self.moves == "free" else _MPC.points
 
     @property
     def resolved_block_periods(self) -> tuple:
@@ -498,7 +497,8 @@ class RunConfig:
     def resolved_blocks(self) -> int:
         """Nu: the number of input blocks (moves ``blocks``)."""
         periods = self.resolved_block_periods
-        return len(periods) if periods else (self.blocks if self.blocks is not None else 16)
+        even = round(_MPC.horizon / _MPC.ts)         # one block per period of the default T
+        return len(periods) if periods else (self.blocks if self.blocks is not None else even)
 
     def to_json(self) -> dict:
         """The options as JSON values (None: the default that depends on other options)."""

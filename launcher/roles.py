@@ -37,12 +37,11 @@ from bus_schemas import keys
 from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Transport, open_transport
 from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
 from launcher.cli_args import add_bus_arguments
-from launcher.config import (ConfigError, RunConfig, add_run_arguments, config_from_args,
-                             load_run_config, write_run_config)
+from launcher.config import (ROLES, ConfigError, RunConfig, add_run_arguments,
+                             config_from_args, load_run_config, write_run_config)
 from launcher.results import ResultsWriteError, json_writer, write_files
 from launcher.prog import PROG
 
-ROLES = ("plant", "coordinator", "agent")
 EXIT_CRASHED = 1          # an unhandled error in the role's loop (its files are still written)
 EXIT_NOT_WRITTEN = 4      # a result file could not be written (full disk, read-only, ...)
 POLL_S = 0.05

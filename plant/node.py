@@ -32,6 +32,11 @@ from bus_schemas.telemetry import (CoordinatorBack, CoordinatorLost, Event, NotR
 from bus_schemas.transport import LivelinessEvent, Message
 from plant.simulator import PlantModel
 
+#: The plant's clocks: ``sim`` steps when the command arrives, ``realtime`` every Ts.
+CLOCKS = ("sim", "realtime")
+#: What the amplifier does when the coordinator is lost: ``hold`` the last command, or
+#: ``ramp`` it to 0 V over ``ramp_s``.
+COORDINATOR_LOSS = ("hold", "ramp")
 
 class PlantNode:
     """Plant process logic: ``start()`` once, then feed every inbox item to ``handle``.
@@ -49,10 +54,11 @@ class PlantNode:
                  publish_state: bool = False, clock: str = "sim",
                  on_coordinator_loss: str = "hold", ramp_s: float = 1.0, now=None,
                  agent_grace_s: float = 5.0, start_timeout_s: float | None = None):
-        if clock not in ("sim", "realtime"):
-            raise ValueError(f"clock must be sim or realtime, not {clock!r}")
-        if on_coordinator_loss not in ("hold", "ramp"):
-            raise ValueError(f"on_coordinator_loss must be hold or ramp, not {on_coordinator_loss!r}")
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, not {clock!r}")
+        if on_coordinator_loss not in COORDINATOR_LOSS:
+            raise ValueError(f"on_coordinator_loss must be one of {COORDINATOR_LOSS}, not "
+                             f"{on_coordinator_loss!r}")
         self.bus = transport
         self.plant = plant
         self.limits = limits

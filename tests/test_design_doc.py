@@ -49,3 +49,86 @@ def test_nothing_refers_outside_the_repository():
     hits = [f"{rel}: {m.group(0)}" for rel, text in _text_files()
             if rel != "tests/test_design_doc.py" for m in pattern.finditer(text)]
     assert not hits, hits
+
+
+#: File names that stand for any file (examples in the docs).
+_PLACEHOLDERS = {"scenarios/x.toml", "NAME.md"}
+_CITED_PATH = re.compile(r"(?<![\w/.-])((?:plant|controllers|coordinator|bus_schemas|launcher|"
+                         r"numerics|benchmarks|tests|docs|scenarios)/[\w/-]*\.(?:py|md|toml))")
+_CITED_DOC = re.compile(r"(?<![\w/.-])([A-Z][A-Z_]*\.md)\b")
+
+
+def test_every_cited_file_exists():
+    """A path into the repository (``controllers/boxqp.py``) names a file of the repository; a
+    document cited by its name (``README.md``) is one of the repository's documents."""
+    docs = {p.name for p in ROOT.rglob("*.md") if ".git" not in p.parts}
+    bad, count = [], 0
+    for rel, text in _text_files():
+        for pattern, exists in ((_CITED_PATH, lambda q: (ROOT / q).exists()),
+                                (_CITED_DOC, lambda q: q in docs)):
+            for m in pattern.finditer(text):
+                count += 1
+                if m.group(1) not in _PLACEHOLDERS and not exists(m.group(1)):
+                    bad.append(f"{rel}:{text.count(chr(10), 0, m.start()) + 1}: {m.group(1)}")
+    assert count > 100 and not bad, bad
+
+
+def _registries() -> dict[str, tuple]:
+    """Every choice list of the program by the name of its one definition."""
+    from bus_schemas.transport import TRANSPORTS
+    from controllers.boxqp import BoxQP
+    from controllers.mpc import COST_MODES
+    from controllers.prediction import MOVES
+    from controllers.reduced_model import EXTERIOR_MODES, INTERACTION_MODES
+    from coordinator.iteration import COMBINERS, FAILURE_POLICIES, STOP_RULES
+    from launcher.config import CONTROLLERS, ESTIMATORS, ROLES
+    from plant.newmark import SETTINGS
+    from plant.node import CLOCKS, COORDINATOR_LOSS
+
+    named = {"bus_schemas.transport.TRANSPORTS": TRANSPORTS,
+             "controllers.boxqp.BoxQP.METHODS": BoxQP.METHODS,
+             "controllers.mpc.COST_MODES": COST_MODES, "controllers.prediction.MOVES": MOVES,
+             "controllers.reduced_model.EXTERIOR_MODES": EXTERIOR_MODES,
+             "controllers.reduced_model.INTERACTION_MODES": INTERACTION_MODES,
+             "coordinator.iteration.COMBINERS": COMBINERS,
+             "coordinator.iteration.FAILURE_POLICIES": FAILURE_POLICIES,
+             "coordinator.iteration.STOP_RULES": STOP_RULES,
+             "launcher.config.CONTROLLERS": CONTROLLERS,
+             "launcher.config.ESTIMATORS": ESTIMATORS, "launcher.config.ROLES": ROLES,
+             "plant.newmark.SETTINGS": SETTINGS, "plant.node.CLOCKS": CLOCKS,
+             "plant.node.COORDINATOR_LOSS": COORDINATOR_LOSS}
+    return {name: tuple(value) for name, value in named.items()}
+
+
+def test_every_choice_list_is_read_from_its_registry():
+    """A run option's choices are one registry's names, and no source file types a registry's
+    names again as a literal tuple, list or set (the registry's own definition aside): a new
+    combination rule, QP method, transport, ... is added in its registry alone."""
+    import ast
+
+    from launcher.config import options
+
+    registries = _registries()
+    by_names = {frozenset(v): k for k, v in registries.items()}
+    for opt in options():
+        if opt.choices:
+            assert frozenset(opt.choices) in by_names, (
+                f"--{opt.name}: choices {opt.choices} are no registry's (add it to _registries)")
+    bad = []
+    for rel, text in _text_files():
+        if not rel.endswith(".py") or rel.startswith("tests/"):
+            continue
+        module = rel.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+        tree = ast.parse(text)
+        defining = {id(node.value) for node in ast.walk(tree)
+                    if isinstance(node, (ast.Assign, ast.AnnAssign))}
+        for node in ast.walk(tree):
+            if not (isinstance(node, (ast.Tuple, ast.List, ast.Set)) and len(node.elts) >= 2
+                    and all(isinstance(e, ast.Constant) and isinstance(e.value, str)
+                            for e in node.elts)):
+                continue
+            registry = by_names.get(frozenset(e.value for e in node.elts))
+            home = registry and registry.rsplit(".", 1)[0].removesuffix(".BoxQP")
+            if registry and not (module == home and id(node) in defining):
+                bad.append(f"{rel}:{node.lineno}: the names of {registry} typed again")
+    assert not bad, "\n".join(bad)

@@ -75,8 +75,9 @@ def test_warm_start_shift():
 
 
 def test_shift_moves_for_settings():
-    assert shift_moves_for(MPCSettings()) == 0                         # one block of 8 periods
-    assert shift_moves_for(MPCSettings(horizon=0.16, points=8, blocks=8)) == 1
+    assert shift_moves_for(MPCSettings()) == 0                   # uneven blocks: the shift map
+    assert shift_moves_for(MPCSettings(horizon=0.16, points=8, blocks=2, block_periods=())) == 0
+    assert shift_moves_for(MPCSettings(horizon=0.16, points=8, blocks=8, block_periods=())) == 1
     free = MPCSettings(horizon=0.02, points=10, moves="free")
     assert shift_moves_for(free) == free.n_moves
 
@@ -102,6 +103,6 @@ def test_uneven_blocks_shift_by_one_period_on_average():
     U = np.array([[10.0, 20.0, 30.0, 40.0]])            # per period: 10 20 30 30 40 40 40 40
     np.testing.assert_allclose(U @ S.T, [[20.0, 30.0, 35.0, 40.0]], rtol=0, atol=1e-12)
     np.testing.assert_allclose(S.sum(axis=1), 1.0)        # a mean: constant plans stay put
-    assert shift_map_for(MPCSettings(horizon=0.16, points=8, blocks=8)) is None
+    assert shift_map_for(MPCSettings(horizon=0.16, points=8, blocks=8, block_periods=())) is None
     assert shift_map_for(MPCSettings(horizon=0.16, points=8, blocks=4,
                                      block_periods=(2, 2, 2, 2))) is None

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from controllers.mpc import COST_MODES
 from launcher import figures
 from launcher.config import RunConfig
 from launcher.experiments.cache import run_case
@@ -85,7 +86,7 @@ def exp_cooperative(model, opt: Options) -> ExperimentResult:
     rows, panels, cent = [], [], None
     for level in ("1", "2", "top"):
         curves = []
-        for cost in ("cooperative", "local"):
+        for cost in COST_MODES:
             closed = run_case(model, opt, f"closed loop, level {level}, {cost}",
                               opt.paper_config(level=level, cost=cost), tag="cooperative")
             t0 = time.perf_counter()
