@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="extra subjectAltName (host name or IP of a role's host; repeatable)")
     p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
-    p.set_defaults(handler="bus_schemas.keystore:keys_main")
+    p.set_defaults(handler="launcher.keys:keys_main")
 
     p = sub.add_parser("router", help="the meeting point of hand-started roles on several "
                                        "hosts (forwards under the run's ACL)")

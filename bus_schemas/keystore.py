@@ -278,19 +278,3 @@ def _check_validity(path: Path, name: str, cert: x509.Certificate) -> None:
     if now > cert.not_valid_after_utc:
         raise KeystoreError(f"keystore {path}: {name} expired on "
                             f"{cert.not_valid_after_utc:%Y-%m-%d}; make a new keystore")
-
-
-def keys_main(args) -> int:
-    """``launch.py keys --out DIR [--agents S] [--host H ...] [--days N]``."""
-    import sys
-
-    try:
-        ks = create_keystore(args.out, args.agents, hosts=tuple(args.host), days=args.days)
-    except (KeystoreError, OSError) as e:
-        print(f"{getattr(args, 'prog', 'launch.py')} keys: error: {e}", file=sys.stderr)
-        return 2
-    print(f"keystore {ks.path}: CA and {len(ks.roles)} role certificates "
-          f"({', '.join(ks.roles)}), valid {args.days} days")
-    print("deploy ca.pem and only <role>.pem + <role>.key to the host of each role; "
-          "keep ca.key off the lab network")
-    return 0

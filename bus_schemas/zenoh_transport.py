@@ -267,32 +267,6 @@ def resolve_mode(mode: str, connect, listen, config_file=None) -> str:
     return "peer"
 
 
-def bus_options_from_args(args) -> BusOptions:
-    """BusOptions from parsed command-line options (an ``argparse.Namespace`` with the
-    attributes that ``launcher.cli_args.add_bus_arguments`` defines)."""
-    mode = resolve_mode(getattr(args, "mode", "auto"), args.connect, args.listen,
-                        args.zenoh_config)
-    keystore = getattr(args, "keys", None)
-    if keystore is not None and getattr(args, "insecure", False):
-        raise BusConfigError("--keys and --insecure exclude each other")
-    return BusOptions(namespace=args.namespace, connect=tuple(args.connect),
-                      listen=tuple(args.listen), config_file=args.zenoh_config,
-                      multicast_scouting=not args.no_multicast, mode=mode,
-                      connect_timeout_s=getattr(args, "connect_timeout", DEFAULT_CONNECT_TIMEOUT_S),
-                      keys=keystore, cert=_cert_of(args) if keystore is not None else None,
-                      open_keys_ok=bool(getattr(args, "force", False)))
-
-
-def _cert_of(args) -> str:
-    """The keystore certificate of the process these arguments start: its role's
-    (``agent --id 3`` → agent-3), ``launcher`` for `launch.py run`, ``monitor`` for the
-    monitor."""
-    from .keystore import cert_name_for
-
-    role = getattr(args, "role", None) or getattr(args, "command", None) or "monitor"
-    return cert_name_for(role, getattr(args, "id", None))
-
-
 # ---------------------------------------------------------------------------- transport
 
 def is_link_local_endpoint(endpoint: str) -> bool:

@@ -2,9 +2,8 @@
 ``--zenoh-config``, ``--namespace``, ``--no-multicast``, ``--keys``, ``--insecure``,
 ``--connect-timeout``, ``--mode``, ``--force``; docs/design.md sections 9-10), validated at parse time.
 
-`add_bus_arguments` adds them to a parser; `bus_schemas.zenoh_transport.bus_options_from_args`
-turns the parsed options into a ``BusOptions`` (it stays beside ``BusOptions`` because the
-monitor, in coordinator/, needs it too and may not import the launcher).
+`add_bus_arguments` adds them to a parser; `bus_options_from_args` turns the parsed options
+into a ``BusOptions``.
 """
 from __future__ import annotations
 
@@ -13,9 +12,9 @@ import os
 
 from bus_schemas.keys import DEFAULT_NAMESPACE, InvalidKey, validate_namespace
 from bus_schemas.zenoh_transport import (DEFAULT_CONNECT_TIMEOUT_S, MODES, BusConfigError,
-                                         validate_endpoint)
+                                         BusOptions, resolve_mode, validate_endpoint)
 
-__all__ = ["add_bus_arguments"]
+__all__ = ["add_bus_arguments", "bus_options_from_args"]
 
 
 def _endpoint_arg(listen: bool):
@@ -102,3 +101,29 @@ def add_bus_arguments(parser: argparse.ArgumentParser,
                         "reach only the router's host, and a cut-off host never stalls it; peer "
                         "when it does both: direct links to every role it can reach)")
     return parser
+
+
+def bus_options_from_args(args) -> BusOptions:
+    """BusOptions from parsed command-line options (an ``argparse.Namespace`` with the
+    attributes that ``launcher.cli_args.add_bus_arguments`` defines)."""
+    mode = resolve_mode(getattr(args, "mode", "auto"), args.connect, args.listen,
+                        args.zenoh_config)
+    keystore = getattr(args, "keys", None)
+    if keystore is not None and getattr(args, "insecure", False):
+        raise BusConfigError("--keys and --insecure exclude each other")
+    return BusOptions(namespace=args.namespace, connect=tuple(args.connect),
+                      listen=tuple(args.listen), config_file=args.zenoh_config,
+                      multicast_scouting=not args.no_multicast, mode=mode,
+                      connect_timeout_s=getattr(args, "connect_timeout", DEFAULT_CONNECT_TIMEOUT_S),
+                      keys=keystore, cert=_cert_of(args) if keystore is not None else None,
+                      open_keys_ok=bool(getattr(args, "force", False)))
+
+
+def _cert_of(args) -> str:
+    """The keystore certificate of the process these arguments start: its role's
+    (``agent --id 3`` → agent-3), ``launcher`` for `launch.py run`, ``monitor`` for the
+    monitor."""
+    from bus_schemas.keystore import cert_name_for     # cryptography: only with --keys
+
+    role = getattr(args, "role", None) or getattr(args, "command", None) or "monitor"
+    return cert_name_for(role, getattr(args, "id", None))

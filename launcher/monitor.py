@@ -741,7 +741,8 @@ def monitor(args) -> int:
     from rich.text import Text
 
     from bus_schemas.transport import PROCESS_TRANSPORT, open_transport
-    from bus_schemas.zenoh_transport import BusConfigError, BusOptions, bus_options_from_args
+    from bus_schemas.zenoh_transport import BusConfigError, BusOptions
+    from launcher.cli_args import bus_options_from_args
     from launcher.local_runs import read_record
 
     console = Console()

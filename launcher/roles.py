@@ -35,8 +35,8 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Transport, open_transport
-from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
-from launcher.cli_args import add_bus_arguments
+from bus_schemas.zenoh_transport import BusConfigError
+from launcher.cli_args import add_bus_arguments, bus_options_from_args
 from launcher.config import (ROLES, ConfigError, RunConfig, add_run_arguments,
                              config_from_args, load_run_config, write_run_config)
 from launcher.results import ResultsWriteError, json_writer, write_files

@@ -251,7 +251,8 @@ def _plot(out) -> None:
 def run(args) -> int:
     """CLI handler of `launch.py run`: errors in options, the scenario or the model are one
     line and exit code 2; Ctrl-C writes the summary of the steps done (exit code 130)."""
-    from bus_schemas.zenoh_transport import BusConfigError, bus_options_from_args
+    from bus_schemas.zenoh_transport import BusConfigError
+    from launcher.cli_args import bus_options_from_args
     from launcher.local_runs import RunRecord
     from launcher.zenoh_run import RunFailed
     from plant.model import ModelFormatError

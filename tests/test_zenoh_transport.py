@@ -25,12 +25,11 @@ from bus_schemas.zenoh_transport import (
     BusConfigError,
     BusOptions,
     ZenohTransport,
-    bus_options_from_args,
     is_loopback_endpoint,
     validate_endpoint,
 )
 from harness import free_port, unique_ns
-from launcher.cli_args import add_bus_arguments
+from launcher.cli_args import add_bus_arguments, bus_options_from_args
 
 REPO = Path(__file__).resolve().parents[1]
 DEADLINE_S = 10.0
