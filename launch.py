@@ -119,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="speed and scaling benchmarks: DIR/bench.json + bench.md")
     p.add_argument("--quick", action="store_true", help="a short version (for tests)")
     p.add_argument("--out", default=None, help="output directory (default runs/bench-<time>)")
-    p.set_defaults(handler="launcher.bench:bench")
+    p.set_defaults(handler="benchmarks.bench:bench")
     return parser
 
 

@@ -53,6 +53,7 @@ from bus_schemas import keys  # noqa: E402
 from bus_schemas.messages import Accepted, Limits, Proposal, decode  # noqa: E402
 from bus_schemas.transport import LivelinessEvent, Message  # noqa: E402
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport  # noqa: E402
+from launcher.summary import distribution  # noqa: E402
 
 PAPER_INPUTS = 30          # m
 PAPER_AGENTS = 6           # S
@@ -95,9 +96,7 @@ def sample_messages(seed: int = 0) -> tuple[Proposal, Accepted]:
 
 def stats_us(seconds) -> dict:
     """{median, p99, min, n} in µs of a list of durations in s."""
-    v = 1e6 * np.asarray(seconds, dtype=float)
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "min": float(v.min()), "n": int(v.size)}
+    return distribution(seconds, ("median", "p99", "min", "n"), scale=1e6)
 
 
 def codec_us(reps: int = 2000) -> dict:

@@ -37,6 +37,8 @@ def _netns():
 
 
 def _one(lab, netns_hosts: dict, steps: int, out: Path, cache: Path, ns: str) -> dict:
+    from launcher.summary import distribution
+
     common = ["--steps", str(steps), "--no-multicast", "--insecure", "--namespace", ns,
               "--idle-timeout", "90", "--offline-cache", str(cache)]
     plant_host = netns_hosts["plant"]
@@ -61,8 +63,7 @@ def _one(lab, netns_hosts: dict, steps: int, out: Path, cache: Path, ns: str) ->
     ms = np.array([r["step_ms"] for r in steps_rec])
     rms = np.load(out / "plant" / "plant.npz")["rms_m"]
     return {"steps": len(steps_rec) + 1,
-            "step_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
-                        "max": float(ms.max())},
+            "step_ms": distribution(ms),
             "iterations_mean": float(np.mean([r["iterations"] for r in steps_rec])),
             "rms_final_um": 1e6 * float(rms[-1])}
 

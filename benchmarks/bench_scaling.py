@@ -78,6 +78,7 @@ def measure_size(divisions: int, steps: int, plant_steps: int, seed: int = 0) ->
     baseline = _rss_mib()
     from launcher.config import RunConfig
     from launcher.inproc import run_inproc_loop
+    from launcher.summary import distribution
     from launcher.system import build_system
     from plant.model import build_model
     from plant.scenario import MeshSpec, load_scenario
@@ -119,8 +120,7 @@ def measure_size(divisions: int, steps: int, plant_steps: int, seed: int = 0) ->
                           "prediction_cost": t3 - t2, "kalman": t4 - t3},
         "peak_mib": _rss_mib(), "baseline_mib": baseline,
         "plant_step_ms": 1e3 * float(np.median(times)),
-        "step_ms_median": float(np.median(step_ms)),
-        "step_ms_p99": float(np.percentile(step_ms, 99)),
+        **{f"step_ms_{k}": v for k, v in distribution(step_ms, ("median", "p99")).items()},
         "iterations_mean": float(np.mean(iters)), "steps": steps,
         "rms_final_um": 1e6 * float(nodes["plant"].history[-1]["rms_m"]),
     }
@@ -200,6 +200,7 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     from launcher.inproc import run_inproc_loop
     from launcher.results import role_cpu
     from launcher.run import execute
+    from launcher.summary import distribution
     from launcher.system import build_system, load_run_model
 
     scenario = AGENT_SCENARIOS[agents]
@@ -229,8 +230,8 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
            "predicted_inputs_per_agent": {"min": min(predicted), "max": max(predicted)},
            "model_build_s": t_model,
            "inproc": {"steps": inproc_steps,
-                      "step_ms_median": float(np.median([r["step_ms"] for r in recs])),
-                      "step_ms_p99": float(np.percentile([r["step_ms"] for r in recs], 99)),
+                      **{f"step_ms_{k}": v for k, v in distribution(
+                          [r["step_ms"] for r in recs], ("median", "p99")).items()},
                       "iterations_mean": float(np.mean([r["iterations"] for r in recs])),
                       "wall_s": t_inproc}}
     del system, nodes

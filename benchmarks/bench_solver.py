@@ -66,6 +66,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controllers.boxqp import BoxQP, QPStatus  # noqa: E402
+from launcher.summary import distribution  # noqa: E402
 
 U_MAX = 150.0
 SIZES = (5, 20, 30, 80, 120)
@@ -257,8 +258,7 @@ def bench_size(n: int, count: int, seed: int = 0) -> list[dict]:
         diff = max(float(np.abs(u - r).max()) for u, r in zip(sols, refs[problems]))
         rows.append({
             "method": method, "inputs": n, "problems": problems, "solves": int(times.size),
-            "time_us_median": float(np.median(times)),
-            "time_us_p99": float(np.percentile(times, 99)),
+            **{f"time_us_{k}": v for k, v in distribution(times, ("median", "p99")).items()},
             "max_abs_diff": diff,
         })
     return rows

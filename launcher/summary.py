@@ -53,7 +53,7 @@ def collect_summary(cfg, trajectory: dict, records: list, bvls_rms_m: float, *, 
         "reduction_pct": 100.0 * (1.0 - rms_final / rms0) if rms0 > 0 else 0.0,
         "bvls_limit_rms_m": float(bvls_rms_m),
         "settle_step": settling_step(rms),
-        "step_time_ms": _stats([s["step_ms"] for s in steps]),
+        "step_time_ms": distribution([s["step_ms"] for s in steps]),
         "iterations": {"mean": float(np.mean(iters)) if iters else 0.0,
                        "max": int(max(iters)) if iters else 0},
         "converged_steps": int(sum(bool(s.get("converged")) for s in steps)),
@@ -137,12 +137,19 @@ def plant_report(cfg, model, plant_model) -> dict | None:
             "bvls_limit_rms_m": float(bounded_least_squares(plant_model).residual_rms_m)}
 
 
-def _stats(values) -> dict:
-    v = np.asarray(values, dtype=float)
-    if v.size == 0:
-        return {"median": None, "p99": None, "max": None}
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
+#: What `distribution` can report of a sample.
+_STATISTICS = {"median": np.median, "p99": lambda v: np.percentile(v, 99), "max": np.max,
+               "min": np.min}
+
+
+def distribution(values, keys=("median", "p99", "max"), scale: float = 1.0) -> dict:
+    """The statistics ``keys`` (of median, p99, max, min, and n: the sample size) of
+    ``values`` × ``scale`` as floats; None for each but n of an empty sample. The one place
+    that summarises a distribution: the summary's step time and latency, the bench's
+    figures."""
+    v = scale * np.asarray(list(values), dtype=float)           # × 1.0 is exact
+    return {k: int(v.size) if k == "n" else float(_STATISTICS[k](v)) if v.size else None
+            for k in keys}
 
 
 def absent_agent_steps(steps) -> dict:

@@ -27,7 +27,7 @@ from bus_schemas.messages import Command, Measurement, RejectCounter
 from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Message, open_transport
 from bus_schemas.zenoh_transport import BusOptions
 from launcher.results import write_text_atomic
-from launcher.summary import collect_summary, plant_report
+from launcher.summary import collect_summary, distribution, plant_report
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
 from launcher.prog import PROG
@@ -714,9 +714,7 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
                "crashed_roles": _crashed_roles(roles, exit_codes),
                "rejected_messages_by_role": _rejects_by_role(roles, rejects),
                "results_not_written": _results_not_written(roles, exit_codes),
-               "command_latency_ms": {
-                   "median": float(np.median(latency)) if latency else None,
-                   "p99": float(np.percentile(latency, 99)) if latency else None}})
+               "command_latency_ms": distribution(latency, ("median", "p99"))})
     events = [dict(e, kind="event") for e in coord["events"]]
     events += [dict(e, kind="event", event=KILLED) for e in kill_log]
     events += [dict(e, kind="event", event=KILLED) for e in role_kills]

@@ -1,4 +1,4 @@
-"""`launch.py bench` (launcher/bench.py): the bookkeeping of the figures on hand-made records,
+"""`launch.py bench` (benchmarks/bench.py): the bookkeeping of the figures on hand-made records,
 then one real `python launch.py bench --quick` run whose bench.json must hold every key with
 sane values. No timing assertions: speed is what bench measures, not what tests check."""
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks.bench_solver import library_available
-from launcher.bench import REQUIRED_KEYS, format_markdown, solver_ratio, step_breakdown
+from benchmarks.bench import REQUIRED_KEYS, format_markdown, solver_ratio, step_breakdown
 
 REPO = Path(__file__).resolve().parents[1]
 

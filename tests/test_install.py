@@ -1,5 +1,5 @@
 """Installs anywhere (issue 10): the packaging metadata ships every package and the scenarios, the
-benchmarks never import launcher/bench.py, missing optional dependencies (daqp, osqp, matplotlib)
+the launcher never imports the benchmarks, missing optional dependencies (daqp, osqp, matplotlib)
 are skipped or named in one line, and (slow) a wheel installed into a fresh virtual environment
 runs `reflector-dmpc` from another directory, as .ci/run checks."""
 from __future__ import annotations
@@ -49,17 +49,18 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def test_benchmarks_never_import_the_bench_command():
-    """launcher/bench.py imports benchmarks.*; the reverse would be a cycle."""
-    for f in sorted((ROOT / "benchmarks").glob("*.py")):
-        bad = {n for n in _imports(f) if n == "launcher.bench" or n.startswith("launcher.bench.")}
+def test_the_launcher_never_imports_the_benchmarks():
+    """benchmarks/ (the bench command with its measurement scripts) is above launcher/: it
+    imports the launcher, never the reverse."""
+    for f in sorted((ROOT / "launcher").rglob("*.py")):
+        bad = {n for n in _imports(f) if n == "benchmarks" or n.startswith("benchmarks.")}
         assert not bad, f"{f.name} imports {bad}"
-    assert any(n.startswith("benchmarks") for n in _imports(ROOT / "launcher" / "bench.py"))
+    assert any(n.startswith("benchmarks") for n in _imports(ROOT / "benchmarks" / "bench.py"))
 
 
 def test_solver_bench_leaves_out_missing_libraries(monkeypatch):
     from benchmarks import bench_solver
-    from launcher.bench import solver_ratio
+    from benchmarks.bench import solver_ratio
 
     monkeypatch.setattr(bench_solver, "library_available", lambda name: False)
     rows = bench_solver.bench_size(5, 5)
@@ -117,7 +118,7 @@ def test_wheel_in_a_fresh_venv_runs_from_another_directory(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     # every module from the venv (not from this checkout through its editable install)
     probe = ("import json, benchmarks.bench_scaling, bus_schemas, controllers, coordinator, launch, "
-             "launcher.bench, plant.scenario as s; "
+             "benchmarks.bench, plant.scenario as s; "
              "mods = [benchmarks, bus_schemas, controllers, coordinator, launch, launcher, s]; "
              "print(json.dumps({'files': [m.__file__ for m in mods], 'dir': str(s.SCENARIO_DIR), "
              "'scenarios': s.available_scenarios(), 'mesh': s.load_scenario('paper').mesh.divisions}))")

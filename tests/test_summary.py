@@ -86,3 +86,15 @@ def test_the_paper_numbers_are_written_only_in_launcher_paper():
                 if re.search(rf"(?<![\d.]){re.escape(value)}(?![\d])", code):
                     hits.append(f"{path.relative_to(ROOT)}:{n}: {value}")
     assert not hits, hits
+
+
+def test_one_distribution_helper():
+    """`distribution` is the summary's and the bench's median / p99: numpy's, by hand here."""
+    from launcher.summary import distribution
+
+    v = [4.0, 1.0, 3.0, 2.0]
+    d = distribution(v)
+    assert set(d) == {"median", "p99", "max"} and d["median"] == 2.5 and d["max"] == 4.0
+    assert abs(d["p99"] - (3.0 + 0.97 * (4.0 - 3.0))) < 1e-12     # linear between the top two
+    assert distribution(v, ("min", "n"), scale=1e3) == {"min": 1e3, "n": 4}
+    assert distribution([], ("median", "n")) == {"median": None, "n": 0}

@@ -38,6 +38,7 @@ import numpy as np
 
 from launcher.prog import INVOCATION
 from launcher.results import role_cpu  # the role logs' CPU per step (bench_scaling uses it too)
+from launcher.summary import distribution
 
 REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "converged_fraction",
                  "settle_steps", "overhead_ratio", "solver",
@@ -74,11 +75,7 @@ def _progress(msg: str) -> None:
 
 
 def _stats(values) -> dict:
-    v = np.asarray(list(values), dtype=float)
-    if v.size == 0:
-        return {"median": None, "p99": None, "max": None, "n": 0}
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max()), "n": int(v.size)}
+    return distribution(values, ("median", "p99", "max", "n"))
 
 
 def _error(e: BaseException) -> dict:
