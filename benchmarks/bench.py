@@ -1,4 +1,4 @@
-"""`launch.py bench`: speed and scaling figures, side by side in one run (issue 6).
+"""`launch.py bench`: speed and scaling figures, side by side in one run.
 
 Sections, in this order (each one's failure is recorded in the output, not raised):
 
@@ -44,7 +44,7 @@ REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "converged
                  "settle_steps", "overhead_ratio", "solver",
                  "solver_speed_ratio_vs_library", "scaling_agents", "scaling_dofs", "realtime")
 
-GOALS = {  # issue 6; the step median and the iteration figures: issue 14
+GOALS = {  # the figures of merit and their goals (docs/performance.md)
     "step_ms_median": 8.2,          # ms, ≤ (the paper's DMPC step, MATLAB in one process)
     "iterations_mean": 3.0,         # ≤
     "converged_fraction": 0.95,     # ≥ (stopped by the tolerance, not p_max)
@@ -55,8 +55,8 @@ GOALS = {  # issue 6; the step median and the iteration figures: issue 14
     "solver_agreement": 1e-6,       # max |u − u_ref| [V]
     "agent_growth": 2.0,            # step time 24 agents / 6 agents, ≤
     "deadline_misses": 0,
-    "realtime_iterations": 1.0,     # |real time − sim| iterations per step, ≤ (issue 14)
-    "realtime_rms": 0.01,           # |real time − sim| final RMS / sim, ≤ (issue 14)
+    "realtime_iterations": 1.0,     # |real time − sim| iterations per step, ≤
+    "realtime_rms": 0.01,           # |real time − sim| final RMS / sim, ≤
     "startup_warm": 5.0,            # s, launch to step 0 with warm caches, ≤ (quiet machine)
     "startup_cold": 30.0,           # s, the same on a fresh clone, ≤
 }
@@ -272,7 +272,7 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
     plant records it; commands it could not use are counted as ignored) and the
     coordinator's step time (measurement received → command sent, every step). Beside it the
     same steps in clock sim (in process: equal to a Zenoh run in sim to 1e-9), what real time
-    is compared with: its iterations per step and final RMS (issue 14)."""
+    is compared with: its iterations per step and final RMS."""
     from launcher.config import ConfigError, RunConfig
     from launcher.run import execute
 
@@ -310,8 +310,8 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
             "rms_final_um": 1e6 * summary["rms_final_m"],
             "sim_iterations_mean": sim["iterations"]["mean"],
             "sim_rms_final_um": 1e6 * sim["rms_final_m"],
-            # the final RMS as issue 14 measures it: the mean of the last 50 steps (one sample
-            # moves by ±1 % with the DIC noise)
+            # the final RMS as the real-time goal measures it: the mean of the last 50 steps
+            # (one sample moves by ±1 % with the DIC noise)
             "rms_last50_um": 1e6 * float(np.mean(traj["rms_m"][-50:])),
             "sim_rms_last50_um": 1e6 * float(np.mean(sim_traj["rms_m"][-50:])),
             "transport": summary.get("transport"), "run_dir": str(run_dir)}
@@ -320,7 +320,7 @@ def section_realtime(quick: bool, model, run_dir: Path) -> dict:
 # ------------------------------------------------------------------------------- the run
 
 def section_tls(quick: bool, model, run_dir: Path, secure: dict) -> dict:
-    """Cost of mutual TLS + the ACL (issue 12): the distributed run (secure, the default)
+    """Cost of mutual TLS + the ACL: the distributed run (secure, the default)
     against the same run with --insecure (plain TCP), same steps, run right after it."""
     from launcher.config import RunConfig
     from launcher.run import execute

@@ -1,5 +1,5 @@
-"""Bus floor: Zenoh ping-pong round trip between two of our processes (issue 6, item 1;
-docs/design.md section 9).
+"""Bus floor: Zenoh ping-pong round trip between two of our processes (docs/design.md
+section 9).
 
 The parent process listens on loopback ``tcp/127.0.0.1:<free port>`` (multicast scouting
 off, a fresh namespace); a child process started with ``subprocess`` connects to it, declares

@@ -1,4 +1,4 @@
-"""The distributed step across "hosts" (issue 13): the paper case (6 agents, clock sim) with every
+"""The distributed step across "hosts": the paper case (6 agents, clock sim) with every
 role started by hand (``ip netns exec NS python launch.py ROLE``) in Linux network namespaces
 (tests/netns.py), two ways with the same commands:
 

@@ -1,4 +1,4 @@
-"""Scaling benchmarks (issue 6, items 4 and 5; docs/design.md sections 3–7).
+"""Scaling benchmarks (docs/design.md sections 3–7).
 
 (a) Model size. The paper scenario (scenarios/paper.toml) with ``mesh.divisions`` replaced
     (6 n² DKT triangles; n = 16 is the default 2 430-DOF model, n = 34 has 10 620 DOFs,

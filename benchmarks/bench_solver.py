@@ -1,4 +1,4 @@
-"""Solver benchmark (issue 6, item 3): the agents' box QP at the paper size and larger.
+"""Solver benchmark: the agents' box QP at the paper size and larger.
 
 For n = 5 (paper agent), 20 (4×), 30 (centralized controller), 80 (16× agent) and
 120 (4× CMPC) inputs, on random MPC-like Hessians P = WᵀQ̂W + R̂ at the real

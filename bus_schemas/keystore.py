@@ -1,5 +1,5 @@
 """The run's keystore: one certificate authority and one key + certificate per role
-(`python launch.py keys --out DIR`; issue 12).
+(`python launch.py keys --out DIR`).
 
 Every process of a run proves who it is with a certificate signed by the keystore's CA, whose
 common name (CN) is its role: ``launcher`` (the launcher's own router session), ``plant``,

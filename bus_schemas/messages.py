@@ -715,7 +715,7 @@ class Accepted(_MessageBase):
 @dataclass(frozen=True, eq=False)
 class Command(_MessageBase):
     """Coordinator -> plant: u (m,) [V] for step k, the iterations used (0..) and whether
-    the iteration converged (all rho_i <= eps)."""
+    the iteration converged (the combination rule's stop test held before p_max)."""
 
     k: int = _field(_STEP)
     u: np.ndarray = _field(_array("n_inputs"))

@@ -1,5 +1,5 @@
 """Each role's Zenoh configuration, generated from one template: mutual TLS with the run's
-keystore and a default-deny access control list by certificate common name (issue 12).
+keystore and a default-deny access control list by certificate common name.
 
 `BusOptions.to_zenoh_config` (bus_schemas/zenoh_transport.py) builds the plain session
 configuration (a user's ``--zenoh-config`` file first, then the explicit connect / listen /
@@ -196,7 +196,7 @@ def _shared_memory_unconfigured(options) -> bool:
 
 
 def link_settings(conf, options):
-    """How a role's links come, go and come back (issue 13); a user's file wins where it says.
+    """How a role's links come, go and come back; a user's file wins where it says.
 
     - connecting: Zenoh's own connect timeout needs every endpoint of a peer, so a peer or
       router retries in the background for ever and `ZenohTransport` waits for *one* link
@@ -216,7 +216,7 @@ def link_settings(conf, options):
       proposal is 12 kB) into a 16 MiB pool that each process allocates and locks (mlock) at its
       first large put — the six agents did so in step 0, whose first iterations took 40–60 ms
       instead of 5–15 and in real time ended on the step budget with no iteration (about five
-      deadline misses per run, docs/performance.md round 8); and off, every message goes over
+      deadline misses per run, docs/performance.md); and off, every message goes over
       the role's TLS links, where the ACL checks it.
     """
     if options.connect:

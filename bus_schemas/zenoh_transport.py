@@ -8,7 +8,7 @@ Zenoh delivers samples on its own threads; the callbacks here only wrap the samp
 in the node's thread, which takes items with ``receive(timeout)``. Publishers are declared
 once per key and reused; publications are sent ``express`` (no batching: lower latency for
 the small control messages of the loop). Congestion control and priority per kind of key
-(the table `DELIVERY`, keyed by the kinds of bus_schemas/keys.py; issue 13): control keys BLOCK
+(the table `DELIVERY`, keyed by the kinds of bus_schemas/keys.py): control keys BLOCK
 with ``--clock sim``, so that a burst is never dropped (measured: with Zenoh's default DROP, a
 burst of 300 1-KiB messages lost 214 of them in 1 run out of 15), and DROP in real time, so
 that a cut-off peer never holds back the others; telemetry DROP at low priority: a slow monitor
@@ -281,8 +281,8 @@ def is_link_local_endpoint(endpoint: str) -> bool:
 
 
 def _warn_link_local(options: "BusOptions") -> None:
-    """Zenoh does not advertise link-local addresses (issue 13: peers on 169.254/16 never
-    linked, and nothing said why): say so once per session that uses one."""
+    """Zenoh does not advertise link-local addresses (peers on 169.254/16 never link by
+    gossip): say so once per session that uses one."""
     bad = [ep for ep in (*options.connect, *options.listen) if is_link_local_endpoint(ep)]
     if bad:
         import logging
@@ -306,7 +306,7 @@ class Delivery(NamedTuple):
 _CONTROL = Delivery(zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP,
                     zenoh.Priority.INTERACTIVE_HIGH)
 
-#: Delivery policy per key kind (bus_schemas/keys.py ``KINDS``; issue 13). Zenoh queues each
+#: Delivery policy per key kind (bus_schemas/keys.py ``KINDS``). Zenoh queues each
 #: link's messages per priority; a publication that finds the queue of one link full BLOCKs the
 #: publisher (so every other link waits too) or DROPs the message for that link only. A peer
 #: whose link is cut (partition, dead host: the link lives on until its lease expires) fills

@@ -126,7 +126,7 @@ class CoordinatorNode:
         self._t_start = self._now()
         self._maybe_ready()
 
-    allow_missing = True    # launcher/roles.py: only with --allow-missing (issue 13)
+    allow_missing = True    # launcher/roles.py: only with --allow-missing
     not_ready = None        # the agent ids that never joined, when that stopped the coordinator
 
     def _maybe_ready(self) -> None:

@@ -1,4 +1,4 @@
-"""Figures of the experiments (issue 5; paper Figs. 6–10): fields on the hexagon mesh, RMS
+"""Figures of the experiments (paper Figs. 6–10): fields on the hexagon mesh, RMS
 curves, voltage bars, iteration counts.
 
 Every function takes plain arrays (SI units: m, s, V) and writes one PNG; the plotted values

@@ -1,4 +1,4 @@
-"""Runs on this machine, for a monitor started with no options (docs/runtime.md, issue 10).
+"""Runs on this machine, for a monitor started with no options (docs/runtime.md).
 
 `launch.py run` records its run in a small JSON file while it lives: its pid, namespace, the
 loopback endpoint of its bus (the launcher's router session, tcp/127.0.0.1:<port>), the run

@@ -1,4 +1,4 @@
-"""The live monitor of a run: ``python launch.py monitor`` (docs/design.md sections 9-10, issue 4).
+"""The live monitor of a run: ``python launch.py monitor`` (docs/design.md sections 9-10).
 
 - ``MonitorState``: a pure fold (no bus, no clock of its own: every update takes ``now``, a
   monotonic time in seconds) of the ``<ns>/telemetry`` messages and the ``<ns>/alive/**``
@@ -62,7 +62,7 @@ REFRESH_S = 0.25                   # display refresh period (4 per second)
 ONCE_DEFAULT_S = 1.0               # --once without --duration: gather this long, then print
 
 NOT_CONVERGED = "not converged*"
-NOT_CONVERGED_NOTE = "* not converged: p_max reached before all ρ ≤ ε; the command sent is feasible"
+NOT_CONVERGED_NOTE = "* not converged: p_max came before the stop test; the command sent is feasible"
 
 
 class MonitorArgumentError(ValueError):

@@ -259,7 +259,7 @@ def _settle_memory() -> None:
 def _serve(transport, node, stop: _Stop, args, done, on_item=None) -> str:
     """Feed ``node`` until ``done()``; returns why it stopped.
 
-    With the environment variable ``REFLECTOR_PROFILE_DIR`` set (profiling, issue 6), the loop
+    With the environment variable ``REFLECTOR_PROFILE_DIR`` set (profiling), the loop
     runs under cProfile and leaves ``<dir>/<role>[-<id>].prof`` (pstats format)."""
     _settle_memory()
     t_cpu, t_own, t_wall = time.process_time(), time.thread_time(), time.perf_counter()
@@ -434,7 +434,7 @@ def _exit_now(rc: int) -> None:
     os._exit(rc)
 
 
-# ------------------------------------------------------------------ who is there (issue 13)
+# ------------------------------------------------------------------ who is there
 GONE_GRACE_S = 10.0     # a role gone before the run's end is waited for this long
 START_MARGIN_S = 30.0   # the plant and agents wait the coordinator's ready timeout plus this
 
@@ -544,9 +544,8 @@ def _step_budget(cfg) -> float | None:
 
 #: The default step budget in real time, a fraction of Ts (docs/runtime.md): the command must
 #: reach the plant before its next tick, and the measurement reaches the coordinator some ms
-#: after the plant published it. 1000 steps on this 2-core host (docs/performance.md round 6):
-#: 0.6·Ts 338 deadline misses and 1.06 iterations per step, 0.5·Ts 26 and 0.94, 0.4·Ts 13 and
-#: 0.38 (0.25·Ts, the first round's, left < 1 iteration).
+#: after the plant published it; 0.5·Ts balances deadline misses against iterations per step
+#: (the measurements of 0.25–0.6·Ts: docs/performance.md).
 REALTIME_STEP_BUDGET = 0.5
 
 

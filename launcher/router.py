@@ -1,5 +1,5 @@
 """`launch.py router --keys DIR --listen EP`: the meeting point of a run whose roles are
-started by hand on several hosts (issue 12).
+started by hand on several hosts.
 
 Zenoh's access control judges every message by the certificate of the link it came over, not
 by who first sent it: a node that forwards others' messages must hold a certificate the others

@@ -363,7 +363,7 @@ class CacheEntry:
     each atomically. The arrays are mapped read-only (``mmap_mode="r"``, ``allow_pickle=False``):
     the agents of one host whose models coincide (the top level: every agent's matrices are the
     same) then read one physical copy, which the shared cache of the processor holds once
-    instead of once per agent (docs/design.md section 5; docs/performance.md, round 6).
+    instead of once per agent (docs/design.md section 5; docs/performance.md).
     Nothing read from disk can run code: the class comes from a fixed list of two, the arrays
     are plain numbers (an object array cannot be mapped). What is loaded is checked as the math
     says it must be (`check_cached_values`: every value finite; the MPC's G symmetric positive

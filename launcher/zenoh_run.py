@@ -531,8 +531,8 @@ def _is_agent_token(key: str) -> bool:
 
 
 def _fail_if_never_joined(run_dir: Path, children) -> None:
-    """The plant did not start because roles never joined (issue 13: never silently
-    uncontrolled): summary.json says which, and the run fails (exit 1)."""
+    """The plant did not start because roles never joined (never silently uncontrolled):
+    summary.json says which, and the run fails (exit 1)."""
     roles = run_dir / "roles"
     plant = _read_optional(roles / "plant.json") or {}
     if not plant.get("never_joined"):

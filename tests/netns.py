@@ -1,4 +1,4 @@
-"""Several "hosts" on one machine: Linux network namespaces joined by veth pairs (issue 13).
+"""Several "hosts" on one machine: Linux network namespaces joined by veth pairs.
 
 `Lab` builds namespaces (the hosts) and point-to-point links between them, with addresses
 that exist only inside those namespaces (10.77.<link>.1 and .2, /24, no default route, no

@@ -1,4 +1,4 @@
-"""Roles on several "hosts" (issue 13): network namespaces joined by veth pairs (tests/netns.py),
+"""Roles on several "hosts": network namespaces joined by veth pairs (tests/netns.py),
 each role started by hand with ``ip netns exec NS python launch.py ROLE ...`` as a user would on
 several machines. Addresses exist only inside the namespaces (10.77.x.y/24, no route out).
 
@@ -129,7 +129,7 @@ def test_several_routers_a_site_behind_the_coordinators_router(lab, tmp_path):
 
 @pytest.mark.slow
 def test_link_local_addresses_work_for_clients_of_the_router_and_are_warned_of(lab, tmp_path):
-    """Issue 13: on 169.254/16 peers never linked (Zenoh does not advertise link-local
+    """On 169.254/16 peers never linked (Zenoh does not advertise link-local
     addresses) and nothing said why. Clients connect to the router's address explicitly, so
     the run works; every role warns about the link-local endpoint."""
     cache = _cache(tmp_path, RunConfig(steps=8, estimator="truth"))
@@ -224,7 +224,7 @@ def _gaps(traj) -> np.ndarray:
     return np.diff(traj["t_published_s"])
 
 
-# Tolerances of the partition tests (issue 13, item 3; measured numbers in docs/hosts.md)
+# Tolerances of the partition tests (measured numbers in docs/hosts.md)
 MAX_GAP_S = 0.25           # the plant publishes every period: no gap over this
 OUT_WITHIN_STEPS = 3       # a cut-off agent is out of the loop (failure policy) within this
 REJOIN_STEPS = 50          # ... and live again within this many steps (1 s) of the link's return

@@ -1,4 +1,4 @@
-"""The command line a user meets (issue 10): one option table behind `run`, the roles, the
+"""The command line a user meets: one option table behind `run`, the roles, the
 scenario's [run] section, run-config.json and the summary; one-line errors with exit code 2;
 run directories; a model directory as the run's source; Ctrl-C; the monitor that finds a local
 run with no options, in an 80×24 pseudo-terminal.

@@ -1,4 +1,4 @@
-"""The closed loop in one process (issue 3): DMPC at the top level equals CMPC, the cost never
+"""The closed loop in one process: DMPC at the top level equals CMPC, the cost never
 rises over iterations, voltages stay in the box, kills and the run directory."""
 import json
 import subprocess
@@ -32,10 +32,10 @@ PAPER_MPC = dict(horizon=0.16, points=10, blocks=1)     # one held block: eq. 34
 @pytest.mark.parametrize("combine,tol,mpc,steps,atol_v", [
     ("jacobi", {"eps": 1e-8}, PAPER_MPC, 8, 1.5e-4),       # ~2 500 iterations a step
     ("subspace", {"tol": 1e-9}, PAPER_MPC, 50, 1.5e-4),
-    ("subspace", {"tol": 1e-9}, {}, 8, 0.05)])       # 480 moves: 0.05 V of the 150 V range
+    ("subspace", {"tol": 1e-9}, {}, 8, 0.05)])       # 240 moves: 0.05 V of the 150 V range
 def test_dmpc_top_level_equals_cmpc_every_step(model, combine, tol, mpc, steps, atol_v):
     """Cooperative cost, top-level models, iterated to its tolerance by either rule (and the
-    default 16-block MPC by the subspace rule): u_DMPC == u_CMPC (Stewart 2010), Φ never
+    default MPC, 8 uneven blocks, by the subspace rule): u_DMPC == u_CMPC (Stewart 2010), Φ never
     rises, every iterate in the box."""
     cfg = RunConfig(estimator="truth", noise=0.0, pmax=20000, combine=combine, **tol, **mpc)
     dist = build_system(cfg, model)
@@ -166,7 +166,7 @@ def test_bad_options_get_clear_errors():
 
 
 def test_default_closed_loop_with_kalman_and_dic_noise(model):
-    """Issue 3's acceptance: top level, condensed, cooperative, all, Kalman, DIC noise, 200
+    """The acceptance run: top level, condensed, cooperative, all, Kalman, DIC noise, 200
     steps: ≥ 70 % reduction, within 10 % of the bounded least-squares limit, voltages in box."""
     summary, _, traj = execute(RunConfig(steps=200), model)
     assert summary["reduction_pct"] >= 70.0
@@ -198,7 +198,7 @@ def test_kalman_estimate_converges_to_truth_without_noise(model):
 
 
 def test_default_dmpc_follows_the_cmpc_in_the_transient(model):
-    """Issue 14's match on a short run: the default DMPC (subspace rule, ``--stop gap``) keeps
+    """The real-time match on a short run: the default DMPC (subspace rule, ``--stop gap``) keeps
     its RMS history within 1 % of the CMPC's (same settings and seed) at every step from step
     10, and stops by the tolerance in most steps (seed 1: the relative decrease at 1.2e-3
     deviated 1.6 % at step 14; the gap stop 0.7 %)."""

@@ -74,7 +74,7 @@ def test_token_at_once_when_every_agent_is_live():
     assert node._token is not None and not _missing(node)
 
 
-# ------------------------------------------- liveliness is a claim, a proposal is proof (issue 12)
+# ------------------------------------------- liveliness is a claim, a proposal is proof
 def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=1.0,
           hang_from=0, step_budget=None):
     """Plant, coordinator and agents on the in-process bus with a fake clock; agents in

@@ -1,4 +1,4 @@
-"""Nothing lost (issue 12): drills that kill the coordinator or the plant, or hang an agent,
+"""Nothing lost: drills that kill the coordinator or the plant, or hang an agent,
 over real processes (`launch.py run`, loopback, multicast off); the run directory is complete
 whatever dies, the exit code says whether a drill asked for it."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`launch.py experiment` (issue 5): every study in a shortened form writes its table (markdown +
+"""`launch.py experiment`: every study in a shortened form writes its table (markdown +
 CSV with the paper's column) and figures; the same seed gives the same numbers; and the
 directions theory guarantees — top-level cooperative DMPC equals CMPC (Stewart et al. 2010),
 more failed controllers never lower the residual (truth estimation, no noise)."""

@@ -1,4 +1,4 @@
-"""Issue 13 pieces that need no network namespaces: --mode auto, QoS per key, the link
+"""The multi-host pieces that need no network namespaces: --mode auto, QoS per key, the link
 settings, the connect timeout (loopback, a free port where nothing listens), the coordinator
 that will not start without its agents and the plant that resumes when the coordinator is back."""
 import json

@@ -1,4 +1,4 @@
-"""Installs anywhere (issue 10): the packaging metadata ships every package and the scenarios, the
+"""Installs anywhere: the packaging metadata ships every package and the scenarios, the
 the launcher never imports the benchmarks, missing optional dependencies (daqp, osqp, matplotlib)
 are skipped or named in one line, and (slow) a wheel installed into a fresh virtual environment
 runs `reflector-dmpc` from another directory, as .ci/run checks."""

@@ -115,7 +115,7 @@ def test_wire_format_is_the_documented_one():
 
 
 # The encodings of schema version 2, stored when the codec was hand-written per message
-# (before the fields drove it, issue 11), moved to version 3 by hand (the version byte, and the
+# (before the fields drove it), moved to version 3 by hand (the version byte, and the
 # proposal's map header for its two more keys ext and gext, nil here): the wire format must
 # not change by a byte.
 REFERENCE_ENCODINGS = [

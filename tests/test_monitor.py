@@ -565,7 +565,7 @@ def test_monitor_cli_stops_cleanly_on_signal(sig):
     assert "Traceback" not in err
 
 
-# ------------------------------------------------------------------- the live view (issue 10)
+# ------------------------------------------------------------------- the live view
 
 def screen_of(state, now, width=80, height=24) -> list[str]:
     console = Console(record=True, width=width, height=height, color_system=None)

@@ -1,7 +1,7 @@
 """The offline cache of a Zenoh run (launcher/system.py): the launcher computes every agent's
 estimator and MPC matrices once; the agent processes map them read-only instead of recomputing.
 Entries are a directory of .npy + json keyed by a content hash of their inputs; nothing read can
-run code (issue 12)."""
+run code."""
 from __future__ import annotations
 
 import json

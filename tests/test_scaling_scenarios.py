@@ -1,4 +1,4 @@
-"""Tests of the larger reflectors (issue 6 item 4): sectors split into 2 or 4 level-1
+"""Tests of the larger reflectors: sectors split into 2 or 4 level-1
 substructures (plant/mesh.py, plant/scenario.py, plant/model.py), scenarios paper12 and
 paper24 (12 / 24 subsystems of 5 actuators), and the controller stack running on them."""
 import copy

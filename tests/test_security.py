@@ -1,4 +1,4 @@
-"""Secure by default (issue 12): the keystore, each role's Zenoh configuration, and real runs
+"""Secure by default: the keystore, each role's Zenoh configuration, and real runs
 over mutual TLS with the run's access control, attacked from outside by real Zenoh sessions.
 Loopback only, free ports, multicast scouting off."""
 from __future__ import annotations
@@ -370,7 +370,7 @@ def test_insecure_run_says_so(tmp_path):
 
 @pytest.mark.slow
 def test_a_users_zenoh_config_with_a_listen_endpoint_is_the_launchers_only(stores, tmp_path):
-    """issue 12: a TLS listen endpoint in --zenoh-config made every role bind the same port.
+    """A TLS listen endpoint in --zenoh-config made every role bind the same port.
     Now only the launcher listens there; each role has its own endpoint and the run works."""
     port = free_port()
     user = tmp_path / "zenoh.json5"

@@ -1,4 +1,4 @@
-"""The distributed runtime end to end (issue 4): real processes, one per role, on Zenoh over
+"""The distributed runtime end to end: real processes, one per role, on Zenoh over
 loopback (a free port, multicast scouting off)."""
 import json
 import os

@@ -1,4 +1,4 @@
-"""`launch.py experiment NAME`: the paper's studies (Section V; issue 5; docs/design.md sections 10, 11).
+"""`launch.py experiment NAME`: the paper's studies (Section V; docs/design.md sections 10, 11).
 
 A registry `EXPERIMENTS` maps a name to a function ``(model, options) -> ExperimentResult``:
 

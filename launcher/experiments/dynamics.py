@@ -66,7 +66,7 @@ def dynamics_cases(opt):
         ("DMPC, paper literal (--moves free, jacobi)",
          opt.paper_config(moves="free")),
         ("CMPC, default settings", opt.config(controller="cmpc")),
-        ("DMPC, rounds 4–5 default (16 one-period blocks, --blocks 16)", opt.config(blocks=16)),
+        ("DMPC, 16 even one-period blocks (--blocks 16)", opt.config(blocks=16)),
     ]
 
 
@@ -166,7 +166,7 @@ def findings(rows) -> list:
         f"with {new['iterations_mean']:.2f} iterations per step "
         f"({100 * new['converged_fraction']:.0f} % stopped by the tolerance); the CMPC of the "
         f"same settings settles at step {cmpc['settle_step']}.",
-        f"Before this default (rounds 4–5: 16 one-period blocks, `--blocks 16`): settling step "
+        f"With 16 even one-period blocks (`--blocks 16`): settling step "
         f"{even['settle_step']}, first-second mean {even['first_second_mean_um']:.2f} µm, final "
         f"{even['final_rms_um']:.2f} µm, {even['iterations_mean']:.2f} iterations per step "
         f"({100 * even['converged_fraction']:.0f} % stopped by the tolerance); the 8 uneven "

@@ -1,4 +1,4 @@
-"""The first-second floor (issue 14): the least first-second mean RMS that ANY controller can
+"""The first-second floor: the least first-second mean RMS that ANY controller can
 reach with the plant, its initial condition and the actuator box — the optimal open-loop input
 sequence with perfect knowledge (docs/design.md sections 3 and 5; `first_second_mean` in
 launcher/experiments/dynamics.py is the measure it bounds).
