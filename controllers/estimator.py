@@ -11,7 +11,10 @@ Holds
   the slow modes only (see the class);
 - `default_kalman`: the filter with this project's default covariances;
 - `TruthEstimator`: the exact plant state restricted to the retained DOFs
-  (``--estimator truth``, for verification).
+  (``--estimator truth``, for verification);
+- `Estimator` / `InnovationEstimator`: what the agent (controllers/node.py `Observer`) uses of
+  an estimator, and all it uses: the seam a new estimator implements (one module; the run
+  builds it in `launcher.system.System.make_observer`).
 
 States: z = (x, ẋ) (2n,) over the n reduced DOFs [m, rad, m/s, rad/s];
 d (r,) output disturbance [m]; inputs u (m,) [V]; measurements y (r,) [m]
@@ -27,6 +30,7 @@ import copy
 import math
 import numbers
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import scipy.linalg as sla
@@ -224,6 +228,48 @@ def _check_detectable(T: np.ndarray, Q1: np.ndarray, Cy: np.ndarray,
             )
 
 
+@runtime_checkable
+class Estimator(Protocol):
+    """A state estimator as the agent uses it: ``predict(u)`` the time update with the voltages
+    u (m_pred,) [V] applied over the last period, ``update(y, true_state)`` the measurement
+    update with the DIC values y (n_obs,) [m] (the plant's state only for a truth estimator),
+    ``prepare()`` the input-free part of the next time update, between steps.
+    ``innovation_form``: the estimator is also an `InnovationEstimator`."""
+
+    n_obs: int
+    innovation_form: bool
+
+    def predict(self, u) -> None: ...
+
+    def update(self, y, true_state=None) -> "StateEstimate": ...
+
+    def prepare(self) -> None: ...
+
+
+@runtime_checkable
+class InnovationEstimator(Estimator, Protocol):
+    """An estimator that gives its prior before the measurement (docs/design.md section 7):
+    ``prior(u)`` ξ⁻ for the voltages u the plant will apply, ``innovation(prior, y)`` ν =
+    y − ŷ⁻, ``commit(prior, ν)`` ξ = ξ⁻ + L ν, with the gain L (n_state + n_obs, n_obs);
+    ``snapshot()`` what it carries between steps and ``load(state)`` continuing from another's
+    (a rejoining agent's hand-over), ``estimate`` the current one."""
+
+    gain: np.ndarray
+
+    @property
+    def estimate(self) -> "StateEstimate": ...
+
+    def prior(self, u=None) -> "Prior": ...
+
+    def innovation(self, prior: "Prior", y) -> np.ndarray: ...
+
+    def commit(self, prior: "Prior", nu: np.ndarray) -> None: ...
+
+    def snapshot(self) -> np.ndarray: ...
+
+    def load(self, state: np.ndarray) -> None: ...
+
+
 class OffsetFreeKalman:
     """Steady-state Kalman filter with an output disturbance (docs/design.md section 7).
 
@@ -264,6 +310,8 @@ class OffsetFreeKalman:
     ``truncation_note`` (non-empty when the Schur reordering failed and the
     full DARE was solved instead).
     """
+
+    innovation_form = True      # an `InnovationEstimator`
 
     def __init__(self, A, B, Cy, process_cov, meas_cov, *, B_prev=None,
                  modal_threshold: float = 0.0, z0=None, d0=None):
@@ -515,6 +563,8 @@ class TruthEstimator:
     returns z = (x[retained], ẋ[retained]), d = 0; y is checked for shape
     only. ``predict(u)`` does nothing.
     """
+
+    innovation_form = False
 
     def __init__(self, retained, n_full: int, n_obs: int):
         if isinstance(n_full, bool) or not isinstance(n_full, numbers.Integral) or n_full < 1:

@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
-from controllers.boxqp import BoxQP
 from controllers.prediction import MOVES, input_schedule, prediction_matrices
+from controllers.qp import QP_SOLVERS, make_qp_solver
 from controllers.reduced_model import ReducedModel
 
 COST_MODES = ("cooperative", "local")
@@ -85,7 +85,7 @@ class MPCSettings:
     cost: str = "cooperative"
     u_min: float = 0.0
     u_max: float = 150.0
-    solver: str = BoxQP.METHODS[0]
+    solver: str = next(iter(QP_SOLVERS))
     overlap: int = 15
     alpha: float = 0.25
     delta: float = 0.5
@@ -241,6 +241,33 @@ def cost_matrices(pred, q_diag: np.ndarray, r_diag: np.ndarray, y_d: np.ndarray)
                         SQy=S_t((q_diag * y_d)[:, None])[:, 0])
 
 
+@runtime_checkable
+class LocalController(Protocol):
+    """What the agent role (controllers/node.py `AgentNode`) uses of its local controller, and
+    all it uses: the seam a new local controller implements (here: `LocalMPC`).
+
+    ``settings`` its `MPCSettings` (the box [u_min, u_max] [V]); ``n_inputs`` m, the actuators
+    of the whole structure; ``set_state(z, d)`` once per step from the estimate, or, in
+    innovation form (`use_innovation_form(L)` once), ``anticipate(z⁻, d⁻)`` at the prior and
+    ``set_innovation(anticipated, ν)`` after the measurement; ``solve(U, U_alt)`` the proposal
+    for the accepted trajectories U (m, n_moves) [V]; ``warm_up()`` a throwaway solve."""
+
+    settings: MPCSettings
+    n_inputs: int
+
+    def set_state(self, z: np.ndarray, d: np.ndarray | None = None) -> None: ...
+
+    def use_innovation_form(self, gain: np.ndarray) -> None: ...
+
+    def anticipate(self, z: np.ndarray, d: np.ndarray) -> tuple: ...
+
+    def set_innovation(self, anticipated: tuple, nu: np.ndarray) -> None: ...
+
+    def warm_up(self) -> None: ...
+
+    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None) -> "LocalProposal": ...
+
+
 class LocalMPC:
     """Agent i's MPC: offline matrices at construction, ``solve`` online (docs/design.md section 5).
 
@@ -270,7 +297,7 @@ class LocalMPC:
             self.G_cols_own.reshape(self.G.shape[0], -1, nm).transpose(1, 0, 2))
         self.n_inputs = int(np.asarray(input_subsystem).size)
         self._predicts_all = np.array_equal(rm.input_ids, np.arange(self.n_inputs))
-        self.qp = BoxQP(self.G_own, settings.u_min, settings.u_max, method=settings.solver)
+        self.qp = make_qp_solver(settings.solver, self.G_own, settings.u_min, settings.u_max)
         self.ext_ids = extended_block(self.G, self.own_cols, rm.input_ids, nm, settings.overlap)
         self._ext = None     # (its moves in U_pred, and in the global moves, G_ext, G_{:,ext}, QP)
         if self.ext_ids.size > self.own_ids.size:
@@ -279,7 +306,7 @@ class LocalMPC:
             G_ext = np.ascontiguousarray(self.G[np.ix_(cols, cols)])
             flat = (rm.input_ids[:, None] * nm + np.arange(nm)).ravel()[cols]   # in (m·nm,)
             self._ext = (cols, flat, G_ext, np.ascontiguousarray(self.G[:, cols]),
-                         BoxQP(G_ext, settings.u_min, settings.u_max, method=settings.solver))
+                         make_qp_solver(settings.solver, G_ext, settings.u_min, settings.u_max))
         self._ext_warm = None
         self._f = np.zeros(self.G.shape[0])
         self._f_own = self._f[self.own_cols]

@@ -23,8 +23,8 @@ from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Estimate, Limits, Measurement, Proposal,
                                   RejectCounter, StaleFilter)
 from bus_schemas.transport import LivelinessEvent, Message
-from controllers.estimator import EstimatorError
-from controllers.mpc import LocalMPC
+from controllers.estimator import Estimator, EstimatorError
+from controllers.mpc import LocalController
 
 
 class Observer:
@@ -38,7 +38,7 @@ class Observer:
     (`cost_disturbance`); the estimator itself never sees Δ.
     """
 
-    def __init__(self, estimator, obs_rows: np.ndarray, input_ids: np.ndarray,
+    def __init__(self, estimator: Estimator, obs_rows: np.ndarray, input_ids: np.ndarray,
                  target_shift=None):
         self.estimator = estimator
         self.obs_rows = np.asarray(obs_rows)
@@ -62,9 +62,9 @@ class Observer:
 
     @property
     def innovation_form(self) -> bool:
-        """Whether the estimator gives its prior before the measurement (`OffsetFreeKalman`:
-        the agent then anticipates its MPC's linear term, `AgentNode`)."""
-        return hasattr(self.estimator, "prior")
+        """Whether the estimator gives its prior before the measurement (an
+        `InnovationEstimator`: the agent then anticipates its MPC's linear term, `AgentNode`)."""
+        return self.estimator.innovation_form
 
     def prior(self, u: np.ndarray | None):
         """The estimator's `Prior` for the applied voltages u (m,) of every actuator (None:
@@ -99,8 +99,9 @@ HANDOVER_QUORUM = 2
 class AgentNode:
     """Agent i's process logic: ``start()`` once, then ``handle`` every inbox item."""
 
-    def __init__(self, transport, agent_id: int, mpc: LocalMPC, observer, limits: Limits,
-                 *, namespace: str = keys.DEFAULT_NAMESPACE, lie_from: int | None = None):
+    def __init__(self, transport, agent_id: int, mpc: LocalController, observer: Observer,
+                 limits: Limits, *, namespace: str = keys.DEFAULT_NAMESPACE,
+                 lie_from: int | None = None):
         self.bus = transport
         self.id = int(agent_id)
         self.mpc = mpc
@@ -130,7 +131,7 @@ class AgentNode:
         self._key_prop = keys.proposal(namespace, self.id)
         self._key_est = keys.estimate(namespace, self.id)
         # the estimate's handover to an agent that (re)joined (module docstring)
-        self._hands_over = self._innovation and hasattr(observer.estimator, "load")
+        self._hands_over = self._innovation           # an InnovationEstimator: snapshot / load
         self._agents_seen: set = set()   # other agents with a token
         self._hand_steps = 0             # estimates still to publish (one a step)
         self._needs_estimate = False     # joined after step 0, no estimate taken yet
@@ -244,9 +245,9 @@ class AgentNode:
                 break
         else:
             return
-        est = self.observer.estimator
+        estimator = self.observer.estimator
         self._uncommitted = None
-        est.load(same[0])
+        estimator.load(same[0])
         # a step it has answered keeps its cost to the end (the coordinator checks that a
         # gradient moves within a step as G says); only its filter continues from the estimate
         answered = self._answered == self.k
@@ -260,7 +261,7 @@ class AgentNode:
         elif self._final[0] == k:            # step k is over: the prior of the next one
             self._ahead = self._anticipate(self._expected_u, k + 1)
         elif not answered:                   # the rest of step k at the taken estimate
-            e = est.estimate
+            e = estimator.estimate
             self.mpc.set_state(e.z, self.observer.cost_disturbance(e.d, k))
         self._needs_estimate, self._offers = False, {}
         self.estimates_taken += 1

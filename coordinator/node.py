@@ -55,13 +55,13 @@ DEADLINE_MIN_SAMPLES = 20
 class CoordinatorNode:
     """Coordinator process logic: ``start()`` once, then ``handle`` items and ``tick`` time."""
 
-    def __init__(self, transport, iteration: Combiner, limits: Limits, *,
+    def __init__(self, transport, combiner: Combiner, limits: Limits, *,
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
                  now=time.perf_counter, steps: int | None = None,
                  step_budget_s: float | None = None, ready_timeout_s: float = 60.0,
                  adaptive_deadline: bool = False, admission: Admission | None = None):
         self.bus = transport
-        self.it = iteration
+        self.combiner = combiner
         self.limits = limits
         self.ns = namespace
         self.deadline_s = deadline_s
@@ -109,8 +109,8 @@ class CoordinatorNode:
         self._key_cmd = keys.command(namespace)
         self._key_tel = keys.telemetry(namespace)
         # the proposal key of every agent of the run, parsed once (hot path: 1 lookup per proposal)
-        self._proposal_sender = {keys.proposal(namespace, i): i for i in self.it.agents}
-        self._live_mask = np.ones(len(self.it.agents), dtype=bool)
+        self._proposal_sender = {keys.proposal(namespace, i): i for i in self.combiner.agents}
+        self._live_mask = np.ones(len(self.combiner.agents), dtype=bool)
         self._asked = None                       # the U^{p−1} last broadcast
         self._pending_iteration = None           # (k, the step's last iteration record),
                                                  # published after the command (`_finish`)
@@ -137,9 +137,9 @@ class CoordinatorNode:
         does not start: an ERROR names them, ``not_ready`` lists them and ``finished`` ends
         its loop (a run is never silently uncontrolled)."""
         if self._token is None and not self._closed and self.not_ready is None and (
-                set(self.it.agents) <= self.tokens
+                set(self.combiner.agents) <= self.tokens
                 or self._now() - self._t_start > self.ready_timeout_s):
-            missing = sorted(set(self.it.agents) - self.tokens)
+            missing = sorted(set(self.combiner.agents) - self.tokens)
             if missing and not self.allow_missing:
                 for i in missing:
                     self._event(AgentMissingAtStart, i)
@@ -232,7 +232,7 @@ class CoordinatorNode:
             role, i = keys.parse_alive(ev.key)
         except ValueError:
             return
-        if role != keys.ROLE_AGENT or i not in self.it.agent_inputs:
+        if role != keys.ROLE_AGENT or i not in self.combiner.agent_inputs:
             return
         if ev.alive:
             if i not in self.tokens:
@@ -268,7 +268,7 @@ class CoordinatorNode:
 
     def _drop(self, i: int, why: str) -> None:
         self.expected.discard(i)
-        self.it.drop_agent(i, keep_plan=why == "late")
+        self.combiner.drop_agent(i, keep_plan=why == "late")
         if why == "late":
             self.late_agents.add(i)
             self.suspended.add(i)
@@ -279,7 +279,7 @@ class CoordinatorNode:
                         "at step %d, iteration %d: dropped until it answers again (its "
                         "actuators follow its last plan for up to %d steps, then the failure "
                         "policy)", i, 1e3 * (self.deadline_s or self.step_budget_s or 0.0),
-                        self.k, self.it.p + 1, self.it.plan_steps)
+                        self.k, self.combiner.p + 1, self.combiner.plan_steps)
 
     def _refuse(self, i: int, why) -> None:
         """Agent i sent what its model cannot produce (coordinator/admission.py): failed for the
@@ -290,19 +290,19 @@ class CoordinatorNode:
         self.failed.add(i)
         self.suspended.discard(i)
         self.refusals[i] = str(why)
-        self.it.drop_agent(i)
+        self.combiner.drop_agent(i)
         ev = AgentRefused(agent=int(i), k=int(self.k), in_step=self.in_step, wall_s=time.time(),
                           why=str(why)[:200])
         self.events.append(ev.to_record())
         self.bus.publish(self._key_tel, ev.to_message(max(self.k, 0)).encode())
         log.error("agent %d refused at step %d, iteration %d: %s; failed for the rest of the run "
-                  "(its actuators follow the failure policy)", i, self.k, self.it.p + 1, why)
+                  "(its actuators follow the failure policy)", i, self.k, self.combiner.p + 1, why)
 
     def _following(self) -> set:
         """Suspended agents whose token stays, within ``plan_steps`` of the step they missed:
         their rows keep their last plan (docs/design.md section 6, failures)."""
         return {i for i in (self.suspended & self.tokens) - self.failed
-                if self.k - self._late_since.get(i, self.k) < self.it.plan_steps}
+                if self.k - self._late_since.get(i, self.k) < self.combiner.plan_steps}
 
     def _on_measurement(self, meas: Measurement) -> None:
         if self.steps is not None and meas.k >= self.steps:
@@ -311,10 +311,10 @@ class CoordinatorNode:
         self.k = meas.k
         self.t_meas = self._now()
         live = {i: (i in self.tokens and i not in self.suspended and i not in self.failed)
-                for i in self.it.agents}
+                for i in self.combiner.agents}
         self._probe = (self.tokens & self.suspended) - self.failed   # asked, never waited for
         self.admission.new_step()
-        U0 = self.it.start_step(meas.k, live, self._following())
+        U0 = self.combiner.start_step(meas.k, live, self._following())
         self.expected = {i for i, ok in live.items() if ok}
         # a step the budget ended mid-iteration leaves that iteration's proposals: not this one's
         self.received, self.costs, self.solve_times = {}, {}, {}
@@ -347,7 +347,7 @@ class CoordinatorNode:
                 log.info("agent %d answers again at step %d: live from the next step",
                          sender, self.k)
             return
-        if (not self.in_step or prop.k != self.k or prop.p != self.it.p + 1
+        if (not self.in_step or prop.k != self.k or prop.p != self.combiner.p + 1
                 or prop.agent_id not in self.expected or prop.agent_id in self.received):
             return                            # stale, duplicate, or from a dropped agent
         self.received[prop.agent_id] = prop
@@ -360,19 +360,19 @@ class CoordinatorNode:
                 or not self.expected <= self.received.keys():
             return
         for i in sorted(self.received):       # against the U^{p−1} the agents were sent
-            why = self.admission.refusal(i, self.received[i], self._asked, self.it.previous)
+            why = self.admission.refusal(i, self.received[i], self._asked, self.combiner.previous)
             if why is not None:
                 self._refuse(i, why)
-        U, rho, done = self.it.combine(self.received)
+        U, rho, done = self.combiner.combine(self.received)
         now = self._now()
         rho_max = max(rho.values(), default=0.0)
         self.rho_history.append(rho_max)
-        iteration = (self.it.p, rho_max, self.costs, self.solve_times, now - self.t_iter)
+        iteration = (self.combiner.p, rho_max, self.costs, self.solve_times, now - self.t_iter)
         self.received, self.costs, self.solve_times = {}, {}, {}
         over_budget = (self.step_budget_s is not None
                        and now - self.t_meas > self.step_budget_s)
         if done or over_budget or not self.expected:
-            self._finish(converged=self.it.converged, iteration=iteration)
+            self._finish(converged=self.combiner.converged, iteration=iteration)
         else:
             self._broadcast(U, done=False)
             self._keep_iteration(*iteration)     # the bookkeeping: after the broadcast
@@ -385,7 +385,7 @@ class CoordinatorNode:
             p=p, rho_max=rho_max,
             cost={str(i): float(c) for i, c in costs.items()},
             solve_ms={str(i): 1e3 * float(s) for i, s in solve_times.items()},
-            iteration_ms=1e3 * seconds, stats=self.it.stats()), publish=False)
+            iteration_ms=1e3 * seconds, stats=self.combiner.stats()), publish=False)
 
     def _follow_iteration_time(self, seconds: float) -> None:
         """``--clock sim`` without an explicit deadline: the iteration deadline follows the
@@ -405,23 +405,23 @@ class CoordinatorNode:
 
     def _broadcast(self, U: np.ndarray, done: bool) -> None:
         live = self._live_mask
-        for j, i in enumerate(self.it.agents):
-            live[j] = self.it.live[i] or (i in self._probe and not done)
+        for j, i in enumerate(self.combiner.agents):
+            live[j] = self.combiner.live[i] or (i in self._probe and not done)
         self._probe = set()                      # only the step's first Accepted asks them
         self._asked = U                          # U^{p−1} of the next proposals (admission)
         self.t_iter = self._now()
         self.bus.publish(self._key_acc,
-                         Accepted(k=self.k, p=self.it.p, U=U, live=live, done=done).encode())
+                         Accepted(k=self.k, p=self.combiner.p, U=U, live=live, done=done).encode())
 
     def _finish(self, converged: bool, iteration: tuple | None = None) -> None:
         """Send the command, then the done message, then the bookkeeping (``iteration``: the
         step's last iteration, `_keep_iteration`'s arguments, when it ends the step)."""
-        u = self.it.command()
+        u = self.combiner.command()
         self.in_step = False
         self.bus.publish(self._key_cmd,
-                         Command(k=self.k, u=u, iterations=self.it.p, converged=converged).encode())
+                         Command(k=self.k, u=u, iterations=self.combiner.p, converged=converged).encode())
         t_cmd = self._now()
-        self._broadcast(self.it.U, done=True)     # after the command: off the plant's path
+        self._broadcast(self.combiner.U, done=True)     # after the command: off the plant's path
         if iteration is not None:
             self._keep_iteration(*iteration)
         if self._pending_iteration is not None:
@@ -429,9 +429,9 @@ class CoordinatorNode:
             self._publish_record(k, rec)
         step_ms = 1e3 * (t_cmd - self.t_meas)
         self._record(CoordinatorStep(
-            iterations=self.it.p, converged=converged, step_ms=step_ms,
+            iterations=self.combiner.p, converged=converged, step_ms=step_ms,
             rho_max=self.rho_history[-1] if self.rho_history else 0.0,
-            live=[int(self.it.live[i]) for i in self.it.agents],
+            live=[int(self.combiner.live[i]) for i in self.combiner.agents],
             late=sorted(int(i) for i in self.late_agents),
             u_min=float(u.min()), u_max=float(u.max()),
             t_measurement_s=self.t_meas, t_command_s=t_cmd))

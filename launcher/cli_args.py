@@ -2,8 +2,8 @@
 ``--zenoh-config``, ``--namespace``, ``--no-multicast``, ``--keys``, ``--insecure``,
 ``--connect-timeout``, ``--mode``, ``--force``; docs/design.md sections 9-10), validated at parse time.
 
-`add_bus_arguments` adds them to a parser; `bus_options_from_args` turns the parsed options
-into a ``BusOptions``.
+`add_bus_arguments` adds them to a parser; `process_options` turns the parsed options into the
+options of the process transport (`bus_options_from_args`: Zenoh's ``BusOptions``).
 """
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ import argparse
 import os
 
 from bus_schemas.keys import DEFAULT_NAMESPACE, InvalidKey, validate_namespace
+from bus_schemas.transport import PROCESS_TRANSPORT
 from bus_schemas.zenoh_transport import (DEFAULT_CONNECT_TIMEOUT_S, MODES, BusConfigError,
                                          BusOptions, resolve_mode, validate_endpoint)
 
-__all__ = ["add_bus_arguments", "bus_options_from_args"]
+__all__ = ["add_bus_arguments", "bus_options_from_args", "process_options", "PROCESS_OPTIONS"]
 
 
 def _endpoint_arg(listen: bool):
@@ -127,3 +128,15 @@ def _cert_of(args) -> str:
 
     role = getattr(args, "role", None) or getattr(args, "command", None) or "monitor"
     return cert_name_for(role, getattr(args, "id", None))
+
+
+#: Transport kind -> the options of a session of it, from the parsed command line: a new
+#: process transport (bus_schemas/transport.py `TRANSPORTS`) adds the meaning of the bus
+#: options for it here.
+PROCESS_OPTIONS = {"zenoh": bus_options_from_args}
+
+
+def process_options(args):
+    """The options of this process's session of the process transport (`PROCESS_TRANSPORT`)
+    from its command line (`add_bus_arguments`); a ValueError names a bad option."""
+    return PROCESS_OPTIONS[PROCESS_TRANSPORT](args)

@@ -44,9 +44,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from bus_schemas.transport import PROCESS_TRANSPORT, TRANSPORTS
-from controllers.boxqp import BoxQP
 from controllers.mpc import (COST_MODES, FREE_MOVES_POINTS, MOVE_MODES, MPCSettings,
                              default_block_periods)
+from controllers.qp import QP_SOLVERS
 from controllers.reduced_model import EXTERIOR_MODES, INTERACTION_MODES
 from coordinator.iteration import COMBINERS, DEFAULT_TOL, FAILURE_POLICIES, STOP_RULES
 from plant.mismatch import INITIAL_STATES, PlantDisturbance, PlantMismatch
@@ -67,7 +67,7 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True)
-class AgentEvent:
+class DrillEvent:
     """``--kill I@K`` / ``--restart I@K`` / ``--hang I@K``: agent I (1..S) before step K;
     ``--kill coordinator@K`` / ``--kill plant@K``: that role (``agent`` is then its name)."""
 
@@ -77,7 +77,7 @@ class AgentEvent:
     ROLE_TARGETS = ("coordinator", "plant")
 
     @classmethod
-    def parse(cls, text: str, option: str) -> "AgentEvent":
+    def parse(cls, text: str, option: str) -> "DrillEvent":
         m = re.fullmatch(r"\s*(\d+|coordinator|plant)\s*@\s*(\d+)\s*", str(text))
         if not m:
             raise ConfigError(f"{option} {text!r}: expected I@K, e.g. 1@50 (agent 1 before step 50)"
@@ -122,7 +122,7 @@ class Option:
 
     def validate(self, value, where: str):
         """``value`` checked and normalized (ints given for floats become floats, "I@K" strings
-        become AgentEvents); ConfigError ``where: problem`` otherwise."""
+        become DrillEvents); ConfigError ``where: problem`` otherwise."""
         def bad(problem):
             raise ConfigError(f"{where}: {problem}")
 
@@ -147,11 +147,11 @@ class Option:
             if not isinstance(value, bool):
                 bad(f"expected true or false, got {value!r}")
         elif k == "events":
-            if isinstance(value, (str, AgentEvent)):
+            if isinstance(value, (str, DrillEvent)):
                 value = (value,)
             if not isinstance(value, (list, tuple)):
                 bad(f"expected a list of I@K, got {value!r}")
-            value = tuple(e if isinstance(e, AgentEvent) else AgentEvent.parse(e, self.flags[0])
+            value = tuple(e if isinstance(e, DrillEvent) else DrillEvent.parse(e, self.flags[0])
                           for e in value)
         if self.choices and value not in self.choices:
             bad(f"must be one of {', '.join(map(str, self.choices))}; got {value!r}")
@@ -181,7 +181,7 @@ class Option:
                 except ValueError:
                     raise ConfigError(f"expected a number, got {text!r}") from None
             elif self.kind == "events":
-                return AgentEvent.parse(text, self.flags[0])
+                return DrillEvent.parse(text, self.flags[0])
             else:
                 value = text
             return self.validate(value, "value")
@@ -261,7 +261,7 @@ class RunConfig:
                        roles=("agent",))
     r: float = option(_MPC.r, "MPC weight R on the inputs", gt=0.0, roles=("agent",))
     solver: str = option(_MPC.solver, "box-QP method (lemke = the paper's LCP)",
-                         choices=BoxQP.METHODS, roles=("agent",))
+                         choices=tuple(QP_SOLVERS), roles=("agent",))
     overlap: int = option(_MPC.overlap, "K: each agent also solves for the K actuators of other agents "
                           "most coupled to its own (its extended block) and sends that best "
                           "response as one more direction for the subspace combination; 0 = "
@@ -411,7 +411,7 @@ class RunConfig:
                 if isinstance(ev.agent, str):
                     if opt != "--kill":
                         raise ConfigError(f"{opt} {ev}: only --kill takes a role "
-                                          f"({', '.join(AgentEvent.ROLE_TARGETS)})")
+                                          f"({', '.join(DrillEvent.ROLE_TARGETS)})")
                 elif not 1 <= ev.agent <= n_agents:
                     raise ConfigError(f"{opt} {ev}: agent {ev.agent} is not one of 1..{n_agents}")
                 if not 0 <= ev.step < self.steps:

@@ -42,7 +42,7 @@ def run_inproc_loop(system: System, progress=None) -> dict:
 
     for i in system.agent_ids:
         spawn(i)
-    coord = CoordinatorNode(endpoint("coordinator"), system.make_iteration(), limits,
+    coord = CoordinatorNode(endpoint("coordinator"), system.make_combiner(), limits,
                             steps=cfg.steps, admission=system.make_admission())
     coord.start()
     plant = PlantNode(endpoint("plant"), system.make_plant(), limits, steps=cfg.steps,

@@ -742,7 +742,7 @@ def monitor(args) -> int:
 
     from bus_schemas.transport import PROCESS_TRANSPORT, open_transport
     from bus_schemas.zenoh_transport import BusConfigError, BusOptions
-    from launcher.cli_args import bus_options_from_args
+    from launcher.cli_args import process_options
     from launcher.local_runs import read_record
 
     console = Console()
@@ -751,7 +751,7 @@ def monitor(args) -> int:
         once = bool(getattr(args, "once", False))
         if once and duration is None:
             duration = ONCE_DEFAULT_S
-        options = bus_options_from_args(args)
+        options = process_options(args)
     except (MonitorArgumentError, BusConfigError) as e:
         print(f"monitor: error: {e}", file=sys.stderr)
         return 2

@@ -36,7 +36,7 @@ import numpy as np
 from bus_schemas import keys
 from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Transport, open_transport
 from bus_schemas.zenoh_transport import BusConfigError
-from launcher.cli_args import add_bus_arguments, bus_options_from_args
+from launcher.cli_args import add_bus_arguments, process_options
 from launcher.config import (ROLES, ConfigError, RunConfig, add_run_arguments,
                              config_from_args, load_run_config, write_run_config)
 from launcher.results import ResultsWriteError, json_writer, write_files
@@ -121,7 +121,7 @@ def _setup(args, role: str):
     if cfg.clock == "realtime":
         _realtime_request()                       # (its settings checked now, applied in _open)
     try:
-        bus_opts = bus_options_from_args(args)
+        bus_opts = process_options(args)
     except BusConfigError as e:
         raise ConfigError(str(e)) from None
     if bus_opts.keys is None and not getattr(args, "insecure", False):
@@ -559,7 +559,7 @@ def coordinator_main(args) -> int:
     if deadline is None:
         deadline = 1.0 if cfg.clock == "sim" else 0.5 * cfg.ts   # the whole 0.5·Ts budget
     transport = _open(bus_opts, "coordinator")
-    node = CoordinatorNode(transport, system.make_iteration(), system.limits(),
+    node = CoordinatorNode(transport, system.make_combiner(), system.limits(),
                            namespace=bus_opts.namespace, deadline_s=deadline, steps=cfg.steps,
                            step_budget_s=_step_budget(cfg),
                            ready_timeout_s=ready_timeout(cfg),

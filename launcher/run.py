@@ -252,7 +252,7 @@ def run(args) -> int:
     """CLI handler of `launch.py run`: errors in options, the scenario or the model are one
     line and exit code 2; Ctrl-C writes the summary of the steps done (exit code 130)."""
     from bus_schemas.zenoh_transport import BusConfigError
-    from launcher.cli_args import bus_options_from_args
+    from launcher.cli_args import process_options
     from launcher.local_runs import RunRecord
     from launcher.zenoh_run import RunFailed
     from plant.model import ModelFormatError
@@ -264,7 +264,7 @@ def run(args) -> int:
 
     try:
         cfg = config_from_args(args)
-        bus = bus_options_from_args(args)
+        bus = process_options(args)
         existed = args.out is not None and Path(args.out).is_dir()
         out_dir = claim_run_dir(args.out, replace=args.force)
     except (ValueError, BusConfigError) as e:       # ConfigError, ScenarioError, --out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import inspect
 import json
 import logging
 import os
@@ -28,13 +29,14 @@ from controllers.reduced_model import (PredictionModelCache, build_centralized_m
                                        build_prediction_model)
 from controllers.substructuring import DecompositionTree
 from coordinator.admission import Admission, model_bounds
-from coordinator.iteration import Combiner, make_combiner, shift_map_for, shift_moves_for
-from launcher.config import ConfigError, RunConfig
+from coordinator.iteration import (COMBINERS, Combiner, make_combiner, shift_map_for,
+                                   shift_moves_for)
+from launcher.config import ConfigError, RunConfig, option_names
 from plant.modal import MODAL_MAX_DOFS, ModalPlant
 from plant.model import ReflectorModel
 from plant.newmark import setting_by_name
 from plant.scenario import load_scenario
-from plant.simulator import Plant
+from plant.simulator import Plant, PlantModel
 
 
 
@@ -163,19 +165,16 @@ class System:
                 self.make_observer(i)
         self.make_mpc(self.agent_ids[0])
 
-    def make_iteration(self) -> Combiner:
-        """The coordinator's combiner of ``--combine`` (docs/design.md section 6)."""
+    def make_combiner(self) -> Combiner:
+        """The coordinator's combiner of ``--combine`` (docs/design.md section 6), given the
+        run options its rule takes (`rule_options`) and the run's box and warm start."""
         c = self.cfg
-        common = dict(pmax=c.pmax, policy=c.policy, u_min=self.model.u_min,
-                      u_max=self.model.u_max, shift_moves=shift_moves_for(self.settings),
-                      shift_map=shift_map_for(self.settings),
-                      plan_steps=int(round(self.settings.horizon / self.settings.ts)))
-        if c.combine_rule == "subspace":
-            return make_combiner("subspace", self.agent_inputs, self.model.n_inputs,
-                                 self.settings.n_moves, tol=c.tol, stop=c.stop,
-                                 **common)
-        return make_combiner("jacobi", self.agent_inputs, self.model.n_inputs,
-                             self.settings.n_moves, omega=c.omega, eps=c.eps, **common)
+        return make_combiner(c.combine_rule, self.agent_inputs, self.model.n_inputs,
+                             self.settings.n_moves, **rule_options(COMBINERS[c.combine_rule], c),
+                             u_min=self.model.u_min, u_max=self.model.u_max,
+                             shift_moves=shift_moves_for(self.settings),
+                             shift_map=shift_map_for(self.settings),
+                             plan_steps=int(round(self.settings.horizon / self.settings.ts)))
 
     def plant_model(self) -> ReflectorModel:
         """The plant's model (`run_plant_model`); the controllers never see it: their matrices
@@ -200,7 +199,7 @@ class System:
                   for i, rows in self.agent_inputs.items()}
         return Admission(**kw, bounds=model_bounds(G, blocks, self.model.n_inputs))
 
-    def make_plant(self) -> Plant:
+    def make_plant(self) -> PlantModel:
         """The plant simulator of the run (`make_run_plant` on `plant_model`)."""
         return make_run_plant(self.cfg, self.plant_model())
 
@@ -219,7 +218,7 @@ def run_plant_model(cfg: RunConfig, model: ReflectorModel) -> ReflectorModel:
     return perturbed_model(model, cfg.plant_mismatch)
 
 
-def make_run_plant(cfg: RunConfig, plant_model: ReflectorModel) -> Plant:
+def make_run_plant(cfg: RunConfig, plant_model: ReflectorModel) -> PlantModel:
     """The plant simulator of ``cfg`` on ``plant_model``. ``--clock realtime``: the modal plant
     (plant/modal.py: a period in O(n), the same Newmark numbers to 1e-7 of the peak) when the
     model is small enough for its dense eigenbasis and the plant has no lag or disturbance;
@@ -480,6 +479,18 @@ class LazyModels(dict):
             raise KeyError(i)
         self[i] = model = self._build(i)
         return model
+
+
+def rule_options(rule: type[Combiner], cfg: RunConfig) -> dict:
+    """The run options a combination rule takes, read from its constructor: every keyword
+    parameter of its ``__init__`` (and its bases') that is a run option (`--pmax`, `--policy`
+    for all; `--tol`, `--stop` for subspace; `--omega`, `--eps` for jacobi). A rule declares its
+    options by taking them; nothing here names a rule."""
+    names = set(option_names())
+    taken = {p.name for cls in rule.__mro__ if "__init__" in vars(cls)
+             for p in inspect.signature(cls.__init__).parameters.values()
+             if p.kind is p.KEYWORD_ONLY}
+    return {name: getattr(cfg, name) for name in sorted(taken & names)}
 
 
 def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from launcher.config import AgentEvent, ConfigError, RunConfig
+from launcher.config import DrillEvent, ConfigError, RunConfig
 from launcher.run import execute
 from launcher.system import build_system
 from plant.model import build_model
@@ -42,7 +42,7 @@ def test_dmpc_top_level_equals_cmpc_every_step(model, combine, tol, mpc, steps, 
     cent = build_system(RunConfig(controller="cmpc", estimator="truth", noise=0.0, **mpc), model)
     mpcs = {i: dist.make_mpc(i) for i in dist.agent_ids}
     cmpc = cent.make_mpc(1)
-    it = dist.make_iteration()
+    it = dist.make_combiner()
     assert it.name == combine
     plant = dist.make_plant()
     iterations = []
@@ -92,7 +92,7 @@ def test_inproc_run_directory_and_summary(tmp_path):
 
 
 def test_killed_agent_is_detected_and_loop_continues(model):
-    cfg = RunConfig(steps=12, estimator="truth", noise=0.0, kill=(AgentEvent(1, 4), AgentEvent(3, 8)))
+    cfg = RunConfig(steps=12, estimator="truth", noise=0.0, kill=(DrillEvent(1, 4), DrillEvent(3, 8)))
     summary, records, traj = execute(cfg, model)
     assert summary["steps"] == 12
     killed = {f["id"]: f for f in summary["failed_agents"]}
@@ -107,8 +107,8 @@ def test_killed_agent_is_detected_and_loop_continues(model):
 
 
 def test_restarted_agent_rejoins(model):
-    cfg = RunConfig(steps=10, estimator="truth", noise=0.0, kill=(AgentEvent(2, 3),),
-                    restart=(AgentEvent(2, 6),))
+    cfg = RunConfig(steps=10, estimator="truth", noise=0.0, kill=(DrillEvent(2, 3),),
+                    restart=(DrillEvent(2, 6),))
     summary, records, traj = execute(cfg, model)
     steps = [r for r in records if r["kind"] == "step"]
     assert steps[4]["live"][1] == 0 and steps[7]["live"][1] == 1
@@ -154,11 +154,11 @@ def test_static_baselines(model, controller):
 
 def test_bad_options_get_clear_errors():
     with pytest.raises(ConfigError, match="--kill"):
-        RunConfig(kill=(AgentEvent(9, 3),))
+        RunConfig(kill=(DrillEvent(9, 3),))
     with pytest.raises(ConfigError, match="--steps"):
         RunConfig(steps=0)
     with pytest.raises(ConfigError, match="expected I@K"):
-        AgentEvent.parse("one@two", "--kill")
+        DrillEvent.parse("one@two", "--kill")
     proc = subprocess.run([sys.executable, "launch.py", "run", "--agents", "4", "--steps", "2",
                            "--transport", "inproc", "--quiet", "--estimator", "truth"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)

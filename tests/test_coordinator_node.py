@@ -20,7 +20,7 @@ class FakeClock:
 
 def _coordinator(bus, clock, timeout_s):
     system = build_system(RunConfig())
-    node = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), system.limits(),
+    node = CoordinatorNode(bus.endpoint("coordinator"), system.make_combiner(), system.limits(),
                            now=clock, ready_timeout_s=timeout_s)
     node.start()
     return node
@@ -86,7 +86,7 @@ def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=
 
     bus = InProcBus()
     limits = system.limits()
-    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_combiner(), limits,
                             now=clock, steps=steps, deadline_s=deadline,
                             adaptive_deadline=adaptive, step_budget_s=step_budget)
     coord.start()
@@ -152,7 +152,7 @@ def test_a_suspended_agent_that_answers_again_is_live_from_the_next_step():
 
 def test_a_reappearing_token_makes_a_candidate_again():
     system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
-    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(),
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(),
                            system.limits(), deadline_s=1.0)
     from bus_schemas.transport import LivelinessEvent
 
@@ -171,7 +171,7 @@ def test_the_sim_deadline_follows_the_measured_iteration_time():
     from coordinator import node as node_mod
 
     system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
-    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(),
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(),
                            system.limits(), deadline_s=3.0, adaptive_deadline=True)
     for _ in range(node_mod.DEADLINE_MIN_SAMPLES - 1):
         node._follow_iteration_time(0.2)
@@ -184,7 +184,7 @@ def test_the_sim_deadline_follows_the_measured_iteration_time():
     for _ in range(node_mod.DEADLINE_WINDOW):
         node._follow_iteration_time(0.002)                 # a fast run: the floor
     assert node.deadline_s == node_mod.DEADLINE_FLOOR_S
-    fixed = CoordinatorNode(InProcBus().endpoint("c2"), system.make_iteration(),
+    fixed = CoordinatorNode(InProcBus().endpoint("c2"), system.make_combiner(),
                             system.limits(), deadline_s=3.0)
     for _ in range(50):
         fixed._follow_iteration_time(0.2)
@@ -287,7 +287,7 @@ def test_an_answer_to_the_probe_that_comes_after_the_next_measurement_still_coun
 
     system = build_system(RunConfig(steps=8, estimator="truth", noise=0.0))
     limits = system.limits()
-    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(), limits,
                            deadline_s=1.0)
     node.start()
     for i in system.agent_ids:
@@ -320,7 +320,7 @@ def test_a_late_agents_actuators_follow_its_last_plan_for_one_horizon_then_the_p
     at once (a late agent on a busy host is not a dead one) but follow the plan of its last
     answered step, shifted, for plan_steps = the horizon in periods; then the failure policy."""
     system = build_system(RunConfig(steps=30, estimator="truth", noise=0.0))
-    it = system.make_iteration()
+    it = system.make_combiner()
     assert it.plan_steps == round(system.settings.horizon / system.settings.ts) == 16
     coord, plant, _ = _loop(system, FakeClock(), 30, hung={2}, hang_from=5)
     late = [(e["agent"], e["k"]) for e in coord.events if e["event"] == "agent-late"]

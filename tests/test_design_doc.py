@@ -78,6 +78,7 @@ def _registries() -> dict[str, tuple]:
     from bus_schemas.transport import TRANSPORTS
     from controllers.boxqp import BoxQP
     from controllers.mpc import COST_MODES
+    from controllers.qp import QP_SOLVERS
     from controllers.prediction import MOVES
     from controllers.reduced_model import EXTERIOR_MODES, INTERACTION_MODES
     from coordinator.iteration import COMBINERS, FAILURE_POLICIES, STOP_RULES
@@ -87,6 +88,7 @@ def _registries() -> dict[str, tuple]:
 
     named = {"bus_schemas.transport.TRANSPORTS": TRANSPORTS,
              "controllers.boxqp.BoxQP.METHODS": BoxQP.METHODS,
+             "controllers.qp.QP_SOLVERS": QP_SOLVERS,
              "controllers.mpc.COST_MODES": COST_MODES, "controllers.prediction.MOVES": MOVES,
              "controllers.reduced_model.EXTERIOR_MODES": EXTERIOR_MODES,
              "controllers.reduced_model.INTERACTION_MODES": INTERACTION_MODES,
@@ -109,7 +111,9 @@ def test_every_choice_list_is_read_from_its_registry():
     from launcher.config import options
 
     registries = _registries()
-    by_names = {frozenset(v): k for k, v in registries.items()}
+    by_names: dict[frozenset, list] = {}                 # (QP_SOLVERS holds BoxQP's methods)
+    for name, names in registries.items():
+        by_names.setdefault(frozenset(names), []).append(name)
     for opt in options():
         if opt.choices:
             assert frozenset(opt.choices) in by_names, (
@@ -127,8 +131,8 @@ def test_every_choice_list_is_read_from_its_registry():
                     and all(isinstance(e, ast.Constant) and isinstance(e.value, str)
                             for e in node.elts)):
                 continue
-            registry = by_names.get(frozenset(e.value for e in node.elts))
-            home = registry and registry.rsplit(".", 1)[0].removesuffix(".BoxQP")
-            if registry and not (module == home and id(node) in defining):
-                bad.append(f"{rel}:{node.lineno}: the names of {registry} typed again")
+            names = by_names.get(frozenset(e.value for e in node.elts), ())
+            homes = {name.rsplit(".", 1)[0].removesuffix(".BoxQP") for name in names}
+            if names and not (module in homes and id(node) in defining):
+                bad.append(f"{rel}:{node.lineno}: the names of {names[0]} typed again")
     assert not bad, "\n".join(bad)

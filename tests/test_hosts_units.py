@@ -120,7 +120,7 @@ def test_a_coordinator_without_its_agents_does_not_start_unless_allowed():
     system = build_system(RunConfig())
     for allow in (False, True):
         bus, clock = InProcBus(), FakeClock()
-        node = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(),
+        node = CoordinatorNode(bus.endpoint("coordinator"), system.make_combiner(),
                                system.limits(), now=clock, ready_timeout_s=5.0)
         node.allow_missing = allow
         node.start()

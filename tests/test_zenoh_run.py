@@ -19,7 +19,7 @@ from bus_schemas.messages import (Accepted, Command, DecodeError, Limits, Measur
                                   decode)
 from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
 from harness import alive, children_of, free_port, log_tail, reaped, start_roles, wait_roles
-from launcher.config import AgentEvent, RunConfig
+from launcher.config import DrillEvent, RunConfig
 from launcher.run import execute
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -66,8 +66,8 @@ def test_kill_and_restart_drill(tmp_path):
     """Kill 1, then 2, then 3 agents (paper Table VI), restart one: every step completes and
     every kill is detected within the step it happened before."""
     cfg = RunConfig(steps=40, estimator="truth", noise=0.0, transport="zenoh",
-                    kill=(AgentEvent(1, 6), AgentEvent(2, 12), AgentEvent(4, 18)),
-                    restart=(AgentEvent(2, 24),))
+                    kill=(DrillEvent(1, 6), DrillEvent(2, 12), DrillEvent(4, 18)),
+                    restart=(DrillEvent(2, 24),))
     summary, records, traj = execute(cfg, run_dir=tmp_path, bus=bus("drill"))
     assert summary["steps"] == 40 and len(traj["rms_m"]) == 41
     failed = {f["id"]: f for f in summary["failed_agents"]}
@@ -274,8 +274,8 @@ def test_restart_drill_residual_recovers(tmp_path):
     """A killed agent restarted later rejoins and the residual returns to within 10 % of the
     no-failure run."""
     base, _, _ = execute(RunConfig(steps=200), )
-    cfg = RunConfig(steps=200, transport="zenoh", kill=(AgentEvent(3, 40),),
-                    restart=(AgentEvent(3, 80),))
+    cfg = RunConfig(steps=200, transport="zenoh", kill=(DrillEvent(3, 40),),
+                    restart=(DrillEvent(3, 80),))
     s, records, _ = execute(cfg, run_dir=tmp_path, bus=bus("restart200"))
     steps = {r["k"]: r for r in records if r["kind"] == "step"}
     assert steps[60]["live"][2] == 0 and steps[199]["live"][2] == 1

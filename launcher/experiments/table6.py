@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from launcher import figures, paper
-from launcher.config import AgentEvent
+from launcher.config import DrillEvent
 from launcher.experiments.cache import run_case
 from launcher.experiments.study import UM, ExperimentResult, Options, paper_values, static_limit
 
@@ -32,7 +32,7 @@ def exp_table6(model, opt: Options) -> ExperimentResult:
                  "static_limit_max_um": u_max * UM, "mean_last_50_um": None,
                  "ptp_last_50_um": None, "detected_at_step": None})
     for failed, (p_max, p_rms) in paper.TABLE6.items():
-        kill = tuple(AgentEvent(i, kstep) for i in failed)
+        kill = tuple(DrillEvent(i, kstep) for i in failed)
         label = "{" + ", ".join(map(str, failed)) + "}"
         run = run_case(model, opt, f"failed {label}", opt.config(kill=kill), tag="table6")
         lim_rms, lim_max = static_limit(model, failed)
