@@ -377,8 +377,10 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
 
         try:
             result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
-                             rejects, build_s, plant_info=plant_info)
-        except (RunFailed, OSError, KeyError, ValueError):
+                             rejects, build_s, seen=seen, role_kills=role_kills,
+                             exit_codes={n: p.returncode for n, p in children.procs.items()},
+                             plant_info=plant_info)
+        except (RunFailed, OSError, KeyError, ValueError, IndexError):
             raise KeyboardInterrupt from None    # nothing of the steps to summarize
         finally:
             signal.signal(signal.SIGINT, signal.default_int_handler)
