@@ -486,7 +486,7 @@ def test_agents_leaving_at_the_end_of_the_run_are_no_failure():
     bus, limits = InProcBus(), system.limits()
     tel = bus.endpoint("monitor")
     tel.subscribe(keys.telemetry(ns))
-    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_iteration(), limits,
+    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_combiner(), limits,
                             steps=steps, deadline_s=1.0)
     coord.start()
     agents = {i: AgentNode(bus.endpoint(f"agent-{i}"), i, system.make_mpc(i),
@@ -517,9 +517,9 @@ def test_agents_leaving_at_the_end_of_the_run_are_no_failure():
 
 
 def test_an_agent_killed_before_the_last_step_is_still_a_failed_agent():
-    from launcher.config import AgentEvent
+    from launcher.config import DrillEvent
     from launcher.run import execute
 
     summary, records, _ = execute(RunConfig(steps=3, estimator="truth", noise=0.0,
-                                            kill=(AgentEvent(6, 2),)))
+                                            kill=(DrillEvent(6, 2),)))
     assert [(f["id"], f["detected_at_step"]) for f in summary["failed_agents"]] == [(6, 2)]
