@@ -530,10 +530,11 @@ def _met(ok) -> str:
     return "–" if ok is None else ("yes" if ok else "**no**")
 
 
-def format_markdown(res: dict) -> str:
-    """bench.md: the headline table with goals, then one table per section."""
+def headline(res: dict) -> list[tuple[str, str, str, bool | None]]:
+    """The headline figures beside their goals (`GOALS`): (figure, measured, goal, met), met
+    None where the figure was not measured or has no goal."""
     s = res["sections"]
-    dist, sol, rt = s.get("distributed", {}), s.get("solver", {}), s.get("realtime", {})
+    sol = s.get("solver", {})
     sm, sp = res["step_ms"]["median"], res["step_ms"]["p99"]
     ratio = res["overhead_ratio"]
     sratio = res["solver_speed_ratio_vs_library"]
@@ -548,6 +549,51 @@ def format_markdown(res: dict) -> str:
     it_rt, it_sim = res["realtime"].get("iterations_mean"), res["realtime"].get("sim_iterations_mean")
     rms_rt, rms_sim = res["realtime"].get("rms_last50_um"), res["realtime"].get("sim_rms_last50_um")
     transport = res.get("distributed_transport")
+    it, conv, settle = res["iterations_mean"], res.get("converged_fraction"), res.get("settle_steps")
+
+    def check(value, ok):
+        return None if value is None else ok(value)
+
+    return [
+        ("bus round trip (Accepted → Proposal), median / p99",
+         f"{_f(res['bus_rtt_us']['median'], '{:.0f}')} / {_f(res['bus_rtt_us']['p99'], '{:.0f}')} µs",
+         "floor", None),
+        *((f"start-up, launch to step 0 ({k})", f"{_f(v, '{:.1f}')} s",
+           f"≤ {GOALS['startup_' + k]:g} s", check(v, lambda v, k=k: v <= GOALS["startup_" + k]))
+          for k, v in (res.get("startup_s") or {}).items()),
+        (f"step time median ({transport})", f"{_f(sm)} ms", f"≤ {GOALS['step_ms_median']:g} ms",
+         check(sm, lambda v: v <= GOALS["step_ms_median"])),
+        (f"step time p99 ({transport})", f"{_f(sp)} ms", f"< {GOALS['step_ms_p99']:g} ms",
+         check(sp, lambda v: v < GOALS["step_ms_p99"])),
+        ("iterations per step, mean", _f(it), f"≤ {GOALS['iterations_mean']:g}",
+         check(it, lambda v: v <= GOALS["iterations_mean"])),
+        ("steps stopped by the tolerance", _f(conv, "{:.3f}"),
+         f"≥ {GOALS['converged_fraction']:g}", check(conv, lambda v: v >= GOALS["converged_fraction"])),
+        ("settling step (5 % band)", _f(settle, "{:d}"), f"≤ {GOALS['settle_steps']}",
+         check(settle, lambda v: v <= GOALS["settle_steps"])),
+        ("overhead ratio step / (iter × RTT + critical solve)", _f(ratio),
+         f"≤ {GOALS['overhead_ratio']:g}", check(ratio, lambda v: v <= GOALS["overhead_ratio"])),
+        ("solver: library time / default time, paper size", _f(sratio), "≥ 1",
+         check(sratio, lambda v: v >= GOALS["solver_speed_ratio"])),
+        ("solver: max abs difference to reference, paper size", f"{_f(agree, '{:.1e}')} V",
+         "≤ 1e-6", check(agree, lambda v: v <= GOALS["solver_agreement"])),
+        ("step time growth 6 → 24 agents", _f(growth), f"≤ {GOALS['agent_growth']:g}×",
+         check(growth, lambda v: v <= GOALS["agent_growth"])),
+        ("real-time deadline misses", f"{_f(misses, '{:d}')} of {res['realtime'].get('steps')}",
+         "0", check(misses, lambda v: v == 0)),
+        ("real time: iterations per step, against the same run in sim",
+         f"{_f(it_rt)} / {_f(it_sim)}", f"within {GOALS['realtime_iterations']:g}",
+         None if None in (it_rt, it_sim) else abs(it_rt - it_sim) <= GOALS["realtime_iterations"]),
+        ("real time: final RMS (last 50 steps), against the same run in sim",
+         f"{_f(rms_rt)} / {_f(rms_sim)} µm", f"within {100 * GOALS['realtime_rms']:g} %",
+         None if None in (rms_rt, rms_sim) else abs(rms_rt - rms_sim) <= GOALS["realtime_rms"] * rms_sim),
+    ]
+
+
+def format_markdown(res: dict) -> str:
+    """bench.md: the headline table with goals (`headline`), then one table per section."""
+    s = res["sections"]
+    dist, sol, rt = s.get("distributed", {}), s.get("solver", {}), s.get("realtime", {})
     L = [f"# Benchmarks ({'quick' if res['quick'] else 'full'} run, {res['started']})", "",
          f"Command: `{res['command']}`. Machine: {res['cores']} cores "
          f"({res['cores_usable']} usable), {res['machine']['platform']}, Python "
@@ -555,37 +601,8 @@ def format_markdown(res: dict) -> str:
          f"{res['machine']['load_avg_start'][0]:.2f}, at end {res['machine']['load_avg_end'][0]:.2f}. "
          f"Wall time {res['wall_s']:.0f} s.", "",
          "| figure | measured | goal | met |", "|---|---:|---:|:---:|",
-         f"| bus round trip (Accepted → Proposal), median / p99 | "
-         f"{_f(res['bus_rtt_us']['median'], '{:.0f}')} / {_f(res['bus_rtt_us']['p99'], '{:.0f}')} µs | floor | – |",
-         *[f"| start-up, launch to step 0 ({k}) | {_f(v, '{:.1f}')} s | ≤ {GOALS['startup_' + k]:g} s | "
-           f"{_met(None if v is None else v <= GOALS['startup_' + k])} |"
-           for k, v in (res.get("startup_s") or {}).items()],
-         f"| step time median ({transport}) | {_f(sm)} ms | ≤ {GOALS['step_ms_median']:g} ms | "
-         f"{_met(None if sm is None else sm <= GOALS['step_ms_median'])} |",
-         f"| step time p99 ({transport}) | {_f(sp)} ms | < {GOALS['step_ms_p99']:g} ms | "
-         f"{_met(None if sp is None else sp < GOALS['step_ms_p99'])} |",
-         f"| iterations per step, mean | {_f(res['iterations_mean'])} | ≤ {GOALS['iterations_mean']:g} | "
-         f"{_met(None if res['iterations_mean'] is None else res['iterations_mean'] <= GOALS['iterations_mean'])} |",
-         f"| steps stopped by the tolerance | {_f(res.get('converged_fraction'), '{:.3f}')} | "
-         f"≥ {GOALS['converged_fraction']:g} | {_met(None if res.get('converged_fraction') is None else res['converged_fraction'] >= GOALS['converged_fraction'])} |",
-         f"| settling step (5 % band) | {_f(res.get('settle_steps'), '{:d}')} | ≤ {GOALS['settle_steps']} | "
-         f"{_met(None if res.get('settle_steps') is None else res['settle_steps'] <= GOALS['settle_steps'])} |",
-         f"| overhead ratio step / (iter × RTT + critical solve) | {_f(ratio)} | ≤ {GOALS['overhead_ratio']:g} | "
-         f"{_met(None if ratio is None else ratio <= GOALS['overhead_ratio'])} |",
-         f"| solver: library time / default time, paper size | {_f(sratio)} | ≥ 1 | "
-         f"{_met(None if sratio is None else sratio >= GOALS['solver_speed_ratio'])} |",
-         f"| solver: max abs difference to reference, paper size | {_f(agree, '{:.1e}')} V | ≤ 1e-6 | "
-         f"{_met(None if agree is None else agree <= GOALS['solver_agreement'])} |",
-         f"| step time growth 6 → 24 agents | {_f(growth)} | ≤ {GOALS['agent_growth']:g}× | "
-         f"{_met(None if growth is None else growth <= GOALS['agent_growth'])} |",
-         f"| real-time deadline misses | {_f(misses, '{:d}')} of {res['realtime'].get('steps')} | 0 | "
-         f"{_met(None if misses is None else misses == 0)} |",
-         f"| real time: iterations per step, against the same run in sim | "
-         f"{_f(it_rt)} / {_f(it_sim)} | within {GOALS['realtime_iterations']:g} | "
-         f"{_met(None if None in (it_rt, it_sim) else abs(it_rt - it_sim) <= GOALS['realtime_iterations'])} |",
-         f"| real time: final RMS (last 50 steps), against the same run in sim | "
-         f"{_f(rms_rt)} / {_f(rms_sim)} µm | within {100 * GOALS['realtime_rms']:g} % | "
-         f"{_met(None if None in (rms_rt, rms_sim) else abs(rms_rt - rms_sim) <= GOALS['realtime_rms'] * rms_sim)} |",
+         *(f"| {figure} | {measured} | {goal} | {_met(met)} |"
+           for figure, measured, goal, met in headline(res)),
          ""]
     if dist.get("note"):
         L += [f"Note: {dist['note']}.", ""]

@@ -181,3 +181,21 @@ def test_scaling_sections_in_agents_and_model_size(tmp_path):
         for k in ("build_s", "peak_mib", "plant_step_ms", "step_ms_median"):
             assert _finite_pos(r[k]), (k, r)
 
+
+def test_headline_judges_each_goal_and_leaves_unmeasured_ones_open():
+    from benchmarks.bench import GOALS, headline
+
+    res = {"sections": {"solver": {"ratio": {"inputs": 5}}}, "bus_rtt_us": {"median": 90.0, "p99": 200.0},
+           "step_ms": {"median": GOALS["step_ms_median"] + 0.1, "p99": 15.0},
+           "overhead_ratio": None, "solver_speed_ratio_vs_library": 1.5,
+           "solver": [{"method": "active-set cold", "inputs": 5, "max_abs_diff": 1e-9}],
+           "scaling_agents": [{"agents": 6, "step_ms_median": 10.0},
+                              {"agents": 24, "step_ms_median": 19.0}],
+           "realtime": {"deadline_misses": 2, "steps": 50}, "distributed_transport": "zenoh",
+           "iterations_mean": 1.2, "converged_fraction": 0.99, "settle_steps": 7}
+    met = {figure: ok for figure, _, _, ok in headline(res)}
+    assert met["step time median (zenoh)"] is False and met["step time p99 (zenoh)"] is True
+    assert met["overhead ratio step / (iter × RTT + critical solve)"] is None   # not measured
+    assert met["step time growth 6 → 24 agents"] is True                          # 1.9×
+    assert met["real-time deadline misses"] is False
+    assert met["real time: iterations per step, against the same run in sim"] is None
