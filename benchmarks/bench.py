@@ -479,7 +479,7 @@ def _run_wider_sections(res: dict, model, dist: dict, out: Path, progress) -> No
     res["sections"]["tls"] = tls
 
     progress("across hosts: the distributed step with the roles in two network namespaces")
-    try:                                  # benchmarks/bench_hosts.py (issue 13)
+    try:                                  # benchmarks/bench_hosts.py
         from benchmarks import bench_hosts
 
         res["sections"]["hosts"] = bench_hosts.run(200, out / "hosts-runs")

@@ -247,13 +247,14 @@ class LocalController(Protocol):
     all it uses: the seam a new local controller implements (here: `LocalMPC`).
 
     ``settings`` its `MPCSettings` (the box [u_min, u_max] [V]); ``n_inputs`` m, the actuators
-    of the whole structure; ``set_state(z, d)`` once per step from the estimate, or, in
+    of the whole structure; ``own_ids`` (m_i,) the global ids of its agent's own actuators; ``set_state(z, d)`` once per step from the estimate, or, in
     innovation form (`use_innovation_form(L)` once), ``anticipate(z⁻, d⁻)`` at the prior and
     ``set_innovation(anticipated, ν)`` after the measurement; ``solve(U, U_alt)`` the proposal
     for the accepted trajectories U (m, n_moves) [V]; ``warm_up()`` a throwaway solve."""
 
     settings: MPCSettings
     n_inputs: int
+    own_ids: np.ndarray
 
     def set_state(self, z: np.ndarray, d: np.ndarray | None = None) -> None: ...
 

@@ -83,7 +83,7 @@ def test_the_agent_uses_nothing_of_its_controller_but_the_local_controller():
     used = _attributes_of(controllers.node, "mpc") | _attributes_of(controllers.node, "mpc",
                                                                       on_self=False)
     assert used and used <= _declared(LocalController), used - _declared(LocalController)
-    missing = {n for n in _declared(LocalController) - {"settings", "n_inputs"}
+    missing = {n for n in _declared(LocalController) - {"settings", "n_inputs", "own_ids"}
                if not callable(getattr(LocalMPC, n, None))}
     assert not missing, missing
     assert "LocalMPC" not in _names(controllers.node)
