@@ -13,7 +13,7 @@ import pytest
 
 from bus_schemas.messages import Proposal
 from controllers.node import crafted_proposal
-from launcher.config import AgentEvent, RunConfig
+from launcher.config import DrillEvent, RunConfig
 from launcher.system import build_system
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")

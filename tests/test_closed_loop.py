@@ -118,7 +118,7 @@ def test_an_agent_killed_before_step_0_is_a_failed_agent_in_process(model):
     """--kill I@0 in one process as over Zenoh: the run starts with every agent (the plant
     waits for them all), agent I dies before step 0's proposals and the run goes on without
     it to the last step."""
-    cfg = RunConfig(steps=4, estimator="truth", noise=0.0, kill=(AgentEvent(3, 0),))
+    cfg = RunConfig(steps=4, estimator="truth", noise=0.0, kill=(DrillEvent(3, 0),))
     summary, records, traj = execute(cfg, model)
     assert summary["steps"] == 4 and len(traj["rms_m"]) == 5
     assert [f["id"] for f in summary["failed_agents"]] == [3]
@@ -128,14 +128,14 @@ def test_an_agent_killed_before_step_0_is_a_failed_agent_in_process(model):
 
 def test_a_restart_needs_a_kill_before_it():
     with pytest.raises(ConfigError, match=r"--restart 3@2: agent 3 is running then"):
-        RunConfig(steps=5, restart=(AgentEvent(3, 2),))
+        RunConfig(steps=5, restart=(DrillEvent(3, 2),))
     with pytest.raises(ConfigError, match=r"--restart 3@2"):      # killed after the restart
-        RunConfig(steps=5, kill=(AgentEvent(3, 4),), restart=(AgentEvent(3, 2),))
+        RunConfig(steps=5, kill=(DrillEvent(3, 4),), restart=(DrillEvent(3, 2),))
     with pytest.raises(ConfigError, match=r"--restart 3@4"):      # restarted twice
-        RunConfig(steps=5, kill=(AgentEvent(3, 1),), restart=(AgentEvent(3, 2), AgentEvent(3, 4)))
-    RunConfig(steps=5, kill=(AgentEvent(3, 2),), restart=(AgentEvent(3, 2),))   # kill, restart
-    RunConfig(steps=5, kill=(AgentEvent(3, 1), AgentEvent(3, 3)),
-              restart=(AgentEvent(3, 2), AgentEvent(3, 4)))
+        RunConfig(steps=5, kill=(DrillEvent(3, 1),), restart=(DrillEvent(3, 2), DrillEvent(3, 4)))
+    RunConfig(steps=5, kill=(DrillEvent(3, 2),), restart=(DrillEvent(3, 2),))   # kill, restart
+    RunConfig(steps=5, kill=(DrillEvent(3, 1), DrillEvent(3, 3)),
+              restart=(DrillEvent(3, 2), DrillEvent(3, 4)))
     proc = subprocess.run([sys.executable, "launch.py", "--steps", "5", "--restart", "3@2",
                            "--transport", "inproc"], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)

@@ -225,7 +225,7 @@ def test_an_iteration_nobody_answered_at_the_budget_marks_nobody_late():
     system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
     limits = system.limits()
     clock = FakeClock()
-    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(), limits,
                            now=clock, deadline_s=0.01, step_budget_s=0.01)
     node.start()
     for i in system.agent_ids:
@@ -252,7 +252,7 @@ def test_a_flood_of_copies_of_a_proposal_costs_one_decode_per_batch():
 
     system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
     limits = system.limits()
-    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_iteration(), limits,
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(), limits,
                            deadline_s=1.0)
     node.start()
     for i in system.agent_ids:

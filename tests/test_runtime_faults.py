@@ -341,7 +341,7 @@ def test_a_ca_outside_its_validity_is_one_line(tmp_path, when):
 
 def test_a_private_key_others_can_read_is_refused_unless_forced(tmp_path):
     from bus_schemas.keystore import Keystore, KeystoreError, create_keystore
-    from bus_schemas.zenoh_transport import bus_options_from_args
+    from launcher.cli_args import bus_options_from_args
 
     ks = create_keystore(tmp_path / "ks", 6)
     os.chmod(ks.path / "plant.key", 0o644)
