@@ -75,7 +75,7 @@ class CoordinatorNode:
         # an authenticated proposal is checked before the combiner sees it (the box only
         # unless the launcher hands the shared model's bounds); a refused agent has failed
         self.admission = admission if admission is not None else Admission(
-            iteration.agent_inputs, iteration.n_moves, iteration.u_min, iteration.u_max)
+            combiner.agent_inputs, combiner.n_moves, combiner.u_min, combiner.u_max)
         self.failed: set = set()                 # agents refused: out for the rest of the run
         self.refusals: dict = {}                 # {agent id: why}
         self.fresh = StaleFilter()
