@@ -68,7 +68,8 @@ def test_both_estimators_are_estimators_and_the_observer_uses_nothing_else():
     assert isinstance(truth, Estimator) and not truth.innovation_form
     methods = _declared(InnovationEstimator) - {"n_obs", "innovation_form", "gain"}
     assert OffsetFreeKalman.innovation_form and methods and all(
-        callable(getattr(OffsetFreeKalman, n, None)) for n in methods)
+        callable(getattr(OffsetFreeKalman, n, None))
+        or isinstance(getattr(OffsetFreeKalman, n, None), property) for n in methods)
     used = _attributes_of(controllers.node, "estimator") | _attributes_of(
         controllers.node, "estimator", on_self=False)
     assert used and used <= _declared(InnovationEstimator), used - _declared(InnovationEstimator)
