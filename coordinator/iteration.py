@@ -267,9 +267,8 @@ class SubspaceCombiner(Combiner):
                         products; once an iteration gained less than ``_TAIL`` · Φ, the
                         previous step as one direction only (near the optimum the split
                         pieces are mostly rounding). Split, the iteration remembers each
-                        sector's own progress: from rest at Nu = 1, 7 iterations to 0.1 % of
-                        the CMPC cost instead of 9 with the joint step alone (24 → 19 at
-                        Nu = 16; docs/performance.md, round 4).
+                        sector's own progress, and needs fewer iterations from rest than
+                        with the joint step alone (docs/performance.md).
 
     With D the stacked directions and W their G-products, Φ(U^{p−1} + Dᵀx) − Φ(U^{p−1}) =
     bᵀx + ½ xᵀHx, H = D Wᵀ, b = D g: the coordinator minimises it exactly subject to the box of
@@ -292,13 +291,11 @@ class SubspaceCombiner(Combiner):
       after which a step takes a second iteration to measure it again (none measured yet: p = 1
       stops only if Δ_1 = 0). A relative decrease is loose
       exactly where the tail is slow (the saturated transient: r ≈ 0.8, the gap 4 Δ_p) and strict
-      where it is fast; the estimate spends the iterations where the gap is (closed loop, 200
-      steps, seeds 0–4, the default: 1.14–1.175 iterations per step, every step stopped by the
-      tolerance, the RMS within 0.05–0.20 % of the CMPC's from step 10; docs/design.md
-      section 6 has the other settings).
+      where it is fast; the estimate spends the iterations where the gap is (the measured
+      iterations per step and distance to the CMPC: docs/performance.md).
     - ``decrease``: Δ_p ≤ ``tol`` · Φ, i.e. the iteration improved the predicted mean-square shape
       error over the horizon by less than that fraction (default 1.2e-3: 0.12 %, 0.06 % of the
-      RMS): the rule before the gap estimate.
+      RMS): simpler, and loose where the tail of the decreases is slow.
 
     ``tol`` = 1e-8 with either stop is an ε-style tolerance for a run to the paper's precision
     (the paper's ε on ρ_i itself is ``--combine jacobi --eps``). One agent: its best response is
