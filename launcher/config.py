@@ -317,6 +317,13 @@ class RunConfig:
                                  "sensors.noise_sigma_m, 1e-5 for paper)", kind="float",
                                  optional=True, lo=0.0, metavar="SIGMA")
     seed: int = option(0, "random seed (DIC noise, PSO)", metavar="N")
+    kalman_disturbance: float | None = option(
+        None, "the Kalman filter's output-disturbance model: std of its random walk per period "
+        "as a multiple of σ (larger: a model error or drift is taken up faster, the noise passes "
+        "more; docs/model.md, 'The plant is not the model'); default 1.0 with the top-level "
+        "condensed models, 0.1 with lower levels or a free exterior (their own large dynamic "
+        "model error, which a fast disturbance would chase)", kind="float", optional=True,
+        gt=0.0, roles=("agent",), metavar="R")
     plant_integrator: str = option("dissipative", "the plant's Newmark rule",
                                    choices=tuple(NEWMARK_SETTINGS), roles=("plant", "agent"))
     plant_substeps: int = option(DEFAULT_SUBSTEPS, "plant integration steps per Ts", lo=1,
@@ -396,6 +403,9 @@ class RunConfig:
                               "the periods of each block)")
         if self.noise is None:
             object.__setattr__(self, "noise", scenario_noise(self.scenario))
+        if self.kalman_disturbance is None:
+            exact = self.level == "top" and self.exterior == "condensed"
+            object.__setattr__(self, "kalman_disturbance", 1.0 if exact else 0.1)
         if self.agents is None:
             object.__setattr__(self, "agents", scenario_subsystems(self.scenario))
         elif self.controller == "dmpc":

@@ -241,6 +241,11 @@ def print_summary(summary: dict, out_dir, stream=sys.stdout) -> None:
                   f"{paper.TABLE4['DMPC'][0]:.2f} µm (DMPC)")
     table.add_row("reduction", f"{s['reduction_pct']:.1f} %", f"{paper.FIG7.reduction_pct:.1f} %")
     table.add_row("bounded least-squares limit", f"{s['bvls_limit_rms_m'] * um:.2f} µm", "")
+    if s.get("plant"):
+        table.add_row("the perturbed plant's static limit",
+                      f"{s['plant']['bvls_limit_rms_m'] * um:.2f} µm", "")
+    if s.get("settle_step") is not None:
+        table.add_row("settling step (5 % band on a 5-sample median)", str(s["settle_step"]), "")
     table.add_row("final max |residual|", f"{s['max_abs_final_m'] * um:.2f} µm", "")
     st = s["step_time_ms"]
     if st["median"] is not None:

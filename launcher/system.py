@@ -116,7 +116,8 @@ class System:
             self._shared[key] = default_kalman(rm.M, rm.C, rm.K, rm.D, rm.obs_local,
                                                self.settings.ts, self.cfg.plant_substeps,
                                                max(self.cfg.noise, 1e-7),
-                                               plant_rule.alpha, plant_rule.delta)
+                                               plant_rule.alpha, plant_rule.delta,
+                                               disturbance_noise_ratio=self.cfg.kalman_disturbance)
             if self.cache_dir is not None:
                 self._store_cached(self._cache_file("kalman", rm), self._shared[key])
         return Observer(self._shared[key].fresh(), rm.obs_rows, rm.input_ids, shift)
@@ -142,7 +143,7 @@ class System:
             h.update(f"{a.dtype.str}{a.shape}".encode())
             h.update(a.tobytes())
         h.update(repr((kind, self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
-                       self.settings)).encode())
+                       self.cfg.kalman_disturbance, self.settings)).encode())
         return CacheEntry(Path(self.cache_dir), kind, h.hexdigest())
 
     @staticmethod

@@ -205,8 +205,6 @@ def impulse_velocity(model: ReflectorModel, dist: PlantDisturbance) -> np.ndarra
 STANDARD_MISMATCHES = {
     "nominal": PlantMismatch(),
     "stiffness +10 %": PlantMismatch(stiffness=1.10),
-    "stiffness −10 %": PlantMismatch(stiffness=0.90),
-    "mass +5 %": PlantMismatch(mass=1.05),
     "damping ×0.5": PlantMismatch(damping=0.5),
     "authority −10 %": PlantMismatch(authority=0.90),
     "authority spread ±10 %": PlantMismatch(authority_spread=0.10),

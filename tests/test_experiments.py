@@ -34,12 +34,14 @@ def model():
 def short(model, tmp_path_factory):
     """`all` with 5 steps per closed loop, exact state, no noise, 20 offline iterations."""
     out = tmp_path_factory.mktemp("experiments")
-    opt = Options(out=out, steps=5, estimator="truth", noise=0.0, coop_iterations=20)
+    opt = Options(out=out, steps=5, estimator="truth", noise=0.0, coop_iterations=20,
+                  mismatch_cases=("combined",))
     results = run_experiments(["all"], opt, model=model)
     return out, {r.name: r for r in results}
 
 
-ROWS = {"table3": 3, "table4": 6, "table5": 6, "table6": 5, "fig7": 5, "fig8": 30, "fig9": 9,
+ROWS = {"table3": 3, "table4": 10, "robustness": 6, "table5": 6, "table6": 5, "fig7": 5,
+        "fig8": 30, "fig9": 9,
         "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 6}
 
 
@@ -97,7 +99,7 @@ def test_table_values_are_in_micrometres_beside_the_paper(short):
     # linear model: RMS ∝ V, so 140 V gives twice the 70 V displacement
     np.testing.assert_allclose(t3[140]["rms_um"], 2 * t3[70]["rms_um"], rtol=1e-12)
     assert 50.0 < t3[70]["rms_um"] < 500.0                       # µm, not m
-    t4 = {r["method"]: r for r in results["table4"].rows}
+    t4 = {r["method"]: r for r in results["table4"].rows if r["plant"] == "nominal"}
     assert t4["DMPC"]["paper_rms_um"] == 30.32 and t4["PSO"]["paper_cpu_ms"] == 46.50
     assert t4["LS"]["cpu_ms"] > 0 and t4["DMPC"]["cpu_ms"] > 0
     t5 = {r["case"]: r for r in results["table5"].rows}

@@ -126,3 +126,26 @@ def test_standard_set_is_named_and_valid():
     assert "nominal" in STANDARD_MISMATCHES and STANDARD_MISMATCHES["nominal"].is_nominal
     assert all(isinstance(m, PlantMismatch) for m in STANDARD_MISMATCHES.values())
     assert len(STANDARD_MISMATCHES) >= 6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n in STANDARD_MISMATCHES if n != "nominal"])
+def test_the_default_dmpc_ends_within_1pct_of_each_perturbed_plants_limit(model, name):
+    """Offset-free control on a plant that is not the model (200 steps, Kalman, DIC noise)."""
+    from launcher.experiments.robustness import mismatch_options
+    from launcher.run import execute
+
+    cfg = RunConfig(transport="inproc", **mismatch_options(STANDARD_MISMATCHES[name]))
+    summary, _, traj = execute(cfg, model=model)
+    limit = summary["plant"]["bvls_limit_rms_m"]
+    assert limit != pytest.approx(summary["bvls_limit_rms_m"], rel=1e-6) or "lag" in name \
+        or "damping" in name or "mass" in name                  # the static limit moved
+    last50 = float(np.mean(traj["rms_m"][-50:]))
+    assert 0.995 * limit <= last50 <= 1.01 * limit
+
+
+def test_the_disturbance_models_default_follows_the_agents_models():
+    assert RunConfig().kalman_disturbance == 1.0                       # top level, condensed
+    assert RunConfig(level="1", exterior="free").kalman_disturbance == 0.1
+    assert RunConfig(exterior="free").kalman_disturbance == 0.1
+    assert RunConfig(level="1", kalman_disturbance=0.5).kalman_disturbance == 0.5

@@ -41,6 +41,7 @@ from launcher.experiments.fig8 import exp_fig8
 from launcher.experiments.fig9 import exp_fig9
 from launcher.experiments.fig10 import exp_fig10
 from launcher.experiments.moves import exp_moves
+from launcher.experiments.robustness import exp_robustness
 from launcher.experiments.report import result_markdown, write_report, write_result
 from launcher.experiments.study import (ExperimentError, ExperimentResult, Options, command_line,
                                         static_limit)
@@ -54,12 +55,13 @@ __all__ = ["EXPERIMENTS", "NAMES", "ExperimentError", "ExperimentResult", "Optio
            "cooperative_iteration_study", "experiment", "result_markdown", "run_experiments",
            "static_limit", "write_report", "write_result", "exp_table3", "exp_table4",
            "exp_table5", "exp_table6", "exp_fig7", "exp_fig8", "exp_fig9", "exp_fig10",
-           "exp_moves", "exp_cooperative", "exp_dynamics"]
+           "exp_moves", "exp_cooperative", "exp_dynamics", "exp_robustness"]
 
 EXPERIMENTS = {
     "table3": exp_table3, "table4": exp_table4, "table5": exp_table5, "table6": exp_table6,
     "fig7": exp_fig7, "fig8": exp_fig8, "fig9": exp_fig9, "fig10": exp_fig10,
     "moves": exp_moves, "cooperative": exp_cooperative, "dynamics": exp_dynamics,
+    "robustness": exp_robustness,
 }
 NAMES = tuple(EXPERIMENTS) + ("all",)
 

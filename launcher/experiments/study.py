@@ -35,7 +35,10 @@ class Options:
     """How to run the experiments: steps per closed loop (None: 200), transport, seed, the output
     directory; ``estimator`` / ``noise`` override the run defaults (tests use truth, 0);
     ``progress`` receives one line per case; ``runs`` the runs done so far (`RunCache`);
-    ``command`` the command line that asked for them (REPORT.md's first line)."""
+    ``command`` the command line that asked for them (REPORT.md's first line);
+    ``mismatch_cases`` the names of plant/mismatch.py `STANDARD_MISMATCHES` that the robustness
+    study and Table IV's perturbed rows run (None: robustness all of them, Table IV its own
+    two)."""
 
     out: Path
     steps: int | None = None
@@ -46,6 +49,7 @@ class Options:
     progress: Callable[[str], None] | None = None
     coop_iterations: int = 300
     command: str | None = None
+    mismatch_cases: tuple | None = None
     load: tuple = field(default_factory=os.getloadavg)
     runs: RunCache = field(default_factory=RunCache)
 

@@ -11,7 +11,11 @@ from launcher.experiments.study import (PAPER_SETTINGS, UM, ExperimentResult, Op
 
 PAPER_DMPC = f"DMPC, {PAPER_SETTINGS}"
 PAPER_DMPC_LEVEL1 = "DMPC, paper's settings, level 1, exterior free"
-COLUMNS = ["method", "rms_um", "paper_rms_um", "max_abs_um", "cpu_ms", "paper_cpu_ms",
+#: the plants of the standard mismatch set (plant/mismatch.py) the table also runs on
+MISMATCH_CASES = ("authority −10 %", "combined")
+
+COLUMNS = ["method", "plant", "rms_um", "last50_mean_um", "plant_limit_um", "paper_rms_um",
+           "max_abs_um", "cpu_ms", "paper_cpu_ms",
            "cpu_p99_ms", "parallel_path_ms", "iterations_mean", "cpu_measured_as"]
 
 
@@ -35,9 +39,20 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
              ("CMPC", opt.config(controller="cmpc")), ("DMPC", opt.config()),
              (PAPER_DMPC, opt.paper_config()),
              (PAPER_DMPC_LEVEL1, opt.paper_config(level="1", exterior="free"))]
+    from launcher.experiments.robustness import mismatch_options, plant_limits
+    from plant.mismatch import STANDARD_MISMATCHES
+
+    bvls = bvls_limit_m(model)
+    cases = [(label, cfg, "nominal", bvls) for label, cfg in cases]
+    for name in MISMATCH_CASES if opt.mismatch_cases is None else opt.mismatch_cases:
+        mo = mismatch_options(STANDARD_MISMATCHES[name])
+        limit = plant_limits(model, opt.config(**mo))[1]
+        cases += [(m, opt.config(**kw, **mo), name, limit) for m, kw in
+                  (("LS", dict(controller="ls")), ("PSO", dict(controller="pso")),
+                   ("CMPC", dict(controller="cmpc")), ("DMPC", {}))]
     rows, curves = [], []
-    for label, cfg in cases:
-        run = run_case(model, opt, label, cfg, tag="table4")
+    for label, cfg, plant_name, limit in cases:
+        run = run_case(model, opt, f"{label} on {plant_name}", cfg, tag="table4")
         paper_rms, paper_cpu = paper.TABLE4.get("DMPC" if label == PAPER_DMPC else label,
                                                 (None, None))
         if cfg.controller in ("ls", "pso"):
@@ -47,14 +62,15 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
             c = step_cpu_ms(run)
             cpu, p99, crit = c["median"], c["p99"], c["critical"]
             how = f"median step time measurement → command ({run.summary['transport']})"
-        rows.append({"method": label, "rms_um": run.rms_um, "paper_rms_um": paper_rms,
+        rows.append({"method": label, "plant": plant_name, "rms_um": run.rms_um,
+                     "last50_mean_um": run.tail_stats(50)[0],
+                     "plant_limit_um": limit * UM, "paper_rms_um": paper_rms,
                      "max_abs_um": run.max_abs_um, "cpu_ms": cpu, "paper_cpu_ms": paper_cpu,
                      "cpu_p99_ms": p99, "parallel_path_ms": crit,
                      "iterations_mean": run.summary["iterations"]["mean"], "cpu_measured_as": how})
-        if label != PAPER_DMPC_LEVEL1:
+        if plant_name == "nominal" and label != PAPER_DMPC_LEVEL1:
             curves.append((label if label != PAPER_DMPC else "DMPC, paper's settings",
                            run.traj["t"], run.traj["rms_m"]))
-    bvls = bvls_limit_m(model)
     fig = figures.rms_curves_figure(curves, opt.out / "table4_rms.png",
                                     "RMS residual over time, LS / PSO / CMPC / DMPC (default; and with "
                                     "the paper's settings)",
@@ -72,13 +88,42 @@ def exp_table4(model, opt: Options) -> ExperimentResult:
                "0.32 s, N = 32, the subspace combination stopped by its gap estimate). "
                f"DMPC, {PAPER_SETTINGS}: the paper's controller as its text describes it; the "
                "paper's value sits beside both DMPC rows. The paper's DMPC used level-1 models "
-               "with the exterior free: the last row (not drawn)."],
+               "with the exterior free: the last row (not drawn). Rows on a "
+               "perturbed plant (`plant` ≠ nominal, plant/mismatch.py, docs/model.md): LS and "
+               "PSO computed on the nominal model and applied open loop to that plant, CMPC and "
+               "DMPC (defaults) in closed loop with the nominal model; `plant_limit_um` that "
+               "plant's static limit, `last50_mean_um` the mean of the last 50 steps."],
         figures=[fig], findings=findings(rows, bvls, opt.n_steps))
 
 
 def findings(rows, bvls: float, n_steps: int) -> list:
     """``bvls``: the static limit [m]; ``n_steps``: the runs' length."""
-    r = {row["method"]: row for row in rows}
+    r = {row["method"]: row for row in rows if row["plant"] == "nominal"}
+    return _nominal_findings(r, bvls, n_steps) + _mismatch_findings(rows)
+
+
+def _mismatch_findings(rows) -> list:
+    """Which of the paper's orderings appear on the perturbed plants, and by how much (on the
+    last-50 mean: an open-loop step leaves the plate ringing, its last sample is a snapshot)."""
+    out = []
+    for name in dict.fromkeys(row["plant"] for row in rows if row["plant"] != "nominal"):
+        r = {row["method"]: row["last50_mean_um"] for row in rows if row["plant"] == name}
+        order = " < ".join(sorted(("LS", "PSO", "CMPC", "DMPC"), key=r.get))
+        gap = r["LS"] - max(r["CMPC"], r["DMPC"])
+        out.append(
+            f"On the plant '{name}' (static limit "
+            f"{next(x['plant_limit_um'] for x in rows if x['plant'] == name):.2f} µm), last-50 "
+            f"means: LS {r['LS']:.2f}, PSO {r['PSO']:.2f}, CMPC {r['CMPC']:.2f}, DMPC "
+            f"{r['DMPC']:.2f} µm, ordering {order} (paper's: CMPC < DMPC < LS < PSO). "
+            + (f"Both MPCs beat the open-loop LS by {gap:.2f} µm (paper "
+               f"{paper.TABLE4['LS'][0] - paper.TABLE4['DMPC'][0]:.2f} µm)."
+               if gap > 0 else
+               f"The open-loop LS is {-gap:.2f} µm better than the worse MPC: the nominal "
+               "command happens to suit this plant."))
+    return out
+
+
+def _nominal_findings(r: dict, bvls: float, n_steps: int) -> list:
     ls_gap = r["LS"]["rms_um"] - bvls * UM
     mpc_gap = max(r["CMPC"]["rms_um"], r["DMPC"]["rms_um"]) - bvls * UM
     methods = ("LS", "PSO", "CMPC", "DMPC")
