@@ -173,7 +173,7 @@ def exp_robustness(model, opt: Options) -> ExperimentResult:
     fig = robustness_figure(curves, thermal, opt.out / "robustness.png")
     return ExperimentResult(
         "robustness", "A plant that is not the model: mismatch and disturbances",
-        "beyond the paper (its Table IV's structure)", COLUMNS, rows,
+        "beyond the paper", COLUMNS, rows,
         notes=[f"Default DMPC ({opt.n_steps} steps, seed {opt.seed}, Kalman estimator, "
                f"{opt.transport} transport); the controllers keep the nominal model, the plant "
                "is perturbed as the case says (plant/mismatch.py; docs/model.md gives the "

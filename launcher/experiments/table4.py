@@ -108,13 +108,16 @@ def _mismatch_findings(rows) -> list:
     out = []
     for name in dict.fromkeys(row["plant"] for row in rows if row["plant"] != "nominal"):
         r = {row["method"]: row["last50_mean_um"] for row in rows if row["plant"] == name}
-        order = " < ".join(sorted(("LS", "PSO", "CMPC", "DMPC"), key=r.get))
+        ranked = sorted(("LS", "PSO", "CMPC", "DMPC"), key=r.get)
+        order = ranked[0] + "".join((" = " if abs(r[b] - r[a]) < 0.005 else " < ") + b
+                                    for a, b in zip(ranked, ranked[1:]))
         gap = r["LS"] - max(r["CMPC"], r["DMPC"])
         out.append(
             f"On the plant '{name}' (static limit "
             f"{next(x['plant_limit_um'] for x in rows if x['plant'] == name):.2f} µm), last-50 "
             f"means: LS {r['LS']:.2f}, PSO {r['PSO']:.2f}, CMPC {r['CMPC']:.2f}, DMPC "
-            f"{r['DMPC']:.2f} µm, ordering {order} (paper's: CMPC < DMPC < LS < PSO). "
+            f"{r['DMPC']:.2f} µm, ordering {order} (paper's: CMPC < DMPC < LS < PSO; '=' within "
+            "0.005 µm: the top-level DMPC is the CMPC). "
             + (f"Both MPCs beat the open-loop LS by {gap:.2f} µm (paper "
                f"{paper.TABLE4['LS'][0] - paper.TABLE4['DMPC'][0]:.2f} µm)."
                if gap > 0 else
