@@ -33,10 +33,21 @@ class Watched:
     def __init__(self, node, namespace: str, sink):
         self._node, self._key, self._sink = node, keys.telemetry(namespace), sink
 
-    def handle(self, item) -> None:
+    def _theirs(self, item) -> bool:
         self._sink(item)
-        if not (isinstance(item, Message) and item.key == self._key):
+        return not (isinstance(item, Message) and item.key == self._key)
+
+    def handle(self, item) -> None:
+        if self._theirs(item):
             self._node.handle(item)
+
+    def handle_batch(self, items) -> None:
+        items = [it for it in items if self._theirs(it)]
+        if hasattr(self._node, "handle_batch"):
+            self._node.handle_batch(items)
+        else:
+            for it in items:
+                self._node.handle(it)
 
     def __getattr__(self, name):
         return getattr(self._node, name)

@@ -384,7 +384,7 @@ def _open_behind_hub(opts) -> Transport:
 def _system(cfg, args):
     from launcher.system import build_system
 
-    return build_system(cfg, cache_dir=args.offline_cache)
+    return build_system(cfg, cache_dir=args.offline_cache, cached_models=True)
 
 
 def _role_entry(fn):

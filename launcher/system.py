@@ -161,10 +161,49 @@ class System:
         agent's MPC, whose box-QP kernel numba then compiles once (a machine's first run)
         instead of in every agent at once."""
         for i in self.agent_ids:
+            entry = self._model_entry(i)
+            if not entry.meta.exists():
+                entry.store(self.reduced[i])
             self._cost(i)
             if self.cfg.estimator == "kalman":
                 self.make_observer(i)
         self.make_mpc(self.agent_ids[0])
+
+    def _model_entry(self, agent_id: int) -> "CacheEntry":
+        """The cache entry of agent ``agent_id``'s prediction model: keyed by the FE model's
+        arrays, the agent, its level, exterior and interaction, and the code."""
+        h = hashlib.sha256(code_digest().encode())
+        h.update(self._model_digest().encode())
+        c = self.cfg
+        h.update(repr(("reduced", c.controller, int(agent_id), c.level, c.exterior,
+                       c.interaction)).encode())
+        return CacheEntry(Path(self.cache_dir), "reduced", h.hexdigest())
+
+    def _model_digest(self) -> str:
+        """SHA-256 of the FE model's numbers (every array and sparse matrix, the Rayleigh
+        coefficients, the tree's levels); computed once."""
+        if "model_digest" not in self._shared:
+            import scipy.sparse as sp
+
+            h = hashlib.sha256()
+            for f in fields(self.model):
+                v = getattr(self.model, f.name)
+                for part in (v if isinstance(v, tuple) else (v,)):
+                    if sp.issparse(part):
+                        part = part.tocsr()
+                        arrays = (part.data, part.indices, part.indptr)
+                        h.update(repr(part.shape).encode())
+                    elif isinstance(part, np.ndarray):
+                        arrays = (part,)
+                    else:
+                        h.update(f"{f.name}={part!r};".encode())
+                        continue
+                    for a in arrays:
+                        a = np.ascontiguousarray(a)
+                        h.update(f"{f.name}:{a.dtype.str}{a.shape}".encode())
+                        h.update(a.tobytes())
+            self._shared["model_digest"] = h.hexdigest()
+        return self._shared["model_digest"]
 
     def make_combiner(self) -> Combiner:
         """The coordinator's combiner of ``--combine`` (docs/design.md section 6), given the
@@ -271,8 +310,10 @@ def _cacheable_classes() -> dict:
     """The only classes the offline cache rebuilds (by name; nothing else is ever created)."""
     from controllers.estimator import OffsetFreeKalman
     from controllers.mpc import CostMatrices
+    from controllers.reduced_model import ReducedModel
 
-    return {"CostMatrices": CostMatrices, "OffsetFreeKalman": OffsetFreeKalman}
+    return {"CostMatrices": CostMatrices, "OffsetFreeKalman": OffsetFreeKalman,
+            "ReducedModel": ReducedModel}
 
 
 def _symmetric_psd(name: str, a: np.ndarray, definite: bool) -> str | None:
@@ -326,9 +367,27 @@ def _check_kalman(v: dict) -> str | None:
     return _symmetric_psd("prior_cov", v["prior_cov"], False)
 
 
+def _check_reduced(v: dict) -> str | None:
+    """What an agent's prediction model is (controllers/reduced_model.py): M, C, K (nr, nr),
+    M and K symmetric, D (nr, m_pred) with one column per predicted input, the observation
+    points' positions within the retained DOFs."""
+    nr = v["retained"].shape[0]
+    if any(v[k].shape != (nr, nr) for k in ("M", "C", "K")) \
+            or v["D"].shape != (nr, v["input_ids"].shape[0]):
+        return "shapes of M, C, K, D disagree with the retained DOFs and the inputs"
+    for k in ("M", "K"):
+        a = v[k]
+        if np.max(np.abs(a - a.T), initial=0.0) > 1e-9 * max(float(np.max(np.abs(a))), 1e-300):
+            return f"{k} is not symmetric"
+    if v["obs_local"].size and not (0 <= v["obs_local"].min() and v["obs_local"].max() < nr):
+        return "obs_local outside the retained DOFs"
+    return None
+
+
 #: The check of each cacheable class's values (arrays mapped from disk, scalars from json):
 #: what the math says of them, beyond being finite (`CacheEntry.load` checks that of all).
-_VALUE_CHECKS = {"CostMatrices": _check_cost_matrices, "OffsetFreeKalman": _check_kalman}
+_VALUE_CHECKS = {"CostMatrices": _check_cost_matrices, "OffsetFreeKalman": _check_kalman,
+                 "ReducedModel": _check_reduced}
 
 
 def check_cached_values(name: str, values: dict) -> str | None:
@@ -414,6 +473,8 @@ class CacheEntry:
             problem = check_cached_values(cls.__name__, values)
             if problem:
                 raise ValueError(problem)
+            for name in meta.get("tuples", ()):        # stored as integer arrays
+                values[name] = tuple(int(x) for x in values[name])
             obj = cls.__new__(cls)
             if is_dataclass(cls) and sorted(values) != sorted(f.name for f in fields(cls)):
                 raise ValueError(f"fields do not match {cls.__name__}")
@@ -432,6 +493,9 @@ class CacheEntry:
         state = ({f.name: getattr(value, f.name) for f in fields(value)} if is_dataclass(value)
                  else dict(vars(value)))
         arrays = {k: v for k, v in state.items() if isinstance(v, np.ndarray)}
+        tuples = sorted(k for k, v in state.items() if isinstance(v, tuple)
+                        and all(isinstance(x, (int, np.integer)) for x in v))
+        arrays.update({k: np.asarray(state[k], dtype=np.int64) for k in tuples})
         scalars = {}
         for k, v in state.items():
             if k in arrays:
@@ -463,7 +527,7 @@ class CacheEntry:
             return
         meta = {"format": CACHE_FORMAT, "kind": self.kind, "class": name,
                 "inputs_sha256": self.key, "arrays_sha256": _arrays_digest(arrays),
-                "scalars": scalars, "fields": sorted(state)}
+                "scalars": scalars, "fields": sorted(state), "tuples": tuples}
         write_text_atomic(self.meta, json.dumps(meta, indent=1) + "\n")
 
 
@@ -546,8 +610,10 @@ def model_cache_dir(scenario: str, cache_dir) -> Path:
 
 
 def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
-                 cache_dir=None) -> System:
-    """Build the run's offline objects for an MPC controller (dmpc or cmpc)."""
+                 cache_dir=None, cached_models: bool = False) -> System:
+    """Build the run's offline objects for an MPC controller (dmpc or cmpc).
+    ``cached_models`` (a role process, with ``cache_dir``): each agent's prediction model is
+    loaded from the cache where the launcher stored it (`System.warm_cache`), built if not."""
     model = load_run_model(cfg, cache_dir) if model is None else model
     tree = DecompositionTree.from_model(model)
     settings = mpc_settings(cfg, model)
@@ -569,5 +635,13 @@ def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
                              tuple(agent_inputs))
     else:
         raise ConfigError(f"controller {cfg.controller!r} has no agents")
-    return System(cfg, model, tree, settings, agent_inputs, reduced, {},
-                  None if cache_dir is None else str(cache_dir))
+    system = System(cfg, model, tree, settings, agent_inputs, reduced, {},
+                    None if cache_dir is None else str(cache_dir))
+    if cached_models and cache_dir is not None:
+        build = reduced._build
+
+        def load_or_build(i):
+            entry = system._model_entry(i)
+            return entry.load() or build(i)
+        reduced._build = load_or_build
+    return system

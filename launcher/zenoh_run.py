@@ -90,6 +90,44 @@ class Children:
             log.close()
 
 
+#: what `_start_kernel_loader`'s process runs: the coordinator's numba kernels (compiled on a
+#: machine's first run, ~10 s on a quiet 2-core host; loaded from numba's cache otherwise)
+KERNEL_LOADER = "from coordinator.iteration import _load_kernels; _load_kernels()"
+
+
+def _start_kernel_loader(cfg, log_dir: Path):
+    """A process that compiles (or loads) the coordinator's kernels while the launcher builds
+    the offline matrices on its one core, so the coordinator finds them in numba's cache
+    instead of compiling them after the agents joined; None where the coordinator has none
+    (the jacobi rule)."""
+    if cfg.combine_rule != "subspace":
+        return None
+    log = open(log_dir / "kernels.log", "wb")
+    try:
+        return subprocess.Popen([sys.executable, "-c", KERNEL_LOADER], stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    except OSError:
+        return None
+    finally:
+        log.close()
+
+
+def _await_kernel_loader(proc, say, timeout_s: float = 300.0) -> None:
+    """Wait for `_start_kernel_loader`'s process (saying so every 2 s); a failure only
+    leaves the compilation to the coordinator (its log says why)."""
+    if proc is None:
+        return
+    t_end = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < t_end:
+        try:
+            proc.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            say("compiling the coordinator's kernels (a machine's first run)")
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def offline_cache_dir(run_dir: Path) -> Path:
     """Where a run keeps its offline matrices: the cache kept between runs
     (`launcher.system.default_cache_dir`), or ``run_dir/offline`` when that cannot be made."""
@@ -197,6 +235,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         cert="launcher" if keystore is not None else None,
         connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime",
         open_keys_ok=bus.open_keys_ok))
+    kernels = None
     try:
         from launcher.system import build_system, load_run_model
         from plant.statics import bounded_least_squares
@@ -204,6 +243,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         for sub in ("logs", "roles"):
             (run_dir / sub).mkdir(parents=True, exist_ok=True)
         write_run_config(cfg, run_dir / "run-config.json")
+        kernels = _start_kernel_loader(cfg, run_dir / "logs")
         if model is None:
             say(f"building the FE model ({cfg.scenario})")
             model = load_run_model(cfg, offline_cache_dir(run_dir))
@@ -217,6 +257,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         build_s = time.perf_counter() - t0
         bvls = bounded_least_squares(model)
     except BaseException:
+        if kernels is not None:
+            kernels.kill()
         session.close()
         raise
     ns = bus.namespace
@@ -224,6 +266,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     session.subscribe(keys.measurement(ns))
     session.subscribe(keys.telemetry(ns))
     session.watch_liveliness(keys.alive_all(ns))
+    _await_kernel_loader(kernels, say)
     say("starting the processes", endpoint=endpoint, keys=keystore)
     joined = set()
     limits = system.limits()

@@ -185,3 +185,29 @@ def test_the_model_is_kept_in_the_cache_and_loaded_bit_for_bit(model, tmp_path, 
     assert "unusable" in caplog.text and (rebuilt.K != first.K).nnz == 0
     monkeypatch.setattr(system_mod, "code_digest", lambda: "other code")
     assert system_mod.model_cache_dir(cfg.scenario, tmp_path) != entry
+
+
+def test_the_agents_load_their_prediction_models_from_the_launchers_cache(model, tmp_path,
+                                                                           monkeypatch):
+    """The launcher stores every agent's prediction model (`warm_cache`); a role process
+    (``cached_models``) loads it, every field equal, without the multilevel reduction; a
+    damaged entry is rebuilt."""
+    import dataclasses
+
+    cfg = RunConfig(steps=5)
+    launcher_side = build_system(cfg, model, cache_dir=tmp_path)
+    launcher_side.warm_cache()
+    monkeypatch.setattr(system_mod, "build_prediction_model",
+                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("built")))
+    agent_side = build_system(cfg, model, cache_dir=tmp_path, cached_models=True)
+    for i in (1, 4):
+        got, want = agent_side.reduced[i], launcher_side.reduced[i]
+        for f in dataclasses.fields(want):
+            a, b = getattr(want, f.name), getattr(got, f.name)
+            assert (np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b), f.name
+            assert type(b) is type(a) or isinstance(a, np.ndarray), f.name
+    monkeypatch.undo()
+    entry = agent_side._model_entry(2)
+    np.save(entry.arrays_dir / "K.npy", np.zeros((2, 2)))
+    fresh = build_system(cfg, model, cache_dir=tmp_path, cached_models=True)
+    assert np.array_equal(fresh.reduced[2].K, launcher_side.reduced[2].K)
