@@ -285,7 +285,9 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         agent_pids[i] = proc.pid
 
     def events_before(step):
-        for ev in [e for e in pending_kills if e.step == step]:
+        """The drills due before ``step``: also those of earlier steps whose command this
+        session did not see (real time drops messages for a busy peer)."""
+        for ev in [e for e in pending_kills if e.step <= step]:
             pending_kills.remove(ev)
             t_kill = time.time()
             if isinstance(ev.agent, str):         # --kill coordinator@K / plant@K
@@ -293,13 +295,13 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                     role_kills.append({"role": ev.agent, "step": step, "wall_s": t_kill})
             elif children.kill(f"agent-{ev.agent}"):
                 kill_log.append({"id": ev.agent, "step": step, "wall_s": t_kill})
-        for ev in [e for e in pending_hangs if e.step == step]:
+        for ev in [e for e in pending_hangs if e.step <= step]:
             pending_hangs.remove(ev)             # --hang I@K: SIGSTOP, resumed after the run
             proc = children.procs.get(f"agent-{ev.agent}")
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGSTOP)
                 hang_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
-        for ev in [e for e in pending_restarts if e.step == step]:
+        for ev in [e for e in pending_restarts if e.step <= step]:
             pending_restarts.remove(ev)
             spawn_agent(ev.agent)
             restart_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
