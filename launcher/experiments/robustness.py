@@ -159,6 +159,10 @@ def exp_robustness(model, opt: Options) -> ExperimentResult:
             row["thermal_worst_pct"] = (float(100.0 * np.max(rms[late] / lim_t[late] - 1.0))
                                         if late.any() else None)
             row["above_limit_pct"] = row["thermal_worst_pct"]
+            pct = 100.0 * (rms[late] / lim_t[late] - 1.0)
+            row["thermal_mean_pct"] = float(pct.mean()) if late.any() else None
+            row["thermal_steps_over"] = int((pct > GOALS["thermal_pct"]).sum())
+            row["thermal_steps"] = int(late.sum())
             thermal = (t, rms, lim_t)
         else:
             _, limit = plant_limits(model, cfg)
@@ -242,7 +246,10 @@ def findings(rows) -> list:
                        + f", last-50 mean {r['last50_mean_um']:.2f} µm "
                        f"({r['above_limit_pct']:+.2f} % of the limit {r['static_limit_um']:.2f} µm).")
         if r.get("thermal_worst_pct") is not None:
-            out.append(f"{r['case']}: after the first second the RMS stays within "
-                       f"{r['thermal_worst_pct']:+.2f} % of the instantaneous static limit of the "
-                       "drifting shape (worst step; the figure's lower panel).")
+            out.append(f"{r['case']}: after the first second the RMS is on average "
+                       f"{r['thermal_mean_pct']:+.2f} % from the instantaneous static limit of the "
+                       f"drifting shape, {r['thermal_worst_pct']:+.2f} % at the worst step; "
+                       f"{r['thermal_steps_over']} of {r['thermal_steps']} steps are more than "
+                       f"{GOALS['thermal_pct']:g} % above it (the figure's lower panel: the DIC "
+                       "noise's jitter on a residual of 18–28 µm).")
     return out
