@@ -483,7 +483,7 @@ def test_input_blocks_even_or_uneven():
     """The default is 8 uneven blocks over the default 16-period horizon; --blocks N gives N
     even ones; the two together, or periods that are not whole numbers, are one-line errors;
     periods that do not fill the horizon are named by the MPC."""
-    from launcher.config import default_block_periods
+    from controllers.mpc import default_block_periods
     from launcher.system import mpc_settings, load_run_model
 
     assert RunConfig().resolved_block_periods == (1, 1, 1, 1, 2, 2, 4, 4) == default_block_periods(16)
