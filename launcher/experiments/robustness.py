@@ -5,7 +5,7 @@ the first-second mean (launcher/experiments/floor.py on the perturbed plant) and
 limit; then the disturbances (an initial sag or vibration, a target step, an impulse, a thermal
 drift) on the nominal plant, each with how fast the loop is back.
 
-Goals (issue 25; verdicts in the findings): every case stable, the last-50 mean within 1 % of
+Goals (verdicts in the findings): every case stable, the last-50 mean within 1 % of
 that plant's static limit, settling ≤ 10 steps and the first-second mean within 2 % of that
 plant's floor; back within 5 % ≤ 10 steps after a target step or an impulse; under the thermal
 drift the RMS within 2 % of the instantaneous static limit after the first second.
