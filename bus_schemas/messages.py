@@ -53,8 +53,10 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 3     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+SCHEMA_VERSION = 4     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
 #                        3: and ext, gext (the extended block's direction)
+#                        4: grad without gd, ext without gext (the coordinator forms them),
+#                           ext on the wire as its non-zero rows
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -514,6 +516,45 @@ def _array(*dims: str, dtype: str = F8, optional: bool = False) -> _Spec:
     return _Spec(build, read, _array_to_wire, True)
 
 
+def _rows_array(*dims: str) -> _Spec:
+    """A float64 array (``dims`` as for `_array`, optional) whose wire form holds only its
+    non-zero rows: {"rows": the bool mask of the rows (first axis), "values": those rows as a
+    wire array}. A direction that moves a few actuators (an agent's extended block) then costs
+    what it moves, not the reflector's size; decode checks the mask's length against the limits
+    and the values' rows against the mask before it allocates the dense array."""
+    sizes = _limit_sizes(dims)
+
+    def build(name: str, v: Any) -> np.ndarray | None:
+        return None if v is None else _freeze_float_array(name, v, len(dims))
+
+    def to_wire(arr: np.ndarray | None) -> dict[str, Any] | None:
+        if arr is None:
+            return None
+        mask = (arr != 0).reshape(arr.shape[0], -1).any(axis=1)
+        return {"rows": _array_to_wire(mask), "values": _array_to_wire(arr[mask])
+                if mask.any() else None}
+
+    def read(name: str, v: Any, limits: Limits, got: dict[str, Any]) -> np.ndarray | None:
+        if v is None:
+            return None
+        if type(v) is not dict or set(v) != {"rows", "values"}:
+            raise MessageError("type", f"{name} must be a map of rows and values")
+        shape = sizes(limits)
+        mask = _array_from_wire(f"{name}.rows", v["rows"], B1, shape[:1])
+        n = int(mask.sum())
+        out = np.zeros(shape)
+        if n:
+            if v["values"] is None:
+                raise MessageError("shape", f"{name}: {n} rows marked, no values")
+            out[mask] = _array_from_wire(f"{name}.values", v["values"], F8, (n, *shape[1:]))
+        elif v["values"] is not None:
+            raise MessageError("shape", f"{name}: values without rows")
+        out.setflags(write=False)
+        return out
+
+    return _Spec(build, read, to_wire, True)
+
+
 def _check_telemetry_kind(name: str, v: Any) -> str:
     if not isinstance(v, str):
         raise MessageError("type", f"telemetry kind must be a str, got {type(v).__name__}")
@@ -633,12 +674,14 @@ class Proposal(_MessageBase):
     data of the subspace combination (docs/design.md section 6): ``grad`` (m_i, Nu) the own-block
     gradient ∇_i Φ_i at the accepted U^{p−1}, ``gd`` (m_i, m, Nu) the products G_{:,j} d_j of its
     direction d_i = U_i* − U_i^{p−1} restricted to each own actuator j (global rows), and
-    ``cost_accepted`` Φ_i(U^{p−1}); ``grad`` and ``gd`` None: no such data (the coordinator
-    then combines that iteration by eq. 34). ``gshift`` (m, Nu), at p = 1 only: G_{:,i} δ_i for
+    ``cost_accepted`` Φ_i(U^{p−1}); ``grad`` None: no such data (the coordinator then combines
+    that iteration by eq. 34); ``gd`` None with ``grad``: the coordinator holds the shared G and
+    forms the products itself (the coarse correction's runs: the message does not grow with
+    the reflector). ``gshift`` (m, Nu), at p = 1 only: G_{:,i} δ_i for
     δ_i = U_i(t_{k−1}) − U_i^0, the previous step's trajectory before the warm start's shift.
     ``ext`` (m, Nu): the best response of agent i's extended block (its own actuators and the
-    others most coupled to them) minus U^{p−1} on its rows, zero elsewhere, ``gext`` = G ext;
-    None: no extended block."""
+    others most coupled to them) minus U^{p−1} on its rows, zero elsewhere, ``gext`` = G ext
+    (None: formed by the coordinator); ``ext`` None: no extended block."""
 
     agent_id: int = _field(_AGENT_ID)
     k: int = _field(_STEP)
@@ -654,32 +697,33 @@ class Proposal(_MessageBase):
     cost_accepted: float = _field(_REAL, default=0.0)
     gshift: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True),
                                        default=None)
-    ext: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True), default=None)
+    ext: np.ndarray | None = _field(_rows_array("n_inputs", "n_moves"), default=None)
     gext: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True),
                                      default=None)
 
     SCHEMA: ClassVar[str] = "proposal"
 
     def _check_together(self) -> None:
-        grad, gd, gshift = self.grad, self.gd, self.gshift
-        if (self.ext is None) != (self.gext is None):
-            raise MessageError("value", "ext and gext come together or not at all")
-        if gd is None:
-            if grad is not None:
-                raise MessageError("value", "grad and gd come together or not at all")
-            if gshift is not None or self.ext is not None:
-                raise MessageError("value", "gshift and ext need gd")
-            return
+        grad, gd, gshift, ext, gext = self.grad, self.gd, self.gshift, self.ext, self.gext
+        if gext is not None and ext is None:
+            raise MessageError("value", "gext needs ext")
         if grad is None:
-            raise MessageError("value", "grad and gd come together or not at all")
+            if gd is not None or gshift is not None or ext is not None:
+                raise MessageError("value", "gd, gshift and ext need grad")
+            return
+        if gd is None and (gshift is not None or gext is not None):
+            raise MessageError("value", "gshift and gext need gd")
         u = self.U.shape
         if grad.shape != u:
             raise MessageError("shape", f"grad has shape {grad.shape}, U {u}")
-        if gd.shape[0] != u[0] or gd.shape[2] != u[1]:
+        if gd is not None and (gd.shape[0] != u[0] or gd.shape[2] != u[1]):
             raise MessageError("shape", f"gd has shape {gd.shape}, U {u}")
-        for name, a in (("gshift", gshift), ("ext", self.ext), ("gext", self.gext)):
-            if a is not None and a.shape != gd.shape[1:]:
-                raise MessageError("shape", f"{name} has shape {a.shape}, gd {gd.shape}")
+        wide = [(n, a) for n, a in (("gshift", gshift), ("ext", ext), ("gext", gext))
+                if a is not None]
+        full = gd.shape[1:] if gd is not None else (wide[0][1].shape if wide else None)
+        for name, a in wide:
+            if a.shape != full or a.shape[1] != u[1]:
+                raise MessageError("shape", f"{name} has shape {a.shape}, U {u}")
 
 
 @_codec

@@ -67,7 +67,8 @@ class MPCSettings:
     whole numbers summing to T/ts), of those lengths (``moves="free"``: the paper's N + 1 free
     moves at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V];
     ``overlap`` K: the actuators of other agents, most coupled to its own, in each agent's
-    extended block (`LocalMPC.solve`; 0: none). A horizon other than the default takes
+    extended block (`LocalMPC.solve`; 0: none); ``products``: each proposal carries the
+    G-products of its directions (False: the coordinator holds the shared G and forms them). A horizon other than the default takes
     ``block_periods`` too (``()`` for even blocks). Defaults: T = 0.32 s (above one period of the
     first mode) over N = 32 points (η = 10 ms), Nu = 8 blocks of 1,1,1,1,2,2,4,4 periods of
     Ts = 20 ms.
@@ -87,6 +88,7 @@ class MPCSettings:
     u_max: float = 150.0
     solver: str = next(iter(QP_SOLVERS))
     overlap: int = 15
+    products: bool = True
     alpha: float = 0.25
     delta: float = 0.5
 
@@ -418,6 +420,12 @@ class LocalMPC:
         cost = cost_accepted + float(grad @ d) + 0.5 * float(d @ (self.G_own @ d))
         d = d.reshape(-1, nm)
         m_own = d.shape[0]
+        if not self.settings.products:            # the coordinator forms G d, G δ, G ext
+            ext = self._extended(GU, U_pred)[0] if self._ext is not None else None
+            return LocalProposal(U=res.u.reshape(-1, nm), cost=cost,
+                                 status=res.status.name, iterations=int(res.iterations),
+                                 solve_time_s=elapsed, grad=grad.reshape(-1, nm), gd=None,
+                                 cost_accepted=cost_accepted, ext=ext)
         Gd = np.matmul(self._G_by_own, d[:, :, None])[:, :, 0]   # row j: G_{:,j} d_j (mu,)
         if self._predicts_all:                    # the top level: the rows are the inputs
             gd = Gd.reshape(m_own, self.n_inputs, nm)
@@ -449,7 +457,10 @@ class LocalMPC:
         self._ext_warm = res.active
         d = res.u - x
         nm = self.settings.n_moves
-        ext, gext = np.zeros((self.n_inputs, nm)), np.zeros((self.n_inputs, nm))
+        ext = np.zeros((self.n_inputs, nm))
         ext.reshape(-1)[flat] = d
+        if not self.settings.products:
+            return ext, None
+        gext = np.zeros((self.n_inputs, nm))
         gext[self.model.input_ids] = (G_cols @ d).reshape(-1, nm)
         return ext, gext

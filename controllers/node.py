@@ -374,8 +374,7 @@ def crafted_proposal(honest: Proposal, U: np.ndarray, own_ids: np.ndarray, u_min
                     gd=None if honest.gd is None else np.zeros_like(honest.gd),
                     cost_accepted=honest.cost_accepted,
                     gshift=None if honest.gd is None else np.zeros((U.shape[0], U.shape[1])),
-                    ext=None if honest.gd is None else far - U,
-                    gext=None if honest.gd is None else np.zeros_like(U))
+                    ext=far - U, gext=None if honest.gd is None else np.zeros_like(U))
 
 
 def _same_input(expected: np.ndarray | None, applied: np.ndarray | None, ids) -> bool:

@@ -121,11 +121,16 @@ def gradient_refusal(grad: np.ndarray, phi: float, lam_max: float) -> Refusal | 
     return None
 
 
-def cost_refusal(prop, d: np.ndarray, own_cols: np.ndarray) -> Refusal | None:
-    """Φ ≥ 0, and cost = Φ + gᵀd + ½ dᵀ G_ii d with G_ii d from the reported products."""
+def cost_refusal(prop, d: np.ndarray, own_cols: np.ndarray,
+                 G: np.ndarray | None = None) -> Refusal | None:
+    """Φ ≥ 0, and cost = Φ + gᵀd + ½ dᵀ G_ii d with G_ii d from the reported products (or
+    from the shared G when the proposal carries none)."""
     phi, cost = float(prop.cost_accepted), float(prop.cost)
-    g, gd = prop.grad.ravel(), prop.gd.reshape(prop.gd.shape[0], -1)
-    Gd_own = gd.sum(axis=0)[own_cols]
+    g = prop.grad.ravel()
+    if prop.gd is not None:
+        Gd_own = prop.gd.reshape(prop.gd.shape[0], -1).sum(axis=0)[own_cols]
+    else:
+        Gd_own = G[np.ix_(own_cols, own_cols)] @ d
     change = float(g @ d) + 0.5 * float(d @ Gd_own)
     scale = abs(phi) + float(np.abs(g) @ np.abs(d)) + float(np.abs(d) @ np.abs(Gd_own))
     if phi < -CLAIM_RTOL * scale:
@@ -179,7 +184,7 @@ class Admission:
         step, which uses no gradient."""
         U_i = np.asarray(prop.U, dtype=float)
         bad = box_refusal(U_i, self.lo, self.hi)
-        if bad is not None or self.bounds is None or prop.gd is None:
+        if bad is not None or self.bounds is None or prop.grad is None:
             return bad
         b, probe, cols = self.bounds, self.probe, self.cols[i]
         if probe is None:
@@ -188,18 +193,20 @@ class Admission:
         U = U_prev.ravel()
         d = np.clip(U_i.ravel(), self.lo, self.hi) - U[cols]
         bad = (gradient_refusal(prop.grad, float(prop.cost_accepted), b.lam_max)
-               or cost_refusal(prop, d, cols))
+               or cost_refusal(prop, d, cols, b.G))
         if bad is not None:
             return bad
         dj = d.reshape(-1, self.nm)
-        for j in range(dj.shape[0]):
+        for j in range(dj.shape[0] if prop.gd is not None else 0):
             c = cols[j * self.nm:(j + 1) * self.nm]
             bad = product_refusal("gd", prop.gd[j].ravel(), dj[j], probe, b.col_abs, c)
             if bad is not None:
                 return bad
         if prop.ext is not None:
-            bad = extended_refusal(prop.ext, U_prev, b.ext_rows[i], self.lo, self.hi) \
-                or product_refusal("gext", prop.gext.ravel(), prop.ext.ravel(), probe, b.col_abs)
+            bad = extended_refusal(prop.ext, U_prev, b.ext_rows[i], self.lo, self.hi)
+            if bad is None and prop.gext is not None:
+                bad = product_refusal("gext", prop.gext.ravel(), prop.ext.ravel(), probe,
+                                      b.col_abs)
             if bad is not None:
                 return bad
         if prop.gshift is not None and previous is not None and prop.p == 1:

@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from numerics.free_set import COARSE_CORRECTIONS, free_set_newton  # noqa: F401 (registry)
 from numerics.small_qp import box_qp, coefficient_qp
 
 FAILURE_POLICIES = ("zero", "hold")
@@ -312,8 +313,14 @@ class SubspaceCombiner(Combiner):
     name = "subspace"
 
     def __init__(self, agent_inputs: dict, n_inputs: int, n_moves: int, *,
-                 tol: float | None = None, stop: str = "gap", shared_rtol: float = 1e-6, **kw):
+                 tol: float | None = None, stop: str = "gap", shared_rtol: float = 1e-6,
+                 hessian: np.ndarray | None = None, **kw):
         super().__init__(agent_inputs, n_inputs, n_moves, **kw)
+        n = n_inputs * n_moves
+        if hessian is not None and np.shape(hessian) != (n, n):
+            raise ValueError(f"hessian must be ({n}, {n}), not {np.shape(hessian)}")
+        self.hessian = hessian          # the shared G: the coarse correction (None: none)
+        self.coarse_decrease = 0.0      # the coarse correction's share of predicted_decrease
         if stop not in STOP_RULES:
             raise ValueError(f"stop must be one of {STOP_RULES}, not {stop!r}")
         tol = DEFAULT_TOL[stop] if tol is None else tol
@@ -362,7 +369,8 @@ class SubspaceCombiner(Combiner):
             rho[ids[0]] = float(np.abs(new - self.U[rows]).max())
             self.U[rows] = new
             return rho, True
-        if any(getattr(proposals[i], "gd", None) is None for i in ids):
+        if any(getattr(proposals[i], "grad", None) is None or
+               (getattr(proposals[i], "gd", None) is None and self.hessian is None) for i in ids):
             return self._jacobi_step(ids, proposals, rho)      # a proposal without the data
         costs = [float(proposals[i].cost_accepted) for i in ids]
         if max(costs) - min(costs) > self.shared_rtol * max(max(map(abs, costs)), 1e-300):
@@ -375,7 +383,7 @@ class SubspaceCombiner(Combiner):
         row_max, keep, D, Wd, g = _directions(
             U, np.concatenate([proposals[i].U.ravel() for i in ids]), cols,
             np.concatenate([proposals[i].grad.ravel() for i in ids]),
-            np.concatenate([proposals[i].gd.reshape(-1, U.size) for i in ids]),
+            np.concatenate([self._own_products(i, proposals[i], U) for i in ids]),
             self.u_min, self.u_max)
         for i, r in zip(ids, np.maximum.reduceat(row_max, starts)):
             rho[i] = float(r)
@@ -411,8 +419,18 @@ class SubspaceCombiner(Combiner):
         if x_decrease < decrease:                 # the QP stalled (degenerate bounds): never
             x, x_decrease = jacobi, decrease      # take less than the Jacobi step's decrease
             self.stalls += 1
-        self.predicted_decrease = x_decrease
         self.U = np.clip(U + x @ dirs, self.u_min, self.u_max).reshape(shape)
+        self.coarse_decrease = 0.0
+        if self.hessian is not None:             # the coarse level: Newton on the free moves
+            movable = np.zeros(U.size, dtype=bool)
+            movable[cols] = True
+            coarse = free_set_newton(self.hessian, g + x @ Gdirs, self.U.ravel(), self.u_min,
+                                     self.u_max, movable)
+            if coarse.decrease > 0.0:
+                self.U = (self.U.ravel() + coarse.s).reshape(shape)
+                self.coarse_decrease = coarse.decrease
+                x_decrease += coarse.decrease
+        self.predicted_decrease = x_decrease
         self._remember(owner, x, D, Wd, extra)
         self._phi = phi
         return rho, self._stopped(self.predicted_decrease, phi)
@@ -499,7 +517,8 @@ class SubspaceCombiner(Combiner):
         if not moved.any():
             return D, Wd, owner
         scale = scale[moved, None]
-        GE = np.concatenate([proposals[i].gext.reshape(1, -1) for i in have])[moved] / scale
+        GE = np.concatenate([self._product(proposals[i].ext, proposals[i].gext)
+                             for i in have])[moved] / scale
         slots = np.array([self._slot[i] for i in have], dtype=np.int64)[moved]
         return (np.concatenate([D, E[moved] / scale]), np.concatenate([Wd, GE]),
                 np.concatenate([owner, slots]))
@@ -507,15 +526,37 @@ class SubspaceCombiner(Combiner):
     def _unshift(self, ids, proposals) -> "_Extra | None":
         """δ_i and G δ_i for every agent i that sent ``gshift`` = G_{:,i} δ_i, δ_i = U_i(t_{k−1})
         − U_i^0 (flattened, global rows), one split direction per agent whose δ_i ≠ 0."""
-        ids = tuple(i for i in ids if getattr(proposals[i], "gshift", None) is not None)
+        if self.hessian is None:
+            ids = tuple(i for i in ids if getattr(proposals[i], "gshift", None) is not None)
         if not ids:
             return None
-        _, cols, _, starts = self._layout(ids)
+        _, cols, _, starts = self._layout(tuple(ids))
         E, moved = _agent_pieces((self.previous - self.U).ravel(), cols, starts, self.n_moves)
         if not moved.size:
             return None
-        return _Extra(E, np.concatenate([proposals[ids[a]].gshift.reshape(1, -1) for a in moved]),
-                      np.array([self._slot[ids[a]] for a in moved], dtype=np.int64), None)
+        GE = np.concatenate([self._product(e, getattr(proposals[ids[a]], "gshift", None))
+                             for e, a in zip(E, moved)])
+        return _Extra(E, GE, np.array([self._slot[ids[a]] for a in moved], dtype=np.int64), None)
+
+    def _product(self, v: np.ndarray, sent: np.ndarray | None) -> np.ndarray:
+        """G v (1, N) for a direction v: the agent's ``sent`` product, or with the shared G
+        formed here on v's support (O(N) per moved entry)."""
+        if sent is not None and self.hessian is None:
+            return sent.reshape(1, -1)
+        v = np.asarray(v, dtype=float).ravel()
+        nz = np.flatnonzero(v)
+        return (self.hessian[:, nz] @ v[nz]).reshape(1, -1)
+
+    def _own_products(self, i: int, prop, U: np.ndarray) -> np.ndarray:
+        """G_{:,j} d_ij (m_i, N) per own actuator j of agent i, d_i = clip(U_i*) − U_i^{p−1}:
+        the agent's ``gd``, or with the shared G formed here."""
+        if self.hessian is None:
+            return prop.gd.reshape(-1, U.size)
+        cols = self._cols[i]
+        d = self._clipped(i, prop).ravel() - U[cols]
+        m_i = self.agent_inputs[i].size
+        Gc = self.hessian[:, cols].reshape(U.size, m_i, self.n_moves)
+        return np.einsum("nmk,mk->mn", Gc, d.reshape(m_i, self.n_moves))
 
     def _jacobi_step(self, ids, proposals, rho) -> tuple[dict, bool]:
         """Eq. 34 with ω = 1/S: the costs differ, no merit function is shared."""

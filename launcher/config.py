@@ -49,6 +49,7 @@ from controllers.mpc import (COST_MODES, FREE_MOVES_POINTS, MOVE_MODES, MPCSetti
 from controllers.qp import QP_SOLVERS
 from controllers.reduced_model import EXTERIOR_MODES, INTERACTION_MODES
 from coordinator.iteration import COMBINERS, DEFAULT_TOL, FAILURE_POLICIES, STOP_RULES
+from numerics.free_set import COARSE_CORRECTIONS
 from plant.mismatch import INITIAL_STATES, PlantDisturbance, PlantMismatch
 from plant.newmark import SETTINGS as NEWMARK_SETTINGS
 from plant.node import CLOCKS, COORDINATOR_LOSS
@@ -278,6 +279,10 @@ class RunConfig:
                           "(exact minimisation over the agents' directions and the previous "
                           "step) or jacobi (the paper's eq. 34 with ω)",
                           choices=tuple(COMBINERS), roles=("coordinator",))
+    coarse: str = option(COARSE_CORRECTIONS[0], "subspace's coarse correction after each "
+                         "combination: free-set (Newton's method on the moves inside the box, "
+                         "with the shared Hessian G: the plate's long-range coupling) or none",
+                         choices=COARSE_CORRECTIONS, roles=("coordinator",))
     stop: str = option(STOP_RULES[0], "subspace's stop test: gap (the estimated distance of the "
                        "predicted cost to the CMPC optimum, extrapolated from the decreases of "
                        "the last two iterations, at most TOL times the cost) or decrease (the "

@@ -209,8 +209,12 @@ class System:
         """The coordinator's combiner of ``--combine`` (docs/design.md section 6), given the
         run options its rule takes (`rule_options`) and the run's box and warm start."""
         c = self.cfg
+        rule = COMBINERS[c.combine_rule]
+        data = {}
+        if c.coarse == "free-set" and "hessian" in _keywords(rule):   # the coarse level
+            data["hessian"] = self.make_mpc(self.agent_ids[0]).G
         return make_combiner(c.combine_rule, self.agent_inputs, self.model.n_inputs,
-                             self.settings.n_moves, **rule_options(COMBINERS[c.combine_rule], c),
+                             self.settings.n_moves, **rule_options(rule, c), **data,
                              u_min=self.model.u_min, u_max=self.model.u_max,
                              shift_moves=shift_moves_for(self.settings),
                              shift_map=shift_map_for(self.settings),
@@ -552,10 +556,14 @@ def rule_options(rule: type[Combiner], cfg: RunConfig) -> dict:
     for all; `--tol`, `--stop` for subspace; `--omega`, `--eps` for jacobi). A rule declares its
     options by taking them; nothing here names a rule."""
     names = set(option_names())
-    taken = {p.name for cls in rule.__mro__ if "__init__" in vars(cls)
-             for p in inspect.signature(cls.__init__).parameters.values()
-             if p.kind is p.KEYWORD_ONLY}
-    return {name: getattr(cfg, name) for name in sorted(taken & names)}
+    return {name: getattr(cfg, name) for name in sorted(_keywords(rule) & names)}
+
+
+def _keywords(rule: type[Combiner]) -> set:
+    """The keyword-only parameters of a rule's constructor and its bases'."""
+    return {p.name for cls in rule.__mro__ if "__init__" in vars(cls)
+            for p in inspect.signature(cls.__init__).parameters.values()
+            if p.kind is p.KEYWORD_ONLY}
 
 
 def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
@@ -566,7 +574,8 @@ def mpc_settings(cfg: RunConfig, model: ReflectorModel) -> MPCSettings:
                        blocks=cfg.resolved_blocks,
                        block_periods=periods, moves=cfg.moves, qu=cfg.qu, qv=cfg.qv, r=cfg.r,
                        cost=cfg.cost, u_min=model.u_min, u_max=model.u_max, solver=cfg.solver,
-                       overlap=cfg.overlap if cfg.combine_rule == "subspace" else 0)
+                       overlap=cfg.overlap if cfg.combine_rule == "subspace" else 0,
+                       products=not (cfg.combine_rule == "subspace" and cfg.coarse == "free-set"))
 
 
 def load_run_model(cfg: RunConfig, cache_dir=None) -> ReflectorModel:

@@ -170,7 +170,7 @@ def _hand_built(msg) -> bytes:
     def arr(a):
         return None if a is None else {"dtype": a.dtype.str if a.dtype != bool else "|b1",
                                        "shape": list(a.shape), "data": a.tobytes()}
-    head = {"schema": msg.SCHEMA, "v": 3}
+    head = {"schema": msg.SCHEMA, "v": SCHEMA_VERSION}
     if isinstance(msg, Measurement):
         body = {"k": msg.k, "t": msg.t, "y": arr(msg.y), "u": arr(msg.u),
                 "x_true": arr(msg.x_true)}
