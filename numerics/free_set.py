@@ -37,46 +37,57 @@ class FreeSetStep(NamedTuple):
 
 
 def free_set_newton(G: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: float,
-                    movable: np.ndarray, rounds: int = 8) -> FreeSetStep:
+                    movable: np.ndarray, rounds: int = 30) -> FreeSetStep:
     """Newton steps on the free moves of U (module docstring), at most ``rounds`` of them.
 
     G (N, N) SPD, g (N,) = ∇Φ(U), U (N,) inside [lo, hi], ``movable`` (N,) bool: the moves
     that may change (a dead or late agent's are fixed). A move within 1e-9 (hi − lo) of a bound
     counts as at it. U + s stays in the box and the decrease is never negative.
+
+    One Cholesky factor of G_FF serves every round: with the blocked moves R held at zero, the
+    Newton step on F \ R is s = −G_FF⁻¹ (g_F + E_R λ), λ = −W_RR⁻¹ (G_FF⁻¹ g_F)_R with
+    W = G_FF⁻¹ E_R (the bordered KKT system), so a round costs two triangular solves and one
+    more column of W, O(|F|²), instead of a new factor, O(|F|³).
     """
-    N = U.size
     eps = 1e-9 * (hi - lo)
-    free = movable & (U > lo + eps) & (U < hi - eps)
-    u, grad = U.astype(float).copy(), g.astype(float).copy()
-    decrease, n_free, taken = 0.0, int(free.sum()), 0
+    F = np.flatnonzero(movable & (U > lo + eps) & (U < hi - eps))
+    s = np.zeros(U.size)
+    if F.size == 0:
+        return FreeSetStep(s, 0.0, 0, 0)
+    G_FF = G[np.ix_(F, F)]
+    try:
+        factor = sla.cho_factor(G_FF, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return FreeSetStep(s, 0.0, 0, F.size)
+    u, grad = U[F].astype(float), g[F].astype(float)
+    blocked = np.zeros(F.size, dtype=bool)
+    W = np.zeros((F.size, 0))             # G_FF⁻¹ E_R, one column per blocked move
+    R = np.zeros(0, dtype=int)
+    decrease, taken = 0.0, 0
     for taken in range(1, rounds + 1):
-        F = np.flatnonzero(free)
-        n_free = F.size
-        if F.size == 0:
-            taken -= 1
-            break
-        G_FF = G[np.ix_(F, F)]
-        try:
-            s_F = -sla.cho_solve(sla.cho_factor(G_FF, check_finite=False), grad[F],
-                                 check_finite=False)
-        except (np.linalg.LinAlgError, ValueError):
-            taken -= 1
-            break
+        y = sla.cho_solve(factor, grad, check_finite=False)
+        if R.size:
+            y -= W @ np.linalg.solve(W[R], y[R])
+        step = -y
+        step[blocked] = 0.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            to_bound = np.where(s_F > 0, (hi - u[F]) / s_F,
-                                np.where(s_F < 0, (lo - u[F]) / s_F, np.inf))
+            to_bound = np.where(step > 0, (hi - u) / step,
+                                np.where(step < 0, (lo - u) / step, np.inf))
         j = int(np.argmin(to_bound))
         alpha = min(1.0, float(to_bound[j]))
-        step = alpha * s_F
-        gain = -(float(grad[F] @ step) + 0.5 * float(step @ (G_FF @ step)))
+        step *= alpha
+        gain = -(float(grad @ step) + 0.5 * float(step @ (G_FF @ step)))
         if not gain > 0.0:
             break
         decrease += gain
-        u[F] = np.minimum(np.maximum(u[F] + step, lo), hi)
-        grad += G[:, F] @ step
-        if alpha >= 1.0:
+        u = np.minimum(np.maximum(u + step, lo), hi)
+        grad = grad + G_FF @ step
+        if alpha >= 1.0 or blocked.all():
             break
-        free[F[j]] = False                # it blocks at its bound: fixed there from now on
-    s = u - U
-    s[~movable] = 0.0
-    return FreeSetStep(s, decrease, taken, n_free)
+        blocked[j] = True                 # it blocks at its bound: held there from now on
+        e = np.zeros(F.size)
+        e[j] = 1.0
+        W = np.column_stack([W, sla.cho_solve(factor, e, check_finite=False)])
+        R = np.append(R, j)
+    s[F] = u - U[F]
+    return FreeSetStep(s, decrease, taken, int(F.size - blocked.sum()))

@@ -13,6 +13,7 @@ import pytest
 
 from bus_schemas.messages import (
     DEFAULT_MAX_BYTES,
+    SCHEMA_VERSION,
     KINDS,
     MAX_STEP,
     Accepted,
@@ -99,7 +100,7 @@ def test_round_trip_keeps_special_floats_bit_exact():
 
 def test_wire_format_is_the_documented_one():
     m = wire(PROP)
-    assert m["schema"] == "proposal" and m["v"] == 3
+    assert m["schema"] == "proposal" and m["v"] == SCHEMA_VERSION == 4
     assert m["grad"] is None and m["gd"] is None     # a proposal without subspace data
     assert m["U"]["dtype"] == "<f8" and m["U"]["shape"] == [3, 2]
     assert m["U"]["data"] == np.ascontiguousarray(PROP.U, "<f8").tobytes()
