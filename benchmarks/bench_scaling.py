@@ -217,10 +217,24 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     for i in system.agent_ids:        # the offline build, outside the timed loop (System's
         system.make_mpc(i)            # shared cache: the loop reuses it)
         system.make_observer(i)
+    combine_s = _time_combinations()
     t1 = time.perf_counter()
     nodes = run_inproc_loop(system)
     t_inproc = time.perf_counter() - t1
     recs = [r for r in nodes["coordinator"].records if r["kind"] == "step"]
+    inproc_extra = _iteration_figures(nodes, combine_s, agents)
+    cmpc = run_inproc_loop(build_system(dataclasses.replace(base, steps=inproc_steps,
+                                                            controller="cmpc"), model))
+    rms = np.array([h["rms_m"] for h in nodes["plant"].history])
+    rms_c = np.array([h["rms_m"] for h in cmpc["plant"].history])
+    n = min(rms.size, rms_c.size)
+    off = np.abs(rms[:n] - rms_c[:n]) / rms_c[:n]
+    cmpc_ms = [r["step_ms"] for r in cmpc["coordinator"].records if r["kind"] == "step"]
+    inproc_extra.update(
+        off_cmpc_max_from_step_10=float(off[10:].max()) if n > 10 else None,
+        cmpc_step_ms_median=float(np.median(cmpc_ms)),
+        cmpc_step_ms_p99=float(np.percentile(cmpc_ms, 99)))
+    del cmpc
     retained = [int(system.reduced[i].retained.size) for i in system.agent_ids]
     predicted = [int(system.reduced[i].input_ids.size) for i in system.agent_ids]
     row = {"agents": agents, "scenario": scenario, "dofs": int(model.n_dof),
@@ -233,7 +247,8 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
                       **{f"step_ms_{k}": v for k, v in distribution(
                           [r["step_ms"] for r in recs], ("median", "p99")).items()},
                       "iterations_mean": float(np.mean([r["iterations"] for r in recs])),
-                      "wall_s": t_inproc}}
+                      "converged_fraction": float(np.mean([bool(r["converged"]) for r in recs])),
+                      "wall_s": t_inproc, **inproc_extra}}
     del system, nodes
 
     cfg = dataclasses.replace(base, steps=zenoh_steps, transport="zenoh", clock="sim")
@@ -254,7 +269,49 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
                rms_final_um=1e6 * summary["rms_final_m"],
                zenoh_build_s=summary.get("build_s"), zenoh_wall_s=time.perf_counter() - t2,
                run_dir=str(run_dir), role_cpu=role_cpu(run_dir, summary["steps"]))
+    cpu = (row["role_cpu"] or {}).get("per_role_ms_per_step", {})
+    per_agent = [v for k, v in cpu.items() if k.startswith("agent-")]
+    row["agent_cpu_ms_per_step"] = float(np.mean(per_agent)) if per_agent else None
     return row
+
+
+def _time_combinations() -> list:
+    """Wall time of every `Combiner.combine` call of this process from now on, as (k, s): the
+    coordinator's own work per iteration (the bench's child process only)."""
+    from coordinator.iteration import Combiner
+
+    out, combine = [], Combiner.combine
+
+    def timed(self, proposals):
+        t = time.perf_counter()
+        try:
+            return combine(self, proposals)
+        finally:
+            out.append((self.k, time.perf_counter() - t))
+
+    Combiner.combine = timed
+    return out
+
+
+def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
+    """Per-agent message size and the critical path of an in-process run: proposal bytes per
+    agent per iteration (what one agent sends the coordinator each iteration), and per step the
+    slowest agent's solve of every iteration plus the coordinator's combinations — what S
+    hosts would see, one agent per host."""
+    prop = [v for k, v in nodes["published"].items() if k.endswith("/proposal")]
+    n_msg, n_bytes = sum(v[0] for v in prop), sum(v[1] for v in prop)
+    slowest, coord = {}, {}
+    for r in nodes["coordinator"].records:
+        if r["kind"] == "iteration" and r.get("solve_ms"):
+            slowest[r["k"]] = slowest.get(r["k"], 0.0) + max(r["solve_ms"].values())
+    for k, s in combine_s:
+        coord[k] = coord.get(k, 0.0) + 1e3 * s
+    steps = sorted(set(slowest) & set(coord))
+    path = [slowest[k] + coord[k] for k in steps]
+    return {"proposal_bytes_per_agent_iteration": n_bytes / n_msg if n_msg else None,
+            "critical_path_ms_median": float(np.median(path)) if path else None,
+            "coordinator_ms_per_step_median": float(np.median([coord[k] for k in steps]))
+            if steps else None}
 
 
 def measure_agents_in_child(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,

@@ -519,7 +519,7 @@ def _array(*dims: str, dtype: str = F8, optional: bool = False) -> _Spec:
 def _rows_array(*dims: str) -> _Spec:
     """A float64 array (``dims`` as for `_array`, optional) whose wire form holds only its
     non-zero rows: {"rows": the bool mask of the rows (first axis), "values": those rows as a
-    wire array}. A direction that moves a few actuators (an agent's extended block) then costs
+    wire array, "shape": its shape}. A direction that moves a few actuators (an agent's extended block) then costs
     what it moves, not the reflector's size; decode checks the mask's length against the limits
     and the values' rows against the mask before it allocates the dense array."""
     sizes = _limit_sizes(dims)
@@ -531,22 +531,27 @@ def _rows_array(*dims: str) -> _Spec:
         if arr is None:
             return None
         mask = (arr != 0).reshape(arr.shape[0], -1).any(axis=1)
-        return {"rows": _array_to_wire(mask), "values": _array_to_wire(arr[mask])
-                if mask.any() else None}
+        return {"shape": list(arr.shape), "rows": _array_to_wire(mask),
+                "values": _array_to_wire(arr[mask]) if mask.any() else None}
 
     def read(name: str, v: Any, limits: Limits, got: dict[str, Any]) -> np.ndarray | None:
         if v is None:
             return None
-        if type(v) is not dict or set(v) != {"rows", "values"}:
-            raise MessageError("type", f"{name} must be a map of rows and values")
-        shape = sizes(limits)
-        mask = _array_from_wire(f"{name}.rows", v["rows"], B1, shape[:1])
+        if type(v) is not dict or set(v) != {"shape", "rows", "values"}:
+            raise MessageError("type", f"{name} must be a map of shape, rows and values")
+        shape, expected = v["shape"], sizes(limits)
+        if (type(shape) is not list or len(shape) != len(expected)
+                or any(type(d) is not int or d < 1 or (e is not None and d != e)
+                       for d, e in zip(shape, expected))):
+            raise MessageError("shape", f"{name} has shape {str(shape)[:40]}, limits {expected}")
+        mask = _array_from_wire(f"{name}.rows", v["rows"], B1, tuple(shape[:1]))
         n = int(mask.sum())
         out = np.zeros(shape)
         if n:
             if v["values"] is None:
                 raise MessageError("shape", f"{name}: {n} rows marked, no values")
-            out[mask] = _array_from_wire(f"{name}.values", v["values"], F8, (n, *shape[1:]))
+            out[mask] = _array_from_wire(f"{name}.values", v["values"], F8,
+                                         (n, *shape[1:]))
         elif v["values"] is not None:
             raise MessageError("shape", f"{name}: values without rows")
         out.setflags(write=False)

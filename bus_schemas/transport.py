@@ -189,6 +189,7 @@ class InProcBus:
         self._subs: list[tuple[InProcTransport, str]] = []
         self._watches: list[tuple[InProcTransport, str]] = []
         self._tokens: list[InProcToken] = []
+        self.published: dict[str, list[int]] = {}   # {key: [messages, payload bytes]}
 
     def endpoint(self, name: str) -> "InProcTransport":
         """A new endpoint called ``name`` (unique among open endpoints)."""
@@ -223,6 +224,9 @@ class InProcBus:
     def _publish(self, key: str, payload: bytes) -> None:
         msg = Message(key, payload)
         with self._lock:
+            count = self.published.setdefault(key, [0, 0])
+            count[0] += 1
+            count[1] += len(payload)
             for ep, expr in self._subs:
                 if key_matches(expr, key):
                     self._deliver(ep, msg)

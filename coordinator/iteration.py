@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
+import scipy.sparse as sp
 
 from numerics.free_set import COARSE_CORRECTIONS, free_set_newton  # noqa: F401 (registry)
 from numerics.small_qp import box_qp, coefficient_qp
@@ -644,7 +645,6 @@ def _load_kernels() -> None:
     one, ones, cols = np.ones((1, 1)), np.ones(1), np.zeros(1, dtype=np.int64)
     coefficient_qp(np.eye(1), ones, one, ones, 0.0, 2.0, np.zeros(1))
     _directions(ones, ones, cols, ones, one, 0.0, 2.0)
-    _span_terms(one, one, ones)
     _agent_pieces(ones, cols, cols, 1)
     _split_by_agent(cols, ones, one, one, 1, cols, one, one, ones, cols, one, one, 1.0)
 
@@ -731,16 +731,14 @@ def _directions(U, proposed, cols, grads, Wd_all, lo, hi):
     return row_max, keep, D, Wd, g
 
 
-@numba.njit(cache=True)
 def _span_terms(dirs, Gdirs, g):
     """(H, b) of Φ(U + dirsᵀx) − Φ(U) = bᵀx + ½ xᵀHx: H = ½ (dirs Gdirsᵀ + its transpose)
     (n, n), b = dirs g (n,), from the directions (n, N), their G-products and ∇Φ(U) (N,)."""
-    H = dirs @ Gdirs.T
-    n = H.shape[0]
-    for i in range(n):
-        for j in range(i):
-            H[i, j] = H[j, i] = 0.5 * (H[i, j] + H[j, i])
-    return H, dirs @ g
+    if np.count_nonzero(dirs) < 0.25 * dirs.size:    # most directions move a few agents
+        H = np.asarray(sp.csr_matrix(dirs) @ Gdirs.T)  # O(nnz · n) instead of O(n² N)
+    else:
+        H = dirs @ Gdirs.T
+    return 0.5 * (H + H.T), dirs @ g
 
 
 def make_combiner(rule: str, agent_inputs: dict, n_inputs: int, n_moves: int, **kw) -> Combiner:

@@ -99,4 +99,5 @@ def run_inproc_loop(system: System, progress=None) -> dict:
     except KeyboardInterrupt:             # Ctrl-C: the steps done so far are the result
         interrupted = True
     return {"plant": plant, "coordinator": coord, "agents": agents, "kills": kill_log,
+            "published": bus.published,
             "interrupted": interrupted}

@@ -26,6 +26,10 @@ __all__ = ["COARSE_CORRECTIONS", "FreeSetStep", "free_set_newton"]
 COARSE_CORRECTIONS = ("free-set", "none")
 
 
+#: A round that gains less than this fraction of the decrease so far ends the rounds.
+_TAIL = 1e-3
+
+
 class FreeSetStep(NamedTuple):
     """What `free_set_newton` did: the step s (N,), its exact decrease −(gᵀs + ½ sᵀGs) ≥ 0 in
     the cost's units, the Newton rounds taken and the moves free in the last one."""
@@ -38,14 +42,15 @@ class FreeSetStep(NamedTuple):
 
 def free_set_newton(G: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: float,
                     movable: np.ndarray, rounds: int = 30) -> FreeSetStep:
-    """Newton steps on the free moves of U (module docstring), at most ``rounds`` of them.
+    """Newton steps on the free moves of U (module docstring), at most ``rounds`` of them (fewer
+    once a round gains less than `_TAIL` of the decrease so far).
 
     G (N, N) SPD, g (N,) = ∇Φ(U), U (N,) inside [lo, hi], ``movable`` (N,) bool: the moves
     that may change (a dead or late agent's are fixed). A move within 1e-9 (hi − lo) of a bound
     counts as at it. U + s stays in the box and the decrease is never negative.
 
     One Cholesky factor of G_FF serves every round: with the blocked moves R held at zero, the
-    Newton step on F \ R is s = −G_FF⁻¹ (g_F + E_R λ), λ = −W_RR⁻¹ (G_FF⁻¹ g_F)_R with
+    Newton step on F without R is s = −G_FF⁻¹ (g_F + E_R λ), λ = −W_RR⁻¹ (G_FF⁻¹ g_F)_R with
     W = G_FF⁻¹ E_R (the bordered KKT system), so a round costs two triangular solves and one
     more column of W, O(|F|²), instead of a new factor, O(|F|³).
     """
@@ -80,6 +85,8 @@ def free_set_newton(G: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: 
         if not gain > 0.0:
             break
         decrease += gain
+        if gain < _TAIL * decrease:       # what is left along the free set is rounding
+            break
         u = np.minimum(np.maximum(u + step, lo), hi)
         grad = grad + G_FF @ step
         if alpha >= 1.0 or blocked.all():

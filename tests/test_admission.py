@@ -21,7 +21,8 @@ pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
 @pytest.fixture(scope="module")
 def system():
-    return build_system(RunConfig(steps=4))
+    """Agents that send their G-products (``--coarse none``): every claim is on the wire."""
+    return build_system(RunConfig(steps=4, coarse="none"))
 
 
 @pytest.fixture(scope="module")
@@ -211,3 +212,29 @@ def test_a_lying_agent_over_zenoh_is_refused_and_no_role_crashes(tmp_path):
     for role in ("plant", "coordinator", *(f"agent-{i}" for i in range(1, 7))):
         why = json.loads((tmp_path / "zlie" / "roles" / f"{role}.json").read_text())["why"]
         assert why == "done", (role, why)
+
+
+def test_proposals_without_products_are_checked_against_the_shared_hessian():
+    """The default (coarse level on): the agents send U_i*, their gradient and their extended
+    block's direction, no products; the coordinator checks the cost claim with its own G, the
+    gradient's bound and the block, and refuses what breaks them."""
+    import dataclasses
+
+    system = build_system(RunConfig(steps=4))
+    assert not system.settings.products
+    rng = np.random.default_rng(3)
+    mpc = system.make_mpc(2)
+    mpc.set_state(1e-6 * rng.standard_normal(mpc.F.shape[1]))
+    adm = _admission(system)
+    U = _U(system)
+    honest = _proposal(mpc, 2, U)
+    assert honest.gd is None and honest.gext is None and honest.ext is not None
+    assert adm.refusal(2, honest, U) is None
+    far = np.where(U >= 75.0, 0.0, 150.0) - U                 # every actuator to its far bound
+    for bad, check in ((dataclasses.replace(honest, ext=far), "extended"),
+                       (dataclasses.replace(honest, grad=1e150 * np.ones_like(honest.grad)),
+                        "gradient"),
+                       (dataclasses.replace(honest, cost=honest.cost - 1e-3 * abs(honest.cost)),
+                        "cost")):
+        refusal = _admission(system).refusal(2, bad, U)
+        assert refusal is not None and refusal.check == check, (check, refusal)

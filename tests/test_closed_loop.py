@@ -214,17 +214,20 @@ def test_default_dmpc_follows_the_cmpc_in_the_transient(model):
 
 def test_agents_send_an_extended_direction_only_where_the_subspace_rule_uses_it(model):
     """--overlap K: the default's agents add the K most coupled foreign actuators (an extended
-    block, its best response sent as `ext` with G ext); with jacobi, or --overlap 0, none."""
-    for kw, ext_size in (({}, 20), ({"overlap": 3}, 8), ({"combine": "jacobi"}, 5),
-                         ({"overlap": 0}, 5)):
+    block, its best response sent as `ext`; with ``--coarse none`` with G ext, otherwise the
+    coordinator forms it); with jacobi, or --overlap 0, none."""
+    for kw, ext_size in (({}, 20), ({"overlap": 3, "coarse": "none"}, 8),
+                         ({"combine": "jacobi"}, 5), ({"overlap": 0}, 5)):
         system = build_system(RunConfig(estimator="truth", noise=0.0, **kw), model)
         mpc = system.make_mpc(1)
         assert mpc.ext_ids.size == ext_size and set(mpc.own_ids) <= set(mpc.ext_ids)
         mpc.set_state(np.zeros(mpc.F.shape[1]))
         prop = mpc.solve(np.full((model.n_inputs, system.settings.n_moves), 75.0))
         assert (prop.ext is None) == (ext_size == 5)
+        assert (prop.gext is None) == (prop.ext is None or system.settings.products is False)
         if prop.ext is not None:               # zero outside the block, G ext consistent
             outside = np.setdiff1d(np.arange(model.n_inputs), mpc.ext_ids)
             assert np.all(prop.ext[outside] == 0.0)
+        if prop.gext is not None:
             np.testing.assert_allclose(prop.gext.ravel(), mpc.G @ prop.ext.ravel(),
                                        rtol=1e-9, atol=1e-9 * np.abs(prop.gext).max())

@@ -439,11 +439,12 @@ def test_an_agent_anticipating_its_kalman_update_proposes_what_the_direct_update
 def test_an_agent_takes_the_done_message_of_a_step_ended_on_its_budget():
     """In real time the coordinator ends a step on its budget with the iteration p it already
     broadcast, so its done message repeats (k, p): the agent must still take it (the step's
-    final trajectory, the unshifted alternative of the next step's first proposal)."""
+    final trajectory, the unshifted alternative of the next step's first proposal: with
+    ``--coarse none`` the agent sends its product G δ)."""
     from bus_schemas.messages import Accepted, Measurement, Proposal, decode
     from bus_schemas.transport import Message
 
-    system = build_system(RunConfig(steps=3))
+    system = build_system(RunConfig(steps=3, coarse="none"))
     limits = system.limits()
     node, coord, plant = _lone_agent(system)
     live = np.ones(len(system.agent_ids), dtype=bool)

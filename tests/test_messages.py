@@ -117,27 +117,27 @@ def test_wire_format_is_the_documented_one():
 
 # The encodings of schema version 2, stored when the codec was hand-written per message
 # (before the fields drove it), moved to version 3 by hand (the version byte, and the
-# proposal's map header for its two more keys ext and gext, nil here): the wire format must
-# not change by a byte.
+# proposal's map header for its two more keys ext and gext, nil here) and to version 4 (the
+# version byte: ext goes as its non-zero rows): the wire format must not change by a byte.
 REFERENCE_ENCODINGS = [
     (Measurement(3, 0.06, np.array([1e-5, -2e-5]), np.array([70.0]), None),
-     "87a6736368656d61ab6d6561737572656d656e74a17603a16b03a174cb3faeb851eb851eb8a17983a564747970"
+     "87a6736368656d61ab6d6561737572656d656e74a17604a16b03a174cb3faeb851eb851eb8a17983a564747970"
      "65a33c6638a573686170659102a464617461c410f168e388b5f8e43ef168e388b5f8f4bea17583a56474797065"
      "a33c6638a573686170659101a464617461c4080000000000805140a6785f74727565c0"),
     (Measurement(3, 0.06, np.array([1e-5, -2e-5]), np.array([70.0]), np.array([0.5])),
-     "87a6736368656d61ab6d6561737572656d656e74a17603a16b03a174cb3faeb851eb851eb8a17983a564747970"
+     "87a6736368656d61ab6d6561737572656d656e74a17604a16b03a174cb3faeb851eb851eb8a17983a564747970"
      "65a33c6638a573686170659102a464617461c410f168e388b5f8e43ef168e388b5f8f4bea17583a56474797065"
      "a33c6638a573686170659101a464617461c4080000000000805140a6785f7472756583a56474797065a33c6638"
      "a573686170659101a464617461c408000000000000e03f"),
     (Proposal(2, 3, 1, np.array([[150.0]]), -1.5, "SOLVED", 4, 2.5e-4),
-     "de0010a6736368656d61a870726f706f73616ca17603a86167656e745f696402a16b03a17001a15583a5647479"
+     "de0010a6736368656d61a870726f706f73616ca17604a86167656e745f696402a16b03a17001a15583a5647479"
      "7065a33c6638a57368617065920101a464617461c4080000000000c06240a4636f7374cbbff8000000000000a6"
      "737461747573a6534f4c564544a67069766f747304ac736f6c76655f74696d655f73cb3f30624dd2f1a9fca467"
      "726164c0a26764c0ad636f73745f6163636570746564cb0000000000000000a6677368696674c0a3657874c0a4"
      "67657874c0"),
     (Proposal(2, 3, 1, np.array([[150.0]]), -1.5, "SOLVED", 4, 2.5e-4, np.array([[0.25]]),
               np.array([[[1.0], [-1.0]]]), -1.25, np.array([[0.5], [0.0]])),
-     "de0010a6736368656d61a870726f706f73616ca17603a86167656e745f696402a16b03a17001a15583a5647479"
+     "de0010a6736368656d61a870726f706f73616ca17604a86167656e745f696402a16b03a17001a15583a5647479"
      "7065a33c6638a57368617065920101a464617461c4080000000000c06240a4636f7374cbbff8000000000000a6"
      "737461747573a6534f4c564544a67069766f747304ac736f6c76655f74696d655f73cb3f30624dd2f1a9fca467"
      "72616483a56474797065a33c6638a57368617065920101a464617461c408000000000000d03fa2676483a56474"
@@ -145,15 +145,15 @@ REFERENCE_ENCODINGS = [
      "5f6163636570746564cbbff4000000000000a667736869667483a56474797065a33c6638a57368617065920201"
      "a464617461c410000000000000e03f0000000000000000a3657874c0a467657874c0"),
     (Accepted(3, 0, np.array([[10.0], [20.0]]), np.array([True, False]), False),
-     "87a6736368656d61a86163636570746564a17603a16b03a17000a15583a56474797065a33c6638a57368617065"
+     "87a6736368656d61a86163636570746564a17604a16b03a17000a15583a56474797065a33c6638a57368617065"
      "920201a464617461c41000000000000024400000000000003440a46c69766583a56474797065a37c6231a57368"
      "6170659102a464617461c4020100a4646f6e65c2"),
     (Command(3, np.array([10.0, 20.0]), 2, True),
-     "86a6736368656d61a7636f6d6d616e64a17603a16b03a17583a56474797065a33c6638a573686170659102a464"
+     "86a6736368656d61a7636f6d6d616e64a17604a16b03a17583a56474797065a33c6638a573686170659102a464"
      "617461c41000000000000024400000000000003440aa697465726174696f6e7302a9636f6e766572676564c3"),
     (Telemetry("step", 3, {"iterations": 2, "rms_m": 2.75e-05, "live": [1, 0], "note": "ok",
                            "agents": {"1": 0.5}}),
-     "85a6736368656d61a974656c656d65747279a17603a46b696e64a473746570a16b03a46461746185aa69746572"
+     "85a6736368656d61a974656c656d65747279a17604a46b696e64a473746570a16b03a46461746185aa69746572"
      "6174696f6e7302a5726d735f6dcb3efcd5f99c38b04ba46c697665920100a46e6f7465a26f6ba66167656e7473"
      "81a131cb3fe0000000000000"),
 ]
@@ -171,6 +171,13 @@ def _hand_built(msg) -> bytes:
     def arr(a):
         return None if a is None else {"dtype": a.dtype.str if a.dtype != bool else "|b1",
                                        "shape": list(a.shape), "data": a.tobytes()}
+    def rows(a):                     # an array that goes as its non-zero rows
+        if a is None:
+            return None
+        mask = (a != 0).any(axis=1)
+        return {"shape": list(a.shape), "rows": arr(mask),
+                "values": arr(a[mask]) if mask.any() else None}
+
     head = {"schema": msg.SCHEMA, "v": SCHEMA_VERSION}
     if isinstance(msg, Measurement):
         body = {"k": msg.k, "t": msg.t, "y": arr(msg.y), "u": arr(msg.u),
@@ -180,7 +187,7 @@ def _hand_built(msg) -> bytes:
                 "cost": msg.cost, "status": msg.status, "pivots": msg.solver_iterations,
                 "solve_time_s": msg.solve_time_s, "grad": arr(msg.grad), "gd": arr(msg.gd),
                 "cost_accepted": msg.cost_accepted, "gshift": arr(msg.gshift),
-                "ext": arr(msg.ext), "gext": arr(msg.gext)}
+                "ext": rows(msg.ext), "gext": arr(msg.gext)}
     elif isinstance(msg, Accepted):
         body = {"k": msg.k, "p": msg.p, "U": arr(msg.U), "live": arr(msg.live), "done": msg.done}
     elif isinstance(msg, Command):
@@ -233,17 +240,25 @@ def test_constructor_validates_with_value_errors():
 
 
 def test_proposal_fields_that_go_together_are_checked_by_constructor_and_decode():
-    """grad and gd come together, gshift needs gd, ext and gext come together and need gd, and
-    their shapes agree with U's: the one check of several fields, run by the constructor and by
-    decode (also with unknown sizes)."""
+    """gd, gshift and ext need grad, gshift and gext need gd, gext needs ext, and their shapes
+    agree with U's: the one check of several fields, run by the constructor and by decode (also
+    with unknown sizes). grad alone, or with ext, is a proposal whose products the coordinator
+    forms from the shared G."""
     full = sample_messages()[-1]
     grad, gd, gshift, ext = full.grad, full.gd, full.gshift, full.ext
-    for extra, kind in [((grad, None, 0.0, None), "value"), ((None, gd, 0.0, None), "value"),
+    for extra in [(grad, None, 0.0, None), (grad, None, 0.0, None, ext, None),
+                  (grad, gd, 0.0, gshift, ext, None)]:
+        extra = extra + (None,) * (6 - len(extra))
+        p = Proposal(2, 5, 3, full.U, -12.5, "solved", 17, 2.5e-4, *extra)
+        assert decode(p.encode(), LIMITS) == p
+    for extra, kind in [((None, gd, 0.0, None), "value"),
                         ((None, None, 0.0, gshift), "value"),
+                        ((grad, None, 0.0, gshift), "value"),
                         ((grad[:, :1], gd, 0.0, None), "shape"),
                         ((grad, gd, 0.0, gshift[:, :1]), "shape"),
-                        ((grad, gd, 0.0, gshift, ext, None), "value"),
-                        ((None, None, 0.0, None, ext, ext), "value"),
+                        ((grad, gd, 0.0, gshift, None, ext), "value"),
+                        ((grad, None, 0.0, None, ext, ext), "value"),
+                        ((None, None, 0.0, None, ext, None), "value"),
                         ((grad, gd, 0.0, gshift, ext[:, :1], ext[:, :1]), "shape")]:
         extra = extra + (None,) * (6 - len(extra))
         with pytest.raises(MessageError) as e:
@@ -251,8 +266,18 @@ def test_proposal_fields_that_go_together_are_checked_by_constructor_and_decode(
         assert e.value.kind == kind
         m = wire(full)
         for name, a in zip(("grad", "gd", "cost_accepted", "gshift", "ext", "gext"), extra):
-            m[name] = a if not isinstance(a, np.ndarray) else {
-                "dtype": "<f8", "shape": list(a.shape), "data": np.ascontiguousarray(a).tobytes()}
+            if not isinstance(a, np.ndarray):
+                m[name] = a
+            elif name == "ext":
+                mask = (a != 0).any(axis=1)
+                m[name] = {"shape": list(a.shape),
+                           "rows": {"dtype": "|b1", "shape": [mask.size],
+                                    "data": mask.tobytes()},
+                           "values": {"dtype": "<f8", "shape": list(a[mask].shape),
+                                      "data": np.ascontiguousarray(a[mask]).tobytes()}}
+            else:
+                m[name] = {"dtype": "<f8", "shape": list(a.shape),
+                           "data": np.ascontiguousarray(a).tobytes()}
         assert reject_kind(pack(m), Limits.sizes_unknown()) == kind
 
 
@@ -349,7 +374,7 @@ def test_missing_schema_and_expected_type():
     assert reject_kind(TEL.encode(), expected=Command) == "schema"
 
 
-@pytest.mark.parametrize("v", [1, 2, 4, 0, -1, "3", 3.0, True, None])
+@pytest.mark.parametrize("v", [1, 2, 3, 0, -1, "4", 4.0, True, None])
 def test_wrong_version(v):
     m = wire(CMD)
     m["v"] = v

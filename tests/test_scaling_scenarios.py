@@ -314,3 +314,32 @@ def test_layout_replaced_in_code_is_classified():
     bad = Actuators("sector", (ActuatorSpec((0.1, -0.02), (0.1, 0.02)),) + layout[1:])
     with pytest.raises(ScenarioError, match="boundary"):
         build_model(dataclasses.replace(sc, actuators=bad))
+
+
+@pytest.mark.parametrize("parts", [2, pytest.param(4, marks=pytest.mark.slow)])
+def test_dmpc_follows_the_cmpc_at_scale(models, parts):
+    """12 agents (24 in the slow suite): the default DMPC (two-level iteration) stops by its
+    tolerance in ≤ 3 iterations per step on average and its RMS history is within 1 % of the
+    CMPC's from step 10; its proposals carry no G-products."""
+    from launcher.config import RunConfig
+    from launcher.inproc import run_inproc_loop
+    from launcher.system import build_system
+
+    scenario = {2: "paper12", 4: "paper24"}[parts]
+    rms, recs = {}, {}
+    for controller in ("dmpc", "cmpc"):
+        cfg = RunConfig(scenario=scenario, controller=controller, steps=25, estimator="truth",
+                        transport="inproc", seed=0)
+        system = build_system(cfg, models[parts])
+        nodes = run_inproc_loop(system)
+        rms[controller] = np.array([h["rms_m"] for h in nodes["plant"].history])
+        recs[controller] = [r for r in nodes["coordinator"].records if r["kind"] == "step"]
+        if controller == "dmpc":
+            assert not system.settings.products
+            sizes = [v[1] / v[0] for k, v in nodes["published"].items() if k.endswith("/proposal")]
+            assert max(sizes) < 4096          # U_i*, its gradient, its extended block's rows
+    off = np.abs(rms["dmpc"] - rms["cmpc"]) / rms["cmpc"]
+    assert off[10:].max() < 0.01
+    iterations = [r["iterations"] for r in recs["dmpc"]]
+    assert np.mean(iterations) <= 3.0
+    assert np.mean([r["converged"] for r in recs["dmpc"]]) >= 0.95

@@ -29,15 +29,18 @@ def bus(ns, listen=()):
     return BusOptions(namespace=ns, listen=tuple(listen), multicast_scouting=False)
 
 
-def test_zenoh_run_equals_inproc_run(tmp_path):
-    """The default DMPC (subspace combination, 8 uneven blocks) over Zenoh, clock sim: the same
-    trajectory and iterations as in one process."""
-    cfg = RunConfig(steps=15, seed=3)
+@pytest.mark.parametrize("scenario,steps", [("paper", 15),
+                                            pytest.param("paper12", 8, marks=pytest.mark.slow)])
+def test_zenoh_run_equals_inproc_run(tmp_path, scenario, steps):
+    """The default DMPC (subspace combination with its coarse level, 8 uneven blocks) over
+    Zenoh, clock sim, one process per role: the same trajectory and iterations as in one
+    process; at 12 agents too (slow: the offline build)."""
+    cfg = RunConfig(scenario=scenario, steps=steps, seed=3)
     assert cfg.combine == "subspace" and cfg.resolved_block_periods == (1, 1, 1, 1, 2, 2, 4, 4)
     s_in, r_in, t_in = execute(cfg)
     s_z, rec, t_z = execute(RunConfig(**{**cfg.__dict__, "transport": "zenoh"}),
                             run_dir=tmp_path, bus=bus("eq"))
-    assert s_z["transport"] == "zenoh" and s_z["steps"] == 15
+    assert s_z["transport"] == "zenoh" and s_z["steps"] == steps
     np.testing.assert_allclose(t_z["rms_m"], t_in["rms_m"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(t_z["u"], t_in["u"], rtol=0, atol=1e-9)
     iters = lambda records: [r["iterations"] for r in records if r.get("kind") == "step"]
