@@ -85,12 +85,10 @@ def free_set_newton(G: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: 
         if not gain > 0.0:
             break
         decrease += gain
-        if gain < _TAIL * decrease:       # what is left along the free set is rounding
-            break
         u = np.minimum(np.maximum(u + step, lo), hi)
         grad = grad + G_FF @ step
-        if alpha >= 1.0 or blocked.all():
-            break
+        if alpha >= 1.0 or blocked.all() or gain < _TAIL * decrease:
+            break                         # (the last: what is left is a rounding's worth)
         blocked[j] = True                 # it blocks at its bound: held there from now on
         e = np.zeros(F.size)
         e[j] = 1.0

@@ -83,6 +83,7 @@ def _registries() -> dict[str, tuple]:
     from controllers.reduced_model import EXTERIOR_MODES, INTERACTION_MODES
     from coordinator.iteration import COMBINERS, FAILURE_POLICIES, STOP_RULES
     from launcher.config import CONTROLLERS, ESTIMATORS, ROLES
+    from numerics.free_set import COARSE_CORRECTIONS
     from plant.mismatch import INITIAL_STATES
     from plant.newmark import SETTINGS
     from plant.node import CLOCKS, COORDINATOR_LOSS
@@ -98,6 +99,7 @@ def _registries() -> dict[str, tuple]:
              "coordinator.iteration.STOP_RULES": STOP_RULES,
              "launcher.config.CONTROLLERS": CONTROLLERS,
              "launcher.config.ESTIMATORS": ESTIMATORS, "launcher.config.ROLES": ROLES,
+             "numerics.free_set.COARSE_CORRECTIONS": COARSE_CORRECTIONS,
              "plant.mismatch.INITIAL_STATES": INITIAL_STATES, "plant.newmark.SETTINGS": SETTINGS, "plant.node.CLOCKS": CLOCKS,
              "plant.node.COORDINATOR_LOSS": COORDINATOR_LOSS}
     return {name: tuple(value) for name, value in named.items()}
