@@ -68,7 +68,8 @@ class MPCSettings:
     moves at η, horizon T = ts); weights Qu [1/m²], Qv [s²/m²], R [1/V²]; bounds [V];
     ``overlap`` K: the actuators of other agents, most coupled to its own, in each agent's
     extended block (`LocalMPC.solve`; 0: none); ``products``: each proposal carries the
-    G-products of its directions (False: the coordinator holds the shared G and forms them). A horizon other than the default takes
+    G-products of its directions (False, the run's default with the coarse level: the
+    coordinator holds the shared G and forms them). A horizon other than the default takes
     ``block_periods`` too (``()`` for even blocks). Defaults: T = 0.32 s (above one period of the
     first mode) over N = 32 points (η = 10 ms), Nu = 8 blocks of 1,1,1,1,2,2,4,4 periods of
     Ts = 20 ms.
@@ -88,7 +89,7 @@ class MPCSettings:
     u_max: float = 150.0
     solver: str = next(iter(QP_SOLVERS))
     overlap: int = 15
-    products: bool = True
+    products: bool = False
     alpha: float = 0.25
     delta: float = 0.5
 
