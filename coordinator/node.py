@@ -33,8 +33,8 @@ from collections import deque
 import numpy as np
 
 from bus_schemas import keys
-from bus_schemas.messages import (Accepted, Command, Limits, Measurement, Proposal, RejectCounter,
-                                  StaleFilter)
+from bus_schemas.messages import (Accepted, Command, Limits, Measurement, MessageError, Proposal,
+                                  RejectCounter, StaleFilter, decode)
 from bus_schemas.telemetry import (AgentAlive, AgentAnswered, AgentDead, AgentEvent, AgentLate,
                                    AgentMissingAtStart, AgentRefused, CoordinatorIteration,
                                    CoordinatorStep, StepRecord)
@@ -198,20 +198,33 @@ class CoordinatorNode:
 
     def handle_batch(self, items) -> None:
         """The items a busy host delivered at once, in order, of each agent's proposal key only
-        the newest decoded (an agent sends one proposal per iteration, so an older one in the
+        the newest valid one (and any malformed after it) decoded (an agent sends one proposal per iteration, so an older one in the
         same batch is stale; ``superseded`` counts the others). With `handle`, which decodes no
         payload equal to the last one of its key, a flood of copies costs a byte comparison
         per copy, and one of varied payloads one decode per batch."""
-        newest = {}
+        by_key = {}
         for n, item in enumerate(items):
             if isinstance(item, Message) and item.key != self._key_meas:
-                newest[item.key] = n
+                by_key.setdefault(item.key, []).append(n)
+        first = {key: self._newest_valid(items, ns) for key, ns in by_key.items()}
         for n, item in enumerate(items):
             if isinstance(item, Message) and item.key != self._key_meas \
-                    and newest[item.key] != n:
+                    and n < first[item.key]:
                 self.superseded += 1
                 continue
             self.handle(item)
+
+    def _newest_valid(self, items, ns: list) -> int:
+        """Of the positions ``ns`` of one key's messages in a batch, the newest whose payload
+        decodes as a proposal (a malformed one after it must not hide it; those after it are
+        handled, and counted as rejected), or the newest if none does."""
+        for n in reversed(ns):
+            try:
+                decode(items[n].payload, self.limits, Proposal)
+            except MessageError:
+                continue
+            return n
+        return ns[-1]
 
     def next_timeout(self, now: float) -> float | None:
         """Seconds until the current deadline (for a blocking receive), or None."""
