@@ -452,8 +452,9 @@ def test_a_scenario_that_passes_its_ranges_but_breaks_the_model_is_a_scenario_er
 
 # -------------------------------------------------------------------- the offline cache
 
-@pytest.mark.parametrize("damage", ["nan-in-G", "negated-G", "nan-in-gain", "unstable-filter",
-                                    "indefinite-covariance"])
+@pytest.mark.parametrize("damage", ["nan-in-G"] + [
+    pytest.param(d, marks=pytest.mark.slow)      # the same recomputation path, ~10 s each
+    for d in ("negated-G", "nan-in-gain", "unstable-filter", "indefinite-covariance")])
 def test_a_cache_entry_rewritten_with_a_valid_hash_but_bad_values_is_recomputed(
         tmp_path, damage, caplog):
     import launcher.system as system_mod

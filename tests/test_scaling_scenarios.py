@@ -280,7 +280,7 @@ def test_positive_voltage_curves_up_and_bvls_limit(models, parts, limit):
 # --------------------------------------------------------------------------- the controller stack
 
 
-@pytest.mark.parametrize("parts", [2, 4])
+@pytest.mark.parametrize("parts", [2, pytest.param(4, marks=pytest.mark.slow)])
 def test_closed_loop_runs(models, parts):
     from launcher.config import ConfigError, RunConfig
     from launcher.run import execute
