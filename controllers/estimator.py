@@ -7,7 +7,8 @@ Holds
   the plant by `substeps` Newmark sub-steps (a `PeriodModel`);
 - `OffsetFreeKalman`: a steady-state Kalman filter on that model, augmented
   with an output disturbance d (y = Cy z + d, d⁺ = d) so that model mismatch
-  leaves no offset; gain from scipy.linalg.solve_discrete_are, optionally on
+  leaves no offset; gain from scipy.linalg.solve_discrete_are (`dare_by_doubling`
+  where its QZ reordering fails), optionally on
   the slow modes only (see the class);
 - `default_kalman`: the filter with this project's default covariances;
 - `TruthEstimator`: the exact plant state restricted to the retained DOFs
@@ -307,7 +308,8 @@ class OffsetFreeKalman:
     Attributes after construction: ``gain`` L, ``prior_cov`` P on the retained
     basis ((k + r), (k + r)), ``n_retained`` k, ``spectral_radius`` of the
     error map (I − L C̄) Ā (< 1), ``dare_residual`` (relative Frobenius),
-    ``truncation_note`` (non-empty when the Schur reordering failed and the
+    ``dare_note`` (non-empty when scipy's DARE solver failed and `dare_by_doubling`
+    solved it), ``truncation_note`` (non-empty when the Schur reordering failed and the
     full DARE was solved instead).
     """
 
@@ -365,10 +367,15 @@ class OffsetFreeKalman:
         C_r = np.hstack([Cy @ Q1, np.eye(r)])
         Q_r = Pi.T @ Qp @ Pi
         Q_r = 0.5 * (Q_r + Q_r.T)
+        self.dare_note = ""
         try:
             P = sla.solve_discrete_are(A_r.T, C_r.T, Q_r, Rm)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            raise RiccatiError(f"the Kalman DARE has no stabilising solution: {exc}") from exc
+            # the QZ reordering of scipy's solver fails on some larger filters (paper12:
+            # 108 slow modes beside 168 disturbance states on the unit circle); doubling
+            # needs no reordering
+            P = dare_by_doubling(A_r.T, C_r.T, Q_r, Rm)
+            self.dare_note = f"solved by doubling (scipy's solver: {exc})"
         if not np.all(np.isfinite(P)):
             raise RiccatiError("the Kalman DARE returned non-finite values")
         S = C_r @ P @ C_r.T + Rm
@@ -493,6 +500,41 @@ class OffsetFreeKalman:
     def disturbance(self) -> np.ndarray:
         """Output-disturbance estimate d (r,) [m] (a copy)."""
         return self._d.copy()
+
+
+def dare_by_doubling(a, b, q, r, tol: float = 1e-13, max_iter: int = 100) -> np.ndarray:
+    """The stabilising solution X (n, n) of the DARE X = aᵀ X a − aᵀ X b (r + bᵀ X b)⁻¹ bᵀ X a + q
+    (scipy.linalg.solve_discrete_are's convention: a (n, n), b (n, m), q (n, n) PSD, r (m, m)
+    PD) by the structured doubling algorithm (Chu, Fan, Lin, Wang 2004, Linear Algebra Appl.
+    379): A₀ = a, G₀ = b r⁻¹ bᵀ, H₀ = q; with W = I + G H,
+    A⁺ = A W⁻¹ A, G⁺ = G + A W⁻¹ G Aᵀ, H⁺ = H + Aᵀ H W⁻¹ A; H → X quadratically when (a, b)
+    is stabilisable and (q, a) detectable (eigenvalues of a on the unit circle included, where
+    the QZ reordering of the Schur method can fail). Stops when ‖H⁺ − H‖_F ≤ tol ‖H⁺‖_F;
+    RiccatiError if that takes more than ``max_iter`` doublings or a W is singular."""
+    n = a.shape[0]
+    A, H = np.array(a, dtype=float), 0.5 * (q + q.T)
+    G = b @ sla.solve(r, b.T, assume_a="pos")
+    G = 0.5 * (G + G.T)
+    eye = np.eye(n)
+    for _ in range(max_iter):
+        W = eye + G @ H
+        try:
+            WA = np.linalg.solve(W, A)                          # W⁻¹ A
+            WG = np.linalg.solve(W, G)                          # W⁻¹ G
+        except np.linalg.LinAlgError as exc:
+            raise RiccatiError(f"doubling for the DARE: I + G H is singular ({exc})") from exc
+        H_new = H + A.T @ H @ WA          # Aᵀ H W⁻¹ A (H W⁻¹ = W⁻ᵀ H for symmetric G, H)
+        H_new = 0.5 * (H_new + H_new.T)
+        G_new = G + A @ WG @ A.T
+        A = A @ WA
+        G = 0.5 * (G_new + G_new.T)
+        if not np.all(np.isfinite(H_new)):
+            raise RiccatiError("doubling for the DARE diverged (non-finite iterate)")
+        done = np.linalg.norm(H_new - H) <= tol * np.linalg.norm(H_new)
+        H = H_new
+        if done:
+            return H
+    raise RiccatiError(f"doubling for the DARE did not converge in {max_iter} doublings")
 
 
 def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,

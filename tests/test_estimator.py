@@ -11,7 +11,9 @@ from controllers.estimator import (
     OffsetFreeKalman,
     PeriodModel,
     StateEstimate,
+    RiccatiError,
     TruthEstimator,
+    dare_by_doubling,
     default_kalman,
     discrete_period_model,
 )
@@ -241,6 +243,48 @@ def test_kalman_gains_and_riccati(small):
     assert kf.dare_residual < 1e-8
     np.testing.assert_allclose(kf.prior_cov, kf.prior_cov.T, rtol=1e-10, atol=1e-14)
     assert np.linalg.eigvalsh(kf.prior_cov)[0] > -1e-12 * np.abs(kf.prior_cov).max()
+
+
+def test_dare_by_doubling_equals_the_schur_solution():
+    """Doubling and scipy's Schur method solve the same DARE on a random stabilisable problem
+    with an integrator (eigenvalue 1, as the disturbance states are), and its residual is 0."""
+    import scipy.linalg as sla
+
+    rng = np.random.default_rng(7)
+    n, m = 12, 4
+    a = rng.standard_normal((n, n))
+    a = 0.9 * a / np.abs(np.linalg.eigvals(a)).max()
+    a[0, :], a[:, 0], a[0, 0] = 0.0, 0.0, 1.0                  # an integrator
+    b = rng.standard_normal((n, m))
+    q = rng.standard_normal((n, n)) * 1e-3
+    q = q @ q.T
+    r = np.diag(rng.uniform(0.5, 2.0, m)) * 1e-4
+    x = dare_by_doubling(a, b, q, r)
+    ref = sla.solve_discrete_are(a, b, q, r)
+    np.testing.assert_allclose(x, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    res = a.T @ x @ a - a.T @ x @ b @ np.linalg.solve(r + b.T @ x @ b, b.T @ x @ a) + q - x
+    assert np.linalg.norm(res) <= 1e-11 * np.linalg.norm(x)
+    with pytest.raises(RiccatiError, match="did not converge in 1 doublings"):
+        dare_by_doubling(a, b, q, r, max_iter=1)
+
+
+def test_kalman_falls_back_to_doubling_when_scipy_fails(small, monkeypatch):
+    """When scipy's DARE solver raises (its QZ reordering fails on some larger filters), the
+    filter solves the DARE by doubling: the same gain, and it says so in ``dare_note``."""
+    import controllers.estimator as est
+
+    M, C, K, D, obs = small
+    ref = make_filter(M, C, K, D, obs, PAPER, 3, 0.0)
+    assert ref.dare_note == ""
+
+    def failing(*args, **kw):
+        raise ValueError("Reordering of (A, B) failed")
+
+    monkeypatch.setattr(est.sla, "solve_discrete_are", failing)
+    kf = make_filter(M, C, K, D, obs, PAPER, 3, 0.0)
+    assert kf.dare_note.startswith("solved by doubling (scipy's solver: Reordering")
+    np.testing.assert_allclose(kf.gain, ref.gain, rtol=1e-7, atol=1e-10 * np.abs(ref.gain).max())
+    assert kf.dare_residual < 1e-8 and kf.spectral_radius < 1.0
 
 
 def test_kalman_scalar_random_walk_by_hand():
