@@ -21,10 +21,15 @@
     says so (dofs, n_inputs, n_obs, retained DOFs and predicted inputs per agent). Per count,
     in one child process: the distributed run over Zenoh, clock sim, one OS process per role
     (S + 2 role processes plus the launcher on this machine's cores), and the in-process run
-    for reference.
+    for reference. 48 agents (scenario paper48: paper24's plate and 120 actuators, 2 or 3 per
+    agent) are measured on request, and ``--inproc-only`` leaves out the Zenoh run: its figure
+    is the in-process critical path (slowest agent per iteration × iterations + coordinator),
+    what S hosts would see; ``--cache-dir`` keeps the offline matrices between runs.
 
     python benchmarks/bench_scaling.py [--quick] [--divisions 8 16 24 34 48] [--steps 30]
-                                       [--agents 6 12 24] [--out DIR]
+                                       [--agents 6 12 24 48] [--out DIR]
+    python benchmarks/bench_scaling.py --agents 6 48 --inproc-only --inproc-steps 30 \
+                                       [--cache-dir DIR]
 
 `run_dofs(quick)` and `run_agents(quick)` are what `launch.py bench` calls.
 """
@@ -48,8 +53,8 @@ if str(REPO) not in sys.path:
 
 FULL_DIVISIONS = (8, 16, 24, 34, 48)
 QUICK_DIVISIONS = (8, 12)
-AGENT_COUNTS = (6, 12, 24)
-ACTUATORS_PER_AGENT = 5
+AGENT_COUNTS = (6, 12, 24)                  # the default agent counts
+AGENT_CHOICES = AGENT_COUNTS + (48,)        # and the ones measured on request
 CHILD_TIMEOUT_S = 900.0
 
 
@@ -181,17 +186,21 @@ def run_dofs(quick: bool = False, divisions=None, steps: int | None = None,
 # ----------------------------------------------------------------------------- agents
 
 # agents -> scenario: the paper's reflector with each 60° sector split into 1, 2 or 4
-# subsystems of 5 actuators (scenarios/paper*.toml, `[decomposition] subsystems_per_sector`)
-AGENT_SCENARIOS = {6: "paper", 12: "paper12", 24: "paper24"}
+# subsystems of 5 actuators, or 8 of 2 or 3 (scenarios/paper*.toml,
+# `[decomposition] subsystems_per_sector`)
+AGENT_SCENARIOS = {6: "paper", 12: "paper12", 24: "paper24", 48: "paper48"}
 AGENT_STEPS = {"zenoh": (5, 100), "inproc": (3, 30)}     # (quick, full) steps per run
 
 
 def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
-                   seed: int = 0) -> dict:
+                   seed: int = 0, cache_dir=None) -> dict:
     """One agent count, in this process (call it in a fresh child: the larger models need
     ~1 GiB): the scenario's model, the in-process DMPC run (reference: the same numerics with
     no bus, the agents solved one after another) and the distributed run over Zenoh in clock
-    sim, one OS process per role (S agents + plant + coordinator + the launcher's router).
+    sim, one OS process per role (S agents + plant + coordinator + the launcher's router);
+    ``zenoh_steps`` = 0 leaves the Zenoh run out (the row's figures are the in-process
+    ones). ``cache_dir``: the offline cache (model, prediction models, matrices) kept between
+    runs; None builds everything here.
 
     Figures: step time (measurement → command, coordinator clock) median / p99 [ms],
     iterations per step, and what else changes with the scenario: DOFs, actuators m,
@@ -206,14 +215,14 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     scenario = AGENT_SCENARIOS[agents]
     base = RunConfig(scenario=scenario, agents=agents, seed=seed)
     t0 = time.perf_counter()
-    model = load_run_model(base)
+    model = load_run_model(base, cache_dir)
     t_model = time.perf_counter() - t0
     if model.n_subsystems != agents:
         raise ScalingError(f"scenario {scenario!r} has {model.n_subsystems} subsystems, "
                            f"not {agents}")
     ipa = np.bincount(model.actuator_subsystem, minlength=agents + 1)[1:]
 
-    system = build_system(dataclasses.replace(base, steps=inproc_steps), model)
+    system = build_system(dataclasses.replace(base, steps=inproc_steps), model, cache_dir=cache_dir)
     for i in system.agent_ids:        # the offline build, outside the timed loop (System's
         system.make_mpc(i)            # shared cache: the loop reuses it)
         system.make_observer(i)
@@ -224,7 +233,8 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     recs = [r for r in nodes["coordinator"].records if r["kind"] == "step"]
     inproc_extra = _iteration_figures(nodes, combine_s, agents)
     cmpc = run_inproc_loop(build_system(dataclasses.replace(base, steps=inproc_steps,
-                                                            controller="cmpc"), model))
+                                                            controller="cmpc"), model,
+                                     cache_dir=cache_dir))
     rms = np.array([h["rms_m"] for h in nodes["plant"].history])
     rms_c = np.array([h["rms_m"] for h in cmpc["plant"].history])
     n = min(rms.size, rms_c.size)
@@ -250,6 +260,12 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
                       "converged_fraction": float(np.mean([bool(r["converged"]) for r in recs])),
                       "wall_s": t_inproc, **inproc_extra}}
     del system, nodes
+    if zenoh_steps <= 0:
+        row.update(transport="inproc", step_ms_median=row["inproc"]["step_ms_median"],
+                   step_ms_p99=row["inproc"]["step_ms_p99"],
+                   iterations_mean=row["inproc"]["iterations_mean"],
+                   note="in process only (--inproc-only)")
+        return row
 
     cfg = dataclasses.replace(base, steps=zenoh_steps, transport="zenoh", clock="sim")
     t2 = time.perf_counter()
@@ -315,27 +331,30 @@ def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
 
 
 def measure_agents_in_child(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
-                            timeout: float = CHILD_TIMEOUT_S) -> dict:
+                            timeout: float = CHILD_TIMEOUT_S, cache_dir=None) -> dict:
     """`measure_agents` in a fresh Python process; its JSON is the last stdout line."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--agents-child", str(agents),
            "--steps", str(zenoh_steps), "--inproc-steps", str(inproc_steps),
-           "--run-dir", str(run_dir)]
+           "--run-dir", str(run_dir)] + (["--cache-dir", str(cache_dir)] if cache_dir else [])
     return _run_child(cmd, f"{agents} agents", timeout)
 
 
 def run_agents(quick: bool = False, progress=None, run_root=None, counts=None,
-               steps: int | None = None) -> dict:
+               steps: int | None = None, inproc_steps: int | None = None,
+               inproc_only: bool = False, cache_dir=None, timeout: float = CHILD_TIMEOUT_S) -> dict:
     """Agent-count scaling: {"available", "rows": [{agents, step_ms_median, ...}], ...}.
 
     6, 12 and 24 agents (scenarios paper, paper12, paper24), one child process each; per
     count the distributed run over Zenoh in clock sim (``steps``; default 5 quick, 100 full)
     and the in-process reference (3 / 30 steps). Role logs go to ``run_root/agents-<S>``
-    (default: a temporary directory). A count that fails gives a row {agents, error}."""
+    (default: a temporary directory). A count that fails gives a row {agents, error}.
+    ``inproc_only``: no Zenoh runs; ``inproc_steps`` replaces the in-process steps;
+    ``cache_dir`` is the children's offline cache (`measure_agents`)."""
     import tempfile
 
     counts = tuple(counts or AGENT_COUNTS)
-    z_steps = steps or AGENT_STEPS["zenoh"][0 if quick else 1]
-    i_steps = AGENT_STEPS["inproc"][0 if quick else 1]
+    z_steps = 0 if inproc_only else (steps or AGENT_STEPS["zenoh"][0 if quick else 1])
+    i_steps = inproc_steps or AGENT_STEPS["inproc"][0 if quick else 1]
     tmp = None
     if run_root is None:
         tmp = tempfile.TemporaryDirectory(prefix="bench-agents-")
@@ -347,7 +366,8 @@ def run_agents(quick: bool = False, progress=None, run_root=None, counts=None,
                 progress(f"scaling agents: {a} agents ({AGENT_SCENARIOS[a]}), "
                          f"{z_steps} steps over Zenoh + {i_steps} in process ...")
             try:
-                row = measure_agents_in_child(a, z_steps, i_steps, Path(run_root) / f"agents-{a}")
+                row = measure_agents_in_child(a, z_steps, i_steps, Path(run_root) / f"agents-{a}",
+                                              timeout=timeout, cache_dir=cache_dir)
             except ScalingError as e:
                 row = {"agents": a, "scenario": AGENT_SCENARIOS[a], "step_ms_median": None,
                        "error": str(e)}
@@ -363,7 +383,8 @@ def run_agents(quick: bool = False, progress=None, run_root=None, counts=None,
     ok = [r for r in rows if r.get("step_ms_median") is not None]
     by = {r["agents"]: r["step_ms_median"] for r in ok}
     return {"available": len(ok) == len(rows), "agent_counts": list(counts),
-            "actuators_per_agent": ACTUATORS_PER_AGENT, "scenarios": AGENT_SCENARIOS,
+            "actuators_per_agent": {r["agents"]: r.get("actuators_per_agent") for r in rows},
+            "scenarios": {a: AGENT_SCENARIOS[a] for a in counts},
             "growth_6_to_24": (by[24] / by[6]) if 6 in by and 24 in by else None,
             "rows": rows}
 
@@ -376,15 +397,20 @@ def main(argv=None) -> int:
     ap.add_argument("--plant-steps", type=int, default=50, help=argparse.SUPPRESS)
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--agents-child", type=int, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--inproc-steps", type=int, default=30, help=argparse.SUPPRESS)
+    ap.add_argument("--inproc-steps", type=int, default=30, help="in-process steps per agent count")
     ap.add_argument("--run-dir", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--agents", type=int, nargs="+", default=None, choices=AGENT_COUNTS,
-                    help="agent counts of the agent scaling (default 6 12 24)")
+    ap.add_argument("--agents", type=int, nargs="+", default=None, choices=AGENT_CHOICES,
+                    help="agent counts of the agent scaling (default 6 12 24; 48 on request)")
+    ap.add_argument("--inproc-only", action="store_true",
+                    help="agent scaling in process only (no Zenoh runs, no model-size rows)")
+    ap.add_argument("--cache-dir", default=None, help="offline cache kept between runs")
+    ap.add_argument("--timeout", type=float, default=CHILD_TIMEOUT_S, help="per child [s]")
     ap.add_argument("--out", default=None, help="directory for the Zenoh runs' role logs")
     args = ap.parse_args(argv)
     if args.agents_child is not None:
-        print(json.dumps(measure_agents(args.agents_child, args.steps or 100, args.inproc_steps,
-                                        args.run_dir), default=float))
+        zenoh_steps = args.steps if args.steps is not None else 100
+        print(json.dumps(measure_agents(args.agents_child, zenoh_steps, args.inproc_steps,
+                                        args.run_dir, cache_dir=args.cache_dir), default=float))
         return 0
     if args.child is not None:
         print(json.dumps(measure_size(args.child, args.steps or 30, args.plant_steps)))
@@ -393,8 +419,15 @@ def main(argv=None) -> int:
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    if args.inproc_only:
+        agents = run_agents(args.quick, progress=say, run_root=args.out, counts=args.agents,
+                            inproc_steps=args.inproc_steps, inproc_only=True,
+                            cache_dir=args.cache_dir, timeout=args.timeout)
+        print(json.dumps({"scaling_agents": agents}, indent=2))
+        return 0
     rows = run_dofs(args.quick, args.divisions, args.steps, progress=say)
-    agents = run_agents(args.quick, progress=say, run_root=args.out, counts=args.agents)
+    agents = run_agents(args.quick, progress=say, run_root=args.out, counts=args.agents,
+                        cache_dir=args.cache_dir, timeout=args.timeout)
     print(json.dumps({"scaling_dofs": rows, "scaling_agents": agents}, indent=2))
     return 0
 

@@ -15,7 +15,7 @@ e2 = h (cos 30°, sin 30°), integers (p, q). Node ids are sorted by (p, q).
 
 Units: metres. Elements are counter-clockwise.
 
-Splitting the sectors (``subsystems_per_sector`` s = 1, 2 or 4; docs/design.md
+Splitting the sectors (``subsystems_per_sector`` s = 1, 2, 4 or 8; docs/design.md
 sections 3–4): level-1 substructure (subsystem) ids are (k − 1)·s + j for part
 j = 1..s of sector k, so ids run counter-clockwise sector by sector.
 
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 N_SECTORS = 6
-SUBSYSTEMS_PER_SECTOR = (1, 2, 4)  # supported splits of a sector into level-1 substructures
+SUBSYSTEMS_PER_SECTOR = (1, 2, 4, 8)  # supported splits of a sector into level-1 substructures
 _DEG = np.pi / 180.0
 # Lattice directions to the 6 hexagon vertices at −30° + 60°·k, in (p, q).
 _VERTEX_DIRS = np.array([(1, 0), (0, 1), (-1, 1), (-1, 0), (0, -1), (1, -1)], dtype=np.int64)
@@ -235,8 +235,10 @@ def element_subsectors(mesh: HexMesh, parts: int) -> np.ndarray:
     local lattice coordinates (3 × the centroid; an "up" triangle (i, j),
     (i+1, j), (i, j+1) has P ≡ 1 mod 3, a "down" one P ≡ 2), halves are P > Q
     → 1, P < Q → 2, P = Q → 1 if up else 2; quarters (m = n/2) are
-    P + Q < 3m → 1, P > 3m → 2, Q > 3m → 4, else 3. ``parts`` 2 and 4 need
-    an even number of divisions (`MeshError` otherwise).
+    P + Q < 3m → 1, P > 3m → 2, Q > 3m → 4, else 3; eighths (r = n/4) cut
+    quarter q into 2q − 1 (P + Q < 3r for q = 1, < 9r otherwise) and 2q.
+    ``parts`` 2 and 4 need an even number of divisions, 8 a multiple of 4
+    (`MeshError` otherwise).
     """
     parts = _check_parts(parts)
     if parts == 1:
@@ -244,6 +246,8 @@ def element_subsectors(mesh: HexMesh, parts: int) -> np.ndarray:
     n = mesh.divisions
     if n % 2:
         raise MeshError(f"{parts} subsystems per sector need an even number of divisions, got {n}")
+    if parts == 8 and n % 4:
+        raise MeshError(f"{parts} subsystems per sector need a number of divisions divisible by 4, got {n}")
     sec = np.repeat(mesh.element_sector, 3)
     local = to_sector_lattice(mesh.lattice[mesh.triangles.reshape(-1)], sec).reshape(-1, 3, 2).sum(axis=1)
     P, Q = local[:, 0], local[:, 1]
@@ -255,6 +259,9 @@ def element_subsectors(mesh: HexMesh, parts: int) -> np.ndarray:
     part[P + Q < m3] = 1
     part[P > m3] = 2
     part[Q > m3] = 4
+    if parts == 8:
+        ring = np.where(part == 1, 3 * (n // 4), 9 * (n // 4))   # 3 × (i + j) of the cut
+        part = 2 * part - (P + Q < ring)
     return part
 
 
@@ -276,7 +283,8 @@ def subsector_of_local_points(xy: np.ndarray, apothem: float, parts: int, tol: f
     Barycentric coordinates: λ_A + λ_B = x'/a toward the clockwise and
     counter-clockwise corners, λ_B − λ_A = 2 y'/R (R = a / cos 30°). Halves:
     sign of y'. Quarters: λ_A + λ_B < ½ inner, λ_A > ½ clockwise corner,
-    λ_B > ½ counter-clockwise corner, else middle.
+    λ_B > ½ counter-clockwise corner, else middle. Eighths: quarter q's
+    piece 2q − 1 below the cut x'/a = ¼ (q = 1) or ¾ (q = 2, 3, 4), 2q above it.
     """
     parts = _check_parts(parts)
     xy = np.atleast_2d(np.asarray(xy, dtype=float))
@@ -295,6 +303,10 @@ def subsector_of_local_points(xy: np.ndarray, apothem: float, parts: int, tol: f
         part[lam_a > 0.5] = 2
         part[lam_b > 0.5] = 4
         on = (np.abs(s - 0.5) <= tol) | (np.abs(lam_a - 0.5) <= tol) | (np.abs(lam_b - 0.5) <= tol)
+        if parts == 8:
+            cut = np.where(part == 1, 0.25, 0.75)
+            on |= np.abs(s - cut) <= tol
+            part = 2 * part - (s < cut)
         part[on] = 0
     part[outside] = -1
     return part

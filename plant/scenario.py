@@ -5,10 +5,11 @@ the sections ``[geometry]``, ``[mesh]``, ``[laminate]``, ``[pzt]``,
 ``[actuators]``, ``[support]``, ``[damping]``, ``[sensors]``, ``[target]`` and
 ``[decomposition]``, and an optional ``[run]`` of run options for the scenario (keys are the
 option names of launcher/config.py, which validates them); ``scenarios/paper.toml`` is the built-in "paper" scenario
-and documents every key. ``decomposition.subsystems_per_sector`` (1, 2 or 4;
+and documents every key. ``decomposition.subsystems_per_sector`` (1, 2, 4 or 8;
 default 1) splits every sector into that many level-1 substructures (plant/mesh.py
-holds the regions and the numbering), for larger reflectors with 6·s agents of
-5 actuators each: ``scenarios/paper12.toml`` (s = 2) and ``paper24.toml`` (s = 4). Units are SI and part of the key names
+holds the regions and the numbering), for reflectors with 6·s agents:
+``scenarios/paper12.toml`` (s = 2) and ``paper24.toml`` (s = 4), 5 actuators each, and
+``paper48.toml`` (s = 8: paper24's plate and actuators, 2 or 3 per subsystem). Units are SI and part of the key names
 (``_m``, ``_pa``, ``_v``, ``_kg_m3``, ...).
 
 `load_scenario(name_or_path)` parses and validates a file into frozen
@@ -444,6 +445,8 @@ def parse_scenario(doc: dict, source: str = "<scenario>") -> Scenario:
                             f"must be one of {', '.join(map(str, SUBSYSTEMS_PER_SECTOR))}, got {parts}")
         if parts > 1 and mesh.divisions % 2:
             raise ctx.error("mesh.divisions", f"must be even with subsystems_per_sector = {parts}, got {mesh.divisions}")
+        if parts == 8 and mesh.divisions % 4:
+            raise ctx.error("mesh.divisions", f"must be a multiple of 4 with subsystems_per_sector = 8, got {mesh.divisions}")
     levels = parse_levels(ctx, t["levels"], N_SECTORS * parts)
     if parts > 1:
         actuators = Actuators(frame, actuators.layout, _actuator_parts(ctx, actuators, geometry, parts))

@@ -199,3 +199,23 @@ def test_headline_judges_each_goal_and_leaves_unmeasured_ones_open():
     assert met["step time growth 6 → 24 agents"] is True                          # 1.9×
     assert met["real-time deadline misses"] is False
     assert met["real time: iterations per step, against the same run in sim"] is None
+
+
+@pytest.mark.slow
+def test_agent_scaling_in_process_only_with_a_kept_cache(tmp_path):
+    """`bench_scaling.py --inproc-only --cache-dir DIR`: no Zenoh run, the in-process figures
+    (critical path, converged fraction, iterations) per count; the offline cache is kept."""
+    from benchmarks import bench_scaling
+
+    cache = tmp_path / "cache"
+    res = bench_scaling.run_agents(counts=(6,), inproc_steps=3, inproc_only=True,
+                                   cache_dir=cache, run_root=tmp_path / "runs")
+    assert res["available"], res
+    (row,) = res["rows"]
+    assert row["transport"] == "inproc" and "role_processes" not in row
+    assert row["inproc"]["steps"] == 3 and row["actuators_per_agent"] == [5]
+    assert _finite_pos(row["inproc"]["critical_path_ms_median"])
+    assert 0.0 <= row["inproc"]["converged_fraction"] <= 1.0
+    assert row["step_ms_median"] == row["inproc"]["step_ms_median"]
+    assert res["actuators_per_agent"] == {6: [5]} and res["scenarios"] == {6: "paper"}
+    assert any(cache.iterdir())                      # the offline matrices stay for the next run

@@ -1,6 +1,7 @@
-"""Tests of the larger reflectors: sectors split into 2 or 4 level-1
+"""Tests of the larger reflectors: sectors split into 2, 4 or 8 level-1
 substructures (plant/mesh.py, plant/scenario.py, plant/model.py), scenarios paper12 and
-paper24 (12 / 24 subsystems of 5 actuators), and the controller stack running on them."""
+paper24 (12 / 24 subsystems of 5 actuators) and paper48 (paper24's plate and actuators in
+48 subsystems of 2 or 3), and the controller stack running on them."""
 import copy
 import tomllib
 
@@ -62,11 +63,39 @@ def test_element_parts_balanced_and_match_geometry(parts, n):
         assert np.sum(geo == 0) == 6 * n  # the strip of elements cut by the centre lines
 
 
+# elements of the eight parts per sector, in units of n²/16: the pieces of side R/4 (1, 3, 6, 7)
+# and the trapezoids of three times their area
+EIGHTHS = np.array([1, 3, 1, 3, 3, 1, 1, 3])
+
+
+@pytest.mark.parametrize("n", [4, 8, 16, 32])
+def test_eighths_follow_lattice_lines_and_match_geometry(n):
+    mesh = hexagon_mesh(A, n)
+    ids = element_subsystems(mesh, 8)
+    assert np.array_equal(np.bincount(ids)[1:], np.tile(EIGHTHS * n * n // 16, 6))
+    assert np.array_equal((ids - 1) // 8 + 1, mesh.element_sector)
+    quarter = element_subsectors(mesh, 4)
+    assert np.array_equal((element_subsectors(mesh, 8) + 1) // 2, quarter)  # each quarter cut in two
+    c = mesh.element_centroids()
+    local = np.einsum("kji,kj->ki", np.stack([sector_rotation(int(k)) for k in mesh.element_sector]), c)
+    geo = subsector_of_local_points(local, A, 8)
+    assert np.all(geo > 0)          # the cuts are lattice lines too: no centroid on a boundary
+    assert np.array_equal(element_subsectors(mesh, 8), geo)
+    # the cuts: i + j = n/4 in the inner quarter, 3n/4 in the others (sector-local lattice)
+    lat = to_sector_lattice(mesh.lattice[mesh.triangles.reshape(-1)], np.repeat(mesh.element_sector, 3))
+    ring = lat.sum(axis=1).reshape(-1, 3).mean(axis=1) * 4 / n    # 4 (i + j) / n of the centroid
+    part = element_subsectors(mesh, 8)
+    assert np.all(ring[part == 1] < 1) and np.all((ring[part == 2] > 1) & (ring[part == 2] < 2))
+    assert np.all(ring[np.isin(part, (3, 5, 7))] < 3) and np.all(ring[np.isin(part, (4, 6, 8))] > 3)
+
+
 def test_element_parts_need_even_divisions_and_known_split():
     with pytest.raises(MeshError, match="even number of divisions"):
         element_subsectors(hexagon_mesh(A, 5), 2)
     with pytest.raises(MeshError, match="one of"):
         element_subsectors(hexagon_mesh(A, 4), 3)
+    with pytest.raises(MeshError, match="divisible by 4"):
+        element_subsectors(hexagon_mesh(A, 6), 8)
 
 
 def test_point_regions_hand_checked():
@@ -78,11 +107,21 @@ def test_point_regions_hand_checked():
     assert subsector_of_local_points(pts[:3], A, 2).tolist() == [1, 2, 0]
     assert subsector_of_local_points(pts[3:], A, 4).tolist() == [1, 2, 3, 4, 0, -1]
     assert subsector_of_local_points(pts, A, 1).tolist() == [1] * 8 + [-1]
+    eighths = np.array([
+        [0.04, 0.0], [0.12, 0.0],               # inner quarter: below / above x'/a = 1/4
+        [0.2, -0.09], [0.29, -0.14],            # clockwise corner: below / above 3/4
+        [0.2, 0.0], [0.3, 0.0],                 # middle
+        [0.2, 0.09], [0.29, 0.14],              # counter-clockwise corner
+        [A / 4, 0.0], [0.75 * A, -0.12], [0.75 * A, 0.0],   # on the cuts
+    ])
+    assert subsector_of_local_points(eighths, A, 8).tolist() == [1, 2, 3, 4, 5, 6, 7, 8, 0, 0, 0]
+    assert ((subsector_of_local_points(eighths[:8], A, 8) + 1) // 2).tolist() == \
+        subsector_of_local_points(eighths[:8], A, 4).tolist()
 
 
 def test_node_subsystem_is_one_of_its_elements():
     mesh = hexagon_mesh(A, 8)
-    for parts in (1, 2, 4):
+    for parts in (1, 2, 4, 8):
         es = element_subsystems(mesh, parts)
         ids = np.arange(1, mesh.n_nodes)  # all but the centre
         sub = node_subsystems(mesh, es, ids, parts)
@@ -121,9 +160,11 @@ def doc12():
 @pytest.mark.parametrize(
     "edit, words",
     [
-        (lambda d: d["decomposition"].update(subsystems_per_sector=3), ["subsystems_per_sector", "one of 1, 2, 4"]),
+        (lambda d: d["decomposition"].update(subsystems_per_sector=3), ["subsystems_per_sector", "one of 1, 2, 4, 8"]),
         (lambda d: d["decomposition"].update(subsystems_per_sector=True), ["subsystems_per_sector", "integer"]),
         (lambda d: d["mesh"].update(divisions=31), ["mesh.divisions", "even"]),
+        (lambda d: d["decomposition"].update(subsystems_per_sector=8) or d["mesh"].update(divisions=30),
+         ["mesh.divisions", "multiple of 4"]),
         (lambda d: d["actuators"]["layout"].__setitem__(2, {"start": [0.1, -0.02], "end": [0.1, 0.02]}),
          ["actuators.layout[2]", "boundary"]),
         (lambda d: d["actuators"]["layout"].__setitem__(2, {"start": [0.1, -0.2], "end": [0.1, -0.1]}),
@@ -343,3 +384,83 @@ def test_dmpc_follows_the_cmpc_at_scale(models, parts):
     iterations = [r["iterations"] for r in recs["dmpc"]]
     assert np.mean(iterations) <= 3.0
     assert np.mean([r["converged"] for r in recs["dmpc"]]) >= 0.95
+
+
+# --------------------------------------------------------------------------- 48 subsystems
+
+
+@pytest.fixture(scope="module")
+def model48():
+    return build_model("paper48")
+
+
+def test_paper48_is_paper24_with_each_quarter_cut_in_two():
+    sc, sc24 = load_scenario("paper48"), load_scenario("paper24")
+    assert sc.subsystems_per_sector == 8 and sc.n_subsystems == 48
+    assert sc.actuators.layout == sc24.actuators.layout          # the same 120 actuators
+    for field in ("geometry", "mesh", "laminate", "pzt", "support", "damping", "sensors", "target"):
+        assert getattr(sc, field) == getattr(sc24, field), field
+    # each of paper24's quarters (part q) holds parts 2q - 1 and 2q: 2 and 3 of its 5 actuators
+    assert [(p + 1) // 2 for p in sc.actuators.parts] == list(sc24.actuators.parts)
+    assert np.array_equal(np.bincount(sc.actuators.parts)[1:], [2, 3, 2, 3, 3, 2, 2, 3])
+    assert sc.levels[0] == tuple((2 * q - 1, 2 * q) for q in range(1, 25))    # quarters
+    above = tuple(tuple(tuple(sorted({(i + 1) // 2 for i in g})) for g in level) for level in sc.levels[1:])
+    assert above == sc24.levels                          # sectors, pairs, all: paper24's, in quarters
+
+
+def test_paper48_model_is_paper24s_plant(models, model48):
+    m, m24 = model48, models[4]
+    S = 48
+    assert m.n_subsystems == S and len(m.K_sub) == S and m.n_inputs == 120
+    assert m.n_dof == 9450 and m.n_obs == 168
+    assert np.array_equal(np.bincount(m.actuator_subsystem, minlength=S + 1)[1:],
+                          np.tile([2, 3, 2, 3, 3, 2, 2, 3], 6))
+    assert np.all(np.diff(m.actuator_subsystem) >= 0)           # each subsystem's inputs consecutive
+    assert np.array_equal((m.element_subsystem + 1) // 2, m24.element_subsystem)
+    assert np.array_equal(np.bincount(m.element_subsystem)[1:], np.tile(EIGHTHS * 64, 6))
+    # every actuator of paper48 is one of paper24's, on the same nodes, in the same quarter
+    where = {tuple(p): j for j, p in enumerate(np.sort(m24.actuator_nodes, axis=1).tolist())}
+    j24 = np.array([where[tuple(p)] for p in np.sort(m.actuator_nodes, axis=1).tolist()])
+    assert sorted(j24.tolist()) == list(range(120))
+    assert np.array_equal((m.actuator_subsystem + 1) // 2, m24.actuator_subsystem[j24])
+    np.testing.assert_allclose(m.D, m24.D[:, j24], rtol=0, atol=1e-15 * abs(m24.D).max())
+    for a, b in ((m.K, m24.K), (m.M, m24.M)):                   # the same sums, another order
+        assert abs(a - b).max() <= 1e-12 * abs(b).max()
+    assert np.array_equal(m.obs_nodes, m24.obs_nodes) and np.array_equal(m.target, m24.target)
+    touched = np.zeros((m.nodes.shape[0], S + 1), dtype=bool)
+    touched[m.triangles.reshape(-1), np.repeat(m.element_subsystem, 3)] = True
+    assert np.all(touched[m.obs_nodes, m.obs_subsystem])
+    assert np.all(touched[m.actuator_nodes, m.actuator_subsystem[:, None]])  # both ends inside
+    assert np.array_equal((m.obs_subsystem - 1) // 8 + 1, sector_of_points(m.nodes[m.obs_nodes]))
+
+
+def test_paper48_decomposition_tree(model48):
+    m = model48
+    tree = DecompositionTree.from_model(m)
+    assert tree.n_substructures == 48 and tree.n_levels == 5
+    assert tree.groups(2) == tuple((2 * q - 1, 2 * q) for q in range(1, 25))
+    assert all(2 * q in tree.neighbors(2 * q - 1) for q in range(1, 25))   # a quarter's two parts touch
+    F = m.D @ np.full(m.n_inputs, 100.0)
+    x_ml = multilevel_solve(m.K_sub, F, tree)
+    x = spla.spsolve(sp.csc_matrix(m.K), F)
+    np.testing.assert_allclose(x_ml, x, rtol=1e-8, atol=1e-10 * np.abs(x).max())
+
+
+@pytest.mark.slow
+def test_48_agents_in_one_process_run_inside_the_box(model48):
+    """48 agents (paper48), in process: the system builds and its first steps command
+    voltages inside [0, 150] V that bring the RMS down."""
+    from launcher.config import RunConfig
+    from launcher.run import execute
+
+    m = model48
+    cfg = RunConfig(scenario="paper48", steps=3, estimator="truth", transport="inproc")
+    assert cfg.n_agents == 48
+    summary, records, traj = execute(cfg, model=m)
+    assert summary["agents"] == 48 and summary["steps"] == 3 and not summary["failed_agents"]
+    u = traj["u"]
+    assert u.shape[1] == 120 and np.all(np.isfinite(u))
+    assert np.all(u >= m.u_min) and np.all(u <= m.u_max) and u.max() > 100.0
+    assert np.all(np.diff(traj["rms_m"]) < 0)                   # every step lowers the RMS
+    steps = [r for r in records if r.get("kind") == "step"]
+    assert len(steps) == 3 and all(r["live"] == [1] * 48 for r in steps)
