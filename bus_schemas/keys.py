@@ -9,6 +9,8 @@ Every key the processes use is built here and nowhere else:
 | ``proposals(ns)``           | ``<ns>/agent/*/proposal``         | (subscription of all i)  |
 | ``estimate(ns, i)``         | ``<ns>/agent/<i>/estimate``       | agent i -> agents        |
 | ``estimates(ns)``           | ``<ns>/agent/*/estimate``         | (subscription of all i)  |
+| ``prior_slice(ns, i)``      | ``<ns>/agent/<i>/slice``          | agent i -> agents        |
+| ``prior_slices(ns)``        | ``<ns>/agent/*/slice``            | (subscription of all i)  |
 | ``accepted(ns)``            | ``<ns>/coordinator/accepted``     | coordinator -> agents    |
 | ``command(ns)``             | ``<ns>/plant/command``            | coordinator -> plant     |
 | ``telemetry(ns)``           | ``<ns>/telemetry``                | all -> monitor           |
@@ -40,13 +42,14 @@ ROLE_MONITOR = "monitor"
 KIND_MEASUREMENT = "measurement"
 KIND_PROPOSAL = "proposal"
 KIND_ESTIMATE = "estimate"
+KIND_SLICE = "slice"
 KIND_ACCEPTED = "accepted"
 KIND_COMMAND = "command"
 KIND_TELEMETRY = "telemetry"
 KIND_ALIVE = "alive"
 KIND_OTHER = "other"          # a key no builder here makes (a test's, a benchmark's)
-KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ESTIMATE, KIND_ACCEPTED, KIND_COMMAND, KIND_TELEMETRY,
-         KIND_ALIVE, KIND_OTHER)
+KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ESTIMATE, KIND_SLICE, KIND_ACCEPTED, KIND_COMMAND,
+         KIND_TELEMETRY, KIND_ALIVE, KIND_OTHER)
 
 _FORBIDDEN_NS_CHARS = frozenset("*$#?")
 _ROLE_RE = re.compile(r"^[a-z][a-z0-9_-]{0,31}$")
@@ -116,6 +119,16 @@ def estimate(ns: str, i: int) -> str:
 def estimates(ns: str = DEFAULT_NAMESPACE) -> str:
     """Key expression matching every agent's estimate key."""
     return f"{validate_namespace(ns)}/agent/*/estimate"
+
+
+def prior_slice(ns: str, i: int) -> str:
+    """Key on which agent ``i`` publishes its rows of the shared prior once per step."""
+    return f"{validate_namespace(ns)}/agent/{_validate_id(i, minimum=1)}/slice"
+
+
+def prior_slices(ns: str = DEFAULT_NAMESPACE) -> str:
+    """Key expression matching every agent's slice key."""
+    return f"{validate_namespace(ns)}/agent/*/slice"
 
 
 def accepted(ns: str = DEFAULT_NAMESPACE) -> str:
@@ -192,6 +205,8 @@ def key_kind(key: str) -> str:
         return KIND_PROPOSAL
     if n >= 4 and c[-3] == "agent" and c[-1] == "estimate":
         return KIND_ESTIMATE
+    if n >= 4 and c[-3] == "agent" and c[-1] == "slice":
+        return KIND_SLICE
     if n >= 4 and c[-3] == "alive":
         return KIND_ALIVE
     return KIND_OTHER

@@ -10,6 +10,9 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
   Agent i's proposed trajectory U_i^{p*} (m_i, Nu) [V] for iteration p of step k, its
   objective value, the QP status string, the solver's iterations (active-set steps, or
   Lemke pivots; the wire key is "pivots") and solve time [s].
+- ``Estimate(agent_id, k, xi)``: agent i -> agents. Its filter's state, for an agent that
+  (re)joined; ``Slice(agent_id, k, t)``: agent i -> agents, its rows of the shared prior of
+  step k, once per step.
 - ``Accepted(k, p, U, live, done)``: coordinator -> agents. The accepted trajectories
   U^p (m, Nu) [V] of all agents stacked in agent order, the live mask (S,) and whether the
   iteration of step k has ended. **p = 0 means "start of step k"**: U^0 is the warm start
@@ -53,10 +56,11 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 4     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+SCHEMA_VERSION = 5     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
 #                        3: and ext, gext (the extended block's direction)
 #                        4: grad without gd, ext without gext (the coordinator forms them),
 #                           ext on the wire as its non-zero rows
+#                        5: Slice (an agent's rows of the shared prior, once per step)
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -123,7 +127,8 @@ class Limits:
     n_agents: S; inputs_per_agent: (m_1, ..., m_S), sum m; n_moves: Nu blocks;
     max_bytes: payloads longer than this are rejected unread; n_state: the length n_true of
     Measurement.x_true; n_estimate: the length of Estimate.xi (None: the receiving agent
-    checks it against its own filter). Any size may be None = not checked (a monitor that only reads
+    checks it against its own filter); n_slice: the length of Slice.t (None: the receiving
+    agent checks it against its slice layout, where lengths differ by one between agents). Any size may be None = not checked (a monitor that only reads
     telemetry does not know them); the array's own shape/byte consistency, the finite
     check and max_bytes still apply.
     """
@@ -136,9 +141,11 @@ class Limits:
     max_bytes: int = DEFAULT_MAX_BYTES
     n_state: int | None = None
     n_estimate: int | None = None
+    n_slice: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_state", "n_estimate"):
+        for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_state", "n_estimate",
+                     "n_slice"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise LimitsError(f"Limits.{name} must be a positive int or None, got {v!r}")
@@ -747,6 +754,20 @@ class Estimate(_MessageBase):
 
 @_codec
 @dataclass(frozen=True, eq=False)
+class Slice(_MessageBase):
+    """Agent i -> agents: its rows ``t`` of the agents' shared prior for step k
+    (controllers/state_slices.py, docs/design.md section 7), computed when step k − 1 ended
+    for the command it expects; every receiver checks them against its own state before use."""
+
+    agent_id: int = _field(_AGENT_ID)
+    k: int = _field(_STEP)
+    t: np.ndarray = _field(_array("n_slice"))
+
+    SCHEMA: ClassVar[str] = "slice"
+
+
+@_codec
+@dataclass(frozen=True, eq=False)
 class Accepted(_MessageBase):
     """Coordinator -> agents: accepted U^p (m, Nu) [V], live mask (S,), done flag.
     p = 0 is the start of step k (the warm start U^0); agents answer with proposals p + 1."""
@@ -786,8 +807,9 @@ class Telemetry(_MessageBase):
     SCHEMA: ClassVar[str] = "telemetry"
 
 
-AnyMessage = Union[Measurement, Proposal, Accepted, Command, Telemetry]
-MESSAGE_TYPES: tuple[type, ...] = (Measurement, Proposal, Estimate, Accepted, Command, Telemetry)
+AnyMessage = Union[Measurement, Proposal, Estimate, Slice, Accepted, Command, Telemetry]
+MESSAGE_TYPES: tuple[type, ...] = (Measurement, Proposal, Estimate, Slice, Accepted, Command,
+                                   Telemetry)
 _BY_SCHEMA: dict[str, type] = {cls.SCHEMA: cls for cls in MESSAGE_TYPES}
 
 

@@ -98,7 +98,8 @@ def acl(namespace: str, n_agents: int) -> dict:
     ]
     for i in range(1, n_agents + 1):
         name = agent_cert(i)
-        rules.append(_rule(name, ["put"], [_keys.proposal(ns, i), _keys.estimate(ns, i)]))
+        rules.append(_rule(name, ["put"], [_keys.proposal(ns, i), _keys.estimate(ns, i),
+                                           _keys.prior_slice(ns, i)]))
         rules.append(_rule(f"{name}-token", ["liveliness_token"],
                            [_keys.alive(ns, _keys.ROLE_AGENT, i)]))
         policies.append({"id": name, "rules": [name, f"{name}-token"], "subjects": [name]})

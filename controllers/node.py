@@ -14,17 +14,26 @@ section 7): when an agent's token appears mid-run the others publish their filte
 the state that ``HANDOVER_QUORUM`` of them sent bit for bit; with the same model and the same
 measurements its filter, and so its cost, is then the others' to the last bit and the
 subspace rule takes its proposals (a cost of its own would make every iteration a Jacobi step).
+
+Where every agent runs the same filter and cost on the same data (``layout`` given: interaction
+``all``, the cooperative cost) an agent computes only its rows of the prior and of its MPC's
+linear term when a step ends and publishes them (`Slice`, controllers/state_slices.py); at the
+next measurement it assembles the whole from the others' slices that pass its check and
+computes those that are missing, late or refused itself.
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Estimate, Limits, Measurement, Proposal,
-                                  RejectCounter, StaleFilter)
+                                  RejectCounter, Slice, StaleFilter)
 from bus_schemas.transport import LivelinessEvent, Message
-from controllers.estimator import Estimator, EstimatorError
+from controllers.estimator import Estimator, EstimatorError, Prior
 from controllers.mpc import LocalController
+from controllers.state_slices import PriorRows, SliceLayout, StateSlices
 
 
 class Observer:
@@ -101,7 +110,7 @@ class AgentNode:
 
     def __init__(self, transport, agent_id: int, mpc: LocalController, observer: Observer,
                  limits: Limits, *, namespace: str = keys.DEFAULT_NAMESPACE,
-                 lie_from: int | None = None):
+                 lie_from: int | None = None, layout: SliceLayout | None = None):
         self.bus = transport
         self.id = int(agent_id)
         self.mpc = mpc
@@ -140,6 +149,13 @@ class AgentNode:
         self._expected_u = None          # the command its `_ahead` was anticipated for
         self.estimates_taken = 0
         self._answered = -1              # the last step it sent a proposal in
+        # its rows of the shared prior (module docstring; None: it computes the whole prior)
+        self.slices = (StateSlices(PriorRows(observer.estimator, mpc), layout, self.id)
+                       if layout is not None and self._innovation else None)
+        self._key_slice = keys.prior_slice(namespace, self.id)
+        self._slices_in: dict = {}       # {(k, sender): t} received for a step ahead
+        self.slices_computed = 0         # other agents' slices it computed (missing, refused)
+        self.slices_refused = 0          # received slices that failed its check
 
     def start(self) -> None:
         """Ready before the token: the proposal key declared and one throwaway proposal
@@ -148,6 +164,8 @@ class AgentNode:
         self.bus.advertise(self._key_prop)
         if self._hands_over:
             self.bus.advertise(self._key_est)
+        if self.slices is not None:
+            self.bus.advertise(self._key_slice)
         self.mpc.warm_up()
         self.observer.warm_up(self.mpc.n_inputs)
         if self._innovation:           # step 0's prior (no time update) is known already
@@ -156,6 +174,8 @@ class AgentNode:
         self.bus.subscribe(self._key_acc)
         if self._hands_over:
             self.bus.subscribe(keys.estimates(self.ns))
+        if self.slices is not None:
+            self.bus.subscribe(keys.prior_slices(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
 
@@ -177,8 +197,11 @@ class AgentNode:
             return
         if not isinstance(item, Message):
             return
-        if keys.key_kind(item.key) == keys.KIND_ESTIMATE:
+        kind = keys.key_kind(item.key)
+        if kind == keys.KIND_ESTIMATE:
             self._on_estimate(item)
+        elif kind == keys.KIND_SLICE:
+            self._on_slice(item)
         elif item.key == self._key_meas:
             meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
             if meas is not None and self.fresh.accept("plant", meas.k):
@@ -292,6 +315,9 @@ class AgentNode:
         self._commit()
         u = meas.u if meas.k > 0 else None
         ahead, self._ahead = self._ahead, None
+        if isinstance(ahead, _Shared):       # its slice out: the others' now, or its own work
+            ok = ahead.k == meas.k and _same_input(ahead.u, u, self.observer.input_ids)
+            ahead = self._gathered(ahead) if ok else None
         if ahead is None or not _same_input(ahead[0].u, u, self.observer.input_ids):
             ahead = self._anticipate(u, meas.k)
         prior, anticipated = ahead
@@ -303,6 +329,48 @@ class AgentNode:
         """The prior for measurement k and the MPC's linear term at it."""
         prior = self.observer.prior(u)
         return prior, self.mpc.anticipate(prior.z, self.observer.cost_disturbance(prior.d, k))
+
+    def _share(self, u: np.ndarray, k: int) -> "_Shared":
+        """When step k − 1 ends: its rows of the prior for measurement k and the expected
+        input u, published (`Slice`); the rest comes from the others (`_gathered`)."""
+        xi = self.observer.estimator.snapshot()
+        rows = self.slices.rows
+        z, d, u_prev = xi[:rows.nz], xi[rows.nz:rows.nz + rows.r], xi[rows.nz + rows.r:]
+        d_c = self.observer.cost_disturbance(d, k)
+        x = rows.x(z, d_c, u_prev, u)
+        own = self.slices.own(x)
+        sent = own if self.lie_from is None or k < self.lie_from else crafted_slice(own)
+        self.bus.publish(self._key_slice, Slice(agent_id=self.id, k=k, t=sent).encode())
+        return _Shared(u=u, k=k, x=x, own=own, d=d, d_c=d_c)
+
+    def _gathered(self, sh: "_Shared") -> tuple:
+        """(prior, anticipated linear term) of step ``sh.k`` from the slices: its own, the
+        others' that pass its check, the rest computed here."""
+        received = {j: t for (k, j), t in self._slices_in.items() if k == sh.k}
+        self._slices_in = {key: t for key, t in self._slices_in.items() if key[0] > sh.k}
+        t, refused, computed = self.slices.gather(sh.x, sh.own, received)
+        for j in refused:
+            self.rejects.reject(_SliceRejection("slice-check", f"agent {j}'s slice of step "
+                                                f"{sh.k} is not its rows at this state"),
+                                keys.prior_slice(self.ns, j))
+        self.slices_refused += len(refused)
+        self.slices_computed += len(computed)
+        parts = self.slices.rows.split(t, sh.d_c)
+        prior = Prior(u=sh.u, z=parts["z"], d=sh.d.copy(), y=parts["y"] + sh.d)
+        return prior, (parts["f"], parts["c"], parts["g"])
+
+    def _on_slice(self, item: Message) -> None:
+        if self.slices is None or item.key == self._key_slice:
+            return
+        msg = self.rejects.decode(item.payload, self.limits, Slice, key=item.key)
+        if msg is None:
+            return
+        if keys.prior_slice(self.ns, msg.agent_id) != item.key:
+            self.rejects.reject(_SliceRejection("id-mismatch", "slice agent_id does not match "
+                                                "its key"), item.key)
+            return
+        if self.k < msg.k <= self.k + 2:     # a step ahead (a later one's is dropped)
+            self._slices_in[(msg.k, msg.agent_id)] = msg.t
 
     def _commit(self) -> None:
         if self._uncommitted is not None:
@@ -320,7 +388,9 @@ class AgentNode:
                     self._publish_estimate()
                     s = self.mpc.settings
                     self._expected_u = np.clip(acc.U[:, 0], s.u_min, s.u_max)
-                    self._ahead = self._anticipate(self._expected_u, acc.k + 1)
+                    self._ahead = (self._share(self._expected_u, acc.k + 1)
+                                   if self.slices is not None
+                                   else self._anticipate(self._expected_u, acc.k + 1))
                 else:
                     self.observer.prepare()
             return
@@ -377,6 +447,24 @@ def crafted_proposal(honest: Proposal, U: np.ndarray, own_ids: np.ndarray, u_min
                     ext=far - U, gext=None if honest.gd is None else np.zeros_like(U))
 
 
+def crafted_slice(honest: np.ndarray) -> np.ndarray:
+    """The ``--lie`` drill's slice: the honest rows, each moved by 1e-6 of its size (plus
+    1e-12): finite and plausible, a bias that would pass any bound on the numbers' range."""
+    return honest + 1e-6 * np.abs(honest) + 1e-12
+
+
+class _Shared(NamedTuple):
+    """A step ahead in slices (`AgentNode._share`): the expected input u (m,) [V], the step k,
+    the slices' input x, its own slice, the filter's d and the MPC's d_c."""
+
+    u: np.ndarray
+    k: int
+    x: np.ndarray
+    own: np.ndarray
+    d: np.ndarray
+    d_c: np.ndarray
+
+
 def _same_input(expected: np.ndarray | None, applied: np.ndarray | None, ids) -> bool:
     """Whether the input a prior was anticipated for is the one the plant applied."""
     if expected is None or applied is None:
@@ -390,6 +478,10 @@ class _HandoverRejection(Exception):
     def __init__(self, kind: str, detail: str):
         super().__init__(detail)
         self.kind, self.detail = kind, detail
+
+
+class _SliceRejection(_HandoverRejection):
+    """A received slice this agent does not use (counted like a rejected message)."""
 
 
 class _EstimatorRejection(Exception):

@@ -29,6 +29,7 @@ def run_inproc_loop(system: System, progress=None) -> dict:
     cfg = system.cfg
     bus = InProcBus()
     limits = system.limits()
+    layout = system.slice_layout()
     agents = {}
 
     def endpoint(name):
@@ -36,7 +37,8 @@ def run_inproc_loop(system: System, progress=None) -> dict:
 
     def spawn(i):
         node = AgentNode(endpoint(f"agent-{i}"), i, system.make_mpc(i),
-                         system.make_observer(i), limits, lie_from=cfg.lie_from(i))
+                         system.make_observer(i), limits, lie_from=cfg.lie_from(i),
+                         layout=layout)
         node.start()
         agents[i] = node
 

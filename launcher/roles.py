@@ -614,7 +614,8 @@ def agent_main(args) -> int:
     mpc, observer = system.make_mpc(args.id), system.make_observer(args.id)
     transport = _open(bus_opts, "agent")
     node = AgentNode(transport, args.id, mpc, observer, system.limits(),
-                     namespace=bus_opts.namespace, lie_from=cfg.lie_from(args.id))
+                     namespace=bus_opts.namespace, lie_from=cfg.lie_from(args.id),
+                     layout=system.slice_layout())
     _settle_memory()
     node.start()
     others = _Presence(f"agent {args.id}", {

@@ -25,6 +25,7 @@ from controllers.mpc import LocalMPC, MPCSettings, cost_matrices, cost_weights, 
 from controllers.estimator import TruthEstimator
 from controllers.node import Observer
 from controllers.prediction import prediction_matrices
+from controllers.state_slices import SliceLayout
 from controllers.reduced_model import (PredictionModelCache, build_centralized_model,
                                        build_prediction_model)
 from controllers.substructuring import DecompositionTree
@@ -204,6 +205,17 @@ class System:
                         h.update(a.tobytes())
             self._shared["model_digest"] = h.hexdigest()
         return self._shared["model_digest"]
+
+    def slice_layout(self) -> SliceLayout | None:
+        """The agents' rows of the shared prior (controllers/state_slices.py, docs/design.md
+        section 7) where every agent runs the same filter and cost on the same data (the
+        shared cost with the Kalman filter, more than one agent), else None."""
+        if not (self.cfg.shared_cost and len(self.agent_inputs) > 1
+                and self.cfg.estimator == "kalman"):
+            return None
+        rm, s = self.reduced[self.agent_ids[0]], self.settings
+        nz, r, m = 2 * rm.retained.size, rm.obs_rows.size, rm.input_ids.size
+        return SliceLayout.even(2 * nz + 2 * r + m * s.n_moves, self.agent_ids)
 
     def make_combiner(self) -> Combiner:
         """The coordinator's combiner of ``--combine`` (docs/design.md section 6), given the

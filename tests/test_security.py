@@ -128,7 +128,8 @@ def test_acl_grants_each_role_only_its_own_keys():
                         for k in r["key_exprs"]:
                             grants.setdefault(subj, set()).add((m, k))
     puts = {s: {k for m, k in g if m in ("put", "liveliness_token")} for s, g in grants.items()}
-    assert puts["agent-2"] == {"ns/agent/2/proposal", "ns/agent/2/estimate", "ns/alive/agent/2"}
+    assert puts["agent-2"] == {"ns/agent/2/proposal", "ns/agent/2/estimate", "ns/agent/2/slice",
+                               "ns/alive/agent/2"}
     assert puts["plant"] == {"ns/plant/measurement", "ns/telemetry", "ns/alive/plant/0"}
     assert puts["coordinator"] == {"ns/coordinator/accepted", "ns/plant/command", "ns/telemetry",
                                    "ns/alive/coordinator/0"}

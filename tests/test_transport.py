@@ -50,7 +50,7 @@ def test_key_kind_reads_back_every_builder():
         assert keys.key_kind(keys.alive(ns, "agent", 3)) == keys.KIND_ALIVE
     for key in ("ns/test/x", "telemetry", "plant/measurement", "ns/bench/ping/pong"):
         assert keys.key_kind(key) == keys.KIND_OTHER, key
-    assert len(set(keys.KINDS)) == len(keys.KINDS) == 8
+    assert len(set(keys.KINDS)) == len(keys.KINDS) == 9
 
 
 def test_parse_alive_and_proposal():
