@@ -37,9 +37,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: A received slice's allowed relative mismatch in the probe check: an honest float64 agent's
-#: rounding is ~n·1e-16 of the bound |v|ᵀ|T||x| (n ≤ a few thousand).
-SLICE_RTOL = 1e-9
+#: A received slice's allowed mismatch in the probe check, relative to the rounding bound
+#: |v|ᵀ|T||x| + |v|ᵀ|t|: an honest agent's is ≤ 2e-17 of it (measured, 6 agents); the bound is
+#: 30–1000 times |vᵀt|, so a slice off by more than ~1e-9 of its size is refused.
+SLICE_RTOL = 1e-12
 
 PARTS = ("z", "y", "f", "h", "g")
 

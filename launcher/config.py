@@ -389,8 +389,9 @@ class RunConfig:
     lie: tuple = option((), "agent I turns insider from step K: its proposals are crafted "
                         "(a huge finite gradient, the far bound for its own actuators and an "
                         "extended-block direction that moves every actuator there with a zero "
-                        "product), its key and token its own; with the subspace rule's shared "
-                        "cost the coordinator refuses it (repeatable)", kind="events", roles=("agent",), metavar="I@K")
+                        "product) and so are its rows of the shared prior (each moved by 1e-6), "
+                        "its key and token its own; with the subspace rule's shared cost the "
+                        "coordinator refuses it and the other agents its rows (repeatable)", kind="events", roles=("agent",), metavar="I@K")
     transport: str = option("inproc", "zenoh: one OS process per role; inproc: one process",
                             choices=tuple(TRANSPORTS), cli_default=PROCESS_TRANSPORT,
                             roles=())
