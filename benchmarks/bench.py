@@ -11,17 +11,24 @@ Sections, in this order (each one's failure is recorded in the output, not raise
   solver        the agents' box QP against DAQP / OSQP (benchmarks/bench_solver.py) at 5, 20,
                 30 and 80 inputs (`SOLVER_PLAN`; quick: the paper size, 5 inputs, only)
   scaling       agents (6, 12, 24: scenarios paper, paper12, paper24; Zenoh, clock sim, 100
-                steps, quick 5, plus the in-process reference) and model size (up to 21 006
-                DOFs; quick: two small meshes), one child process per size / agent count
+                steps, plus the in-process DMPC and CMPC, 30 steps; quick: 6 and 12 agents, 5
+                and 12 steps) and model size (up to 21 006 DOFs; not in quick), one child
+                process per size / agent count; the scaling table (`scaling_table`: step
+                time, iterations, stops by the tolerance, off the CMPC, CPU and bytes per
+                agent, critical path, real-time misses, each labelled with where it is
+                measured) and its figure DIR/scaling.png (step time and per-agent CPU
+                against S)
   realtime      clock realtime, Ts = 0.02 s, 1000 steps (quick: 50) over Zenoh: deadline
                 misses and the measurement → command latency distribution
 
-`bench --quick`, a user's measure of their own machine (about a minute on a quiet 2-core one):
-bus, distributed (20 steps), solver and realtime (50 steps); the TLS cost, across-hosts and
-scaling sections are recorded as skipped. The headline table is printed at the end.
+`bench --quick`, a user's measure of their own machine (a few minutes on a quiet 2-core one):
+bus, distributed (20 steps), solver, realtime (50 steps) and the scaling table at 6 and 12
+agents (`QUICK_AGENT_COUNTS`, few steps, said so under the table); the TLS cost, across-hosts
+and model-size sections are recorded as skipped. The headline table is printed at the end.
 
 Writes ``DIR/bench.json`` (every figure; keys listed in `REQUIRED_KEYS`) and ``DIR/bench.md``
-(a table with the goals beside). Progress lines go to stderr.
+(a table with the goals beside), ``DIR/scaling.png`` (when matplotlib is installed). Progress
+lines go to stderr.
 """
 from __future__ import annotations
 
@@ -42,7 +49,8 @@ from launcher.summary import distribution
 
 REQUIRED_KEYS = ("cores", "bus_rtt_us", "step_ms", "iterations_mean", "converged_fraction",
                  "settle_steps", "overhead_ratio", "solver",
-                 "solver_speed_ratio_vs_library", "scaling_agents", "scaling_dofs", "realtime")
+                 "solver_speed_ratio_vs_library", "scaling_agents", "scaling_dofs", "realtime",
+                 "scaling_table")
 
 GOALS = {  # the figures of merit and their goals (docs/performance.md)
     "step_ms_median": 8.2,          # ms, ≤ (the paper's DMPC step, MATLAB in one process)
@@ -54,6 +62,9 @@ GOALS = {  # the figures of merit and their goals (docs/performance.md)
     "solver_speed_ratio": 1.0,      # ≥ (library time / default solver time)
     "solver_agreement": 1e-6,       # max |u − u_ref| [V]
     "agent_growth": 2.0,            # step time 24 agents / 6 agents, ≤
+    "scaled_step_ms": {6: 4.0, 12: 12.0, 24: 20.0},  # ms, step median over Zenoh at S agents, ≤
+    "scaled_off_cmpc_pct": 1.0,     # % max off the CMPC's RMS from step 10 at 12 / 24 agents, ≤
+    "per_agent_growth": 1.5,        # CPU per agent per step and proposal bytes, 24 / 6 agents, ≤
     "deadline_misses": 0,
     "realtime_iterations": 1.0,     # |real time − sim| iterations per step, ≤
     "realtime_rms": 0.01,           # |real time − sim| final RMS / sim, ≤
@@ -67,6 +78,11 @@ SOLVER_PLAN = ((5, 1000), (20, 1000), (30, 300), (80, 40))
 SOLVER_PLAN_QUICK = ((5, 200),)
 DEFAULT_SOLVER_ROWS = {"random": "active-set cold", "sequence": "active-set warm"}
 LIBRARIES = ("daqp", "osqp")
+#: agent counts and steps (Zenoh, in process) of the scaling table in `bench --quick`: 24
+#: agents are left out (their in-process run alone takes minutes), 12 in-process steps leave
+#: two (k = 10, 11) for the off-CMPC figure
+QUICK_AGENT_COUNTS = (6, 12)
+QUICK_AGENT_STEPS = (5, 12)
 
 
 def _progress(msg: str) -> None:
@@ -403,7 +419,7 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                         if isinstance(v, dict)}
 
     if quick:            # a user's measure of their machine: the headline figures only
-        _skip_for_quick(res, progress)
+        _skip_for_quick(res, out, progress)
     else:
         _run_wider_sections(res, model, dist, out, progress)
 
@@ -441,6 +457,7 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                                                "sim_rms_final_um", "rms_last50_um",
                                                "sim_rms_last50_um")}
 
+    _scaling_table(res, out, progress)
     res["machine"]["load_avg_end"] = list(os.getloadavg())
     res["wall_s"] = time.perf_counter() - t_start
     (out / "bench.json").write_text(json.dumps(res, indent=2, default=_jsonable) + "\n")
@@ -451,15 +468,67 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
 
 
 #: the sections `bench --quick` leaves out (a few minutes of Zenoh runs each)
-WIDER_SECTIONS = ("tls", "hosts", "scaling_agents", "scaling_dofs")
+WIDER_SECTIONS = ("tls", "hosts", "scaling_dofs")
 
 
-def _skip_for_quick(res: dict, progress) -> None:
-    """`bench --quick`: the wider sections recorded as skipped (their keys empty)."""
+def _skip_for_quick(res: dict, out: Path, progress) -> None:
+    """`bench --quick`: the wider sections recorded as skipped (their keys empty), the agent
+    scaling at `QUICK_AGENT_COUNTS` with `QUICK_AGENT_STEPS`."""
     for name in WIDER_SECTIONS:
         res["sections"][name] = {"skipped": True, "note": "not in --quick (`bench` runs it)"}
-    res["scaling_agents"], res["scaling_dofs"], res["scaling_agents_available"] = [], [], False
-    progress("--quick: the TLS cost, across hosts and scaling are left out (`bench` runs them)")
+    res["scaling_dofs"] = []
+    progress("--quick: the TLS cost, across hosts and scaling in model size are left out "
+             "(`bench` runs them); scaling in agents at "
+             + ", ".join(str(a) for a in QUICK_AGENT_COUNTS) + " agents")
+    _scaling_agents(res, out, progress, quick=True)
+
+
+def _scaling_agents(res: dict, out: Path, progress, quick: bool) -> None:
+    """The agent-count scaling (benchmarks/bench_scaling.py `run_agents`) into ``res``: the
+    full bench's 6, 12, 24 agents, or quick's `QUICK_AGENT_COUNTS` / `QUICK_AGENT_STEPS`."""
+    from benchmarks import bench_scaling
+
+    counts = QUICK_AGENT_COUNTS if quick else bench_scaling.AGENT_COUNTS
+    progress(f"scaling in agents: {', '.join(map(str, counts))} agents (one child process each)")
+    try:
+        if quick:
+            agents = bench_scaling.run_agents(True, progress=progress, run_root=out,
+                                              counts=counts, steps=QUICK_AGENT_STEPS[0],
+                                              inproc_steps=QUICK_AGENT_STEPS[1])
+        else:
+            agents = bench_scaling.run_agents(False, progress=progress, run_root=out)
+    except Exception as e:  # noqa: BLE001
+        agents = {**_error(e), "available": False, "rows": []}
+    agents["quick"] = quick
+    res["sections"]["scaling_agents"] = agents
+    res["scaling_agents"] = [
+        {k: r.get(k) for k in ("agents", "scenario", "step_ms_median", "step_ms_p99",
+                               "iterations_mean", "steps", "transport", "dofs", "n_inputs",
+                               "n_obs", "error") if k in r}
+        | {"inproc_step_ms_median": r.get("inproc", {}).get("step_ms_median")}
+        for r in agents["rows"]]
+    res["scaling_agents_available"] = agents["available"]
+
+
+def _scaling_table(res: dict, out: Path, progress) -> None:
+    """The scaling table (`bench_scaling.scaling_table`, with the real-time section's misses
+    on the 6-agent row) into ``res["scaling_table"]``, and its figure DIR/scaling.png
+    (``res["scaling_figure"]``: the file name, or None and ``scaling_figure_note``)."""
+    from benchmarks import bench_scaling
+
+    rows = res["sections"].get("scaling_agents", {}).get("rows", [])
+    res["scaling_table"] = table = bench_scaling.scaling_table(rows, res["sections"].get("realtime"))
+    res["scaling_figure"] = None
+    if not any("error" not in r for r in table):
+        res["scaling_figure_note"] = "no agent count measured"
+        return
+    try:
+        path = bench_scaling.scaling_figure(table, out / "scaling.png")
+        res["scaling_figure"] = path.name
+        progress(f"scaling: table of {len(table)} agent counts, figure {path}")
+    except Exception as e:  # noqa: BLE001 - matplotlib missing, or a plotting failure
+        res["scaling_figure_note"] = f"{type(e).__name__}: {e}"
+        progress(f"scaling figure not written: {res['scaling_figure_note']}")
 
 
 def _run_wider_sections(res: dict, model, dist: dict, out: Path, progress) -> None:
@@ -486,19 +555,7 @@ def _run_wider_sections(res: dict, model, dist: dict, out: Path, progress) -> No
     except Exception as e:  # noqa: BLE001
         res["sections"]["hosts"] = _error(e)
 
-    progress("scaling in agents: 6, 12, 24 agents (one child process each)")
-    try:
-        agents = bench_scaling.run_agents(False, progress=progress, run_root=out)
-    except Exception as e:  # noqa: BLE001
-        agents = {**_error(e), "available": False, "rows": []}
-    res["sections"]["scaling_agents"] = agents
-    res["scaling_agents"] = [
-        {k: r.get(k) for k in ("agents", "scenario", "step_ms_median", "step_ms_p99",
-                               "iterations_mean", "steps", "transport", "dofs", "n_inputs",
-                               "n_obs", "error") if k in r}
-        | {"inproc_step_ms_median": r.get("inproc", {}).get("step_ms_median")}
-        for r in agents["rows"]]
-    res["scaling_agents_available"] = agents["available"]
+    _scaling_agents(res, out, progress, quick=False)
 
     progress("scaling in model size (one child process per mesh)")
     try:
@@ -579,6 +636,7 @@ def headline(res: dict) -> list[tuple[str, str, str, bool | None]]:
          "≤ 1e-6", check(agree, lambda v: v <= GOALS["solver_agreement"])),
         ("step time growth 6 → 24 agents", _f(growth), f"≤ {GOALS['agent_growth']:g}×",
          check(growth, lambda v: v <= GOALS["agent_growth"])),
+        *scaling_headline(res.get("scaling_table") or []),
         ("real-time deadline misses", f"{_f(misses, '{:d}')} of {res['realtime'].get('steps')}",
          "0", check(misses, lambda v: v == 0)),
         ("real time: iterations per step, against the same run in sim",
@@ -588,6 +646,43 @@ def headline(res: dict) -> list[tuple[str, str, str, bool | None]]:
          f"{_f(rms_rt)} / {_f(rms_sim)} µm", f"within {100 * GOALS['realtime_rms']:g} %",
          None if None in (rms_rt, rms_sim) else abs(rms_rt - rms_sim) <= GOALS["realtime_rms"] * rms_sim),
     ]
+
+
+def scaling_headline(table: list) -> list:
+    """The headline rows of the scaling table (benchmarks/bench_scaling.py `scaling_table`):
+    per measured agent count its step median against `GOALS["scaled_step_ms"]`, at 12 and 24
+    agents iterations, stops by the tolerance and the distance to the CMPC against the
+    6-agent goals, and the growth 6 → 24 of CPU per agent and proposal bytes; a count not in
+    the table gives no rows (`bench --quick` has no 24)."""
+    by = {r["agents"]: r for r in table if "error" not in r}
+    out = []
+    for a in sorted(by):
+        r, goal = by[a], GOALS["scaled_step_ms"].get(a)
+        if goal is not None:
+            v = r.get("step_ms_median")
+            out.append((f"{a} agents: step time median (Zenoh)", f"{_f(v)} ms", f"≤ {goal:g} ms",
+                        None if v is None else v <= goal))
+        if a == 6:
+            continue
+        it, conv, off = r.get("iterations_mean"), r.get("converged_fraction"), r.get("off_cmpc_max_pct")
+        out += [(f"{a} agents: iterations per step, mean (Zenoh)", _f(it),
+                 f"≤ {GOALS['iterations_mean']:g}", None if it is None else it <= GOALS["iterations_mean"]),
+                (f"{a} agents: steps stopped by the tolerance (Zenoh)", _f(conv, "{:.3f}"),
+                 f"≥ {GOALS['converged_fraction']:g}",
+                 None if conv is None else conv >= GOALS["converged_fraction"]),
+                (f"{a} agents: max off the CMPC from step 10 (in process)", f"{_f(off)} %",
+                 f"≤ {GOALS['scaled_off_cmpc_pct']:g} %",
+                 None if off is None else off <= GOALS["scaled_off_cmpc_pct"])]
+    if 6 in by and 24 in by:
+        g = GOALS["per_agent_growth"]
+        for key, what in (("agent_cpu_ms_per_step", "CPU per agent per step (Zenoh)"),
+                          ("proposal_bytes_per_agent_iteration",
+                           "proposal bytes per agent per iteration (in process)")):
+            a6, a24 = by[6].get(key), by[24].get(key)
+            ratio = a24 / a6 if a6 and a24 is not None else None
+            out.append((f"{what}, 24 / 6 agents", _f(ratio), f"≤ {g:g}×",
+                        None if ratio is None else ratio <= g))
+    return out
 
 
 def format_markdown(res: dict) -> str:
@@ -721,29 +816,43 @@ def format_markdown(res: dict) -> str:
 
 
 def _scaling_markdown(res: dict, agents: dict) -> list:
-    """bench.md's scaling sections (agents, model size)."""
+    """bench.md's scaling sections: the scaling table and its figure, what changes with the
+    agent count, the model size."""
+    from benchmarks.bench_scaling import scaling_table_markdown
+
     L = ["## Scaling in agents", ""]
     if agents.get("error"):
         L += [f"Failed: {agents['error']}.", ""]
-    L += ["Scenarios paper, paper12, paper24 (each sector split into 1, 2, 4 subsystems of 5 "
-          "actuators); paper12/paper24 also use the finer 32-division mesh. Distributed = "
-          "Zenoh, clock sim, S + 2 role processes (plus the launcher with the Zenoh router); "
-          "in-process = the same numerics in one process.", "",
+    steps = agents.get("steps") or {}
+    counts = ", ".join(str(r["agents"]) for r in agents.get("rows", []))
+    if agents.get("quick"):
+        L += [f"`bench --quick`: {counts} agents only (24 are left out), "
+              f"{steps.get('zenoh')} steps over Zenoh and {steps.get('inproc')} in process "
+              "(the off-CMPC figure over steps 10–11 only): a short check, not the figures of "
+              "the full `bench` (100 and 30 steps, 6, 12 and 24 agents).", ""]
+    L += scaling_table_markdown(res.get("scaling_table") or [])
+    if res.get("scaling_figure"):
+        L += [f"![step time and per-agent CPU against S]({res['scaling_figure']})", ""]
+    elif res.get("scaling_figure_note"):
+        L += [f"Figure not written: {res['scaling_figure_note']}.", ""]
+    L += ["What changes with the agent count: scenarios paper, paper12, paper24 (each sector "
+          "split into 1, 2, 4 subsystems of 5 actuators); paper12/paper24 also use the finer "
+          "32-division mesh.", "",
           "| agents | scenario | DOFs | actuators | obs. points | retained DOFs / agent | "
-          "predicted inputs / agent | steps | step median ms | step p99 ms | iterations | "
-          "in-process step ms |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "predicted inputs / agent |", "|---:|---|---:|---:|---:|---:|---:|"]
     for r in agents.get("rows", []):
         if "error" in r:
             L.append(f"| {r['agents']} | {r.get('scenario')} | error: {r['error'][:120]} "
-                     "| | | | | | | | | |")
+                     "| | | | |")
             continue
         rd, pi = r["retained_dofs_per_agent"], r["predicted_inputs_per_agent"]
         L.append(f"| {r['agents']} | {r['scenario']} | {r['dofs']} | {r['n_inputs']} | "
-                 f"{r['n_obs']} | {rd['min']}–{rd['max']} | {pi['min']}–{pi['max']} | "
-                 f"{r.get('steps')} | {_f(r['step_ms_median'])} | {_f(r.get('step_ms_p99'))} | "
-                 f"{_f(r['iterations_mean'])} | {_f(r['inproc']['step_ms_median'])} |")
-    L += ["", "## Scaling in model size", "",
-          "| divisions | DOFs | retained DOFs / agent | build s | peak MiB | plant step ms | on-line step median ms |",
+                 f"{r['n_obs']} | {rd['min']}–{rd['max']} | {pi['min']}–{pi['max']} |")
+    L += ["", "## Scaling in model size", ""]
+    dofs = res["sections"].get("scaling_dofs", {})
+    if isinstance(dofs, dict) and dofs.get("skipped"):
+        return L + [f"Not measured: {dofs['note']}.", ""]
+    L += ["| divisions | DOFs | retained DOFs / agent | build s | peak MiB | plant step ms | on-line step median ms |",
           "|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["scaling_dofs"]:
         if "error" in r:

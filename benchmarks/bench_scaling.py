@@ -51,6 +51,9 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+# agents -> scenario (scenarios/paper*.toml): one definition, beside the scaling study
+from launcher.experiments.scaling import AGENT_SCENARIOS  # noqa: E402
+
 FULL_DIVISIONS = (8, 16, 24, 34, 48)
 QUICK_DIVISIONS = (8, 12)
 AGENT_COUNTS = (6, 12, 24)                  # the default agent counts
@@ -185,10 +188,6 @@ def run_dofs(quick: bool = False, divisions=None, steps: int | None = None,
 
 # ----------------------------------------------------------------------------- agents
 
-# agents -> scenario: the paper's reflector with each 60° sector split into 1, 2 or 4
-# subsystems of 5 actuators, or 8 of 2 or 3 (scenarios/paper*.toml,
-# `[decomposition] subsystems_per_sector`)
-AGENT_SCENARIOS = {6: "paper", 12: "paper12", 24: "paper24", 48: "paper48"}
 AGENT_STEPS = {"zenoh": (5, 100), "inproc": (3, 30)}     # (quick, full) steps per run
 
 
@@ -209,7 +208,7 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     from launcher.inproc import run_inproc_loop
     from launcher.results import role_cpu
     from launcher.run import execute
-    from launcher.summary import distribution
+    from launcher.summary import distribution, relative_rms_gap
     from launcher.system import build_system, load_run_model
 
     scenario = AGENT_SCENARIOS[agents]
@@ -235,13 +234,11 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     cmpc = run_inproc_loop(build_system(dataclasses.replace(base, steps=inproc_steps,
                                                             controller="cmpc"), model,
                                      cache_dir=cache_dir))
-    rms = np.array([h["rms_m"] for h in nodes["plant"].history])
-    rms_c = np.array([h["rms_m"] for h in cmpc["plant"].history])
-    n = min(rms.size, rms_c.size)
-    off = np.abs(rms[:n] - rms_c[:n]) / rms_c[:n]
+    off = relative_rms_gap([h["rms_m"] for h in nodes["plant"].history],
+                           [h["rms_m"] for h in cmpc["plant"].history], 10)
     cmpc_ms = [r["step_ms"] for r in cmpc["coordinator"].records if r["kind"] == "step"]
     inproc_extra.update(
-        off_cmpc_max_from_step_10=float(off[10:].max()) if n > 10 else None,
+        off_cmpc_max_from_step_10=float(off.max()) if off.size else None,
         cmpc_step_ms_median=float(np.median(cmpc_ms)),
         cmpc_step_ms_p99=float(np.percentile(cmpc_ms, 99)))
     del cmpc
@@ -311,11 +308,14 @@ def _time_combinations() -> list:
 
 def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
     """Per-agent message size and the critical path of an in-process run: proposal bytes per
-    agent per iteration (what one agent sends the coordinator each iteration), and per step the
+    agent per iteration (what one agent sends the coordinator each iteration), the accepted
+    message's bytes (what the coordinator sends every agent each iteration), and per step the
     slowest agent's solve of every iteration plus the coordinator's combinations — what S
     hosts would see, one agent per host."""
     prop = [v for k, v in nodes["published"].items() if k.endswith("/proposal")]
     n_msg, n_bytes = sum(v[0] for v in prop), sum(v[1] for v in prop)
+    acc = [v for k, v in nodes["published"].items() if k.endswith("/accepted")]
+    a_msg, a_bytes = sum(v[0] for v in acc), sum(v[1] for v in acc)
     slowest, coord = {}, {}
     for r in nodes["coordinator"].records:
         if r["kind"] == "iteration" and r.get("solve_ms"):
@@ -325,6 +325,7 @@ def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
     steps = sorted(set(slowest) & set(coord))
     path = [slowest[k] + coord[k] for k in steps]
     return {"proposal_bytes_per_agent_iteration": n_bytes / n_msg if n_msg else None,
+            "accepted_bytes_per_iteration": a_bytes / a_msg if a_msg else None,
             "critical_path_ms_median": float(np.median(path)) if path else None,
             "coordinator_ms_per_step_median": float(np.median([coord[k] for k in steps]))
             if steps else None}
@@ -383,10 +384,182 @@ def run_agents(quick: bool = False, progress=None, run_root=None, counts=None,
     ok = [r for r in rows if r.get("step_ms_median") is not None]
     by = {r["agents"]: r["step_ms_median"] for r in ok}
     return {"available": len(ok) == len(rows), "agent_counts": list(counts),
+            "steps": {"zenoh": z_steps, "inproc": i_steps},
             "actuators_per_agent": {r["agents"]: r.get("actuators_per_agent") for r in rows},
             "scenarios": {a: AGENT_SCENARIOS[a] for a in counts},
             "growth_6_to_24": (by[24] / by[6]) if 6 in by and 24 in by else None,
             "rows": rows}
+
+
+# ------------------------------------------------------------------ the scaling table
+
+#: the scaling table's columns in order, (key, heading); each heading says where its figure is
+#: measured: "Zenoh" the distributed run of `measure_agents` (one OS process per role, clock
+#: sim), "in process" its in-process runs (the same numerics in one process, agents one after
+#: another; the messages are the same encoded bytes), "real time" bench's real-time section
+SCALING_TABLE_COLUMNS = (
+    ("agents", "agents"),
+    ("scenario", "scenario"),
+    ("steps", "steps: Zenoh / in process"),
+    ("step_ms_median", "step median ms (Zenoh)"),
+    ("step_ms_p99", "step p99 ms (Zenoh)"),
+    ("inproc_step_ms_median", "step median ms (in process)"),
+    ("iterations_mean", "iterations per step (Zenoh)"),
+    ("converged_fraction", "stopped by the tolerance (Zenoh)"),
+    ("off_cmpc_max_pct", "max off the CMPC from step 10 % (in process)"),
+    ("cmpc_step_ms", "CMPC step median / p99 ms (in process)"),
+    ("agent_cpu_ms_per_step", "CPU per agent per step ms (Zenoh)"),
+    ("proposal_bytes_per_agent_iteration", "proposal bytes per agent per iteration (in process)"),
+    ("accepted_bytes_per_iteration", "accepted bytes per iteration (in process)"),
+    ("critical_path_ms", "critical path ms per step (in process)"),
+    ("deadline_misses", "real-time deadline misses (Zenoh, clock realtime)"),
+)
+
+#: how each column is measured (bench.md's notes under the table)
+SCALING_TABLE_NOTES = (
+    "Zenoh: `launch.py run --transport zenoh --clock sim` of the scenario, S agents + plant + "
+    "coordinator as OS processes on this machine's cores; step = measurement received → "
+    "command sent (coordinator clock); CPU per agent per step = the agent processes' "
+    "`loop.cpu_s` (all threads, roles/agent-I.json) / steps, their mean.",
+    "In process: the same numerics in one process (`--transport inproc`, agents solved one "
+    "after another), the default DMPC and then the CMPC of the same scenario, seed and steps; "
+    "off the CMPC = max over k ≥ 10 of |RMS_DMPC(k) − RMS_CMPC(k)| / RMS_CMPC(k); message "
+    "bytes = the encoded payloads the in-process bus carried (the bytes Zenoh carries too); "
+    "critical path per step = Σ over its iterations of the slowest agent's solve + the "
+    "coordinator's combinations (what S hosts, one agent each, would wait for), the median "
+    "over steps.",
+    "Real time: bench's real-time section (`--clock realtime`, Ts = 20 ms) runs the 6-agent "
+    "`paper` scenario only; the other counts are not measured in real time (—).",
+)
+
+
+def scaling_table(rows: list, realtime: dict | None = None) -> list:
+    """The scaling table (`SCALING_TABLE_COLUMNS`), one dict per agent count, from
+    `run_agents`' rows; ``realtime`` (bench's real-time section: steps, deadline_misses,
+    available) fills the deadline-miss cell of the 6-agent row, the only count it runs. A cell
+    not measured is None: the Zenoh cells of a row whose Zenoh run was not available (its
+    figures are in-process then, shown in the in-process column only), the off-CMPC cell of
+    runs of ≤ 10 steps. A failed count keeps its ``error``."""
+    table = []
+    for r in rows:
+        out = {key: None for key, _ in SCALING_TABLE_COLUMNS}
+        out.update(agents=r.get("agents"), scenario=r.get("scenario"))
+        if "error" in r:
+            out["error"] = r["error"]
+            table.append(out)
+            continue
+        ip = r.get("inproc", {})
+        zenoh = r.get("transport") == "zenoh"
+        out["steps"] = f"{r.get('steps') if zenoh else '—'} / {ip.get('steps')}"
+        if zenoh:
+            steps = r.get("steps") or 0
+            out.update(step_ms_median=r.get("step_ms_median"), step_ms_p99=r.get("step_ms_p99"),
+                       iterations_mean=r.get("iterations_mean"),
+                       converged_fraction=(r["converged_steps"] / steps
+                                           if steps and r.get("converged_steps") is not None
+                                           else None),
+                       agent_cpu_ms_per_step=r.get("agent_cpu_ms_per_step"))
+        else:
+            out["note"] = r.get("note") or "no Zenoh run"
+        off = ip.get("off_cmpc_max_from_step_10")
+        out.update(inproc_step_ms_median=ip.get("step_ms_median"),
+                   off_cmpc_max_pct=None if off is None else 100.0 * off,
+                   cmpc_step_ms=(None if ip.get("cmpc_step_ms_median") is None else
+                                 (ip["cmpc_step_ms_median"], ip.get("cmpc_step_ms_p99"))),
+                   proposal_bytes_per_agent_iteration=ip.get("proposal_bytes_per_agent_iteration"),
+                   accepted_bytes_per_iteration=ip.get("accepted_bytes_per_iteration"),
+                   critical_path_ms=ip.get("critical_path_ms_median"))
+        rt = realtime or {}
+        if r.get("agents") == 6 and rt.get("available") and rt.get("deadline_misses") is not None:
+            out["deadline_misses"] = (rt["deadline_misses"], rt.get("steps"))
+        table.append(out)
+    return table
+
+
+def _cell(key: str, v) -> str:
+    if v is None:
+        return "—"
+    if key == "cmpc_step_ms":
+        return " / ".join("—" if x is None else f"{x:.2f}" for x in v)
+    if key == "deadline_misses":
+        return f"{v[0]} of {v[1]}"
+    if key == "converged_fraction":
+        return f"{100.0 * v:.0f} %"
+    if key == "off_cmpc_max_pct":
+        return f"{v:.2f}"
+    if key.endswith("bytes_per_agent_iteration") or key.endswith("bytes_per_iteration"):
+        return f"{v:.0f}"
+    if isinstance(v, float):
+        return f"{v:.2f}"
+    return str(v)
+
+
+def scaling_table_markdown(table: list, notes=()) -> list:
+    """The scaling table as markdown lines: the heading row, one row per count (a failed
+    count: its error), then ``notes`` and `SCALING_TABLE_NOTES`."""
+    keys = [k for k, _ in SCALING_TABLE_COLUMNS]
+    L = ["| " + " | ".join(h for _, h in SCALING_TABLE_COLUMNS) + " |",
+         "|" + "|".join("---" if k == "scenario" else "---:" for k in keys) + "|"]
+    for row in table:
+        if "error" in row:
+            L.append(f"| {row['agents']} | {row.get('scenario')} | error: {row['error'][:160]} |"
+                     + " |" * (len(keys) - 3))
+            continue
+        L.append("| " + " | ".join(_cell(k, row.get(k)) for k in keys) + " |")
+    L.append("")
+    for row in table:
+        if row.get("note"):
+            L += [f"{row['agents']} agents: {row['note']}.", ""]
+    for n in (*notes, *SCALING_TABLE_NOTES):
+        L += [n, ""]
+    return L
+
+
+def scaling_figure(table: list, path, ts_ms: float = 20.0):
+    """Step time and per-agent CPU against the agent count S (log–log), one PNG at ``path``:
+    left the step median and p99 over Zenoh, the in-process step median and the critical
+    path, with one sampling period Ts; right the CPU per agent per step over Zenoh. Rows
+    without a figure are left out of its curve; returns the path."""
+    from launcher.figures import pyplot, save
+
+    plt = pyplot()
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    rows = [r for r in table if "error" not in r]
+    s = [r["agents"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10.0, 4.0))
+
+    def curve(ax, key, label, **kw):
+        pts = [(r["agents"], r[key]) for r in rows if r.get(key) is not None]
+        if pts:
+            x, y = zip(*pts)
+            ax.plot(x, y, marker="o", label=label, **kw)
+
+    curve(a, "step_ms_median", "step median (Zenoh)", lw=1.6)
+    curve(a, "step_ms_p99", "step p99 (Zenoh)", lw=1.0, ls="--")
+    curve(a, "inproc_step_ms_median", "step median (in process)", lw=1.2)
+    curve(a, "critical_path_ms", "critical path (in process)", lw=1.2, ls=":")
+    a.axhline(ts_ms, color="0.3", lw=1.0, ls="-.", label=f"Ts = {ts_ms:g} ms")
+    a.set_ylabel("ms per step")
+    a.set_title("Step time against the agent count", fontsize=10.5)
+    curve(b, "agent_cpu_ms_per_step", "CPU per agent per step (Zenoh)", lw=1.6, color="C4")
+    b.set_ylabel("CPU ms per agent per step")
+    b.set_title("On-line CPU of one agent", fontsize=10.5)
+    for ax in (a, b):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xticks(s or [6, 12, 24])
+        ax.set_xticklabels([str(v) for v in (s or [6, 12, 24])])
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("agents S")
+        ax.grid(alpha=0.3, which="both")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save(fig, path)
 
 
 def main(argv=None) -> int:

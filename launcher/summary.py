@@ -119,6 +119,17 @@ def recovery_steps(rms, reference, k0: int, band: float = 0.05, window: int = 5)
     return 0 if outside.size == 0 else int(outside[-1] + 1)
 
 
+def relative_rms_gap(rms, rms_ref, from_step: int = 10) -> np.ndarray:
+    """|rms(k) − rms_ref(k)| / rms_ref(k) for from_step ≤ k < min(len(rms), len(rms_ref))
+    (a fraction; empty when one history is that short): how far a run's RMS history (K+1,) is
+    from a reference run's, e.g. the DMPC's from the CMPC's of the same scenario and seed."""
+    a, b = np.asarray(rms, dtype=float), np.asarray(rms_ref, dtype=float)
+    n = min(a.size, b.size)
+    if n <= from_step:
+        return np.empty(0)
+    return np.abs(a[from_step:n] - b[from_step:n]) / b[from_step:n]
+
+
 def plant_report(cfg, model, plant_model) -> dict | None:
     """The summary's ``plant``: how the plant differed from the controllers' model (the
     mismatch, each actuator's authority factor, the disturbance) and that plant's

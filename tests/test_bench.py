@@ -4,6 +4,7 @@ sane values. No timing assertions: speed is what bench measures, not what tests 
 from __future__ import annotations
 
 import copy
+import importlib.util
 import json
 import math
 import os
@@ -17,6 +18,9 @@ from benchmarks.bench_solver import library_available
 from benchmarks.bench import REQUIRED_KEYS, format_markdown, solver_ratio, step_breakdown
 
 REPO = Path(__file__).resolve().parents[1]
+# the scaling figure needs matplotlib, an optional dependency (extras plot, dev)
+needs_matplotlib = pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None,
+                                      reason="matplotlib is not installed")
 
 
 def _records():
@@ -120,9 +124,27 @@ def test_bench_quick_writes_every_key(tmp_path):
         assert _finite_pos(res["solver_speed_ratio_vs_library"])
 
     # --quick leaves the wider sections out, and says so (`bench` runs them)
-    assert res["scaling_agents"] == [] and res["scaling_dofs"] == []
-    for name in ("tls", "hosts", "scaling_agents", "scaling_dofs"):
+    assert res["scaling_dofs"] == []
+    for name in ("tls", "hosts", "scaling_dofs"):
         assert res["sections"][name]["skipped"] is True, name
+    # ... and measures the scaling in agents at 6 and 12 (few steps): the scaling table
+    from benchmarks.bench_scaling import SCALING_TABLE_COLUMNS
+
+    table = {r["agents"]: r for r in res["scaling_table"]}
+    assert set(table) == {6, 12}, res["sections"]["scaling_agents"]
+    for a, r in table.items():
+        assert "error" not in r, r
+        assert r["steps"] == "5 / 12"
+        assert _finite_pos(r["step_ms_median"]) and r["step_ms_p99"] >= r["step_ms_median"]
+        assert 1.0 <= r["iterations_mean"] <= 15.0 and 0.0 <= r["converged_fraction"] <= 1.0
+        assert 0.0 <= r["off_cmpc_max_pct"] < 100.0           # steps 10–11 of the 12 in process
+        for k in ("agent_cpu_ms_per_step", "proposal_bytes_per_agent_iteration",
+                  "accepted_bytes_per_iteration", "critical_path_ms", "inproc_step_ms_median"):
+            assert _finite_pos(r[k]), (a, k)
+    assert table[6]["deadline_misses"] == [res["realtime"]["deadline_misses"], 50]   # (JSON)
+    assert table[12]["deadline_misses"] is None                # real time runs 6 agents only
+    assert res["scaling_figure"] == "scaling.png"
+    assert (out / "scaling.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| figure | measured | goal | met |" in proc.stdout          # the table, printed
     assert "step time median" in proc.stdout and str(out / "bench.md") in proc.stdout
 
@@ -139,7 +161,9 @@ def test_bench_quick_writes_every_key(tmp_path):
     for text in ("| figure | measured | goal | met |", "≤ 8.2 ms", "< 20 ms", "≤ 1.5", "≥ 1",
                  "steps stopped by the tolerance", "settling step",
                  "≤ 2×", "deadline misses", "against the same run in sim",
-                 "## Scaling", "Not measured: not in --quick"):
+                 "## Scaling", "Not measured: not in --quick",
+                 "| " + " | ".join(h for _, h in SCALING_TABLE_COLUMNS) + " |",
+                 "(24 are left out)", "](scaling.png)"):
         assert text in md, text
     # the real-time rows judge the goals: 1.5 % off the sim's RMS, 1.5 iterations off, is "no"
     off = copy.deepcopy(res)
@@ -219,3 +243,113 @@ def test_agent_scaling_in_process_only_with_a_kept_cache(tmp_path):
     assert row["step_ms_median"] == row["inproc"]["step_ms_median"]
     assert res["actuators_per_agent"] == {6: [5]} and res["scenarios"] == {6: "paper"}
     assert any(cache.iterdir())                      # the offline matrices stay for the next run
+
+
+def _scaling_rows():
+    """Three agent counts as `bench_scaling.run_agents` gives them: 6 over Zenoh, 12 whose Zenoh
+    run was not available (its figures in process), 24 failed."""
+    inproc = {"steps": 30, "step_ms_median": 4.0, "step_ms_p99": 9.0, "iterations_mean": 1.2,
+              "converged_fraction": 1.0, "off_cmpc_max_from_step_10": 0.0004,
+              "cmpc_step_ms_median": 3.0, "cmpc_step_ms_p99": 7.5,
+              "proposal_bytes_per_agent_iteration": 1475.0, "accepted_bytes_per_iteration": 900.0,
+              "critical_path_ms_median": 2.5}
+    six = {"agents": 6, "scenario": "paper", "transport": "zenoh", "steps": 100,
+           "step_ms_median": 5.5, "step_ms_p99": 12.0, "iterations_mean": 1.14,
+           "converged_steps": 97, "agent_cpu_ms_per_step": 3.25, "inproc": inproc}
+    twelve = {"agents": 12, "scenario": "paper12", "transport": "inproc",
+              "step_ms_median": 30.0, "step_ms_p99": 40.0, "iterations_mean": 2.4,
+              "note": "Zenoh run not available (no zenoh): in-process figures",
+              "inproc": dict(inproc, steps=30, off_cmpc_max_from_step_10=None)}
+    return [six, twelve, {"agents": 24, "scenario": "paper24", "step_ms_median": None,
+                          "error": "24 agents: child timed out after 900 s"}]
+
+
+def test_scaling_table_labels_where_each_figure_is_measured():
+    from benchmarks.bench_scaling import (SCALING_TABLE_COLUMNS, scaling_table,
+                                          scaling_table_markdown)
+
+    rt = {"available": True, "steps": 1000, "deadline_misses": 3}
+    t = {r["agents"]: r for r in scaling_table(_scaling_rows(), rt)}
+    keys = [k for k, _ in SCALING_TABLE_COLUMNS]
+    for k, heading in SCALING_TABLE_COLUMNS:          # every figure says where it was measured
+        assert k in ("agents", "scenario", "steps") or "(Zenoh" in heading or "(in process)" in heading, heading
+    for k in ("step_ms_median", "step_ms_p99", "iterations_mean", "converged_fraction",
+              "off_cmpc_max_pct", "agent_cpu_ms_per_step", "proposal_bytes_per_agent_iteration",
+              "critical_path_ms", "deadline_misses"):
+        assert k in keys, k
+    six = t[6]
+    assert set(keys) <= set(six) and six["steps"] == "100 / 30"
+    assert six["converged_fraction"] == pytest.approx(0.97, abs=1e-12)       # 97 of 100 steps
+    assert six["off_cmpc_max_pct"] == pytest.approx(0.04, abs=1e-12)        # a fraction → %
+    assert six["deadline_misses"] == (3, 1000)          # the real-time section runs 6 agents
+    assert six["cmpc_step_ms"] == (3.0, 7.5) and six["agent_cpu_ms_per_step"] == 3.25
+    # no Zenoh run: its Zenoh cells are empty, not filled with the in-process figures
+    twelve = t[12]
+    for k in ("step_ms_median", "step_ms_p99", "iterations_mean", "converged_fraction",
+              "agent_cpu_ms_per_step", "deadline_misses", "off_cmpc_max_pct"):
+        assert twelve[k] is None, k
+    assert twelve["inproc_step_ms_median"] == 4.0 and twelve["steps"] == "— / 30"
+    assert "error" in t[24] and t[24]["step_ms_median"] is None
+
+    md = scaling_table_markdown(list(t.values()))
+    assert md[0] == "| " + " | ".join(h for _, h in SCALING_TABLE_COLUMNS) + " |"
+    row6 = next(line for line in md if line.startswith("| 6 | paper |"))
+    assert row6.count("|") == len(keys) + 1
+    assert "| 97 % |" in row6 and "| 0.04 |" in row6 and "| 3 of 1000 |" in row6
+    assert "| 1475 |" in row6 and "| 3.00 / 7.50 |" in row6
+    row12 = next(line for line in md if line.startswith("| 12 | paper12 |"))
+    assert row12.startswith("| 12 | paper12 | — / 30 | — | — | 4.00 | — | — | — |")
+    assert any(line.startswith("| 24 | paper24 | error: 24 agents: child timed out") for line in md)
+    assert any(line.startswith("12 agents: Zenoh run not available") for line in md)
+    assert any("loop.cpu_s" in line for line in md)            # the notes say how
+
+
+@needs_matplotlib
+def test_scaling_figure_is_a_png(tmp_path):
+    from benchmarks.bench_scaling import scaling_figure, scaling_table
+
+    path = scaling_figure(scaling_table(_scaling_rows()), tmp_path / "scaling.png")
+    assert path == tmp_path / "scaling.png"
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_quick_scaling_section_says_what_it_left_out():
+    from benchmarks.bench import QUICK_AGENT_COUNTS, QUICK_AGENT_STEPS, _scaling_markdown
+    from benchmarks.bench_scaling import scaling_table
+
+    rows = [r for r in _scaling_rows() if r["agents"] in QUICK_AGENT_COUNTS]
+    for r in rows:
+        r.update(dofs=2430, n_inputs=30, n_obs=100,
+                 retained_dofs_per_agent={"min": 300, "max": 300},
+                 predicted_inputs_per_agent={"min": 30, "max": 30})
+    agents = {"quick": True, "rows": rows,
+              "steps": {"zenoh": QUICK_AGENT_STEPS[0], "inproc": QUICK_AGENT_STEPS[1]}}
+    res = {"scaling_table": scaling_table(rows), "scaling_figure": "scaling.png",
+           "scaling_dofs": [], "sections": {"scaling_dofs": {"skipped": True, "note": "not in --quick"}}}
+    md = "\n".join(_scaling_markdown(res, agents))
+    assert "`bench --quick`: 6, 12 agents only (24 are left out), 5 steps over Zenoh and 12 in process" in md
+    assert "![step time and per-agent CPU against S](scaling.png)" in md
+    assert "## Scaling in model size\n\nNot measured: not in --quick." in md
+    assert 24 not in QUICK_AGENT_COUNTS and QUICK_AGENT_STEPS[1] > 10   # off-CMPC has a step ≥ 10
+
+
+def test_scaling_headline_judges_the_scaling_goals():
+    from benchmarks.bench import GOALS, scaling_headline
+    from benchmarks.bench_scaling import scaling_table
+
+    rows = _scaling_rows()[:1]
+    big = copy.deepcopy(rows[0])
+    big.update(agents=24, scenario="paper24", step_ms_median=25.0, iterations_mean=2.9,
+               converged_steps=99, agent_cpu_ms_per_step=3.25 * 1.6)
+    big["inproc"].update(off_cmpc_max_from_step_10=0.012, proposal_bytes_per_agent_iteration=1475.0)
+    met = {f: (m, ok) for f, m, _, ok in scaling_headline(scaling_table(rows + [big]))}
+    assert met["6 agents: step time median (Zenoh)"] == ("5.50 ms", False)      # goal 4 ms
+    assert met["24 agents: step time median (Zenoh)"][1] is False               # 25 > 20 ms
+    assert met["24 agents: iterations per step, mean (Zenoh)"] == ("2.90", True)
+    assert met["24 agents: steps stopped by the tolerance (Zenoh)"] == ("0.990", True)
+    assert met["24 agents: max off the CMPC from step 10 (in process)"] == ("1.20 %", False)
+    assert met["CPU per agent per step (Zenoh), 24 / 6 agents"] == ("1.60", False)
+    assert met["proposal bytes per agent per iteration (in process), 24 / 6 agents"] == ("1.00", True)
+    assert GOALS["scaled_step_ms"] == {6: 4.0, 12: 12.0, 24: 20.0}
+    # a count not measured (bench --quick: no 24) gives no rows, the 6-agent one stays
+    assert [f for f, *_ in scaling_headline(scaling_table(rows))] == ["6 agents: step time median (Zenoh)"]

@@ -32,17 +32,18 @@ def model():
 
 @pytest.fixture(scope="module")
 def short(model, tmp_path_factory):
-    """`all` with 5 steps per closed loop, exact state, no noise, 20 offline iterations."""
+    """`all` with 5 steps per closed loop, exact state, no noise, 20 offline iterations, the
+    scaling study at 6 agents only (12 and 24: test_scaling_study_at_12_and_24_agents)."""
     out = tmp_path_factory.mktemp("experiments")
     opt = Options(out=out, steps=5, estimator="truth", noise=0.0, coop_iterations=20,
-                  mismatch_cases=("combined",))
+                  mismatch_cases=("combined",), scaling_agents=(6,))
     results = run_experiments(["all"], opt, model=model)
     return out, {r.name: r for r in results}
 
 
 ROWS = {"table3": 3, "table4": 10, "robustness": 6, "table5": 6, "table6": 5, "fig7": 5,
         "fig8": 30, "fig9": 9,
-        "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 6}
+        "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 6, "scaling": 2}
 
 
 @needs_matplotlib
@@ -171,3 +172,59 @@ def test_cli_writes_table3(tmp_path):
 def test_unknown_experiment_is_a_clear_error(model, tmp_path):
     with pytest.raises(ExperimentError, match="unknown experiment 'table7'"):
         run_experiments(["table7"], Options(out=tmp_path), model=model)
+
+
+def test_relative_rms_gap_from_a_step():
+    from launcher.summary import relative_rms_gap
+
+    a, ref = np.r_[9.0, 8.0, 2.2, 1.98, 2.0], np.r_[1.0, 1.0, 2.0, 2.0, 2.0, 2.0]
+    np.testing.assert_allclose(relative_rms_gap(a, ref, 2), [0.1, 0.01, 0.0], rtol=1e-12)
+    assert relative_rms_gap(a, ref, 5).size == 0 and relative_rms_gap(a, ref, 9).size == 0
+
+
+@needs_matplotlib
+def test_scaling_study_compares_the_dmpc_with_the_cmpc(model, tmp_path):
+    """At 6 agents, 14 steps (Kalman, DIC noise): one DMPC and one CMPC row; the off-CMPC
+    figures are those of the two runs' RMS histories from step 10; the DMPC stays within
+    1 % of the CMPC (docs/performance.md: 0.04 % over 60 steps)."""
+    from launcher.experiments.scaling import FROM_STEP, exp_scaling
+    from launcher.summary import relative_rms_gap
+
+    opt = Options(out=tmp_path, steps=14, scaling_agents=(6,))
+    res = exp_scaling(model, opt)
+    dmpc, cmpc = res.rows
+    assert (dmpc["case"], cmpc["case"]) == ("DMPC, 6 agents", "CMPC (paper)")
+    assert dmpc["steps"] == cmpc["steps"] == 14 and dmpc["scenario"] == "paper"
+    runs = {run.cfg.controller: run for _, run in opt.runs.items()}
+    gap = relative_rms_gap(runs["dmpc"].traj["rms_m"], runs["cmpc"].traj["rms_m"], FROM_STEP)
+    assert gap.size == 15 - FROM_STEP                           # rows 10..14 of 15
+    assert dmpc["off_cmpc_max_pct"] == pytest.approx(100 * gap.max(), rel=1e-12)
+    assert dmpc["off_cmpc_mean_pct"] == pytest.approx(100 * gap.mean(), rel=1e-12)
+    assert 0.0 <= dmpc["off_cmpc_max_pct"] <= 1.0
+    assert cmpc["iterations_mean"] == 1.0 and cmpc["off_cmpc_max_pct"] is None
+    assert 1.0 <= dmpc["iterations_mean"] <= 15 and 0.0 <= dmpc["converged_fraction"] <= 1.0
+    assert dmpc["final_rms_um"] == pytest.approx(1e6 * runs["dmpc"].traj["rms_m"][-1], rel=1e-12)
+    assert res.figures[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert res.findings[0].startswith("6 agents (paper): ")
+    # --steps above the study's 60 are cut to 60 (a 24-agent step takes ~1 s in one process)
+    from launcher.experiments.scaling import SCALING_STEPS, scaling_steps
+    assert scaling_steps(Options(out=tmp_path)) == SCALING_STEPS == 60
+    assert scaling_steps(Options(out=tmp_path, steps=7)) == 7
+
+
+@pytest.mark.slow
+@needs_matplotlib
+def test_scaling_study_at_12_and_24_agents(model, tmp_path):
+    """The study's other scenarios: each count's model is its own (paper12, paper24: 60 and
+    120 actuators), 12 steps each; the DMPC ends within 1 % of its CMPC at step 11."""
+    from launcher.experiments.scaling import exp_scaling
+
+    opt = Options(out=tmp_path, steps=12, scaling_agents=(12, 24))
+    res = exp_scaling(model, opt)
+    assert [(r["case"], r["scenario"]) for r in res.rows] == [
+        ("DMPC, 12 agents", "paper12"), ("CMPC (paper12)", "paper12"),
+        ("DMPC, 24 agents", "paper24"), ("CMPC (paper24)", "paper24")]
+    for r in res.rows[::2]:
+        assert r["steps"] == 12 and 1.0 <= r["iterations_mean"] <= 15
+        assert 0.0 <= r["off_cmpc_max_pct"] <= 1.0, r
+    assert len(res.findings) == 2

@@ -12,6 +12,9 @@ A registry `EXPERIMENTS` maps a name to a function ``(model, options) -> Experim
     fig10   interaction modes all / neighbors / none beside CMPC (Fig. 10)
     moves   the paper's literal T = Ts with free moves against held blocks (docs/design.md section 5)
     cooperative  local vs cooperative cost and ω: iterations to reach the CMPC cost (beyond the paper)
+    dynamics  settling, first-second mean, iterations of each controller (beyond the paper)
+    robustness  the default DMPC on mismatched plants and under disturbances (beyond the paper)
+    scaling  the default DMPC beside the CMPC at 6, 12, 24 agents: RMS histories, iterations
     all     everything, plus REPORT.md
 
 Each result has rows (one per case) whose columns put the paper's value beside ours
@@ -42,6 +45,7 @@ from launcher.experiments.fig9 import exp_fig9
 from launcher.experiments.fig10 import exp_fig10
 from launcher.experiments.moves import exp_moves
 from launcher.experiments.robustness import exp_robustness
+from launcher.experiments.scaling import exp_scaling
 from launcher.experiments.report import result_markdown, write_report, write_result
 from launcher.experiments.study import (ExperimentError, ExperimentResult, Options, command_line,
                                         static_limit)
@@ -55,13 +59,13 @@ __all__ = ["EXPERIMENTS", "NAMES", "ExperimentError", "ExperimentResult", "Optio
            "cooperative_iteration_study", "experiment", "result_markdown", "run_experiments",
            "static_limit", "write_report", "write_result", "exp_table3", "exp_table4",
            "exp_table5", "exp_table6", "exp_fig7", "exp_fig8", "exp_fig9", "exp_fig10",
-           "exp_moves", "exp_cooperative", "exp_dynamics", "exp_robustness"]
+           "exp_moves", "exp_cooperative", "exp_dynamics", "exp_robustness", "exp_scaling"]
 
 EXPERIMENTS = {
     "table3": exp_table3, "table4": exp_table4, "table5": exp_table5, "table6": exp_table6,
     "fig7": exp_fig7, "fig8": exp_fig8, "fig9": exp_fig9, "fig10": exp_fig10,
     "moves": exp_moves, "cooperative": exp_cooperative, "dynamics": exp_dynamics,
-    "robustness": exp_robustness,
+    "robustness": exp_robustness, "scaling": exp_scaling,
 }
 NAMES = tuple(EXPERIMENTS) + ("all",)
 

@@ -38,7 +38,7 @@ class Options:
     ``command`` the command line that asked for them (REPORT.md's first line);
     ``mismatch_cases`` the names of plant/mismatch.py `STANDARD_MISMATCHES` that the robustness
     study and Table IV's perturbed rows run (None: robustness all of them, Table IV its own
-    two)."""
+    two); ``scaling_agents`` the agent counts of the scaling study (of 6, 12, 24)."""
 
     out: Path
     steps: int | None = None
@@ -50,6 +50,7 @@ class Options:
     coop_iterations: int = 300
     command: str | None = None
     mismatch_cases: tuple | None = None
+    scaling_agents: tuple = (6, 12, 24)
     load: tuple = field(default_factory=os.getloadavg)
     runs: RunCache = field(default_factory=RunCache)
 
