@@ -34,6 +34,8 @@ SCALING_STEPS = 60
 FROM_STEP = 10
 #: the goals the study is read against (issue goals for paper12 / paper24, docs/performance.md)
 GOAL_ITERATIONS, GOAL_CONVERGED, GOAL_OFF_PCT = 3.0, 0.95, 1.0
+#: the figure's lower limit of the distance to the CMPC [%] (steps where the two are equal)
+GAP_FLOOR_PCT = 1e-4
 
 COLUMNS = ["case", "agents", "scenario", "steps", "iterations_mean", "iterations_max",
            "converged_fraction", "final_rms_um", "off_cmpc_max_pct", "off_cmpc_mean_pct",
@@ -90,7 +92,8 @@ def exp_scaling(model, opt: Options) -> ExperimentResult:
     transport = "one process (`--transport inproc`)" if opt.transport == "inproc" \
         else f"`--transport {opt.transport}`"
     return ExperimentResult(
-        "scaling", "Scaling in agents: DMPC and CMPC at 6, 12, 24 agents",
+        "scaling", "Scaling in agents: DMPC and CMPC at "
+        + ", ".join(str(a) for a in opt.scaling_agents) + " agents",
         "beyond the paper", COLUMNS, rows,
         notes=[f"Scenarios {', '.join(AGENT_SCENARIOS[a] for a in opt.scaling_agents)} "
                "(the paper's reflector, each sector split into 1, 2 or 4 subsystems of 5 "
@@ -120,7 +123,7 @@ def scaling_figure(runs, path):
         a.plot(tc, rms_c * UM, color=col, lw=1.0, ls="--", label=f"CMPC, {agents}-agent scenario")
         k = min(rms.size, rms_c.size)
         gap = np.abs(rms[:k] - rms_c[:k]) / rms_c[:k]
-        b.semilogy(t[:k], np.maximum(100.0 * gap, 1e-6), color=col, lw=1.2,
+        b.semilogy(t[:k], np.maximum(100.0 * gap, GAP_FLOOR_PCT), color=col, lw=1.2,
                    label=f"{agents} agents")
         st = dmpc.steps()
         ts = float(t[1] - t[0]) if t.size > 1 else 1.0
@@ -131,15 +134,19 @@ def scaling_figure(runs, path):
         if t.size > FROM_STEP:
             b.axvline(t[FROM_STEP], color="0.5", lw=0.8, ls=":", label=f"step {FROM_STEP}")
     b.axhline(GOAL_OFF_PCT, color="C3", lw=1.0, ls="--", label=f"{GOAL_OFF_PCT:g} %")
+    b.set_ylim(bottom=GAP_FLOOR_PCT)
+    top = max((s["iterations"] for _, d, _ in runs for s in d.steps()), default=1)
+    c.set_ylim(0, 1.45 * top + 0.5)                 # the legend above the curves
     a.set_ylabel("RMS residual [µm]")
     a.set_yscale("log")
-    a.set_title("DMPC (default) and CMPC at 6, 12, 24 agents", fontsize=10.5)
+    a.set_title("DMPC (default, solid) and CMPC (dashed) at "
+                + ", ".join(str(agents) for agents, _, _ in runs) + " agents", fontsize=10.5)
     b.set_ylabel("DMPC off the CMPC [%]")
     c.set_ylabel("DMPC iterations per step")
     c.set_xlabel("time [s]")
     for ax in (a, b, c):
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7.5, loc="upper right", ncol=2 if ax is a else 1)
+        ax.legend(fontsize=7.5, loc="upper right", ncol=2 if ax is a else 3 if ax is c else 1)
     fig.tight_layout()
     return figures.save(fig, path)
 
@@ -156,7 +163,7 @@ def findings(rows: list) -> list:
             f"{r['agents']} agents ({r['scenario']}): {r['iterations_mean']:.2f} iterations per "
             f"step (max {r['iterations_max']}), {100 * r['converged_fraction']:.0f} % of the "
             f"{r['steps']} steps stopped by the tolerance; "
-            + (f"the RMS is at most {off:.2f} % (mean {r['off_cmpc_mean_pct']:.2f} %) off the "
+            + (f"the RMS is at most {off:.3g} % (mean {r['off_cmpc_mean_pct']:.3g} %) off the "
                f"CMPC's from step {FROM_STEP}" if off is not None
                else f"too few steps to compare from step {FROM_STEP}")
             + (f": within the goals (≤ {GOAL_ITERATIONS:g} iterations, ≥ "
