@@ -137,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         argv = ["run", *argv]                 # the main job, and its options
     args = parser.parse_args(argv)
     args.prog = PROG                          # the handlers' messages name the program
+    if args.handler == "launcher.run:run":
+        from launcher import role_server         # (its process imports meanwhile; a run on
+        role_server.start_early()                # Zenoh forks its roles from it)
     from bus_schemas.zenoh_transport import BusConfigError
     from launcher.config import ConfigError
     from plant.model import ModelFormatError

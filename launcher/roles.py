@@ -381,10 +381,39 @@ def _open_behind_hub(opts) -> Transport:
     return own
 
 
+@dataclasses.dataclass(frozen=True)
+class Preloaded:
+    """A run's offline objects built before this process was forked from the role server
+    (launcher/role_server.py): for the run of ``cfg`` with the offline cache ``cache_dir``."""
+
+    cfg: RunConfig
+    cache_dir: str
+    system: object
+
+
+#: `Preloaded`, in a role forked from the role server after it loaded the run; else None
+PRELOADED: Preloaded | None = None
+
+
 def _system(cfg, args):
+    """The run's offline objects: the role server's when this role was forked from it for
+    this very run (`PRELOADED`), else built from the offline cache."""
     from launcher.system import build_system
 
+    pre = PRELOADED
+    if pre is not None and pre.cfg == cfg and pre.cache_dir == args.offline_cache:
+        log.info("%s: offline objects from the role server (loaded once for the run from %s)",
+                 args.role, pre.cache_dir)
+        return pre.system
     return build_system(cfg, cache_dir=args.offline_cache, cached_models=True)
+
+
+def _offline_counts() -> dict:
+    """What this process's offline set-up did (`launcher.system.OFFLINE_COUNTS`), for its
+    result file."""
+    from launcher.system import OFFLINE_COUNTS
+
+    return dict(OFFLINE_COUNTS)
 
 
 def _role_entry(fn):
@@ -529,7 +558,8 @@ def plant_main(args) -> int:
             "deadline_misses": node.deadline_misses,
             "command_latency_ms": [1e3 * s for s in node.command_latency_s],
             "events": node.events, "never_joined": never_joined,
-            "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS)})),
+            "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS),
+            "offline": _offline_counts()})),
             (out, lambda f: np.savez(f, **traj))])
     node.close()
     transport.close()
@@ -597,7 +627,8 @@ def coordinator_main(args) -> int:
     _write_json(_out_path(args, "coordinator.json"), {
         "why": why, "records": node.records, "events": node.events,
         "rejected": node.rejects.counts, "never_joined": never_joined,
-        "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS)})
+        "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS),
+        "offline": _offline_counts()})
     node.close()
     transport.close()
     return 0 if why == "done" else 1
@@ -644,7 +675,7 @@ def agent_main(args) -> int:
     _write_json(_out_path(args, f"agent-{args.id}.json"), {
         "why": why, "proposals": node.proposals_sent, "failed_solves": node.failed_solves,
         "rejected": node.rejects.counts, "error": LOOP_STATS.get("error"),
-        "loop": dict(LOOP_STATS)})
+        "loop": dict(LOOP_STATS), "offline": _offline_counts()})
     node.close()
     transport.close()
     return 0 if why == "done" else 1

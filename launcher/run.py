@@ -81,9 +81,11 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
         return run_zenoh(cfg, run_dir or default_run_dir(), bus or BusOptions(), model=model,
                          progress=progress, on_item=on_item, insecure=insecure,
                          on_phase=on_phase)
+    from launcher import role_server
     from launcher.system import load_run_model
     from plant.statics import bounded_least_squares
 
+    role_server.discard_early()               # (no role processes to fork)
     if model is None:
         say(f"building the FE model ({cfg.scenario})")
         model = load_run_model(cfg)

@@ -7,6 +7,7 @@ coincide (top-level condensed models with interaction ``all``) is done once.
 """
 from __future__ import annotations
 
+import collections
 import functools
 import hashlib
 import inspect
@@ -84,7 +85,9 @@ class System:
             cached = self._load_cached(self._cache_file("mpc", rm, *weights))
             if cached is not None:
                 self._shared[ckey] = cached
+                OFFLINE_COUNTS["cost_loaded"] += 1
         if ckey not in self._shared:
+            OFFLINE_COUNTS["cost_built"] += 1
             if key not in self._shared:
                 s = self.settings
                 self._shared[key] = prediction_matrices(rm.M, rm.C, rm.K, rm.D, rm.obs_local,
@@ -107,8 +110,11 @@ class System:
             cached = self._load_cached(self._cache_file("kalman", rm))
             if cached is not None:
                 self._shared[key] = cached
+                OFFLINE_COUNTS["kalman_loaded"] += 1
         if key not in self._shared:
             from controllers.estimator import default_kalman
+
+            OFFLINE_COUNTS["kalman_built"] += 1
 
             # the estimator models the plant's own integrator (plant/newmark.py): its period
             # map is then exact for the reduced model, and the dissipative rule's decaying
@@ -290,6 +296,12 @@ def make_run_plant(cfg: RunConfig, plant_model: ReflectorModel) -> PlantModel:
 
 
 log = logging.getLogger(__name__)
+
+#: What this process's offline set-up did, by kind: ``system`` (`build_system` calls), and
+#: ``<what>_loaded`` / ``<what>_built`` for the FE model (``model``), the agents' prediction
+#: models (``reduced``), cost matrices (``cost``) and estimators (``kalman``). A role reports it
+#: in its result file (launcher/roles.py): a role forked from the role server does none of it.
+OFFLINE_COUNTS: collections.Counter = collections.Counter()
 
 CACHE_ENV = "REFLECTOR_CACHE_DIR"
 #: the packages whose code computes the cached matrices (`code_digest`)
@@ -605,10 +617,13 @@ def load_run_model(cfg: RunConfig, cache_dir=None) -> ReflectorModel:
     d = model_cache_dir(cfg.scenario, cache_dir)
     if (d / "model.json").is_file():
         try:
-            return load_model(d)
+            model = load_model(d)
+            OFFLINE_COUNTS["model_loaded"] += 1
+            return model
         except (ModelFormatError, OSError, ValueError) as e:
             log.warning("offline cache: %s is unusable (%s); rebuilding it", d.name, e)
     model = load_source_model(cfg.scenario)
+    OFFLINE_COUNTS["model_built"] += 1
     tmp = d.with_name(f"{d.name}.{os.getpid()}.tmp")
     try:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -635,6 +650,7 @@ def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
     """Build the run's offline objects for an MPC controller (dmpc or cmpc).
     ``cached_models`` (a role process, with ``cache_dir``): each agent's prediction model is
     loaded from the cache where the launcher stored it (`System.warm_cache`), built if not."""
+    OFFLINE_COUNTS["system"] += 1
     model = load_run_model(cfg, cache_dir) if model is None else model
     tree = DecompositionTree.from_model(model)
     settings = mpc_settings(cfg, model)
@@ -662,7 +678,8 @@ def build_system(cfg: RunConfig, model: ReflectorModel | None = None,
         build = reduced._build
 
         def load_or_build(i):
-            entry = system._model_entry(i)
-            return entry.load() or build(i)
+            loaded = system._model_entry(i).load()
+            OFFLINE_COUNTS["reduced_loaded" if loaded else "reduced_built"] += 1
+            return loaded or build(i)
         reduced._build = load_or_build
     return system

@@ -30,6 +30,7 @@ from launcher.results import write_text_atomic
 from launcher.summary import collect_summary, distribution, plant_report
 from launcher.config import write_run_config
 from launcher.roles import ready_timeout
+from launcher import role_server
 from launcher.prog import PROG
 
 LAUNCH_PY = Path(__file__).resolve().parent.parent / "launch.py"
@@ -46,18 +47,25 @@ def free_loopback_port() -> int:
 
 
 class Children:
-    """The spawned role processes, by name; all are stopped by `stop_all`."""
+    """The spawned role processes, by name; all are stopped by `stop_all`. Each is forked
+    from ``server`` (launcher/role_server.py) when it can serve, else started with
+    subprocess; either way its own process, the launcher's child, logging to
+    ``log_dir/<name>.log``."""
 
-    def __init__(self, log_dir: Path):
+    def __init__(self, log_dir: Path, server=None):
         self.log_dir = log_dir
+        self.server = server
         self.procs: dict = {}
         self._logs = []
 
-    def spawn(self, name: str, argv: list) -> subprocess.Popen:
-        log = open(self.log_dir / f"{name}.log", "ab")
-        self._logs.append(log)
-        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
+    def spawn(self, name: str, argv: list):
+        path = self.log_dir / f"{name}.log"
+        proc = self.server.spawn(argv[2:], path) if self.server is not None else None
+        if proc is None:                  # ([python, launch.py, role, ...])
+            log = open(path, "ab")
+            self._logs.append(log)
+            proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL)
         self.procs[name] = proc
         return proc
 
@@ -88,44 +96,6 @@ class Children:
                 p.wait(timeout=5)
         for log in self._logs:
             log.close()
-
-
-#: what `_start_kernel_loader`'s process runs: the coordinator's numba kernels (compiled on a
-#: machine's first run, ~10 s on a quiet 2-core host; loaded from numba's cache otherwise)
-KERNEL_LOADER = "from coordinator.iteration import _load_kernels; _load_kernels()"
-
-
-def _start_kernel_loader(cfg, log_dir: Path):
-    """A process that compiles (or loads) the coordinator's kernels while the launcher builds
-    the offline matrices on its one core, so the coordinator finds them in numba's cache
-    instead of compiling them after the agents joined; None where the coordinator has none
-    (the jacobi rule)."""
-    if cfg.combine_rule != "subspace":
-        return None
-    log = open(log_dir / "kernels.log", "wb")
-    try:
-        return subprocess.Popen([sys.executable, "-c", KERNEL_LOADER], stdout=log,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    except OSError:
-        return None
-    finally:
-        log.close()
-
-
-def _await_kernel_loader(proc, say, timeout_s: float = 300.0) -> None:
-    """Wait for `_start_kernel_loader`'s process (saying so every 2 s); a failure only
-    leaves the compilation to the coordinator (its log says why)."""
-    if proc is None:
-        return
-    t_end = time.monotonic() + timeout_s
-    while proc.poll() is None and time.monotonic() < t_end:
-        try:
-            proc.wait(timeout=2.0)
-        except subprocess.TimeoutExpired:
-            say("compiling the coordinator's kernels (a machine's first run)")
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
 
 
 def offline_cache_dir(run_dir: Path) -> Path:
@@ -235,7 +205,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         cert="launcher" if keystore is not None else None,
         connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime",
         open_keys_ok=bus.open_keys_ok))
-    kernels = None
+    server = None
     try:
         from launcher.system import build_system, load_run_model
         from plant.statics import bounded_least_squares
@@ -243,7 +213,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         for sub in ("logs", "roles"):
             (run_dir / sub).mkdir(parents=True, exist_ok=True)
         write_run_config(cfg, run_dir / "run-config.json")
-        kernels = _start_kernel_loader(cfg, run_dir / "logs")
+        server = role_server.take()           # it imports while the launcher computes
         if model is None:
             say(f"building the FE model ({cfg.scenario})")
             model = load_run_model(cfg, offline_cache_dir(run_dir))
@@ -257,8 +227,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         build_s = time.perf_counter() - t0
         bvls = bounded_least_squares(model)
     except BaseException:
-        if kernels is not None:
-            kernels.kill()
+        if server is not None:
+            server.release()
         session.close()
         raise
     ns = bus.namespace
@@ -266,12 +236,15 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     session.subscribe(keys.measurement(ns))
     session.subscribe(keys.telemetry(ns))
     session.watch_liveliness(keys.alive_all(ns))
-    _await_kernel_loader(kernels, say)
+    if server.usable:
+        server.load(run_dir / "run-config.json", offline_cache_dir(run_dir),
+                    run_dir / "logs" / "role-server.log", waiting=lambda: say(
+            "preparing the role processes (imports, numba's kernels, the offline matrices)"))
     say("starting the processes", endpoint=endpoint, keys=keystore)
     joined = set()
     limits = system.limits()
     rejects = RejectCounter("launcher")
-    children = Children(run_dir / "logs")
+    children = Children(run_dir / "logs", server)
     kill_log, restart_log, hang_log, role_kills = [], [], [], []
     pending_kills = sorted(cfg.kill, key=lambda e: e.step)
     pending_hangs = sorted(getattr(cfg, "hang", ()), key=lambda e: e.step)
@@ -358,8 +331,9 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                     joined.add(item.key)
                     say(f"agents joined {len(joined)} of {len(system.agent_ids)}",
                         counted=True)
+                    startup.joined(len(joined), len(system.agent_ids))
                 elif item.alive and last_k < 0:
-                    startup.token(item.key, ns)
+                    startup.token(item.key, ns, len(joined) == len(system.agent_ids))
                 continue
             if not isinstance(item, Message):
                 continue
@@ -403,6 +377,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         failed = e
     finally:
         children.stop_all()
+        server.release()
         session.close()
     if failed is not None:
         # nothing lost: the steps done, from the roles' files or what the bus showed, go with
@@ -470,6 +445,7 @@ class StartupClock:
         self.last_said = self.t0
         self.first_step_s = None
         self.coordinator = self.plant = False
+        self._live_unsaid = False
 
     def _since_start(self) -> float:
         return (self.age0 or 0.0) + time.monotonic() - self.t0
@@ -479,13 +455,27 @@ class StartupClock:
         self.last_said = time.monotonic()
         self._say(text, **info)
 
-    def token(self, key: str, ns: str) -> None:
-        """The coordinator's or the plant's token before step 0."""
+    COORDINATOR_LIVE = "the coordinator is live (it saw every agent)"
+
+    def token(self, key: str, ns: str, all_joined: bool = True) -> None:
+        """The coordinator's or the plant's token before step 0. The coordinator's may reach
+        this session before the last agent's (cross-key order): then it is said after that
+        agent's "agents joined S of S" (`joined`), not before."""
         if key == keys.alive(ns, keys.ROLE_COORDINATOR, 0) and not self.coordinator:
             self.coordinator = True
-            self.say("the coordinator is live (it saw every agent)")
+            if all_joined:
+                self.say(self.COORDINATOR_LIVE)
+            else:
+                self._live_unsaid = True
         elif key == keys.alive(ns, keys.ROLE_PLANT, 0):
             self.plant = True
+
+    def joined(self, joined: int, agents: int) -> None:
+        """After "agents joined ``joined`` of ``agents``": the coordinator's token if it came
+        before the last agent's."""
+        if self._live_unsaid and joined == agents:
+            self._live_unsaid = False
+            self.say(self.COORDINATOR_LIVE)
 
     def heartbeat(self, joined: int, agents: int) -> None:
         if time.monotonic() - self.last_said < self.HEARTBEAT_S:

@@ -219,13 +219,13 @@ def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
         kids = []
         while time.monotonic() < deadline:     # wait for the run to be stepping
             kids = children_of(proc.pid)
-            if (tmp_path / "logs" / "plant.log").exists() and len(kids) >= 8 and \
+            if (tmp_path / "logs" / "plant.log").exists() and len(kids) >= 9 and \
                     "step" in (tmp_path / "logs" / "plant.log").read_text() + "step":
                 line = proc.stderr.readline()
                 if re.search(r"step\s+\d+/", line):       # a progress line: it is stepping
                     break
             time.sleep(0.2)
-        assert len(kids) == 8, kids
+        assert len(kids) == 9, kids         # the 8 roles (adopted) and the role server
         proc.send_signal(sig)
         proc.wait(timeout=30)
         t_end = time.monotonic() + 20
@@ -389,3 +389,21 @@ def test_the_startup_says_what_it_waits_for_at_least_every_two_seconds(monkeypat
     assert said[-1][0] == "waiting for the plant's first measurement"
     clock.first_step()
     assert clock.report()["first_step_s"] >= 6.5
+
+
+def test_the_coordinator_is_said_live_after_the_last_agent_joined(monkeypatch):
+    """The coordinator's token can reach the launcher before the last agent's (cross-key
+    order): "the coordinator is live (it saw every agent)" is then said once, after "agents
+    joined 6 of 6", never before it."""
+    from launcher import zenoh_run
+
+    said = []
+    clock = zenoh_run.StartupClock(lambda text, **info: said.append(text))
+    clock.token(keys.alive("ns", keys.ROLE_COORDINATOR, 0), "ns", all_joined=False)
+    assert said == []
+    clock.joined(5, 6)
+    assert said == []
+    clock.joined(6, 6)
+    clock.token(keys.alive("ns", keys.ROLE_COORDINATOR, 0), "ns")
+    clock.joined(6, 6)
+    assert said == [zenoh_run.StartupClock.COORDINATOR_LIVE]
