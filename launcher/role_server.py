@@ -173,18 +173,17 @@ class RoleServer:
         return ForkedRole(answer["pid"])
 
     def close(self) -> None:
-        """End the server (the roles it forked are the launcher's, untouched)."""
+        """End the server at once, whatever it is doing (it holds nothing to save; the roles it
+        forked are the launcher's, untouched)."""
         if self.proc is not None:
-            try:
-                self.proc.stdin.close()
-            except OSError:
-                pass
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-            self.proc.stdout.close()
+            for pipe in (self.proc.stdin, self.proc.stdout):
+                try:
+                    pipe.close()
+                except OSError:
+                    pass
+            if self.proc.poll() is None:
+                self.proc.terminate()
+            self.proc.wait()
             self.proc = None
         self.loaded = False
 
