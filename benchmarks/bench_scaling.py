@@ -309,13 +309,16 @@ def _time_combinations() -> list:
 def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
     """Per-agent message size and the critical path of an in-process run: proposal bytes per
     agent per iteration (what one agent sends the coordinator each iteration), the accepted
-    message's bytes (what the coordinator sends every agent each iteration), and per step the
-    slowest agent's solve of every iteration plus the coordinator's combinations — what S
-    hosts would see, one agent per host."""
+    message's bytes (what the coordinator sends every agent each iteration), all an agent
+    publishes per step (proposals, state slices, estimates: the keys <ns>/agent/<i>/…, over
+    agents and steps), and per step the slowest agent's solve of every iteration plus the
+    coordinator's combinations — what S hosts would see, one agent per host."""
     prop = [v for k, v in nodes["published"].items() if k.endswith("/proposal")]
     n_msg, n_bytes = sum(v[0] for v in prop), sum(v[1] for v in prop)
     acc = [v for k, v in nodes["published"].items() if k.endswith("/accepted")]
     a_msg, a_bytes = sum(v[0] for v in acc), sum(v[1] for v in acc)
+    sent = sum(v[1] for k, v in nodes["published"].items() if k.split("/")[-3:-2] == ["agent"])
+    n_steps = sum(1 for r in nodes["coordinator"].records if r["kind"] == "step")
     slowest, coord = {}, {}
     for r in nodes["coordinator"].records:
         if r["kind"] == "iteration" and r.get("solve_ms"):
@@ -326,6 +329,7 @@ def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
     path = [slowest[k] + coord[k] for k in steps]
     return {"proposal_bytes_per_agent_iteration": n_bytes / n_msg if n_msg else None,
             "accepted_bytes_per_iteration": a_bytes / a_msg if a_msg else None,
+            "agent_bytes_per_step": sent / (agents * n_steps) if n_steps else None,
             "critical_path_ms_median": float(np.median(path)) if path else None,
             "coordinator_ms_per_step_median": float(np.median([coord[k] for k in steps]))
             if steps else None}
@@ -411,6 +415,7 @@ SCALING_TABLE_COLUMNS = (
     ("agent_cpu_ms_per_step", "CPU per agent per step ms (Zenoh)"),
     ("proposal_bytes_per_agent_iteration", "proposal bytes per agent per iteration (in process)"),
     ("accepted_bytes_per_iteration", "accepted bytes per iteration (in process)"),
+    ("agent_bytes_per_step", "bytes an agent sends per step (in process)"),
     ("critical_path_ms", "critical path ms per step (in process)"),
     ("deadline_misses", "real-time deadline misses (Zenoh, clock realtime)"),
 )
@@ -424,7 +429,8 @@ SCALING_TABLE_NOTES = (
     "In process: the same numerics in one process (`--transport inproc`, agents solved one "
     "after another), the default DMPC and then the CMPC of the same scenario, seed and steps; "
     "off the CMPC = max over k ≥ 10 of |RMS_DMPC(k) − RMS_CMPC(k)| / RMS_CMPC(k); message "
-    "bytes = the encoded payloads the in-process bus carried (the bytes Zenoh carries too); "
+    "bytes = the encoded payloads the in-process bus carried (the bytes Zenoh carries too; an "
+    "agent's per step: its proposals, state slices and estimates); "
     "critical path per step = Σ over its iterations of the slowest agent's solve + the "
     "coordinator's combinations (what S hosts, one agent each, would wait for), the median "
     "over steps.",
@@ -468,6 +474,7 @@ def scaling_table(rows: list, realtime: dict | None = None) -> list:
                                  (ip["cmpc_step_ms_median"], ip.get("cmpc_step_ms_p99"))),
                    proposal_bytes_per_agent_iteration=ip.get("proposal_bytes_per_agent_iteration"),
                    accepted_bytes_per_iteration=ip.get("accepted_bytes_per_iteration"),
+                   agent_bytes_per_step=ip.get("agent_bytes_per_step"),
                    critical_path_ms=ip.get("critical_path_ms_median"))
         rt = realtime or {}
         if r.get("agents") == 6 and rt.get("available") and rt.get("deadline_misses") is not None:
@@ -487,7 +494,7 @@ def _cell(key: str, v) -> str:
         return f"{100.0 * v:.0f} %"
     if key == "off_cmpc_max_pct":
         return f"{v:.2f}"
-    if key.endswith("bytes_per_agent_iteration") or key.endswith("bytes_per_iteration"):
+    if "bytes" in key:
         return f"{v:.0f}"
     if isinstance(v, float):
         return f"{v:.2f}"

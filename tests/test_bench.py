@@ -139,7 +139,8 @@ def test_bench_quick_writes_every_key(tmp_path):
         assert 1.0 <= r["iterations_mean"] <= 15.0 and 0.0 <= r["converged_fraction"] <= 1.0
         assert 0.0 <= r["off_cmpc_max_pct"] < 100.0           # steps 10–11 of the 12 in process
         for k in ("agent_cpu_ms_per_step", "proposal_bytes_per_agent_iteration",
-                  "accepted_bytes_per_iteration", "critical_path_ms", "inproc_step_ms_median"):
+                  "accepted_bytes_per_iteration", "agent_bytes_per_step", "critical_path_ms",
+                  "inproc_step_ms_median"):
             assert _finite_pos(r[k]), (a, k)
     assert table[6]["deadline_misses"] == [res["realtime"]["deadline_misses"], 50]   # (JSON)
     assert table[12]["deadline_misses"] is None                # real time runs 6 agents only
@@ -252,6 +253,7 @@ def _scaling_rows():
               "converged_fraction": 1.0, "off_cmpc_max_from_step_10": 0.0004,
               "cmpc_step_ms_median": 3.0, "cmpc_step_ms_p99": 7.5,
               "proposal_bytes_per_agent_iteration": 1475.0, "accepted_bytes_per_iteration": 900.0,
+              "agent_bytes_per_step": 5300.0,
               "critical_path_ms_median": 2.5}
     six = {"agents": 6, "scenario": "paper", "transport": "zenoh", "steps": 100,
            "step_ms_median": 5.5, "step_ms_p99": 12.0, "iterations_mean": 1.14,
@@ -296,7 +298,7 @@ def test_scaling_table_labels_where_each_figure_is_measured():
     row6 = next(line for line in md if line.startswith("| 6 | paper |"))
     assert row6.count("|") == len(keys) + 1
     assert "| 97 % |" in row6 and "| 0.04 |" in row6 and "| 3 of 1000 |" in row6
-    assert "| 1475 |" in row6 and "| 3.00 / 7.50 |" in row6
+    assert "| 1475 |" in row6 and "| 3.00 / 7.50 |" in row6 and "| 5300 |" in row6
     row12 = next(line for line in md if line.startswith("| 12 | paper12 |"))
     assert row12.startswith("| 12 | paper12 | — / 30 | — | — | 4.00 | — | — | — |")
     assert any(line.startswith("| 24 | paper24 | error: 24 agents: child timed out") for line in md)
