@@ -44,6 +44,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from controllers.lcp import LCPStatus, lemke
+from numerics.free_set import free_set_newton
 
 try:
     from controllers import boxqp_kernel as _bk
@@ -62,6 +63,7 @@ _DUAL_RTOL = 1e-12       # a wrong-sign multiplier smaller than this x |P| |U| s
 _KKT_RTOL = 1e-8         # final gradient check of the Lemke path
 _SYM_RTOL = 1e-10        # P must be symmetric to this relative accuracy
 _PRECOMPUTE_MAX_SETS = 729  # build all active-set maps offline up to 3^6 sets
+_CRASH_MIN_N = 256          # warm solves of this many variables or more start by projected Newton
 _MAPS_KEPT = 64              # problems whose precomputed maps a process keeps (0.32 MB each at
                              # 5 free inputs, the paper's agents; 1.4 MB at 6)
 
@@ -196,6 +198,11 @@ class BoxQP:
         kernel and the numpy path take the same steps; their solutions agree to
         round-off. With the kernel the set cache holds only the offline maps
         (precompute); without precompute every step is a Cholesky solve.
+    crash : start a warm solve by projected Newton (`numerics.free_set.free_set_newton`) from
+        the warm set's minimiser projected on the box, and hand its active set to the
+        active-set method (default: for n >= 256, the CMPC's QP at 12 and 24 agents, where
+        a step changes hundreds of bounds). The solution is the active-set method's, verified
+        as without it.
 
     Offline work: Cholesky factor L of P (P = L Lᵀ), P⁻¹ = L⁻ᵀ L⁻¹, the LCP
     matrix M = [[P⁻¹, −P⁻¹], [−P⁻¹, P⁻¹]] (2n, 2n) of eq. 47. ``solve`` forms
@@ -211,7 +218,8 @@ class BoxQP:
 
     def __init__(self, P, lo, hi, method: str = "active-set", *, max_iter: int | None = None,
                  cache_size: int = 1024, max_pivots: int | None = None,
-                 precompute: bool | None = None, fallback: bool = True, kernel: bool = True):
+                 precompute: bool | None = None, fallback: bool = True, kernel: bool = True,
+                 crash: bool | None = None):
         P = np.asarray(P, dtype=float)
         if P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] == 0:
             raise BoxQPInputError(f"P must be a non-empty square matrix, got shape {P.shape}")
@@ -281,6 +289,7 @@ class BoxQP:
         self._precomputed = bool(precompute and n_sets <= self.cache_size)
         if self._precomputed:
             self._precompute()
+        self._crash = n >= _CRASH_MIN_N if crash is None else bool(crash)
         self._kernel = None
         self.uses_kernel = bool(kernel and HAVE_KERNEL and method == "active-set")
         if self.uses_kernel:
@@ -472,6 +481,8 @@ class BoxQP:
         if q.shape != self._shape:
             raise BoxQPInputError(f"q must have shape ({self.n},), got {q.shape}")
         self.n_solves += 1
+        if self._crash and warm_start is not None and self.method == "active-set":
+            warm_start = self._crashed(q, warm_start)
         kernel = self._kernel
         if kernel is not None:           # (the kernel checks that q is finite)
             if warm_start is None:
@@ -503,6 +514,24 @@ class BoxQP:
             return self._solve_lemke(q)
         active = self._cold if warm_start is None else self._warm_active(warm_start)
         return self._iterate(q, active)
+
+    def _crashed(self, q: np.ndarray, warm_start) -> np.ndarray:
+        """The active set of projected Newton (numerics/free_set.py) from the warm set's
+        minimiser projected on the box: the active-set method then starts at (nearly) the
+        solution's set and verifies it. Many bounds change between two solves of a large QP
+        (the CMPC's: 100–235 of 960 at paper24), and the active-set method's primal phase
+        changes one per step."""
+        active = self._warm_active(warm_start)
+        u0, _ = self._eqp(q, active)
+        np.clip(u0, self.lo, self.hi, out=u0)
+        g0 = self.P @ u0 + q
+        step = free_set_newton(self.P, g0, u0, self.lo, self.hi, ~self.fixed)
+        u, g = u0 + step.s, g0 + self.P @ step.s
+        tol = 1e-9 * (self.hi - self.lo)
+        crashed = np.where((u <= self.lo + tol) & (g >= 0.0), -1,
+                           np.where((u >= self.hi - tol) & (g <= 0.0), 1, 0)).astype(np.int8)
+        crashed[self.fixed] = -1
+        return crashed
 
     def _kernel_active(self) -> np.ndarray:
         """The kernel's final set as a new read-only int8 array (n,)."""

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from coordinator.iteration import SubspaceCombiner
-from numerics.free_set import free_set_newton
+from controllers.boxqp import BoxQP
+from numerics.free_set import free_set_newton, path_minimum
 from tests.test_combine import HI, LO, Agents, centralized, random_problem
 
 
@@ -48,7 +49,76 @@ def test_free_set_newton_is_exact_when_nothing_blocks():
     u = np.full(n, 75.0)
     step = free_set_newton(G, G @ u + f, u, LO, HI, np.ones(n, dtype=bool))
     np.testing.assert_allclose(u + step.s, target, rtol=1e-10)
-    assert step.rounds == 1 and step.n_free == n
+    assert step.rounds <= 2 and step.n_free == n          # (the second finds nothing left)
+
+
+def _spd(rng, n, cond=1.0):
+    A = rng.normal(size=(n, n))
+    return A @ A.T / n + np.diag(rng.uniform(0.01, cond, n))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_path_minimum_is_the_first_minimum_along_the_projected_path(seed):
+    """Φ falls along P(u + α d) up to the point returned and rises just after it."""
+    rng = np.random.default_rng(seed)
+    n = 30
+    G = _spd(rng, n)
+    u = np.clip(rng.uniform(-50, 200, n), LO, HI)
+    g = G @ u - G @ rng.uniform(-100, 250, n)
+    d = -np.linalg.solve(G, g)
+    x = path_minimum(G, g, u, d, LO, HI)
+    assert x.min() >= LO and x.max() <= HI
+
+    def q(y):
+        return g @ (y - u) + 0.5 * (y - u) @ G @ (y - u)
+
+    # α* from x: any coordinate that did not stop gives it
+    moving = np.flatnonzero((x > LO) & (x < HI) & (np.abs(d) > 1e-9))
+    a_star = float(np.median((x[moving] - u[moving]) / d[moving])) if moving.size else 0.0
+    path = [np.clip(u + a * d, LO, HI) for a in np.linspace(0.0, a_star, 50)]
+    costs = [q(y) for y in path]
+    assert np.all(np.diff(costs) <= 1e-9 * (1 + abs(costs[0])))          # downhill up to x
+    assert q(x) <= costs[-1] + 1e-9 * (1 + abs(costs[0]))
+    after = np.clip(u + (a_star * 1.001 + 1e-6) * d, LO, HI)
+    assert q(after) >= q(x) - 1e-9 * (1 + abs(q(x)))                      # and not after it
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_free_set_newton_from_anywhere_reaches_the_box_qp_optimum(seed):
+    """Enough rounds from a point far from the optimum (many bounds wrong, some moves fixed)
+    end at the exact optimum of the box QP over the movable moves."""
+    rng = np.random.default_rng(100 + seed)
+    n = 120
+    G = _spd(rng, n, cond=0.2)
+    f = -G @ rng.uniform(-150, 300, n)
+    u = np.clip(rng.uniform(-50, 200, n), LO, HI)
+    movable = rng.random(n) < 0.9
+    step = free_set_newton(G, G @ u + f, u, LO, HI, movable, rounds=500)
+    new = u + step.s
+    assert np.all(step.s[~movable] == 0.0)
+    # the optimum over the movable moves, the fixed ones at u
+    F = np.flatnonzero(movable)
+    fixed = np.flatnonzero(~movable)
+    q = f[F] + G[np.ix_(F, fixed)] @ u[fixed]
+    best = BoxQP(G[np.ix_(F, F)], LO, HI).solve(q).u
+    np.testing.assert_allclose(new[F], best, atol=1e-6 * HI)
+
+
+def test_box_qp_crash_gives_the_same_verified_solution():
+    """A large warm-started box QP with the projected-Newton crash ends SOLVED at the solution
+    the active-set method reaches without it, from a warm set with many bounds wrong."""
+    rng = np.random.default_rng(7)
+    n = 300
+    G = _spd(rng, n, cond=0.5)
+    plain, crashed = BoxQP(G, LO, HI, crash=False), BoxQP(G, LO, HI, crash=True)
+    first = plain.solve(-G @ rng.uniform(-100, 250, n))
+    for _ in range(3):
+        q = -G @ rng.uniform(-100, 250, n)
+        a, b = plain.solve(q, warm_start=first), crashed.solve(q, warm_start=first)
+        assert a.status.name == b.status.name == "SOLVED"
+        assert np.sum(first.active != a.active) > 30       # the warm set was far off
+        np.testing.assert_allclose(b.u, a.u, atol=1e-9 * HI)
+        assert b.iterations < a.iterations
 
 
 class AgentsWithoutProducts(Agents):
