@@ -198,6 +198,66 @@ def test_hosts_that_never_see_each_other_are_an_error_not_a_0_v_run(lab, tmp_pat
     assert agent["why"] == "not-ready" and "ERROR" in lab.log("agent-1")
 
 
+HOSTS24 = "abcd"     # four agent hosts of six agents each; the plant and coordinator on "h"
+STEPS24 = 6
+
+
+@pytest.mark.slow
+def test_paper24_over_four_agent_hosts_with_a_router_each_equals_one_host(lab, tmp_path):
+    """paper24 (24 agents) across five hosts: agents 1-6, 7-12, 13-18, 19-24 on hosts a-d, the
+    plant and the coordinator on h; the agent hosts reach only h (one veth link each, no
+    forwarding). One router per host (`launch.py router --keys`: mutual TLS, the run's ACL):
+    h's listens on its links, each agent host's connects to it and listens on its own loopback;
+    every role is a client of its own host's router, so agent i's proposal travels agent →
+    its host's router → h's router → coordinator. Clock sim: the same RMS history and commands
+    as the in-process run of the same config (1e-9), every agent in every step."""
+    from bus_schemas.keystore import create_keystore
+    from launcher.inproc import run_inproc_loop
+
+    cfg = RunConfig(scenario="paper24", steps=STEPS24, estimator="truth")
+    assert cfg.n_agents == 24
+    cache = _cache(tmp_path, cfg)
+    keys = create_keystore(tmp_path / "keys", cfg.n_agents).path
+    lab.host("h")
+    hub = {}
+    for x in HOSTS24:
+        lab.host(x)
+        hub[x], _ = lab.link("h", x)
+    assert lab.run("a", ["ping", "-c", "1", "-W", "1", lab.addresses("b")["h"]]).returncode != 0
+    bus = ["--no-multicast", "--namespace", "hosts24", "--keys", keys, "--connect-timeout", "300"]
+    local = f"tls/127.0.0.1:{PORT}"
+    routers = [lab.start("h", "router-h", ["router", *bus, "--listen", local,
+                                           *[a for x in HOSTS24 for a in ("--listen", f"tls/{hub[x]}:{PORT}")]])]
+    for x in HOSTS24:
+        routers.append(lab.start(x, f"router-{x}", ["router", *bus, "--listen", local,
+                                                    "--connect", f"tls/{hub[x]}:{PORT}"]))
+    common = ["--scenario", "paper24", "--steps", STEPS24, "--estimator", "truth", *bus,
+              "--idle-timeout", "300", "--ready-timeout", "900", "--offline-cache", cache,
+              "--iteration-deadline", "600", "--connect", local]   # (a loaded host: no agent late)
+    procs = {name: lab.start("h", name, [name, *common, "--out", tmp_path / "h"])
+             for name in ("plant", "coordinator")}
+    for i in range(1, cfg.n_agents + 1):
+        x = HOSTS24[(i - 1) // 6]
+        procs[f"agent-{i}"] = lab.start(x, f"agent-{i}", ["agent", "--id", i, *common,
+                                                          "--out", tmp_path / x])
+    codes = _ended(lab, procs, 1500)
+    assert codes == dict.fromkeys(procs, 0), (codes, lab.log("coordinator")[-2000:])
+    for r in routers:
+        assert r.poll() is None              # the routers serve until told to stop
+    coord = _json(tmp_path / "h" / "coordinator.json")
+    assert coord["why"] == "done"
+    assert all(r["live"] == [1] * 24 for r in coord["records"] if r["kind"] == "step")
+    traj = np.load(tmp_path / "h" / "plant.npz")
+    ref = run_inproc_loop(build_system(cfg, cache_dir=cache))["plant"].trajectory()
+    assert len(traj["rms_m"]) == STEPS24 + 1
+    np.testing.assert_allclose(traj["rms_m"], ref["rms_m"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(traj["u"], ref["u"], rtol=0, atol=1e-9)
+    for x in HOSTS24:                        # each agent host's roles really were its own
+        assert sorted(p.name for p in (tmp_path / x).glob("agent-*.json")) == sorted(
+            f"agent-{i}.json" for i in range(HOSTS24.index(x) * 6 + 1, HOSTS24.index(x) * 6 + 7))
+    assert "mutual TLS + ACL" in lab.log("router-a")
+
+
 RT_STEPS = 500       # 10 s: 150 steps before the cut, 3 s cut, 200 after the heal
 
 
