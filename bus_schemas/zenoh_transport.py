@@ -66,14 +66,21 @@ _HOST_PORT_RE = re.compile(r"^(?:\[(?P<v6>[0-9A-Fa-f:.%\w]+)\]|(?P<host>[^\s:\[\
 
 _CLOSED = object()  # inbox sentinel put by close()
 
-# Zenoh's tokio runtimes (RON, read once per process when the first session starts): one rx
-# worker instead of the default two. Every sample ends in a Python callback that needs the
-# GIL, so a second rx thread cannot run in parallel; it only adds wake-ups. Measured on the
-# 6-agent paper run over Zenoh (2 cores, 60 steps, 2 runs each): step median 23.5 / 22.9 ms
-# against 26.5 / 28.0 ms with the default. A non-blank ZENOH_RUNTIME in the environment wins
-# (a bad one makes Zenoh panic; the transport reports it as a BusConfigError).
+# Zenoh's tokio runtimes (RON, read once per process when the first session starts). Zenoh 1.10
+# holds an rx worker while it closes a link whose peer stopped reading: the socket lingers up to
+# 10 s, a compile-time setting (eclipse-zenoh/zenoh#1876, PR #1896). A role has links to every
+# other role, so with one rx worker a single SIGSTOPped agent stopped the reception of every
+# role once its link's lease ended: in real time the coordinator saw no measurement for as long
+# as the agent stayed stopped (97 steps of a 3 s stop), in `--clock sim` the healthy agents
+# missed the deadline with it; with two workers, two stopped agents did the same (103 steps).
+# Four workers, as a router's: up to three peers stuck at once cost nothing but their own
+# links. (Every sample ends in a Python callback that needs the GIL, so more workers add
+# wake-ups, not parallelism; one worker had measured a step median of 23.5 / 22.9 ms against
+# 26.5 / 28.0 ms with two, 60 steps, 2 runs each: docs/performance.md.) A non-blank
+# ZENOH_RUNTIME in the environment wins (a bad one makes Zenoh panic; the transport reports it
+# as a BusConfigError).
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
-DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 4))"
 # A router forwards in its rx workers, and Zenoh 1.10 holds one of them while it closes a link
 # whose socket is stuck (a host cut off; eclipse-zenoh/zenoh#1876, PR #1896) or while it pushes
 # a declaration to such a link: with one worker, everything the router forwarded waited until

@@ -383,9 +383,11 @@ class RunConfig:
                          roles=(), metavar="I@K")
     restart: tuple = option((), "restart agent I before step K (repeatable)", kind="events",
                             roles=(), metavar="I@K")
-    hang: tuple = option((), "freeze agent I (SIGSTOP) before step K until the run ends: a hung "
-                         "agent whose token stays (repeatable)", kind="events", roles=(),
-                         metavar="I@K")
+    hang: tuple = option((), "freeze agent I (SIGSTOP) before step K until the run ends (or "
+                         "its --resume): a hung agent whose token stays (repeatable)",
+                         kind="events", roles=(), metavar="I@K")
+    resume: tuple = option((), "let agent I hung by --hang go on (SIGCONT) before step K "
+                           "(repeatable)", kind="events", roles=(), metavar="I@K")
     lie: tuple = option((), "agent I turns insider from step K: its proposals are crafted "
                         "(a huge finite gradient, the far bound for its own actuators and an "
                         "extended-block direction that moves every actuator there with a zero "
@@ -418,11 +420,13 @@ class RunConfig:
             check_agents(self.scenario, self.agents)
         n_agents = self.n_agents
         for opt, events in (("--kill", self.kill), ("--restart", self.restart),
-                            ("--hang", self.hang), ("--lie", self.lie)):
+                            ("--hang", self.hang), ("--resume", self.resume),
+                            ("--lie", self.lie)):
             if events and self.controller not in ("dmpc", "cmpc"):
                 raise ConfigError(f"{opt}: needs an MPC controller, not {self.controller}")
             for ev in events:
-                if (isinstance(ev.agent, str) or opt == "--hang") and self.transport != "zenoh":
+                if (isinstance(ev.agent, str) or opt in ("--hang", "--resume")) \
+                        and self.transport != "zenoh":
                     raise ConfigError(f"{opt} {ev}: a process drill, needs --transport zenoh")
                 if isinstance(ev.agent, str):
                     if opt != "--kill":
@@ -434,6 +438,7 @@ class RunConfig:
                     raise ConfigError(f"{opt} {ev}: step {ev.step} is not within "
                                       f"0..{self.steps - 1}")
         check_restarts(self.kill, self.restart)
+        check_resumes(self.hang, self.resume)
 
     @property
     def plant_mismatch(self) -> PlantMismatch:
@@ -556,6 +561,21 @@ def check_restarts(kills, restarts) -> None:
         else:
             raise ConfigError(f"--restart {agent}@{step}: agent {agent} is running then; a "
                               f"restart needs an earlier --kill {agent}@K (K ≤ {step})")
+
+
+def check_resumes(hangs, resumes) -> None:
+    """Each ``--resume I@K`` lets go an agent hung by then: by a ``--hang I@J`` with J < K and
+    not resumed since; ConfigError otherwise."""
+    order = sorted([(e.step, 1, e.agent) for e in hangs] + [(e.step, 0, e.agent) for e in resumes])
+    hung = set()
+    for step, is_hang, agent in order:       # (at one step the resume first: nothing to resume)
+        if is_hang:
+            hung.add(agent)
+        elif agent in hung:
+            hung.discard(agent)
+        else:
+            raise ConfigError(f"--resume {agent}@{step}: agent {agent} is not hung then; a "
+                              f"resume needs an earlier --hang {agent}@K (K < {step})")
 
 
 @functools.cache

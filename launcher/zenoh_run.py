@@ -11,6 +11,7 @@ signal and parent checks) and stop on Ctrl-C, so no orphan is left behind.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -29,7 +30,7 @@ from bus_schemas.zenoh_transport import BusOptions
 from launcher.results import write_text_atomic
 from launcher.summary import collect_summary, distribution, plant_report
 from launcher.config import write_run_config
-from launcher.roles import ready_timeout
+from launcher.roles import _realtime_request, ready_timeout
 from launcher import role_server
 from launcher.prog import PROG
 
@@ -248,6 +249,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     kill_log, restart_log, hang_log, role_kills = [], [], [], []
     pending_kills = sorted(cfg.kill, key=lambda e: e.step)
     pending_hangs = sorted(getattr(cfg, "hang", ()), key=lambda e: e.step)
+    pending_resumes = sorted(getattr(cfg, "resume", ()), key=lambda e: e.step)
     seen = BusRecord(ns, limits, rejects)
     pending_restarts = sorted(cfg.restart, key=lambda e: e.step)
     agent_pids = {}
@@ -274,6 +276,13 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGSTOP)
                 hang_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
+        for ev in [e for e in pending_resumes if e.step <= step]:
+            pending_resumes.remove(ev)           # --resume I@K: SIGCONT
+            proc = children.procs.get(f"agent-{ev.agent}")
+            hung = [h for h in hang_log if h["id"] == ev.agent and "resumed_step" not in h]
+            if proc is not None and proc.poll() is None and hung:
+                proc.send_signal(signal.SIGCONT)
+                hung[-1].update(resumed_step=step, resumed_wall_s=time.time())
         for ev in [e for e in pending_restarts if e.step <= step]:
             pending_restarts.remove(ev)
             spawn_agent(ev.agent)
@@ -305,14 +314,18 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         + cfg.steps * (1.0 if cfg.clock == "sim" else 2 * cfg.ts))
     t_start = time.monotonic()
     last_k = -1
+    plant_clock = PlantClock(cfg.ts) if cfg.clock == "realtime" else None
     interrupted = False
     failed = None
+    stack = contextlib.ExitStack()
     try:
         children.spawn("coordinator", _role_argv("coordinator", run_dir, endpoint, bus,
                                                  keystore=keystore))
         for i in system.agent_ids:
             spawn_agent(i)
         children.spawn("plant", _role_argv("plant", run_dir, endpoint, bus, keystore=keystore))
+        if plant_clock is not None:
+            stack.enter_context(drill_priority())
         while children.procs["plant"].poll() is None:
             if time.monotonic() - t_start > budget:
                 raise RunFailed(f"the run did not finish within {budget:.0f} s "
@@ -320,6 +333,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
             item = session.receive(0.05)
             if last_k < 0:
                 startup.heartbeat(len(joined), len(system.agent_ids))
+            if plant_clock is not None and (due := plant_clock.step_now(time.monotonic())) is not None:
+                events_before(due + 1)        # real time: the plant's step, not what we saw
             if item is None:
                 continue
             if on_item is not None:
@@ -344,6 +359,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                     events_before(cmd.k + 1)
             elif item.key == keys.measurement(ns):
                 meas = rejects.decode(item.payload, limits, Measurement, key=item.key)
+                if meas is not None and plant_clock is not None:
+                    plant_clock.saw(meas.k, time.monotonic())
                 if meas is not None and meas.k > last_k:
                     last_k = meas.k
                     if meas.k == 0:
@@ -352,6 +369,8 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
                     if progress is not None:
                         progress(meas.k, cfg.steps, None)
         for h in hang_log:                    # the drill is over: let them see the end
+            if "resumed_step" in h:
+                continue
             proc = children.procs.get(f"agent-{h['id']}")
             if proc is not None and proc.poll() is None:
                 proc.send_signal(signal.SIGCONT)
@@ -376,6 +395,7 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     except RunFailed as e:
         failed = e
     finally:
+        stack.close()
         children.stop_all()
         server.release()
         session.close()
@@ -416,6 +436,50 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     summary["hung_agents"] = hang_log
     summary["startup"] = startup.report()
     return summary, records, traj
+
+
+class PlantClock:
+    """Which step a real-time plant is at, from the measurements this session saw: the plant
+    publishes measurement k at t0 + k·Ts, and a busy session receives it late, never early, so
+    t0 is at most the smallest (time received − k·Ts) seen. The drills of a real-time run
+    fire by this clock: a session that falls behind the bus (telemetry of six agents on a
+    loaded host) would otherwise fire them late, or never when the run ends first."""
+
+    def __init__(self, ts: float):
+        self.ts = float(ts)
+        self.t0: float | None = None
+
+    def saw(self, k: int, t: float) -> None:
+        """Measurement ``k`` received at monotonic time ``t`` [s]."""
+        t0 = t - k * self.ts
+        self.t0 = t0 if self.t0 is None else min(self.t0, t0)
+
+    def step_now(self, t: float) -> int | None:
+        """The step whose period contains monotonic time ``t`` [s] (None before any)."""
+        if self.t0 is None:
+            return None
+        return int((t - self.t0) // self.ts)
+
+
+@contextlib.contextmanager
+def drill_priority():
+    """Real time: the thread that watches the bus and fires the drills at the roles' SCHED_RR
+    priority while the run goes (launcher/roles.py `_realtime_priority`; reset on fork: an
+    agent a drill restarts builds its model at normal priority), its policy as before after.
+    On a loaded host this thread at normal priority fell behind the bus by 1.5 s and more (a
+    drill at step 100 of a 20 ms period fired at step 185; one due in the last steps never). Without the
+    privilege it stays as it is."""
+    rr, _ = _realtime_request()
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR | os.SCHED_RESET_ON_FORK, os.sched_param(rr))
+    except (OSError, AttributeError, ValueError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
 
 
 def process_age_s() -> float | None:

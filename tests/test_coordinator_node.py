@@ -76,7 +76,7 @@ def test_token_at_once_when_every_agent_is_live():
 
 # ------------------------------------------- liveliness is a claim, a proposal is proof
 def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=1.0,
-          hang_from=0, step_budget=None):
+          hang_from=0, step_budget=None, wrap=None):
     """Plant, coordinator and agents on the in-process bus with a fake clock; agents in
     ``hung`` hold a token but never answer (a SIGSTOPped process, or a stale token) until step
     ``wake_at`` (from step ``hang_from``). Time advances only when nothing is left to deliver
@@ -86,7 +86,8 @@ def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=
 
     bus = InProcBus()
     limits = system.limits()
-    coord = CoordinatorNode(bus.endpoint("coordinator"), system.make_combiner(), limits,
+    coord_ep = bus.endpoint("coordinator")
+    coord = CoordinatorNode(wrap(coord_ep) if wrap else coord_ep, system.make_combiner(), limits,
                             now=clock, steps=steps, deadline_s=deadline,
                             adaptive_deadline=adaptive, step_budget_s=step_budget)
     coord.start()
@@ -215,6 +216,43 @@ def test_in_real_time_a_hung_agent_is_late_at_the_step_budget_and_costs_one_budg
     steps = [r for r in coord.records if r["kind"] == "step"]
     assert [r["iterations"] for r in steps].count(0) == 1 and steps[0]["late"] == [2]
     assert 2 in coord.suspended
+
+
+class _SlowPublication:
+    """The coordinator's endpoint, whose ``n``-th publication of an Accepted returns
+    ``seconds`` of the clock late (a Zenoh put that waited, --clock sim: congestion control
+    BLOCK while a SIGSTOPped peer's queue is full, until its link closed)."""
+
+    def __init__(self, ep, clock, n, seconds):
+        self._ep, self._clock, self._n, self._seconds = ep, clock, n, seconds
+        self._key = keys.accepted(keys.DEFAULT_NAMESPACE)
+        self.published = 0
+
+    def __getattr__(self, name):
+        return getattr(self._ep, name)
+
+    def publish(self, key, payload):
+        self._ep.publish(key, payload)
+        if key == self._key:
+            self.published += 1
+            if self.published == self._n:
+                self._clock.t += self._seconds
+
+
+def test_a_publication_that_returns_late_makes_no_agent_late():
+    """The iteration deadline runs from when the Accepted went out, not from before its
+    publication: a put held 5 s (a hung peer's full queue) is nobody's lateness, and the
+    healthy agents, who answer as soon as they have it, stay live."""
+    system = build_system(RunConfig(steps=8, estimator="truth", noise=0.0))
+    clock = FakeClock()
+    slow = []
+    coord, plant, _ = _loop(system, clock, 8, deadline=1.0,
+                            wrap=lambda ep: slow.append(_SlowPublication(ep, clock, 5, 5.0))
+                            or slow[0])
+    assert plant.finished and slow[0].published > 5 and clock.t >= 5.0
+    assert not [e for e in coord.events if e["event"] == "agent-late"]
+    steps = [r for r in coord.records if r["kind"] == "step"]
+    assert len(steps) == 8 and all(r["live"] == [1] * 6 for r in steps)
 
 
 def test_an_iteration_nobody_answered_at_the_budget_marks_nobody_late():

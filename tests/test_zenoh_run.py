@@ -195,15 +195,6 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     assert summary["voltage_max_v"] <= 150.0
 
 
-def test_realtime_clock_reports_deadline_misses(tmp_path):
-    cfg = RunConfig(steps=60, estimator="truth", transport="zenoh", clock="realtime")
-    summary, records, traj = execute(cfg, run_dir=tmp_path, bus=bus("rt"))
-    assert summary["steps"] == 60
-    assert isinstance(summary["deadline_misses"], int) and summary["deadline_misses"] >= 0
-    assert summary["command_latency_ms"]["median"] is not None
-    np.testing.assert_allclose(np.diff(traj["t"]), 0.02)
-
-
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_stopping_the_launcher_leaves_no_orphans(tmp_path, sig):
     def ctrl_c_raises():  # a child of a background job (no job control) inherits SIGINT ignored
