@@ -86,9 +86,11 @@ def test_plant_on_one_host_the_rest_on_another_equals_one_machine(lab, tmp_path)
     assert all(r["live"] == [1] * 6 for r in coord["records"] if r["kind"] == "step")
 
 
+@pytest.mark.slow
 def test_plant_host_as_hub_for_hosts_that_reach_only_it(lab, tmp_path):
     """hub H (plant) with links to B (coordinator) and C (agents); B and C cannot reach each
-    other (no route, no forwarding). Everything goes through the plant's router."""
+    other (no route, no forwarding). Everything goes through the plant's router (slow: the
+    same roles across hosts as the two-host run of the default suite)."""
     cache = _cache(tmp_path, RunConfig(steps=8, estimator="truth"))
     for h in "hbc":
         lab.host(h)

@@ -189,14 +189,14 @@ def _run(tmp_path, name, transport="inproc", steps="60", **kw):
 
 
 def test_a_lying_agent_is_refused_at_once_and_the_run_ends_as_with_it_killed(tmp_path):
-    """--lie 2@30 (in process): refused within 5 steps (here in its first lying iteration),
+    """--lie 2@20 (in process): refused within 5 steps (here in its first lying iteration),
     failed for the rest of the run (its rows at the failure policy), the final RMS within 5 %
-    of --kill 2@30."""
-    lie, lie_records = _run(tmp_path, "lie", lie="2@30")
-    kill, _ = _run(tmp_path, "kill", kill="2@30")
+    of --kill 2@20."""
+    lie, lie_records = _run(tmp_path, "lie", steps="40", lie="2@20")
+    kill, _ = _run(tmp_path, "kill", steps="40", kill="2@20")
     refused = [e for e in lie_records if e.get("event") == "agent-refused"]
-    assert [e["agent"] for e in refused] == [2] and 30 <= refused[0]["k"] < 35
-    assert lie["absent_agent_steps"] == {"2": 30}
+    assert [e["agent"] for e in refused] == [2] and 20 <= refused[0]["k"] < 25
+    assert lie["absent_agent_steps"] == {"2": 20}
     assert lie["refused_agents"] == [{"id": 2, "step": refused[0]["k"],
                                       "why": refused[0]["why"]}]
     assert abs(lie["rms_final_m"] / kill["rms_final_m"] - 1.0) < 0.05

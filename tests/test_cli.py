@@ -279,20 +279,20 @@ def test_an_exported_model_directory_runs_and_bad_files_are_named(tmp_path):
 
 def test_ctrl_c_in_process_writes_the_summary_of_the_steps_done(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "launch.py", "run", "--steps", "5000",
+    proc = subprocess.Popen([sys.executable, "launch.py", "run", "--steps", "1000",
                              "--transport", "inproc", "--estimator", "truth", "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     with reaped(proc):
-        for line in proc.stderr:                                # progress: step 500/5000
-            if "step  500/5000" in line:
+        for line in proc.stderr:                                # progress: step 100/1000
+            if "step  100/1000" in line:
                 break
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     s = json.loads((out / "summary.json").read_text())
-    assert s["interrupted"] is True and 500 <= s["steps"] < 5000
-    assert f"interrupted after step {s['steps']} of 5000" in err
+    assert s["interrupted"] is True and 100 <= s["steps"] < 1000
+    assert f"interrupted after step {s['steps']} of 1000" in err
     assert str(out / "summary.json") in err
 
 

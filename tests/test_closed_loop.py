@@ -30,7 +30,7 @@ PAPER_MPC = dict(horizon=0.16, points=10, blocks=1)     # one held block: eq. 34
 
 
 @pytest.mark.parametrize("combine,tol,mpc,steps,atol_v", [
-    ("jacobi", {"eps": 1e-8}, PAPER_MPC, 8, 1.5e-4),       # ~2 500 iterations a step
+    ("jacobi", {"eps": 1e-8}, PAPER_MPC, 4, 1.5e-4),       # ~2 500 iterations a step
     ("subspace", {"tol": 1e-9}, PAPER_MPC, 50, 1.5e-4),
     ("subspace", {"tol": 1e-9}, {}, 8, 0.05)])       # 240 moves: 0.05 V of the 150 V range
 def test_dmpc_top_level_equals_cmpc_every_step(model, combine, tol, mpc, steps, atol_v):

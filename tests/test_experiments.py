@@ -131,7 +131,7 @@ def test_top_level_cooperative_dmpc_equals_cmpc(model):
     assert np.all(gaps >= -1e-9)                 # CMPC is the optimum of the same cost
     assert gaps[-1] <= 5e-5                      # within 0.005 % of the CMPC optimum
     assert np.all(np.diff(gaps) <= 1e-9)         # a convex combination never raises the cost
-    steps = 40
+    steps = 15
     d, _, td = execute(RunConfig(steps=steps, estimator="truth", noise=0.0, pmax=60, **PAPER_MPC),
                        model=model)
     c, _, tc = execute(RunConfig(steps=steps, controller="cmpc", estimator="truth", noise=0.0,

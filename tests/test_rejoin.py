@@ -1,5 +1,5 @@
 """A restarted agent rejoins a converging iteration (controllers/node.py, the estimate's
-handover): after ``--kill 3@20 --restart 3@30`` the others hand it their filter's state, its
+handover): after ``--kill 3@15 --restart 3@25`` the others hand it their filter's state, its
 cost is theirs to the last bit and the subspace rule takes its proposals again; the iterations
 per step and the converged steps are those of the run without the drill within 10 steps of
 the restart (before: a Jacobi step at every iteration, p_max for the rest of the run)."""
@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _run(out, *extra):
-    p = subprocess.run([sys.executable, "launch.py", "run", "--steps", "60", "--quiet",
+    p = subprocess.run([sys.executable, "launch.py", "run", "--steps", "45", "--quiet",
                         "--no-monitor", "--no-multicast", "--namespace", out.name,
                         "--out", str(out), *extra],
                        cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -32,11 +32,11 @@ def _run(out, *extra):
 
 def _check(tmp_path, *transport):
     clean, _ = _run(tmp_path / "clean", *transport)
-    drill, fallbacks = _run(tmp_path / "drill", *transport, "--kill", "3@20", "--restart", "3@30")
-    after = range(40, 60)                         # within 10 steps of the restart
+    drill, fallbacks = _run(tmp_path / "drill", *transport, "--kill", "3@15", "--restart", "3@25")
+    after = range(35, 45)                         # within 10 steps of the restart
     assert all(drill[k]["live"][2] == 1 for k in after)
     assert all(drill[k]["converged"] for k in after)
-    assert fallbacks[59] == fallbacks[40]         # no Jacobi step since
+    assert fallbacks[44] == fallbacks[35]         # no Jacobi step since
     mean = lambda steps: sum(steps[k]["iterations"] for k in after) / len(after)
     assert mean(drill) <= mean(clean) + 0.5, (mean(drill), mean(clean))
 

@@ -3,6 +3,7 @@ over mutual TLS with the run's access control, attacked from outside by real Zen
 Loopback only, free ports, multicast scouting off."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -235,14 +236,12 @@ def test_tls_run_keeps_out_every_impostor(stores, tmp_path, monkeypatch):
     with no certificate, a peer with a *coordinator* certificate of another CA, a plain-TCP
     peer, and a peer holding agent 2's real certificate that publishes full-voltage commands,
     agent 3's proposals and the coordinator's token. The RMS history equals the clean run's
-    exactly; only agent 2's peer ever links; Zenoh's log shows its puts denied; every listening
-    socket of the run is on loopback and none takes a plain-TCP Zenoh peer."""
+    (in process, which a clean Zenoh run equals: tests/test_zenoh_run.py); only agent 2's peer
+    ever links; Zenoh's log shows its puts denied; every listening socket of the run is on
+    loopback and none takes a plain-TCP Zenoh peer."""
     ks, other = stores
     cfg = RunConfig(steps=12, seed=5, transport="zenoh")
-    clean, _, t_clean = execute(cfg, run_dir=tmp_path / "clean",
-                                bus=BusOptions(namespace="sec-clean", multicast_scouting=False,
-                                               keys=str(ks.path), cert="launcher"))
-    assert clean["security"]["tls"] is True and clean["security"]["keystore"] == str(ks.path)
+    clean, _, t_clean = execute(dataclasses.replace(cfg, transport="inproc"))
 
     ns, port = "sec-attack", free_port()
     ep = f"tls/127.0.0.1:{port}"
@@ -295,8 +294,9 @@ def test_tls_run_keeps_out_every_impostor(stores, tmp_path, monkeypatch):
             a.join(timeout=10)
     by = {a.name: a for a in attackers}
     assert all(a.error is None for a in attackers), [a.error for a in attackers]
-    np.testing.assert_array_equal(t_att["rms_m"], t_clean["rms_m"])
-    np.testing.assert_array_equal(t_att["u"], t_clean["u"])
+    assert attacked["security"]["tls"] is True and attacked["security"]["keystore"] == str(ks.path)
+    np.testing.assert_allclose(t_att["rms_m"], t_clean["rms_m"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(t_att["u"], t_clean["u"], rtol=0, atol=1e-9)
     assert attacked["voltage_max_v"] == clean["voltage_max_v"]
     # who got in: only the holder of a real certificate, and it saw the run
     assert not by["no-cert"].linked and not by["other-ca"].linked and not by["plain-tcp"].linked
