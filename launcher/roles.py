@@ -556,6 +556,7 @@ def plant_main(args) -> int:
             "ignored_commands": node.ignored_commands,
             "rejected_commands": node.plant.rejected_commands,
             "deadline_misses": node.deadline_misses,
+            "deadline_miss_steps": node.missed_steps,
             "command_latency_ms": [1e3 * s for s in node.command_latency_s],
             "events": node.events, "never_joined": never_joined,
             "error": LOOP_STATS.get("error"), "loop": dict(LOOP_STATS),

@@ -78,6 +78,7 @@ class PlantNode:
         self.ramp_s = float(ramp_s)
         self.coordinator_lost = False
         self.deadline_misses = 0
+        self.missed_steps: list = []            # the step k of each deadline miss
         self.command_latency_s: list = []    # measurement publish → command arrival
         self._latest_command = np.zeros(plant.n_inputs)   # realtime: newest valid command
         self._latest_k = -1
@@ -131,6 +132,7 @@ class PlantNode:
                     cmd = self._policy_command()
                 else:
                     self.deadline_misses += 1         # step k's command is not here (yet)
+                    self.missed_steps.append(int(self.plant.k))
                     cmd = self._latest_command        # the latest valid one, held (ZOH)
                 self._advance(cmd)
                 self._prepare()

@@ -28,9 +28,13 @@ def runs(tmp_path_factory):
                                    "resume": (DrillEvent(5, RESUME5),)})):
         cfg = RunConfig(steps=STEPS, transport="zenoh", clock="realtime", **drills)
         run_dir = tmp_path_factory.mktemp(f"rt-{name}")
-        out[name] = (*execute(cfg, run_dir=run_dir,
-                              bus=BusOptions(namespace=f"rt{name}", multicast_scouting=False)),
-                     json.loads((run_dir / "roles" / "coordinator.json").read_text())["events"])
+        summary, records, traj = execute(
+            cfg, run_dir=run_dir, bus=BusOptions(namespace=f"rt{name}", multicast_scouting=False))
+        roles = run_dir / "roles"
+        summary["deadline_miss_steps"] = json.loads(
+            (roles / "plant.json").read_text())["deadline_miss_steps"]
+        out[name] = (summary, records, traj,
+                     json.loads((roles / "coordinator.json").read_text())["events"])
     return out
 
 
@@ -84,20 +88,29 @@ def test_an_agent_stopped_for_3_s_is_late_once_then_suspended_and_the_others_go_
     # the steps for what a load does differently in two runs)
     zero = lambda st: sum(1 for k in range(HANG3, STEPS) if k in st and st[k]["iterations"] == 0)
     assert zero(steps) <= zero(ref) + 2 + 0.02 * STEPS, (zero(steps), zero(ref))
-    # it answers again after the resume: live in the last steps (a late step there is a load's)
-    end = [steps[k]["live"][4] for k in range(STEPS - 30, STEPS) if k in steps]
-    assert end and np.mean(end) >= 0.8, end
+    # it answers again after the resume: live in the last steps as often as the healthy ones
+    # (a late step there is the load's)
+    end = [k for k in range(STEPS - 30, STEPS) if k in steps]
+    back = np.mean([steps[k]["live"][4] for k in end])
+    others = np.mean([steps[k]["live"][i] for k in end for i in healthy])
+    assert end and back >= min(0.8, others - 0.2), (back, others)
 
 
 def test_a_hung_agent_in_real_time_costs_no_more_than_a_killed_one(runs):
-    s, _, _, _ = runs["hang"]
-    ref, _, _, _ = runs["kill"]
+    s, _, traj, _ = runs["hang"]
+    ref, _, ref_traj, _ = runs["kill"]
     assert [h["id"] for h in s["hung_agents"]] == [3, 5]
     assert 3 in [e["id"] for e in s["late_agents"]]
     # at most two deadline misses for the two hangs, beyond what the load gave the kill run
-    assert s["deadline_misses"] <= ref["deadline_misses"] + 2, (s["deadline_misses"],
-                                                                ref["deadline_misses"])
-    assert s["rms_final_m"] == pytest.approx(ref["rms_final_m"], rel=0.05)
+    # from the first drill on (a loaded start-up misses deadlines before any drill: the plant
+    # names the step of each miss)
+    assert len(s["deadline_miss_steps"]) == s["deadline_misses"]
+    since = lambda run: sum(1 for k in run["deadline_miss_steps"] if k >= HANG3 - 1)
+    assert since(s) <= since(ref) + 2, (s["deadline_miss_steps"], ref["deadline_miss_steps"])
+    # the final RMS, as the mean of the last 20 steps (a deadline miss of the moment moves one
+    # sample, not the level the loop holds): within 5 % of the kill run's
+    last = lambda traj: float(np.mean(traj["rms_m"][-20:]))
+    assert last(traj) == pytest.approx(last(ref_traj), rel=0.05)
 
 
 def test_the_drills_of_a_real_time_run_follow_the_plant_clock():
