@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         argv = ["run", *argv]                 # the main job, and its options
     args = parser.parse_args(argv)
     args.prog = PROG                          # the handlers' messages name the program
-    if args.handler == "launcher.run:run":
+    if args.handler == "launcher.run:run" and getattr(args, "transport", None) != "inproc" \
+            and getattr(args, "controller", None) not in ("ls", "pso"):
         from launcher import role_server         # (its process imports meanwhile; a run on
         role_server.start_early()                # Zenoh forks its roles from it)
     from bus_schemas.zenoh_transport import BusConfigError

@@ -114,3 +114,19 @@ def test_a_role_takes_the_servers_objects_only_for_its_own_run(tmp_path, monkeyp
     assert roles._system(other, Args) is not marker
     Args.offline_cache = str(tmp_path / "elsewhere")
     assert roles._system(cfg, Args) is not marker
+
+
+@pytest.mark.parametrize("argv, started", [(["run"], True), (["--steps", "3"], True),
+                                           (["run", "--transport", "inproc"], False),
+                                           (["run", "--controller", "ls"], False),
+                                           (["model-info"], False)])
+def test_only_a_run_that_forks_roles_starts_the_server_early(monkeypatch, argv, started):
+    """`launch.py` starts the role server at once for a run that will fork roles (a run on
+    Zenoh: the default); not for an in-process run, a static baseline or another command."""
+    import launch
+
+    calls = []
+    monkeypatch.setattr(role_server, "start_early", lambda: calls.append(True))
+    monkeypatch.setattr(launch, "_resolve", lambda handler: lambda args: 0)
+    assert launch.main(argv) == 0
+    assert bool(calls) is started
