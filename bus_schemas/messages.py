@@ -13,7 +13,7 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
 - ``Estimate(agent_id, k, xi)``: agent i -> agents. Its filter's state, for an agent that
   (re)joined; ``Slice(agent_id, k, t)``: agent i -> agents, its rows of the shared prior of
   step k, once per step.
-- ``Accepted(k, p, U, live, done)``: coordinator -> agents. The accepted trajectories
+- ``Accepted(k, p, U, live, done, GU)``: coordinator -> agents. The accepted trajectories
   U^p (m, Nu) [V] of all agents stacked in agent order, the live mask (S,) and whether the
   iteration of step k has ended. **p = 0 means "start of step k"**: U^0 is the warm start
   (docs/design.md section 6, item 2) and agents answer it with proposals p = 1.
@@ -56,11 +56,12 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 5     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+SCHEMA_VERSION = 6     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
 #                        3: and ext, gext (the extended block's direction)
 #                        4: grad without gd, ext without gext (the coordinator forms them),
 #                           ext on the wire as its non-zero rows
 #                        5: Slice (an agent's rows of the shared prior, once per step)
+#                        6: Accepted carries GU (G U^p from the coordinator's shared G)
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -770,13 +771,16 @@ class Slice(_MessageBase):
 @dataclass(frozen=True, eq=False)
 class Accepted(_MessageBase):
     """Coordinator -> agents: accepted U^p (m, Nu) [V], live mask (S,), done flag.
-    p = 0 is the start of step k (the warm start U^0); agents answer with proposals p + 1."""
+    p = 0 is the start of step k (the warm start U^0); agents answer with proposals p + 1.
+    ``GU`` (m, Nu), optional: the shared Hessian's product G U^p over the flattened moves (a
+    coordinator that holds G sends it with an iteration; the agents check it before use)."""
 
     k: int = _field(_STEP)
     p: int = _field(_iteration(0))
     U: np.ndarray = _field(_array("n_inputs", "n_moves"))
     live: np.ndarray = _field(_array("n_agents", dtype=B1))
     done: bool = _field(_FLAG)
+    GU: np.ndarray | None = _field(_array("n_inputs", "n_moves", optional=True), default=None)
 
     SCHEMA: ClassVar[str] = "accepted"
 

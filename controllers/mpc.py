@@ -20,6 +20,7 @@ subsystem whose observation points the model holds; ``local`` (eq. 38): only age
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
@@ -31,6 +32,8 @@ from controllers.qp import QP_SOLVERS, make_qp_solver
 from controllers.reduced_model import ReducedModel
 
 COST_MODES = ("cooperative", "local")
+#: A received G U's allowed mismatch in the probe check, relative to its rounding bound.
+PRODUCT_RTOL = 1e-12
 MOVE_MODES = MOVES
 
 
@@ -252,8 +255,9 @@ class LocalController(Protocol):
     ``settings`` its `MPCSettings` (the box [u_min, u_max] [V]); ``n_inputs`` m, the actuators
     of the whole structure; ``own_ids`` (m_i,) the global ids of its agent's own actuators; ``set_state(z, d)`` once per step from the estimate, or, in
     innovation form (`use_innovation_form(L)` once), ``anticipate(z⁻, d⁻)`` at the prior and
-    ``set_innovation(anticipated, ν)`` after the measurement; ``solve(U, U_alt)`` the proposal
-    for the accepted trajectories U (m, n_moves) [V]; ``warm_up()`` a throwaway solve."""
+    ``set_innovation(anticipated, ν)`` after the measurement; ``solve(U, U_alt, GU)`` the proposal
+    for the accepted trajectories U (m, n_moves) [V] (``GU``: the coordinator's G U, used if it
+    passes the controller's check); ``warm_up()`` a throwaway solve."""
 
     settings: MPCSettings
     n_inputs: int
@@ -269,7 +273,8 @@ class LocalController(Protocol):
 
     def warm_up(self) -> None: ...
 
-    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None) -> "LocalProposal": ...
+    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None,
+              GU: np.ndarray | None = None) -> "LocalProposal": ...
 
 
 class LocalMPC:
@@ -317,6 +322,12 @@ class LocalMPC:
         self._cz = 0.0
         self._warm = None
         self._innovation = None       # `use_innovation_form`
+        # a secret probe of G (G symmetric: vᵀ(G U) = (G v)ᵀU) to check a G U it is sent
+        v = np.random.default_rng(int.from_bytes(os.urandom(16), "little")).standard_normal(
+            self.G.shape[0])
+        self._probe = (v, self.G @ v, np.abs(self.G) @ np.abs(v))
+        self.products_used = 0        # G U products sent to it that it used
+        self.products_refused = 0     # and that failed the check
 
     def set_state(self, z: np.ndarray, d: np.ndarray | None = None) -> None:
         """Once per step: f = Wᵀ Q̂ (H z + S d − Y_d) and the constant c(z, d) (eq. 43).
@@ -396,7 +407,25 @@ class LocalMPC:
         """Φ_i = ½ Uᵀ G U + fᵀ U + c(z) for the predicted moves (m_pred·nm,) (eq. 43)."""
         return 0.5 * float(U_pred @ (self.G @ U_pred)) + float(self._f @ U_pred) + self._cz
 
-    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None) -> LocalProposal:
+    def product(self, U_pred: np.ndarray, GU: np.ndarray | None = None) -> np.ndarray:
+        """G U_pred (mu,): ``GU`` (m, nm), the coordinator's product over the global moves,
+        if the model predicts every input and GU passes the probe check (vᵀ(GU) = (Gv)ᵀU to
+        1e-12 of the rounding bound |v|ᵀ|G||U| + |v|ᵀ|GU|; counted in ``products_used``,
+        the others in ``products_refused``), else computed here (mu² multiplications)."""
+        if GU is not None and self._predicts_all:
+            w = np.asarray(GU, dtype=float).ravel()
+            v, Gv, Gv_abs = self._probe
+            if w.shape == U_pred.shape:
+                lhs, rhs = float(v @ w), float(Gv @ U_pred)
+                scale = float(Gv_abs @ np.abs(U_pred)) + float(np.abs(v) @ np.abs(w))
+                if np.isfinite(lhs) and abs(lhs - rhs) <= PRODUCT_RTOL * scale:
+                    self.products_used += 1
+                    return w
+            self.products_refused += 1
+        return self.G @ U_pred
+
+    def solve(self, U_global: np.ndarray, U_alt: np.ndarray | None = None,
+              GU: np.ndarray | None = None) -> LocalProposal:
         """Best own moves with the others fixed at ``U_global`` (m, nm): the LCP of eqs. 42–50.
 
         Also the data of the coordinator's subspace combination (docs/design.md section 6): the
@@ -404,11 +433,12 @@ class LocalMPC:
         products G_{:,j} d_j of its part on each own actuator j (m_i, m, nm; global rows), and
         Φ_i at the accepted moves; with
         ``U_alt`` (m, nm) (the previous step's unshifted trajectory) also G_{:,i} (U_i^alt − U_i).
+        ``GU`` (m, nm): the coordinator's G U (`product`).
         """
         t0 = time.perf_counter()
         U_pred = self.predicted_vector(U_global)
         own = U_pred[self.own_cols]
-        GU = self.G @ U_pred                   # the one product with the whole G per proposal
+        GU = self.product(U_pred, GU)          # the one product with the whole G per proposal
         grad = GU[self.own_cols] + self._f_own     # g_i = ∇_i Φ_i at the accepted moves
         q = grad - self.G_own @ own                # = f_i + G_{i,others} U_others
         res = self.qp.solve(q, warm_start=self._warm)

@@ -350,7 +350,7 @@ class AgentNode:
         self._slices_in = {key: t for key, t in self._slices_in.items() if key[0] > sh.k}
         t, refused, computed = self.slices.gather(sh.x, sh.own, received)
         for j in refused:
-            self.rejects.reject(_SliceRejection("slice-check", f"agent {j}'s slice of step "
+            self.rejects.reject(_CheckRejection("slice-check", f"agent {j}'s slice of step "
                                                 f"{sh.k} is not its rows at this state"),
                                 keys.prior_slice(self.ns, j))
         self.slices_refused += len(refused)
@@ -366,7 +366,7 @@ class AgentNode:
         if msg is None:
             return
         if keys.prior_slice(self.ns, msg.agent_id) != item.key:
-            self.rejects.reject(_SliceRejection("id-mismatch", "slice agent_id does not match "
+            self.rejects.reject(_CheckRejection("id-mismatch", "slice agent_id does not match "
                                                 "its key"), item.key)
             return
         if self.k < msg.k <= self.k + 2:     # a step ahead (a later one's is dropped)
@@ -407,7 +407,12 @@ class AgentNode:
         if acc is None or acc.k != self.k:
             return
         alt = self._final[1] if acc.p == 0 and self._final[0] == acc.k - 1 else None
-        prop = self.mpc.solve(acc.U, alt)
+        refused = getattr(self.mpc, "products_refused", 0)
+        prop = self.mpc.solve(acc.U, alt, acc.GU)
+        if getattr(self.mpc, "products_refused", 0) > refused:
+            self.rejects.reject(_CheckRejection("product-check", f"the G U of step {acc.k}, "
+                                                f"iteration {acc.p} is not G times U"),
+                                self._key_acc)
         if prop.status != "SOLVED":
             self.failed_solves += 1
         msg = Proposal(agent_id=self.id, k=acc.k, p=acc.p + 1, U=prop.U, cost=prop.cost,
@@ -480,8 +485,9 @@ class _HandoverRejection(Exception):
         self.kind, self.detail = kind, detail
 
 
-class _SliceRejection(_HandoverRejection):
-    """A received slice this agent does not use (counted like a rejected message)."""
+class _CheckRejection(_HandoverRejection):
+    """A received slice or G U product this agent does not use (counted like a rejected
+    message)."""
 
 
 class _EstimatorRejection(Exception):

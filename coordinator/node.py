@@ -422,8 +422,10 @@ class CoordinatorNode:
             live[j] = self.combiner.live[i] or (i in self._probe and not done)
         self._probe = set()                      # only the step's first Accepted asks them
         self._asked = U                          # U^{p−1} of the next proposals (admission)
-        self.bus.publish(self._key_acc,
-                         Accepted(k=self.k, p=self.combiner.p, U=U, live=live, done=done).encode())
+        G = getattr(self.combiner, "hessian", None)  # the shared G: one G U for every agent
+        GU = None if done or G is None else (G @ U.ravel()).reshape(U.shape)
+        self.bus.publish(self._key_acc, Accepted(k=self.k, p=self.combiner.p, U=U, live=live,
+                                                 done=done, GU=GU).encode())
         # the iteration deadline runs from when the agents can have it: a publication that
         # blocked (--clock sim: a hung peer's full queue until its lease ends) is nobody's
         # lateness, and timed from before it every healthy agent would miss the deadline

@@ -142,6 +142,27 @@ def test_an_agent_at_24_agents_holds_and_computes_its_share_only():
     assert _rel(s.own(x), rows.direct(lo, hi, x, z_prior)) < RTOL
 
 
+@pytest.mark.parametrize("wrong", [None, "scaled", "nan", "shape"])
+def test_an_agent_takes_a_checked_GU_and_computes_a_wrong_one_itself(paper, wrong):
+    """The coordinator's G U (an Accepted's GU) gives the proposal the agent's own product
+    gives, bit for bit; one scaled by 1 + 1e-8, with a NaN or of another shape is refused
+    (counted) and the agent's own product used."""
+    system = paper["system"]
+    mpc = system.make_mpc(2)
+    rng = np.random.default_rng(5)
+    mpc.set_state(1e-6 * rng.standard_normal(mpc.F.shape[1]))
+    U = rng.uniform(0, 150, (system.model.n_inputs, system.settings.n_moves))
+    own = mpc.solve(U)
+    GU = (mpc.G @ U.ravel()).reshape(U.shape)
+    sent = {None: GU, "scaled": GU * (1 + 1e-8), "nan": np.where(GU == GU.max(), np.nan, GU),
+            "shape": GU[:-1]}[wrong]
+    got = mpc.solve(U, None, sent)
+    assert (mpc.products_used, mpc.products_refused) == ((1, 0) if wrong is None else (0, 1))
+    for f in ("U", "grad", "ext"):
+        assert np.array_equal(getattr(got, f), getattr(own, f)), f
+    assert got.cost == own.cost and got.cost_accepted == own.cost_accepted
+
+
 def _inproc(**kw):
     system = build_system(RunConfig(steps=12, **kw))
     return system, run_inproc_loop(system)
@@ -153,6 +174,9 @@ def test_in_a_closed_loop_each_agent_computes_only_its_own_slice():
     agents = nodes["agents"]
     assert all(a.slices is not None for a in agents.values())
     assert all(a.slices_computed == 0 and a.slices_refused == 0 for a in agents.values())
+    # and every proposal used the coordinator's G U (one product for all, not one per agent)
+    assert all(a.mpc.products_used == a.proposals_sent and a.mpc.products_refused == 0
+               for a in agents.values())
 
 
 def test_a_killed_agents_slice_is_computed_by_the_others_and_the_estimates_agree():
