@@ -318,6 +318,8 @@ class AgentNode:
         if isinstance(ahead, _Shared):       # its slice out: the others' now, or its own work
             ok = ahead.k == meas.k and _same_input(ahead.u, u, self.observer.input_ids)
             ahead = self._gathered(ahead) if ok else None
+        if self._slices_in:                  # the slices of this step and before are done with
+            self._slices_in = {key: t for key, t in self._slices_in.items() if key[0] > meas.k}
         if ahead is None or not _same_input(ahead[0].u, u, self.observer.input_ids):
             ahead = self._anticipate(u, meas.k)
         prior, anticipated = ahead
@@ -347,7 +349,6 @@ class AgentNode:
         """(prior, anticipated linear term) of step ``sh.k`` from the slices: its own, the
         others' that pass its check, the rest computed here."""
         received = {j: t for (k, j), t in self._slices_in.items() if k == sh.k}
-        self._slices_in = {key: t for key, t in self._slices_in.items() if key[0] > sh.k}
         t, refused, computed = self.slices.gather(sh.x, sh.own, received)
         for j in refused:
             self.rejects.reject(_CheckRejection("slice-check", f"agent {j}'s slice of step "

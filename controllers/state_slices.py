@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 
 #: A received slice's allowed mismatch in the probe check, relative to the rounding bound
-#: |v|ᵀ|T||x| + |v|ᵀ|t|: an honest agent's is ≤ 2e-17 of it (measured, 6 agents); the bound is
-#: 30–1000 times |vᵀt|, so a slice off by more than ~1e-9 of its size is refused.
+#: |v|ᵀ|T||x| + |v|ᵀ|t|: an honest agent's is ≤ 2e-17 of it (measured, 6 and 24 agents); the
+#: bound is 15–1000 times |vᵀt|, so a slice off by more than ~1e-9 of its size is refused.
 SLICE_RTOL = 1e-12
 
 PARTS = ("z", "y", "f", "h", "g")
