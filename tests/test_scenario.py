@@ -4,7 +4,7 @@ import tomllib
 
 import pytest
 
-from plant.scenario import SCENARIO_DIR, ScenarioError, load_scenario, parse_scenario
+from plant.scenario import SCENARIO_DIR, ScenarioError, available_scenarios, load_scenario, parse_scenario
 
 PAPER = SCENARIO_DIR / "paper.toml"
 
@@ -30,6 +30,19 @@ def test_paper_scenario_values():
     assert sc.target.focal_length_m == 100.0
     assert sc.levels == (((1, 2), (3, 4), (5, 6)), ((1, 2, 3, 4, 5, 6),))
     assert sc.damping.zeta == pytest.approx(0.015) and sc.damping.fit_modes == (1, 10)
+
+
+def test_every_built_in_scenario_parses_with_an_actuator_in_every_subsystem():
+    """paper, paper12, paper24 (5 actuators per subsystem) and paper48 (2 or 3)."""
+    per_subsystem = {"paper": {5}, "paper12": {5}, "paper24": {5}, "paper48": {2, 3}}
+    assert set(available_scenarios()) >= set(per_subsystem)
+    for name, sizes in per_subsystem.items():
+        sc = load_scenario(name)
+        S, s = sc.n_subsystems, sc.subsystems_per_sector
+        assert sc.levels[-1] == (tuple(range(1, S + 1)),), name
+        parts = sc.actuators.parts or (1,) * len(sc.actuators.layout)
+        counts = [parts.count(j) for j in range(1, s + 1)]     # per part of the sector
+        assert set(counts) == sizes and sum(counts) * 6 == {6: 30, 12: 60, 24: 120, 48: 120}[S], name
 
 
 def test_load_by_path_equals_by_name(tmp_path):
