@@ -108,9 +108,13 @@ def test_a_hung_agent_in_real_time_costs_no_more_than_a_killed_one(runs):
     since = lambda run: sum(1 for k in run["deadline_miss_steps"] if k >= HANG3 - 1)
     assert since(s) <= since(ref) + 2, (s["deadline_miss_steps"], ref["deadline_miss_steps"])
     # the final RMS, as the mean of the last 20 steps (a deadline miss of the moment moves one
-    # sample, not the level the loop holds): within 5 % of the kill run's
+    # sample, not the level the loop holds): within 5 % of the same run with agent 3 killed,
+    # in process (clock sim: the level a real-time loop holds on a quiet host, docs/runtime.md;
+    # the real-time kill run of a loaded moment lost that level once, 437 µm)
+    _, _, sim = execute(RunConfig(steps=STEPS, kill=(DrillEvent(3, HANG3),)))
     last = lambda traj: float(np.mean(traj["rms_m"][-20:]))
-    assert last(traj) == pytest.approx(last(ref_traj), rel=0.05)
+    assert last(traj) == pytest.approx(last(sim), rel=0.05), (last(traj), last(sim),
+                                                              last(ref_traj))
 
 
 def test_the_drills_of_a_real_time_run_follow_the_plant_clock():
