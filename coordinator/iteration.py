@@ -33,7 +33,7 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from numerics.free_set import COARSE_CORRECTIONS, free_set_newton  # noqa: F401 (registry)
+from numerics.free_set import COARSE_CORRECTIONS, box_gap, free_set_newton  # noqa: F401 (registry)
 from numerics.small_qp import box_qp, coefficient_qp
 
 FAILURE_POLICIES = ("zero", "hold")
@@ -299,6 +299,11 @@ class SubspaceCombiner(Combiner):
       error over the horizon by less than that fraction (default 1.2e-3: 0.12 %, 0.06 % of the
       RMS): simpler, and loose where the tail of the decreases is slow.
 
+    With the coarse level (``hessian``) either stop is also met when the Frank–Wolfe gap at
+    U^p, a certified bound on Φ(U^p) − Φ* from the gradient there (numerics/free_set.py
+    `box_gap`), is ≤ ``tol`` · Φ: once the coarse rounds have reached the optimum, the step
+    ends at p = 1 without a second iteration to measure a contraction.
+
     ``tol`` = 1e-8 with either stop is an ε-style tolerance for a run to the paper's precision
     (the paper's ε on ρ_i itself is ``--combine jacobi --eps``). One agent: its best response is
     the CMPC optimum, taken at once (the first iteration stops).
@@ -431,10 +436,15 @@ class SubspaceCombiner(Combiner):
                 self.U = (self.U.ravel() + coarse.s).reshape(shape)
                 self.coarse_decrease = coarse.decrease
                 x_decrease += coarse.decrease
+            certified = box_gap(coarse.gradient, self.U.ravel(), self.u_min, self.u_max,
+                                movable)
         self.predicted_decrease = x_decrease
         self._remember(owner, x, D, Wd, extra)
         self._phi = phi
-        return rho, self._stopped(self.predicted_decrease, phi)
+        stopped = self._stopped(self.predicted_decrease, phi)
+        if self.hessian is not None and certified <= self.tol * phi:
+            self.gap_estimate, stopped = certified, True    # Φ(U^p) − Φ* ≤ certified
+        return rho, stopped
 
     def _stopped(self, decrease: float, phi: float) -> bool:
         """The stop test of ``stop`` for this iteration's predicted decrease Δ_p and Φ(U^{p−1})

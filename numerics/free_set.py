@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg as sla
 
-__all__ = ["COARSE_CORRECTIONS", "FreeSetStep", "free_set_newton", "path_minimum"]
+__all__ = ["COARSE_CORRECTIONS", "FreeSetStep", "box_gap", "free_set_newton", "path_minimum"]
 
 #: The subspace rule's coarse corrections (``--coarse``): projected Newton on the free moves
 #: with the shared Hessian G (`free_set_newton`), or none.
@@ -39,12 +39,26 @@ _HOLDS = 5
 
 class FreeSetStep(NamedTuple):
     """What `free_set_newton` did: the step s (N,), its exact decrease −(gᵀs + ½ sᵀGs) ≥ 0 in
-    the cost's units, the rounds taken and the moves free in the last one."""
+    the cost's units, the rounds taken, the moves free in the last one and the gradient
+    g + G s (N,) at U + s."""
 
     s: np.ndarray
     decrease: float
     rounds: int
     n_free: int
+    gradient: np.ndarray
+
+
+def box_gap(g: np.ndarray, U: np.ndarray, lo, hi, movable: np.ndarray) -> float:
+    """A certified bound on Φ(U) − Φ* for a convex Φ with gradient g (N,) at U, Φ* its minimum
+    over the box lo ≤ V ≤ hi with the moves not ``movable`` held at U (the Frank–Wolfe gap):
+
+        Φ(U) − Φ* ≤ max_V gᵀ(U − V) = Σ_j∈movable [g_j > 0] g_j (U_j − lo) + [g_j < 0] |g_j| (hi − U_j)
+
+    (convexity: Φ(V) ≥ Φ(U) + gᵀ(V − U)). It is 0 exactly at a KKT point.
+    """
+    over = np.where(g > 0, g * (U - lo), -g * (hi - U))
+    return float(np.sum(over[movable], initial=0.0))
 
 
 def path_minimum(G: np.ndarray, g: np.ndarray, u: np.ndarray, d: np.ndarray,
@@ -148,4 +162,4 @@ def free_set_newton(G: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: 
         decrease += gain
         if gain < _TAIL * decrease:
             break                         # what is left is a rounding's worth
-    return FreeSetStep(u - U, decrease, taken, n_free)
+    return FreeSetStep(u - U, decrease, taken, n_free, grad)
