@@ -216,8 +216,7 @@ def test_scaling_study_compares_the_dmpc_with_the_cmpc(model, tmp_path):
 @needs_matplotlib
 def test_scaling_study_at_12_and_24_agents(model, tmp_path):
     """The study's other scenarios: each count's model is its own (paper12, paper24: 60 and
-    120 actuators), 12 steps each; at 12 agents the DMPC is within 1 % of its CMPC at steps
-    10–11 (at 24 it is not yet: 5.2 % at step 10, docs/performance.md)."""
+    120 actuators), 12 steps each; the DMPC ends within 1 % of its CMPC at steps 10–11."""
     from launcher.experiments.scaling import exp_scaling
 
     opt = Options(out=tmp_path, steps=12, scaling_agents=(12, 24))
@@ -227,6 +226,5 @@ def test_scaling_study_at_12_and_24_agents(model, tmp_path):
         ("DMPC, 24 agents", "paper24"), ("CMPC (paper24)", "paper24")]
     for r in res.rows[::2]:
         assert r["steps"] == 12 and 1.0 <= r["iterations_mean"] <= 15
-        assert 0.0 <= r["off_cmpc_max_pct"] < 100.0, r
-    assert res.rows[0]["off_cmpc_max_pct"] <= 1.0, res.rows[0]
+        assert 0.0 <= r["off_cmpc_max_pct"] <= 1.0, r
     assert len(res.findings) == 2
