@@ -228,3 +228,15 @@ def test_scaling_study_at_12_and_24_agents(model, tmp_path):
         assert r["steps"] == 12 and 1.0 <= r["iterations_mean"] <= 15
         assert 0.0 <= r["off_cmpc_max_pct"] <= 1.0, r
     assert len(res.findings) == 2
+
+
+def test_cooperative_study_runs_the_subspace_rule_as_a_run_does(model):
+    """The offline study's subspace combination is the run's (`System.make_combiner`): with the
+    coarse level (the default) the coordinator holds the shared Hessian, so at the top level
+    the first iteration reaches the CMPC's cost from rest (without it the rule had no
+    G-products and stepped like the ω = 1/6 Jacobi rule: 85 iterations to 0.1 %)."""
+    opt = Options(out=Path("."))
+    cfg = opt.paper_config(level="top", cost="cooperative", estimator="truth", noise=0.0)
+    assert cfg.coarse == "free-set"
+    gaps = cooperative_iteration_study(model, cfg, (), 2, rule="subspace")["subspace"]
+    assert np.all(np.abs(gaps) <= 1e-9), gaps

@@ -57,7 +57,11 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     cmpc.set_state(np.zeros(2 * cmpc.model.n_retained))
     nm = dist.settings.n_moves
     phi_star = cmpc.cost(cmpc.solve(np.zeros((model.n_inputs, nm))).U.ravel())
-    runs = ([("subspace", "subspace", {"tol": 0.0})] if rule == "subspace" else
+    # the subspace rule as a run builds it (`System.make_combiner`): with the coarse level the
+    # coordinator holds the shared Hessian and the agents send no G-products
+    coarse = ({"hessian": dist.make_mpc(dist.agent_ids[0]).G}
+              if rule == "subspace" and dist.cfg.coarse == "free-set" else {})
+    runs = ([("subspace", "subspace", {"tol": 0.0, **coarse})] if rule == "subspace" else
             [(om, "jacobi", {"omega": om, "eps": 0.0}) for om in omegas])
     out = {}
     for key, name, kw in runs:
