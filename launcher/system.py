@@ -228,15 +228,20 @@ class System:
         run options its rule takes (`rule_options`) and the run's box and warm start."""
         c = self.cfg
         rule = COMBINERS[c.combine_rule]
-        data = {}
-        if c.coarse == "free-set" and "hessian" in _keywords(rule):   # the coarse level
-            data["hessian"] = self.make_mpc(self.agent_ids[0]).G
         return make_combiner(c.combine_rule, self.agent_inputs, self.model.n_inputs,
-                             self.settings.n_moves, **rule_options(rule, c), **data,
+                             self.settings.n_moves, **rule_options(rule, c),
+                             **self.coarse_data(c.combine_rule),
                              u_min=self.model.u_min, u_max=self.model.u_max,
                              shift_moves=shift_moves_for(self.settings),
                              shift_map=shift_map_for(self.settings),
                              plan_steps=int(round(self.settings.horizon / self.settings.ts)))
+
+    def coarse_data(self, rule_name: str) -> dict:
+        """What the combination rule ``rule_name`` takes for the coarse level of ``--coarse``:
+        {"hessian": the shared G} for ``free-set`` if the rule takes it, else {}."""
+        if self.cfg.coarse == "free-set" and "hessian" in _keywords(COMBINERS[rule_name]):
+            return {"hessian": self.make_mpc(self.agent_ids[0]).G}
+        return {}
 
     def plant_model(self) -> ReflectorModel:
         """The plant's model (`run_plant_model`); the controllers never see it: their matrices

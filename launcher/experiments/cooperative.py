@@ -59,8 +59,7 @@ def cooperative_iteration_study(model, cfg: RunConfig, omegas, P: int, cent=None
     phi_star = cmpc.cost(cmpc.solve(np.zeros((model.n_inputs, nm))).U.ravel())
     # the subspace rule as a run builds it (`System.make_combiner`): with the coarse level the
     # coordinator holds the shared Hessian and the agents send no G-products
-    coarse = ({"hessian": dist.make_mpc(dist.agent_ids[0]).G}
-              if rule == "subspace" and dist.cfg.coarse == "free-set" else {})
+    coarse = dist.coarse_data(rule) if rule == "subspace" else {}
     runs = ([("subspace", "subspace", {"tol": 0.0, **coarse})] if rule == "subspace" else
             [(om, "jacobi", {"omega": om, "eps": 0.0}) for om in omegas])
     out = {}
