@@ -362,15 +362,19 @@ def test_a_late_agents_actuators_follow_its_last_plan_for_one_horizon_then_the_p
     assert it.plan_steps == round(system.settings.horizon / system.settings.ts) == 16
     coord, plant, _ = _loop(system, FakeClock(), 30, hung={2}, hang_from=5)
     late = [(e["agent"], e["k"]) for e in coord.events if e["event"] == "agent-late"]
-    assert late == [(2, 5)]
+    # the first step it leaves unanswered: 5, or 6 when step 5 took one iteration that its
+    # proposal answered before the loop silenced it
+    assert len(late) == 1 and late[0][0] == 2 and late[0][1] in (5, 6), late
+    k0 = late[0][1]
     u = np.array([h["u"] for h in plant.history])        # history[j]["u"] = command j − 1
     rows = system.agent_inputs[2]
     cmd = u[1:, rows]                                     # cmd[k]: the command of step k
-    assert np.abs(cmd[5:21]).min(axis=1).max() > 1.0     # the plan: steps 5 .. 5 + 16 − 1
-    assert np.abs(np.diff(cmd[6:21], axis=0)).max() > 0.0  # its blocks, one per step
-    assert np.all(cmd[21:] == 0.0)                        # then --policy zero
+    end = k0 + 16                                         # the plan: steps k0 .. k0 + 16 − 1
+    assert np.abs(cmd[k0:end]).max(axis=1).min() > 1.0   # every step of it: not 0 V
+    assert np.abs(np.diff(cmd[k0 + 1:end], axis=0)).max() > 0.0  # its blocks, one per step
+    assert np.all(cmd[end:] == 0.0)                       # then --policy zero
     others = np.setdiff1d(np.arange(u.shape[1]), rows)
-    assert np.abs(u[22:, others]).max() > 1.0              # the live agents go on
+    assert np.abs(u[end + 1:, others]).max() > 1.0         # the live agents go on
 
 
 def _lone_agent(system):
