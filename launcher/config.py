@@ -546,36 +546,38 @@ class RunConfig:
         return d
 
 
+def _check_ends(begins, ends, same_step: bool, error) -> None:
+    """Each drill of ``ends`` (I@K) ends a state that a drill of ``begins`` (I@J) put agent I in,
+    with J ≤ K if ``same_step`` (at one step the beginning first) else J < K, and that no drill
+    of ``ends`` ended since; ConfigError(``error(I, K)``) otherwise."""
+    b = 0 if same_step else 1                # the rank of a beginning within one step
+    order = sorted([(e.step, b, e.agent) for e in begins] +
+                   [(e.step, 1 - b, e.agent) for e in ends], key=lambda x: (x[0], x[1]))
+    inside = set()
+    for step, rank, agent in order:
+        if rank == b:
+            inside.add(agent)
+        elif agent in inside:
+            inside.discard(agent)
+        else:
+            raise ConfigError(error(agent, step))
+
+
 def check_restarts(kills, restarts) -> None:
     """Each ``--restart I@K`` restarts an agent that is dead by then: killed by a ``--kill I@J``
     with J ≤ K (a kill and a restart at one step: the kill first) and not restarted since;
     ConfigError otherwise (a restart of a running agent would start it twice)."""
-    order = sorted([(e.step, 0, e.agent) for e in kills] + [(e.step, 1, e.agent) for e in restarts],
-                   key=lambda x: (x[0], x[1]))
-    dead = set()
-    for step, is_restart, agent in order:
-        if not is_restart:
-            dead.add(agent)
-        elif agent in dead:
-            dead.discard(agent)
-        else:
-            raise ConfigError(f"--restart {agent}@{step}: agent {agent} is running then; a "
-                              f"restart needs an earlier --kill {agent}@K (K ≤ {step})")
+    _check_ends(kills, restarts, True, lambda agent, step: (
+        f"--restart {agent}@{step}: agent {agent} is running then; a restart needs an earlier "
+        f"--kill {agent}@K (K ≤ {step})"))
 
 
 def check_resumes(hangs, resumes) -> None:
     """Each ``--resume I@K`` lets go an agent hung by then: by a ``--hang I@J`` with J < K and
     not resumed since; ConfigError otherwise."""
-    order = sorted([(e.step, 1, e.agent) for e in hangs] + [(e.step, 0, e.agent) for e in resumes])
-    hung = set()
-    for step, is_hang, agent in order:       # (at one step the resume first: nothing to resume)
-        if is_hang:
-            hung.add(agent)
-        elif agent in hung:
-            hung.discard(agent)
-        else:
-            raise ConfigError(f"--resume {agent}@{step}: agent {agent} is not hung then; a "
-                              f"resume needs an earlier --hang {agent}@K (K < {step})")
+    _check_ends(hangs, resumes, False, lambda agent, step: (
+        f"--resume {agent}@{step}: agent {agent} is not hung then; a resume needs an earlier "
+        f"--hang {agent}@K (K < {step})"))
 
 
 @functools.cache
