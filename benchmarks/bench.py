@@ -364,16 +364,46 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    try:
-        affinity = len(os.sched_getaffinity(0))
-    except AttributeError:
-        affinity = os.cpu_count()
-    res: dict = {"quick": quick, "cores": os.cpu_count(), "cores_usable": affinity,
-                 "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                             "load_avg_start": list(os.getloadavg())},
-                 "command": f"{INVOCATION} bench" + (" --quick" if quick else ""),
-                 "started": time.strftime("%Y-%m-%d %H:%M:%S"), "sections": {}}
+    res = _machine(quick)
+    _bench_bus(res, quick, progress)
+    progress("building the paper model")
+    model = load_run_model(RunConfig())
+    dist = _bench_distributed(res, quick, model, out, progress)
+    _bench_startup(res, quick, out, progress)
+    if quick:            # a user's measure of their machine: the headline figures only
+        _skip_for_quick(res, out, progress)
+    else:
+        _run_wider_sections(res, model, dist, out, progress)
+    _bench_solver(res, quick, progress)
+    _bench_realtime(res, quick, model, out, progress)
+    _scaling_table(res, out, progress)
+    res["machine"]["load_avg_end"] = list(os.getloadavg())
+    res["wall_s"] = time.perf_counter() - t_start
+    (out / "bench.json").write_text(json.dumps(res, indent=2, default=_jsonable) + "\n")
+    (out / "bench.md").write_text(format_markdown(res))
+    progress(f"wrote {out / 'bench.json'} and {out / 'bench.md'} ({res['wall_s']:.0f} s)")
+    return res
 
+
+def _machine(quick: bool) -> dict:
+    """The result dict's start: the machine (cores, usable cores, platform, load), the
+    command and when it started; ``sections`` empty."""
+    return {"quick": quick, "cores": os.cpu_count(), "cores_usable": _usable_cores(),
+            "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                        "load_avg_start": list(os.getloadavg())},
+            "command": f"{INVOCATION} bench" + (" --quick" if quick else ""),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S"), "sections": {}}
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count()
+
+
+def _bench_bus(res: dict, quick: bool, progress) -> None:
+    """The bus floor into ``res`` (``bus_rtt_us``; None figures when it failed)."""
     progress("bus floor: Zenoh ping-pong between two processes")
     try:
         bus = section_bus(quick)
@@ -386,13 +416,14 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
         progress(f"bus floor failed: {bus['error']}")
     res["sections"]["bus"] = bus
 
-    progress("building the paper model")
-    model = load_run_model(RunConfig())
 
+def _bench_distributed(res: dict, quick: bool, model, out: Path, progress) -> dict:
+    """The distributed step into ``res`` (its headline figures: step time, iterations, stops
+    by the tolerance, settling, overhead ratio, transport); returns the section."""
     progress("distributed step: paper case, 6 agents, clock sim")
     try:
         dist = section_distributed(quick, model, res["bus_rtt_us"]["median"],
-                                   out / "distributed-run", affinity)
+                                   out / "distributed-run", res["cores_usable"])
         progress(f"distributed step ({dist['transport']}): median {dist['step_ms']['median']:.2f} ms, "
                  f"p99 {dist['step_ms']['p99']:.2f} ms, {dist['iterations_mean']:.2f} iterations, "
                  f"overhead ratio {dist['overhead_ratio']:.2f}")
@@ -407,7 +438,11 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["settle_steps"] = dist.get("settle_steps")
     res["overhead_ratio"] = dist.get("overhead_ratio")
     res["distributed_transport"] = dist.get("transport")
+    return dist
 
+
+def _bench_startup(res: dict, quick: bool, out: Path, progress) -> None:
+    """The start-up runs into ``res`` (``startup_s``: launch to step 0, by kind)."""
     progress("start-up: launch.py run to step 0" + ("" if quick else ", cold and warm"))
     try:
         res["sections"]["startup"] = st = section_startup(quick, out / "startup-runs")
@@ -418,11 +453,9 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
     res["startup_s"] = {k: v.get("first_step_s") for k, v in res["sections"]["startup"].items()
                         if isinstance(v, dict)}
 
-    if quick:            # a user's measure of their machine: the headline figures only
-        _skip_for_quick(res, out, progress)
-    else:
-        _run_wider_sections(res, model, dist, out, progress)
 
+def _bench_solver(res: dict, quick: bool, progress) -> None:
+    """The solver section into ``res`` (its rows and the library / default speed ratio)."""
     progress("solver: box QP vs DAQP / OSQP")
     try:
         sol = section_solver(quick)
@@ -438,6 +471,9 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                      for row in sol["rows"]]
     res["solver_speed_ratio_vs_library"] = sol["ratio"].get("ratio")
 
+
+def _bench_realtime(res: dict, quick: bool, model, out: Path, progress) -> None:
+    """The real-time section into ``res`` (misses, latency, against the same run in sim)."""
     progress(f"real time: clock realtime, Ts = 0.02 s, {50 if quick else 1000} steps")
     try:
         rt = section_realtime(quick, model, out / "realtime-run")
@@ -456,15 +492,6 @@ def run_bench(quick: bool, out_dir, progress=_progress) -> dict:
                                                "sim_iterations_mean", "rms_final_um",
                                                "sim_rms_final_um", "rms_last50_um",
                                                "sim_rms_last50_um")}
-
-    _scaling_table(res, out, progress)
-    res["machine"]["load_avg_end"] = list(os.getloadavg())
-    res["wall_s"] = time.perf_counter() - t_start
-    (out / "bench.json").write_text(json.dumps(res, indent=2, default=_jsonable) + "\n")
-    (out / "bench.md").write_text(format_markdown(res))
-    progress(f"wrote {out / 'bench.json'} and {out / 'bench.md'} ({res['wall_s']:.0f} s)")
-    return res
-
 
 
 #: the sections `bench --quick` leaves out (a few minutes of Zenoh runs each)
@@ -686,133 +713,166 @@ def scaling_headline(table: list) -> list:
 
 
 def format_markdown(res: dict) -> str:
-    """bench.md: the headline table with goals (`headline`), then one table per section."""
+    """bench.md: the headline table with goals (`headline` judges them; this only writes),
+    then one section per part of the bench."""
     s = res["sections"]
-    dist, sol, rt = s.get("distributed", {}), s.get("solver", {}), s.get("realtime", {})
-    L = [f"# Benchmarks ({'quick' if res['quick'] else 'full'} run, {res['started']})", "",
-         f"Command: `{res['command']}`. Machine: {res['cores']} cores "
-         f"({res['cores_usable']} usable), {res['machine']['platform']}, Python "
-         f"{res['machine']['python']}; load average at start "
-         f"{res['machine']['load_avg_start'][0]:.2f}, at end {res['machine']['load_avg_end'][0]:.2f}. "
-         f"Wall time {res['wall_s']:.0f} s.", "",
-         "| figure | measured | goal | met |", "|---|---:|---:|:---:|",
-         *(f"| {figure} | {measured} | {goal} | {_met(met)} |"
-           for figure, measured, goal, met in headline(res)),
-         ""]
+    dist = s.get("distributed", {})
+    L = _headline_markdown(res)
     if dist.get("note"):
         L += [f"Note: {dist['note']}.", ""]
-
     if "split" in dist:
-        sp_ = dist["split"]
-        L += ["## Distributed step", "",
-              f"{dist['steps']} steps, transport {dist['transport']}, clock sim; "
-              f"{_f(dist['iterations_mean'])} iterations per step (max {dist['iterations_max']}), "
-              f"{dist.get('converged_steps')} steps converged; final RMS "
-              f"{_f(dist['rms_final_um'])} µm; build {_f(dist.get('build_s'))} s.", "",
-              "| part | median | p99 |", "|---|---:|---:|",
-              f"| step (measurement → command) | {_f(dist['step_ms']['median'])} ms | {_f(dist['step_ms']['p99'])} ms |",
-              *([f"| loop latency (measurement published → command at the plant) | "
-                 f"{_f(dist['loop_latency_ms']['median'])} ms | {_f(dist['loop_latency_ms']['p99'])} ms |"]
-                if (dist.get("loop_latency_ms") or {}).get("median") is not None else []),
-              f"| per iteration: critical-path solve | {_f(sp_['solve_critical_ms']['median'], '{:.3f}')} ms | "
-              f"{_f(sp_['solve_critical_ms']['p99'], '{:.3f}')} ms |",
-              f"| per iteration: bus + agents' other work | {_f(sp_['bus_and_agent_ms']['median'], '{:.3f}')} ms | "
-              f"{_f(sp_['bus_and_agent_ms']['p99'], '{:.3f}')} ms |",
-              f"| per step: coordinator | {_f(sp_['coordinator_ms_per_step']['median'], '{:.3f}')} ms | "
-              f"{_f(sp_['coordinator_ms_per_step']['p99'], '{:.3f}')} ms |",
-              f"| overhead ratio | {_f(sp_['overhead_ratio']['median'])} | {_f(sp_['overhead_ratio']['p99'])} |", ""]
-        rc = dist.get("role_cpu")
-        if rc:
-            per = rc["per_role_ms_per_step"]
-            L += [f"CPU per step of the role processes (all threads, while serving): "
-                  f"coordinator {_f(per.get('coordinator'))} ms, plant {_f(per.get('plant'))} ms, "
-                  f"agents {_f(rc['agents_ms_per_step'])} ms in all; total "
-                  f"{_f(rc['total_ms_per_step'])} ms per step, "
-                  f"{_f(rc['cores_busy'])} cores busy on average.", ""]
-        ref = dist.get("inproc_reference")
-        if ref:
-            L += [f"The same {dist['steps']} steps in one process (in-process bus, agents solved "
-                  f"one after another): step median {_f(ref['step_ms']['median'])} ms, p99 "
-                  f"{_f(ref['step_ms']['p99'])} ms, {_f(ref['iterations_mean'])} iterations; per "
-                  f"iteration Σ solves {_f(ref['solve_sum_ms_per_iteration']['median'], '{:.3f}')} ms "
-                  f"and {_f(ref['other_ms_per_iteration']['median'], '{:.3f}')} ms of codec, "
-                  f"estimation and dispatch; coordinator "
-                  f"{_f(ref['coordinator_ms_per_step']['median'], '{:.3f}')} ms per step.", ""]
-
-    tls = s.get("tls", {})
-    if tls.get("available"):
-        L += ["## TLS cost", "",
-              f"Mutual TLS + ACL (the default) against `--insecure`, {tls['steps']} steps each, "
-              f"clock sim: step median {_f(tls['tls_step_ms']['median'])} / "
-              f"{_f(tls['insecure_step_ms']['median'])} ms, p99 "
-              f"{_f(tls['tls_step_ms']['p99'])} / {_f(tls['insecure_step_ms']['p99'])} ms "
-              f"({_f(tls['cost_pct_median'], '{:+.1f}')} % at the median"
-              + ("; over 10 % of the step" if tls.get("over_10_pct") else "") + ").", ""]
-
-    hosts = s.get("hosts", {})
-    if hosts.get("available"):
-        one, two = hosts["one_host"], hosts["two_hosts"]
-        L += ["## Across hosts", "",
-              f"Paper case, {hosts['agents']} agents, clock sim, every role started by hand in "
-              f"network namespaces ({hosts['transport']}; benchmarks/bench_hosts.py): step "
-              f"median / p99 {_f(one['step_ms']['median'])} / {_f(one['step_ms']['p99'])} ms "
-              f"all in one namespace, {_f(two['step_ms']['median'])} / "
-              f"{_f(two['step_ms']['p99'])} ms with the plant in one and the rest in another "
-              f"(×{_f(hosts['two_over_one_median'])} at the median; one machine, launch.py run: "
-              f"{_f(dist.get('step_ms', {}).get('median'))} ms).", ""]
-    elif hosts:
-        L += ["## Across hosts", "", f"Not measured: {hosts.get('note') or hosts.get('error')}.", ""]
-
-    bus = s.get("bus", {})
-    if "exchanges" in bus:
-        L += ["## Bus floor", "", f"{bus['transport']}; {bus['reps']} round trips each after "
-              f"{bus['warmup']} warm-up.", "",
-              "| topology | exchange | median µs | p99 µs | min µs |", "|---|---|---:|---:|---:|"]
-        for topo, key in (("routed", "exchanges"), ("direct", "direct")):
-            for name, st in bus.get(key, {}).items():
-                L.append(f"| {topo} | {name} | {st['median']:.0f} | {st['p99']:.0f} | "
-                         f"{st['min']:.0f} |")
-        L += ["", "Codec (encode + validated decode, in process): " + ", ".join(
-            f"{k} {v['encode_decode_us']:.1f} µs ({v['bytes']} B)" for k, v in bus["codec"].items()), ""]
-
+        L += _distributed_markdown(dist)
+    L += _tls_markdown(s.get("tls", {}))
+    L += _hosts_markdown(s.get("hosts", {}), dist)
+    L += _bus_markdown(s.get("bus", {}))
     if res["solver"]:
-        L += ["## Solver", "", "| inputs | method | problems | median µs | p99 µs | max abs diff V |",
-              "|---:|---|---|---:|---:|---:|"]
-        for r in res["solver"]:
-            L.append(f"| {r['inputs']} | {r['method']} | {r.get('problems', '')} | "
-                     f"{r['time_us_median']:.1f} | {r['time_us_p99']:.1f} | {r['max_abs_diff']:.1e} |")
-        rr = sol.get("ratio", {})
-        for p in DEFAULT_SOLVER_ROWS:
-            if p in rr:
-                L.append(f"\n{p} problems at {rr['inputs']} inputs: {rr[p]['library']} "
-                         f"{rr[p]['library_us']:.1f} µs / {rr[p]['default']} {rr[p]['default_us']:.1f} µs "
-                         f"= {rr[p]['ratio']:.2f}.")
-        L.append("")
-
+        L += _solver_markdown(res["solver"], s.get("solver", {}))
     agents = s.get("scaling_agents", {})
     if agents.get("skipped"):
         L += ["## Scaling", "", f"Not measured: {agents['note']}.", ""]
     else:
         L += _scaling_markdown(res, agents)
-    L += ["## Real time", ""]
-    if rt.get("available"):
-        lat, cl = rt["command_latency_ms"], rt["coordinator_step_ms"]
-        h = rt["latency_histogram_ms"]
-        L += [f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
-              f"{rt['deadline_misses']} deadline misses (steps whose own command was not there "
-              f"at the tick), {rt.get('late_commands')} commands ignored by the plant (stale). "
-              f"Plant-side latency (measurement published → command of that step received, "
-              f"n = {lat['n']}): median {_f(lat['median'])} ms, "
-              f"p99 {_f(lat['p99'])} ms. Coordinator step (measurement received → command sent, "
-              f"every step): median {_f(cl['median'])} ms, p99 {_f(cl['p99'])} ms, "
-              f"max {_f(cl['max'])} ms.", "",
-              "| latency ms | " + " | ".join(f"≥ {e:g}" for e in h["edges"]) + " |",
-              "|---|" + "---:|" * len(h["edges"]),
-              "| plant | " + " | ".join(str(c) for c in h["plant"]) + " |",
-              "| coordinator | " + " | ".join(str(c) for c in h["coordinator"]) + " |", ""]
-    else:
-        L += [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
+    L += _realtime_markdown(s.get("realtime", {}))
     return "\n".join(L) + "\n"
+
+
+def _headline_markdown(res: dict) -> list:
+    """bench.md's title, the machine and the headline table (`headline`'s verdicts)."""
+    m = res["machine"]
+    return [f"# Benchmarks ({'quick' if res['quick'] else 'full'} run, {res['started']})", "",
+            f"Command: `{res['command']}`. Machine: {res['cores']} cores "
+            f"({res['cores_usable']} usable), {m['platform']}, Python "
+            f"{m['python']}; load average at start "
+            f"{m['load_avg_start'][0]:.2f}, at end {m['load_avg_end'][0]:.2f}. "
+            f"Wall time {res['wall_s']:.0f} s.", "",
+            "| figure | measured | goal | met |", "|---|---:|---:|:---:|",
+            *(f"| {figure} | {measured} | {goal} | {_met(met)} |"
+              for figure, measured, goal, met in headline(res)),
+            ""]
+
+
+def _median_p99_row(part: str, d: dict, fmt: str = "{:.2f}", unit: str = " ms") -> str:
+    """A ``| part | median | p99 |`` row of `distribution` ``d``."""
+    return f"| {part} | {_f(d['median'], fmt)}{unit} | {_f(d['p99'], fmt)}{unit} |"
+
+
+def _distributed_markdown(dist: dict) -> list:
+    """The distributed step: its parts' medians and p99s, the roles' CPU, the same steps in
+    one process."""
+    sp_ = dist["split"]
+    L = ["## Distributed step", "",
+         f"{dist['steps']} steps, transport {dist['transport']}, clock sim; "
+         f"{_f(dist['iterations_mean'])} iterations per step (max {dist['iterations_max']}), "
+         f"{dist.get('converged_steps')} steps converged; final RMS "
+         f"{_f(dist['rms_final_um'])} µm; build {_f(dist.get('build_s'))} s.", "",
+         "| part | median | p99 |", "|---|---:|---:|",
+         _median_p99_row("step (measurement → command)", dist["step_ms"]),
+         *([_median_p99_row("loop latency (measurement published → command at the plant)",
+                            dist["loop_latency_ms"])]
+           if (dist.get("loop_latency_ms") or {}).get("median") is not None else []),
+         _median_p99_row("per iteration: critical-path solve", sp_["solve_critical_ms"],
+                         "{:.3f}"),
+         _median_p99_row("per iteration: bus + agents' other work", sp_["bus_and_agent_ms"],
+                         "{:.3f}"),
+         _median_p99_row("per step: coordinator", sp_["coordinator_ms_per_step"], "{:.3f}"),
+         _median_p99_row("overhead ratio", sp_["overhead_ratio"], unit=""), ""]
+    rc = dist.get("role_cpu")
+    if rc:
+        per = rc["per_role_ms_per_step"]
+        L += [f"CPU per step of the role processes (all threads, while serving): "
+              f"coordinator {_f(per.get('coordinator'))} ms, plant {_f(per.get('plant'))} ms, "
+              f"agents {_f(rc['agents_ms_per_step'])} ms in all; total "
+              f"{_f(rc['total_ms_per_step'])} ms per step, "
+              f"{_f(rc['cores_busy'])} cores busy on average.", ""]
+    ref = dist.get("inproc_reference")
+    if ref:
+        L += [f"The same {dist['steps']} steps in one process (in-process bus, agents solved "
+              f"one after another): step median {_f(ref['step_ms']['median'])} ms, p99 "
+              f"{_f(ref['step_ms']['p99'])} ms, {_f(ref['iterations_mean'])} iterations; per "
+              f"iteration Σ solves {_f(ref['solve_sum_ms_per_iteration']['median'], '{:.3f}')} ms "
+              f"and {_f(ref['other_ms_per_iteration']['median'], '{:.3f}')} ms of codec, "
+              f"estimation and dispatch; coordinator "
+              f"{_f(ref['coordinator_ms_per_step']['median'], '{:.3f}')} ms per step.", ""]
+    return L
+
+
+def _tls_markdown(tls: dict) -> list:
+    if not tls.get("available"):
+        return []
+    return ["## TLS cost", "",
+            f"Mutual TLS + ACL (the default) against `--insecure`, {tls['steps']} steps each, "
+            f"clock sim: step median {_f(tls['tls_step_ms']['median'])} / "
+            f"{_f(tls['insecure_step_ms']['median'])} ms, p99 "
+            f"{_f(tls['tls_step_ms']['p99'])} / {_f(tls['insecure_step_ms']['p99'])} ms "
+            f"({_f(tls['cost_pct_median'], '{:+.1f}')} % at the median"
+            + ("; over 10 % of the step" if tls.get("over_10_pct") else "") + ").", ""]
+
+
+def _hosts_markdown(hosts: dict, dist: dict) -> list:
+    if not hosts:
+        return []
+    if not hosts.get("available"):
+        return ["## Across hosts", "",
+                f"Not measured: {hosts.get('note') or hosts.get('error')}.", ""]
+    one, two = hosts["one_host"], hosts["two_hosts"]
+    return ["## Across hosts", "",
+            f"Paper case, {hosts['agents']} agents, clock sim, every role started by hand in "
+            f"network namespaces ({hosts['transport']}; benchmarks/bench_hosts.py): step "
+            f"median / p99 {_f(one['step_ms']['median'])} / {_f(one['step_ms']['p99'])} ms "
+            f"all in one namespace, {_f(two['step_ms']['median'])} / "
+            f"{_f(two['step_ms']['p99'])} ms with the plant in one and the rest in another "
+            f"(×{_f(hosts['two_over_one_median'])} at the median; one machine, launch.py run: "
+            f"{_f(dist.get('step_ms', {}).get('median'))} ms).", ""]
+
+
+def _bus_markdown(bus: dict) -> list:
+    if "exchanges" not in bus:
+        return []
+    L = ["## Bus floor", "", f"{bus['transport']}; {bus['reps']} round trips each after "
+         f"{bus['warmup']} warm-up.", "",
+         "| topology | exchange | median µs | p99 µs | min µs |", "|---|---|---:|---:|---:|"]
+    for topo, key in (("routed", "exchanges"), ("direct", "direct")):
+        for name, st in bus.get(key, {}).items():
+            L.append(f"| {topo} | {name} | {st['median']:.0f} | {st['p99']:.0f} | "
+                     f"{st['min']:.0f} |")
+    return L + ["", "Codec (encode + validated decode, in process): " + ", ".join(
+        f"{k} {v['encode_decode_us']:.1f} µs ({v['bytes']} B)" for k, v in bus["codec"].items()), ""]
+
+
+def _solver_markdown(rows: list, sol: dict) -> list:
+    L = ["## Solver", "", "| inputs | method | problems | median µs | p99 µs | max abs diff V |",
+         "|---:|---|---|---:|---:|---:|"]
+    for r in rows:
+        L.append(f"| {r['inputs']} | {r['method']} | {r.get('problems', '')} | "
+                 f"{r['time_us_median']:.1f} | {r['time_us_p99']:.1f} | {r['max_abs_diff']:.1e} |")
+    rr = sol.get("ratio", {})
+    for p in DEFAULT_SOLVER_ROWS:
+        if p in rr:
+            L.append(f"\n{p} problems at {rr['inputs']} inputs: {rr[p]['library']} "
+                     f"{rr[p]['library_us']:.1f} µs / {rr[p]['default']} {rr[p]['default_us']:.1f} µs "
+                     f"= {rr[p]['ratio']:.2f}.")
+    return L + [""]
+
+
+def _realtime_markdown(rt: dict) -> list:
+    L = ["## Real time", ""]
+    if not rt.get("available"):
+        return L + [f"Not available: {rt.get('reason') or rt.get('error')}.", ""]
+    lat, cl = rt["command_latency_ms"], rt["coordinator_step_ms"]
+    h = rt["latency_histogram_ms"]
+    return L + [
+        f"{rt['steps']} steps at Ts = {rt['ts_s']} s over {rt.get('transport')}: "
+        f"{rt['deadline_misses']} deadline misses (steps whose own command was not there "
+        f"at the tick), {rt.get('late_commands')} commands ignored by the plant (stale). "
+        f"Plant-side latency (measurement published → command of that step received, "
+        f"n = {lat['n']}): median {_f(lat['median'])} ms, "
+        f"p99 {_f(lat['p99'])} ms. Coordinator step (measurement received → command sent, "
+        f"every step): median {_f(cl['median'])} ms, p99 {_f(cl['p99'])} ms, "
+        f"max {_f(cl['max'])} ms.", "",
+        "| latency ms | " + " | ".join(f"≥ {e:g}" for e in h["edges"]) + " |",
+        "|---|" + "---:|" * len(h["edges"]),
+        "| plant | " + " | ".join(str(c) for c in h["plant"]) + " |",
+        "| coordinator | " + " | ".join(str(c) for c in h["coordinator"]) + " |", ""]
 
 
 def _scaling_markdown(res: dict, agents: dict) -> list:

@@ -38,6 +38,7 @@ import scipy.sparse.linalg as spla
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from launcher.summary import distribution  # noqa: E402
 from plant.model import build_model  # noqa: E402
 from plant.newmark import (  # noqa: E402
     PAPER,
@@ -58,7 +59,7 @@ def median_ms(fn, repeat: int) -> float:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+    return distribution(times, ("median",), scale=1e3)["median"]
 
 
 def paper_model(divisions: int | None):
@@ -95,7 +96,7 @@ def timing_row(label: str, model, repeat: int, steps: int, ts: float, substeps: 
         t0 = time.perf_counter()
         plant.step(u)
         times.append(time.perf_counter() - t0)
-    times = 1e3 * np.array(times)
+    ts_ms = distribution(times, ("median", "p90"), scale=1e3)
     return {
         "mesh": label,
         "dofs": n,
@@ -107,8 +108,8 @@ def timing_row(label: str, model, repeat: int, steps: int, ts: float, substeps: 
         "fill_colamd": lu_colamd.L.nnz + lu_colamd.U.nnz,
         "setup": setup,
         "substep": substep,
-        "ts_med": float(np.median(times)),
-        "ts_p90": float(np.percentile(times, 90)),
+        "ts_med": ts_ms["median"],
+        "ts_p90": ts_ms["p90"],
     }
 
 

@@ -127,7 +127,7 @@ def measure_size(divisions: int, steps: int, plant_steps: int, seed: int = 0) ->
         "build_split_s": {"fe_model": t1 - t0, "condensation": t2 - t1,
                           "prediction_cost": t3 - t2, "kalman": t4 - t3},
         "peak_mib": _rss_mib(), "baseline_mib": baseline,
-        "plant_step_ms": 1e3 * float(np.median(times)),
+        "plant_step_ms": distribution(times, ("median",), scale=1e3)["median"],
         **{f"step_ms_{k}": v for k, v in distribution(step_ms, ("median", "p99")).items()},
         "iterations_mean": float(np.mean(iters)), "steps": steps,
         "rms_final_um": 1e6 * float(nodes["plant"].history[-1]["rms_m"]),
@@ -239,8 +239,7 @@ def measure_agents(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,
     cmpc_ms = [r["step_ms"] for r in cmpc["coordinator"].records if r["kind"] == "step"]
     inproc_extra.update(
         off_cmpc_max_from_step_10=float(off.max()) if off.size else None,
-        cmpc_step_ms_median=float(np.median(cmpc_ms)),
-        cmpc_step_ms_p99=float(np.percentile(cmpc_ms, 99)))
+        **{f"cmpc_step_ms_{k}": v for k, v in distribution(cmpc_ms, ("median", "p99")).items()})
     del cmpc
     retained = [int(system.reduced[i].retained.size) for i in system.agent_ids]
     predicted = [int(system.reduced[i].input_ids.size) for i in system.agent_ids]
@@ -330,9 +329,9 @@ def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
     return {"proposal_bytes_per_agent_iteration": n_bytes / n_msg if n_msg else None,
             "accepted_bytes_per_iteration": a_bytes / a_msg if a_msg else None,
             "agent_bytes_per_step": sent / (agents * n_steps) if n_steps else None,
-            "critical_path_ms_median": float(np.median(path)) if path else None,
-            "coordinator_ms_per_step_median": float(np.median([coord[k] for k in steps]))
-            if steps else None}
+            "critical_path_ms_median": distribution(path, ("median",))["median"],
+            "coordinator_ms_per_step_median": distribution([coord[k] for k in steps],
+                                                           ("median",))["median"]}
 
 
 def measure_agents_in_child(agents: int, zenoh_steps: int, inproc_steps: int, run_dir,

@@ -149,12 +149,12 @@ def plant_report(cfg, model, plant_model) -> dict | None:
 
 
 #: What `distribution` can report of a sample.
-_STATISTICS = {"median": np.median, "p99": lambda v: np.percentile(v, 99), "max": np.max,
-               "min": np.min}
+_STATISTICS = {"median": np.median, "p99": lambda v: np.percentile(v, 99),
+               "p90": lambda v: np.percentile(v, 90), "max": np.max, "min": np.min}
 
 
 def distribution(values, keys=("median", "p99", "max"), scale: float = 1.0) -> dict:
-    """The statistics ``keys`` (of median, p99, max, min, and n: the sample size) of
+    """The statistics ``keys`` (of median, p99, p90, max, min, and n: the sample size) of
     ``values`` × ``scale`` as floats; None for each but n of an empty sample. The one place
     that summarises a distribution: the summary's step time and latency, the bench's
     figures."""

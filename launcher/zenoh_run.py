@@ -12,6 +12,8 @@ signal and parent checks) and stop on Ctrl-C, so no orphan is left behind.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
 import json
 import os
 import signal
@@ -192,203 +194,36 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
     launcher.run.Interrupted."""
     run_dir = Path(run_dir)
     startup = StartupClock(say)
-    say = startup.say
     # the bus first: an unreachable --connect is one line, with nothing computed or written
-    port = free_loopback_port()
-    endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{port}"
-    from bus_schemas.zenoh_config import file_listen_endpoints
-
-    listen = tuple(dict.fromkeys((endpoint, *bus.listen,
-                                  *file_listen_endpoints(bus.config_file))))
-    session = open_transport(PROCESS_TRANSPORT, BusOptions(
-        namespace=bus.namespace, connect=bus.connect, listen=listen, mode="router",
-        config_file=bus.config_file, multicast_scouting=False, keys=keystore,
-        cert="launcher" if keystore is not None else None,
-        connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime",
-        open_keys_ok=bus.open_keys_ok))
+    session, endpoint = _open_launcher_bus(cfg, bus, keystore)
     server = None
     try:
-        from launcher.system import build_system, load_run_model
-        from plant.statics import bounded_least_squares
-
-        for sub in ("logs", "roles"):
-            (run_dir / sub).mkdir(parents=True, exist_ok=True)
-        write_run_config(cfg, run_dir / "run-config.json")
+        _write_run_dir(cfg, run_dir)
         server = role_server.take()           # it imports while the launcher computes
-        if model is None:
-            say(f"building the FE model ({cfg.scenario})")
-            model = load_run_model(cfg, offline_cache_dir(run_dir))
-        say(f"offline matrices for {cfg.n_agents} agents")
-        t0 = time.perf_counter()
-        system = build_system(cfg, model, cache_dir=offline_cache_dir(run_dir))
-        for i in system.agent_ids:            # validate every agent's model before spawning
-            system.reduced[i]
-        system.warm_cache()                   # estimator + MPC matrices, once for all agents
-        plant_info = plant_report(cfg, model, system.plant_model())
-        build_s = time.perf_counter() - t0
-        bvls = bounded_least_squares(model)
+        offline = _prepare_offline(cfg, run_dir, model, startup.say)
     except BaseException:
         if server is not None:
             server.release()
         session.close()
         raise
-    ns = bus.namespace
-    session.subscribe(keys.command(ns))
-    session.subscribe(keys.measurement(ns))
-    session.subscribe(keys.telemetry(ns))
-    session.watch_liveliness(keys.alive_all(ns))
-    if server.usable:
-        server.load(run_dir / "run-config.json", offline_cache_dir(run_dir),
-                    run_dir / "logs" / "role-server.log", waiting=lambda: say(
-            "preparing the role processes (imports, numba's kernels, the offline matrices)"))
-    say("starting the processes", endpoint=endpoint, keys=keystore)
-    joined = set()
-    limits = system.limits()
-    rejects = RejectCounter("launcher")
+    _watch_the_bus(session, bus.namespace)
+    _load_role_server(server, run_dir, startup.say)
+    startup.say("starting the processes", endpoint=endpoint, keys=keystore)
     children = Children(run_dir / "logs", server)
-    kill_log, restart_log, hang_log, role_kills = [], [], [], []
-    pending_kills = sorted(cfg.kill, key=lambda e: e.step)
-    pending_hangs = sorted(getattr(cfg, "hang", ()), key=lambda e: e.step)
-    pending_resumes = sorted(getattr(cfg, "resume", ()), key=lambda e: e.step)
-    seen = BusRecord(ns, limits, rejects)
-    pending_restarts = sorted(cfg.restart, key=lambda e: e.step)
-    agent_pids = {}
-
-    def spawn_agent(i):
-        proc = children.spawn(f"agent-{i}", _role_argv("agent", run_dir, endpoint, bus, i,
-                                                       keystore=keystore))
-        agent_pids[i] = proc.pid
-
-    def events_before(step):
-        """The drills due before ``step``: also those of earlier steps whose command this
-        session did not see (real time drops messages for a busy peer)."""
-        for ev in [e for e in pending_kills if e.step <= step]:
-            pending_kills.remove(ev)
-            t_kill = time.time()
-            if isinstance(ev.agent, str):         # --kill coordinator@K / plant@K
-                if children.kill(ev.agent):
-                    role_kills.append({"role": ev.agent, "step": step, "wall_s": t_kill})
-            elif children.kill(f"agent-{ev.agent}"):
-                kill_log.append({"id": ev.agent, "step": step, "wall_s": t_kill})
-        for ev in [e for e in pending_hangs if e.step <= step]:
-            pending_hangs.remove(ev)             # --hang I@K: SIGSTOP, resumed after the run
-            proc = children.procs.get(f"agent-{ev.agent}")
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGSTOP)
-                hang_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
-        for ev in [e for e in pending_resumes if e.step <= step]:
-            pending_resumes.remove(ev)           # --resume I@K: SIGCONT
-            proc = children.procs.get(f"agent-{ev.agent}")
-            hung = [h for h in hang_log if h["id"] == ev.agent and "resumed_step" not in h]
-            if proc is not None and proc.poll() is None and hung:
-                proc.send_signal(signal.SIGCONT)
-                hung[-1].update(resumed_step=step, resumed_wall_s=time.time())
-        for ev in [e for e in pending_restarts if e.step <= step]:
-            pending_restarts.remove(ev)
-            spawn_agent(ev.agent)
-            restart_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
-            if cfg.clock == "sim":
-                _hold_plant_until_live(ev.agent)
-
-    def _hold_plant_until_live(i):
-        """Sim clock: freeze simulated time (SIGSTOP the plant) while agent i starts, so the
-        restart takes effect at the step it was asked for, whatever the start-up costs."""
-        plant_proc = children.procs["plant"]
-        key = keys.alive(ns, keys.ROLE_AGENT, i)
-        plant_proc.send_signal(signal.SIGSTOP)
-        try:
-            t_end = time.monotonic() + 120.0
-            while time.monotonic() < t_end:
-                item = session.receive(0.1)
-                if item is not None and on_item is not None:
-                    on_item(item)
-                if isinstance(item, LivelinessEvent) and item.key == key and item.alive:
-                    return
-                if children.procs[f"agent-{i}"].poll() is not None:
-                    return                    # it failed to start: see its log; go on
-        finally:
-            plant_proc.send_signal(signal.SIGCONT)
-
-    budget = timeout_s if timeout_s is not None else (
-        120.0 + ready_timeout(cfg)
-        + cfg.steps * (1.0 if cfg.clock == "sim" else 2 * cfg.ts))
-    t_start = time.monotonic()
-    last_k = -1
-    plant_clock = PlantClock(cfg.ts) if cfg.clock == "realtime" else None
-    interrupted = False
-    failed = None
+    argv = functools.partial(_role_argv, run_dir=run_dir, endpoint=endpoint, bus=bus,
+                             keystore=keystore)
+    drills = Drills(cfg, bus.namespace, children, argv, session, on_item)
+    watch = RunWatch(cfg, session, bus.namespace, offline.system, startup, drills, progress,
+                     on_item)
+    budget_s, t_start = _run_budget(cfg, timeout_s), time.monotonic()
+    interrupted, failed = False, None
     stack = contextlib.ExitStack()
     try:
-        children.spawn("coordinator", _role_argv("coordinator", run_dir, endpoint, bus,
-                                                 keystore=keystore))
-        for i in system.agent_ids:
-            spawn_agent(i)
-        children.spawn("plant", _role_argv("plant", run_dir, endpoint, bus, keystore=keystore))
-        if plant_clock is not None:
+        _spawn_roles(children, argv, offline.system.agent_ids)
+        if watch.plant_clock is not None:
             stack.enter_context(drill_priority())
-        while children.procs["plant"].poll() is None:
-            if time.monotonic() - t_start > budget:
-                raise RunFailed(f"the run did not finish within {budget:.0f} s "
-                                f"(last step {last_k}); see {run_dir / 'logs'}")
-            item = session.receive(0.05)
-            if last_k < 0:
-                startup.heartbeat(len(joined), len(system.agent_ids))
-            if plant_clock is not None and (due := plant_clock.step_now(time.monotonic())) is not None:
-                events_before(due + 1)        # real time: the plant's step, not what we saw
-            if item is None:
-                continue
-            if on_item is not None:
-                on_item(item)
-            if isinstance(item, LivelinessEvent):
-                # each agent's first token (its token may reach this session after the
-                # plant, which saw them all, has published step 0: cross-key order)
-                if item.alive and _is_agent_token(item.key) and item.key not in joined:
-                    joined.add(item.key)
-                    say(f"agents joined {len(joined)} of {len(system.agent_ids)}",
-                        counted=True)
-                    startup.joined(len(joined), len(system.agent_ids))
-                elif item.alive and last_k < 0:
-                    startup.token(item.key, ns, len(joined) == len(system.agent_ids))
-                continue
-            if not isinstance(item, Message):
-                continue
-            seen.fold(item)
-            if item.key == keys.command(ns):
-                cmd = rejects.decode(item.payload, limits, Command, key=item.key)
-                if cmd is not None:
-                    events_before(cmd.k + 1)
-            elif item.key == keys.measurement(ns):
-                meas = rejects.decode(item.payload, limits, Measurement, key=item.key)
-                if meas is not None and plant_clock is not None:
-                    plant_clock.saw(meas.k, time.monotonic())
-                if meas is not None and meas.k > last_k:
-                    last_k = meas.k
-                    if meas.k == 0:
-                        startup.first_step()
-                        events_before(0)
-                    if progress is not None:
-                        progress(meas.k, cfg.steps, None)
-        for h in hang_log:                    # the drill is over: let them see the end
-            if "resumed_step" in h:
-                continue
-            proc = children.procs.get(f"agent-{h['id']}")
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGCONT)
-        plant_rc = children.procs["plant"].returncode
-        _fail_if_never_joined(run_dir, children)
-        if plant_rc != 0 and not _finished(run_dir / "roles" / "plant.json"):
-            if not (run_dir / "roles" / "plant.npz").exists() and not seen.steps:
-                raise RunFailed(f"the plant process exited with {plant_rc} before its first "
-                                f"step; see {run_dir / 'logs' / 'plant.log'}")
-        elif plant_rc != 0:
-            print(f"{PROG} run: warning: the plant process exited with {plant_rc} after "
-                  f"writing its results; see {run_dir / 'logs' / 'plant.log'}", file=sys.stderr)
-        children.wait("coordinator", 15.0)
-        drain_until = time.monotonic() + 2.0      # the last telemetry still on its way (bounded:
-        while seen.fold(session.receive(0.05)) and time.monotonic() < drain_until:
-            pass                                  # an outside peer may publish forever)
-        for i in list(agent_pids):
-            children.wait(f"agent-{i}", 5.0)
+        watch.until_the_plant_exits(children, t_start, budget_s, run_dir)
+        _end_the_run(run_dir, children, watch)
     except KeyboardInterrupt:
         interrupted = True
         signal.signal(signal.SIGINT, signal.SIG_IGN)       # a second Ctrl-C: let them finish
@@ -399,15 +234,21 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         children.stop_all()
         server.release()
         session.close()
+    return _result(cfg, run_dir, offline, watch, children, security, startup, failed,
+                   interrupted)
+
+
+def _result(cfg, run_dir: Path, offline: "Offline", watch: "RunWatch", children, security: str,
+            startup: "StartupClock", failed: "RunFailed | None", interrupted: bool):
+    """(summary, records, trajectory) of a run that went to its end; a failed run raises its
+    `RunFailed` with that result (``failed.result``, None when no step can be summarized), an
+    interrupted one `launcher.run.Interrupted`. Each gathers with the same arguments
+    (`_gather_run`)."""
     if failed is not None:
         # nothing lost: the steps done, from the roles' files or what the bus showed, go with
         # the failure (launch.py run writes them into the run directory and exits 1)
         try:
-            failed.result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
-                                    rejects, build_s, seen=seen, role_kills=role_kills,
-                                    exit_codes={n: p.returncode for n, p in children.procs.items()},
-                                    plant_info=plant_info, hang_log=hang_log)
-            failed.result[0]["security"] = security_summary(security)
+            failed.result = _gather_run(cfg, run_dir, offline, watch, children, security)
             failed.result[0]["failed"] = str(failed)
         except (RunFailed, OSError, KeyError, ValueError, IndexError):
             failed.result = None                 # nothing of the steps to summarize
@@ -416,25 +257,304 @@ def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_
         from launcher.run import Interrupted
 
         try:
-            result = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
-                             rejects, build_s, seen=seen, role_kills=role_kills,
-                             exit_codes={n: p.returncode for n, p in children.procs.items()},
-                             plant_info=plant_info)
+            result = _gather_run(cfg, run_dir, offline, watch, children, security)
         except (RunFailed, OSError, KeyError, ValueError, IndexError):
             raise KeyboardInterrupt from None    # nothing of the steps to summarize
         finally:
             signal.signal(signal.SIGINT, signal.default_int_handler)
-        result[0]["security"] = security_summary(security)
         result[0]["interrupted"] = True
         raise Interrupted(result)
-    exit_codes = {name: p.returncode for name, p in children.procs.items()}
-    summary, records, traj = _gather(cfg, run_dir, bvls.residual_rms_m, kill_log, restart_log,
-                                     rejects, build_s, seen=seen, role_kills=role_kills,
-                                     exit_codes=exit_codes, plant_info=plant_info,
-                                     hang_log=hang_log)
-    summary["security"] = security_summary(security)
-    summary["hung_agents"] = hang_log
+    summary, records, traj = _gather_run(cfg, run_dir, offline, watch, children, security)
+    summary["hung_agents"] = watch.drills.hang_log
     summary["startup"] = startup.report()
+    return summary, records, traj
+
+
+def _open_launcher_bus(cfg, bus: BusOptions, keystore):
+    """(session, endpoint): the launcher's router session, listening on a free loopback port
+    (``endpoint``, where the roles connect), the user's ``--listen`` endpoints and those of
+    their ``--zenoh-config``; TLS with the launcher's certificate when there is a keystore."""
+    from bus_schemas.zenoh_config import file_listen_endpoints
+
+    endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{free_loopback_port()}"
+    listen = tuple(dict.fromkeys((endpoint, *bus.listen,
+                                  *file_listen_endpoints(bus.config_file))))
+    session = open_transport(PROCESS_TRANSPORT, BusOptions(
+        namespace=bus.namespace, connect=bus.connect, listen=listen, mode="router",
+        config_file=bus.config_file, multicast_scouting=False, keys=keystore,
+        cert="launcher" if keystore is not None else None,
+        connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime",
+        open_keys_ok=bus.open_keys_ok))
+    return session, endpoint
+
+
+def _write_run_dir(cfg, run_dir: Path) -> None:
+    """The run directory's ``logs/``, ``roles/`` and ``run-config.json`` (the roles read it)."""
+    for sub in ("logs", "roles"):
+        (run_dir / sub).mkdir(parents=True, exist_ok=True)
+    write_run_config(cfg, run_dir / "run-config.json")
+
+
+@dataclasses.dataclass(frozen=True)
+class Offline:
+    """The launcher's offline part of a run: the `System` (every agent's model validated, the
+    shared matrices in the cache before any role starts), the summary's ``plant`` and the
+    build time [s], and the bounded least-squares floor's residual RMS [m]."""
+    system: object
+    plant_info: dict | None
+    build_s: float
+    bvls_rms_m: float
+
+
+def _prepare_offline(cfg, run_dir: Path, model, say) -> Offline:
+    from launcher.system import build_system, load_run_model
+    from plant.statics import bounded_least_squares
+
+    if model is None:
+        say(f"building the FE model ({cfg.scenario})")
+        model = load_run_model(cfg, offline_cache_dir(run_dir))
+    say(f"offline matrices for {cfg.n_agents} agents")
+    t0 = time.perf_counter()
+    system = build_system(cfg, model, cache_dir=offline_cache_dir(run_dir))
+    for i in system.agent_ids:            # validate every agent's model before spawning
+        system.reduced[i]
+    system.warm_cache()                   # estimator + MPC matrices, once for all agents
+    plant_info = plant_report(cfg, model, system.plant_model())
+    build_s = time.perf_counter() - t0
+    return Offline(system, plant_info, build_s,
+                   bounded_least_squares(model).residual_rms_m)
+
+
+def _watch_the_bus(session, ns: str) -> None:
+    """What the launcher's session hears: commands, measurements, telemetry, every token."""
+    session.subscribe(keys.command(ns))
+    session.subscribe(keys.measurement(ns))
+    session.subscribe(keys.telemetry(ns))
+    session.watch_liveliness(keys.alive_all(ns))
+
+
+
+def _load_role_server(server, run_dir: Path, say) -> None:
+    """Let the role server (launcher/role_server.py), when it can serve, build the run's
+    `System` from the offline cache the launcher just filled."""
+    if server.usable:
+        server.load(run_dir / "run-config.json", offline_cache_dir(run_dir),
+                    run_dir / "logs" / "role-server.log", waiting=functools.partial(
+                        say, "preparing the role processes (imports, numba's kernels, the "
+                        "offline matrices)"))
+
+def _spawn_roles(children, argv, agent_ids) -> None:
+    """The coordinator, every agent, then the plant (which waits for them all)."""
+    children.spawn("coordinator", argv("coordinator"))
+    for i in agent_ids:
+        children.spawn(f"agent-{i}", argv("agent", agent_id=i))
+    children.spawn("plant", argv("plant"))
+
+
+def _run_budget(cfg, timeout_s: float | None) -> float:
+    """How long [s] the run may take before it fails: ``timeout_s``, else the roles' ready
+    timeout and a margin per step."""
+    if timeout_s is not None:
+        return timeout_s
+    return 120.0 + ready_timeout(cfg) + cfg.steps * (1.0 if cfg.clock == "sim" else 2 * cfg.ts)
+
+
+def _by_step(events) -> list:
+    return sorted(events, key=lambda e: e.step)
+
+
+class Drills:
+    """The run's fault drills (``--kill``, ``--hang``, ``--resume``, ``--restart``), each
+    fired before the step it names (or at once when that step has passed: real time drops
+    messages for a busy peer), and what each did: ``kill_log`` (agents), ``role_kills``
+    (coordinator or plant), ``hang_log``, ``restart_log``."""
+
+    def __init__(self, cfg, ns: str, children, argv, session, on_item):
+        self.ns, self.children, self.argv = ns, children, argv
+        self.session, self.on_item = session, on_item
+        self.hold_plant = cfg.clock == "sim"
+        self.kills, self.hangs = _by_step(cfg.kill), _by_step(cfg.hang)
+        self.resumes, self.restarts = _by_step(cfg.resume), _by_step(cfg.restart)
+        self.kill_log, self.restart_log, self.hang_log, self.role_kills = [], [], [], []
+
+    @staticmethod
+    def _due(pending: list, step: int) -> list:
+        due = [e for e in pending if e.step <= step]
+        for ev in due:
+            pending.remove(ev)
+        return due
+
+    def _alive(self, name: str):
+        proc = self.children.procs.get(name)
+        return proc if proc is not None and proc.poll() is None else None
+
+    def fire_before(self, step: int) -> None:
+        """The drills due before ``step``, also those of earlier steps not fired yet."""
+        for ev in self._due(self.kills, step):
+            t_kill = time.time()
+            if isinstance(ev.agent, str):         # --kill coordinator@K / plant@K
+                if self.children.kill(ev.agent):
+                    self.role_kills.append({"role": ev.agent, "step": step, "wall_s": t_kill})
+            elif self.children.kill(f"agent-{ev.agent}"):
+                self.kill_log.append({"id": ev.agent, "step": step, "wall_s": t_kill})
+        for ev in self._due(self.hangs, step):   # --hang I@K: SIGSTOP, resumed after the run
+            proc = self._alive(f"agent-{ev.agent}")
+            if proc is not None:
+                proc.send_signal(signal.SIGSTOP)
+                self.hang_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
+        for ev in self._due(self.resumes, step):  # --resume I@K: SIGCONT
+            proc = self._alive(f"agent-{ev.agent}")
+            hung = [h for h in self.hang_log if h["id"] == ev.agent and "resumed_step" not in h]
+            if proc is not None and hung:
+                proc.send_signal(signal.SIGCONT)
+                hung[-1].update(resumed_step=step, resumed_wall_s=time.time())
+        for ev in self._due(self.restarts, step):
+            self.children.spawn(f"agent-{ev.agent}", self.argv("agent", agent_id=ev.agent))
+            self.restart_log.append({"id": ev.agent, "step": step, "wall_s": time.time()})
+            if self.hold_plant:
+                self._hold_plant_until_live(ev.agent)
+
+    def _hold_plant_until_live(self, i: int) -> None:
+        """Sim clock: freeze simulated time (SIGSTOP the plant) while agent i starts, so the
+        restart takes effect at the step it was asked for, whatever the start-up costs."""
+        plant_proc = self.children.procs["plant"]
+        key = keys.alive(self.ns, keys.ROLE_AGENT, i)
+        plant_proc.send_signal(signal.SIGSTOP)
+        try:
+            t_end = time.monotonic() + 120.0
+            while time.monotonic() < t_end:
+                item = self.session.receive(0.1)
+                if item is not None and self.on_item is not None:
+                    self.on_item(item)
+                if isinstance(item, LivelinessEvent) and item.key == key and item.alive:
+                    return
+                if self.children.procs[f"agent-{i}"].poll() is not None:
+                    return                    # it failed to start: see its log; go on
+        finally:
+            plant_proc.send_signal(signal.SIGCONT)
+
+    def resume_hung(self) -> None:
+        """The drill is over: every agent still hung is let go, to see the end."""
+        for h in self.hang_log:
+            if "resumed_step" in h:
+                continue
+            proc = self._alive(f"agent-{h['id']}")
+            if proc is not None:
+                proc.send_signal(signal.SIGCONT)
+
+
+class RunWatch:
+    """The launcher's session while the plant runs: every item it receives goes to
+    ``on_item`` and into the `BusRecord` (``seen``); the agents' first tokens and the
+    coordinator's and plant's count towards the start-up (`StartupClock`); each command seen
+    fires the drills due before its next step (in real time the plant's clock,
+    `PlantClock`, fires them too: the plant's step, not what this session saw)."""
+
+    def __init__(self, cfg, session, ns: str, system, startup, drills, progress, on_item):
+        self.cfg, self.session, self.ns = cfg, session, ns
+        self.startup, self.drills, self.progress, self.on_item = startup, drills, progress, on_item
+        self.n_agents = len(system.agent_ids)
+        self.limits = system.limits()
+        self.rejects = RejectCounter("launcher")
+        self.seen = BusRecord(ns, self.limits, self.rejects)
+        self.plant_clock = PlantClock(cfg.ts) if cfg.clock == "realtime" else None
+        self.joined: set = set()
+        self.last_k = -1
+
+    def until_the_plant_exits(self, children, t_start: float, budget_s: float,
+                              run_dir: Path) -> None:
+        """Receive until the plant process ends; `RunFailed` ``budget_s`` after monotonic
+        time ``t_start``."""
+        while children.procs["plant"].poll() is None:
+            if time.monotonic() - t_start > budget_s:
+                raise RunFailed(f"the run did not finish within {budget_s:.0f} s "
+                                f"(last step {self.last_k}); see {run_dir / 'logs'}")
+            self.take(self.session.receive(0.05))
+
+    def take(self, item) -> None:
+        """One receive's ``item`` (None: nothing came)."""
+        if self.last_k < 0:
+            self.startup.heartbeat(len(self.joined), self.n_agents)
+        if self.plant_clock is not None and \
+                (due := self.plant_clock.step_now(time.monotonic())) is not None:
+            self.drills.fire_before(due + 1)
+        if item is None:
+            return
+        if self.on_item is not None:
+            self.on_item(item)
+        if isinstance(item, LivelinessEvent):
+            self._token(item)
+        elif isinstance(item, Message):
+            self.seen.fold(item)
+            self._message(item)
+
+    def _token(self, item) -> None:
+        # each agent's first token (its token may reach this session after the plant, which
+        # saw them all, has published step 0: cross-key order)
+        if item.alive and _is_agent_token(item.key) and item.key not in self.joined:
+            self.joined.add(item.key)
+            self.startup.say(f"agents joined {len(self.joined)} of {self.n_agents}",
+                             counted=True)
+            self.startup.joined(len(self.joined), self.n_agents)
+        elif item.alive and self.last_k < 0:
+            self.startup.token(item.key, self.ns, len(self.joined) == self.n_agents)
+
+    def _message(self, item) -> None:
+        if item.key == keys.command(self.ns):
+            cmd = self.rejects.decode(item.payload, self.limits, Command, key=item.key)
+            if cmd is not None:
+                self.drills.fire_before(cmd.k + 1)
+        elif item.key == keys.measurement(self.ns):
+            meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
+            if meas is not None and self.plant_clock is not None:
+                self.plant_clock.saw(meas.k, time.monotonic())
+            if meas is not None and meas.k > self.last_k:
+                self.last_k = meas.k
+                if meas.k == 0:
+                    self.startup.first_step()
+                    self.drills.fire_before(0)
+                if self.progress is not None:
+                    self.progress(meas.k, self.cfg.steps, None)
+
+    def drain(self, seconds: float = 2.0) -> None:
+        """The last telemetry still on its way, for at most ``seconds`` (an outside peer may
+        publish forever)."""
+        drain_until = time.monotonic() + seconds
+        while self.seen.fold(self.session.receive(0.05)) and time.monotonic() < drain_until:
+            pass
+
+
+def _end_the_run(run_dir: Path, children, watch: RunWatch) -> None:
+    """After the plant's exit: hung agents let go, the plant's exit checked (`RunFailed` when
+    it ended before its first step or the roles never joined; a warning when it failed after
+    writing its results), the coordinator's and agents' ends awaited, the bus drained."""
+    watch.drills.resume_hung()
+    plant_rc = children.procs["plant"].returncode
+    _fail_if_never_joined(run_dir, children)
+    if plant_rc != 0 and not _finished(run_dir / "roles" / "plant.json"):
+        if not (run_dir / "roles" / "plant.npz").exists() and not watch.seen.steps:
+            raise RunFailed(f"the plant process exited with {plant_rc} before its first "
+                            f"step; see {run_dir / 'logs' / 'plant.log'}")
+    elif plant_rc != 0:
+        print(f"{PROG} run: warning: the plant process exited with {plant_rc} after "
+              f"writing its results; see {run_dir / 'logs' / 'plant.log'}", file=sys.stderr)
+    children.wait("coordinator", 15.0)
+    watch.drain()
+    for name in [n for n in children.procs if n.startswith("agent-")]:
+        children.wait(name, 5.0)
+
+
+def _gather_run(cfg, run_dir: Path, offline: Offline, watch: RunWatch, children,
+                security: str):
+    """`_gather` of a run that ended (done, failed or interrupted: the same arguments), the
+    summary's ``security`` set."""
+    drills = watch.drills
+    summary, records, traj = _gather(
+        cfg, run_dir, offline.bvls_rms_m, drills.kill_log, drills.restart_log, watch.rejects,
+        offline.build_s, seen=watch.seen, role_kills=drills.role_kills,
+        exit_codes={n: p.returncode for n, p in children.procs.items()},
+        plant_info=offline.plant_info, hang_log=drills.hang_log)
+    summary["security"] = security_summary(security)
     return summary, records, traj
 
 

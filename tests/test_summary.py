@@ -98,3 +98,15 @@ def test_one_distribution_helper():
     assert abs(d["p99"] - (3.0 + 0.97 * (4.0 - 3.0))) < 1e-12     # linear between the top two
     assert distribution(v, ("min", "n"), scale=1e3) == {"min": 1e3, "n": 4}
     assert distribution([], ("median", "n")) == {"median": None, "n": 0}
+    assert abs(distribution(v, ("p90",))["p90"] - 3.7) < 1e-12
+
+
+def test_no_other_module_takes_a_percentile():
+    """The benchmarks and the launcher summarise a sample by `distribution` alone."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    takes = [str(p.relative_to(root)) for folder in ("benchmarks", "launcher", "coordinator")
+             for p in (root / folder).rglob("*.py")
+             if "percentile(" in p.read_text() and p != root / "launcher" / "summary.py"]
+    assert not takes, takes

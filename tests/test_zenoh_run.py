@@ -398,3 +398,39 @@ def test_the_coordinator_is_said_live_after_the_last_agent_joined(monkeypatch):
     clock.token(keys.alive("ns", keys.ROLE_COORDINATOR, 0), "ns")
     clock.joined(6, 6)
     assert said == [zenoh_run.StartupClock.COORDINATOR_LIVE]
+
+
+def test_a_run_is_gathered_with_the_same_arguments_however_it_ends(monkeypatch):
+    """Done, failed or interrupted by Ctrl-C: the summary is gathered from the same record of
+    the run (the bus record, every drill's log: kills, role kills, hangs, restarts, the exit
+    codes), so an interrupted run's summary says what a finished one would."""
+    from types import SimpleNamespace
+
+    from launcher import zenoh_run
+    from launcher.run import Interrupted
+
+    calls = []
+
+    def gather(*args, **kwargs):
+        calls.append((args, kwargs))
+        return {}, [], {}
+
+    monkeypatch.setattr(zenoh_run, "_gather", gather)
+    drills = SimpleNamespace(kill_log=[{"id": 2}], restart_log=[{"id": 2}],
+                             hang_log=[{"id": 3}], role_kills=[{"role": "plant"}])
+    watch = SimpleNamespace(drills=drills, rejects=object(), seen=object())
+    offline = zenoh_run.Offline(system=None, plant_info={"p": 1}, build_s=1.5, bvls_rms_m=2e-6)
+    children = SimpleNamespace(procs={"plant": SimpleNamespace(returncode=0)})
+    startup = zenoh_run.StartupClock(lambda text, **info: None)
+    args = ("cfg", Path("run"), offline, watch, children, "insecure", startup)
+    summary = zenoh_run._result(*args, None, False)[0]
+    assert summary["hung_agents"] == drills.hang_log and summary["security"]["tls"] is False
+    with pytest.raises(zenoh_run.RunFailed) as failed:
+        zenoh_run._result(*args, zenoh_run.RunFailed("late"), False)
+    assert failed.value.result[0]["failed"] == "late"
+    with pytest.raises(Interrupted) as stopped:
+        zenoh_run._result(*args, None, True)
+    assert stopped.value.result[0]["interrupted"] is True
+    assert len(calls) == 3 and calls[0] == calls[1] == calls[2]
+    assert calls[0][1]["hang_log"] is drills.hang_log and calls[0][1]["seen"] is watch.seen
+    assert calls[0][1]["role_kills"] is drills.role_kills
