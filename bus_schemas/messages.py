@@ -9,7 +9,7 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
   cost_accepted, gshift, ext, gext)``: agent i -> coordinator.
   Agent i's proposed trajectory U_i^{p*} (m_i, Nu) [V] for iteration p of step k, its
   objective value, the QP status string, the solver's iterations (active-set steps, or
-  Lemke pivots; the wire key is "pivots") and solve time [s].
+  Lemke pivots) and solve time [s].
 - ``Estimate(agent_id, k, xi)``: agent i -> agents. Its filter's state, for an agent that
   (re)joined; ``Slice(agent_id, k, t)``: agent i -> agents, its rows of the shared prior of
   step k, once per step.
@@ -56,12 +56,14 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 6     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+SCHEMA_VERSION = 7     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
 #                        3: and ext, gext (the extended block's direction)
 #                        4: grad without gd, ext without gext (the coordinator forms them),
 #                           ext on the wire as its non-zero rows
 #                        5: Slice (an agent's rows of the shared prior, once per step)
 #                        6: Accepted carries GU (G U^p from the coordinator's shared G)
+#                        7: Proposal's solver iterations under their own name,
+#                           "solver_iterations" (was "pivots")
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -587,16 +589,16 @@ _TELEMETRY_KIND = _Spec(_check_telemetry_kind)
 _TELEMETRY_DATA = _Spec(lambda name, v: _check_telemetry_data(v))
 
 
-def _field(spec: _Spec, *, wire: str | None = None, **kwargs: Any) -> Any:
-    """A message field checked, written and read as ``spec`` says; ``wire``: its key on the
-    wire when that differs from the attribute name; ``kwargs`` go to ``dataclasses.field``."""
-    return field(metadata={"spec": spec, "wire": wire}, **kwargs)
+def _field(spec: _Spec, **kwargs: Any) -> Any:
+    """A message field checked, written and read as ``spec`` says, on the wire under its own
+    name; ``kwargs`` go to ``dataclasses.field``."""
+    return field(metadata={"spec": spec}, **kwargs)
 
 
 def _codec(cls: type) -> type:
     """Derive a message dataclass's codec from its fields' specs (see above): ``FIELDS`` (the
     wire keys, in wire order) and the tables of ``__post_init__``, ``encode`` and ``decode``."""
-    specs = [(f.name, f.metadata["wire"] or f.name, f.metadata["spec"]) for f in fields(cls)]
+    specs = [(f.name, f.name, f.metadata["spec"]) for f in fields(cls)]
     cls.FIELDS = tuple(key for _, key, _ in specs)
     cls._KEYS = frozenset(cls.FIELDS)
     cls._BUILD = tuple((name, spec.build) for name, _, spec in specs)
@@ -683,7 +685,7 @@ class Measurement(_MessageBase):
 @dataclass(frozen=True, eq=False)
 class Proposal(_MessageBase):
     """Agent i -> coordinator: U_i^{p*} (m_i, Nu) [V] for iteration p (1..) of step k, its cost,
-    the QP status and solver iterations (wire key "pivots") and the solve time [s], with the
+    the QP status and solver iterations and the solve time [s], with the
     data of the subspace combination (docs/design.md section 6): ``grad`` (m_i, Nu) the own-block
     gradient ∇_i Φ_i at the accepted U^{p−1}, ``gd`` (m_i, m, Nu) the products G_{:,j} d_j of its
     direction d_i = U_i* − U_i^{p−1} restricted to each own actuator j (global rows), and
@@ -702,7 +704,7 @@ class Proposal(_MessageBase):
     U: np.ndarray = _field(_array("own", "n_moves"))
     cost: float = _field(_REAL)
     status: str = _field(_STATUS)
-    solver_iterations: int = _field(_count(MAX_SOLVER_ITERATIONS), wire="pivots")
+    solver_iterations: int = _field(_count(MAX_SOLVER_ITERATIONS))
     solve_time_s: float = _field(_TIME)
     grad: np.ndarray | None = _field(_array("own", "n_moves", optional=True), default=None)
     gd: np.ndarray | None = _field(_array("own", "n_inputs", "n_moves", optional=True),

@@ -104,7 +104,7 @@ def test_round_trip_keeps_special_floats_bit_exact():
 
 def test_wire_format_is_the_documented_one():
     m = wire(PROP)
-    assert m["schema"] == "proposal" and m["v"] == SCHEMA_VERSION == 6
+    assert m["schema"] == "proposal" and m["v"] == SCHEMA_VERSION == 7
     assert m["grad"] is None and m["gd"] is None     # a proposal without subspace data
     assert m["U"]["dtype"] == "<f8" and m["U"]["shape"] == [3, 2]
     assert m["U"]["data"] == np.ascontiguousarray(PROP.U, "<f8").tobytes()
@@ -123,46 +123,47 @@ def test_wire_format_is_the_documented_one():
 # (before the fields drove it), moved to version 3 by hand (the version byte, and the
 # proposal's map header for its two more keys ext and gext, nil here) and to version 4 (the
 # version byte: ext goes as its non-zero rows), to version 5 (the version byte: the Slice
-# message is new) and to version 6 (the version byte, and the accepted message's map header for
-# its key GU, nil here): the wire format must not change by a byte.
+# message is new), to version 6 (the version byte, and the accepted message's map header for
+# its key GU, nil here) and to version 7 (the version byte, and the proposal's key "pivots"
+# renamed "solver_iterations"): the wire format must not change by a byte.
 REFERENCE_ENCODINGS = [
     (Measurement(3, 0.06, np.array([1e-5, -2e-5]), np.array([70.0]), None),
-     "87a6736368656d61ab6d6561737572656d656e74a17606a16b03a174cb3faeb851eb851eb8a17983a564747970"
+     "87a6736368656d61ab6d6561737572656d656e74a17607a16b03a174cb3faeb851eb851eb8a17983a564747970"
      "65a33c6638a573686170659102a464617461c410f168e388b5f8e43ef168e388b5f8f4bea17583a56474797065"
      "a33c6638a573686170659101a464617461c4080000000000805140a6785f74727565c0"),
     (Measurement(3, 0.06, np.array([1e-5, -2e-5]), np.array([70.0]), np.array([0.5])),
-     "87a6736368656d61ab6d6561737572656d656e74a17606a16b03a174cb3faeb851eb851eb8a17983a564747970"
+     "87a6736368656d61ab6d6561737572656d656e74a17607a16b03a174cb3faeb851eb851eb8a17983a564747970"
      "65a33c6638a573686170659102a464617461c410f168e388b5f8e43ef168e388b5f8f4bea17583a56474797065"
      "a33c6638a573686170659101a464617461c4080000000000805140a6785f7472756583a56474797065a33c6638"
      "a573686170659101a464617461c408000000000000e03f"),
     (Proposal(2, 3, 1, np.array([[150.0]]), -1.5, "SOLVED", 4, 2.5e-4),
-     "de0010a6736368656d61a870726f706f73616ca17606a86167656e745f696402a16b03a17001a15583a5647479"
+     "de0010a6736368656d61a870726f706f73616ca17607a86167656e745f696402a16b03a17001a15583a5647479"
      "7065a33c6638a57368617065920101a464617461c4080000000000c06240a4636f7374cbbff8000000000000a6"
-     "737461747573a6534f4c564544a67069766f747304ac736f6c76655f74696d655f73cb3f30624dd2f1a9fca467"
-     "726164c0a26764c0ad636f73745f6163636570746564cb0000000000000000a6677368696674c0a3657874c0a4"
-     "67657874c0"),
+     "737461747573a6534f4c564544b1736f6c7665725f697465726174696f6e7304ac736f6c76655f74696d655f73"
+     "cb3f30624dd2f1a9fca467726164c0a26764c0ad636f73745f6163636570746564cb0000000000000000a66773"
+     "68696674c0a3657874c0a467657874c0"),
     (Proposal(2, 3, 1, np.array([[150.0]]), -1.5, "SOLVED", 4, 2.5e-4, np.array([[0.25]]),
               np.array([[[1.0], [-1.0]]]), -1.25, np.array([[0.5], [0.0]])),
-     "de0010a6736368656d61a870726f706f73616ca17606a86167656e745f696402a16b03a17001a15583a5647479"
+     "de0010a6736368656d61a870726f706f73616ca17607a86167656e745f696402a16b03a17001a15583a5647479"
      "7065a33c6638a57368617065920101a464617461c4080000000000c06240a4636f7374cbbff8000000000000a6"
-     "737461747573a6534f4c564544a67069766f747304ac736f6c76655f74696d655f73cb3f30624dd2f1a9fca467"
-     "72616483a56474797065a33c6638a57368617065920101a464617461c408000000000000d03fa2676483a56474"
-     "797065a33c6638a5736861706593010201a464617461c410000000000000f03f000000000000f0bfad636f7374"
-     "5f6163636570746564cbbff4000000000000a667736869667483a56474797065a33c6638a57368617065920201"
-     "a464617461c410000000000000e03f0000000000000000a3657874c0a467657874c0"),
+     "737461747573a6534f4c564544b1736f6c7665725f697465726174696f6e7304ac736f6c76655f74696d655f73"
+     "cb3f30624dd2f1a9fca46772616483a56474797065a33c6638a57368617065920101a464617461c40800000000"
+     "0000d03fa2676483a56474797065a33c6638a5736861706593010201a464617461c410000000000000f03f0000"
+     "00000000f0bfad636f73745f6163636570746564cbbff4000000000000a667736869667483a56474797065a33c"
+     "6638a57368617065920201a464617461c410000000000000e03f0000000000000000a3657874c0a467657874c0"),
     (Slice(2, 3, np.array([0.5, -1.0])),
-     "85a6736368656d61a5736c696365a17606a86167656e745f696402a16b03a17483a56474797065a33c6638a573"
+     "85a6736368656d61a5736c696365a17607a86167656e745f696402a16b03a17483a56474797065a33c6638a573"
      "686170659102a464617461c410000000000000e03f000000000000f0bf"),
     (Accepted(3, 0, np.array([[10.0], [20.0]]), np.array([True, False]), False),
-     "88a6736368656d61a86163636570746564a17606a16b03a17000a15583a56474797065a33c6638a57368617065"
+     "88a6736368656d61a86163636570746564a17607a16b03a17000a15583a56474797065a33c6638a57368617065"
      "920201a464617461c41000000000000024400000000000003440a46c69766583a56474797065a37c6231a57368"
      "6170659102a464617461c4020100a4646f6e65c2a24755c0"),
     (Command(3, np.array([10.0, 20.0]), 2, True),
-     "86a6736368656d61a7636f6d6d616e64a17606a16b03a17583a56474797065a33c6638a573686170659102a464"
+     "86a6736368656d61a7636f6d6d616e64a17607a16b03a17583a56474797065a33c6638a573686170659102a464"
      "617461c41000000000000024400000000000003440aa697465726174696f6e7302a9636f6e766572676564c3"),
     (Telemetry("step", 3, {"iterations": 2, "rms_m": 2.75e-05, "live": [1, 0], "note": "ok",
                            "agents": {"1": 0.5}}),
-     "85a6736368656d61a974656c656d65747279a17606a46b696e64a473746570a16b03a46461746185aa69746572"
+     "85a6736368656d61a974656c656d65747279a17607a46b696e64a473746570a16b03a46461746185aa69746572"
      "6174696f6e7302a5726d735f6dcb3efcd5f99c38b04ba46c697665920100a46e6f7465a26f6ba66167656e7473"
      "81a131cb3fe0000000000000"),
 ]
@@ -193,7 +194,7 @@ def _hand_built(msg) -> bytes:
                 "x_true": arr(msg.x_true)}
     elif isinstance(msg, Proposal):
         body = {"agent_id": msg.agent_id, "k": msg.k, "p": msg.p, "U": arr(msg.U),
-                "cost": msg.cost, "status": msg.status, "pivots": msg.solver_iterations,
+                "cost": msg.cost, "status": msg.status, "solver_iterations": msg.solver_iterations,
                 "solve_time_s": msg.solve_time_s, "grad": arr(msg.grad), "gd": arr(msg.gd),
                 "cost_accepted": msg.cost_accepted, "gshift": arr(msg.gshift),
                 "ext": rows(msg.ext), "gext": arr(msg.gext)}
@@ -436,7 +437,7 @@ HOSTILE = [
     ("done int", ACC, {"done": 1}, "type"),
     ("converged int", CMD, {"converged": 0}, "type"),
     ("iterations float", CMD, {"iterations": 15.0}, "type"),
-    ("pivots float", PROP, {"pivots": 3.0}, "type"),
+    ("solver_iterations float", PROP, {"solver_iterations": 3.0}, "type"),
     ("t str", MEAS, {"t": "0.1"}, "type"),
     ("t bool", MEAS, {"t": False}, "type"),
     ("cost bool", PROP, {"cost": True}, "type"),
@@ -507,7 +508,7 @@ HOSTILE = [
     # other values
     ("t negative", MEAS, {"t": -0.02}, "value"),
     ("solve time negative", PROP, {"solve_time_s": -1e-6}, "value"),
-    ("pivots negative", PROP, {"pivots": -1}, "value"),
+    ("solver_iterations negative", PROP, {"solver_iterations": -1}, "value"),
     ("status empty", PROP, {"status": ""}, "value"),
     ("status spaces", PROP, {"status": "so lved"}, "value"),
     ("status long", PROP, {"status": "x" * 33}, "value"),
