@@ -329,6 +329,11 @@ class RunConfig:
         "condensed models, 0.1 with lower levels or a free exterior (their own large dynamic "
         "model error, which a fast disturbance would chase)", kind="float", optional=True,
         gt=0.0, roles=("agent",), metavar="R")
+    kalman_state: float = option(
+        0.1, "the Kalman filter's state model: RMS at the observed points of the one-period "
+        "response to its random load, as a multiple of σ (larger: an impulse's ringing is "
+        "taken up faster, the DIC noise passes more into the commands; docs/model.md, 'The "
+        "plant is not the model')", kind="float", gt=0.0, roles=("agent",), metavar="R")
     plant_integrator: str = option("dissipative", "the plant's Newmark rule",
                                    choices=tuple(NEWMARK_SETTINGS), roles=("plant", "agent"))
     plant_substeps: int = option(DEFAULT_SUBSTEPS, "plant integration steps per Ts", lo=1,

@@ -124,6 +124,7 @@ class System:
                                                self.settings.ts, self.cfg.plant_substeps,
                                                max(self.cfg.noise, 1e-7),
                                                plant_rule.alpha, plant_rule.delta,
+                                               state_noise_ratio=self.cfg.kalman_state,
                                                disturbance_noise_ratio=self.cfg.kalman_disturbance)
             if self.cache_dir is not None:
                 self._store_cached(self._cache_file("kalman", rm), self._shared[key])
@@ -150,7 +151,8 @@ class System:
             h.update(f"{a.dtype.str}{a.shape}".encode())
             h.update(a.tobytes())
         h.update(repr((kind, self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
-                       self.cfg.kalman_disturbance, self.settings)).encode())
+                       self.cfg.kalman_disturbance, self.cfg.kalman_state,
+                       self.settings)).encode())
         return CacheEntry(Path(self.cache_dir), kind, h.hexdigest())
 
     @staticmethod

@@ -149,3 +149,36 @@ def test_the_disturbance_models_default_follows_the_agents_models():
     assert RunConfig(level="1", exterior="free").kalman_disturbance == 0.1
     assert RunConfig(exterior="free").kalman_disturbance == 0.1
     assert RunConfig(level="1", kalman_disturbance=0.5).kalman_disturbance == 0.5
+
+
+def test_the_state_models_ratio_reaches_the_filter(model):
+    """``--kalman-state R``: the random load's share of the state model; a larger one gives
+    a filter that trusts the measurements more on the state (a larger state gain)."""
+    from launcher.system import build_system
+
+    with pytest.raises(ConfigError, match="--kalman-state"):
+        RunConfig(kalman_state=0.0)
+    assert RunConfig().kalman_state == 0.1
+    gains = [build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=r),
+                          model).make_observer(1).gain for r in (0.1, 0.3)]
+    nz = gains[0].shape[0] - gains[0].shape[1]
+    assert np.linalg.norm(gains[1][:nz]) > 1.5 * np.linalg.norm(gains[0][:nz])
+
+
+@pytest.mark.slow
+def test_an_impulse_is_rejected_within_10_steps_with_a_faster_state_model(model):
+    """After the 2 mN·s impulse the default DMPC's RMS is back within 5 % of the static limit
+    in ≤ 10 steps with ``--kalman-state 0.3`` (the truth estimator, the floor: ≤ 7), in more
+    with the default 0.1: the estimator's bandwidth, not the actuators, limits the recovery."""
+    from launcher.run import execute
+    from launcher.summary import recovery_steps
+    from plant.statics import bounded_least_squares
+
+    limit = bounded_least_squares(model).residual_rms_m
+    rec = {}
+    for label, kw in (("0.1", {}), ("0.3", dict(kalman_state=0.3)),
+                      ("truth", dict(estimator="truth"))):
+        _, _, traj = execute(RunConfig(transport="inproc", steps=70, impulse_at=40,
+                                       impulse=2e-3, **kw), model=model)
+        rec[label] = recovery_steps(np.asarray(traj["rms_m"]), limit, 40, 0.05)
+    assert rec["truth"] <= 7 and rec["0.3"] <= 10 < rec["0.1"], rec
