@@ -130,17 +130,48 @@ def _resolve(handler: str):
     return getattr(importlib.import_module(module), func)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def _option_value(argv: list, name: str) -> str | None:
+    """The last value of option ``name`` in ``argv`` (``--name V`` or ``--name=V``), unparsed."""
+    value = None
+    for i, a in enumerate(argv):
+        if a == name and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(name + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+def forks_roles(argv: list) -> bool:
+    """Whether ``argv`` (with its command) is a `run` whose roles are processes forked from
+    the role server (launcher/role_server.py): a run over Zenoh of the dmpc or cmpc
+    controller, not ``--help``. Read from the raw arguments, before the parser exists (its
+    modules take a second to import), so the server starts first; the parsed options decide
+    again (`main`)."""
+    if not argv or argv[0] != "run" or "-h" in argv or "--help" in argv:
+        return False
+    return (_option_value(argv, "--transport") != "inproc"
+            and _option_value(argv, "--controller") not in ("ls", "pso"))
+
+
+def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:
+    """launch.py's command line ``argv`` (default sys.argv[1:]); ``parser``: one
+    `build_parser` made before (the role server's forks), else a new one."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["run", *argv]                 # the main job, and its options
+    if parser is None and forks_roles(argv):
+        from launcher import role_server         # (its process imports while this one does;
+        role_server.start_early()                # a run on Zenoh forks its roles from it)
+    parser = parser or build_parser()
     args = parser.parse_args(argv)
     args.prog = PROG                          # the handlers' messages name the program
     if args.handler == "launcher.run:run" and getattr(args, "transport", None) != "inproc" \
             and getattr(args, "controller", None) not in ("ls", "pso"):
-        from launcher import role_server         # (its process imports meanwhile; a run on
-        role_server.start_early()                # Zenoh forks its roles from it)
+        from launcher import role_server
+        role_server.start_early()
+    else:
+        from launcher import role_server     # (an early start the parsed options overrule)
+        role_server.discard_early()
     from bus_schemas.zenoh_transport import BusConfigError
     from launcher.config import ConfigError
     from plant.model import ModelFormatError

@@ -519,9 +519,15 @@ def _scaling_agents(res: dict, out: Path, progress, quick: bool) -> None:
     progress(f"scaling in agents: {', '.join(map(str, counts))} agents (one child process each)")
     try:
         if quick:
+            # the offline matrices from the cache `launch.py run` keeps (built here once, then
+            # loaded): no figure of the table depends on where they came from, and building
+            # the filters alone took 40 s of the 12-agent row
+            from launcher.zenoh_run import offline_cache_dir
+
             agents = bench_scaling.run_agents(True, progress=progress, run_root=out,
                                               counts=counts, steps=QUICK_AGENT_STEPS[0],
-                                              inproc_steps=QUICK_AGENT_STEPS[1])
+                                              inproc_steps=QUICK_AGENT_STEPS[1],
+                                              cache_dir=offline_cache_dir(out))
         else:
             agents = bench_scaling.run_agents(False, progress=progress, run_root=out)
     except Exception as e:  # noqa: BLE001

@@ -26,7 +26,9 @@ the launcher's own imports), a run over Zenoh takes it (`take`), any other run e
 Protocol: one JSON object per line on the server's stdin, one answer per line on its stdout:
 ``{"op": "load", "run_config": PATH, "cache": DIR, "log": PATH}`` → ``{"ok": true}`` or
 ``{"error": TEXT}`` (from then on the server's stderr is ``log``; before, nothing);
-``{"op": "spawn", "argv": [...], "log": PATH}`` → ``{"pid": N}`` or ``{"error": TEXT}``.
+``{"op": "spawn", "argv": [...], "log": PATH}`` → ``{"pid": N}`` or ``{"error": TEXT}``;
+``{"op": "spawn", "roles": [{"argv": [...], "log": PATH}, ...]}`` → ``{"pids": [N, ...]}``
+(every role of the list forked by one middle process: the run's start).
 """
 from __future__ import annotations
 
@@ -109,6 +111,7 @@ class RoleServer:
         self.proc = None
         self._subreaper = False
         self.loaded = False
+        self._load_asked = False
         if os.environ.get(ENV, "1").strip() == "0" or not sys.platform.startswith("linux"):
             return
         if not _prctl(PR_SET_CHILD_SUBREAPER, 1):
@@ -128,12 +131,20 @@ class RoleServer:
     def _ask(self, request: dict, timeout_s: float, waiting=None) -> dict | None:
         """The server's answer to ``request`` (None: it died, or no answer in ``timeout_s``);
         ``waiting()`` is called every `WAIT_SAY_S` while none has come."""
+        return self._answer(timeout_s, waiting) if self._send(request) else None
+
+    def _send(self, request: dict) -> bool:
         if not self.usable:
-            return None
+            return False
         try:
             self.proc.stdin.write((json.dumps(request) + "\n").encode())
             self.proc.stdin.flush()
         except OSError:
+            return False
+        return True
+
+    def _answer(self, timeout_s: float, waiting=None) -> dict | None:
+        if not self.usable:
             return None
         t_end = time.monotonic() + timeout_s
         fd = self.proc.stdout.fileno()
@@ -150,13 +161,22 @@ class RoleServer:
                 waiting()
         return None
 
+    def start_load(self, run_config: Path, cache_dir, log_path: Path) -> None:
+        """Ask the server to build the run's offline objects from ``cache_dir`` for the roles
+        of ``run_config`` (after its own imports and numba's kernels: a machine's first run
+        compiles them), logging into ``log_path``; `load` waits for it (this process works
+        meanwhile)."""
+        self._load_asked = self._send({"op": "load", "run_config": str(run_config),
+                                       "cache": str(cache_dir), "log": str(log_path)})
+
     def load(self, run_config: Path, cache_dir, log_path: Path, waiting=None,
              timeout_s: float = 600.0) -> bool:
-        """The server builds the run's offline objects from ``cache_dir`` for the roles of
-        ``run_config`` (after its own imports and numba's kernels: a machine's first run
-        compiles them) and logs into ``log_path``; True when it did."""
-        answer = self._ask({"op": "load", "run_config": str(run_config),
-                            "cache": str(cache_dir), "log": str(log_path)}, timeout_s, waiting)
+        """`start_load` (unless it was called) and its end: True when the server loaded the
+        run; ``waiting()`` is called every `WAIT_SAY_S` until it answers."""
+        if not self._load_asked:
+            self.start_load(run_config, cache_dir, log_path)
+        answer = self._answer(timeout_s, waiting) if self._load_asked else None
+        self._load_asked = False
         self.loaded = bool(answer and answer.get("ok"))
         if not self.loaded:
             self.close()
@@ -171,6 +191,19 @@ class RoleServer:
         if not answer or not isinstance(answer.get("pid"), int):
             return None
         return ForkedRole(answer["pid"])
+
+    def spawn_many(self, roles: list) -> list | None:
+        """`spawn` of every (argv, log_path) of ``roles`` at once (one middle process forks
+        them all, in this order): their ForkedRoles, or None when the server cannot."""
+        if not self.loaded:
+            return None
+        answer = self._ask({"op": "spawn", "roles": [
+            {"argv": [str(a) for a in argv], "log": str(log)} for argv, log in roles]}, 30.0)
+        pids = answer.get("pids") if answer else None
+        if not (isinstance(pids, list) and len(pids) == len(roles)
+                and all(isinstance(p, int) for p in pids)):
+            return None
+        return [ForkedRole(p) for p in pids]
 
     def close(self) -> None:
         """End the server at once, whatever it is doing (it holds nothing to save; the roles it
@@ -225,18 +258,23 @@ def discard_early() -> None:
 
 # ---------------------------------------------------------------------------- the server's side
 _LAUNCH = None        # launch.py as a module: the roles' command line
+_PARSER = None        # its parser, built once for every fork
 
 
 def _preload() -> None:
-    """Everything a role imports, and numba's kernels (compiled on a machine's first run)."""
-    global _LAUNCH
+    """Everything a role imports (its TLS set-up's too: cryptography's x509, ~0.5 CPU-s in
+    each role otherwise), launch.py's parser, and numba's kernels (compiled on a machine's
+    first run)."""
+    global _LAUNCH, _PARSER
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("_launch_roles", LAUNCH_PY)
     _LAUNCH = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(_LAUNCH)
-    _LAUNCH.build_parser()                     # (imports what the parser names)
+    _PARSER = _LAUNCH.build_parser()           # (and what the parser names is imported)
     import zenoh  # noqa: F401
+    import bus_schemas.keystore  # noqa: F401
+    import bus_schemas.zenoh_config  # noqa: F401
     import bus_schemas.zenoh_transport  # noqa: F401
     import controllers.node  # noqa: F401
     import coordinator.node  # noqa: F401
@@ -290,7 +328,7 @@ def _become_role(argv: list, log_path: str, parent: int) -> None:
 
         OFFLINE_COUNTS.clear()                   # what this role does itself from here on
         sys.argv = [str(LAUNCH_PY), *argv]
-        rc = _LAUNCH.main(argv)
+        rc = _LAUNCH.main(argv, parser=_PARSER)
     except SystemExit as e:
         rc = e.code if isinstance(e.code, int) else 1
     except BaseException:
@@ -314,28 +352,52 @@ def _process_name(argv: list) -> bytes:
     return name.encode()[:15]
 
 
-def _fork_role(argv: list, log_path: str, parent: int) -> int:
-    """Fork a role (twice: the middle process exits, the launcher adopts the role); its pid."""
+def _fork_roles(roles: list, parent: int) -> list:
+    """Fork each role of ``roles`` [(argv, log path)] (twice: a middle process forks them
+    all and exits, the launcher adopts them); their pids, in order."""
     r, w = os.pipe()
     sys.stderr.flush()
     middle = os.fork()
     if middle == 0:
         try:
             os.close(r)
-            pid = os.fork()
-            if pid == 0:
-                os.close(w)
-                _become_role(argv, log_path, parent)
-            os.write(w, str(pid).encode())
+            for argv, log_path in roles:
+                pid = os.fork()
+                if pid == 0:
+                    os.close(w)
+                    _become_role(argv, log_path, parent)
+                os.write(w, f"{pid}\n".encode())
         finally:
             os._exit(0)
     os.close(w)
     data = b""
-    while chunk := os.read(r, 64):
+    while chunk := os.read(r, 4096):
         data += chunk
     os.close(r)
     os.waitpid(middle, 0)
-    return int(data)
+    pids = [int(p) for p in data.split()]
+    if len(pids) != len(roles):
+        raise RuntimeError(f"forked {len(pids)} of {len(roles)} roles")
+    return pids
+
+
+class _Clock:
+    """Wall and CPU seconds of this process between laps (its log's lines)."""
+
+    def __init__(self):
+        self.wall, self.cpu = time.monotonic(), time.process_time()
+
+    def lap(self) -> str:
+        wall, cpu = time.monotonic(), time.process_time()
+        text = f"{wall - self.wall:.2f} s ({cpu - self.cpu:.2f} CPU-s)"
+        self.wall, self.cpu = wall, cpu
+        return text
+
+
+def _log(text: str) -> None:
+    """A line of the server's log (its stderr, from the run's ``load`` on)."""
+    sys.stderr.write(f"{time.strftime('%H:%M:%S')} role server: {text}\n")
+    sys.stderr.flush()
 
 
 def serve() -> None:
@@ -349,6 +411,7 @@ def serve() -> None:
         os._exit(3)
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C: the roles and the launcher stop
     requests, answers = sys.stdin.buffer, sys.stdout.buffer
+    clock = _Clock()
     try:
         _preload()
         failed = None
@@ -356,8 +419,10 @@ def serve() -> None:
         import traceback
 
         failed = traceback.format_exc()
+    preload = clock.lap()
     for line in requests:
         req = json.loads(line)
+        clock.lap()
         try:
             if req["op"] == "load":
                 fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -366,12 +431,19 @@ def serve() -> None:
                 if failed:
                     sys.stderr.write(failed)
                     raise RuntimeError(failed.strip().splitlines()[-1])
+                _log(f"imports and numba's kernels: {preload}")
                 load_for_roles(req["run_config"], req["cache"])
                 gc.collect()
                 gc.freeze()                           # the forks' pages stay shared longer
+                _log(f"the run's offline objects: {clock.lap()}")
                 answer = {"ok": True}
+            elif req["op"] == "spawn" and "roles" in req:
+                answer = {"pids": _fork_roles([(x["argv"], x["log"]) for x in req["roles"]],
+                                              parent)}
+                _log(f"forked {len(req['roles'])} roles: {clock.lap()}")
             elif req["op"] == "spawn":
-                answer = {"pid": _fork_role(req["argv"], req["log"], parent)}
+                answer = {"pid": _fork_roles([(req["argv"], req["log"])], parent)[0]}
+                _log(f"forked {req['argv'][0]}: {clock.lap()}")
             else:
                 answer = {"error": f"unknown op {req['op']!r}"}
         except Exception as e:                        # said in its log and to the launcher

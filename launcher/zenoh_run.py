@@ -61,16 +61,28 @@ class Children:
         self.procs: dict = {}
         self._logs = []
 
-    def spawn(self, name: str, argv: list):
+    def spawn(self, name: str, argv: list, proc=None):
+        """Start role ``name`` with ``argv`` ([python, launch.py, role, ...]): forked from the
+        server, else with subprocess (``proc``: already forked)."""
         path = self.log_dir / f"{name}.log"
-        proc = self.server.spawn(argv[2:], path) if self.server is not None else None
-        if proc is None:                  # ([python, launch.py, role, ...])
+        if proc is None and self.server is not None:
+            proc = self.server.spawn(argv[2:], path)
+        if proc is None:
             log = open(path, "ab")
             self._logs.append(log)
             proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL)
         self.procs[name] = proc
         return proc
+
+    def spawn_all(self, roles: list) -> list:
+        """`spawn` of every (name, argv) of ``roles``, forked together when the server can."""
+        forked = None
+        if self.server is not None:
+            forked = self.server.spawn_many([(argv[2:], self.log_dir / f"{name}.log")
+                                             for name, argv in roles])
+        return [self.spawn(name, argv, proc) for (name, argv), proc
+                in zip(roles, forked or [None] * len(roles))]
 
     def kill(self, name: str) -> bool:
         proc = self.procs.get(name)
@@ -177,30 +189,36 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
     with ``bus.keys`` or an ephemeral keystore (`run_keystore`); ``insecure`` = plain TCP."""
     import shutil
 
+    startup = StartupClock(on_phase or (lambda text, **info: None))
+    if not bus.connect:       # (with --connect the bus opens first: a dead one is one line)
+        startup.say(OPENING_THE_BUS if insecure else OPENING_THE_BUS + " (this run's TLS keys)")
     keystore, security, tmp_keys = run_keystore(cfg, bus, insecure)
     try:
         return _run_zenoh(cfg, run_dir, bus, model, progress, on_item, timeout_s, keystore,
-                          security, on_phase or (lambda text, **info: None))
+                          security, startup)
     finally:
         if tmp_keys is not None:
             shutil.rmtree(tmp_keys, ignore_errors=True)
 
 
+#: the first start-up phase of a run without --connect
+OPENING_THE_BUS = "opening the bus"
+
+
 def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_s, keystore,
-               security, say):
-    """`run_zenoh`'s body; ``say(text, **info)`` hears the start-up phases (``endpoint``:
-    where the launcher's bus listens on loopback; ``keys``: its keystore). Ctrl-C (SIGINT)
-    stops every role, which writes its files; the steps done are then gathered and raised as
-    launcher.run.Interrupted."""
+               security, startup):
+    """`run_zenoh`'s body; ``startup`` (a `StartupClock`) says the start-up phases
+    (``endpoint``: where the launcher's bus listens on loopback; ``keys``: its keystore).
+    Ctrl-C (SIGINT) stops every role, which writes its files; the steps done are then
+    gathered and raised as launcher.run.Interrupted."""
     run_dir = Path(run_dir)
-    startup = StartupClock(say)
     # the bus first: an unreachable --connect is one line, with nothing computed or written
     session, endpoint = _open_launcher_bus(cfg, bus, keystore)
     server = None
     try:
         _write_run_dir(cfg, run_dir)
         server = role_server.take()           # it imports while the launcher computes
-        offline = _prepare_offline(cfg, run_dir, model, startup.say)
+        offline = _prepare_offline(cfg, run_dir, model, startup.say, server)
     except BaseException:
         if server is not None:
             server.release()
@@ -306,7 +324,9 @@ class Offline:
     bvls_rms_m: float
 
 
-def _prepare_offline(cfg, run_dir: Path, model, say) -> Offline:
+def _prepare_offline(cfg, run_dir: Path, model, say, server=None) -> Offline:
+    """The run's `Offline` part; ``server`` (a role server) is asked to load the run as soon
+    as the offline cache is filled, and loads it while this process goes on."""
     from launcher.system import build_system, load_run_model
     from plant.statics import bounded_least_squares
 
@@ -319,6 +339,9 @@ def _prepare_offline(cfg, run_dir: Path, model, say) -> Offline:
     for i in system.agent_ids:            # validate every agent's model before spawning
         system.reduced[i]
     system.warm_cache()                   # estimator + MPC matrices, once for all agents
+    if server is not None and server.usable:
+        server.start_load(run_dir / "run-config.json", offline_cache_dir(run_dir),
+                          run_dir / "logs" / "role-server.log")
     plant_info = plant_report(cfg, model, system.plant_model())
     build_s = time.perf_counter() - t0
     return Offline(system, plant_info, build_s,
@@ -336,7 +359,8 @@ def _watch_the_bus(session, ns: str) -> None:
 
 def _load_role_server(server, run_dir: Path, say) -> None:
     """Let the role server (launcher/role_server.py), when it can serve, build the run's
-    `System` from the offline cache the launcher just filled."""
+    `System` from the offline cache the launcher just filled (`RoleServer.load`: the load
+    `_prepare_offline` started)."""
     if server.usable:
         server.load(run_dir / "run-config.json", offline_cache_dir(run_dir),
                     run_dir / "logs" / "role-server.log", waiting=functools.partial(
@@ -344,11 +368,11 @@ def _load_role_server(server, run_dir: Path, say) -> None:
                         "offline matrices)"))
 
 def _spawn_roles(children, argv, agent_ids) -> None:
-    """The coordinator, every agent, then the plant (which waits for them all)."""
-    children.spawn("coordinator", argv("coordinator"))
-    for i in agent_ids:
-        children.spawn(f"agent-{i}", argv("agent", agent_id=i))
-    children.spawn("plant", argv("plant"))
+    """The coordinator, every agent, then the plant (which waits for them all), forked in one
+    request when the role server serves."""
+    children.spawn_all([("coordinator", argv("coordinator")),
+                        *((f"agent-{i}", argv("agent", agent_id=i)) for i in agent_ids),
+                        ("plant", argv("plant"))])
 
 
 def _run_budget(cfg, timeout_s: float | None) -> float:

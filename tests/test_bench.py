@@ -355,3 +355,19 @@ def test_scaling_headline_judges_the_scaling_goals():
     assert GOALS["scaled_step_ms"] == {6: 4.0, 12: 12.0, 24: 20.0}
     # a count not measured (bench --quick: no 24) gives no rows, the 6-agent one stays
     assert [f for f, *_ in scaling_headline(scaling_table(rows))] == ["6 agents: step time median (Zenoh)"]
+
+
+def test_quick_scaling_takes_the_offline_matrices_from_the_kept_cache(tmp_path, monkeypatch):
+    """`bench --quick`'s agent scaling loads the offline matrices from the cache `launch.py
+    run` keeps (`REFLECTOR_CACHE_DIR`); the full bench builds them in each child, as before."""
+    from benchmarks import bench, bench_scaling
+
+    calls = []
+    monkeypatch.setenv("REFLECTOR_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(bench_scaling, "run_agents",
+                        lambda quick, **kw: calls.append((quick, kw)) or {"available": True,
+                                                                         "rows": []})
+    for quick in (True, False):
+        bench._scaling_agents({"sections": {}}, tmp_path, lambda text: None, quick=quick)
+    assert calls[0][0] is True and calls[0][1]["cache_dir"] == tmp_path / "cache"
+    assert calls[1][0] is False and calls[1][1].get("cache_dir") is None

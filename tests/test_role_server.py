@@ -37,7 +37,17 @@ def test_roles_forked_from_the_server_build_and_load_nothing(tmp_path):
         assert role["offline"] == {}, (name, role["offline"])
         assert "offline objects from the role server" in (
             tmp_path / "logs" / f"{name}.log").read_text(), name
-    assert (tmp_path / "logs" / "role-server.log").exists()
+    # the server's log: what its start cost, and every role forked in one request
+    log = (tmp_path / "logs" / "role-server.log").read_text()
+    for line in ("role server: imports and numba's kernels: ", "role server: the run's offline "
+                 "objects: ", "role server: forked 8 roles: "):
+        assert line in log and "CPU-s)" in log.split(line)[1].splitlines()[0], (line, log)
+    # every start-up phase is said, the first one before the keys and the bus exist
+    phases = summary["startup"]["phases_s"]
+    said = ["opening the bus", "building the FE model", "offline matrices for 6 agents",
+            "starting the processes", "agents joined 6 of 6"]
+    assert list(phases)[0] == said[0] and [p for p in phases if p in said] == said, phases
+    assert list(phases.values()) == sorted(phases.values())
 
 
 def test_without_the_server_each_role_loads_the_cache_and_rebuilds_nothing(tmp_path,
@@ -130,3 +140,30 @@ def test_only_a_run_that_forks_roles_starts_the_server_early(monkeypatch, argv, 
     monkeypatch.setattr(launch, "_resolve", lambda handler: lambda args: 0)
     assert launch.main(argv) == 0
     assert bool(calls) is started
+
+
+@pytest.mark.parametrize("argv, forks", [
+    (["run"], True), (["run", "--steps", "3"], True), (["run", "--transport", "zenoh"], True),
+    (["run", "--transport", "inproc"], False), (["run", "--transport=inproc"], False),
+    (["run", "--controller", "pso"], False), (["run", "--controller=ls"], False),
+    (["run", "--help"], False), (["model-info"], False), (["agent", "--id", "1"], False)])
+def test_the_raw_command_line_says_whether_a_run_forks_roles(argv, forks):
+    """`launch.py`'s check of the unparsed arguments (the server starts before the parser's
+    modules are imported): a run over Zenoh of dmpc or cmpc forks roles, nothing else."""
+    import launch
+
+    assert launch.forks_roles(argv) is forks
+
+
+def test_the_server_starts_before_the_parser_is_built(monkeypatch):
+    """The role server is started before launch.py builds its parser (whose modules take a
+    second to import): the two processes import side by side."""
+    import launch
+
+    order = []
+    build = launch.build_parser
+    monkeypatch.setattr(role_server, "start_early", lambda: order.append("server"))
+    monkeypatch.setattr(launch, "build_parser", lambda: order.append("parser") or build())
+    monkeypatch.setattr(launch, "_resolve", lambda handler: lambda args: 0)
+    assert launch.main(["--steps", "3"]) == 0
+    assert order[:2] == ["server", "parser"]
