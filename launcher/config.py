@@ -360,6 +360,11 @@ class RunConfig:
                               lo=0.0, roles=("plant",), metavar="TAU")
     plant_seed: int = option(0, "seed of the plant's per-actuator authority spread",
                              roles=("plant",), metavar="N")
+    plant_divisions: int | None = option(
+        None, "the plant's FE mesh: N element divisions per sector side, a multiple of the "
+        "scenario's (the same reflector, actuators and observation points on a finer mesh; the "
+        "controllers keep the scenario's; default: the scenario's mesh)", kind="int",
+        optional=True, lo=2, roles=("plant",), metavar="N")
     initial_state: str = option("rest", "the plate at step 0: at rest, deformed by its released "
                                 "1-g sag, or vibrating in its first mode", choices=INITIAL_STATES,
                                 roles=("plant",))
@@ -442,6 +447,8 @@ class RunConfig:
                 if not 0 <= ev.step < self.steps:
                     raise ConfigError(f"{opt} {ev}: step {ev.step} is not within "
                                       f"0..{self.steps - 1}")
+        if self.plant_divisions is not None:
+            check_plant_divisions(self.scenario, self.plant_divisions, self.estimator)
         check_restarts(self.kill, self.restart)
         check_resumes(self.hang, self.resume)
 
@@ -451,7 +458,8 @@ class RunConfig:
         return PlantMismatch(stiffness=self.plant_stiffness, mass=self.plant_mass,
                              damping=self.plant_damping, authority=self.plant_authority,
                              authority_spread=self.plant_authority_spread,
-                             lag_s=self.plant_lag, seed=self.plant_seed)
+                             lag_s=self.plant_lag, seed=self.plant_seed,
+                             divisions=self.plant_divisions)
 
     @property
     def plant_disturbance(self) -> PlantDisturbance:
@@ -638,6 +646,30 @@ def scenario_info(name: str) -> tuple:
         return _source_info(name, _stamp(name))
     except (ScenarioError, ModelFormatError) as e:
         raise ConfigError(f"--scenario {name}: {e}") from None
+
+
+def check_plant_divisions(scenario: str, divisions: int, estimator: str) -> None:
+    """``--plant-divisions N``: ConfigError unless the scenario is a scenario (not a model
+    directory: no mesh to refine), N a multiple > 1 of its ``mesh.divisions`` (the nested lattice
+    keeps its nodes, so the actuators and observation points stay on nodes) and the estimator
+    not truth (which reads the plant's state in the model's DOFs)."""
+    from launcher.sources import is_model_dir
+    from plant.scenario import ScenarioError, load_scenario
+
+    if is_model_dir(scenario):
+        raise ConfigError(f"--plant-divisions {divisions}: --scenario {scenario} is a model "
+                          "directory, whose mesh cannot be refined: give a scenario")
+    try:
+        n = load_scenario(scenario).mesh.divisions
+    except ScenarioError as e:
+        raise ConfigError(f"--scenario {scenario}: {e}") from None
+    if divisions % n or divisions == n:
+        raise ConfigError(f"--plant-divisions {divisions}: must be a multiple of the scenario's "
+                          f"{n} divisions (2×, 3×, …), so that its actuators and observation "
+                          "points stay on nodes")
+    if estimator == "truth":
+        raise ConfigError(f"--plant-divisions {divisions}: --estimator truth reads the plant's "
+                          "state in the model's DOFs; a finer plant has others (use kalman)")
 
 
 def scenario_subsystems(name: str) -> int:

@@ -280,11 +280,15 @@ class System:
 
 
 def run_plant_model(cfg: RunConfig, model: ReflectorModel) -> ReflectorModel:
-    """The plant's model: ``model`` with ``cfg.plant_mismatch`` applied (plant/mismatch.py;
-    ``model`` itself when nominal)."""
-    from plant.mismatch import perturbed_model
+    """The plant's model: ``model`` (on the finer mesh of ``--plant-divisions``,
+    `refined_model`) with ``cfg.plant_mismatch`` applied (plant/mismatch.py; ``model`` itself
+    when nominal)."""
+    from plant.mismatch import perturbed_model, refined_model
 
-    return perturbed_model(model, cfg.plant_mismatch)
+    mm = cfg.plant_mismatch
+    if mm.divisions is not None:
+        model = refined_model(cfg.scenario, model, mm.divisions)
+    return perturbed_model(model, mm)
 
 
 def make_run_plant(cfg: RunConfig, plant_model: ReflectorModel) -> PlantModel:

@@ -5,13 +5,14 @@ The controllers keep the nominal `ReflectorModel`; the simulated plant may diffe
 
 - `PlantMismatch`: scale factors on the stiffness K, the mass M and the damping C, a common
   actuator-authority factor and a seeded per-actuator spread of D, a first-order lag of the
-  amplifiers (time constant τ [s]);
+  amplifiers (time constant τ [s]), a finer FE mesh of the same reflector (`refined_model`);
 - `PlantDisturbance`: an initial state (the released 1-g sag, or the first mode vibrating), a
   thermal drift of the shape (a through-thickness temperature gradient: a uniform change of
   curvature, over an orbit's cycle compressed in time), an impulse on the plate, and a step of
   the target.
 
-Pure functions of the model and the options, no bus: `perturbed_model`, `thermal_shape`,
+Pure functions of the model and the options, no bus: `perturbed_model`, `refined_model`,
+`thermal_shape`,
 `initial_state`, `impulse_load`, `target_scale_at`. `STANDARD_MISMATCHES` names the standard
 set (docs/model.md gives the source of each figure). Units SI: m, rad, s, V, N·s.
 """
@@ -37,7 +38,8 @@ class PlantMismatch:
     (Rayleigh γ' = damping·γ/mass, β' = damping·β/stiffness), D' = D·diag(a) with
     a_j = ``authority``·(1 + ``authority_spread``·ξ_j), ξ_j ~ U(−1, 1) drawn from
     ``seed``; ``lag_s`` τ: each amplifier's output follows its command as a first-order lag,
-    u̇_a = (u_cmd − u_a)/τ (0: none)."""
+    u̇_a = (u_cmd − u_a)/τ (0: none); ``divisions``: the plant's FE mesh, that many divisions
+    per sector side (`refined_model`; None: the model's own mesh), the factors applied to it."""
 
     stiffness: float = 1.0
     mass: float = 1.0
@@ -46,6 +48,7 @@ class PlantMismatch:
     authority_spread: float = 0.0
     lag_s: float = 0.0
     seed: int = 0
+    divisions: int | None = None
 
     def __post_init__(self):
         for name in ("stiffness", "mass", "authority"):
@@ -58,11 +61,15 @@ class PlantMismatch:
             raise ValueError(f"authority spread must lie in [0, 1), got {self.authority_spread!r}")
         if not (math.isfinite(self.lag_s) and self.lag_s >= 0):
             raise ValueError(f"actuator lag must be finite and >= 0 s, got {self.lag_s!r}")
+        if self.divisions is not None and not (isinstance(self.divisions, int)
+                                               and self.divisions >= 2):
+            raise ValueError(f"the plant's mesh divisions must be an integer >= 2, "
+                             f"got {self.divisions!r}")
 
     @property
     def is_nominal(self) -> bool:
         return (self.stiffness, self.mass, self.damping, self.authority, self.authority_spread,
-                self.lag_s) == (1.0, 1.0, 1.0, 1.0, 0.0, 0.0)
+                self.lag_s, self.divisions) == (1.0, 1.0, 1.0, 1.0, 0.0, 0.0, None)
 
     def authority_factors(self, m: int) -> np.ndarray:
         """a (m,): the factor of each actuator's load per volt."""
@@ -72,7 +79,8 @@ class PlantMismatch:
 
 def perturbed_model(model: ReflectorModel, mm: PlantMismatch) -> ReflectorModel:
     """The plant's model: ``model`` with M, K, C and D scaled as ``mm`` says (the mesh,
-    observation points, target and bounds unchanged). The nominal mismatch returns ``model``."""
+    observation points, target and bounds unchanged; ``mm.divisions`` is `refined_model`'s, which
+    gives the ``model`` to scale). No scaling returns ``model``."""
     if mm.is_nominal or (mm.stiffness, mm.mass, mm.damping, mm.authority,
                          mm.authority_spread) == (1.0, 1.0, 1.0, 1.0, 0.0):
         return model
@@ -84,6 +92,43 @@ def perturbed_model(model: ReflectorModel, mm: PlantMismatch) -> ReflectorModel:
         K_sub=tuple((b * Ks).tocsr() for Ks in model.K_sub),
         rayleigh_gamma=c * model.rayleigh_gamma / a, rayleigh_beta=c * model.rayleigh_beta / b,
         D=np.asarray(model.D, dtype=float) * mm.authority_factors(model.n_inputs)[None, :])
+
+
+def refined_model(scenario, model: ReflectorModel, divisions: int) -> ReflectorModel:
+    """The same reflector on a finer FE mesh: the scenario (a `plant.scenario.Scenario`, name or
+    TOML) of ``model`` built with ``divisions`` element divisions per sector side, whose
+    observation points and actuators are ``model``'s, in ``model``'s order (the rows of y and the
+    columns of D the controllers expect), and whose hub clamp and damping law are ``model``'s
+    too: every DOF clamped within the radius of ``model``'s outermost clamped node (the same
+    clamped hexagon on a nested lattice; the scenario's ring rule would change it with the mesh)
+    and Rayleigh γ, β as fitted on ``model`` (the same C = γM + βK, not a refit on the finer
+    mesh's modes). What differs is the discretisation only: the DKT field between the nodes, the
+    mass lumped on more nodes. ScenarioError when the finer mesh does not put every actuator end
+    and observation point of ``model`` on a node (``divisions`` not a multiple of the model's)."""
+    from plant.model import build_model
+    from plant.scenario import MeshSpec, Scenario, ScenarioError, load_scenario
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    clamped = np.setdiff1d(np.arange(model.nodes.shape[0]), model.dof_nodes)
+    hub = float(np.max(np.hypot(*model.nodes[clamped].T))) if clamped.size else 0.0
+    fine = build_model(dataclasses.replace(
+        sc, mesh=MeshSpec(int(divisions)),
+        support=dataclasses.replace(sc.support, hub_radius_m=hub, min_rings=0)))
+    tol = 1e-9 * float(np.max(np.abs(model.nodes)))
+    where = f"{sc.source}: a plant mesh of {divisions} divisions"
+    p0, p1 = model.nodes[model.obs_nodes], fine.nodes[fine.obs_nodes]
+    dist = np.linalg.norm(p0[:, None, :] - p1[None, :, :], axis=2)
+    order = np.argmin(dist, axis=1)
+    if p0.shape != p1.shape or np.any(dist[np.arange(order.size), order] > tol)             or np.unique(order).size != order.size:
+        raise ScenarioError(f"{where} does not have the model's observation points")
+    if fine.actuator_nodes.shape != model.actuator_nodes.shape or np.any(
+            np.abs(fine.nodes[fine.actuator_nodes] - model.nodes[model.actuator_nodes]) > tol):
+        raise ScenarioError(f"{where} does not put the actuators' ends on the model's points")
+    return dataclasses.replace(
+        fine, name=f"{model.name} (plant mesh {divisions})", obs_nodes=fine.obs_nodes[order],
+        obs_dofs=fine.obs_dofs[order], obs_subsystem=fine.obs_subsystem[order],
+        target=np.asarray(fine.target)[order], rayleigh_gamma=model.rayleigh_gamma,
+        rayleigh_beta=model.rayleigh_beta)
 
 
 def lag_factor(lag_s: float, dt: float) -> float:
@@ -209,6 +254,7 @@ STANDARD_MISMATCHES = {
     "authority −10 %": PlantMismatch(authority=0.90),
     "authority spread ±10 %": PlantMismatch(authority_spread=0.10),
     "actuator lag 2 ms": PlantMismatch(lag_s=0.002),
+    "FE mesh ×2 (32 divisions)": PlantMismatch(divisions=32),
     "combined": PlantMismatch(stiffness=1.05, mass=1.03, damping=0.7, authority=0.95,
                               authority_spread=0.10, lag_s=0.002),
 }

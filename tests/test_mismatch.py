@@ -182,3 +182,53 @@ def test_an_impulse_is_rejected_within_10_steps_with_a_faster_state_model(model)
                                        impulse=2e-3, **kw), model=model)
         rec[label] = recovery_steps(np.asarray(traj["rms_m"]), limit, 40, 0.05)
     assert rec["truth"] <= 7 and rec["0.3"] <= 10 < rec["0.1"], rec
+
+
+def test_a_finer_plant_mesh_is_the_same_reflector_converging(model):
+    """``--plant-divisions``: the plant on 32 and 48 divisions (the model's 16): the same
+    observation points and actuator ends in the model's order, the same clamped hexagon and
+    damping law; the frequencies converge under refinement and the static gains stay within
+    1 % of the model's."""
+    from launcher.system import run_plant_model
+
+    fine = {n: run_plant_model(RunConfig(plant_divisions=n), model) for n in (32, 48)}
+    for n, pm in fine.items():
+        assert pm.n_dof > model.n_dof
+        np.testing.assert_allclose(pm.nodes[pm.obs_nodes], model.nodes[model.obs_nodes],
+                                   atol=1e-12)
+        np.testing.assert_allclose(pm.nodes[pm.actuator_nodes], model.nodes[model.actuator_nodes],
+                                   atol=1e-12)
+        np.testing.assert_allclose(pm.target, model.target, rtol=1e-12, atol=0)
+        assert (pm.rayleigh_gamma, pm.rayleigh_beta) == (model.rayleigh_gamma, model.rayleigh_beta)
+        clamped = np.setdiff1d(np.arange(pm.nodes.shape[0]), pm.dof_nodes)
+        assert np.hypot(*pm.nodes[clamped].T).max() == pytest.approx(0.0236, abs=1e-4)
+        assert clamped.size == {32: 19, 48: 37}[n]            # the hexagon's nodes 1 + 3j(j + 1)
+        G0, G1 = static_influence_matrix(model), static_influence_matrix(pm)
+        assert 1e-3 < np.linalg.norm(G1 - G0) / np.linalg.norm(G0) < 0.01
+    f16, f32, f48 = (natural_frequencies(m, 3) for m in (model, fine[32], fine[48]))
+    # converging from above: each refinement moves them less (h 1/16 → 1/32 → 1/48 of R: an
+    # O(h) rate would give a ratio 1/3, O(h²) 0.19; measured 0.30, 0.32, 0.50)
+    assert np.all(f16 > f32) and np.all(f32 > f48)
+    assert np.all(np.abs(f48 - f32) < 0.6 * np.abs(f32 - f16))
+    assert np.all(np.abs(f32 / f16 - 1) < 0.01)
+
+
+def test_plant_divisions_are_checked_and_reach_the_plant_only(model, tmp_path):
+    from launcher.system import build_system
+    from plant.model import save_model
+
+    for n in (24, 16):
+        with pytest.raises(ConfigError, match="multiple of the scenario's 16"):
+            RunConfig(plant_divisions=n)
+    with pytest.raises(ConfigError, match="--estimator truth"):
+        RunConfig(plant_divisions=32, estimator="truth")
+    save_model(model, tmp_path / "m")
+    with pytest.raises(ConfigError, match="model directory"):
+        RunConfig(scenario=str(tmp_path / "m"), plant_divisions=32)
+    cfg = RunConfig(transport="inproc", controller="cmpc", plant_divisions=32)
+    system = build_system(cfg, model)
+    assert system.make_plant().model.n_dof == 9450 and system.model is model
+    rm = system.reduced[1]
+    nominal = build_system(dataclasses.replace(cfg, plant_divisions=None), model).reduced[1]
+    np.testing.assert_array_equal(rm.K, nominal.K)
+    np.testing.assert_array_equal(rm.D, nominal.D)

@@ -47,7 +47,7 @@ def mismatch_options(mm) -> dict:
     """The run options (launcher/config.py) of a `plant.mismatch.PlantMismatch`."""
     return dict(plant_stiffness=mm.stiffness, plant_mass=mm.mass, plant_damping=mm.damping,
                 plant_authority=mm.authority, plant_authority_spread=mm.authority_spread,
-                plant_lag=mm.lag_s, plant_seed=mm.seed)
+                plant_lag=mm.lag_s, plant_seed=mm.seed, plant_divisions=mm.divisions)
 
 
 def plant_limits(model, cfg) -> tuple:
