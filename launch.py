@@ -172,14 +172,14 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
     else:
         from launcher import role_server     # (an early start the parsed options overrule)
         role_server.discard_early()
-    from bus_schemas.zenoh_transport import BusConfigError
+    from bus_schemas.transport import TransportConfigError
     from launcher.config import ConfigError
     from plant.model import ModelFormatError
     from plant.scenario import ScenarioError
 
     try:
         return int(_resolve(args.handler)(args) or 0)
-    except (ConfigError, ScenarioError, ModelFormatError, BusConfigError, OSError) as e:
+    except (ConfigError, ScenarioError, ModelFormatError, TransportConfigError, OSError) as e:
         # any command's bad input (an option, a file it names, a directory it cannot write):
         # one line, exit 2 (the handlers say it themselves where they can; this is the net
         # under all of them)

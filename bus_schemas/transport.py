@@ -15,8 +15,12 @@ own publications and sees its own tokens if it subscribed/watches.
 Choosing a transport: ``open_transport(kind, options)`` opens one of ``TRANSPORTS`` ("inproc":
 an endpoint of an ``InProcBus``, options ``InProcOptions``; "zenoh": a Zenoh session, options
 ``zenoh_transport.BusOptions``). Roles, the launcher and the monitor name a kind and never a
-class; ``PROCESS_TRANSPORT`` is the kind of the bus between OS processes. A new transport (e.g.
-shared memory) is one class that implements ``Transport`` and one entry in ``TRANSPORTS``.
+class; ``PROCESS_TRANSPORT`` is the kind of the bus between OS processes, and
+``process_transport()`` its ``ProcessTransport`` (what a run needs of it beyond a session:
+the launcher's meeting point, a role's command line, the monitor's way in). A new transport
+(e.g. shared memory) is one class that implements ``Transport`` and one entry in
+``TRANSPORTS``; between processes also a ``ProcessTransport`` and its ``PROCESS_TRANSPORTS``
+entry.
 """
 from __future__ import annotations
 
@@ -53,6 +57,11 @@ class TransportClosed(TransportError):
 
 class InvalidKeyExpr(ValueError):
     """A key or key expression that is not valid."""
+
+
+class TransportConfigError(ValueError):
+    """Options of a transport that cannot work (an endpoint, a mode, a namespace, a config
+    file): one line for the user, who gave them."""
 
 
 @runtime_checkable
@@ -361,6 +370,74 @@ class InProcOptions:
     name: str
 
 
+@runtime_checkable
+class ProcessOptions(Protocol):
+    """What the launcher, the roles and the monitor read of a process transport's session
+    options (each transport has its own frozen type; ``ZenohOptions``' is ``BusOptions``)."""
+
+    namespace: str               # the run's key prefix (bus_schemas/keys.py)
+    keys: str | None             # keystore directory (mutual TLS + ACL), None: insecure
+    open_keys_ok: bool           # keystore private keys others can read are accepted
+    realtime: bool               # a real-time run's session (`ProcessTransport.with_clock`)
+
+
+@runtime_checkable
+class ProcessTransport(Protocol):
+    """A transport between OS processes as a run uses it, beyond opening a session from its
+    options (`TRANSPORTS`): how the launcher's own session becomes the run's meeting point,
+    how a role it starts joins that, how the monitor joins a run of this machine, how a role
+    opens its session. The launcher, the roles and the monitor use nothing else of it
+    (tests/test_seams.py), so a new process transport is one module with a class that
+    implements this and its `Transport`, and its entries in `TRANSPORTS` and
+    `PROCESS_TRANSPORTS` (plus its command-line meaning, launcher/cli_args.py
+    `PROCESS_OPTIONS`)."""
+
+    def default_options(self) -> ProcessOptions:
+        """A session's options with every default (the default namespace)."""
+
+    def launcher_options(self, options: ProcessOptions, port: int, keys: str | None,
+                         realtime: bool) -> tuple[ProcessOptions, str]:
+        """(options of the launcher's session, the endpoint its roles join): the user's
+        ``options`` as the run's meeting point, listening on loopback ``port`` and where the
+        user asked; with the ``keys`` keystore (and the launcher's certificate) or none;
+        ``realtime``: never block on a peer."""
+
+    def role_arguments(self, options: ProcessOptions, endpoint: str,
+                       keys: str | None) -> list[str]:
+        """The command-line bus options of a role the launcher starts: it joins ``endpoint``,
+        in ``options``' namespace, with ``keys`` (None: ``--insecure``)."""
+
+    def join_options(self, options: ProcessOptions, namespace: str, endpoint: str,
+                     keys: str | None, cert: str | None) -> ProcessOptions:
+        """Options of a session that joins the run at ``endpoint`` in ``namespace`` (the
+        monitor, on a run of this machine), as ``cert`` of ``keys`` (None: insecure); the
+        rest as in ``options``."""
+
+    def names_the_bus(self, options: ProcessOptions) -> bool:
+        """Whether ``options`` say where the bus is (endpoints, a config file), rather than
+        leave it to be found (the monitor then looks for a run of this machine)."""
+
+    def describe(self, options: ProcessOptions) -> str:
+        """How a session with ``options`` reaches the bus, in words."""
+
+    def endpoints(self, options: ProcessOptions) -> tuple[str, ...]:
+        """Where ``options`` connect, else where they listen."""
+
+    def with_clock(self, options: ProcessOptions, realtime: bool) -> ProcessOptions:
+        """``options`` for a run on the real-time clock (never block on a peer) or not."""
+
+    def open_role(self, options: ProcessOptions) -> Transport:
+        """A role's session (a role that is a run's meeting point under a keystore may need
+        more than one session: it is closed with the one returned)."""
+
+    def init_log(self) -> None:
+        """The transport's own log into this process's log (stderr), at warnings."""
+
+    def server_names_verified(self, options: ProcessOptions) -> bool | None:
+        """Whether the session's TLS links check server names (None: no keystore, or one
+        that cannot be read: the session's opening says why)."""
+
+
 def _open_inproc(options: InProcOptions) -> InProcTransport:
     return options.bus.endpoint(options.name)
 
@@ -379,9 +456,28 @@ TRANSPORTS: dict[str, Callable[[Any], Transport]] = {
     "zenoh": _open_zenoh,
 }
 
+def _zenoh_process() -> ProcessTransport:
+    from .zenoh_transport import ZenohProcess
+
+    return ZenohProcess()
+
+
+#: kind -> factory() -> ProcessTransport: the transports between OS processes (each also in
+#: ``TRANSPORTS``), with what a run needs of them beyond a session.
+PROCESS_TRANSPORTS: dict[str, Callable[[], ProcessTransport]] = {"zenoh": _zenoh_process}
+
 #: The transport between OS processes: the role processes (launcher/roles.py), the launcher's
 #: own session of a process run (launcher/zenoh_run.py) and the monitor open this kind.
 PROCESS_TRANSPORT = "zenoh"
+
+
+def process_transport(kind: str = PROCESS_TRANSPORT) -> ProcessTransport:
+    """The `ProcessTransport` of ``kind`` (default `PROCESS_TRANSPORT`)."""
+    try:
+        return PROCESS_TRANSPORTS[kind]()
+    except KeyError:
+        raise TransportError(f"{kind!r} is no transport between processes: one of "
+                             f"{', '.join(sorted(PROCESS_TRANSPORTS))}") from None
 
 
 def open_transport(kind: str, options: Any) -> Transport:

@@ -32,6 +32,7 @@ Without any option, peers on one machine find each other by multicast scouting.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import queue
 import re
@@ -48,7 +49,9 @@ from .keys import (DEFAULT_NAMESPACE, KIND_ACCEPTED, KIND_ALIVE, KIND_COMMAND, K
 from .transport import (
     LivelinessEvent,
     Message,
+    Transport,
     TransportClosed,
+    TransportConfigError,
     validate_key,
     validate_key_expr,
 )
@@ -103,7 +106,7 @@ RECONCILE_QUERY_TIMEOUT_S = 0.5   # how long one liveliness query waits for repl
 DEFAULT_CONNECT_TIMEOUT_S = 30.0
 
 
-class BusConfigError(ValueError):
+class BusConfigError(TransportConfigError):
     """Invalid bus options (endpoint, mode, namespace, config file)."""
 
 
@@ -619,3 +622,140 @@ class ZenohTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# ------------------------------------------------------------------- between processes
+
+#: Zenoh's log filter of a role: warnings, but not the warning of every TLS link without name
+#: verification (a role says that once, `ZenohProcess.server_names_verified`)
+ZENOH_LOG_FILTER = "warn,zenoh_link_tls::utils=error"
+
+
+class ZenohProcess:
+    """Zenoh as a run's transport between OS processes (`transport.ProcessTransport`, whose
+    docstrings say what each member does): the launcher's session is a router on loopback and
+    wherever the user (``--listen``, the Zenoh config file's listen endpoints) wants the run
+    reachable; each role connects to it and listens on a loopback port of its own, multicast
+    scouting off."""
+
+    def default_options(self) -> BusOptions:
+        return BusOptions()
+
+    def launcher_options(self, options: BusOptions, port: int, keys: str | None,
+                         realtime: bool) -> tuple[BusOptions, str]:
+        from .zenoh_config import file_listen_endpoints
+
+        endpoint = f"{'tcp' if keys is None else 'tls'}/127.0.0.1:{port}"
+        listen = tuple(dict.fromkeys((endpoint, *options.listen,
+                                      *file_listen_endpoints(options.config_file))))
+        return BusOptions(
+            namespace=options.namespace, connect=options.connect, listen=listen, mode="router",
+            config_file=options.config_file, multicast_scouting=False, keys=keys,
+            cert="launcher" if keys is not None else None,
+            connect_timeout_s=options.connect_timeout_s, realtime=realtime,
+            open_keys_ok=options.open_keys_ok), endpoint
+
+    def role_arguments(self, options: BusOptions, endpoint: str,
+                       keys: str | None) -> list[str]:
+        """(a user's --zenoh-config is merged under these, never used for its listen
+        endpoints: only the launcher listens where the file says)"""
+        proto = endpoint.split("/", 1)[0]
+        argv = ["--connect", endpoint, "--listen", f"{proto}/127.0.0.1:0",
+                "--namespace", options.namespace, "--no-multicast"]
+        argv += ["--keys", str(keys)] if keys is not None else ["--insecure"]
+        if keys is not None and options.open_keys_ok:
+            argv += ["--force"]                   # the launcher was told to accept open keys
+        if options.config_file:
+            argv += ["--zenoh-config", options.config_file]
+        return argv
+
+    def join_options(self, options: BusOptions, namespace: str, endpoint: str,
+                     keys: str | None, cert: str | None) -> BusOptions:
+        return BusOptions(namespace=namespace, connect=(endpoint,), multicast_scouting=False,
+                          connect_timeout_s=options.connect_timeout_s, keys=keys, cert=cert)
+
+    def names_the_bus(self, options: BusOptions) -> bool:
+        return bool(options.connect or options.listen or options.config_file)
+
+    def describe(self, options: BusOptions) -> str:
+        parts = []
+        if options.connect:
+            parts.append("connect " + ", ".join(options.connect))
+        if options.listen:
+            parts.append("listen " + ", ".join(options.listen))
+        if options.config_file:
+            parts.append(f"config {options.config_file}")
+        parts.append("multicast scouting " + ("on" if options.multicast_scouting else "off"))
+        return "; ".join(parts)
+
+    def endpoints(self, options: BusOptions) -> tuple[str, ...]:
+        return options.connect or options.listen
+
+    def with_clock(self, options: BusOptions, realtime: bool) -> BusOptions:
+        import dataclasses
+
+        return dataclasses.replace(options, realtime=realtime)
+
+    def open_role(self, options: BusOptions) -> Transport:
+        if options.keys is not None and options.mode == "router":
+            return _open_behind_hub(options)
+        return ZenohTransport(options)
+
+    def init_log(self) -> None:
+        """Zenoh's own log into the process's log (stderr): warnings by default
+        (`ZENOH_LOG_FILTER`: a TLS handshake refused, e.g. "peer sent no certificates"), more
+        with RUST_LOG (e.g. ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace``
+        shows every message the access control denies, with the sender's certificate name)."""
+        try:
+            zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
+        except Exception:             # a second init (tests) or no logger: not worth a failure
+            pass
+
+    def server_names_verified(self, options: BusOptions) -> bool | None:
+        from .keystore import Keystore, KeystoreError
+        from .zenoh_config import verifies_server_names
+
+        if options.keys is None:
+            return None
+        try:
+            return verifies_server_names(Keystore(options.keys))
+        except KeystoreError:
+            return None
+
+
+def _open_behind_hub(opts: BusOptions) -> Transport:
+    """A role that is the run's meeting point (``--mode auto``: it listens and connects to
+    nobody, so it is the router) under a keystore. Zenoh's access control judges a message by
+    the certificate of the link it came over, so the node that forwards the others' messages
+    must present the one certificate they accept forwarded messages from, ``launcher``
+    (bus_schemas/zenoh_config.py): this process opens a router session with it on the role's
+    --listen endpoints (so this host needs launcher.pem and launcher.key too), and the role's
+    own session, with its own certificate and so its own rights, is a peer linked to that
+    router over loopback. Both close together."""
+    import dataclasses
+
+    from .keystore import LAUNCHER
+
+    proto, addr = opts.listen[0].split("/", 1)
+    host, port = addr.rsplit(":", 1)
+    if port == "0":
+        raise BusConfigError(f"--listen {opts.listen[0]}: the run's meeting point needs a fixed "
+                             "port (the others --connect to it)")
+    local = f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]", "*") else opts.listen[0]
+    hub = ZenohTransport(dataclasses.replace(opts, cert=LAUNCHER))
+    try:
+        own = ZenohTransport(dataclasses.replace(
+            opts, mode="peer", connect=(local,), listen=(f"{proto}/127.0.0.1:0",)))
+    except BaseException:
+        hub.close()
+        raise
+    close_own = own.close
+
+    def close() -> None:
+        close_own()
+        hub.close()
+    own.close = close
+    logging.getLogger("reflector-dmpc").info(
+        "meeting point: router session with the launcher certificate on %s; this role links "
+        "to it as a peer with its own", ", ".join(opts.listen))
+    return own

@@ -436,8 +436,9 @@ class RunConfig:
                 raise ConfigError(f"{opt}: needs an MPC controller, not {self.controller}")
             for ev in events:
                 if (isinstance(ev.agent, str) or opt in ("--hang", "--resume")) \
-                        and self.transport != "zenoh":
-                    raise ConfigError(f"{opt} {ev}: a process drill, needs --transport zenoh")
+                        and self.transport != PROCESS_TRANSPORT:
+                    raise ConfigError(f"{opt} {ev}: a process drill, needs --transport "
+                                      f"{PROCESS_TRANSPORT}")
                 if isinstance(ev.agent, str):
                     if opt != "--kill":
                         raise ConfigError(f"{opt} {ev}: only --kill takes a role "

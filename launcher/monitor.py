@@ -629,19 +629,6 @@ def render_compact(state: MonitorState, now: float, width: int, height: int):
 
 # --------------------------------------------------------------------------------- CLI
 
-def describe_bus(options) -> str:
-    """How a BusOptions reaches the bus, in words (for the waiting line)."""
-    parts = []
-    if options.connect:
-        parts.append("connect " + ", ".join(options.connect))
-    if options.listen:
-        parts.append("listen " + ", ".join(options.listen))
-    if options.config_file:
-        parts.append(f"config {options.config_file}")
-    parts.append("multicast scouting " + ("on" if options.multicast_scouting else "off"))
-    return "; ".join(parts)
-
-
 def follow(transport, state: MonitorState, *, duration: float | None = None,
            on_refresh=None, clock=time.monotonic) -> MonitorState:
     """Fold ``transport``'s inbox into ``state`` until ``duration`` seconds have passed (None:
@@ -740,8 +727,8 @@ def monitor(args) -> int:
     from rich.live import Live
     from rich.text import Text
 
-    from bus_schemas.transport import PROCESS_TRANSPORT, open_transport
-    from bus_schemas.zenoh_transport import BusConfigError, BusOptions
+    from bus_schemas.transport import (PROCESS_TRANSPORT, TransportConfigError, open_transport,
+                                       process_transport)
     from launcher.cli_args import process_options
     from launcher.local_runs import read_record
 
@@ -752,9 +739,10 @@ def monitor(args) -> int:
         if once and duration is None:
             duration = ONCE_DEFAULT_S
         options = process_options(args)
-    except (MonitorArgumentError, BusConfigError) as e:
+    except (MonitorArgumentError, TransportConfigError) as e:
         print(f"monitor: error: {e}", file=sys.stderr)
         return 2
+    process_bus = process_transport()
     previous = None
     if threading.current_thread() is threading.main_thread():
         def _terminate(signum, frame):
@@ -766,11 +754,11 @@ def monitor(args) -> int:
     want = getattr(args, "run", None)
     shows = ""
     try:
-        if want is not None and (options.connect or options.listen or options.config_file):
+        if want is not None and process_bus.names_the_bus(options):
             print("monitor: error: --run picks a run of this machine; it cannot be combined "
                   "with --connect, --listen or --zenoh-config", file=sys.stderr)
             return 2
-        if not (options.connect or options.listen or options.config_file):
+        if not process_bus.names_the_bus(options):
             namespace = None if options.namespace == keys.DEFAULT_NAMESPACE else options.namespace
             if live_display:
                 with Live(console=console, auto_refresh=False, transient=True) as live:
@@ -784,14 +772,13 @@ def monitor(args) -> int:
                 print(choose_text(why["why"], why["runs"]) if why["runs"]
                       else f"monitor: {why['why']}", file=sys.stderr)
                 return 1
-            secure = {}
+            keystore = cert = None
             if isinstance(record.get("keys"), str):       # a TLS run: its keystore's monitor
                 from bus_schemas.keystore import cert_name_for
 
-                secure = dict(keys=record["keys"], cert=cert_name_for("monitor"))
-            options = BusOptions(namespace=record["namespace"], connect=(record["endpoint"],),
-                                 multicast_scouting=False,
-                                 connect_timeout_s=options.connect_timeout_s, **secure)
+                keystore, cert = record["keys"], cert_name_for("monitor")
+            options = process_bus.join_options(options, record["namespace"],
+                                               record["endpoint"], keystore, cert)
             shows = f"pid {record['pid']}, {record.get('run_dir') or 'run'}"
             where = f"the run of pid {record['pid']} on this machine, {record['endpoint']}"
             text = (f"monitor: showing the run of pid {record['pid']} ({why}): "
@@ -804,13 +791,13 @@ def monitor(args) -> int:
             else:
                 print(text, file=sys.stderr)
         else:
-            where = describe_bus(options)
-            eps = ", ".join(options.connect or options.listen)
+            where = process_bus.describe(options)
+            eps = ", ".join(process_bus.endpoints(options))
             shows = f"namespace {options.namespace!r}" + (f" at {eps}" if eps else "")
         state = MonitorState(options.namespace, where=where, shows=shows)
         try:
             transport = open_transport(PROCESS_TRANSPORT, options)
-        except BusConfigError as e:
+        except TransportConfigError as e:
             print(f"monitor: error: {e}", file=sys.stderr)
             return 2
         except Exception as e:  # zenoh.ZError and the like: the session did not open

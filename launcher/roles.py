@@ -2,7 +2,7 @@
 (docs/design.md sections 1, 6, 9).
 
 Each process builds the same offline objects as the in-process run (launcher/system.py), opens
-the bus between processes (`open_transport(PROCESS_TRANSPORT, bus options)`,
+the bus between processes (`process_transport().open_role(bus options)`,
 bus_schemas/transport.py), starts its node (plant/node.py, coordinator/node.py,
 controllers/node.py) and feeds it inbox items and time until its part of the run is over. The
 node logic is the very code the in-process run uses; this module is only the loop around it:
@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from bus_schemas import keys
-from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Transport, open_transport
-from bus_schemas.zenoh_transport import BusConfigError
+from bus_schemas.transport import (LivelinessEvent, Transport, TransportConfigError,
+                                   process_transport)
 from launcher.cli_args import add_bus_arguments, process_options
 from launcher.config import (ROLES, ConfigError, RunConfig, add_run_arguments,
                              config_from_args, load_run_config, write_run_config)
@@ -122,7 +122,7 @@ def _setup(args, role: str):
         _realtime_request()                       # (its settings checked now, applied in _open)
     try:
         bus_opts = process_options(args)
-    except BusConfigError as e:
+    except TransportConfigError as e:
         raise ConfigError(str(e)) from None
     if bus_opts.keys is None and not getattr(args, "insecure", False):
         raise ConfigError("give --keys DIR (a keystore from `launch.py keys`: mutual TLS and "
@@ -131,22 +131,18 @@ def _setup(args, role: str):
     if bus_opts.keys is None:
         log.warning("%s: --insecure: plain TCP, no authentication, no access control", role)
     else:
-        _say_name_verification(bus_opts.keys, role)
-    _zenoh_log()
+        _say_name_verification(bus_opts, role)
+    process_transport().init_log()
     # real time: never block on a cut-off peer, a short lease (bus_schemas/zenoh_config.py)
-    bus_opts = dataclasses.replace(bus_opts, realtime=cfg.clock == "realtime")
+    bus_opts = process_transport().with_clock(bus_opts, cfg.clock == "realtime")
     return cfg, bus_opts, _Stop()
 
 
-def _say_name_verification(keystore, role: str) -> None:
+def _say_name_verification(bus_opts, role: str) -> None:
     """One line on whether the role's TLS links check server names
-    (bus_schemas/zenoh_config.py `verifies_server_names`)."""
-    from bus_schemas.keystore import Keystore, KeystoreError
-    from bus_schemas.zenoh_config import verifies_server_names
-
-    try:
-        verified = verifies_server_names(Keystore(keystore))
-    except KeystoreError:
+    (`ProcessTransport.server_names_verified`)."""
+    verified = process_transport().server_names_verified(bus_opts)
+    if verified is None:
         return                        # the session's opening says what is wrong with it
     if verified:
         log.info("%s: TLS: server names verified against the keystore's hosts", role)
@@ -154,24 +150,6 @@ def _say_name_verification(keystore, role: str) -> None:
         log.info("%s: TLS: server names not verified (the keystore names no hosts: `launch.py "
                  "keys --host NAME`); every link is authenticated by its certificate, whose "
                  "name the access control checks", role)
-
-
-#: Zenoh's log filter of a role: warnings, but not the warning of every TLS link without name
-#: verification (`_say_name_verification` says it once)
-ZENOH_LOG_FILTER = "warn,zenoh_link_tls::utils=error"
-
-
-def _zenoh_log() -> None:
-    """Zenoh's own log into the role's log (stderr): warnings by default (`ZENOH_LOG_FILTER`: a
-    TLS handshake refused, e.g. "peer sent no certificates"), more with RUST_LOG (e.g.
-    ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`` shows every message the
-    access control denies, with the sender's certificate name)."""
-    import zenoh
-
-    try:
-        zenoh.init_log_from_env_or(ZENOH_LOG_FILTER)
-    except Exception:                 # a second init (tests) or no logger: not worth a failure
-        pass
 
 
 RT_RR_ENV = "REFLECTOR_RT_RR"
@@ -337,48 +315,9 @@ def _open(bus_opts, role: str) -> Transport:
     if bus_opts.realtime:          # after the offline build, before Zenoh's threads exist
         _realtime_priority(role)
     try:
-        if bus_opts.keys is not None and bus_opts.mode == "router":
-            return _open_behind_hub(bus_opts)
-        return open_transport(PROCESS_TRANSPORT, bus_opts)
-    except BusConfigError as e:
+        return process_transport().open_role(bus_opts)
+    except TransportConfigError as e:
         raise ConfigError(str(e)) from None
-
-
-def _open_behind_hub(opts) -> Transport:
-    """A role that is the run's meeting point (``--mode auto``: it listens and connects to
-    nobody, so it is the router) under a keystore. Zenoh's access control judges a message by
-    the certificate of the link it came over, so the node that forwards the others' messages
-    must present the one certificate they accept forwarded messages from, ``launcher``
-    (bus_schemas/zenoh_config.py): this process opens a router session with it on the role's
-    --listen endpoints (so this host needs launcher.pem and launcher.key too), and the role's
-    own session, with its own certificate and so its own rights, is a peer linked to that
-    router over loopback. Both close together."""
-    import dataclasses
-
-    from bus_schemas.keystore import LAUNCHER
-
-    proto, addr = opts.listen[0].split("/", 1)
-    host, port = addr.rsplit(":", 1)
-    if port == "0":
-        raise BusConfigError(f"--listen {opts.listen[0]}: the run's meeting point needs a fixed "
-                             "port (the others --connect to it)")
-    local = f"{proto}/127.0.0.1:{port}" if host in ("0.0.0.0", "[::]", "*") else opts.listen[0]
-    hub = open_transport(PROCESS_TRANSPORT, dataclasses.replace(opts, cert=LAUNCHER))
-    try:
-        own = open_transport(PROCESS_TRANSPORT, dataclasses.replace(
-            opts, mode="peer", connect=(local,), listen=(f"{proto}/127.0.0.1:0",)))
-    except BaseException:
-        hub.close()
-        raise
-    close_own = own.close
-
-    def close() -> None:
-        close_own()
-        hub.close()
-    own.close = close
-    log.info("meeting point: router session with the launcher certificate on %s; this role "
-             "links to it as a peer with its own", ", ".join(opts.listen))
-    return own
 
 
 @dataclasses.dataclass(frozen=True)

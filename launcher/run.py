@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bus_schemas.transport import PROCESS_TRANSPORT, TransportConfigError, process_transport
 from launcher.config import ConfigError, RunConfig, config_from_args
 from launcher.results import (ResultsWriteError, claim_run_dir, default_run_dir,
                               discard_run_dir, write_run)
@@ -62,23 +63,23 @@ def execute(cfg: RunConfig, model=None, progress=None, run_dir=None, bus=None, o
     """Run ``cfg`` and return (summary, records, trajectory).
 
     In-process runs touch no files; Zenoh runs keep their role logs and files in ``run_dir``
-    (default: a fresh runs/<timestamp>) and use ``bus`` (a BusOptions: namespace, --listen,
-    --connect, --zenoh-config) for the launcher's router session. ``on_phase(text, **info)``
-    hears what the run does before its first step. Ctrl-C during the steps raises
-    `Interrupted` with the result of the steps done. ``agent_levels`` {agent id: level (1, 2,
-    … or "top")}: those agents' prediction models at their own level, the others at
-    ``cfg.level`` (docs/design.md section 4; the paper's Table V case 2); an in-process DMPC
+    (default: a fresh runs/<timestamp>) and use ``bus`` (the process transport's options,
+    `ProcessOptions`: namespace, --listen, --connect, --zenoh-config) for the launcher's router
+    session. ``on_phase(text, **info)`` hears what the run does before its first step. Ctrl-C
+    during the steps raises `Interrupted` with the result of the steps done. ``agent_levels``
+    {agent id: level (1, 2, … or "top")}: those agents' prediction models at their own level,
+    the others at ``cfg.level`` (docs/design.md section 4; the paper's Table V case 2); an in-process DMPC
     only, the per-agent level is not a run option.
     """
     say = on_phase or (lambda text, **info: None)
     if agent_levels and (cfg.controller != "dmpc" or cfg.transport != "inproc"):
         raise ConfigError("per-agent levels need the dmpc controller on the in-process bus")
-    if cfg.transport == "zenoh" and cfg.controller in ("dmpc", "cmpc"):
-        from bus_schemas.zenoh_transport import BusOptions
+    if cfg.transport == PROCESS_TRANSPORT and cfg.controller in ("dmpc", "cmpc"):
         from launcher.zenoh_run import run_zenoh
 
         # (it opens its bus first: an unreachable --connect fails before any work or file)
-        return run_zenoh(cfg, run_dir or default_run_dir(), bus or BusOptions(), model=model,
+        bus = bus or process_transport().default_options()
+        return run_zenoh(cfg, run_dir or default_run_dir(), bus, model=model,
                          progress=progress, on_item=on_item, insecure=insecure,
                          on_phase=on_phase)
     from launcher import role_server
@@ -253,7 +254,6 @@ def _plot(out) -> None:
 def run(args) -> int:
     """CLI handler of `launch.py run`: errors in options, the scenario or the model are one
     line and exit code 2; Ctrl-C writes the summary of the steps done (exit code 130)."""
-    from bus_schemas.zenoh_transport import BusConfigError
     from launcher.cli_args import process_options
     from launcher.local_runs import RunRecord
     from launcher.zenoh_run import RunFailed
@@ -269,14 +269,14 @@ def run(args) -> int:
         bus = process_options(args)
         existed = args.out is not None and Path(args.out).is_dir()
         out_dir = claim_run_dir(args.out, replace=args.force)
-    except (ValueError, BusConfigError) as e:       # ConfigError, ScenarioError, --out
+    except ValueError as e:          # ConfigError, TransportConfigError, ScenarioError, --out
         return error(e)
     if cfg.combine_note:
         print(f"{PROG} run: note: {cfg.combine_note}", file=sys.stderr)
     live = show = record = None
     progress = None if args.quiet else _progress_printer()
     on_item = None
-    if cfg.transport == "zenoh" and cfg.controller in ("dmpc", "cmpc"):   # a bus to watch
+    if cfg.transport == PROCESS_TRANSPORT and cfg.controller in ("dmpc", "cmpc"):  # a bus to watch
         record = RunRecord(namespace=bus.namespace, run_dir=str(out_dir.resolve()), steps=cfg.steps,
                            agents=cfg.n_agents, scenario=cfg.scenario, phase="starting")
         if not args.no_monitor and not args.quiet and sys.stderr.isatty():
@@ -292,7 +292,7 @@ def run(args) -> int:
         summary, records, traj = execute(cfg, progress=progress, run_dir=out_dir, bus=bus,
                                          on_item=on_item, insecure=args.insecure,
                                          on_phase=on_phase)
-    except (ConfigError, BusConfigError, ScenarioError, ModelFormatError) as e:
+    except (ConfigError, TransportConfigError, ScenarioError, ModelFormatError) as e:
         if not existed:
             discard_run_dir(out_dir)
             if args.out is None:              # and runs/, when this run made it

@@ -27,8 +27,8 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import Command, Measurement, RejectCounter
-from bus_schemas.transport import PROCESS_TRANSPORT, LivelinessEvent, Message, open_transport
-from bus_schemas.zenoh_transport import BusOptions
+from bus_schemas.transport import (PROCESS_TRANSPORT, LivelinessEvent, Message, ProcessOptions,
+                                   open_transport, process_transport)
 from launcher.results import write_text_atomic
 from launcher.summary import collect_summary, distribution, plant_report
 from launcher.config import write_run_config
@@ -129,29 +129,21 @@ def offline_cache_dir(run_dir: Path) -> Path:
     return run_dir / "offline"
 
 
-def _role_argv(role: str, run_dir: Path, endpoint: str, bus: BusOptions,
+def _role_argv(role: str, run_dir: Path, endpoint: str, bus: ProcessOptions,
                agent_id: int | None = None, keystore: str | None = None) -> list:
-    """A role's command line: it connects to the launcher's router and listens on its own
-    loopback endpoint (a user's --zenoh-config is merged under these, never used for its listen
-    endpoints: only the launcher listens where the file says); with ``keystore`` on TLS with its
-    role's certificate and the run's ACL, else plain TCP (``--insecure``)."""
-    proto = endpoint.split("/", 1)[0]
+    """A role's command line: the run's files, then the bus options with which it joins the
+    launcher's session at ``endpoint`` (`ProcessTransport.role_arguments`; with ``keystore``
+    on TLS with its role's certificate and the run's ACL, else plain TCP, ``--insecure``)."""
     argv = [sys.executable, str(LAUNCH_PY), role, "--run-config", str(run_dir / "run-config.json"),
             "--out", str(run_dir / "roles"), "--parent-pid", str(os.getpid()),
-            "--offline-cache", str(offline_cache_dir(run_dir)), "--connect", endpoint,
-            "--listen", f"{proto}/127.0.0.1:0",
-            "--namespace", bus.namespace, "--no-multicast"]
-    argv += ["--keys", str(keystore)] if keystore is not None else ["--insecure"]
-    if keystore is not None and bus.open_keys_ok:
-        argv += ["--force"]                   # the launcher was told to accept open keys
-    if bus.config_file:
-        argv += ["--zenoh-config", bus.config_file]
+            "--offline-cache", str(offline_cache_dir(run_dir)),
+            *process_transport().role_arguments(bus, endpoint, keystore)]
     if agent_id is not None:
         argv += ["--id", str(agent_id)]
     return argv
 
 
-def run_keystore(cfg, bus: BusOptions, insecure: bool):
+def run_keystore(cfg, bus: ProcessOptions, insecure: bool):
     """(keystore directory or None, description, temporary directory to remove or None) of a
     run: ``--insecure`` → none; ``--keys DIR`` → that keystore (checked: a certificate for every
     role of the run); otherwise an ephemeral keystore made for this run alone in a private
@@ -181,7 +173,7 @@ def run_keystore(cfg, bus: BusOptions, insecure: bool):
     return tmp, "ephemeral", tmp
 
 
-def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=None,
+def run_zenoh(cfg, run_dir, bus: ProcessOptions, model=None, progress=None, on_item=None,
               timeout_s: float | None = None, insecure: bool = False, on_phase=None):
     """Run ``cfg`` as separate processes; returns (summary, records, trajectory).
 
@@ -205,7 +197,7 @@ def run_zenoh(cfg, run_dir, bus: BusOptions, model=None, progress=None, on_item=
 OPENING_THE_BUS = "opening the bus"
 
 
-def _run_zenoh(cfg, run_dir, bus: BusOptions, model, progress, on_item, timeout_s, keystore,
+def _run_zenoh(cfg, run_dir, bus: ProcessOptions, model, progress, on_item, timeout_s, keystore,
                security, startup):
     """`run_zenoh`'s body; ``startup`` (a `StartupClock`) says the start-up phases
     (``endpoint``: where the launcher's bus listens on loopback; ``keys``: its keystore).
@@ -288,22 +280,14 @@ def _result(cfg, run_dir: Path, offline: "Offline", watch: "RunWatch", children,
     return summary, records, traj
 
 
-def _open_launcher_bus(cfg, bus: BusOptions, keystore):
-    """(session, endpoint): the launcher's router session, listening on a free loopback port
-    (``endpoint``, where the roles connect), the user's ``--listen`` endpoints and those of
-    their ``--zenoh-config``; TLS with the launcher's certificate when there is a keystore."""
-    from bus_schemas.zenoh_config import file_listen_endpoints
-
-    endpoint = f"{'tcp' if keystore is None else 'tls'}/127.0.0.1:{free_loopback_port()}"
-    listen = tuple(dict.fromkeys((endpoint, *bus.listen,
-                                  *file_listen_endpoints(bus.config_file))))
-    session = open_transport(PROCESS_TRANSPORT, BusOptions(
-        namespace=bus.namespace, connect=bus.connect, listen=listen, mode="router",
-        config_file=bus.config_file, multicast_scouting=False, keys=keystore,
-        cert="launcher" if keystore is not None else None,
-        connect_timeout_s=bus.connect_timeout_s, realtime=cfg.clock == "realtime",
-        open_keys_ok=bus.open_keys_ok))
-    return session, endpoint
+def _open_launcher_bus(cfg, bus: ProcessOptions, keystore):
+    """(session, endpoint): the launcher's session of the process transport, the run's meeting
+    point (`ProcessTransport.launcher_options`: on a free loopback port, ``endpoint``, where
+    the roles join, and where the user asked), with the launcher's certificate when there is
+    a keystore."""
+    options, endpoint = process_transport().launcher_options(
+        bus, free_loopback_port(), keystore, realtime=cfg.clock == "realtime")
+    return open_transport(PROCESS_TRANSPORT, options), endpoint
 
 
 def _write_run_dir(cfg, run_dir: Path) -> None:
@@ -946,7 +930,7 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
         if own.get("error"):
             x["error"] = own["error"]
     summary = collect_summary(
-        cfg, traj, records, bvls_rms_m, transport="zenoh", events=coord["events"],
+        cfg, traj, records, bvls_rms_m, transport=PROCESS_TRANSPORT, events=coord["events"],
         kills=kill_log, hangs=hang_log,
         rejected=[rejects.counts] + [r.get("rejected", {}) for r in role_files],
         deadline_misses=plant.get("deadline_misses", 0), build_s=build_s,

@@ -116,6 +116,13 @@ def test_a_rule_takes_its_run_options_by_its_signature(monkeypatch):
                                              ts=cfg.ts)
 
 
+def _calls_on(module, factory: str) -> set:
+    """The attribute names ``module`` reads of the result of calling ``factory()``."""
+    return {n.attr for n in ast.walk(ast.parse(inspect.getsource(module)))
+            if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Call)
+            and isinstance(n.value.func, ast.Name) and n.value.func.id == factory}
+
+
 def test_roles_open_the_process_transport_through_one_seam():
     """The roles, the launcher and the monitor turn their command line into the process
     transport's options through `process_options` (launcher/cli_args.py), never by naming
@@ -129,3 +136,56 @@ def test_roles_open_the_process_transport_through_one_seam():
     assert PROCESS_TRANSPORT in PROCESS_OPTIONS
     for module in (launcher.roles, launcher.run, launcher.monitor):
         assert "bus_options_from_args" not in _names(module), module.__name__
+
+
+def test_a_process_transport_is_one_module_behind_process_transport():
+    """A run between OS processes uses its transport through `ProcessTransport` and
+    `ProcessOptions` (bus_schemas/transport.py) alone: the roles, the launcher's run, the
+    process run and the monitor import no transport's module, name none of its classes or
+    errors, type no transport's name, call nothing of it that `ProcessTransport` does not
+    declare and read nothing of its options that `ProcessOptions` does not. So a new process
+    transport is its module (its `Transport` and `ProcessTransport`) and its registry
+    entries, and no second place changes."""
+    import launcher.monitor
+    import launcher.roles
+    import launcher.run
+    import launcher.zenoh_run
+    from bus_schemas.transport import (PROCESS_TRANSPORTS, TRANSPORTS, ProcessOptions,
+                                       ProcessTransport, process_transport)
+    from launcher.cli_args import PROCESS_OPTIONS
+
+    assert set(PROCESS_TRANSPORTS) <= set(TRANSPORTS)
+    assert set(PROCESS_TRANSPORTS) == set(PROCESS_OPTIONS)
+    for kind in PROCESS_TRANSPORTS:
+        seam = process_transport(kind)
+        assert isinstance(seam, ProcessTransport), kind
+        options = seam.default_options()
+        assert isinstance(options, ProcessOptions), kind
+        missing = {n for n in _declared(ProcessTransport) if not callable(getattr(seam, n, None))}
+        assert not missing, (kind, missing)
+    modules = (launcher.roles, launcher.run, launcher.zenoh_run, launcher.monitor)
+    # (what each module calls its process transport, and its options)
+    seams = {launcher.monitor: "process_bus"}
+    option_names = {launcher.roles: "bus_opts", launcher.run: "bus", launcher.zenoh_run: "bus",
+                    launcher.monitor: "options"}
+    for module in modules:
+        name, source = module.__name__, inspect.getsource(module)
+        imported = {node.module if isinstance(node, ast.ImportFrom) else alias.name
+                    for node in ast.walk(ast.parse(source))
+                    if isinstance(node, (ast.Import, ast.ImportFrom))
+                    for alias in node.names}
+        assert not {m for m in imported if m.startswith(("zenoh", "bus_schemas.zenoh"))}, name
+        named = _names(module) | {n.attr for n in ast.walk(ast.parse(source))
+                                  if isinstance(n, ast.Attribute)}
+        assert not {"BusOptions", "BusConfigError", "ZenohTransport", "ZenohProcess",
+                    "InProcTransport"} & named, name
+        assert not [k for k in PROCESS_TRANSPORTS if f'"{k}"' in source or f"'{k}'" in source], \
+            name
+        called = _calls_on(module, "process_transport")
+        if module in seams:
+            called |= _attributes_of(module, seams[module], on_self=False)
+        assert called <= _declared(ProcessTransport), (name, called - _declared(ProcessTransport))
+        read = _attributes_of(module, option_names[module], on_self=False)
+        assert read <= _declared(ProcessOptions), (name, read - _declared(ProcessOptions))
+    assert _calls_on(launcher.roles, "process_transport") and \
+        _attributes_of(launcher.monitor, "process_bus", on_self=False)

@@ -420,9 +420,8 @@ def test_a_listening_role_is_a_secure_meeting_point_for_clients(stores, tmp_path
 # ------------------------------------------------------------------- server-name verification
 LINK_PROBE = """
 import sys, time
-from launcher.roles import _zenoh_log
-from bus_schemas.zenoh_transport import BusOptions, ZenohTransport
-_zenoh_log()
+from bus_schemas.zenoh_transport import BusOptions, ZenohProcess, ZenohTransport
+ZenohProcess().init_log()
 ks, port = sys.argv[1], int(sys.argv[2])
 ep = f"tls/127.0.0.1:{port}"
 hub = ZenohTransport(BusOptions(namespace="names", listen=(ep,), mode="router", keys=ks,
