@@ -376,6 +376,7 @@ class ProcessOptions(Protocol):
     options (each transport has its own frozen type; ``ZenohOptions``' is ``BusOptions``)."""
 
     namespace: str               # the run's key prefix (bus_schemas/keys.py)
+    connect: tuple               # where the session links to at its opening (may be none)
     keys: str | None             # keystore directory (mutual TLS + ACL), None: insecure
     open_keys_ok: bool           # keystore private keys others can read are accepted
     realtime: bool               # a real-time run's session (`ProcessTransport.with_clock`)
