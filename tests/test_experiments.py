@@ -41,7 +41,7 @@ def short(model, tmp_path_factory):
     return out, {r.name: r for r in results}
 
 
-ROWS = {"table3": 3, "table4": 10, "robustness": 6, "table5": 6, "table6": 5, "fig7": 5,
+ROWS = {"table3": 3, "table4": 10, "robustness": 6, "table5": 6, "table6": 9, "fig7": 5,
         "fig8": 30, "fig9": 9,
         "fig10": 4, "moves": 2, "cooperative": 25, "dynamics": 6, "scaling": 2}
 
@@ -143,9 +143,17 @@ def test_top_level_cooperative_dmpc_equals_cmpc(model):
 
 @needs_matplotlib
 def test_more_failed_controllers_never_lower_the_residual(model, tmp_path):
-    opt = Options(out=tmp_path, steps=30, estimator="truth", noise=0.0)
+    opt = Options(out=tmp_path, steps=30, estimator="truth", noise=0.0,
+                  mismatch_cases=("authority −10 %",))
     res = exp_table6(model, opt)
-    body = res.rows[1:]                                # {}, {1}, {1,3}, {1,2,4}
+    body = [r for r in res.rows[1:] if r["plant"] == "nominal"]     # {}, {1}, {1,3}, {1,2,4}
+    weak = [r for r in res.rows[1:] if r["plant"] == "authority −10 %"]
+    assert [r["failed"] for r in weak] == [r["failed"] for r in body]
+    # the perturbed plant's own limits: less authority, a higher limit for every failure set
+    assert all(w["static_limit_rms_um"] > b["static_limit_rms_um"] for w, b in zip(weak, body))
+    assert all(b["mean_last_50_um"] > a["mean_last_50_um"] for a, b in zip(weak, weak[1:]))
+    assert any("On the plant 'authority −10 %'" in f and "rising with every further failure"
+               in f for f in res.findings)
     assert [r["failed"] for r in body] == ["{}", "{1}", "{1, 3}", "{1, 2, 4}"]
     rms = [r["rms_um"] for r in body]
     assert all(b >= a for a, b in zip(rms, rms[1:])), rms
