@@ -301,18 +301,27 @@ def _write_run_dir(cfg, run_dir: Path) -> None:
 class Offline:
     """The launcher's offline part of a run: the `System` (every agent's model validated, the
     shared matrices in the cache before any role starts), the summary's ``plant`` and the
-    build time [s], and the bounded least-squares floor's residual RMS [m]."""
+    build time [s], and the bounded least-squares floor's residual RMS [m] (`floor_rms_m`)."""
     system: object
     plant_info: dict | None
     build_s: float
-    bvls_rms_m: float
+    bvls_rms_m: float | None = None     # None: computed when the run is gathered (`floor_rms_m`)
+
+    def floor_rms_m(self) -> float:
+        """`bvls_rms_m`, computed the first time it is asked for (when the run is gathered:
+        its scipy.optimize import and solve are not on the way to step 0)."""
+        if self.bvls_rms_m is None:
+            from plant.statics import bounded_least_squares
+
+            object.__setattr__(self, "bvls_rms_m",
+                               bounded_least_squares(self.system.model).residual_rms_m)
+        return self.bvls_rms_m
 
 
 def _prepare_offline(cfg, run_dir: Path, model, say, server=None) -> Offline:
     """The run's `Offline` part; ``server`` (a role server) is asked to load the run as soon
     as the offline cache is filled, and loads it while this process goes on."""
     from launcher.system import build_system, load_run_model
-    from plant.statics import bounded_least_squares
 
     if model is None:
         say(f"building the FE model ({cfg.scenario})")
@@ -328,8 +337,7 @@ def _prepare_offline(cfg, run_dir: Path, model, say, server=None) -> Offline:
                           run_dir / "logs" / "role-server.log")
     plant_info = plant_report(cfg, model, system.plant_model())
     build_s = time.perf_counter() - t0
-    return Offline(system, plant_info, build_s,
-                   bounded_least_squares(model).residual_rms_m)
+    return Offline(system, plant_info, build_s)
 
 
 def _watch_the_bus(session, ns: str) -> None:
@@ -558,7 +566,7 @@ def _gather_run(cfg, run_dir: Path, offline: Offline, watch: RunWatch, children,
     summary's ``security`` set."""
     drills = watch.drills
     summary, records, traj = _gather(
-        cfg, run_dir, offline.bvls_rms_m, drills.kill_log, drills.restart_log, watch.rejects,
+        cfg, run_dir, offline.floor_rms_m(), drills.kill_log, drills.restart_log, watch.rejects,
         offline.build_s, seen=watch.seen, role_kills=drills.role_kills,
         exit_codes={n: p.returncode for n, p in children.procs.items()},
         plant_info=offline.plant_info, hang_log=drills.hang_log)
