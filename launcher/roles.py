@@ -224,6 +224,13 @@ def _out_path(args, name: str) -> Path | None:
 PROFILE_ENV = "REFLECTOR_PROFILE_DIR"
 
 
+def _start_cpu() -> str:
+    """What this role's start cost: its process's CPU seconds so far (a role forked from the
+    role server counts from its fork; one started by subprocess from its interpreter's
+    start, imports included)."""
+    return f"{time.process_time():.2f} CPU-s since the process started"
+
+
 def _settle_memory() -> None:
     """Collect once and freeze what the offline build left (~50 000 long-lived objects: a full
     collection over them takes 13–17 ms, measured in an agent, most of a sampling period), so
@@ -466,7 +473,8 @@ def plant_main(args) -> int:
                      start_timeout_s=_start_timeout(cfg))
     _settle_memory()
     node.start()
-    log.info("plant ready, waiting for the coordinator and agents %s", list(system.agent_ids))
+    log.info("plant ready (%s), waiting for the coordinator and agents %s", _start_cpu(),
+             list(system.agent_ids))
     why = _serve(transport, node, stop, args, lambda: node.finished)
     never_joined = _never_joined(node.not_ready) if node.not_ready else []
     if never_joined:
@@ -547,6 +555,7 @@ def coordinator_main(args) -> int:
         served = Watched(node, bus_opts.namespace, record.fold)
     _settle_memory()
     node.start()
+    log.info("coordinator ready (%s), waiting for the agents", _start_cpu())
     plant = _Presence("coordinator", {keys.alive(bus_opts.namespace, keys.ROLE_PLANT, 0): "plant"})
     why = _serve(transport, served, stop, args,
                  lambda: node.finished or plant.gone_for_good(), plant.watch)
@@ -599,7 +608,7 @@ def agent_main(args) -> int:
         return (start_timeout is not None and "coordinator" not in others.seen
                 and time.monotonic() - t_start > start_timeout)
 
-    log.info("agent %d ready", args.id)
+    log.info("agent %d ready (%s)", args.id, _start_cpu())
     # the end: the run's last measurement, or the plant / coordinator gone and not back
     why = _serve(transport, node, stop, args,
                  lambda: node.k >= cfg.steps or others.gone_for_good()

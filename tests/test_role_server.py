@@ -4,6 +4,7 @@ still its own process, the launcher's child, on Zenoh with TLS."""
 import json
 import logging
 import os
+import re
 import shutil
 
 import numpy as np
@@ -35,8 +36,9 @@ def test_roles_forked_from_the_server_build_and_load_nothing(tmp_path):
     for name, role in files.items():
         assert role["why"] == "done", name
         assert role["offline"] == {}, (name, role["offline"])
-        assert "offline objects from the role server" in (
-            tmp_path / "logs" / f"{name}.log").read_text(), name
+        text = (tmp_path / "logs" / f"{name}.log").read_text()
+        assert "offline objects from the role server" in text, name
+        assert re.search(r" ready \(\d+\.\d\d CPU-s since the process started\)", text), name
     # the server's log: what its start cost, and every role forked in one request
     log = (tmp_path / "logs" / "role-server.log").read_text()
     for line in ("role server: imports and numba's kernels: ", "role server: the run's offline "
