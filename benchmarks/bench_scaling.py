@@ -312,6 +312,8 @@ def _iteration_figures(nodes: dict, combine_s: list, agents: int) -> dict:
     publishes per step (proposals, state slices, estimates: the keys <ns>/agent/<i>/…, over
     agents and steps), and per step the slowest agent's solve of every iteration plus the
     coordinator's combinations — what S hosts would see, one agent per host."""
+    from launcher.summary import distribution
+
     prop = [v for k, v in nodes["published"].items() if k.endswith("/proposal")]
     n_msg, n_bytes = sum(v[0] for v in prop), sum(v[1] for v in prop)
     acc = [v for k, v in nodes["published"].items() if k.endswith("/accepted")]
