@@ -9,8 +9,9 @@ Every key the processes use is built here and nowhere else:
 | ``proposals(ns)``           | ``<ns>/agent/*/proposal``         | (subscription of all i)  |
 | ``estimate(ns, i)``         | ``<ns>/agent/<i>/estimate``       | agent i -> agents        |
 | ``estimates(ns)``           | ``<ns>/agent/*/estimate``         | (subscription of all i)  |
-| ``prior_slice(ns, i)``      | ``<ns>/agent/<i>/slice``          | agent i -> agents        |
+| ``prior_slice(ns, i)``      | ``<ns>/agent/<i>/slice``          | agent i -> coordinator   |
 | ``prior_slices(ns)``        | ``<ns>/agent/*/slice``            | (subscription of all i)  |
+| ``prior_slices_relayed(ns)``| ``<ns>/coordinator/slices``       | coordinator -> agents    |
 | ``accepted(ns)``            | ``<ns>/coordinator/accepted``     | coordinator -> agents    |
 | ``command(ns)``             | ``<ns>/plant/command``            | coordinator -> plant     |
 | ``telemetry(ns)``           | ``<ns>/telemetry``                | all -> monitor           |
@@ -43,12 +44,14 @@ KIND_MEASUREMENT = "measurement"
 KIND_PROPOSAL = "proposal"
 KIND_ESTIMATE = "estimate"
 KIND_SLICE = "slice"
+KIND_SLICES = "slices"
 KIND_ACCEPTED = "accepted"
 KIND_COMMAND = "command"
 KIND_TELEMETRY = "telemetry"
 KIND_ALIVE = "alive"
 KIND_OTHER = "other"          # a key no builder here makes (a test's, a benchmark's)
-KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ESTIMATE, KIND_SLICE, KIND_ACCEPTED, KIND_COMMAND,
+KINDS = (KIND_MEASUREMENT, KIND_PROPOSAL, KIND_ESTIMATE, KIND_SLICE, KIND_SLICES, KIND_ACCEPTED,
+         KIND_COMMAND,
          KIND_TELEMETRY, KIND_ALIVE, KIND_OTHER)
 
 _FORBIDDEN_NS_CHARS = frozenset("*$#?")
@@ -122,13 +125,19 @@ def estimates(ns: str = DEFAULT_NAMESPACE) -> str:
 
 
 def prior_slice(ns: str, i: int) -> str:
-    """Key on which agent ``i`` publishes its rows of the shared prior once per step."""
+    """Key on which agent ``i`` publishes its rows of the shared prior once per step (to the
+    coordinator, which relays them: `prior_slices_relayed`)."""
     return f"{validate_namespace(ns)}/agent/{_validate_id(i, minimum=1)}/slice"
 
 
 def prior_slices(ns: str = DEFAULT_NAMESPACE) -> str:
     """Key expression matching every agent's slice key."""
     return f"{validate_namespace(ns)}/agent/*/slice"
+
+
+def prior_slices_relayed(ns: str = DEFAULT_NAMESPACE) -> str:
+    """Key of the coordinator's relay of a step's slices to the agents, as one message."""
+    return f"{validate_namespace(ns)}/coordinator/slices"
 
 
 def accepted(ns: str = DEFAULT_NAMESPACE) -> str:
@@ -201,6 +210,8 @@ def key_kind(key: str) -> str:
         return KIND_MEASUREMENT if c[-1] == "measurement" else KIND_COMMAND
     if n >= 3 and c[-2] == "coordinator" and c[-1] == "accepted":
         return KIND_ACCEPTED
+    if n >= 3 and c[-2] == "coordinator" and c[-1] == "slices":
+        return KIND_SLICES
     if n >= 4 and c[-3] == "agent" and c[-1] == "proposal":
         return KIND_PROPOSAL
     if n >= 4 and c[-3] == "agent" and c[-1] == "estimate":

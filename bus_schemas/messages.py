@@ -11,8 +11,9 @@ Message types (frozen dataclasses; arrays are float64, read-only; SI units):
   objective value, the QP status string, the solver's iterations (active-set steps, or
   Lemke pivots) and solve time [s].
 - ``Estimate(agent_id, k, xi)``: agent i -> agents. Its filter's state, for an agent that
-  (re)joined; ``Slice(agent_id, k, t)``: agent i -> agents, its rows of the shared prior of
-  step k, once per step.
+  (re)joined; ``Slice(agent_id, k, t)``: agent i -> coordinator, its rows of the shared prior
+  of step k, once per step; ``Slices(k, have, t)``: coordinator -> agents, the slices of step
+  k that it received, relayed as one message (every agent checks each one before use).
 - ``Accepted(k, p, U, live, done, GU)``: coordinator -> agents. The accepted trajectories
   U^p (m, Nu) [V] of all agents stacked in agent order, the live mask (S,) and whether the
   iteration of step k has ended. **p = 0 means "start of step k"**: U^0 is the warm start
@@ -56,7 +57,7 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 7     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+SCHEMA_VERSION = 8     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
 #                        3: and ext, gext (the extended block's direction)
 #                        4: grad without gd, ext without gext (the coordinator forms them),
 #                           ext on the wire as its non-zero rows
@@ -64,6 +65,7 @@ SCHEMA_VERSION = 7     # 2: Proposal carries grad, gd, cost_accepted (the subspa
 #                        6: Accepted carries GU (G U^p from the coordinator's shared G)
 #                        7: Proposal's solver iterations under their own name,
 #                           "solver_iterations" (was "pivots")
+#                        8: Slices (the coordinator relays a step's slices as one message)
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -131,7 +133,8 @@ class Limits:
     max_bytes: payloads longer than this are rejected unread; n_state: the length n_true of
     Measurement.x_true; n_estimate: the length of Estimate.xi (None: the receiving agent
     checks it against its own filter); n_slice: the length of Slice.t (None: the receiving
-    agent checks it against its slice layout, where lengths differ by one between agents). Any size may be None = not checked (a monitor that only reads
+    agent checks it against its slice layout, where lengths differ by one between agents);
+    n_prior: the length of Slices.t (None: the receiver checks it against its layout). Any size may be None = not checked (a monitor that only reads
     telemetry does not know them); the array's own shape/byte consistency, the finite
     check and max_bytes still apply.
     """
@@ -145,10 +148,11 @@ class Limits:
     n_state: int | None = None
     n_estimate: int | None = None
     n_slice: int | None = None
+    n_prior: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_obs", "n_inputs", "n_agents", "n_moves", "n_state", "n_estimate",
-                     "n_slice"):
+                     "n_slice", "n_prior"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise LimitsError(f"Limits.{name} must be a positive int or None, got {v!r}")
@@ -771,6 +775,20 @@ class Slice(_MessageBase):
 
 @_codec
 @dataclass(frozen=True, eq=False)
+class Slices(_MessageBase):
+    """Coordinator -> agents: the slices of step k it received (``have`` (S,), agent order), the
+    rows of the others zero in ``t`` (n_t,): one message per agent and step instead of S − 1
+    (controllers/state_slices.py). The coordinator cannot check them; every receiver does."""
+
+    k: int = _field(_STEP)
+    have: np.ndarray = _field(_array("n_agents", dtype=B1))
+    t: np.ndarray = _field(_array("n_prior"))
+
+    SCHEMA: ClassVar[str] = "slices"
+
+
+@_codec
+@dataclass(frozen=True, eq=False)
 class Accepted(_MessageBase):
     """Coordinator -> agents: accepted U^p (m, Nu) [V], live mask (S,), done flag.
     p = 0 is the start of step k (the warm start U^0); agents answer with proposals p + 1.
@@ -813,9 +831,9 @@ class Telemetry(_MessageBase):
     SCHEMA: ClassVar[str] = "telemetry"
 
 
-AnyMessage = Union[Measurement, Proposal, Estimate, Slice, Accepted, Command, Telemetry]
-MESSAGE_TYPES: tuple[type, ...] = (Measurement, Proposal, Estimate, Slice, Accepted, Command,
-                                   Telemetry)
+AnyMessage = Union[Measurement, Proposal, Estimate, Slice, Slices, Accepted, Command, Telemetry]
+MESSAGE_TYPES: tuple[type, ...] = (Measurement, Proposal, Estimate, Slice, Slices, Accepted,
+                                   Command, Telemetry)
 _BY_SCHEMA: dict[str, type] = {cls.SCHEMA: cls for cls in MESSAGE_TYPES}
 
 

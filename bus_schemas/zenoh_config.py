@@ -80,7 +80,7 @@ def acl(namespace: str, n_agents: int) -> dict:
         _rule("plant", ["put"], [_keys.measurement(ns), _keys.telemetry(ns)]),
         _rule("plant-token", ["liveliness_token"], [_keys.alive(ns, _keys.ROLE_PLANT, 0)]),
         _rule("coordinator", ["put"], [_keys.accepted(ns), _keys.command(ns),
-                                       _keys.telemetry(ns)]),
+                                       _keys.prior_slices_relayed(ns), _keys.telemetry(ns)]),
         _rule("coordinator-token", ["liveliness_token"],
               [_keys.alive(ns, _keys.ROLE_COORDINATOR, 0)]),
         _rule("monitor-token", ["liveliness_token"], [f"{ns}/alive/{_keys.ROLE_MONITOR}/*"]),

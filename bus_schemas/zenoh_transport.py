@@ -43,9 +43,9 @@ from typing import NamedTuple
 
 import zenoh
 
-from .keys import (DEFAULT_NAMESPACE, KIND_ACCEPTED, KIND_ALIVE, KIND_COMMAND, KIND_MEASUREMENT,
-                   KIND_OTHER, KIND_PROPOSAL, KIND_ESTIMATE, KIND_SLICE, KIND_TELEMETRY, InvalidKey,
-                   key_kind, validate_namespace)
+from .keys import (DEFAULT_NAMESPACE, KIND_ACCEPTED, KIND_ALIVE, KIND_COMMAND, KIND_ESTIMATE,
+                   KIND_MEASUREMENT, KIND_OTHER, KIND_PROPOSAL, KIND_SLICE, KIND_SLICES,
+                   KIND_TELEMETRY, InvalidKey, key_kind, validate_namespace)
 from .transport import (
     LivelinessEvent,
     Message,
@@ -324,7 +324,7 @@ _CONTROL = Delivery(zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP,
 #:
 #: - telemetry: DROP at low priority (DATA_LOW): a slow or cut-off monitor never holds back the
 #:   loop, and telemetry never queues before a control message;
-#: - control messages (measurement, accepted, proposal, estimate, slice, command) at
+#: - control messages (measurement, accepted, proposal, estimate, slice, slices, command) at
 #:   INTERACTIVE_HIGH: BLOCK with ``--clock sim`` (lossless: every message of the deterministic loop arrives; a burst
 #:   is never dropped), DROP with ``--clock realtime``, where a late message is worth nothing
 #:   and the plant must publish every period whoever is cut off: a message for a cut-off peer
@@ -336,6 +336,7 @@ DELIVERY: dict[str, Delivery] = {
     KIND_PROPOSAL: _CONTROL,
     KIND_ESTIMATE: _CONTROL,
     KIND_SLICE: _CONTROL,
+    KIND_SLICES: _CONTROL,
     KIND_ACCEPTED: _CONTROL,
     KIND_COMMAND: _CONTROL,
     KIND_TELEMETRY: Delivery(zenoh.CongestionControl.DROP, zenoh.CongestionControl.DROP,

@@ -29,7 +29,7 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Estimate, Limits, Measurement, Proposal,
-                                  RejectCounter, Slice, StaleFilter)
+                                  RejectCounter, Slice, Slices, StaleFilter)
 from bus_schemas.transport import LivelinessEvent, Message
 from controllers.estimator import Estimator, EstimatorError, Prior
 from controllers.mpc import LocalController
@@ -110,7 +110,8 @@ class AgentNode:
 
     def __init__(self, transport, agent_id: int, mpc: LocalController, observer: Observer,
                  limits: Limits, *, namespace: str = keys.DEFAULT_NAMESPACE,
-                 lie_from: int | None = None, layout: SliceLayout | None = None):
+                 lie_from: int | None = None, layout: SliceLayout | None = None,
+                 steps: int | None = None):
         self.bus = transport
         self.id = int(agent_id)
         self.mpc = mpc
@@ -153,6 +154,10 @@ class AgentNode:
         self.slices = (StateSlices(PriorRows(observer.estimator, mpc), layout, self.id)
                        if layout is not None and self._innovation else None)
         self._key_slice = keys.prior_slice(namespace, self.id)
+        self._key_relay = keys.prior_slices_relayed(namespace)
+        self._relay_k = -1               # the last step whose relay arrived
+        self._deferred = None            # a measurement waiting for its step's relay
+        self.steps = steps               # the run's last measurement (None: not known)
         self._slices_in: dict = {}       # {(k, sender): t} received for a step ahead
         self.slices_computed = 0         # other agents' slices it computed (missing, refused)
         self.slices_refused = 0          # received slices that failed its check
@@ -174,8 +179,8 @@ class AgentNode:
         self.bus.subscribe(self._key_acc)
         if self._hands_over:
             self.bus.subscribe(keys.estimates(self.ns))
-        if self.slices is not None:
-            self.bus.subscribe(keys.prior_slices(self.ns))
+        if self.slices is not None:            # the others' slices, relayed by the coordinator
+            self.bus.subscribe(keys.prior_slices_relayed(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))
         self._token = self.bus.declare_token(keys.alive(self.ns, keys.ROLE_AGENT, self.id))
 
@@ -200,8 +205,8 @@ class AgentNode:
         kind = keys.key_kind(item.key)
         if kind == keys.KIND_ESTIMATE:
             self._on_estimate(item)
-        elif kind == keys.KIND_SLICE:
-            self._on_slice(item)
+        elif kind == keys.KIND_SLICES:
+            self._on_slices(item)
         elif item.key == self._key_meas:
             meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
             if meas is not None and self.fresh.accept("plant", meas.k):
@@ -290,6 +295,31 @@ class AgentNode:
         self.estimates_taken += 1
 
     def _on_measurement(self, meas: Measurement) -> None:
+        """Measurement k, used now, or once the coordinator's relay of step k's slices is in
+        when this agent shared its own for step k (`_waits_for_relay`)."""
+        if self._deferred is not None:          # a newer one: the older is used as it stands
+            self._use_deferred()
+        if self._waits_for_relay(meas):
+            self._deferred = meas
+            return
+        self._use_measurement(meas)
+
+    def _waits_for_relay(self, meas: Measurement) -> bool:
+        """The relay of step k comes before the coordinator's first iteration of step k
+        (coordinator/relay.py), and nothing of step k is computed before that iteration: the
+        measurement waits for whichever comes first, so the relay is used however the two
+        messages raced."""
+        ahead = self._ahead
+        return isinstance(ahead, _Shared) and ahead.k == meas.k > self._relay_k
+
+    def _use_deferred(self) -> None:
+        meas, self._deferred = self._deferred, None
+        self._use_measurement(meas)
+
+    def _use_measurement(self, meas: Measurement) -> None:
+        if self.steps is not None and meas.k >= self.steps:
+            self.k = meas.k                     # the run's end: no step follows it
+            return
         if self.k < 0 and meas.k > 0 and self._hands_over:
             self._needs_estimate = True         # (re)joined a running loop: take the others'
         try:
@@ -360,18 +390,30 @@ class AgentNode:
         prior = Prior(u=sh.u, z=parts["z"], d=sh.d.copy(), y=parts["y"] + sh.d)
         return prior, (parts["f"], parts["c"], parts["g"])
 
-    def _on_slice(self, item: Message) -> None:
-        if self.slices is None or item.key == self._key_slice:
+    def _on_slices(self, item: Message) -> None:
+        """The coordinator's relay of the slices of a step ahead (coordinator/relay.py): kept
+        per sender, each checked against this agent's own state when it is used (`_gathered`)."""
+        if self.slices is None or item.key != self._key_relay:
             return
-        msg = self.rejects.decode(item.payload, self.limits, Slice, key=item.key)
+        msg = self.rejects.decode(item.payload, self.limits, Slices, key=item.key)
         if msg is None:
             return
-        if keys.prior_slice(self.ns, msg.agent_id) != item.key:
-            self.rejects.reject(_CheckRejection("id-mismatch", "slice agent_id does not match "
-                                                "its key"), item.key)
+        layout = self.slices.layout
+        if msg.t.size != layout.n_rows or msg.have.size != len(layout.bounds):
+            self.rejects.reject(_CheckRejection("slices-size", f"{msg.t.size} rows for "
+                                                f"{msg.have.size} agents, the layout has "
+                                                f"{layout.n_rows} for {len(layout.bounds)}"),
+                                item.key)
             return
-        if self.k < msg.k <= self.k + 2:     # a step ahead (a later one's is dropped)
-            self._slices_in[(msg.k, msg.agent_id)] = msg.t
+        if not self.k < msg.k <= self.k + 2:     # a step ahead (a later one's is dropped)
+            return
+        for n, j in enumerate(sorted(layout.bounds)):
+            if msg.have[n] and j != self.id:
+                lo, hi = layout.bounds[j]
+                self._slices_in[(msg.k, j)] = msg.t[lo:hi]
+        self._relay_k = max(self._relay_k, msg.k)
+        if self._deferred is not None and self._deferred.k == msg.k:
+            self._use_deferred()
 
     def _commit(self) -> None:
         if self._uncommitted is not None:
@@ -379,11 +421,14 @@ class AgentNode:
             self._uncommitted = None
 
     def _on_accepted(self, acc: Accepted) -> None:
+        if self._deferred is not None and acc.k >= self._deferred.k:
+            self._use_deferred()                # the relay did not come first: go without it
         if acc.done:                     # U(t_k): the next step's unshifted alternative
             self._final = (acc.k, acc.U)
             if self._todo is not None and self._todo.k <= acc.k:
                 self._todo = None        # that step is over: nothing to answer
-            if acc.k == self.k:          # the step is over: prepare the next time update
+            if acc.k == self.k and (self.steps is None or acc.k + 1 < self.steps):
+                # the step is over, another follows: prepare the next time update
                 if self._innovation:     # for the command the coordinator sends now,
                     self._commit()       # clip(U_{:,0}) (`Combiner.command`)
                     self._publish_estimate()

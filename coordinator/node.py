@@ -34,13 +34,14 @@ import numpy as np
 
 from bus_schemas import keys
 from bus_schemas.messages import (Accepted, Command, Limits, Measurement, MessageError, Proposal,
-                                  RejectCounter, StaleFilter, decode)
+                                  RejectCounter, Slice, Slices, StaleFilter, decode)
 from bus_schemas.telemetry import (AgentAlive, AgentAnswered, AgentDead, AgentEvent, AgentLate,
                                    AgentMissingAtStart, AgentRefused, CoordinatorIteration,
                                    CoordinatorStep, StepRecord)
 from bus_schemas.transport import LivelinessEvent, Message
 from coordinator.admission import Admission
 from coordinator.iteration import Combiner
+from coordinator.relay import SliceRelay
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,8 @@ class CoordinatorNode:
                  namespace: str = keys.DEFAULT_NAMESPACE, deadline_s: float | None = None,
                  now=time.perf_counter, steps: int | None = None,
                  step_budget_s: float | None = None, ready_timeout_s: float = 60.0,
-                 adaptive_deadline: bool = False, admission: Admission | None = None):
+                 adaptive_deadline: bool = False, admission: Admission | None = None,
+                 layout=None):
         self.bus = transport
         self.combiner = combiner
         self.limits = limits
@@ -111,6 +113,11 @@ class CoordinatorNode:
         # the proposal key of every agent of the run, parsed once (hot path: 1 lookup per proposal)
         self._proposal_sender = {keys.proposal(namespace, i): i for i in self.combiner.agents}
         self._live_mask = np.ones(len(self.combiner.agents), dtype=bool)
+        # the agents' slices of the shared prior, relayed as one message a step (None: the
+        # agents compute the whole prior; `layout` is the launcher's `System.slice_layout`)
+        self.relay = SliceRelay(layout, self.combiner.agents) if layout is not None else None
+        self._key_relay = keys.prior_slices_relayed(namespace)
+        self._slice_sender = {keys.prior_slice(namespace, i): i for i in self.combiner.agents}
         self._asked = None                       # the U^{p−1} last broadcast
         self._pending_iteration = None           # (k, the step's last iteration record),
                                                  # published after the command (`_finish`)
@@ -122,6 +129,9 @@ class CoordinatorNode:
             self.bus.advertise(key)
         self.bus.subscribe(self._key_meas)
         self.bus.subscribe(keys.proposals(self.ns))
+        if self.relay is not None:
+            self.bus.advertise(self._key_relay)
+            self.bus.subscribe(keys.prior_slices(self.ns))
         self.bus.watch_liveliness(keys.alive_all(self.ns))
         self._t_start = self._now()
         self._maybe_ready()
@@ -163,6 +173,8 @@ class CoordinatorNode:
                 meas = self.rejects.decode(item.payload, self.limits, Measurement, key=item.key)
                 if meas is not None and self.fresh.accept("plant", meas.k):
                     self._on_measurement(meas)
+            elif self._is_slice(item.key):
+                self._on_slice(item)
             else:
                 if self._last_payload.get(item.key) == item.payload:
                     self.superseded += 1          # a copy of the last one: never new
@@ -204,15 +216,37 @@ class CoordinatorNode:
         per copy, and one of varied payloads one decode per batch."""
         by_key = {}
         for n, item in enumerate(items):
-            if isinstance(item, Message) and item.key != self._key_meas:
+            if isinstance(item, Message) and item.key != self._key_meas \
+                    and not self._is_slice(item.key):
                 by_key.setdefault(item.key, []).append(n)
         first = {key: self._newest_valid(items, ns) for key, ns in by_key.items()}
         for n, item in enumerate(items):
-            if isinstance(item, Message) and item.key != self._key_meas \
-                    and n < first[item.key]:
+            if isinstance(item, Message) and item.key in first and n < first[item.key]:
                 self.superseded += 1
                 continue
             self.handle(item)
+
+    def _is_slice(self, key: str) -> bool:
+        return self.relay is not None and keys.key_kind(key) == keys.KIND_SLICE
+
+    def _on_slice(self, item: Message) -> None:
+        """An agent's slice of the prior: kept for the relay (coordinator/relay.py), and the
+        relay published once every live agent's slice of that step is in."""
+        sender = self._slice_sender.get(item.key)
+        msg = self.rejects.decode(item.payload, self.limits, Slice, key=item.key)
+        if msg is None:
+            return
+        why = (self.relay.admissible(sender, msg.agent_id, msg.k, msg.t, self.k)
+               if sender is not None else "a slice key of no agent of this run")
+        if why is not None:
+            self.rejects.reject(MessageError("slice-relay", why), item.key)
+            return
+        live = (self.tokens - self.suspended - self.failed) & set(self.combiner.agents)
+        self._send_relay(self.relay.take(msg.agent_id, msg.k, msg.t, live))
+
+    def _send_relay(self, out) -> None:
+        if out is not None:
+            self.bus.publish(self._key_relay, Slices(k=out.k, have=out.have, t=out.t).encode())
 
     def _newest_valid(self, items, ns: list) -> int:
         """Of the positions ``ns`` of one key's messages in a batch, the newest whose payload
@@ -323,6 +357,8 @@ class CoordinatorNode:
             return
         self.k = meas.k
         self.t_meas = self._now()
+        if self.relay is not None:                 # a slice still missing: relay the rest
+            self._send_relay(self.relay.at_measurement(meas.k))
         live = {i: (i in self.tokens and i not in self.suspended and i not in self.failed)
                 for i in self.combiner.agents}
         self._probe = (self.tokens & self.suspended) - self.failed   # asked, never waited for

@@ -38,14 +38,14 @@ def run_inproc_loop(system: System, progress=None) -> dict:
     def spawn(i):
         node = AgentNode(endpoint(f"agent-{i}"), i, system.make_mpc(i),
                          system.make_observer(i), limits, lie_from=cfg.lie_from(i),
-                         layout=layout)
+                         layout=layout, steps=cfg.steps)
         node.start()
         agents[i] = node
 
     for i in system.agent_ids:
         spawn(i)
     coord = CoordinatorNode(endpoint("coordinator"), system.make_combiner(), limits,
-                            steps=cfg.steps, admission=system.make_admission())
+                            steps=cfg.steps, admission=system.make_admission(), layout=layout)
     coord.start()
     plant = PlantNode(endpoint("plant"), system.make_plant(), limits, steps=cfg.steps,
                       agents=system.agent_ids, publish_state=cfg.estimator == "truth")

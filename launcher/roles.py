@@ -542,7 +542,7 @@ def coordinator_main(args) -> int:
                            step_budget_s=_step_budget(cfg),
                            ready_timeout_s=ready_timeout(cfg),
                            adaptive_deadline=cfg.clock == "sim" and cfg.iteration_deadline is None,
-                           admission=system.make_admission())
+                           admission=system.make_admission(), layout=system.slice_layout())
     node.allow_missing = cfg.allow_missing
     served, record = node, None
     if args.parent_pid is None:           # started by hand: it writes the run's directory
@@ -595,7 +595,7 @@ def agent_main(args) -> int:
     transport = _open(bus_opts, "agent")
     node = AgentNode(transport, args.id, mpc, observer, system.limits(),
                      namespace=bus_opts.namespace, lie_from=cfg.lie_from(args.id),
-                     layout=system.slice_layout())
+                     layout=system.slice_layout(), steps=cfg.steps)
     _settle_memory()
     node.start()
     others = _Presence(f"agent {args.id}", {

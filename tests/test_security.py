@@ -132,7 +132,8 @@ def test_acl_grants_each_role_only_its_own_keys():
     assert puts["agent-2"] == {"ns/agent/2/proposal", "ns/agent/2/estimate", "ns/agent/2/slice",
                                "ns/alive/agent/2"}
     assert puts["plant"] == {"ns/plant/measurement", "ns/telemetry", "ns/alive/plant/0"}
-    assert puts["coordinator"] == {"ns/coordinator/accepted", "ns/plant/command", "ns/telemetry",
+    assert puts["coordinator"] == {"ns/coordinator/accepted", "ns/plant/command",
+                                   "ns/coordinator/slices", "ns/telemetry",
                                    "ns/alive/coordinator/0"}
     assert puts["monitor"] == {"ns/alive/monitor/*"}
 

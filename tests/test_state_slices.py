@@ -181,25 +181,27 @@ def test_in_a_closed_loop_each_agent_computes_only_its_own_slice():
 
 def test_a_killed_agents_slice_is_computed_by_the_others_and_the_estimates_agree():
     """--kill 3@5 (its endpoint closed when measurement 5 is out, its slice of step 5 sent):
-    for steps 6 to 12 every other agent computes agent 3's rows itself; their filters stay
-    equal to 1e-9."""
+    for steps 6 to 11 every other agent computes agent 3's rows itself (the coordinator relays
+    the others' without waiting for it; measurement 12 ends the run and is not used); their
+    filters stay equal to 1e-9."""
     _, nodes = _inproc(kill=("3@5",))
     agents = nodes["agents"]
     assert 3 not in agents
-    assert all(a.slices_computed == 7 and a.slices_refused == 0 for a in agents.values())
+    assert all(a.slices_computed == 6 and a.slices_refused == 0 for a in agents.values())
     snaps = [a.observer.estimator.snapshot() for a in agents.values()]
     assert all(_rel(s, snaps[0]) < RTOL for s in snaps)
 
 
 def test_a_lying_agents_slices_are_refused_and_never_reach_the_estimates():
-    """--lie 2@5: its rows, each moved by 1e-6, are refused by every other agent at every
-    step from 5 to 12 (a 12-step run ends with measurement 12) and computed by them;
+    """--lie 2@5: its rows, each moved by 1e-6 and relayed by the coordinator, are refused by
+    every other agent at every step from 5 to 11 (measurement 12 ends a 12-step run) and
+    computed by them;
     every filter, the liar's included (its own rows are honest), equals the others' to 1e-9,
     where the forged rows would have moved them by ~1e-6."""
     _, nodes = _inproc(lie=("2@5",))
     agents = nodes["agents"]
     others = [a for i, a in agents.items() if i != 2]
-    assert all(a.slices_refused == a.slices_computed == 8 for a in others)
-    assert all(a.rejects.counts == {"slice-check": 8} for a in others)
+    assert all(a.slices_refused == a.slices_computed == 7 for a in others)
+    assert all(a.rejects.counts == {"slice-check": 7} for a in others)
     snaps = [a.observer.estimator.snapshot() for a in agents.values()]
     assert all(_rel(s, snaps[0]) < RTOL for s in snaps)

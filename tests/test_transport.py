@@ -44,13 +44,15 @@ def test_key_kind_reads_back_every_builder():
         assert keys.key_kind(keys.measurement(ns)) == keys.KIND_MEASUREMENT
         assert keys.key_kind(keys.proposal(ns, 12)) == keys.KIND_PROPOSAL
         assert keys.key_kind(keys.estimate(ns, 12)) == keys.KIND_ESTIMATE
+        assert keys.key_kind(keys.prior_slice(ns, 12)) == keys.KIND_SLICE
+        assert keys.key_kind(keys.prior_slices_relayed(ns)) == keys.KIND_SLICES
         assert keys.key_kind(keys.accepted(ns)) == keys.KIND_ACCEPTED
         assert keys.key_kind(keys.command(ns)) == keys.KIND_COMMAND
         assert keys.key_kind(keys.telemetry(ns)) == keys.KIND_TELEMETRY
         assert keys.key_kind(keys.alive(ns, "agent", 3)) == keys.KIND_ALIVE
     for key in ("ns/test/x", "telemetry", "plant/measurement", "ns/bench/ping/pong"):
         assert keys.key_kind(key) == keys.KIND_OTHER, key
-    assert len(set(keys.KINDS)) == len(keys.KINDS) == 9
+    assert len(set(keys.KINDS)) == len(keys.KINDS) == 10
 
 
 def test_parse_alive_and_proposal():
