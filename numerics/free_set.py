@@ -145,14 +145,15 @@ def free_set_newton(G: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: 
         n_free = int(F.size)
         if not F.size:
             break
-        G_FF = G[np.ix_(F, F)]
+        G_F = G[F]                        # rows F (G is symmetric: also its columns F)
+        G_FF = G_F[:, F]
         try:
             factor = sla.cho_factor(G_FF, check_finite=False)
         except (np.linalg.LinAlgError, ValueError):
             break
         d = _held_direction(factor, grad[F], at_lo[F] | at_hi[F], at_lo[F], _HOLDS)
         step = path_minimum(G_FF, grad[F], u[F], d, lo[F], hi[F]) - u[F]
-        G_step = G[:, F] @ step
+        G_step = step @ G_F
         gain = -(float(grad[F] @ step) + 0.5 * float(step @ G_step[F]))
         if not gain > 0.0:
             break
