@@ -154,6 +154,7 @@ def test_more_failed_controllers_never_lower_the_residual(model, tmp_path):
     assert all(b["mean_last_50_um"] > a["mean_last_50_um"] for a, b in zip(weak, weak[1:]))
     assert any("On the plant 'authority −10 %'" in f and "rising with every further failure"
                in f for f in res.findings)
+    assert any("model errors of this size do not explain" in f for f in res.findings)
     assert [r["failed"] for r in body] == ["{}", "{1}", "{1, 3}", "{1, 2, 4}"]
     rms = [r["rms_um"] for r in body]
     assert all(b >= a for a, b in zip(rms, rms[1:])), rms

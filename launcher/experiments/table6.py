@@ -124,4 +124,16 @@ def _mismatch_findings(rows, nominal) -> list:
             + ", ".join(f"{f} +{own[f]:.1f} µm (nominal plant +{loss[f]:.1f})"
                         for f in own if f != body[0]["failed"])
             + paper_loss + " µm.")
+    moved = [abs((r["mean_last_50_um"] - base["mean_last_50_um"]) - loss[r["failed"]])
+             for name in dict.fromkeys(r["plant"] for r in rows[1:] if r["plant"] != "nominal")
+             for base in [next(r for r in rows[1:] if r["plant"] == name)]
+             for r in rows[1:] if r["plant"] == name and r["failed"] != base["failed"]]
+    ratios = [(rms - p_none) / loss["{" + ", ".join(map(str, f)) + "}"]
+              for f, (_, rms) in paper.TABLE6.items() if f and loss.get(
+                  "{" + ", ".join(map(str, f)) + "}", 0) > 0] if p_none is not None else []
+    if moved and ratios:
+        out.append(f"The perturbed plants move the loss of a failure set by at most "
+                   f"{max(moved):.1f} µm from the nominal plant's, while the paper's losses are "
+                   f"{min(ratios):.1f}–{max(ratios):.1f} × ours: model errors of this size do "
+                   "not explain the difference.")
     return out
