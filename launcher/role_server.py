@@ -7,9 +7,10 @@ bus session: Python, numpy, scipy, numba and zenoh imported, numba's kernels loa
 disk cache, the FE model and its agent's matrices mapped from the offline cache and checked.
 Eight of them side by side on two cores were most of a run's start. The server does this
 once: it imports and loads the kernels while the launcher computes the offline matrices, then
-(``load``) builds the run's `launcher.system.System` from the offline cache, with every check
-the cache makes on what it reads (a damaged entry recomputed), and forks each role on
-``spawn``. A fork is that role's own OS process: its own arguments (the same command line as a
+(``load``, asked for as soon as the cache is filled: the launcher goes on meanwhile) builds the
+run's `launcher.system.System` from the offline cache, with every check the cache makes on
+what it reads (a damaged entry recomputed), and forks the roles on ``spawn`` (the run's all in
+one request). Its log gives the seconds and CPU seconds of each part. A fork is that role's own OS process: its own arguments (the same command line as a
 role started by subprocess), log file, bus session (opened after the fork; the server never
 opens one, so no Zenoh thread is ever forked) and exit status.
 
@@ -20,8 +21,9 @@ signal), as with a role started by subprocess. Where that is not possible (not L
 server failed to start or to load: its log, ``logs/role-server.log``, says why) or
 ``REFLECTOR_ROLE_SERVER=0``, the launcher starts each role with subprocess instead.
 
-`launch.py run` starts the server as soon as its command line is parsed (`start_early`: before
-the launcher's own imports), a run over Zenoh takes it (`take`), any other run ends it.
+`launch.py run` starts the server first (`start_early`, from the unparsed command line:
+before the launcher builds its parser, whose modules take a second to import), a run over Zenoh
+takes it (`take`), any other run ends it.
 
 Protocol: one JSON object per line on the server's stdin, one answer per line on its stdout:
 ``{"op": "load", "run_config": PATH, "cache": DIR, "log": PATH}`` → ``{"ok": true}`` or
