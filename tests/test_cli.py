@@ -504,3 +504,25 @@ def test_input_blocks_even_or_uneven():
                    "--block-periods")
     proc = cli("run", "--steps", "2", "--block-periods", "1,1,2", *FAST)
     assert proc.returncode != 0 and "summing to the 16 sampling periods" in proc.stderr
+
+
+def test_every_startup_phase_of_a_zenoh_run_is_a_progress_line(tmp_path):
+    """`launch.py run` over Zenoh, piped: the header, then one line for every start-up phase
+    the summary records (from "opening the bus" to "agents joined 6 of 6"), in order, each
+    with its seconds since the run began, before the first step's line."""
+    out = tmp_path / "r"
+    proc = cli("run", "--steps", "2", "--estimator", "truth", "--no-monitor", "--out", str(out),
+               "--namespace", unique_ns("test/phases"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stderr.splitlines()
+    assert " run: DMPC, 6 agents, 2 steps (zenoh); run directory " in lines[0], lines[0]
+    phases = json.loads((out / "summary.json").read_text())["startup"]["phases_s"]
+    assert list(phases)[0] == "opening the bus" and "agents joined 6 of 6" in phases
+    timed = [m for m in (re.match(r"^  (.+?)  \(\s*(\d+\.\d) s\)$", line)
+                         for line in lines[1:]) if m]
+    first_step = next(i for i, m in enumerate(timed) if m.group(1).startswith("step "))
+    startup = timed[:first_step]
+    said = [m.group(1).split(" (")[0] for m in startup]
+    assert [p for p in phases if p not in said] == [], (phases, said)
+    seconds = [float(m.group(2)) for m in startup]
+    assert seconds == sorted(seconds)
