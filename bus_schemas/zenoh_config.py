@@ -218,7 +218,13 @@ def link_settings(conf, options):
       first large put — the six agents did so in step 0, whose first iterations took 40–60 ms
       instead of 5–15 and in real time ended on the step budget with no iteration (about five
       deadline misses per run, docs/performance.md); and off, every message goes over
-      the role's TLS links, where the ACL checks it.
+      the role's TLS links, where the ACL checks it;
+    - without multicast scouting, no scouting delay (``scouting/delay = 0``, and the opening
+      waits for neither scouted peers nor their declarations: ``open/return_conditions``;
+      Zenoh: 500 ms, which every session's opening waited, the launcher's and each role's, on
+      the way to a run's step 0): such a session links to its --connect endpoints
+      (`ZenohTransport` waits for one link), and to the peers gossip names in the background;
+      a role waits for the others' liveliness tokens anyway.
     """
     if options.connect:
         if _unset(conf, "connect/timeout_ms"):
@@ -233,6 +239,11 @@ def link_settings(conf, options):
         conf.insert_json5("transport/link/tx/lease", json.dumps(REALTIME_LEASE_MS))
     if _shared_memory_unconfigured(options):
         conf.insert_json5("transport/shared_memory/enabled", "false")
+    if not options.multicast_scouting and _unset(conf, "scouting/delay"):
+        conf.insert_json5("scouting/delay", "0")
+        for cond in ("connect_scouted", "declares"):
+            if _unset(conf, f"open/return_conditions/{cond}"):
+                conf.insert_json5(f"open/return_conditions/{cond}", "false")
     size_key = f"transport/link/tx/queue/size/{CONTROL_QUEUE}"
     if json.loads(conf.get_json(size_key)) == 2:
         conf.insert_json5(size_key, json.dumps(CONTROL_QUEUE_BATCHES))

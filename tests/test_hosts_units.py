@@ -84,6 +84,24 @@ def test_shared_memory_is_off_unless_the_users_file_says(tmp_path):
     assert _get(mine, "transport/shared_memory/enabled") is True         # a user's file wins
 
 
+def test_without_multicast_a_session_opens_without_the_scouting_delay(tmp_path):
+    """Without multicast scouting a session opens at once (``scouting/delay`` 0, no wait for
+    scouted peers or their declarations; Zenoh's 500 ms delay was in every role's start);
+    with multicast the delay stays Zenoh's; a user's file wins."""
+    ep = ("tcp/10.0.0.1:7447",)
+    for opts in (BusOptions(connect=ep, multicast_scouting=False),
+                 BusOptions(listen=ep, mode="router", multicast_scouting=False)):
+        conf = opts.to_zenoh_config()
+        assert _get(conf, "scouting/delay") == 0
+        assert _get(conf, "open/return_conditions/connect_scouted") is False
+        assert _get(conf, "open/return_conditions/declares") is False
+    assert _get(BusOptions(connect=ep).to_zenoh_config(), "scouting/delay") is None
+    f = tmp_path / "z.json5"
+    f.write_text("{scouting: {delay: 200}}")
+    mine = BusOptions(connect=ep, multicast_scouting=False, config_file=str(f)).to_zenoh_config()
+    assert _get(mine, "scouting/delay") == 200
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
