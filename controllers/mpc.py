@@ -91,7 +91,7 @@ class MPCSettings:
     u_min: float = 0.0
     u_max: float = 150.0
     solver: str = next(iter(QP_SOLVERS))
-    overlap: int = 15
+    overlap: int = 0
     products: bool = False
     alpha: float = 0.25
     delta: float = 0.5

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.fixture(scope="module")
 def system():
     """Agents that send their G-products (``--coarse none``): every claim is on the wire."""
-    return build_system(RunConfig(steps=4, coarse="none"))
+    return build_system(RunConfig(steps=4, coarse="none", overlap=15))
 
 
 @pytest.fixture(scope="module")
@@ -215,12 +215,12 @@ def test_a_lying_agent_over_zenoh_is_refused_and_no_role_crashes(tmp_path):
 
 
 def test_proposals_without_products_are_checked_against_the_shared_hessian():
-    """The default (coarse level on): the agents send U_i*, their gradient and their extended
-    block's direction, no products; the coordinator checks the cost claim with its own G, the
-    gradient's bound and the block, and refuses what breaks them."""
+    """The coarse level on (the default), --overlap 15: the agents send U_i*, their gradient
+    and their extended block's direction, no products; the coordinator checks the cost claim
+    with its own G, the gradient's bound and the block, and refuses what breaks them."""
     import dataclasses
 
-    system = build_system(RunConfig(steps=4))
+    system = build_system(RunConfig(steps=4, overlap=15))
     assert not system.settings.products
     rng = np.random.default_rng(3)
     mpc = system.make_mpc(2)

@@ -213,11 +213,11 @@ def test_default_dmpc_follows_the_cmpc_in_the_transient(model):
 
 
 def test_agents_send_an_extended_direction_only_where_the_subspace_rule_uses_it(model):
-    """--overlap K: the default's agents add the K most coupled foreign actuators (an extended
-    block, its best response sent as `ext`; with ``--coarse none`` with G ext, otherwise the
-    coordinator forms it); with jacobi, or --overlap 0, none."""
-    for kw, ext_size in (({}, 20), ({"overlap": 3, "coarse": "none"}, 8),
-                         ({"combine": "jacobi"}, 5), ({"overlap": 0}, 5)):
+    """--overlap K: the agents add the K most coupled foreign actuators (an extended block, its
+    best response sent as `ext`; with ``--coarse none`` with G ext, otherwise the coordinator
+    forms it); with jacobi, or at the default --overlap 0, none."""
+    for kw, ext_size in (({"overlap": 15}, 20), ({"overlap": 3, "coarse": "none"}, 8),
+                         ({"combine": "jacobi", "overlap": 15}, 5), ({}, 5)):
         system = build_system(RunConfig(estimator="truth", noise=0.0, **kw), model)
         mpc = system.make_mpc(1)
         assert mpc.ext_ids.size == ext_size and set(mpc.own_ids) <= set(mpc.ext_ids)
