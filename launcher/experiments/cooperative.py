@@ -144,7 +144,7 @@ def findings(rows, P: int) -> list:
            if sub["iterations_to_0.1pct"] else
            f"more than {P} iterations (gap {sub[f'gap_after_{P}_pct']:.3g} % after {P})")
         + " from rest: it minimises the cost exactly over the agents' directions (split by "
-        "actuator, each agent's extended block of --overlap K coupled actuators, and the "
+        "actuator, each agent's extended block where --overlap K > 0, and the "
         "previous steps split by agent), from what the agents send with their proposals.",
         "At level 1 the cooperative and the local cost give the same iterates: an agent's model "
         "then holds only its own sector's observation points, and the cooperative weights 1/S "
