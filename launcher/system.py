@@ -178,6 +178,24 @@ class System:
                 self.make_observer(i)
         self.make_mpc(self.agent_ids[0])
 
+    def cached_for_roles(self) -> bool:
+        """Whether every entry a role loads from ``cache_dir`` is there (each agent's
+        prediction model, cost matrices and, with the Kalman estimator, its filter): then
+        `warm_cache` computes nothing, and the role server may load them at the same time
+        (launcher/zenoh_run.py). Only looks for the entries' files."""
+        if self.cache_dir is None:
+            return False
+        for i in self.agent_ids:
+            rm = self.reduced[i]
+            weights = cost_weights(rm, self.settings, len(self.agent_inputs),
+                                   self._input_subsystem())
+            entries = [self._model_entry(i), self._cache_file("mpc", rm, *weights)]
+            if self.cfg.estimator == "kalman":
+                entries.append(self._cache_file("kalman", rm))
+            if not all(e.meta.exists() for e in entries):
+                return False
+        return True
+
     def _model_entry(self, agent_id: int) -> "CacheEntry":
         """The cache entry of agent ``agent_id``'s prediction model: keyed by the FE model's
         arrays, the agent, its level, exterior and interaction, and the code."""

@@ -320,7 +320,9 @@ class Offline:
 
 def _prepare_offline(cfg, run_dir: Path, model, say, server=None) -> Offline:
     """The run's `Offline` part; ``server`` (a role server) is asked to load the run as soon
-    as the offline cache is filled, and loads it while this process goes on."""
+    as the offline cache holds it (before `warm_cache` when the cache is warm, after it
+    otherwise: the server never computes what this process computes), and loads it while
+    this process goes on."""
     from launcher.system import build_system, load_run_model
 
     if model is None:
@@ -331,8 +333,13 @@ def _prepare_offline(cfg, run_dir: Path, model, say, server=None) -> Offline:
     system = build_system(cfg, model, cache_dir=offline_cache_dir(run_dir))
     for i in system.agent_ids:            # validate every agent's model before spawning
         system.reduced[i]
+    serving = server is not None and server.usable
+    early = serving and system.cached_for_roles()   # (a warm cache: both read it at once)
+    if serving and early:
+        server.start_load(run_dir / "run-config.json", offline_cache_dir(run_dir),
+                          run_dir / "logs" / "role-server.log")
     system.warm_cache()                   # estimator + MPC matrices, once for all agents
-    if server is not None and server.usable:
+    if serving and not early:             # (what it computed is in the cache now)
         server.start_load(run_dir / "run-config.json", offline_cache_dir(run_dir),
                           run_dir / "logs" / "role-server.log")
     plant_info = plant_report(cfg, model, system.plant_model())

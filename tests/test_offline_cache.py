@@ -211,3 +211,21 @@ def test_the_agents_load_their_prediction_models_from_the_launchers_cache(model,
     np.save(entry.arrays_dir / "K.npy", np.zeros((2, 2)))
     fresh = build_system(cfg, model, cache_dir=tmp_path, cached_models=True)
     assert np.array_equal(fresh.reduced[2].K, launcher_side.reduced[2].K)
+
+
+def test_the_cache_says_when_it_holds_every_entry_the_roles_load(model, warm, tmp_path):
+    """`System.cached_for_roles`: True for a cache the launcher filled (the role server then
+    loads it while the launcher checks it), False for an empty one, for another cost weight
+    (its matrices are not there yet) and for one entry gone; it creates no file."""
+    d, _ = warm
+    cfg = RunConfig(steps=5)
+    assert build_system(cfg, model, cache_dir=d).cached_for_roles() is True
+    assert build_system(cfg, model, cache_dir=tmp_path / "empty").cached_for_roles() is False
+    assert build_system(RunConfig(steps=5, r=0.02), model, cache_dir=d).cached_for_roles() is False
+    assert build_system(cfg, model).cached_for_roles() is False        # no cache
+    copy = tmp_path / "copy"
+    shutil.copytree(d, copy)
+    next(copy.glob("kalman-*.json")).unlink()
+    names = sorted(p.name for p in copy.rglob("*"))
+    assert build_system(cfg, model, cache_dir=copy).cached_for_roles() is False
+    assert sorted(p.name for p in copy.rglob("*")) == names
