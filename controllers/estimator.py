@@ -301,6 +301,14 @@ class OffsetFreeKalman:
     filter is then suboptimal (it ignores the fast modes' noise), not biased.
     ρ_t = 0 solves the full DARE.
 
+    Two gains (`with_fast_gain`): a second gain L_f (the same shapes) is used at every step
+    whose innovation is far outside the filter's noise, ‖ν‖²/tr(R) > ``switch_nis`` (the mean
+    square per point in units of the measurement variance: ≈ 1 for white DIC noise), and for
+    the ``switch_hold`` − 1 steps after the last such one; L otherwise. With a slow L (little
+    DIC noise passed on) and a fast L_f (an unmodelled impulse taken up in a few steps) the
+    filter does both. The choice is a function of ν and the steps since the last switch only,
+    so filters with the same matrices and measurements switch alike.
+
     Raises DetectabilityError when the augmented pair is not detectable (e.g.
     A has an eigenvalue at 1, or an unobserved mode with |λ| ≥ 1),
     RiccatiError when the DARE fails or its gain does not stabilise the error.
@@ -397,6 +405,41 @@ class OffsetFreeKalman:
         self._d = np.zeros(r) if d0 is None else self._vector("d0", d0, r)
         self._u_prev = np.zeros(m)
         self._free = None            # A z + B_prev u_prev, once `prepare` computed it
+        self.noise_trace = float(np.trace(Rm))   # tr(R) [m²]: the innovation's scale
+        self.fast_gain = None        # `with_fast_gain`: L_f, and when it is used
+        self.switch_nis = 0.0
+        self.switch_hold = 0
+        self._hold = 0               # steps of L_f left after the last switch
+
+    def with_fast_gain(self, fast_gain, switch_nis: float, switch_hold: int) -> "OffsetFreeKalman":
+        """This filter with the second gain L_f = ``fast_gain`` ((nz + r), r) used while the
+        innovation is far outside the noise (the class docstring): ‖ν‖²/tr(R) > ``switch_nis``
+        (> 0) and ``switch_hold`` (≥ 1) steps from the last such one. Returns self."""
+        L = _as_matrix("fast_gain", fast_gain, self.gain.shape)
+        if not (isinstance(switch_nis, numbers.Real) and switch_nis > 0):
+            raise EstimatorError(f"switch_nis must be > 0, got {switch_nis!r}")
+        if isinstance(switch_hold, bool) or not isinstance(switch_hold, numbers.Integral) \
+                or switch_hold < 1:
+            raise EstimatorError(f"switch_hold must be an integer >= 1, got {switch_hold!r}")
+        self.fast_gain, self.switch_nis, self.switch_hold = L, float(switch_nis), int(switch_hold)
+        return self
+
+    def _hold_at(self, nu: np.ndarray) -> int:
+        """The steps of L_f from this one on, after an innovation ν (0: L this step)."""
+        if self.fast_gain is None:
+            return 0
+        return self.switch_hold if float(nu @ nu) > self.switch_nis * self.noise_trace \
+            else self._hold
+
+    def uses_fast_gain(self, nu: np.ndarray) -> bool:
+        """Whether the update with the innovation ν (r,) [m] uses L_f (the state unchanged)."""
+        return self._hold_at(np.asarray(nu, dtype=float)) > 0
+
+    def _gain_for(self, nu: np.ndarray) -> np.ndarray:
+        """The gain of the update with ν, and the steps of L_f left after it."""
+        h = self._hold_at(nu)
+        self._hold = max(h - 1, 0)
+        return self.fast_gain if h > 0 else self.gain
 
     def fresh(self) -> "OffsetFreeKalman":
         """A filter with these (shared, read-only) matrices and a state of its own: every agent
@@ -405,6 +448,7 @@ class OffsetFreeKalman:
         new = copy.copy(self)
         new._z, new._d, new._u_prev = self._z.copy(), self._d.copy(), self._u_prev.copy()
         new._free = None
+        new._hold = 0
         return new
 
     @staticmethod
@@ -422,7 +466,7 @@ class OffsetFreeKalman:
         class are called alike). Returns the filtered estimate at step k."""
         y = self._vector("y", y, self.n_obs)
         innovation = y - self.Cy @ self._z - self._d
-        corr = self.gain @ innovation
+        corr = self._gain_for(innovation) @ innovation
         self._z += corr[: self.n_state]
         self._d += corr[self.n_state :]
         self._free = None
@@ -448,7 +492,7 @@ class OffsetFreeKalman:
     def commit(self, prior: Prior, nu: np.ndarray) -> None:
         """ξ ← ξ⁻ + L ν: ``prior``'s time update and the measurement update with innovation ν
         (the same filter as `predict` then `update`, its sums in another order)."""
-        corr = self.gain @ nu
+        corr = self._gain_for(nu) @ nu
         self._z = prior.z + corr[: self.n_state]
         self._d = prior.d + corr[self.n_state :]
         if prior.u is not None:
@@ -539,7 +583,8 @@ def dare_by_doubling(a, b, q, r, tol: float = 1e-13, max_iter: int = 100) -> np.
 
 def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
                    state_noise_ratio: float = 0.1, disturbance_noise_ratio: float = 0.1,
-                   modal_threshold: float = 0.05) -> OffsetFreeKalman:
+                   modal_threshold: float = 0.05, fast_state_noise_ratio: float | None = None,
+                   switch_nis: float = 2.5, switch_hold: int = 5) -> OffsetFreeKalman:
     """`OffsetFreeKalman` on the reduced model's `discrete_period_model` with this
     project's default covariances (docs/design.md section 7):
 
@@ -553,7 +598,10 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
       displacement at the observed DOFs has RMS state_noise_ratio·σ;
     - disturbance: a random walk on every observed point, std
       disturbance_noise_ratio·σ per period;
-    - gain on the modes with |λ| ≥ modal_threshold (see `OffsetFreeKalman`).
+    - gain on the modes with |λ| ≥ modal_threshold (see `OffsetFreeKalman`);
+    - ``fast_state_noise_ratio`` (None: one gain): a second gain from the same model with that
+      state_noise_ratio, used while ‖ν‖²/tr(R) > ``switch_nis`` and ``switch_hold`` steps
+      after (`OffsetFreeKalman.with_fast_gain`).
 
     M, C, K (n, n), D (n, m) the reduced model; obs_local (r,) observed DOFs;
     ts [s]; substeps, alpha, delta: the plant's integrator.
@@ -565,7 +613,9 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
     except PredictionError as exc:
         raise EstimatorError(str(exc)) from exc
     for name, val in (("sigma", sigma), ("state_noise_ratio", state_noise_ratio),
-                      ("disturbance_noise_ratio", disturbance_noise_ratio)):
+                      ("disturbance_noise_ratio", disturbance_noise_ratio),
+                      *((("fast_state_noise_ratio", fast_state_noise_ratio),)
+                        if fast_state_noise_ratio is not None else ())):
         if isinstance(val, bool) or not isinstance(val, numbers.Real) or not (math.isfinite(val) and val > 0):
             raise EstimatorError(f"{name} must be finite and > 0, got {val!r}")
     r, m = obs.size, D.shape[1]
@@ -583,12 +633,17 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
     out_var = float(np.mean(np.sum((Cy @ G) ** 2, axis=1)))  # mean_i (Cy G Gᵀ Cyᵀ)_ii
     if not out_var > 0.0:
         raise EstimatorError("a random load does not move the observed DOFs (check obs_local and M, K)")
-    s2 = (state_noise_ratio * sigma) ** 2 / out_var
-    Q = np.zeros((2 * n + r, 2 * n + r))
-    Q[: 2 * n, : 2 * n] = s2 * (G @ G.T)
-    Q[2 * n :, 2 * n :] = (disturbance_noise_ratio * sigma) ** 2 * np.eye(r)
-    return OffsetFreeKalman(pm.A, pm.B, Cy, Q, sigma**2 * np.eye(r), B_prev=pm.B_prev,
-                            modal_threshold=modal_threshold)
+    def kalman(ratio):
+        Q = np.zeros((2 * n + r, 2 * n + r))
+        Q[: 2 * n, : 2 * n] = (ratio * sigma) ** 2 / out_var * (G @ G.T)
+        Q[2 * n :, 2 * n :] = (disturbance_noise_ratio * sigma) ** 2 * np.eye(r)
+        return OffsetFreeKalman(pm.A, pm.B, Cy, Q, sigma**2 * np.eye(r), B_prev=pm.B_prev,
+                                modal_threshold=modal_threshold)
+
+    kf = kalman(state_noise_ratio)
+    if fast_state_noise_ratio is None:
+        return kf
+    return kf.with_fast_gain(kalman(fast_state_noise_ratio).gain, switch_nis, switch_hold)
 
 
 # --------------------------------------------------------------------------- truth

@@ -87,6 +87,12 @@ class Observer:
     def commit(self, prior, nu: np.ndarray) -> None:
         self.estimator.commit(prior, nu)
 
+    def uses_fast_gain(self, nu: np.ndarray) -> bool:
+        """Whether the update with ν uses the estimator's second, fast gain
+        (`OffsetFreeKalman.with_fast_gain`; False for an estimator without one)."""
+        fast = getattr(self.estimator, "uses_fast_gain", None)
+        return bool(fast is not None and fast(nu))
+
     @property
     def gain(self) -> np.ndarray:
         """The filter's gain L (2nr + r_i, r_i) (`innovation_form` estimators)."""
@@ -354,6 +360,11 @@ class AgentNode:
             ahead = self._anticipate(u, meas.k)
         prior, anticipated = ahead
         nu = self.observer.innovation(prior, meas)
+        if self.observer.uses_fast_gain(nu):  # the anticipated terms are the slow gain's:
+            self.observer.commit(prior, nu)   # the update now, the linear term at it
+            e = self.observer.estimator.estimate
+            self.mpc.set_state(e.z, self.observer.cost_disturbance(e.d, meas.k))
+            return
         self.mpc.set_innovation(anticipated, nu)
         self._uncommitted = (prior, nu)       # the filter's own update waits (off the path)
 

@@ -334,6 +334,15 @@ class RunConfig:
         "response to its random load, as a multiple of σ (larger: an impulse's ringing is "
         "taken up faster, the DIC noise passes more into the commands; docs/model.md, 'The "
         "plant is not the model')", kind="float", gt=0.0, roles=("agent",), metavar="R")
+    kalman_fast: float | None = option(
+        None, "a second Kalman gain, of state-model share R (as --kalman-state), used while the "
+        "innovation's mean square per point exceeds --kalman-switch σ² and for 5 steps after: "
+        "an impulse taken up fast, little DIC noise passed otherwise (docs/model.md; default: "
+        "one gain)", kind="float", optional=True, gt=0.0, roles=("agent",), metavar="R")
+    kalman_switch: float = option(
+        2.5, "with --kalman-fast: the innovation's mean square per observation point, in units "
+        "of σ², above which the fast gain is used (white DIC noise: 1)", kind="float", gt=0.0,
+        roles=("agent",), metavar="X")
     plant_integrator: str = option("dissipative", "the plant's Newmark rule",
                                    choices=tuple(NEWMARK_SETTINGS), roles=("plant", "agent"))
     plant_substeps: int = option(DEFAULT_SUBSTEPS, "plant integration steps per Ts", lo=1,

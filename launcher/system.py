@@ -125,6 +125,8 @@ class System:
                                                max(self.cfg.noise, 1e-7),
                                                plant_rule.alpha, plant_rule.delta,
                                                state_noise_ratio=self.cfg.kalman_state,
+                                               fast_state_noise_ratio=self.cfg.kalman_fast,
+                                               switch_nis=self.cfg.kalman_switch,
                                                disturbance_noise_ratio=self.cfg.kalman_disturbance)
             if self.cache_dir is not None:
                 self._store_cached(self._cache_file("kalman", rm), self._shared[key])
@@ -152,6 +154,7 @@ class System:
             h.update(a.tobytes())
         h.update(repr((kind, self.cfg.plant_integrator, self.cfg.plant_substeps, self.cfg.noise,
                        self.cfg.kalman_disturbance, self.cfg.kalman_state,
+                       self.cfg.kalman_fast, self.cfg.kalman_switch,
                        self.settings)).encode())
         return CacheEntry(Path(self.cache_dir), kind, h.hexdigest())
 

@@ -426,3 +426,41 @@ def test_truth_estimator_restricts_to_retained():
         est.update(np.zeros(2), true_state=np.zeros(5))
     with pytest.raises(EstimatorError, match="retained"):
         TruthEstimator(np.array([0, 10]), n_full, 2)
+
+
+def test_two_gains_switch_on_an_innovation_outside_the_noise_and_back(small):
+    """`with_fast_gain`: an innovation inside the noise band is the one-gain filter's update;
+    one with ‖ν‖²/tr(R) above the threshold uses L_f for it and the hold − 1 steps after, then
+    L again; commit and update choose alike."""
+    M, C, K, D, obs = small
+    sigma = 1e-5
+    slow = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.01)
+    two = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.01,
+                         fast_state_noise_ratio=0.3, switch_nis=2.5, switch_hold=3)
+    fast = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.3)
+    np.testing.assert_array_equal(two.gain, slow.gain)
+    np.testing.assert_array_equal(two.fast_gain, fast.gain)
+    assert not np.allclose(two.fast_gain, two.gain)
+    r = obs.size
+    quiet = np.full(r, sigma)                          # ‖ν‖²/tr(R) = 1
+    shock = np.full(r, 3.0 * sigma)                    # = 9 > 2.5
+    assert not two.uses_fast_gain(quiet) and two.uses_fast_gain(shock)
+    used = []
+    for nu in (quiet, shock, quiet, quiet, quiet, quiet):
+        used.append(two.uses_fast_gain(nu))
+        before = two.snapshot()
+        prior = two.prior(None)
+        two.commit(prior, nu)
+        L = two.fast_gain if used[-1] else two.gain
+        np.testing.assert_allclose(two.snapshot()[:L.shape[0]] - before[:L.shape[0]], L @ nu,
+                                   rtol=1e-12, atol=1e-30)
+    assert used == [False, True, True, True, False, False]        # hold 3: this step and 2
+    # update() (the predict/update path) switches the same way
+    one = two.fresh()
+    assert not one.uses_fast_gain(quiet)
+    one.update(one.Cy @ one.state + one.disturbance + shock)
+    assert one.uses_fast_gain(quiet)
+    with pytest.raises(EstimatorError, match="switch_hold"):
+        slow.fresh().with_fast_gain(fast.gain, 2.5, 0)
+    with pytest.raises(EstimatorError, match="fast_gain"):
+        slow.fresh().with_fast_gain(fast.gain[:, :-1], 2.5, 3)

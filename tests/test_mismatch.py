@@ -163,6 +163,14 @@ def test_the_state_models_ratio_reaches_the_filter(model):
                           model).make_observer(1).gain for r in (0.1, 0.3)]
     nz = gains[0].shape[0] - gains[0].shape[1]
     assert np.linalg.norm(gains[1][:nz]) > 1.5 * np.linalg.norm(gains[0][:nz])
+    kf = build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=0.1,
+                                kalman_fast=0.3, kalman_switch=3.0),
+                      model).make_observer(1).estimator
+    np.testing.assert_array_equal(kf.gain, gains[0])
+    np.testing.assert_array_equal(kf.fast_gain, gains[1])
+    assert (kf.switch_nis, kf.switch_hold) == (3.0, 5)
+    assert build_system(RunConfig(transport="inproc", controller="cmpc"),
+                        model).make_observer(1).estimator.fast_gain is None
 
 
 @pytest.mark.slow
@@ -232,3 +240,24 @@ def test_plant_divisions_are_checked_and_reach_the_plant_only(model, tmp_path):
     nominal = build_system(dataclasses.replace(cfg, plant_divisions=None), model).reduced[1]
     np.testing.assert_array_equal(rm.K, nominal.K)
     np.testing.assert_array_equal(rm.D, nominal.D)
+
+
+@pytest.mark.slow
+def test_two_gains_meet_the_impulse_and_the_drift_goals(model):
+    """``--kalman-state 0.01 --kalman-fast 0.3``: back within 5 % of the limit ≤ 10 steps after
+    the impulse, and under the thermal drift every step after the first second within 2 % of
+    the instantaneous static limit (seed 0), which one gain cannot do (docs/model.md)."""
+    from launcher.experiments.robustness import thermal_limits
+    from launcher.run import execute
+    from launcher.summary import recovery_steps
+    from plant.statics import bounded_least_squares
+
+    two = dict(transport="inproc", kalman_state=0.01, kalman_fast=0.3)
+    _, _, traj = execute(RunConfig(steps=70, impulse_at=40, impulse=2e-3, **two), model=model)
+    limit = bounded_least_squares(model).residual_rms_m
+    assert recovery_steps(np.asarray(traj["rms_m"]), limit, 40, 0.05) <= 10
+    cfg = RunConfig(steps=150, thermal_rms=20e-6, thermal_period=2.0, **two)
+    _, _, traj = execute(cfg, model=model)
+    t, rms = np.asarray(traj["t"]), np.asarray(traj["rms_m"])
+    late = t > 1.0
+    assert np.all(rms[late] <= 1.02 * thermal_limits(model, cfg, t)[late])
