@@ -255,11 +255,13 @@ def findings(rows) -> list:
                        "a lag behind the drift (seed 0, 200 steps: without noise the worst step "
                        "is +0.53 %; the nominal plant alone has its worst step +2.65 % above its limit). A "
                        "smaller `--kalman-state` passes less noise (0.03: +2.00 %) and slows an "
-                       "impulse's recovery (16 steps): docs/model.md, 'What limits the impulse "
-                       "and the drift goals'.")
+                       "impulse's recovery (16 steps); two gains (`--kalman-state 0.01 "
+                       "--kalman-fast 0.3`) meet both goals: +1.79 % here, 6 steps after the "
+                       "impulse (docs/model.md, 'What limits the impulse and the drift goals').")
         if "impulse" in r["case"] and isinstance(r.get("recovery_steps"), int):
             out.append(f"{r['case']}: the recovery is the estimator's, not the actuators': with "
                        "the plant's exact state (`--estimator truth`) the same DMPC, and the "
-                       "CMPC, are back in 6 steps (seed 0, 200 steps); `--kalman-state 0.3` gives 6 too, at the "
-                       "price of more DIC noise in the commands (docs/model.md).")
+                       "CMPC, are back in 6 steps (seed 0, 200 steps); `--kalman-state 0.3` "
+                       "gives 6 too, at the price of more DIC noise in the commands, and two "
+                       "gains keep both (`--kalman-fast`, docs/model.md).")
     return out
