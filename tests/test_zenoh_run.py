@@ -47,15 +47,19 @@ def test_zenoh_run_equals_inproc_run(tmp_path, scenario, steps):
     assert iters(rec) == iters(r_in)
     assert s_z["rejected_messages_total"] == 0
     assert s_z["absent_agent_steps"] == {}              # every agent took part in every step
-    # the loop's latency (measurement published → command at the plant) holds the step
-    assert s_z["command_latency_ms"]["median"] >= s_z["step_time_ms"]["median"] > 0
+    # the loop's latency (measurement published → command at the plant) holds the step (the
+    # two are read on different processes' clocks: 1 ms of slack)
+    assert s_z["command_latency_ms"]["median"] >= s_z["step_time_ms"]["median"] - 1.0
+    assert s_z["step_time_ms"]["median"] > 0
     assert (tmp_path / "logs" / "plant.log").exists()
     assert len(list((tmp_path / "logs").glob("agent-*.log"))) == 6
-    # the start-up, from the launcher's process start: each phase in order, then step 0
+    # the start-up, from the launcher's process start: each phase in order, the processes
+    # started before step 0 (the launcher may see the last agent's token after the coordinator,
+    # which starts the run, has seen it: "agents joined" is not ordered against step 0)
     st = s_z["startup"]
     phases = [st["phases_s"][p] for p in ("building the FE model", "offline matrices for 6 agents",
                                           "starting the processes", "agents joined 6 of 6")]
-    assert phases == sorted(phases) and 0 < phases[0] and phases[-1] <= st["first_step_s"]
+    assert phases == sorted(phases) and 0 < phases[0] and phases[2] <= st["first_step_s"]
     # a clean run: no failure anywhere (the end of the run is not an agent's death)
     assert not s_z["failed_agents"] and not s_z["lost_roles"] and not s_z["coordinator_lost"]
     assert {r["event"] for r in rec if r.get("kind") == "event"} <= {"agent-alive"}
