@@ -20,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -210,14 +211,15 @@ def _run_zenoh(cfg, run_dir, bus: ProcessOptions, model, progress, on_item, time
     try:
         _write_run_dir(cfg, run_dir)
         server = role_server.take()           # it imports while the launcher computes
-        offline = _prepare_offline(cfg, run_dir, model, startup.say, server)
+        with startup.ticking():
+            offline = _prepare_offline(cfg, run_dir, model, startup.say, server)
+            _watch_the_bus(session, bus.namespace)
+            _load_role_server(server, run_dir, startup.say)
     except BaseException:
         if server is not None:
             server.release()
         session.close()
         raise
-    _watch_the_bus(session, bus.namespace)
-    _load_role_server(server, run_dir, startup.say)
     startup.say("starting the processes", endpoint=endpoint, keys=keystore)
     children = Children(run_dir / "logs", server)
     argv = functools.partial(_role_argv, run_dir=run_dir, endpoint=endpoint, bus=bus,
@@ -651,6 +653,7 @@ class StartupClock:
         self.phases: dict = {}
         self.last_said = self.t0
         self.first_step_s = None
+        self.last_text = ""
         self.coordinator = self.plant = False
         self._live_unsaid = False
 
@@ -660,7 +663,30 @@ class StartupClock:
     def say(self, text: str, **info) -> None:
         self.phases.setdefault(text.split(" (")[0], round(self._since_start(), 3))
         self.last_said = time.monotonic()
+        self.last_text = text
         self._say(text, **info)
+
+    @contextlib.contextmanager
+    def ticking(self):
+        """While the body computes (the offline matrices: minutes on a first run at 24
+        agents), the phase last said again at least every `HEARTBEAT_S`, with its time so far
+        (a thread; the phase keeps its first time)."""
+        stop = threading.Event()
+
+        def tick():       # (a margin for the poll and for a call that holds the GIL)
+            while not stop.wait(self.HEARTBEAT_S / 10):
+                if time.monotonic() - self.last_said >= 0.6 * self.HEARTBEAT_S:
+                    base = self.last_text.split(" (")[0]
+                    spent = self._since_start() - self.phases.get(base, self._since_start())
+                    self.say(f"{base} (still at it: {spent:.0f} s)")
+
+        thread = threading.Thread(target=tick, name="startup-heartbeat", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
 
     COORDINATOR_LIVE = "the coordinator is live (it saw every agent)"
 

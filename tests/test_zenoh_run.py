@@ -386,6 +386,34 @@ def test_the_startup_says_what_it_waits_for_at_least_every_two_seconds(monkeypat
     assert clock.report()["first_step_s"] >= 6.5
 
 
+def test_a_long_computation_before_the_processes_says_its_phase_again(monkeypatch):
+    """While the offline matrices are computed (`StartupClock.ticking`, a thread) the phase
+    is said again with its time so far whenever `HEARTBEAT_S` passed without a line; the
+    summary keeps the phase's first time, and nothing is said once the body is done."""
+    import threading
+
+    from launcher import zenoh_run
+
+    monkeypatch.setattr(zenoh_run.StartupClock, "HEARTBEAT_S", 0.02)
+    said, enough = [], threading.Event()
+
+    def record(text, **info):
+        said.append(text)
+        if len(said) >= 4:
+            enough.set()
+
+    clock = zenoh_run.StartupClock(record)
+    clock.say("offline matrices for 6 agents")
+    first = clock.phases["offline matrices for 6 agents"]
+    with clock.ticking():
+        assert enough.wait(timeout=30.0)          # the body: a computation that takes long
+    n = len(said)
+    assert all(t.startswith("offline matrices for 6 agents (still at it: ") for t in said[1:])
+    assert clock.phases == {"offline matrices for 6 agents": first}
+    enough.clear()
+    assert not enough.wait(timeout=0.2) and len(said) == n
+
+
 def test_the_coordinator_is_said_live_after_the_last_agent_joined(monkeypatch):
     """The coordinator's token can reach the launcher before the last agent's (cross-key
     order): "the coordinator is live (it saw every agent)" is then said once, after "agents
