@@ -107,6 +107,9 @@ class Observer:
 
 #: Steps after an agent's token appeared mid-run during which the others hand it their estimate.
 HANDOVER_STEPS = 3
+#: Measurements missed in a row after which an agent's filter counts as stale (a stopped
+#: process that goes on): it then takes the others' estimate like a restarted agent.
+AWAY_STEPS = 5
 #: Identical estimates a newcomer waits for (fewer only when the run has fewer other agents).
 HANDOVER_QUORUM = 2
 
@@ -150,7 +153,8 @@ class AgentNode:
         self._hands_over = self._innovation           # an InnovationEstimator: snapshot / load
         self._agents_seen: set = set()   # other agents with a token
         self._hand_steps = 0             # estimates still to publish (one a step)
-        self._needs_estimate = False     # joined after step 0, no estimate taken yet
+        self._needs_estimate = False     # joined after step 0 or went on after a stop
+        self._needs_since = -1           # the measurement that made it need one
         self._offers: dict = {}          # {sender: (k, xi)} while it needs one
         self._last_meas = None           # its last measurement (re-run with a taken estimate)
         self._expected_u = None          # the command its `_ahead` was anticipated for
@@ -326,8 +330,12 @@ class AgentNode:
         if self.steps is not None and meas.k >= self.steps:
             self.k = meas.k                     # the run's end: no step follows it
             return
-        if self.k < 0 and meas.k > 0 and self._hands_over:
-            self._needs_estimate = True         # (re)joined a running loop: take the others'
+        if self._hands_over and (self.k < 0 < meas.k or meas.k > self.k + AWAY_STEPS):
+            # (re)joined a running loop, or went on after a stop (SIGSTOP, a frozen host):
+            # its filter is stale, take the others' (they hand it over once its token is back)
+            self._needs_estimate, self._needs_since = True, meas.k
+        elif self._needs_estimate and meas.k > self._needs_since + 3 * HANDOVER_STEPS:
+            self._needs_estimate = False        # nobody handed one over: its own goes on
         try:
             if self._innovation:
                 self._measure(meas)

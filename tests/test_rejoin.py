@@ -122,3 +122,31 @@ def test_a_newcomer_takes_an_estimate_two_agents_sent_and_keeps_an_answered_step
     assert not node._needs_estimate and node.estimates_taken == 1
     assert np.array_equal(node.mpc._f, f_before) == answered_first
     assert node._uncommitted is not None                  # step 5's update from the estimate
+
+
+def test_an_agent_that_went_on_after_a_stop_takes_the_others_estimate():
+    """A process stopped (SIGSTOP) and continued: its next measurement is 40 steps after its
+    last, its filter 40 steps stale. More than `AWAY_STEPS` missed measurements make it take
+    the others' estimate like a restarted agent; one missed measurement does not; with no
+    estimate handed over it goes on with its own after 3 `HANDOVER_STEPS`."""
+    from controllers.node import AWAY_STEPS, HANDOVER_STEPS
+    from launcher.config import RunConfig
+    from launcher.system import build_system
+
+    system = build_system(RunConfig(steps=80))
+    node, _ = _newcomer(system)
+    for k in (0, 1, 3):                                  # one measurement missed: not away
+        node.handle(_messages(system, k)[0])
+        assert not node._needs_estimate
+    away = 3 + AWAY_STEPS + 37
+    node.handle(_messages(system, away)[0])
+    assert node._needs_estimate
+    xi = node.observer.estimator.snapshot() + 1e-7
+    node.handle(_estimate(node, 2, away, xi))
+    node.handle(_estimate(node, 3, away, xi))
+    assert not node._needs_estimate and node.estimates_taken == 1
+    node.handle(_messages(system, away + 50)[0])         # again away, and nobody answers
+    for k in range(away + 51, away + 52 + 3 * HANDOVER_STEPS):
+        assert node._needs_estimate
+        node.handle(_messages(system, k)[0])
+    assert not node._needs_estimate and node.estimates_taken == 1

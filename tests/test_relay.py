@@ -74,7 +74,7 @@ def test_in_a_closed_loop_each_agent_hears_one_relay_per_step_and_uses_every_sli
 
 
 def test_a_relay_that_alters_the_slices_moves_no_estimate(monkeypatch):
-    """A coordinator whose relay scales every slice by 1 + 1e-6 from step 4 on: every
+    """A coordinator whose relay moves every row by 1e-6 of the largest from step 4 on: every
     agent refuses every other agent's slice (steps 4..11) and computes it, and the filters
     equal those of an honest run to 1e-9 (the altered rows would have moved them by ~1e-6)."""
     honest = run_inproc_loop(build_system(RunConfig(steps=12)))
@@ -82,7 +82,7 @@ def test_a_relay_that_alters_the_slices_moves_no_estimate(monkeypatch):
 
     def spoil(self, out):
         if out is not None and out.k >= 4:
-            out = out._replace(t=out.t * (1 + 1e-6))
+            out = out._replace(t=out.t + 1e-6 * np.abs(out.t).max())
         send(self, out)
 
     monkeypatch.setattr(CoordinatorNode, "_send_relay", spoil)
