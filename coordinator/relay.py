@@ -2,13 +2,11 @@
 "One filter, S slices").
 
 Each agent publishes its rows of the prior for step k once, when step k − 1 ends (a `Slice`
-message).
-Heard by every other agent, that is S (S − 1) receptions a step, and a reception costs its
-process 0.1–0.3 ms of CPU (the Zenoh binding, the decode, the dispatch) whatever its size: at
-24 agents 552 receptions, more CPU than the agents' numerics. The coordinator, which every
-agent hears anyway, gathers them and sends them on as one `Slices` message: 2 S receptions a
-step, each agent's count independent of S (the coordinator's node sends a relay as one `Slices`
-message).
+message). Heard by every other agent, that is S (S − 1) receptions a step, and a reception
+costs its process 0.1–0.3 ms of CPU (the Zenoh binding, the decode, the dispatch) whatever its
+size: at 24 agents 552 receptions, more CPU than the agents' numerics. The coordinator, which
+every agent hears anyway, gathers them and its node sends them on as one `Slices` message:
+2 S receptions a step, each agent's count independent of S.
 
 Step k's relay goes out when every agent it waits for has sent its slice (the live ones), or
 when measurement k arrives first (what it has; the agents compute the rest). The relay checks
