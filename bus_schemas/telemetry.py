@@ -329,7 +329,8 @@ class AgentEvent(Event):
 
 @_record
 class AgentAlive(AgentEvent):
-    """Its liveliness token (re)appeared: a candidate, asked at the next step."""
+    """Its liveliness token (re)appeared: once the run is under way, probed from the next step
+    (never waited for) and live from the step after its first answer."""
     name = "agent-alive"
     what = "back"
 
@@ -350,7 +351,7 @@ class AgentLate(AgentEvent):
 
 @_record
 class AgentAnswered(AgentEvent):
-    """A suspended agent answered the probe: live again from the next step."""
+    """A suspended or rejoining agent answered the probe: live from the next step."""
     name = "agent-answered"
     what = "answers again"
 

@@ -11,9 +11,13 @@ publishers and may cross on the bus).
 An agent that (re)joins after step 0 takes the others' state estimate (docs/design.md
 section 7): when an agent's token appears mid-run the others publish their filter's state
 (`Estimate`) after each of the next ``HANDOVER_STEPS`` steps, and the newcomer continues from
-the state that ``HANDOVER_QUORUM`` of them sent bit for bit; with the same model and the same
-measurements its filter, and so its cost, is then the others' to the last bit and the
-subspace rule takes its proposals (a cost of its own would make every iteration a Jacobi step).
+the state that ``HANDOVER_QUORUM`` of them sent alike (`estimates_agree`: to rounding, since
+two healthy agents' filters can differ in the last bits once one of them computed a slice the
+other received); with the same model and the same measurements its filter, and so its cost, is
+then the others' and the subspace rule takes its proposals (a cost of its own would make every
+iteration a Jacobi step). Until then it answers no iteration: the coordinator probes a joining
+agent without waiting for it and counts it live from the step after its first answer
+(coordinator/node.py), so its first proposals already share the others' cost.
 
 Where every agent runs the same filter and cost on the same data (``layout`` given: interaction
 ``all``, the cooperative cost) an agent computes only its rows of the prior and of its MPC's
@@ -110,8 +114,27 @@ HANDOVER_STEPS = 3
 #: Measurements missed in a row after which an agent's filter counts as stale (a stopped
 #: process that goes on): it then takes the others' estimate like a restarted agent.
 AWAY_STEPS = 5
-#: Identical estimates a newcomer waits for (fewer only when the run has fewer other agents).
+#: Agreeing estimates a newcomer waits for (fewer only when the run has fewer other agents).
 HANDOVER_QUORUM = 2
+#: Two handed-over estimates agree when every block of the state (x, ẋ, d, u_prev) differs by
+#: at most this fraction of the block's largest value: rounding, not a different filter.
+HANDOVER_RTOL = 1e-9
+
+
+def estimates_agree(a: np.ndarray, b: np.ndarray, blocks: tuple,
+                    rtol: float = HANDOVER_RTOL) -> bool:
+    """Whether two filter states a, b (n,) are the same estimate to rounding: for each block
+    (a slice of the state, one physical quantity: displacements [m], velocities [m/s], the
+    output disturbance [m], voltages [V]) max |a − b| ≤ rtol · max(|a|, |b|) over the block.
+    Healthy agents' filters agree to ~1e-16 of that (rounding: a slice one agent computed and
+    another received); a filter of other data differs by many orders more."""
+    if a.shape != b.shape:
+        return False
+    for blk in blocks:
+        x, y = a[blk], b[blk]
+        if x.size and np.max(np.abs(x - y)) > rtol * max(np.max(np.abs(x)), np.max(np.abs(y))):
+            return False
+    return True
 
 
 class AgentNode:
@@ -155,11 +178,10 @@ class AgentNode:
         self._hand_steps = 0             # estimates still to publish (one a step)
         self._needs_estimate = False     # joined after step 0 or went on after a stop
         self._needs_since = -1           # the measurement that made it need one
-        self._offers: dict = {}          # {sender: (k, xi)} while it needs one
+        self._offers: dict = {}          # {sender: (k, xi)}: the newest estimate of each
         self._last_meas = None           # its last measurement (re-run with a taken estimate)
         self._expected_u = None          # the command its `_ahead` was anticipated for
         self.estimates_taken = 0
-        self._answered = -1              # the last step it sent a proposal in
         # its rows of the shared prior (module docstring; None: it computes the whole prior)
         self.slices = (StateSlices(PriorRows(observer.estimator, mpc), layout, self.id)
                        if layout is not None and self._innovation else None)
@@ -254,7 +276,10 @@ class AgentNode:
             self.bus.publish(self._key_est, msg.encode())
 
     def _on_estimate(self, item: Message) -> None:
-        if not self._needs_estimate or item.key == self._key_est:
+        """An estimate handed over: kept per sender even before this agent knows it needs one
+        (a stopped process sees the others' estimates of the step before its first
+        measurement after the stop), taken once a quorum of its step or the one before agrees."""
+        if item.key == self._key_est or not self._hands_over:
             return
         est = self.rejects.decode(item.payload, self.limits, Estimate, key=item.key)
         if est is None:
@@ -268,37 +293,41 @@ class AgentNode:
                                                    "another model's"), item.key)
             return
         self._offers[est.agent_id] = (est.k, est.xi)
-        self._take_estimate()
+        if self._needs_estimate:
+            self._take_estimate()
+
+    def _state_blocks(self) -> tuple:
+        """The blocks of the filter's state (`estimates_agree`): x, ẋ, d, u_prev."""
+        est = self.observer.estimator
+        nz, r = est.state.size, est.disturbance.size
+        return slice(0, nz // 2), slice(nz // 2, nz), slice(nz, nz + r), slice(nz + r, None)
 
     def _take_estimate(self) -> None:
-        """Continue from the estimate of step k that ``HANDOVER_QUORUM`` others sent bit for
-        bit, if k is its own step (the rest of this step with it) or the one before (its last
-        measurement again, from that estimate)."""
+        """Continue from the estimate of step k that ``HANDOVER_QUORUM`` others sent alike
+        (`estimates_agree`), if k is its own step (the rest of this step with it) or the one
+        before (its last measurement again, from that estimate)."""
         quorum = min(HANDOVER_QUORUM, max(1, (self.limits.n_agents or 2) - 1))
-        groups: dict = {}
-        for k, xi in self._offers.values():
-            groups.setdefault((k, xi.tobytes()), []).append(xi)
-        for (k, _), same in groups.items():
-            if len(same) >= quorum and k in (self.k, self.k - 1) and self.k >= 0:
+        if self.k < 0:
+            return
+        blocks = self._state_blocks()
+        offers = [(k, xi) for _, (k, xi) in sorted(self._offers.items())
+                  if k in (self.k, self.k - 1)]
+        for k, xi in offers:
+            same = [xi2 for k2, xi2 in offers if k2 == k and estimates_agree(xi, xi2, blocks)]
+            if len(same) >= quorum:
                 break
         else:
             return
         estimator = self.observer.estimator
         self._uncommitted = None
-        estimator.load(same[0])
-        # a step it has answered keeps its cost to the end (the coordinator checks that a
-        # gradient moves within a step as G says); only its filter continues from the estimate
-        answered = self._answered == self.k
+        estimator.load(xi)
+        # (it has answered nothing since it needed the estimate: `_flush`)
         if k == self.k - 1:                  # its last measurement, from the taken estimate
             self._ahead = None
-            if answered:
-                prior = self.observer.prior(self._last_meas.u)
-                self._uncommitted = (prior, self.observer.innovation(prior, self._last_meas))
-            else:
-                self._measure(self._last_meas)
+            self._measure(self._last_meas)
         elif self._final[0] == k:            # step k is over: the prior of the next one
             self._ahead = self._anticipate(self._expected_u, k + 1)
-        elif not answered:                   # the rest of step k at the taken estimate
+        else:                                # the rest of step k at the taken estimate
             e = estimator.estimate
             self.mpc.set_state(e.z, self.observer.cost_disturbance(e.d, k))
         self._needs_estimate, self._offers = False, {}
@@ -467,7 +496,10 @@ class AgentNode:
         self._todo = acc
 
     def _flush(self) -> None:
-        """Answer the iteration of ``_todo`` (if it is still this step's) with a proposal."""
+        """Answer the iteration of ``_todo`` (if it is still this step's) with a proposal; not
+        while its filter waits for the others' estimate (kept: answered once it is taken)."""
+        if self._needs_estimate:
+            return
         acc, self._todo = self._todo, None
         if acc is None or acc.k != self.k:
             return
@@ -489,7 +521,6 @@ class AgentNode:
             s = self.mpc.settings
             msg = crafted_proposal(msg, acc.U, self.mpc.own_ids, s.u_min, s.u_max)
         self.bus.publish(self._key_prop, msg.encode())
-        self._answered = acc.k
         self.proposals_sent += 1
 
     def close(self) -> None:

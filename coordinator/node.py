@@ -10,19 +10,24 @@ Every iteration is kept in ``records``; on the bus the step's telemetry is its l
 record and its step record, both published after the command (nothing is encoded or published
 for telemetry between two iterations: the hot path carries only Accepted and Proposal).
 
-Liveliness is a claim, a proposal is proof. A (re)appearing token makes an agent a candidate:
-it is asked and waited for at the next step. A token that disappears mid-step, or a proposal
+Liveliness is a claim, a proposal is proof. A token that disappears mid-step, or a proposal
 missing at the iteration deadline (``deadline_s``; None = wait, as in the deterministic
 in-process run), drops the agent for the rest of the step: its actuators follow the failure
 policy and the others go on. An agent that missed a deadline is also *suspended*: it is no
 longer waited for, only probed (its bit set in the step's first Accepted, so a responsive
 process answers), until a valid proposal of the current or the previous step arrives (live
-again from the next step) or its token reappears (a new process: a candidate). So a hung agent or a stale token
-costs at most one deadline per episode, not one per step; each miss is a WARNING in the log
-and an ``agent-late`` event. With ``adaptive_deadline`` (``--clock sim`` without an explicit
+again from the next step). So a hung agent or a stale token costs at most one deadline per
+episode, not one per step; each miss is a WARNING in the log and an ``agent-late`` event. A
+token that appears once the run is under way (a restarted process, a stopped one whose links
+came back) makes its agent *joining*: probed the same way, never waited for, live from the
+step after its first answer, which it sends only once its filter holds the others' estimate
+(controllers/node.py); so a rejoining process, busy with its links and its backlog, costs the
+others nothing. With ``adaptive_deadline`` (``--clock sim`` without an explicit
 ``--iteration-deadline``) the deadline follows the measured iteration time
 (`_follow_iteration_time`). With ``step_budget_s`` (real time) the iteration also stops once
-the step has used that much time: every iterate is box-feasible, so it can be applied.
+the step has used that much time: every iterate is box-feasible, so it can be applied. At the
+budget an agent is late only when it is missing from the step's first iteration: one that
+answered an earlier iteration of the step has proved itself, the budget cut the next.
 """
 from __future__ import annotations
 
@@ -98,7 +103,9 @@ class CoordinatorNode:
         # suspended (not waited for, only probed) until it answers or its token reappears
         self.suspended: set = set()
         self._late_since: dict = {}              # suspended agent id -> the step it missed
-        self._probe: set = set()                 # suspended agents asked in this step's U^0
+        # a token that appeared mid-run: probed, not waited for, live after its first answer
+        self.joining: set = set()
+        self._probe: set = set()                 # suspended / joining agents asked in U^0
         self.adaptive_deadline = bool(adaptive_deadline) and deadline_s is not None
         self._iteration_s: deque = deque(maxlen=DEADLINE_WINDOW)
         self._late_this_iteration = False
@@ -200,11 +207,14 @@ class CoordinatorNode:
             self._maybe_combine()
 
     def _late_at_budget(self) -> list:
-        """At the step budget, the agents late for it: those still missing from an iteration
-        that the others have answered (the budget is the step's deadline, shorter than the
-        iteration deadline in real time). An iteration nobody has answered yet is the budget's
-        cut, not anyone's lateness."""
-        if not self.received:
+        """At the step budget, the agents late for it: those still missing from the step's
+        first iteration that the others have answered (the budget is the step's deadline,
+        shorter than the iteration deadline in real time). An iteration nobody has answered yet
+        is the budget's cut, not anyone's lateness, and so is a later one: every agent asked in
+        it answered the iteration before (a step that iterates to its budget would otherwise
+        make late whoever answers its last iteration a fraction of a millisecond after the
+        others)."""
+        if not self.received or self.combiner.p > 0:
             return []
         return sorted(self.expected - set(self.received))
 
@@ -241,7 +251,7 @@ class CoordinatorNode:
         if why is not None:
             self.rejects.reject(MessageError("slice-relay", why), item.key)
             return
-        live = (self.tokens - self.suspended - self.failed) & set(self.combiner.agents)
+        live = (self.tokens - self.suspended - self.joining - self.failed) & set(self.combiner.agents)
         self._send_relay(self.relay.take(msg.agent_id, msg.k, msg.t, live))
 
     def _send_relay(self, out) -> None:
@@ -284,13 +294,16 @@ class CoordinatorNode:
         if ev.alive:
             if i not in self.tokens:
                 self.tokens.add(i)
-                self.suspended.discard(i)        # a (re)appearing token: a candidate again
+                self.suspended.discard(i)
                 self._late_since.pop(i, None)
+                if self.k >= 0 and i not in self.failed:
+                    self.joining.add(i)          # mid-run: probed until it answers
                 self._event(AgentAlive, i)
                 self._maybe_ready()
         else:
             self.tokens.discard(i)
             self.suspended.discard(i)
+            self.joining.discard(i)
             self._late_since.pop(i, None)
             if self._run_is_over():
                 # the agents stop at measurement K, which may reach them before it reaches
@@ -336,6 +349,7 @@ class CoordinatorNode:
             kept.pop(i, None)
         self.failed.add(i)
         self.suspended.discard(i)
+        self.joining.discard(i)
         self.refusals[i] = str(why)
         self.combiner.drop_agent(i)
         ev = AgentRefused(agent=int(i), k=int(self.k), in_step=self.in_step, wall_s=time.time(),
@@ -359,9 +373,10 @@ class CoordinatorNode:
         self.t_meas = self._now()
         if self.relay is not None:                 # a slice still missing: relay the rest
             self._send_relay(self.relay.at_measurement(meas.k))
-        live = {i: (i in self.tokens and i not in self.suspended and i not in self.failed)
-                for i in self.combiner.agents}
-        self._probe = (self.tokens & self.suspended) - self.failed   # asked, never waited for
+        live = {i: (i in self.tokens and i not in self.suspended and i not in self.joining
+                    and i not in self.failed) for i in self.combiner.agents}
+        # asked, never waited for
+        self._probe = (self.tokens & (self.suspended | self.joining)) - self.failed
         self.admission.new_step()
         U0 = self.combiner.start_step(meas.k, live, self._following())
         self.expected = {i for i, ok in live.items() if ok}
@@ -386,14 +401,15 @@ class CoordinatorNode:
             return
         if sender in self.failed:
             return                            # refused once: not heard again in this run
-        if sender in self.suspended:
+        if sender in self.suspended or sender in self.joining:
             # it answered this step's probe, or the previous step's (a busy host: with every
             # agent suspended a step ends at once, before any answer can come): live next step
             if self.k - 1 <= prop.k <= self.k:
                 self.suspended.discard(sender)
+                self.joining.discard(sender)
                 self._late_since.pop(sender, None)
                 self._event(AgentAnswered, sender)
-                log.info("agent %d answers again at step %d: live from the next step",
+                log.info("agent %d answers at step %d: live from the next step",
                          sender, self.k)
             return
         if (not self.in_step or prop.k != self.k or prop.p != self.combiner.p + 1

@@ -111,7 +111,8 @@ def test_restarted_agent_rejoins(model):
                     restart=(DrillEvent(2, 6),))
     summary, records, traj = execute(cfg, model)
     steps = [r for r in records if r["kind"] == "step"]
-    assert steps[4]["live"][1] == 0 and steps[7]["live"][1] == 1
+    # its token appears during step 6: probed at 7, where it answers, live from 8
+    assert steps[4]["live"][1] == 0 and steps[7]["live"][1] == 0 and steps[8]["live"][1] == 1
 
 
 def test_an_agent_killed_before_step_0_is_a_failed_agent_in_process(model):

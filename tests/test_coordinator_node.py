@@ -76,11 +76,13 @@ def test_token_at_once_when_every_agent_is_live():
 
 # ------------------------------------------- liveliness is a claim, a proposal is proof
 def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=1.0,
-          hang_from=0, step_budget=None, wrap=None):
+          hang_from=0, step_budget=None, wrap=None, rejoin=None):
     """Plant, coordinator and agents on the in-process bus with a fake clock; agents in
     ``hung`` hold a token but never answer (a SIGSTOPped process, or a stale token) until step
-    ``wake_at`` (from step ``hang_from``). Time advances only when nothing is left to deliver
-    (a wait for a deadline)."""
+    ``wake_at`` (from step ``hang_from``). ``rejoin`` = (i, gone, back, answers): agent i's
+    token goes before step ``gone``, a new process of it declares its token before step
+    ``back`` and answers nothing before step ``answers`` (busy with its links and its
+    backlog). Time advances only when nothing is left to deliver (a wait for a deadline)."""
     from controllers.node import AgentNode
     from plant.node import PlantNode
 
@@ -102,6 +104,21 @@ def _loop(system, clock, steps, hung=(), wake_at=None, adaptive=False, deadline=
     plant.start()
     waited = []
     for _ in range(200000):
+        if rejoin is not None:
+            i, gone, back, answers = rejoin
+            if plant.plant.k >= gone and i in agents and back > plant.plant.k:
+                gone_node = agents.pop(i)
+                gone_node.close()
+                while gone_node.bus.receive(0) is not None:
+                    pass                              # what reached it before it went
+                gone_node.bus.close()
+            if plant.plant.k >= back and i not in agents and i not in silent:
+                node = AgentNode(bus.endpoint(f"agent-{i}-new"), i, system.make_mpc(i),
+                                 system.make_observer(i), limits)
+                node.start()
+                silent[i] = node
+            if plant.plant.k >= answers and i in silent:
+                agents[i] = silent.pop(i)
         if hang_from and plant.plant.k >= hang_from:
             silent.update({i: agents.pop(i) for i in hung if i in agents})
         if wake_at is not None and plant.plant.k >= wake_at:
@@ -151,7 +168,30 @@ def test_a_suspended_agent_that_answers_again_is_live_from_the_next_step():
     assert [e["agent"] for e in coord.events if e["event"] == "agent-late"] == [3]
 
 
-def test_a_reappearing_token_makes_a_candidate_again():
+def test_a_token_that_reappears_mid_run_is_probed_and_never_waited_for():
+    """Real time: agent 4's token goes before step 3 and a new process of it declares one before
+    step 6 but answers nothing before step 9 (busy reconnecting, draining its backlog, waiting
+    for the others' estimate). Every step still combines the healthy agents' proposals at once
+    (before: the reappearing token was waited for at the next step, which then ended on its
+    budget without an iteration, the agent late); from its first answer it is live at the
+    next step."""
+    system = build_system(RunConfig(steps=14, estimator="truth", noise=0.0))
+    coord, plant, waited = _loop(system, FakeClock(), 14, deadline=0.01, step_budget=0.01,
+                                 rejoin=(4, 3, 6, 9))
+    assert plant.finished and not waited                      # no budget or deadline ran out
+    assert not [e for e in coord.events if e["event"] == "agent-late"]
+    steps = {r["k"]: r for r in coord.records if r["kind"] == "step"}
+    assert all(steps[k]["iterations"] >= 1 for k in range(14))
+    answered = [e["k"] for e in coord.events if e["event"] == "agent-answered"]
+    assert len(answered) == 1 and answered[0] >= 9
+    assert all(steps[k]["live"][3] == 0 for k in range(4, answered[0] + 1))
+    assert all(steps[k]["live"] == [1] * 6 for k in range(answered[0] + 1, 14))
+    its = {(r["k"], r["p"]): r for r in coord.records if r["kind"] == "iteration"}
+    healthy = {"1", "2", "3", "5", "6"}
+    assert all(set(its[(k, 1)]["cost"]) == healthy for k in range(4, answered[0] + 1))
+
+
+def test_a_token_back_before_the_run_started_is_live_at_step_0():
     system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0))
     node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(),
                            system.limits(), deadline_s=1.0)
@@ -159,10 +199,9 @@ def test_a_reappearing_token_makes_a_candidate_again():
 
     key = keys.alive(keys.DEFAULT_NAMESPACE, keys.ROLE_AGENT, 4)
     node.handle(LivelinessEvent(key, True))
-    node.suspended.add(4)                                      # it missed a deadline
     node.handle(LivelinessEvent(key, False))
-    node.handle(LivelinessEvent(key, True))                    # a new process: a candidate
-    assert 4 in node.tokens and 4 not in node.suspended
+    node.handle(LivelinessEvent(key, True))                    # before step 0: at start-up
+    assert 4 in node.tokens and 4 not in node.joining and 4 not in node.suspended
 
 
 def test_the_sim_deadline_follows_the_measured_iteration_time():
@@ -277,6 +316,45 @@ def test_an_iteration_nobody_answered_at_the_budget_marks_nobody_late():
     node.tick(clock())
     assert not node.in_step and not node.suspended
     assert not [e for e in node.events if e["event"] == "agent-late"]
+
+
+def test_the_budget_cutting_a_later_iteration_marks_nobody_late():
+    """A step that iterates to its budget: when the budget falls between the answers of its
+    second iteration, the agents whose answer was still on its way answered the first one, so
+    none of them is late (before: the two whose answers were a fraction of a millisecond
+    behind the others' were dropped and suspended as late)."""
+    from bus_schemas.messages import Measurement, Proposal
+    from bus_schemas.transport import LivelinessEvent, Message
+
+    system = build_system(RunConfig(steps=4, estimator="truth", noise=0.0, combine="jacobi"))
+    limits = system.limits()
+    clock = FakeClock()
+    node = CoordinatorNode(InProcBus().endpoint("coordinator"), system.make_combiner(), limits,
+                           now=clock, deadline_s=0.01, step_budget_s=0.01)
+    node.start()
+    ns = keys.DEFAULT_NAMESPACE
+    for i in system.agent_ids:
+        node.handle(LivelinessEvent(keys.alive(ns, keys.ROLE_AGENT, i), True))
+    m = Measurement(0, 0.0, np.zeros(limits.n_obs), np.zeros(limits.n_inputs), None)
+    node.handle(Message(keys.measurement(ns), m.encode()))
+
+    def answer(i, p):
+        U = np.full((limits.agent_inputs(i), limits.n_moves), 10.0 * p)
+        prop = Proposal(agent_id=i, k=0, p=p, U=U, cost=1.0, status="SOLVED",
+                        solver_iterations=1, solve_time_s=1e-4)
+        node.handle(Message(keys.proposal(ns, i), prop.encode()))
+
+    for i in system.agent_ids:
+        answer(i, 1)
+    assert node.in_step and node.combiner.p == 1           # not converged: iteration 2 asked
+    for i in system.agent_ids[:4]:
+        answer(i, 2)
+    clock.t = 0.011                                        # the budget, two answers missing
+    node.tick(clock())
+    assert not node.in_step and not node.suspended
+    assert not [e for e in node.events if e["event"] == "agent-late"]
+    step = [r for r in node.records if r["kind"] == "step"][-1]
+    assert step["iterations"] == 1 and step["late"] == []
 
 
 def test_a_flood_of_copies_of_a_proposal_costs_one_decode_per_batch():

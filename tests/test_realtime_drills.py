@@ -96,6 +96,31 @@ def test_an_agent_stopped_for_3_s_is_late_once_then_suspended_and_the_others_go_
     assert end and back >= min(0.8, others - 0.2), (back, others)
 
 
+def test_an_agent_back_from_a_stop_is_probed_and_rejoins_with_the_others_cost(runs):
+    """Agent 5's token, gone with its lease during the stop, comes back after the resume: the
+    coordinator probes it without waiting for it (no step of its return waits on a process
+    that is relinking and draining its backlog, so it is never late there), and it answers
+    only once it holds the others' estimate, so from then on no iteration is a Jacobi step
+    because of it (before: waited for at once, late if its answer was slow, else live with its
+    stale filter: 2 to 60 Jacobi steps and healthy agents late at the budget)."""
+    s, records, _, events = runs["hang"]
+    hung = {h["id"]: h for h in s["hung_agents"]}
+    back = [e["k"] for e in events if e["event"] == "agent-alive" and e["agent"] == 5
+            and e["k"] >= hung[5]["step"]]
+    answered = [e["k"] for e in events if e["event"] == "agent-answered" and e["agent"] == 5
+                and back and e["k"] >= back[0]]
+    assert back and answered, (back, answered)
+    late = [e["k"] for e in events if e["event"] == "agent-late" and e["agent"] == 5
+            and back[0] <= e["k"] <= answered[0]]
+    assert not late, (back, late, answered)           # never waited for, so never late
+    steps = _steps(records)
+    assert all(steps[k]["live"][4] == 0 for k in range(back[0], answered[0] + 1) if k in steps)
+    fallbacks = {r["k"]: r.get("fallbacks", 0) for r in records if r["kind"] == "iteration"}
+    after = [k for k in sorted(fallbacks) if k > answered[0]]
+    assert after and fallbacks[after[-1]] == fallbacks[after[0]], (answered, fallbacks[after[0]],
+                                                                    fallbacks[after[-1]])
+
+
 def test_a_hung_agent_in_real_time_costs_no_more_than_a_killed_one(runs):
     s, _, traj, _ = runs["hang"]
     ref, _, ref_traj, _ = runs["kill"]

@@ -92,13 +92,15 @@ def _estimate(node, sender, k, xi):
     return Message(key, Estimate(agent_id=sender, k=k, xi=xi).encode())
 
 
-@pytest.mark.parametrize("answered_first", [False, True])
-def test_a_newcomer_takes_an_estimate_two_agents_sent_and_keeps_an_answered_steps_cost(
-        answered_first):
-    """Its first measurement is step 5: it waits for estimates; one agent's alone is not
-    taken, two identical ones are. The estimate of step 4 comes after measurement 5: its
-    filter takes it either way, its cost of step 5 changes only if it has not yet answered
-    in step 5 (the coordinator checks that a gradient moves within a step as G says)."""
+@pytest.mark.parametrize("asked_first", [False, True])
+def test_a_newcomer_answers_only_once_it_holds_an_estimate_two_agents_sent_alike(asked_first):
+    """Its first measurement is step 5: it waits for estimates and answers no iteration until
+    it has one (its cost would differ from everyone's and make every iteration a Jacobi
+    step). One agent's word is not enough, nor two that differ by more than rounding; two that
+    agree to rounding (one unit in the last place: healthy filters differ so once one agent
+    computed a slice another received) are taken. The estimate of step 4 comes after
+    measurement 5: its filter takes it and measurement 5 again, and the iteration it was asked
+    meanwhile is answered then."""
     import numpy as np
 
     from launcher.config import RunConfig
@@ -109,19 +111,40 @@ def test_a_newcomer_takes_an_estimate_two_agents_sent_and_keeps_an_answered_step
     meas, acc = _messages(system, 5)
     node.handle(meas)
     assert node._needs_estimate
-    if answered_first:
+    if asked_first:
         node.handle(acc)
-        assert coord.receive(0) is not None
-    f_before = node.mpc._f.copy()
+    assert coord.receive(0) is None                       # no answer from a stale filter
     xi = node.observer.estimator.snapshot() + 1e-7
     node.handle(_estimate(node, 2, 4, xi))
     assert node._needs_estimate                           # one agent's word is not enough
-    node.handle(_estimate(node, 3, 4, xi + 1e-9))
+    node.handle(_estimate(node, 3, 4, xi * (1 + 1e-6)))
     assert node._needs_estimate                           # nor two that differ
-    node.handle(_estimate(node, 4, 4, xi))
+    node.handle(_estimate(node, 4, 4, np.nextafter(xi, np.inf)))
     assert not node._needs_estimate and node.estimates_taken == 1
-    assert np.array_equal(node.mpc._f, f_before) == answered_first
     assert node._uncommitted is not None                  # step 5's update from the estimate
+    if not asked_first:
+        node.handle(acc)
+    assert coord.receive(0) is not None                   # answered, at the taken estimate
+
+
+def test_an_estimate_that_came_before_the_measurement_after_a_stop_is_taken_at_once():
+    """A stopped process that goes on gets the others' estimates of step K − 1 (handed over
+    when its token came back) before its measurement K, the first that shows it was away: it
+    takes them at K instead of waiting for the next hand-over."""
+    from controllers.node import AWAY_STEPS
+    from launcher.config import RunConfig
+    from launcher.system import build_system
+
+    system = build_system(RunConfig(steps=80))
+    node, _ = _newcomer(system)
+    node.handle(_messages(system, 0)[0])
+    back = 1 + AWAY_STEPS + 30
+    xi = node.observer.estimator.snapshot() + 1e-7
+    node.handle(_estimate(node, 2, back - 1, xi))
+    node.handle(_estimate(node, 3, back - 1, xi))
+    assert not node._needs_estimate and node.estimates_taken == 0
+    node.handle(_messages(system, back)[0])
+    assert not node._needs_estimate and node.estimates_taken == 1
 
 
 def test_an_agent_that_went_on_after_a_stop_takes_the_others_estimate():
