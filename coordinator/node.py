@@ -26,8 +26,9 @@ others nothing. With ``adaptive_deadline`` (``--clock sim`` without an explicit
 ``--iteration-deadline``) the deadline follows the measured iteration time
 (`_follow_iteration_time`). With ``step_budget_s`` (real time) the iteration also stops once
 the step has used that much time: every iterate is box-feasible, so it can be applied. At the
-budget an agent is late only when it is missing from the step's first iteration: one that
-answered an earlier iteration of the step has proved itself, the budget cut the next.
+budget an agent is late only when it is missing from the step's first iteration (one that
+answered an earlier iteration of the step has proved itself, the budget cut the next), and the
+answers to that iteration in hand are combined once before the command goes.
 """
 from __future__ import annotations
 
@@ -197,9 +198,13 @@ class CoordinatorNode:
             self._maybe_ready()
         if (self.in_step and self.step_budget_s is not None
                 and now - self.t_meas > self.step_budget_s):
-            for i in self._late_at_budget():
+            late = self._late_at_budget()
+            for i in late:
                 self._drop(i, "late")
-            self._finish(converged=False)     # U^p is box-feasible: apply what we have
+            if late:                          # the first iteration's answers in hand: combined
+                self._maybe_combine()         # once, which ends the step (over its budget)
+            if self.in_step:
+                self._finish(converged=False)     # U^p is box-feasible: apply what we have
             return
         if self.in_step and self.deadline_s is not None and now - self.t_iter > self.deadline_s:
             for i in sorted(self.expected - set(self.received)):

@@ -244,7 +244,8 @@ def test_a_hung_agent_late_in_the_run_costs_one_deadline():
 def test_in_real_time_a_hung_agent_is_late_at_the_step_budget_and_costs_one_budget():
     """Real time: the step budget (0.5 Ts) ends the step before the iteration deadline (0.5 Ts
     after the iteration's broadcast) can, so the budget itself marks the agents the others
-    answered without late: one budget without an iteration, then it is only probed."""
+    answered without late and combines the others' answers (before: one step without an
+    iteration); then it is only probed."""
     system = build_system(RunConfig(steps=12, estimator="truth", noise=0.0))
     coord, plant, waited = _loop(system, FakeClock(), 12, hung={2}, deadline=0.01,
                                  step_budget=0.01)
@@ -253,7 +254,9 @@ def test_in_real_time_a_hung_agent_is_late_at_the_step_budget_and_costs_one_budg
     assert late == [(2, 0)]
     assert len(waited) == 1                                 # one budget in all, not 12
     steps = [r for r in coord.records if r["kind"] == "step"]
-    assert [r["iterations"] for r in steps].count(0) == 1 and steps[0]["late"] == [2]
+    assert all(r["iterations"] >= 1 for r in steps) and steps[0]["late"] == [2]
+    first = [r for r in coord.records if r["kind"] == "iteration" and r["k"] == 0][0]
+    assert sorted(first["cost"]) == ["1", "3", "4", "5", "6"]   # the answers in hand
     assert 2 in coord.suspended
 
 
