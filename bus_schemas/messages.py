@@ -57,7 +57,7 @@ from typing import Any, ClassVar, Union
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 8     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
+SCHEMA_VERSION = 9     # 2: Proposal carries grad, gd, cost_accepted (the subspace combination);
 #                        3: and ext, gext (the extended block's direction)
 #                        4: grad without gd, ext without gext (the coordinator forms them),
 #                           ext on the wire as its non-zero rows
@@ -66,6 +66,7 @@ SCHEMA_VERSION = 8     # 2: Proposal carries grad, gd, cost_accepted (the subspa
 #                        7: Proposal's solver iterations under their own name,
 #                           "solver_iterations" (was "pivots")
 #                        8: Slices (the coordinator relays a step's slices as one message)
+#                        9: Estimate.xi ends with the filter's fast-gain steps left
 MAX_STEP = 2**40  # exclusive bound on step numbers k
 MAX_ITERATION = 10_000  # inclusive bound on iteration numbers p
 MAX_AGENTS = 4096  # bound on agent ids when Limits.n_agents is not given
@@ -749,8 +750,9 @@ class Proposal(_MessageBase):
 @dataclass(frozen=True, eq=False)
 class Estimate(_MessageBase):
     """Agent i -> agents: its filter's state after step k's measurement, ``xi`` = (z, d,
-    u_prev) flattened (docs/design.md section 7), for an agent that (re)joined after step 0
-    (with the same model its filter then continues with the same numbers)."""
+    u_prev, h) flattened, h the steps of its fast gain left (docs/design.md section 7), for an
+    agent that (re)joined after step 0 (with the same model its filter then continues with the
+    same numbers and gains)."""
 
     agent_id: int = _field(_AGENT_ID)
     k: int = _field(_STEP)

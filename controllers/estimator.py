@@ -10,7 +10,7 @@ Holds
   leaves no offset; gain from scipy.linalg.solve_discrete_are (`dare_by_doubling`
   where its QZ reordering fails), optionally on
   the slow modes only (see the class);
-- `default_kalman`: the filter with this project's default covariances;
+- `default_kalman`: the filter with this project's default covariances and its two gains;
 - `TruthEstimator`: the exact plant state restricted to the retained DOFs
   (``--estimator truth``, for verification);
 - `Estimator` / `InnovationEstimator`: what the agent (controllers/node.py `Observer`) uses of
@@ -523,16 +523,23 @@ class OffsetFreeKalman:
         return StateEstimate(z=self._z.copy(), d=self._d.copy())
 
     def snapshot(self) -> np.ndarray:
-        """Everything the filter carries between steps, (z, d, u_prev) (nz + r + m,): what
-        an agent hands to one that (re)joined (`load`)."""
-        return np.concatenate([self._z, self._d, self._u_prev])
+        """Everything the filter carries between steps, (z, d, u_prev, h) (nz + r + m + 1,),
+        h the steps of the fast gain left (0 with one gain): what an agent hands to one that
+        (re)joined (`load`)."""
+        return np.concatenate([self._z, self._d, self._u_prev, [float(self._hold)]])
 
     def load(self, state: np.ndarray) -> None:
         """Continue from another filter's `snapshot` (of these very matrices): the same numbers
-        from then on."""
-        nz, r = self._z.size, self._d.size
-        state = self._vector("state", state, nz + r + self._u_prev.size)
-        self._z, self._d, self._u_prev = state[:nz].copy(), state[nz:nz + r].copy(), state[nz + r:].copy()
+        and the same gains from then on. EstimatorError if h is not a whole number of steps
+        below ``switch_hold`` (0 with one gain)."""
+        nz, r, m = self._z.size, self._d.size, self._u_prev.size
+        state = self._vector("state", state, nz + r + m + 1)
+        hold = state[-1]
+        if not (hold == int(hold) and 0 <= hold < max(self.switch_hold, 1)):
+            raise EstimatorError(f"state's fast-gain steps must be a whole number in "
+                                 f"[0, {max(self.switch_hold - 1, 0)}], got {hold!r}")
+        self._z, self._d = state[:nz].copy(), state[nz:nz + r].copy()
+        self._u_prev, self._hold = state[nz + r:nz + r + m].copy(), int(hold)
         self._free = None
 
     @property
@@ -581,10 +588,23 @@ def dare_by_doubling(a, b, q, r, tol: float = 1e-13, max_iter: int = 100) -> np.
     raise RiccatiError(f"doubling for the DARE did not converge in {max_iter} doublings")
 
 
+#: The default filter's two gains (docs/design.md section 7; the run options --kalman-state,
+#: --kalman-fast, --kalman-switch take their defaults from here): a slow gain of state share
+#: 0.01 (little DIC noise passed into the commands) and a fast one of 0.3 (an impulse taken up
+#: in a few steps), the fast one used from an innovation whose mean square per point exceeds
+#: 2.5 σ² and for the 4 steps after. One gain cannot meet the impulse and the drift goals.
+STATE_NOISE_RATIO = 0.01
+FAST_STATE_NOISE_RATIO = 0.3
+SWITCH_NIS = 2.5
+SWITCH_HOLD = 5
+
+
 def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
-                   state_noise_ratio: float = 0.1, disturbance_noise_ratio: float = 0.1,
-                   modal_threshold: float = 0.05, fast_state_noise_ratio: float | None = None,
-                   switch_nis: float = 2.5, switch_hold: int = 5) -> OffsetFreeKalman:
+                   state_noise_ratio: float = STATE_NOISE_RATIO,
+                   disturbance_noise_ratio: float = 0.1, modal_threshold: float = 0.05,
+                   fast_state_noise_ratio: float | None = FAST_STATE_NOISE_RATIO,
+                   switch_nis: float = SWITCH_NIS, switch_hold: int = SWITCH_HOLD
+                   ) -> OffsetFreeKalman:
     """`OffsetFreeKalman` on the reduced model's `discrete_period_model` with this
     project's default covariances (docs/design.md section 7):
 
@@ -601,7 +621,8 @@ def default_kalman(M, C, K, D, obs_local, ts, substeps, sigma, alpha, delta, *,
     - gain on the modes with |λ| ≥ modal_threshold (see `OffsetFreeKalman`);
     - ``fast_state_noise_ratio`` (None: one gain): a second gain from the same model with that
       state_noise_ratio, used while ‖ν‖²/tr(R) > ``switch_nis`` and ``switch_hold`` steps
-      after (`OffsetFreeKalman.with_fast_gain`).
+      after (`OffsetFreeKalman.with_fast_gain`); by default the two gains above
+      (`STATE_NOISE_RATIO`, `FAST_STATE_NOISE_RATIO`).
 
     M, C, K (n, n), D (n, m) the reduced model; obs_local (r,) observed DOFs;
     ts [s]; substeps, alpha, delta: the plant's integrator.

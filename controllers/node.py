@@ -297,10 +297,12 @@ class AgentNode:
             self._take_estimate()
 
     def _state_blocks(self) -> tuple:
-        """The blocks of the filter's state (`estimates_agree`): x, ẋ, d, u_prev."""
+        """The blocks of the filter's state (`estimates_agree`): x, ẋ, d, u_prev and h, the fast
+        gain's steps left (a count: agreeing means equal)."""
         est = self.observer.estimator
-        nz, r = est.state.size, est.disturbance.size
-        return slice(0, nz // 2), slice(nz // 2, nz), slice(nz, nz + r), slice(nz + r, None)
+        nz, r, n = est.state.size, est.disturbance.size, est.snapshot().size
+        return (slice(0, nz // 2), slice(nz // 2, nz), slice(nz, nz + r), slice(nz + r, n - 1),
+                slice(n - 1, n))
 
     def _take_estimate(self) -> None:
         """Continue from the estimate of step k that ``HANDOVER_QUORUM`` others sent alike
@@ -319,8 +321,16 @@ class AgentNode:
         else:
             return
         estimator = self.observer.estimator
+        try:
+            estimator.load(xi)
+        except EstimatorError as e:          # agreed by a quorum and still not a state
+            senders = [j for j, (kj, xj) in self._offers.items()
+                       if kj == k and estimates_agree(xi, xj, blocks)]
+            for j in senders:
+                self.rejects.reject(_HandoverRejection("value", str(e)), keys.estimate(self.ns, j))
+                del self._offers[j]
+            return
         self._uncommitted = None
-        estimator.load(xi)
         # (it has answered nothing since it needed the estimate: `_flush`)
         if k == self.k - 1:                  # its last measurement, from the taken estimate
             self._ahead = None
@@ -415,7 +425,8 @@ class AgentNode:
         input u, published (`Slice`); the rest comes from the others (`_gathered`)."""
         xi = self.observer.estimator.snapshot()
         rows = self.slices.rows
-        z, d, u_prev = xi[:rows.nz], xi[rows.nz:rows.nz + rows.r], xi[rows.nz + rows.r:]
+        z, d = xi[:rows.nz], xi[rows.nz:rows.nz + rows.r]
+        u_prev = xi[rows.nz + rows.r:rows.nz + rows.r + rows.m]
         d_c = self.observer.cost_disturbance(d, k)
         x = rows.x(z, d_c, u_prev, u)
         own = self.slices.own(x)

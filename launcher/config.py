@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from bus_schemas.transport import PROCESS_TRANSPORT, TRANSPORTS
+from controllers.estimator import FAST_STATE_NOISE_RATIO, STATE_NOISE_RATIO, SWITCH_NIS
 from controllers.mpc import (COST_MODES, FREE_MOVES_POINTS, MOVE_MODES, MPCSettings,
                              default_block_periods)
 from controllers.qp import QP_SOLVERS
@@ -208,6 +209,25 @@ def _level_check(value: str):
     return None
 
 
+#: The state share of the one Kalman gain of lower-level or free-exterior models.
+ONE_GAIN_STATE_NOISE_RATIO = 0.1
+
+
+def kalman_defaults(exact: bool) -> dict:
+    """The Kalman options' defaults (docs/design.md section 7) for agents whose models are the
+    top level with the exterior condensed (``exact``: the plant's own model, condensed) or not.
+    Exact: two gains (`controllers.estimator.STATE_NOISE_RATIO`, `FAST_STATE_NOISE_RATIO`; one
+    gain cannot meet both the impulse and the thermal drift goals) and a disturbance walk of
+    1.0 σ (a model error is the plant's, taken up in a few steps). Lower levels or a free
+    exterior: one gain of 0.1 and a walk of 0.1 σ: their own large dynamic model error keeps
+    the innovation above any switch (the fast gain would be used at every step) and a fast
+    disturbance would chase it (docs/model.md, docs/performance.md)."""
+    if exact:
+        return dict(kalman_disturbance=1.0, kalman_state=STATE_NOISE_RATIO,
+                    kalman_fast=FAST_STATE_NOISE_RATIO)
+    return dict(kalman_disturbance=0.1, kalman_state=ONE_GAIN_STATE_NOISE_RATIO, kalman_fast=0.0)
+
+
 #: The longest run: its trajectory is kept in memory (K × (inputs + observations) numbers,
 #: 1.6 GB for the paper case at this K) and sent at the end.
 MAX_STEPS = 1_000_000
@@ -329,19 +349,24 @@ class RunConfig:
         "condensed models, 0.1 with lower levels or a free exterior (their own large dynamic "
         "model error, which a fast disturbance would chase)", kind="float", optional=True,
         gt=0.0, roles=("agent",), metavar="R")
-    kalman_state: float = option(
-        0.1, "the Kalman filter's state model: RMS at the observed points of the one-period "
-        "response to its random load, as a multiple of σ (larger: an impulse's ringing is "
-        "taken up faster, the DIC noise passes more into the commands; docs/model.md, 'The "
-        "plant is not the model')", kind="float", gt=0.0, roles=("agent",), metavar="R")
+    kalman_state: float | None = option(
+        None, "the Kalman filter's state model (its slow gain): RMS at the observed points of "
+        "the one-period response to its random load, as a multiple of σ (larger: an impulse's "
+        "ringing is taken up faster, the DIC noise passes more into the commands; docs/model.md, "
+        f"'The plant is not the model'); default {STATE_NOISE_RATIO:g} with the top-level "
+        f"condensed models, {ONE_GAIN_STATE_NOISE_RATIO:g} with lower levels or a free exterior",
+        kind="float", optional=True, gt=0.0, roles=("agent",), metavar="R")
     kalman_fast: float | None = option(
-        None, "a second Kalman gain, of state-model share R (as --kalman-state), used while the "
-        "innovation's mean square per point exceeds --kalman-switch σ² and for 5 steps after: "
-        "an impulse taken up fast, little DIC noise passed otherwise (docs/model.md; default: "
-        "one gain)", kind="float", optional=True, gt=0.0, roles=("agent",), metavar="R")
+        None, "the second Kalman gain, of state-model share R (as --kalman-state), used while "
+        "the innovation's mean square per point exceeds --kalman-switch σ² and for 4 steps "
+        "after: an impulse taken up fast, little DIC noise passed otherwise (docs/model.md); 0: "
+        f"one gain; default {FAST_STATE_NOISE_RATIO:g} with the top-level condensed models, 0 "
+        "with lower levels or a free exterior (their own model error keeps the innovation "
+        "above the switch)", kind="float", optional=True, lo=0.0, roles=("agent",),
+        metavar="R")
     kalman_switch: float = option(
-        2.5, "with --kalman-fast: the innovation's mean square per observation point, in units "
-        "of σ², above which the fast gain is used (white DIC noise: 1)", kind="float", gt=0.0,
+        SWITCH_NIS, "the innovation's mean square per observation point, in units of σ², above "
+        "which the fast gain is used (white DIC noise: 1)", kind="float", gt=0.0,
         roles=("agent",), metavar="X")
     plant_integrator: str = option("dissipative", "the plant's Newmark rule",
                                    choices=tuple(NEWMARK_SETTINGS), roles=("plant", "agent"))
@@ -430,9 +455,10 @@ class RunConfig:
                               "the periods of each block)")
         if self.noise is None:
             object.__setattr__(self, "noise", scenario_noise(self.scenario))
-        if self.kalman_disturbance is None:
-            exact = self.level == "top" and self.exterior == "condensed"
-            object.__setattr__(self, "kalman_disturbance", 1.0 if exact else 0.1)
+        exact = self.level == "top" and self.exterior == "condensed"
+        for name, value in kalman_defaults(exact).items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         if self.agents is None:
             object.__setattr__(self, "agents", scenario_subsystems(self.scenario))
         elif self.controller == "dmpc":

@@ -125,7 +125,7 @@ class System:
                                                max(self.cfg.noise, 1e-7),
                                                plant_rule.alpha, plant_rule.delta,
                                                state_noise_ratio=self.cfg.kalman_state,
-                                               fast_state_noise_ratio=self.cfg.kalman_fast,
+                                               fast_state_noise_ratio=self.cfg.kalman_fast or None,
                                                switch_nis=self.cfg.kalman_switch,
                                                disturbance_noise_ratio=self.cfg.kalman_disturbance)
             if self.cache_dir is not None:

@@ -396,6 +396,18 @@ def test_default_kalman_filters_dic_noise(small):
     assert rms_err < 0.5 * sigma
 
 
+def test_default_kalman_is_the_two_gain_filter(small):
+    """`default_kalman`'s defaults: the slow gain of state share 0.01 and the fast one of 0.3,
+    switched at 2.5 σ² for 5 steps (the run's defaults, launcher/config.py)."""
+    M, C, K, D, obs = small
+    kw = (M, C, K, D, obs, TS, 5, 1e-5, *DISSIPATIVE)
+    kf = default_kalman(*kw)
+    for ratio, gain in ((0.01, kf.gain), (0.3, kf.fast_gain)):
+        np.testing.assert_array_equal(
+            gain, default_kalman(*kw, state_noise_ratio=ratio, fast_state_noise_ratio=None).gain)
+    assert (kf.switch_nis, kf.switch_hold) == (2.5, 5)
+
+
 def test_default_kalman_validates(small):
     M, C, K, D, obs = small
     with pytest.raises(EstimatorError, match="sigma"):
@@ -434,10 +446,13 @@ def test_two_gains_switch_on_an_innovation_outside_the_noise_and_back(small):
     L again; commit and update choose alike."""
     M, C, K, D, obs = small
     sigma = 1e-5
-    slow = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.01)
+    slow = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.01,
+                          fast_state_noise_ratio=None)
     two = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.01,
                          fast_state_noise_ratio=0.3, switch_nis=2.5, switch_hold=3)
-    fast = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.3)
+    fast = default_kalman(M, C, K, D, obs, TS, 5, sigma, *DISSIPATIVE, state_noise_ratio=0.3,
+                          fast_state_noise_ratio=None)
+    assert slow.fast_gain is None and fast.fast_gain is None
     np.testing.assert_array_equal(two.gain, slow.gain)
     np.testing.assert_array_equal(two.fast_gain, fast.gain)
     assert not np.allclose(two.fast_gain, two.gain)
@@ -460,6 +475,21 @@ def test_two_gains_switch_on_an_innovation_outside_the_noise_and_back(small):
     assert not one.uses_fast_gain(quiet)
     one.update(one.Cy @ one.state + one.disturbance + shock)
     assert one.uses_fast_gain(quiet)
+    # the steps of L_f left travel with the state: a filter that loads the snapshot taken in a
+    # hold switches as the one it came from (a rejoining agent's cost stays the others')
+    src = two.fresh()
+    src.commit(src.prior(None), shock)
+    snap = src.snapshot()
+    assert snap.shape == (src.n_state + r + src.n_inputs + 1,) and snap[-1] == 2
+    dst = two.fresh()
+    assert not dst.uses_fast_gain(quiet)
+    dst.load(snap)
+    assert dst.uses_fast_gain(quiet) and np.array_equal(dst.snapshot(), snap)
+    for bad in (0.5, 3.0, -1.0):                       # hold 3: 0, 1 or 2 steps left
+        with pytest.raises(EstimatorError, match="fast-gain steps"):
+            two.fresh().load(np.r_[snap[:-1], bad])
+    with pytest.raises(EstimatorError, match="fast-gain steps"):
+        slow.fresh().load(np.r_[slow.snapshot()[:-1], 1.0])   # one gain: h = 0 only
     with pytest.raises(EstimatorError, match="switch_hold"):
         slow.fresh().with_fast_gain(fast.gain, 2.5, 0)
     with pytest.raises(EstimatorError, match="fast_gain"):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from launcher.config import ConfigError, RunConfig
+from launcher.summary import settling_step
 from plant.mismatch import (STANDARD_MISMATCHES, PlantDisturbance, PlantMismatch,
                             impulse_velocity, initial_state, lag_factor, perturbed_model,
                             thermal_shape)
@@ -142,13 +143,52 @@ def test_the_default_dmpc_ends_within_1pct_of_each_perturbed_plants_limit(model,
         or "damping" in name or "mass" in name                  # the static limit moved
     last50 = float(np.mean(traj["rms_m"][-50:]))
     assert 0.995 * limit <= last50 <= 1.01 * limit
+    assert settling_step(np.asarray(traj["rms_m"])) <= 10           # the goal (measured: 5–7)
 
 
-def test_the_disturbance_models_default_follows_the_agents_models():
-    assert RunConfig().kalman_disturbance == 1.0                       # top level, condensed
-    assert RunConfig(level="1", exterior="free").kalman_disturbance == 0.1
-    assert RunConfig(exterior="free").kalman_disturbance == 0.1
+def test_the_kalman_defaults_follow_the_agents_models():
+    """The run's Kalman options default to two gains with the top-level condensed models (the
+    estimator's own defaults, one source) and to one gain of 0.1 with lower levels or a free
+    exterior; an option given is kept."""
+    from controllers import estimator
+
+    top = RunConfig()
+    assert (top.kalman_disturbance, top.kalman_state, top.kalman_fast, top.kalman_switch) \
+        == (1.0, 0.01, 0.3, 2.5)
+    assert (top.kalman_state, top.kalman_fast, top.kalman_switch) == (
+        estimator.STATE_NOISE_RATIO, estimator.FAST_STATE_NOISE_RATIO, estimator.SWITCH_NIS)
+    for kw in (dict(level="1", exterior="free"), dict(exterior="free"), dict(level="2")):
+        cfg = RunConfig(**kw)
+        assert (cfg.kalman_disturbance, cfg.kalman_state, cfg.kalman_fast) == (0.1, 0.1, 0.0), kw
     assert RunConfig(level="1", kalman_disturbance=0.5).kalman_disturbance == 0.5
+    assert RunConfig(level="1", kalman_fast=0.3).kalman_fast == 0.3
+    assert (RunConfig(kalman_fast=0).kalman_fast, RunConfig(kalman_state=0.1).kalman_state) \
+        == (0.0, 0.1)
+    with pytest.raises(ConfigError, match="--kalman-fast"):
+        RunConfig(kalman_fast=-0.1)
+
+
+def test_the_default_filter_has_two_gains(model):
+    """The default run's agents (and the CMPC, the same `make_observer`) filter with two gains:
+    the slow one of state share 0.01, the fast one of 0.3, switched at 2.5 σ² for 5 steps;
+    ``--kalman-fast 0`` leaves one gain, and lower levels have one gain of 0.1."""
+    from launcher.system import build_system
+
+    def filt(**kw):
+        return build_system(RunConfig(transport="inproc", **kw), model).make_observer(1).estimator
+
+    for controller in ("dmpc", "cmpc"):
+        kf = filt(controller=controller)
+        one_slow = filt(controller=controller, kalman_state=0.01, kalman_fast=0)
+        one_fast = filt(controller=controller, kalman_state=0.3, kalman_fast=0)
+        assert one_slow.fast_gain is None and one_fast.fast_gain is None
+        np.testing.assert_array_equal(kf.gain, one_slow.gain)
+        np.testing.assert_array_equal(kf.fast_gain, one_fast.gain)
+        assert (kf.switch_nis, kf.switch_hold) == (2.5, 5)
+    low = filt(level="1", exterior="free")
+    assert low.fast_gain is None
+    np.testing.assert_array_equal(low.gain, filt(level="1", exterior="free", kalman_state=0.1,
+                                                 kalman_fast=0).gain)
 
 
 def test_the_state_models_ratio_reaches_the_filter(model):
@@ -158,9 +198,9 @@ def test_the_state_models_ratio_reaches_the_filter(model):
 
     with pytest.raises(ConfigError, match="--kalman-state"):
         RunConfig(kalman_state=0.0)
-    assert RunConfig().kalman_state == 0.1
-    gains = [build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=r),
-                          model).make_observer(1).gain for r in (0.1, 0.3)]
+    gains = [build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=r,
+                                    kalman_fast=0), model).make_observer(1).gain
+             for r in (0.1, 0.3)]
     nz = gains[0].shape[0] - gains[0].shape[1]
     assert np.linalg.norm(gains[1][:nz]) > 1.5 * np.linalg.norm(gains[0][:nz])
     kf = build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=0.1,
@@ -169,22 +209,24 @@ def test_the_state_models_ratio_reaches_the_filter(model):
     np.testing.assert_array_equal(kf.gain, gains[0])
     np.testing.assert_array_equal(kf.fast_gain, gains[1])
     assert (kf.switch_nis, kf.switch_hold) == (3.0, 5)
-    assert build_system(RunConfig(transport="inproc", controller="cmpc"),
+    assert build_system(RunConfig(transport="inproc", controller="cmpc", kalman_fast=0),
                         model).make_observer(1).estimator.fast_gain is None
 
 
 @pytest.mark.slow
 def test_an_impulse_is_rejected_within_10_steps_with_a_faster_state_model(model):
-    """After the 2 mN·s impulse the default DMPC's RMS is back within 5 % of the static limit
-    in ≤ 10 steps with ``--kalman-state 0.3`` (the truth estimator, the floor: ≤ 7), in more
-    with the default 0.1: the estimator's bandwidth, not the actuators, limits the recovery."""
+    """After the 2 mN·s impulse the default DMPC with one Kalman gain (``--kalman-fast 0``) is
+    back within 5 % of the static limit in ≤ 10 steps with ``--kalman-state 0.3`` (the truth
+    estimator, the floor: ≤ 7), in more with 0.1: the estimator's bandwidth, not the
+    actuators, limits the recovery."""
     from launcher.run import execute
     from launcher.summary import recovery_steps
     from plant.statics import bounded_least_squares
 
     limit = bounded_least_squares(model).residual_rms_m
     rec = {}
-    for label, kw in (("0.1", {}), ("0.3", dict(kalman_state=0.3)),
+    for label, kw in (("0.1", dict(kalman_state=0.1, kalman_fast=0)),
+                      ("0.3", dict(kalman_state=0.3, kalman_fast=0)),
                       ("truth", dict(estimator="truth"))):
         _, _, traj = execute(RunConfig(transport="inproc", steps=70, impulse_at=40,
                                        impulse=2e-3, **kw), model=model)
@@ -243,21 +285,35 @@ def test_plant_divisions_are_checked_and_reach_the_plant_only(model, tmp_path):
 
 
 @pytest.mark.slow
-def test_two_gains_meet_the_impulse_and_the_drift_goals(model):
-    """``--kalman-state 0.01 --kalman-fast 0.3``: back within 5 % of the limit ≤ 10 steps after
-    the impulse, and under the thermal drift every step after the first second within 2 % of
-    the instantaneous static limit (seed 0), which one gain cannot do (docs/model.md)."""
-    from launcher.experiments.robustness import thermal_limits
+def test_the_default_dmpc_meets_the_disturbance_goals(model):
+    """The default DMPC (two Kalman gains): back within 5 % of the limit ≤ 10 steps after the
+    2 mN·s impulse and after a target step ×0.9, and under the thermal drift every step after
+    the first second within 2 % of the instantaneous static limit (seed 0), which one gain
+    cannot do (docs/model.md; measured: 6 and 2 steps, +1.79 %; one gain of 0.1: 11 steps,
+    +4.11 %)."""
+    from launcher.experiments.robustness import _scaled_target_limit, thermal_limits
     from launcher.run import execute
     from launcher.summary import recovery_steps
     from plant.statics import bounded_least_squares
 
-    two = dict(transport="inproc", kalman_state=0.01, kalman_fast=0.3)
-    _, _, traj = execute(RunConfig(steps=70, impulse_at=40, impulse=2e-3, **two), model=model)
+    assert RunConfig().kalman_fast > 0                          # the default has two gains
     limit = bounded_least_squares(model).residual_rms_m
+    _, _, traj = execute(RunConfig(transport="inproc", steps=70, impulse_at=40, impulse=2e-3),
+                         model=model)
     assert recovery_steps(np.asarray(traj["rms_m"]), limit, 40, 0.05) <= 10
-    cfg = RunConfig(steps=150, thermal_rms=20e-6, thermal_period=2.0, **two)
-    _, _, traj = execute(cfg, model=model)
-    t, rms = np.asarray(traj["t"]), np.asarray(traj["rms_m"])
-    late = t > 1.0
-    assert np.all(rms[late] <= 1.02 * thermal_limits(model, cfg, t)[late])
+    _, _, traj = execute(RunConfig(transport="inproc", steps=70, target_step_at=40,
+                                   target_scale=0.9), model=model)
+    assert recovery_steps(np.asarray(traj["rms_m"]), _scaled_target_limit(model, 0.9), 40,
+                          0.05) <= 10
+    cfg = RunConfig(transport="inproc", steps=150, thermal_rms=20e-6, thermal_period=2.0)
+    t_lim = None
+    for kw in ({}, dict(kalman_state=0.1, kalman_fast=0)):
+        _, _, traj = execute(dataclasses.replace(cfg, **kw), model=model)
+        t, rms = np.asarray(traj["t"]), np.asarray(traj["rms_m"])
+        t_lim = thermal_limits(model, cfg, t) if t_lim is None else t_lim
+        late = t > 1.0
+        worst = float(np.max(rms[late] / t_lim[late])) - 1.0
+        if not kw:
+            assert worst <= 0.02, worst
+        else:
+            assert worst > 0.02, worst                          # one gain of 0.1: +4.11 %

@@ -106,7 +106,9 @@ def test_a_newcomer_answers_only_once_it_holds_an_estimate_two_agents_sent_alike
     from launcher.config import RunConfig
     from launcher.system import build_system
 
-    system = build_system(RunConfig(steps=8))
+    # one gain: the update of step 5 then waits for the proposal (the synthetic measurement is
+    # far outside the noise, at which a second gain's step commits at once)
+    system = build_system(RunConfig(steps=8, kalman_fast=0))
     node, coord = _newcomer(system)
     meas, acc = _messages(system, 5)
     node.handle(meas)
@@ -114,12 +116,13 @@ def test_a_newcomer_answers_only_once_it_holds_an_estimate_two_agents_sent_alike
     if asked_first:
         node.handle(acc)
     assert coord.receive(0) is None                       # no answer from a stale filter
-    xi = node.observer.estimator.snapshot() + 1e-7
+    xi = node.observer.estimator.snapshot()
+    xi[:-1] += 1e-7                                       # (z, d, u_prev) moved, h kept
     node.handle(_estimate(node, 2, 4, xi))
     assert node._needs_estimate                           # one agent's word is not enough
     node.handle(_estimate(node, 3, 4, xi * (1 + 1e-6)))
     assert node._needs_estimate                           # nor two that differ
-    node.handle(_estimate(node, 4, 4, np.nextafter(xi, np.inf)))
+    node.handle(_estimate(node, 4, 4, np.r_[np.nextafter(xi[:-1], np.inf), xi[-1]]))
     assert not node._needs_estimate and node.estimates_taken == 1
     assert node._uncommitted is not None                  # step 5's update from the estimate
     if not asked_first:
@@ -139,11 +142,36 @@ def test_an_estimate_that_came_before_the_measurement_after_a_stop_is_taken_at_o
     node, _ = _newcomer(system)
     node.handle(_messages(system, 0)[0])
     back = 1 + AWAY_STEPS + 30
-    xi = node.observer.estimator.snapshot() + 1e-7
+    xi = node.observer.estimator.snapshot()
+    xi[:-1] += 1e-7
     node.handle(_estimate(node, 2, back - 1, xi))
     node.handle(_estimate(node, 3, back - 1, xi))
     assert not node._needs_estimate and node.estimates_taken == 0
     node.handle(_messages(system, back)[0])
+    assert not node._needs_estimate and node.estimates_taken == 1
+
+
+def test_a_quorums_estimate_with_an_impossible_fast_gain_count_is_refused():
+    """Two agents agree on a state whose last entry (the fast gain's steps left) is no count
+    the filter can have: each is counted as rejected, the newcomer keeps waiting, and two
+    honest ones are taken after."""
+    import numpy as np
+
+    from launcher.config import RunConfig
+    from launcher.system import build_system
+
+    system = build_system(RunConfig(steps=8))
+    node, _ = _newcomer(system)
+    node.handle(_messages(system, 5)[0])
+    assert node._needs_estimate
+    xi = node.observer.estimator.snapshot()
+    bad = np.r_[xi[:-1], 0.5]
+    node.handle(_estimate(node, 2, 4, bad))
+    node.handle(_estimate(node, 3, 4, bad))
+    assert node._needs_estimate and node.estimates_taken == 0
+    assert node.rejects.counts == {"value": 2}
+    node.handle(_estimate(node, 4, 4, xi))
+    node.handle(_estimate(node, 5, 4, xi))
     assert not node._needs_estimate and node.estimates_taken == 1
 
 
@@ -164,7 +192,8 @@ def test_an_agent_that_went_on_after_a_stop_takes_the_others_estimate():
     away = 3 + AWAY_STEPS + 37
     node.handle(_messages(system, away)[0])
     assert node._needs_estimate
-    xi = node.observer.estimator.snapshot() + 1e-7
+    xi = node.observer.estimator.snapshot()
+    xi[:-1] += 1e-7
     node.handle(_estimate(node, 2, away, xi))
     node.handle(_estimate(node, 3, away, xi))
     assert not node._needs_estimate and node.estimates_taken == 1

@@ -34,7 +34,7 @@ def paper():
     z = 1e-5 * rng.standard_normal(kal.n_state)
     d = 1e-6 * rng.standard_normal(kal.n_obs)
     u_prev, u = rng.uniform(0, 150, kal.n_inputs), rng.uniform(0, 150, kal.n_inputs)
-    kal.load(np.concatenate([z, d, u_prev]))
+    kal.load(np.concatenate([z, d, u_prev, [0.0]]))
     rows = PriorRows(kal, mpc)
     layout = system.slice_layout()
     slices = {i: StateSlices(rows, layout, i) for i in system.agent_ids}

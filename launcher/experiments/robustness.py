@@ -250,18 +250,18 @@ def findings(rows) -> list:
                        f"{r['thermal_mean_pct']:+.2f} % from the instantaneous static limit of the "
                        f"drifting shape, {r['thermal_worst_pct']:+.2f} % at the worst step; "
                        f"{r['thermal_steps_over']} of {r['thermal_steps']} steps are more than "
-                       f"{GOALS['thermal_pct']:g} % above it (the figure's lower panel): the DIC "
-                       "noise passed through the filter's state estimate into the commands, not "
-                       "a lag behind the drift (seed 0, 200 steps: without noise the worst step "
-                       "is +0.53 %; the nominal plant alone has its worst step +2.65 % above its limit). A "
-                       "smaller `--kalman-state` passes less noise (0.03: +2.00 %) and slows an "
-                       "impulse's recovery (16 steps); two gains (`--kalman-state 0.01 "
-                       "--kalman-fast 0.3`) meet both goals: +1.79 % here, 6 steps after the "
-                       "impulse (docs/model.md, 'What limits the impulse and the drift goals').")
+                       f"{GOALS['thermal_pct']:g} % above it (the figure's lower panel). What "
+                       "is left is mostly DIC noise passed through the filter's state estimate "
+                       "into the commands (seed 0, 200 steps: the nominal plant alone has its "
+                       "worst step +1.43 % above its limit); the default filter's slow gain (`--kalman-state 0.01`) passes little of it, "
+                       "one gain of 0.1 passed +4.11 % here (`--kalman-state 0.1 --kalman-fast "
+                       "0`), and no one gain meets this goal and the impulse's (docs/model.md, "
+                       "'What limits the impulse and the drift goals').")
         if "impulse" in r["case"] and isinstance(r.get("recovery_steps"), int):
             out.append(f"{r['case']}: the recovery is the estimator's, not the actuators': with "
                        "the plant's exact state (`--estimator truth`) the same DMPC, and the "
-                       "CMPC, are back in 6 steps (seed 0, 200 steps); `--kalman-state 0.3` "
-                       "gives 6 too, at the price of more DIC noise in the commands, and two "
-                       "gains keep both (`--kalman-fast`, docs/model.md).")
+                       "CMPC, are back in 6 steps (seed 0, 200 steps); the default filter's fast "
+                       "gain (`--kalman-fast 0.3`, used from the impulse's innovation on) gives 6 "
+                       "too, where its slow gain alone would take 26 steps and one gain of 0.1 "
+                       "takes 11 (docs/model.md).")
     return out
