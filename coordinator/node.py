@@ -256,7 +256,8 @@ class CoordinatorNode:
         if why is not None:
             self.rejects.reject(MessageError("slice-relay", why), item.key)
             return
-        live = (self.tokens - self.suspended - self.joining - self.failed) & set(self.combiner.agents)
+        live = ((self.tokens - self.suspended - self.joining - self.failed)
+                & set(self.combiner.agents))
         self._send_relay(self.relay.take(msg.agent_id, msg.k, msg.t, live))
 
     def _send_relay(self, out) -> None:

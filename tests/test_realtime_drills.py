@@ -102,7 +102,7 @@ def test_an_agent_back_from_a_stop_is_probed_and_rejoins_with_the_others_cost(ru
     that is relinking and draining its backlog, so it is never late there), and it answers
     only once it holds the others' estimate, so from then on no iteration is a Jacobi step
     because of it (before: waited for at once, late if its answer was slow, else live with its
-    stale filter: 2 to 60 Jacobi steps and healthy agents late at the budget)."""
+    stale filter: 2 to 229 Jacobi iterations and healthy agents late at the budget)."""
     s, records, _, events = runs["hang"]
     hung = {h["id"]: h for h in s["hung_agents"]}
     back = [e["k"] for e in events if e["event"] == "agent-alive" and e["agent"] == 5
