@@ -116,8 +116,8 @@ HANDOVER_STEPS = 3
 AWAY_STEPS = 5
 #: Agreeing estimates a newcomer waits for (fewer only when the run has fewer other agents).
 HANDOVER_QUORUM = 2
-#: Two handed-over estimates agree when every block of the state (x, ẋ, d, u_prev) differs by
-#: at most this fraction of the block's largest value: rounding, not a different filter.
+#: Two handed-over estimates agree when every block of the state (x, ẋ, d, u_prev, h) differs
+#: by at most this fraction of the block's largest value: rounding, not a different filter.
 HANDOVER_RTOL = 1e-9
 
 
@@ -125,7 +125,8 @@ def estimates_agree(a: np.ndarray, b: np.ndarray, blocks: tuple,
                     rtol: float = HANDOVER_RTOL) -> bool:
     """Whether two filter states a, b (n,) are the same estimate to rounding: for each block
     (a slice of the state, one physical quantity: displacements [m], velocities [m/s], the
-    output disturbance [m], voltages [V]) max |a − b| ≤ rtol · max(|a|, |b|) over the block.
+    output disturbance [m], voltages [V], a count of steps) max |a − b| ≤ rtol · max(|a|, |b|)
+    over the block (a count agrees only when equal).
     Healthy agents' filters agree to ~1e-16 of that (rounding: a slice one agent computed and
     another received); a filter of other data differs by many orders more."""
     if a.shape != b.shape:
