@@ -71,14 +71,15 @@ def limits_of(sz: dict) -> Limits:
     return Limits.for_partition(sz["n_obs"], tuple(sz["inputs_per_agent"]), sz["n_moves"])
 
 
-def agent_main(ns: str, endpoint: str, agent_id: int, sizes_json: str,
+def agent_main(ns: str, endpoint: str, agent_id: int, sizes_json: str, mode: str = "peer",
                lifetime_s: float = 900.0) -> int:
     """An agent without a controller: answer each Measurement with a Proposal, decode each
     Accepted; at the stop message print the CPU seconds since the first measured step."""
     sz = json.loads(sizes_json)
     limits = limits_of(sz)
     U = np.zeros((sz["inputs_per_agent"][agent_id - 1], sz["n_moves"]))
-    bus = ZenohTransport(BusOptions(namespace=ns, connect=(endpoint,), multicast_scouting=False))
+    bus = ZenohTransport(BusOptions(namespace=ns, connect=(endpoint,), mode=mode,
+                                    multicast_scouting=False))
     cpu0 = None
     try:
         bus.subscribe(keys.measurement(ns))
@@ -141,9 +142,11 @@ def _wait(bus: ZenohTransport, predicate, timeout: float, what: str):
             return item
 
 
-def measure(n_agents: int, steps: int, warmup: int) -> dict:
-    """One run at ``n_agents`` (6, 12 or 24: the paper scenarios' sizes); see the module
-    docstring for what it returns."""
+def measure(n_agents: int, steps: int, warmup: int, mode: str = "peer") -> dict:
+    """One run at ``n_agents`` (6, 12 or 24: the paper scenarios' sizes), every session in
+    Zenoh ``mode`` ("peer": linked to the router and, by gossip, to each other, as a run's
+    roles are by default; "client": each linked to the router only, which forwards
+    everything); see the module docstring for what it returns."""
     sz = sizes(SCENARIOS[n_agents])
     limits = limits_of(sz)
     ns = f"bench/{uuid.uuid4().hex[:12]}"
@@ -154,13 +157,14 @@ def measure(n_agents: int, steps: int, warmup: int) -> dict:
     try:
         if router.stdout.readline().strip() != "ready":
             raise BusBenchError("bench_bus_floor: the router process did not start")
-        bus = ZenohTransport(BusOptions(namespace=ns, connect=(ep,), multicast_scouting=False))
+        bus = ZenohTransport(BusOptions(namespace=ns, connect=(ep,), mode=mode,
+                                        multicast_scouting=False))
         bus.subscribe(keys.proposals(ns))
         tokens = {keys.alive(ns, "agent", i) for i in range(1, n_agents + 1)}
         for t in tokens:
             bus.watch_liveliness(t)
         for i in range(1, n_agents + 1):
-            agents.append(_child(["--agent", ns, ep, str(i), json.dumps(sz)]))
+            agents.append(_child(["--agent", ns, ep, str(i), json.dumps(sz), mode]))
         up: set[str] = set()
         while up != tokens:
             ev = _wait(bus, lambda it: isinstance(it, LivelinessEvent) and it.alive,
@@ -226,7 +230,7 @@ def measure(n_agents: int, steps: int, warmup: int) -> dict:
         raise BusBenchError("bench_bus_floor: a child did not report its CPU")
     per = 1e3 / steps
     agents_ms = float(np.sum(cpus)) * per
-    return {"agents": n_agents, **sz, "steps": steps,
+    return {"agents": n_agents, "mode": mode, **sz, "steps": steps,
             "step_ms": distribution(times, ("median", "p99"), scale=1e3),
             "cpu_ms_per_step": {"per_agent": agents_ms / n_agents, "agents": agents_ms,
                                 "router": router_cpu * per, "plant_coordinator": own_cpu * per,
@@ -239,21 +243,26 @@ def main(argv=None) -> int:
                     choices=sorted(SCENARIOS), help="agent counts (default 6 12 24)")
     ap.add_argument("--steps", type=int, default=300, help="measured steps (default 300)")
     ap.add_argument("--warmup", type=int, default=30, help="unmeasured steps first (default 30)")
+    ap.add_argument("--mode", choices=("peer", "client"), default="peer",
+                    help="Zenoh mode of every session (default peer: linked to each other "
+                         "by gossip, as a run's roles are)")
     ap.add_argument("--out", type=Path, help="write bus_floor.json here")
-    ap.add_argument("--agent", nargs=4, metavar=("NS", "EP", "I", "SIZES"), help=argparse.SUPPRESS)
+    ap.add_argument("--agent", nargs=5, metavar=("NS", "EP", "I", "SIZES", "MODE"),
+                    help=argparse.SUPPRESS)
     ap.add_argument("--router", metavar="EP", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.agent:
-        return agent_main(a.agent[0], a.agent[1], int(a.agent[2]), a.agent[3])
+        return agent_main(a.agent[0], a.agent[1], int(a.agent[2]), a.agent[3], a.agent[4])
     if a.router:
         return router_main(a.router)
     if a.steps < 1 or a.warmup < 1:
         ap.error("--steps and --warmup must be >= 1")
     rows = []
     for n in a.agents:
-        print(f"bench_bus_floor: {n} agents ({SCENARIOS[n]}), {a.steps} steps ...", flush=True)
+        print(f"bench_bus_floor: {n} agents ({SCENARIOS[n]}), {a.mode} mode, {a.steps} steps ...",
+              flush=True)
         try:
-            rows.append(measure(n, a.steps, a.warmup))
+            rows.append(measure(n, a.steps, a.warmup, a.mode))
         except BusBenchError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1

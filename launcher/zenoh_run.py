@@ -923,8 +923,14 @@ def _gather(cfg, run_dir: Path, bvls_rms_m, kill_log, restart_log, rejects, buil
         except (OSError, ValueError):
             traj = None
     plant = _read_optional(roles / "plant.json")
+    started = traj is None or len(traj.get("rms_m", ())) > 0
+    if traj is not None and not started:
+        traj = None                   # the plant never recorded a state: no step 0
     if traj is None or plant is None:
         if seen is None or not seen.steps:
+            if not started:
+                raise RunFailed(f"no step was run: the plant recorded no state (see the "
+                                f"roles' logs in {run_dir / 'logs'})")
             raise RunFailed(f"the plant left no readable results in {roles}")
         traj = seen.trajectory()
     if plant is None:

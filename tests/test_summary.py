@@ -110,3 +110,19 @@ def test_no_other_module_takes_a_percentile():
              for p in (root / folder).rglob("*.py")
              if "percentile(" in p.read_text() and p != root / "launcher" / "summary.py"]
     assert not takes, takes
+
+
+def test_a_run_that_never_reached_step_0_is_a_one_line_failure(tmp_path):
+    """The plant wrote its files but recorded no state (the coordinator never started step
+    0): the launcher says so in one line, it does not index an empty trajectory."""
+    import json
+
+    from launcher.zenoh_run import RunFailed, _gather
+
+    roles = tmp_path / "roles"
+    roles.mkdir()
+    np.savez(roles / "plant.npz", t=np.zeros(0), rms_m=np.zeros(0), u=np.zeros((0, 30)),
+             max_abs_m=np.zeros(0))
+    (roles / "plant.json").write_text(json.dumps({"events": [], "deadline_misses": 0}))
+    with pytest.raises(RunFailed, match=r"^no step was run: the plant recorded no state"):
+        _gather(RunConfig(), tmp_path, 0.0, [], [], None, 0.0)
