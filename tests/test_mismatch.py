@@ -146,6 +146,25 @@ def test_the_default_dmpc_ends_within_1pct_of_each_perturbed_plants_limit(model,
     assert settling_step(np.asarray(traj["rms_m"])) <= 10           # the goal (measured: 5–7)
 
 
+@pytest.mark.slow
+def test_the_default_dmpcs_first_second_is_within_2pct_of_the_stiffer_plants_floor(model):
+    """The first-second goal on the case of the mismatch set nearest to it, stiffness +10 %
+    (docs/results: +1.58 % with the two-gain default, +1.28 % with one gain of 0.1): the mean
+    RMS over t ≤ 1 s within 2 % of that plant's floor (launcher/experiments/floor.py; the floor
+    takes 0.5–3 min on the 2-core machine, quiet to loaded)."""
+    from launcher.experiments.dynamics import first_second_mean
+    from launcher.experiments.floor import run_floor
+    from launcher.experiments.robustness import mismatch_options
+    from launcher.run import execute
+
+    cfg = RunConfig(transport="inproc", steps=60,
+                    **mismatch_options(STANDARD_MISMATCHES["stiffness +10 %"]))
+    _, _, traj = execute(cfg, model=model)
+    floor = run_floor(model, cfg)[1].value
+    fs = first_second_mean(traj["t"], traj["rms_m"])
+    assert floor < fs <= 1.02 * floor, (fs, floor)
+
+
 def test_the_kalman_defaults_follow_the_agents_models():
     """The run's Kalman options default to two gains with the top-level condensed models (the
     estimator's own defaults, one source) and to one gain of 0.1 with lower levels or a free
