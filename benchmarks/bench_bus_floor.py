@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from benchmarks.bench_bus import BusBenchError, _stop, free_port  # noqa: E402
+from benchmarks.bench_bus import BusBenchError, _stop, _wait, free_port  # noqa: E402
 from bus_schemas import keys  # noqa: E402
 from bus_schemas.messages import Accepted, Limits, Measurement, Proposal, decode  # noqa: E402
 from bus_schemas.transport import LivelinessEvent, Message  # noqa: E402
@@ -128,18 +128,6 @@ def _child(args: list[str], **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, str(Path(__file__).resolve()), *args], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, **kw)
-
-
-def _wait(bus: ZenohTransport, predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise BusBenchError(f"bench_bus_floor: timed out after {timeout:.0f} s waiting "
-                                f"for {what}")
-        item = bus.receive(timeout=min(left, 0.2))
-        if item is not None and predicate(item):
-            return item
 
 
 def measure(n_agents: int, steps: int, warmup: int, mode: str = "peer") -> dict:
