@@ -177,16 +177,17 @@ def test_default_closed_loop_with_kalman_and_dic_noise(model):
 
 def test_kalman_estimate_converges_to_truth_without_noise(model):
     """Top-level model, no DIC noise, a constant command: the offset-free estimate converges
-    to the true outputs and to the true state of the retained DOFs (docs/design.md section 7)."""
+    to the true outputs and to the true state of the retained DOFs (docs/design.md section 7);
+    the default's slow gain (state-model share 0.01) takes ~500 periods to 1e-5 of the state."""
     from bus_schemas.messages import Measurement
 
     system = build_system(RunConfig(noise=0.0), model)
     obs, rm, plant = system.make_observer(1), system.reduced[1], system.make_plant()
     u = np.full(model.n_inputs, 60.0)
     meas = plant.measure()
-    for k in range(300):
+    for k in range(500):
         z, d = obs.observe(Measurement(k=meas.k, t=meas.t, y=meas.y, u=meas.u))
-        if k < 299:
+        if k < 499:
             meas = plant.step(u)
     n = rm.n_retained
     x_true = meas.x[rm.retained]

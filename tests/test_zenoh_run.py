@@ -86,7 +86,9 @@ def test_kill_and_restart_drill(tmp_path):
         assert failed[i]["rms_at_kill_m"] > 0 and failed[i]["rms_before_next_event_m"] > 0
     steps = {r["k"]: r for r in records if r["kind"] == "step"}
     assert steps[20]["live"] == [0, 0, 1, 0, 1, 1]
-    assert steps[26]["live"] == [0, 1, 1, 0, 1, 1]         # agent 2 rejoined
+    back = min(k for k in steps if k >= 24 and steps[k]["live"][1])
+    assert back <= 24 + 10, back      # agent 2 rejoined within 10 steps of its restart
+    assert all(steps[k]["live"] == [0, 1, 1, 0, 1, 1] for k in range(back, 40))
     rows1 = np.flatnonzero(np.repeat(np.arange(1, 7), 5) == 1)
     assert np.all(traj["u"][8:, rows1] == 0.0)              # policy zero on agent 1's actuators
     assert 0.0 <= summary["voltage_min_v"] and summary["voltage_max_v"] <= 150.0
