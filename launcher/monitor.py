@@ -327,7 +327,8 @@ class MonitorState:
                 return True
             # The coordinator's k is its last measurement (-1 before step 0); between steps
             # (in_step false) what it saw takes effect at the next step, and a (re)joining
-            # agent always joins the next one: `--restart 1@120` reads "step 120: agent 1 back".
+            # agent's token is shown at the next one: `--restart 1@120` reads "step 120: agent
+            # 1 back" (it is live in the iteration from the step after its first answer).
             at = -1 if before_start else k
             step = at + 1 if isinstance(ev, AgentAlive) or ev.in_step is False else at
             if isinstance(ev, AgentLate):

@@ -196,14 +196,17 @@ def test_the_default_filter_has_two_gains(model):
     def filt(**kw):
         return build_system(RunConfig(transport="inproc", **kw), model).make_observer(1).estimator
 
-    for controller in ("dmpc", "cmpc"):
-        kf = filt(controller=controller)
-        one_slow = filt(controller=controller, kalman_state=0.01, kalman_fast=0)
-        one_fast = filt(controller=controller, kalman_state=0.3, kalman_fast=0)
-        assert one_slow.fast_gain is None and one_fast.fast_gain is None
-        np.testing.assert_array_equal(kf.gain, one_slow.gain)
-        np.testing.assert_array_equal(kf.fast_gain, one_fast.gain)
-        assert (kf.switch_nis, kf.switch_hold) == (2.5, 5)
+    kf = filt()
+    one_slow = filt(kalman_state=0.01, kalman_fast=0)
+    one_fast = filt(kalman_state=0.3, kalman_fast=0)
+    assert one_slow.fast_gain is None and one_fast.fast_gain is None
+    np.testing.assert_array_equal(kf.gain, one_slow.gain)
+    np.testing.assert_array_equal(kf.fast_gain, one_fast.gain)
+    assert (kf.switch_nis, kf.switch_hold) == (2.5, 5)
+    cmpc = filt(controller="cmpc")        # the same rule: its two gains differ as the agents'
+    assert cmpc.fast_gain is not None and (cmpc.switch_nis, cmpc.switch_hold) == (2.5, 5)
+    nz = cmpc.gain.shape[0] - cmpc.gain.shape[1]
+    assert np.linalg.norm(cmpc.fast_gain[:nz]) > 1.5 * np.linalg.norm(cmpc.gain[:nz])
     low = filt(level="1", exterior="free")
     assert low.fast_gain is None
     np.testing.assert_array_equal(low.gain, filt(level="1", exterior="free", kalman_state=0.1,
@@ -217,18 +220,18 @@ def test_the_state_models_ratio_reaches_the_filter(model):
 
     with pytest.raises(ConfigError, match="--kalman-state"):
         RunConfig(kalman_state=0.0)
-    gains = [build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=r,
+    gains = [build_system(RunConfig(transport="inproc", kalman_state=r,
                                     kalman_fast=0), model).make_observer(1).gain
              for r in (0.1, 0.3)]
     nz = gains[0].shape[0] - gains[0].shape[1]
     assert np.linalg.norm(gains[1][:nz]) > 1.5 * np.linalg.norm(gains[0][:nz])
-    kf = build_system(RunConfig(transport="inproc", controller="cmpc", kalman_state=0.1,
+    kf = build_system(RunConfig(transport="inproc", kalman_state=0.1,
                                 kalman_fast=0.3, kalman_switch=3.0),
                       model).make_observer(1).estimator
     np.testing.assert_array_equal(kf.gain, gains[0])
     np.testing.assert_array_equal(kf.fast_gain, gains[1])
     assert (kf.switch_nis, kf.switch_hold) == (3.0, 5)
-    assert build_system(RunConfig(transport="inproc", controller="cmpc", kalman_fast=0),
+    assert build_system(RunConfig(transport="inproc", kalman_fast=0),
                         model).make_observer(1).estimator.fast_gain is None
 
 
