@@ -7,8 +7,8 @@ Holds
   the plant by `substeps` Newmark sub-steps (a `PeriodModel`);
 - `OffsetFreeKalman`: a steady-state Kalman filter on that model, augmented
   with an output disturbance d (y = Cy z + d, d⁺ = d) so that model mismatch
-  leaves no offset; gain from scipy.linalg.solve_discrete_are (`dare_by_doubling`
-  where its QZ reordering fails), optionally on
+  leaves no offset; gain from the structured doubling algorithm (`dare_by_doubling`;
+  scipy.linalg.solve_discrete_are where doubling fails), optionally on
   the slow modes only (see the class);
 - `default_kalman`: the filter with this project's default covariances and its two gains;
 - `TruthEstimator`: the exact plant state restricted to the retained DOFs
@@ -316,8 +316,8 @@ class OffsetFreeKalman:
     Attributes after construction: ``gain`` L, ``prior_cov`` P on the retained
     basis ((k + r), (k + r)), ``n_retained`` k, ``spectral_radius`` of the
     error map (I − L C̄) Ā (< 1), ``dare_residual`` (relative Frobenius),
-    ``dare_note`` (non-empty when scipy's DARE solver failed and `dare_by_doubling`
-    solved it), ``truncation_note`` (non-empty when the Schur reordering failed and the
+    ``dare_note`` (non-empty when `dare_by_doubling` failed and scipy's QZ method solved
+    the DARE), ``truncation_note`` (non-empty when the Schur reordering failed and the
     full DARE was solved instead).
     """
 
@@ -377,13 +377,13 @@ class OffsetFreeKalman:
         Q_r = 0.5 * (Q_r + Q_r.T)
         self.dare_note = ""
         try:
-            P = sla.solve_discrete_are(A_r.T, C_r.T, Q_r, Rm)
-        except (np.linalg.LinAlgError, ValueError) as exc:
-            # the QZ reordering of scipy's solver fails on some larger filters (paper12:
-            # 108 slow modes beside 168 disturbance states on the unit circle); doubling
-            # needs no reordering
+            # doubling: residual ~1e-14 in 0.1 s on the paper's filters (n = 266), where
+            # scipy's QZ method leaves 1e-6 to 1e-8 in 1.1 s and its reordering can fail
+            # (paper12: 108 slow modes beside 168 disturbance states on the unit circle)
             P = dare_by_doubling(A_r.T, C_r.T, Q_r, Rm)
-            self.dare_note = f"solved by doubling (scipy's solver: {exc})"
+        except RiccatiError as exc:
+            P = sla.solve_discrete_are(A_r.T, C_r.T, Q_r, Rm)
+            self.dare_note = f"solved by scipy's QZ method (doubling: {exc})"
         if not np.all(np.isfinite(P)):
             raise RiccatiError("the Kalman DARE returned non-finite values")
         S = C_r @ P @ C_r.T + Rm

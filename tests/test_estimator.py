@@ -268,23 +268,24 @@ def test_dare_by_doubling_equals_the_schur_solution():
         dare_by_doubling(a, b, q, r, max_iter=1)
 
 
-def test_kalman_falls_back_to_doubling_when_scipy_fails(small, monkeypatch):
-    """When scipy's DARE solver raises (its QZ reordering fails on some larger filters), the
-    filter solves the DARE by doubling: the same gain, and it says so in ``dare_note``."""
+def test_kalman_solves_by_doubling_and_falls_back_to_scipy(small, monkeypatch):
+    """The DARE is solved by doubling (to ~1e-14, where scipy's QZ method leaves 1e-6 to 1e-8
+    on the paper's filters); where doubling fails the filter takes scipy's solution: the
+    same gain, and it says so in ``dare_note``."""
     import controllers.estimator as est
 
     M, C, K, D, obs = small
     ref = make_filter(M, C, K, D, obs, PAPER, 3, 0.0)
-    assert ref.dare_note == ""
+    assert ref.dare_note == "" and ref.dare_residual < 1e-12
 
     def failing(*args, **kw):
-        raise ValueError("Reordering of (A, B) failed")
+        raise est.RiccatiError("doubling for the DARE did not converge in 100 doublings")
 
-    monkeypatch.setattr(est.sla, "solve_discrete_are", failing)
+    monkeypatch.setattr(est, "dare_by_doubling", failing)
     kf = make_filter(M, C, K, D, obs, PAPER, 3, 0.0)
-    assert kf.dare_note.startswith("solved by doubling (scipy's solver: Reordering")
-    np.testing.assert_allclose(kf.gain, ref.gain, rtol=1e-7, atol=1e-10 * np.abs(ref.gain).max())
-    assert kf.dare_residual < 1e-8 and kf.spectral_radius < 1.0
+    assert kf.dare_note.startswith("solved by scipy's QZ method (doubling: doubling for")
+    np.testing.assert_allclose(kf.gain, ref.gain, rtol=1e-6, atol=1e-9 * np.abs(ref.gain).max())
+    assert kf.dare_residual < 1e-6 and kf.spectral_radius < 1.0
 
 
 def test_kalman_scalar_random_walk_by_hand():
