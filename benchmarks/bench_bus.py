@@ -116,6 +116,19 @@ def codec_us(reps: int = 2000) -> dict:
 
 # ----------------------------------------------------------------------------------- child
 
+def messages_until_stop(bus: ZenohTransport, lifetime_s: float):
+    """The messages ``bus`` delivers, until the stop message or ``lifetime_s`` (a child never
+    outlives its parent); liveliness events are skipped."""
+    deadline = time.monotonic() + lifetime_s
+    while time.monotonic() < deadline:
+        item = bus.receive(timeout=0.5)
+        if not isinstance(item, Message):
+            continue
+        if item.payload == STOP:
+            return
+        yield item
+
+
 def echo_main(ns: str, endpoint: str, lifetime_s: float = 600.0) -> int:
     """The child: connect, subscribe to ``<ns>/bench/ping/*``, declare the readiness token,
     then answer until the stop message (or ``lifetime_s``, so it never outlives its parent).
@@ -129,13 +142,7 @@ def echo_main(ns: str, endpoint: str, lifetime_s: float = 600.0) -> int:
         bus.subscribe(f"{ns}/bench/ping/*")
         bus.declare_token(keys.alive(ns, "bench", 1))
         pong = {x: f"{ns}/bench/pong/{x}" for x in EXCHANGES}
-        deadline = time.monotonic() + lifetime_s
-        while time.monotonic() < deadline:
-            item = bus.receive(timeout=0.5)
-            if not isinstance(item, Message):
-                continue
-            if item.payload == STOP:
-                break
+        for item in messages_until_stop(bus, lifetime_s):
             kind = item.key.rsplit("/", 1)[-1]
             if kind == "iteration":
                 acc = decode(item.payload, limits, Accepted)

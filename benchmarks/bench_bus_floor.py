@@ -43,7 +43,8 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from benchmarks.bench_bus import BusBenchError, _stop, _wait, free_port  # noqa: E402
+from benchmarks.bench_bus import (STOP, BusBenchError, _stop, _wait, free_port,  # noqa: E402
+                                  messages_until_stop)
 from bus_schemas import keys  # noqa: E402
 from bus_schemas.messages import Accepted, Limits, Measurement, Proposal, decode  # noqa: E402
 from bus_schemas.transport import LivelinessEvent, Message  # noqa: E402
@@ -53,7 +54,6 @@ from launcher.summary import distribution  # noqa: E402
 SCENARIOS = {6: "paper", 12: "paper12", 24: "paper24"}
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 10.0
-STOP = b"stop"
 
 
 def sizes(scenario: str) -> dict:
@@ -85,13 +85,7 @@ def agent_main(ns: str, endpoint: str, agent_id: int, sizes_json: str, mode: str
         bus.subscribe(keys.measurement(ns))
         bus.subscribe(keys.accepted(ns))
         bus.declare_token(keys.alive(ns, "agent", agent_id))
-        deadline = time.monotonic() + lifetime_s
-        while time.monotonic() < deadline:
-            item = bus.receive(timeout=0.5)
-            if not isinstance(item, Message):
-                continue
-            if item.payload == STOP:
-                break
+        for item in messages_until_stop(bus, lifetime_s):
             if item.key == keys.measurement(ns):
                 m = decode(item.payload, limits, Measurement)
                 if m.k == 0:
